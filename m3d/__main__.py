@@ -1,0 +1,3 @@
+from m3d.cli.main import main
+
+main()

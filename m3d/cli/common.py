@@ -1,0 +1,147 @@
+"""Machinery every command shares: settings, common options, logging, devices, error reporting.
+
+Nothing here imports torch at module level: `m3d --help` must stay instant.
+"""
+
+import logging
+import signal
+import sys
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, NoReturn
+
+import click
+
+from m3d.errors import InputError, M3dError
+
+CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
+log = logging.getLogger("m3d")
+
+
+@dataclass
+class Settings:
+    """Options that the group and every command accept; a command's own value wins."""
+
+    verbosity: int = 0
+    device: str = "auto"
+    command: str = ""
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that `finally` blocks and atomic writes clean up."""
+
+
+def _settings() -> Settings:
+    return click.get_current_context().ensure_object(Settings)
+
+
+def _set_verbosity(delta: int) -> Callable[[click.Context, click.Parameter, Any], None]:
+    def callback(ctx: click.Context, param: click.Parameter, value: int) -> None:
+        if value:
+            settings = ctx.ensure_object(Settings)
+            settings.verbosity += delta * value
+            configure_logging(settings.verbosity)
+
+    return callback
+
+
+def verbosity_options(f: Callable) -> Callable:
+    """-v/--verbose (repeatable: more detail, tracebacks) and -q/--quiet (warnings only)."""
+    f = click.option("-q", "--quiet", count=True, expose_value=False, callback=_set_verbosity(-1),
+                     help="Only print warnings and errors; no progress.")(f)  # fmt: skip
+    return click.option("-v", "--verbose", count=True, expose_value=False, callback=_set_verbosity(1),
+                        help="Print more detail; with an error, its traceback.")(f)  # fmt: skip
+
+
+def _set_device(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
+    if value is not None:
+        ctx.ensure_object(Settings).device = value
+
+
+def device_option(f: Callable) -> Callable:
+    """--device auto|cpu|cuda (auto: CUDA when present)."""
+    return click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None,
+                        expose_value=False, callback=_set_device, is_eager=True,
+                        help="Where to compute: auto (CUDA when present), cpu or cuda.")(f)  # fmt: skip
+
+
+def resolve_device(name: str | None = None):  # -> torch.device
+    """The torch device for `name` (default: the current --device); cuda must exist."""
+    import torch
+
+    name = name or _settings().device
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise InputError(
+            "--device cuda: no CUDA device is available to torch here; use --device cpu or auto"
+        )
+    return torch.device(name)
+
+
+def verbosity() -> int:
+    return _settings().verbosity
+
+
+def configure_logging(level: int) -> None:
+    """Log records go to stderr as 'm3d: message'; level from -v/-q."""
+    if not log.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("m3d: %(message)s"))
+        log.addHandler(handler)
+        log.propagate = False
+    log.setLevel(logging.DEBUG if level > 0 else logging.WARNING if level < 0 else logging.INFO)
+
+
+def run(group: click.Command, argv: list[str] | None = None) -> NoReturn:
+    """Run the command line: one-line errors, exit codes 0/1/2, 130 on Ctrl-C, 143 on SIGTERM."""
+    settings = Settings()
+    configure_logging(0)
+    signal.signal(signal.SIGTERM, _raise_terminated)
+    code = 0
+    try:
+        result = group.main(args=argv, prog_name="m3d", standalone_mode=False, obj=settings)
+        code = result if isinstance(result, int) else 0
+    except (click.exceptions.Abort, KeyboardInterrupt):  # click turns Ctrl-C into Abort
+        code = _fail("interrupted; nothing was written", 130, settings)
+    except click.ClickException as error:
+        where = error.ctx.command_path if getattr(error, "ctx", None) else "m3d"
+        hint = f" (see '{where} --help')" if isinstance(error, click.UsageError) else ""
+        code = _fail(f"{where}: error: {error.format_message()}{hint}", error.exit_code, prefix=False)
+    except M3dError as error:
+        if settings.verbosity > 0:
+            traceback.print_exc()
+        code = _fail(f"error: {error}", error.exit_code, settings)
+    except Terminated:
+        code = _fail("terminated; nothing was written", 143, settings)
+    except BrokenPipeError:
+        _silence_stdout()
+        code = 141  # the reader went away, as `head` does; say nothing
+    except Exception as error:  # a bug: say so in one line, traceback with -v
+        if settings.verbosity > 0:
+            traceback.print_exc()
+        message = f"internal error: {type(error).__name__}: {error}"
+        code = _fail(f"{message} (run with -v for the traceback; please report it)", 1, settings)
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _silence_stdout()
+    sys.exit(code)
+
+
+def _fail(message: str, code: int, settings: Settings | None = None, prefix: bool = True) -> int:
+    command = f"m3d {settings.command}" if settings and settings.command else "m3d"
+    click.echo(f"{command}: {message}" if prefix else message, err=True)
+    return code
+
+
+def _raise_terminated(signum: int, frame: object) -> None:
+    raise Terminated()
+
+
+def _silence_stdout() -> None:
+    import os
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())

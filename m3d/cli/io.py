@@ -1,0 +1,142 @@
+"""Inputs and outputs of commands: paths or stdin/stdout, atomic writes, refusals made up front.
+
+An `Output` is prepared before any work starts, so a run that could not write its result fails in
+its first second, not after an hour; the bytes are written at the end, atomically.
+"""
+
+import os
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+
+from m3d.errors import InputError
+
+STDIO = (None, "-")
+
+
+def input_argument(f):
+    """A positional input path; `-` or nothing reads stdin."""
+    return click.argument("input_path", metavar="[INPUT]", required=False, default=None)(f)
+
+
+def output_options(f):
+    """-o/--output PATH (`-` or nothing: stdout) and --overwrite."""
+    f = click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists.")(f)
+    return click.option("-o", "--output", "output_path", metavar="PATH", default=None,
+                        help="Where to write the result ('-' or nothing: stdout).")(f)  # fmt: skip
+
+
+def read_input(path: str | None) -> tuple[bytes, str]:
+    """The bytes of `path`, or of stdin; and the name to use for it in messages."""
+    if path in STDIO:
+        if sys.stdin is None or sys.stdin.isatty():
+            raise InputError(
+                "no input: give a checkpoint path, or pipe one in (m3d coarse \"...\" | m3d info)"
+            )
+        return sys.stdin.buffer.read(), "<stdin>"
+    file = Path(path)
+    try:
+        return file.read_bytes(), path
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, expected a checkpoint file") from None
+    except PermissionError:
+        raise InputError(f"{path}: permission denied") from None
+
+
+def read_checkpoint(path: str | None, kinds: tuple[str, ...] | None = None, needed_by: str = ""):
+    """Read and validate a checkpoint from `path` or stdin (see formats.checkpoint)."""
+    from m3d.formats.checkpoint import checkpoint_from_bytes
+
+    data, source = read_input(path)
+    return checkpoint_from_bytes(data, source, kinds=kinds, needed_by=needed_by)
+
+
+@dataclass(frozen=True)
+class Output:
+    """Where a command's result goes: a file (written atomically) or stdout."""
+
+    path: Path | None
+    binary: bool
+    overwrite: bool
+
+    @classmethod
+    def prepare(cls, path: str | None, *, binary: bool, overwrite: bool = False) -> "Output":
+        """Check now that the result can be written; raise InputError if not."""
+        if path in STDIO:
+            if binary and sys.stdout.isatty():
+                raise InputError(
+                    "refusing to write a binary checkpoint to a terminal: redirect it "
+                    "(> out.m3d), pipe it (| m3d info) or pass -o PATH"
+                )
+            return cls(None, binary, overwrite)
+        target = Path(path)
+        if target.is_dir():
+            raise InputError(f"{path}: is a directory; give a file name for -o")
+        if target.exists() and not overwrite:
+            raise InputError(f"{path}: already exists; pass --overwrite to replace it")
+        parent = target.parent
+        if not parent.is_dir():
+            raise InputError(f"{path}: folder {parent} does not exist; create it first")
+        if not os.access(parent, os.W_OK):
+            raise InputError(f"{path}: cannot write in folder {parent} (permission denied)")
+        return cls(target, binary, overwrite)
+
+    @property
+    def name(self) -> str:
+        return "<stdout>" if self.path is None else str(self.path)
+
+    def write(self, data: bytes | str) -> None:
+        """Write the whole result; to a file through a temporary file and a rename."""
+        payload = data.encode("utf-8") if isinstance(data, str) else data
+        if self.path is None:
+            sys.stdout.buffer.write(payload)
+            sys.stdout.buffer.flush()
+        else:
+            atomic_write(self.path, payload, overwrite=self.overwrite)
+
+
+def atomic_write(path: Path, data: bytes, *, overwrite: bool) -> None:
+    """Write `data` to `path` so that readers see the old file, or the whole new one, never a part.
+
+    The temporary file lives beside `path` (same filesystem, so the rename is atomic) and is removed
+    on any failure, Ctrl-C or SIGTERM included.
+    """
+    fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
+    try:
+        with os.fdopen(fd, "wb") as file:
+            file.write(data)
+            file.flush()
+            os.fsync(file.fileno())
+        os.chmod(temporary, 0o666 & ~_umask())
+        if overwrite:
+            os.replace(temporary, path)
+        else:
+            _link_new(temporary, path)
+    except BaseException:
+        Path(temporary).unlink(missing_ok=True)
+        raise
+
+
+def _link_new(temporary: str, path: Path) -> None:
+    """Rename without replacing: a file that appeared since `prepare` is not clobbered."""
+    try:
+        os.link(temporary, path)
+    except FileExistsError:
+        raise InputError(f"{path}: already exists; pass --overwrite to replace it") from None
+    except OSError:  # no hard links on this filesystem: check, then rename
+        if path.exists():
+            raise InputError(f"{path}: already exists; pass --overwrite to replace it") from None
+        os.replace(temporary, path)
+        return
+    os.unlink(temporary)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

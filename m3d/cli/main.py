@@ -1,0 +1,37 @@
+"""The `m3d` command group. Commands are plain imports: their modules import torch only when run."""
+
+import click
+
+from m3d import __version__
+from m3d.cli.cameras import cameras
+from m3d.cli.common import CONTEXT_SETTINGS, Settings, device_option, run, verbosity_options
+from m3d.cli.info import info
+
+
+@click.group(context_settings=CONTEXT_SETTINGS)
+@click.version_option(__version__, "--version", prog_name="m3d")
+@verbosity_options
+@device_option
+@click.pass_context
+def cli(ctx: click.Context) -> None:
+    """Text to textured 3D meshes with the Magic3D method, one composable command per stage.
+
+    Commands read a checkpoint from a path or stdin and write their result to -o PATH or
+    stdout, so they chain in pipes, Makefiles and CI jobs. Logs and progress go to stderr.
+    Exit codes: 0 success, 1 runtime failure, 2 bad usage or input.
+
+    \b
+    Examples:
+      m3d info cube.field.m3d
+      m3d cameras --stage refine -n 4 --seed 1
+    """
+    ctx.ensure_object(Settings).command = ctx.invoked_subcommand or ""
+
+
+cli.add_command(info)
+cli.add_command(cameras)
+
+
+def main() -> None:
+    """Console-script entry point."""
+    run(cli)

@@ -1,0 +1,22 @@
+"""Errors that reach the user as one line and an exit code.
+
+`InputError` (exit 2) is for anything the user can fix by changing what they pass: a bad option
+value, a file that is not a checkpoint, a checkpoint of the wrong kind. `M3dError` (exit 1) is a
+runtime failure of a correct request. Messages say what is wrong, where, and what to do.
+"""
+
+
+class M3dError(Exception):
+    """A runtime failure, reported as one line; exit code 1."""
+
+    exit_code = 1
+
+
+class InputError(M3dError):
+    """Bad input or usage that the user can correct; exit code 2."""
+
+    exit_code = 2
+
+
+class CheckpointError(InputError):
+    """A file or stream that is not a valid checkpoint for the request; exit code 2."""

@@ -1,0 +1,93 @@
+"""Checkpoints: one safetensors file whose metadata holds the JSON manifest.
+
+`checkpoint_to_bytes` and `checkpoint_from_bytes` are the only way m3d writes or reads one. Reading
+checks, in order: the container (empty, foreign, truncated, damaged), the manifest (format, schema
+version, keys), the kind the caller expects, and the tensors of that kind; only then are tensor
+bytes decoded, by the safetensors library, which executes no code.
+"""
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+from m3d.errors import CheckpointError, M3dError
+from m3d.formats.container import parse_container
+from m3d.formats.manifest import METADATA_KEY, Manifest, manifest_from_json, manifest_to_json
+from m3d.formats.schema import check_tensors
+
+if TYPE_CHECKING:
+    import torch
+
+KIND_ARTICLES = {"field": "a field", "dmtet": "a dmtet", "prior": "a prior"}
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A manifest and named tensors (CPU, contiguous)."""
+
+    manifest: Manifest
+    tensors: Mapping[str, "torch.Tensor"] = field(default_factory=dict)
+
+    @property
+    def kind(self) -> str:
+        return self.manifest.kind
+
+
+def checkpoint_to_bytes(checkpoint: Checkpoint) -> bytes:
+    """Serialize; the tensors must match the schema of the checkpoint's kind."""
+    from safetensors.torch import save
+
+    tensors = {name: t.detach().cpu().contiguous() for name, t in checkpoint.tensors.items()}
+    try:
+        entries = {name: (dtype_name(t), tuple(t.shape)) for name, t in tensors.items()}
+        check_tensors(checkpoint.kind, entries, "internal error, refusing to write")
+    except CheckpointError as error:  # a bug in the producer, not in the user's input
+        raise M3dError(str(error)) from None
+    return save(tensors, metadata={METADATA_KEY: manifest_to_json(checkpoint.manifest)})
+
+
+def read_manifest(data: bytes, source: str) -> tuple[Manifest, dict[str, tuple[str, tuple[int, ...]]]]:
+    """Validate container and manifest of `data` without decoding tensors.
+
+    Returns the manifest and each tensor's (dtype, shape), as `m3d info` shows them.
+    """
+    container = parse_container(data, source)
+    text = container.metadata.get(METADATA_KEY)
+    if text is None:
+        raise CheckpointError(
+            f"{source}: a safetensors file but not an m3d checkpoint (no '{METADATA_KEY}' metadata)"
+        )
+    manifest = manifest_from_json(text, source)
+    entries = {name: (e.dtype, e.shape) for name, e in container.tensors.items()}
+    return manifest, entries
+
+
+def checkpoint_from_bytes(
+    data: bytes, source: str, *, kinds: tuple[str, ...] | None = None, needed_by: str = ""
+) -> Checkpoint:
+    """Parse and validate a checkpoint; `kinds` are the kinds the caller accepts."""
+    from safetensors.torch import load
+
+    manifest, entries = read_manifest(data, source)
+    if kinds is not None and manifest.kind not in kinds:
+        wanted = " or ".join(KIND_ARTICLES[k] for k in kinds)
+        by = f"{needed_by} needs" if needed_by else "expected"
+        raise CheckpointError(
+            f"{source}: is {KIND_ARTICLES[manifest.kind]} checkpoint, but {by} {wanted} checkpoint"
+        )
+    check_tensors(manifest.kind, entries, source)
+    return Checkpoint(manifest=manifest, tensors=load(data))
+
+
+def dtype_name(tensor: "torch.Tensor") -> str:
+    """The safetensors dtype name of a torch tensor (``F32``, ``I64``, ...)."""
+    import torch
+
+    names = {
+        torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16", torch.float64: "F64",
+        torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8",
+        torch.uint8: "U8", torch.bool: "BOOL",
+    }  # fmt: skip
+    if tensor.dtype not in names:
+        raise CheckpointError(f"cannot store a tensor of dtype {tensor.dtype} in a checkpoint")
+    return names[tensor.dtype]

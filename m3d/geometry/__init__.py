@@ -1,0 +1,1 @@
+"""Geometry: occupancy grid, tetrahedral grid, marching tetrahedra, mesh operations."""

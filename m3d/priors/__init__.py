@@ -1,0 +1,1 @@
+"""Priors: the Prior protocol, score distillation, builtin priors, diffusers and ONNX backends."""

@@ -1,0 +1,1 @@
+"""Rendering: cameras and their sampling, volume renderer, mesh rasterizer, shading."""

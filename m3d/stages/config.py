@@ -1,0 +1,290 @@
+"""Stage configs: one flat frozen dataclass per stage, presets as plain values.
+
+The docstring under each field is its ``--help`` text (`field_docs`). A stage records
+`config_to_dict(cfg)` in its output's lineage; a later run reads it back with `config_from_dict`,
+which refuses unknown keys and wrong types instead of guessing.
+
+Presets: ``paper`` holds the paper's numbers (GPU, real diffusers priors); ``cpu`` is the same
+method scaled for a 2-core CPU and the builtin priors. Values marked "cpu: provisional" are
+placeholders until the stage that uses them is measured (see docs/configs.md).
+"""
+
+import ast
+import functools
+import inspect
+import math
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+from m3d.errors import CheckpointError, InputError
+
+Range = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class CoarseConfig:
+    """The coarse stage: hash-grid neural field optimized with SDS from a pixel prior."""
+
+    iters: int = 5000
+    """Optimization iterations."""
+    batch: int = 32
+    """Views rendered per iteration."""
+    resolution: int = 64
+    """Rendered image size in pixels (square)."""
+    lr: float = 1e-2
+    """Adam learning rate."""
+    background_lr_scale: float = 0.1
+    """Learning-rate multiplier of the environment-map background."""
+    hash_levels: int = 16
+    """Hash-grid levels."""
+    hash_log2_size: int = 19
+    """log2 of the entries per hash-grid level."""
+    hash_features: int = 4
+    """Features per hash-grid entry."""
+    hash_min_resolution: int = 16
+    """Resolution of the coarsest hash-grid level."""
+    hash_max_resolution: int = 4096
+    """Resolution of the finest hash-grid level (levels grow exponentially)."""
+    mlp_hidden: int = 32
+    """Hidden units of the density/albedo and normal MLPs."""
+    background_hidden: int = 16
+    """Hidden units of the environment-map MLP."""
+    bound_radius: float = 2.0
+    """Radius of the bounding sphere of the scene."""
+    density_bias_scale: float = 10.0
+    """Scale of the pre-activation density bias scale*(1 - |x|/radius)."""
+    density_bias_radius: float = 0.5
+    """Radius of the pre-activation density bias."""
+    occupancy_resolution: int = 256
+    """Cells per side of the occupancy grid."""
+    occupancy_init: float = 20.0
+    """Initial density of every occupancy cell."""
+    occupancy_update_every: int = 10
+    """Iterations between occupancy-grid updates."""
+    occupancy_decay: float = 0.6
+    """Decay of the occupancy densities at each update."""
+    samples_per_ray: int = 1024
+    """Ray-marching steps per ray, before empty-space skipping."""
+    guidance_scale: float = 100.0
+    """Classifier-free guidance scale."""
+    t_range: Range = (0.02, 0.98)
+    """SDS timestep range, as fractions of the diffusion schedule."""
+    weighting: str = "uniform"
+    """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
+    opacity_weight: float = 1e-3
+    """Weight of the opacity (sparsity) regularizer (not given by the paper)."""
+    elevation_range: Range = (-10.0, 90.0)
+    """Camera elevation range in degrees."""
+    azimuth_range: Range = (-180.0, 180.0)
+    """Camera azimuth range in degrees (0 looks at the object's front)."""
+    distance_range: Range = (1.5, 2.0)
+    """Camera distance range from the origin."""
+    focal_range: Range = (0.7, 1.35)
+    """Focal length range, as a multiple of the image width."""
+    light_angle_max: float = 60.0
+    """Largest angle in degrees between the light and the camera direction."""
+    light_distance_range: Range = (0.8, 1.5)
+    """Point-light distance range from the origin."""
+
+
+@dataclass(frozen=True)
+class ExtractConfig:
+    """Extract: coarse density field to an SDF on a deformable tetrahedral grid."""
+
+    grid: int = 128
+    """Tetrahedral grid resolution (cells per side)."""
+    threshold: str = "auto"
+    """Density iso-level of the surface: 'auto' or a number."""
+
+
+@dataclass(frozen=True)
+class RefineConfig:
+    """The fine stage: DMTet mesh optimized with SDS from a latent prior."""
+
+    iters: int = 3000
+    """Optimization iterations."""
+    batch: int = 32
+    """Views rendered per iteration."""
+    resolution: int = 512
+    """Rendered image size in pixels (square)."""
+    lr: float = 1e-2
+    """Adam learning rate (not given by the paper)."""
+    guidance_scale: float = 100.0
+    """Classifier-free guidance scale."""
+    t_range: Range = (0.02, 0.5)
+    """SDS timestep range, as fractions of the diffusion schedule."""
+    weighting: str = "sigma2"
+    """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
+    normal_consistency_weight: float = 10000.0
+    """Weight of the angular difference between adjacent faces."""
+    elevation_range: Range = (-10.0, 90.0)
+    """Camera elevation range in degrees."""
+    azimuth_range: Range = (-180.0, 180.0)
+    """Camera azimuth range in degrees (0 looks at the object's front)."""
+    distance_range: Range = (1.5, 2.0)
+    """Camera distance range from the origin."""
+    focal_range: Range = (1.2, 1.8)
+    """Focal length range, as a multiple of the image width (close-ups)."""
+    light_angle_max: float = 60.0
+    """Largest angle in degrees between the light and the camera direction."""
+    light_distance_range: Range = (0.8, 1.5)
+    """Point-light distance range from the origin."""
+
+
+@dataclass(frozen=True)
+class EditConfig:
+    """Prompt-based editing: fine-tune a coarse field with a new prompt and the latent prior."""
+
+    iters: int = 2000
+    """Optimization iterations (not given by the paper)."""
+    batch: int = 32
+    """Views rendered per iteration."""
+    resolution: int = 256
+    """Rendered image size in pixels (square; not given by the paper)."""
+    guidance_scale: float = 100.0
+    """Classifier-free guidance scale."""
+    t_range: Range = (0.02, 0.5)
+    """SDS timestep range, as fractions of the diffusion schedule."""
+
+
+@dataclass(frozen=True)
+class PersonalizeConfig:
+    """DreamBooth fine-tuning of a prior on a few images of one subject."""
+
+    iters: int = 1500
+    """Fine-tuning iterations (paper: 1500 for the pixel prior, 800 for the latent prior)."""
+    lr: float = 1e-5
+    """Adam learning rate (paper: 1e-5 pixel prior, 1e-6 latent prior)."""
+    batch: int = 1
+    """Images per iteration."""
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """Export: mesh cleanup, decimation, UV unwrapping and texture baking."""
+
+    texture_size: int = 1024
+    """Baked texture size in texels (square)."""
+    faces: int = 0
+    """Target face count after decimation; 0 keeps every face."""
+    marching_cubes_resolution: int = 256
+    """Marching-cubes grid size when exporting a field checkpoint."""
+
+
+@dataclass(frozen=True)
+class Presets:
+    """One config per stage."""
+
+    coarse: CoarseConfig
+    extract: ExtractConfig
+    refine: RefineConfig
+    edit: EditConfig
+    personalize: PersonalizeConfig
+    export: ExportConfig
+
+
+PRESETS: dict[str, Presets] = {
+    "paper": Presets(CoarseConfig(), ExtractConfig(), RefineConfig(), EditConfig(),
+                     PersonalizeConfig(), ExportConfig()),  # fmt: skip
+    "cpu": Presets(
+        # cpu: provisional until the coarse stage is measured (issue 6).
+        CoarseConfig(iters=400, batch=4, resolution=32, hash_levels=8, hash_log2_size=14,
+                     hash_features=2, hash_max_resolution=256, occupancy_resolution=64,
+                     samples_per_ray=128),  # fmt: skip
+        # cpu: provisional until extract/refine are measured (issue 7).
+        ExtractConfig(grid=48),
+        RefineConfig(iters=300, batch=2, resolution=128),
+        EditConfig(iters=200, batch=2, resolution=128),
+        PersonalizeConfig(iters=400),
+        ExportConfig(texture_size=512, marching_cubes_resolution=128),
+    ),
+}
+
+
+def default_preset(device_type: str) -> str:
+    """``paper`` on a CUDA device, ``cpu`` otherwise."""
+    return "paper" if device_type == "cuda" else "cpu"
+
+
+def preset_config(preset: str, stage: str) -> Any:
+    """The config of `stage` in `preset`; an unknown preset is an InputError."""
+    if preset not in PRESETS:
+        raise InputError(f"unknown preset {preset!r}: choose one of {', '.join(PRESETS)}")
+    return getattr(PRESETS[preset], stage)
+
+
+def camera_distribution(cfg: CoarseConfig | RefineConfig):  # -> CameraDistribution
+    """The `CameraDistribution` named by a stage config's camera fields."""
+    from m3d.render.cameras import CameraDistribution  # imports torch; this module must not
+
+    names = [f.name for f in fields(CameraDistribution)]
+    return CameraDistribution(**{name: getattr(cfg, name) for name in names})
+
+
+def config_to_dict(cfg: Any) -> dict[str, Any]:
+    """JSON-ready values (tuples become lists), as recorded in a checkpoint's lineage."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()}
+
+
+def config_from_dict(cls: type, data: Mapping[str, Any], where: str) -> Any:
+    """Rebuild a config recorded by `config_to_dict`; refuse unknown, missing or mistyped keys."""
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in fields(cls)}
+    unknown, missing = sorted(set(data) - names), sorted(names - set(data))
+    if unknown or missing:
+        problem = f"unknown key '{unknown[0]}'" if unknown else f"no key '{missing[0]}'"
+        raise CheckpointError(f"{where}: {cls.__name__} has {problem}; was it written by another m3d?")
+    try:
+        return cls(**{name: coerce(data[name], hints[name], name) for name in sorted(names)})
+    except InputError as error:
+        raise CheckpointError(f"{where}: {error}") from None
+
+
+def override(cfg: Any, values: Mapping[str, Any]) -> Any:
+    """`cfg` with the given fields replaced (None means "not given"), each checked for its type."""
+    hints = typing.get_type_hints(type(cfg))
+    given = {k: coerce(v, hints[k], k) for k, v in values.items() if v is not None}
+    return replace(cfg, **given)
+
+
+def coerce(value: Any, hint: Any, name: str) -> Any:
+    """Check `value` against a config field type; ints pass as floats, lists as tuples."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (types.UnionType, typing.Union):
+        if value is None and type(None) in args:
+            return None
+        return coerce(value, next(a for a in args if a is not type(None)), name)
+    if origin is tuple:
+        if not isinstance(value, list | tuple) or len(value) != len(args):
+            raise InputError(f"'{name}' must be a list of {len(args)} numbers, got {value!r}")
+        return tuple(coerce(v, a, name) for v, a in zip(value, args, strict=True))
+    ok = isinstance(value, hint) and not (isinstance(value, bool) and hint is not bool)
+    if hint is float and isinstance(value, int) and not isinstance(value, bool):
+        value, ok = float(value), True
+    if not ok or (hint is float and not math.isfinite(value)):
+        raise InputError(f"'{name}' must be {_TYPE_WORDS.get(hint, hint)}, got {value!r}")
+    return value
+
+
+_TYPE_WORDS = {int: "an integer", float: "a finite number", str: "a string", bool: "true or false"}
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstring under each field of a dataclass, read from its source."""
+    tree = ast.parse(inspect.getsource(cls))
+    body = tree.body[0].body
+    docs = {}
+    for node, following in zip(body, body[1:], strict=False):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(following, ast.Expr)
+            and isinstance(following.value, ast.Constant)
+            and isinstance(following.value.value, str)
+        ):
+            docs[node.target.id] = inspect.cleandoc(following.value.value)
+    return docs

@@ -1,0 +1,21 @@
+"""What a stage tells the outside world while it runs: one `ProgressEvent` per iteration."""
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class ProgressEvent:
+    """Iteration `step` (1-based) of `total`, with the loss and any other scalar metrics."""
+
+    step: int
+    total: int
+    loss: float | None = None
+    metrics: Mapping[str, float] = field(default_factory=dict)
+
+
+Progress = Callable[[ProgressEvent], None]
+
+
+def no_progress(event: ProgressEvent) -> None:
+    """The default callback: ignore progress."""

@@ -1,0 +1,1 @@
+"""The procedural world that the builtin priors are trained on and evaluated against."""
