@@ -46,7 +46,13 @@ def tiny_checkpoint(kind: str = "field", seed: int = 0) -> Checkpoint:
         negative_prompt="blurry",
         prior=PriorRef(id="builtin:pixel", sha256="0" * 64),
         seed=seed,
-        lineage=(StageRecord(stage="coarse", config={"iters": 2, "t_range": [0.02, 0.98]},
-                             iterations=2, seconds=0.5),),  # fmt: skip
+        lineage=(
+            StageRecord(
+                stage="coarse",
+                config={"iters": 2, "t_range": [0.02, 0.98]},
+                iterations=2,
+                seconds=0.5,
+            ),
+        ),
     )
     return Checkpoint(manifest=manifest, tensors=tiny_tensors(kind, seed))

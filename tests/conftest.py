@@ -13,8 +13,14 @@ TOOL = TESTS / "ckpt_tool.py"
 def run(args: list[str], *, input: bytes | None = None, **kwargs) -> subprocess.CompletedProcess:
     """Run a command to completion, capturing bytes; stdin is empty unless `input` is given."""
     env = {**os.environ, "COLUMNS": "100"}
-    return subprocess.run(args, input=input if input is not None else b"", capture_output=True,
-                          timeout=120, env=env, **kwargs)  # fmt: skip
+    return subprocess.run(
+        args,
+        input=input if input is not None else b"",
+        capture_output=True,
+        timeout=120,
+        env=env,
+        **kwargs,
+    )
 
 
 @pytest.fixture
@@ -27,3 +33,15 @@ def m3d():
 def tool():
     """Run tests/ckpt_tool.py, a stand-in stage built on m3d's CLI machinery."""
     return lambda *args, **kw: run([sys.executable, str(TOOL), *args], **kw)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked `gpu` run only where torch sees a CUDA device."""
+    import torch
+
+    if torch.cuda.is_available():
+        return
+    no_cuda = pytest.mark.skip(reason="needs a CUDA device")
+    for item in items:
+        if "gpu" in item.keywords:
+            item.add_marker(no_cuda)

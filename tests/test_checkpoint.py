@@ -64,8 +64,12 @@ def test_writer_refuses_an_invalid_checkpoint_as_a_runtime_error():
 
 
 def _adam(params):
-    return torch.optim.Adam([{"params": [params["a"]], "lr": 0.1},
-                             {"params": [params["b"]], "lr": 0.01, "betas": (0.8, 0.9)}])  # fmt: skip
+    return torch.optim.Adam(
+        [
+            {"params": [params["a"]], "lr": 0.1},
+            {"params": [params["b"]], "lr": 0.01, "betas": (0.8, 0.9)},
+        ]
+    )
 
 
 def _steps(optimizer, params, n):
@@ -83,11 +87,15 @@ def test_optimizer_state_resumes_exactly():
     record, tensors = pack_optimizer(optimizer, params)
     snapshot = {k: v.detach().clone().requires_grad_() for k, v in params.items()}
     assert record.step == 3 and record.params == ["a", "b"]
-    assert set(tensors) == {f"optim.{p}.{k}" for p in "ab" for k in ("step", "exp_avg", "exp_avg_sq")}
+    assert set(tensors) == {
+        f"optim.{p}.{k}" for p in "ab" for k in ("step", "exp_avg", "exp_avg_sq")
+    }
     # Through a real checkpoint file: the JSON record and the tensors survive serialization.
     ckpt = tiny_checkpoint()
     manifest = type(ckpt.manifest)(**{**vars(ckpt.manifest), "optimizer": record})
-    loaded = checkpoint_from_bytes(checkpoint_to_bytes(Checkpoint(manifest, {**ckpt.tensors, **tensors})), "mem")
+    loaded = checkpoint_from_bytes(
+        checkpoint_to_bytes(Checkpoint(manifest, {**ckpt.tensors, **tensors})), "mem"
+    )
     resumed = _adam(snapshot)
     unpack_optimizer(resumed, snapshot, loaded.manifest.optimizer, loaded.tensors, "mem")
     _steps(optimizer, params, 2)
@@ -125,15 +133,22 @@ BAD_INPUTS = {
     "truncated-header": (VALID[:40], "truncated: its header says"),
     "truncated-data": (VALID[:-7], "truncated: tensor data ends at byte"),
     "trailing-bytes": (VALID + b"\0\0\0", "3 unexpected bytes follow the tensor data"),
-    "plain-safetensors": (save({"w": torch.zeros(2)}), "a safetensors file but not an m3d checkpoint"),
+    "plain-safetensors": (
+        save({"w": torch.zeros(2)}),
+        "a safetensors file but not an m3d checkpoint",
+    ),
     "newer-schema": (with_manifest(VALID, schema_version=2), "written by a newer m3d"),
     "wrong-format": (with_manifest(VALID, format="other"), "manifest format is 'other'"),
     "bad-key-type": (with_manifest(VALID, seed="seven"), "manifest key 'seed' must be an integer"),
-    "missing-key": (with_manifest(VALID, lineage=[{"stage": "coarse"}]),
-                    "manifest has no key 'lineage[0].config'"),  # fmt: skip
+    "missing-key": (
+        with_manifest(VALID, lineage=[{"stage": "coarse"}]),
+        "manifest has no key 'lineage[0].config'",
+    ),
     "unknown-kind": (with_manifest(VALID, kind="video"), "unknown checkpoint kind 'video'"),
     "missing-tensor": (
-        raw_checkpoint("field", {k: v for k, v in tiny_tensors("field").items() if k != "background.out.bias"}),
+        raw_checkpoint(
+            "field", {k: v for k, v in tiny_tensors("field").items() if k != "background.out.bias"}
+        ),
         "damaged field checkpoint: missing tensor(s) 'background.out.bias'",
     ),
     "unexpected-tensor": (
@@ -141,7 +156,9 @@ BAD_INPUTS = {
         "unexpected tensor 'geometry.extra'",
     ),
     "wrong-dtype": (
-        raw_checkpoint("dmtet", {**tiny_tensors("dmtet"), "sdf": torch.zeros(10, dtype=torch.int64)}),
+        raw_checkpoint(
+            "dmtet", {**tiny_tensors("dmtet"), "sdf": torch.zeros(10, dtype=torch.int64)}
+        ),
         "tensor 'sdf' has dtype I64, expected F32",
     ),
     "wrong-shape": (
@@ -152,7 +169,10 @@ BAD_INPUTS = {
         raw_checkpoint("dmtet", {**tiny_tensors("dmtet"), "deformation": torch.zeros(11, 3)}),
         "tensor 'sdf' has shape [10], expected [N=11] (N as in 'deformation')",
     ),
-    "prior-without-denoiser": (raw_checkpoint("prior", {"vae.w": torch.zeros(1)}), "missing tensor(s) 'denoiser.*'"),
+    "prior-without-denoiser": (
+        raw_checkpoint("prior", {"vae.w": torch.zeros(1)}),
+        "missing tensor(s) 'denoiser.*'",
+    ),
 }
 
 
@@ -168,7 +188,9 @@ def test_bad_input_gets_a_precise_checkpoint_error(name):
 
 
 def test_wrong_kind_names_both_kinds_and_the_command():
-    with pytest.raises(CheckpointError, match="in.m3d: is a dmtet checkpoint, but m3d x needs a field checkpoint"):
+    with pytest.raises(
+        CheckpointError, match="in.m3d: is a dmtet checkpoint, but m3d x needs a field checkpoint"
+    ):
         checkpoint_from_bytes(DMTET, "in.m3d", kinds=("field",), needed_by="m3d x")
 
 
@@ -187,5 +209,6 @@ def test_wrong_kind_on_the_command_line_exits_2(tool):
     result = tool("check", "--kind", "field", "-", input=DMTET)
     assert result.returncode == 2
     assert result.stderr.decode().strip() == (
-        "m3d check: error: <stdin>: is a dmtet checkpoint, but ckpt_tool check needs a field checkpoint"
+        "m3d check: error: <stdin>: is a dmtet checkpoint, "
+        "but ckpt_tool check needs a field checkpoint"
     )

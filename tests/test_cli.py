@@ -32,7 +32,9 @@ def test_help_imports_no_torch():
         "heavy = [m for m in ('torch', 'safetensors', 'numpy', 'tqdm') if m in sys.modules]\n"
         "print('HEAVY=' + ','.join(heavy), file=sys.stderr)\n"
     )
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    )
     assert "HEAVY=\n" in result.stderr
 
 
@@ -47,7 +49,9 @@ def test_every_command_help_has_a_shell_example(command, m3d):
 
 def test_version(m3d):
     result = m3d("--version")
-    assert result.returncode == 0 and result.stdout.decode().strip() == f"m3d, version {__version__}"
+    assert (
+        result.returncode == 0 and result.stdout.decode().strip() == f"m3d, version {__version__}"
+    )
 
 
 def test_checkpoint_round_trips_through_a_pipe(tmp_path):
@@ -79,12 +83,17 @@ def test_info_lists_all_tensors_on_request(tmp_path, tool, m3d):
     tool("write", "-o", str(path))
     short = json.loads(m3d("info", str(path)).stdout)["tensors"]
     full = json.loads(m3d("info", "--tensors", str(path)).stdout)["tensors"]
-    assert len(short["listed"]) + short["omitted"] == full["count"] == len(full["listed"]) > len(short["listed"])
+    assert (
+        len(short["listed"]) + short["omitted"]
+        == full["count"]
+        == len(full["listed"])
+        > len(short["listed"])
+    )
     assert {t["name"]: t["shape"] for t in full["listed"]}["occupancy.density"] == [4, 4, 4]
 
 
 def _run_on_terminal(args: list[str], stdin_tty: bool = False) -> tuple[int, bytes, bytes]:
-    """Run with stdout (and maybe stdin) on a pseudo-terminal; return code, terminal output, stderr."""
+    """Run with stdout (and maybe stdin) on a pseudo-terminal; return code, output seen, stderr."""
     leader, follower = pty.openpty()
     stdin = follower if stdin_tty else subprocess.DEVNULL
     process = subprocess.Popen(args, stdin=stdin, stdout=follower, stderr=subprocess.PIPE)
@@ -111,7 +120,10 @@ def test_refuses_to_write_a_checkpoint_to_a_terminal():
 
 def test_reading_a_terminal_asks_for_input():
     code, _, stderr = _run_on_terminal([str(M3D), "info"], stdin_tty=True)
-    assert code == 2 and "m3d info: error: no input: give a checkpoint path, or pipe one in" in stderr.decode()
+    assert (
+        code == 2
+        and "m3d info: error: no input: give a checkpoint path, or pipe one in" in stderr.decode()
+    )
 
 
 def test_existing_output_is_kept_unless_overwrite(tmp_path, tool):
@@ -120,7 +132,10 @@ def test_existing_output_is_kept_unless_overwrite(tmp_path, tool):
     first = path.read_bytes()
     refused = tool("write", "--seed", "2", "-o", str(path))
     assert refused.returncode == 2
-    assert refused.stderr.decode().strip() == f"m3d write: error: {path}: already exists; pass --overwrite to replace it"
+    assert (
+        refused.stderr.decode().strip()
+        == f"m3d write: error: {path}: already exists; pass --overwrite to replace it"
+    )
     assert path.read_bytes() == first
     assert tool("write", "--seed", "2", "-o", str(path), "--overwrite").returncode == 0
     assert path.read_bytes() != first
@@ -132,11 +147,18 @@ def test_output_folder_must_exist(tmp_path, tool):
     assert result.returncode == 2 and "does not exist; create it first" in result.stderr.decode()
 
 
-@pytest.mark.parametrize(("sig", "code", "word"), [(signal.SIGTERM, 143, "terminated"), (signal.SIGINT, 130, "interrupted")])
+@pytest.mark.parametrize(
+    ("sig", "code", "word"),
+    [(signal.SIGTERM, 143, "terminated"), (signal.SIGINT, 130, "interrupted")],
+)
 def test_interrupted_run_leaves_nothing_behind(tmp_path, sig, code, word):
     path = tmp_path / "x.m3d"
-    process = subprocess.Popen([sys.executable, str(TOOL), "write", "--sleep", "60", "-o", str(path)],
-                               stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    process = subprocess.Popen(
+        [sys.executable, str(TOOL), "write", "--sleep", "60", "-o", str(path)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     assert process.stderr.readline().strip() == b"working"
     process.send_signal(sig)
     _, stderr = process.communicate(timeout=60)
@@ -147,7 +169,9 @@ def test_interrupted_run_leaves_nothing_behind(tmp_path, sig, code, word):
 
 @pytest.mark.parametrize("failure", [OSError("disk full"), KeyboardInterrupt(), Terminated()])
 @pytest.mark.parametrize("overwrite", [False, True])
-def test_atomic_write_failure_leaves_old_file_and_no_temporary(tmp_path, monkeypatch, failure, overwrite):
+def test_atomic_write_failure_leaves_old_file_and_no_temporary(
+    tmp_path, monkeypatch, failure, overwrite
+):
     path = tmp_path / "x.m3d"
     if overwrite:
         path.write_bytes(b"old")
@@ -182,11 +206,15 @@ def test_errors_are_one_line_and_tracebacks_need_verbose(tmp_path, m3d):
     assert loud.stderr.decode().splitlines()[-1] == f"m3d info: error: {missing}: no such file"
 
 
-@pytest.mark.parametrize("args", [["info", "--bogus"], ["nosuch"], ["cameras", "-n", "0"], ["--device", "tpu", "info"]])
+@pytest.mark.parametrize(
+    "args", [["info", "--bogus"], ["nosuch"], ["cameras", "-n", "0"], ["--device", "tpu", "info"]]
+)
 def test_usage_errors_exit_2_in_one_line(args, m3d):
     result = m3d(*args)
     lines = result.stderr.decode().splitlines()
-    assert result.returncode == 2 and len(lines) == 1 and "error:" in lines[0] and "--help" in lines[0]
+    assert (
+        result.returncode == 2 and len(lines) == 1 and "error:" in lines[0] and "--help" in lines[0]
+    )
 
 
 def test_unexpected_exception_is_reported_as_internal_error(capsys):
@@ -199,7 +227,10 @@ def test_unexpected_exception_is_reported_as_internal_error(capsys):
         run(boom, [])
     assert exit_info.value.code == 1
     err = capsys.readouterr().err
-    assert err == "m3d: internal error: RuntimeError: kaput (run with -v for the traceback; please report it)\n"
+    assert err == (
+        "m3d: internal error: RuntimeError: kaput "
+        "(run with -v for the traceback; please report it)\n"
+    )
 
 
 def test_verbosity_options_work_on_group_and_command():
@@ -215,7 +246,12 @@ def test_verbosity_options_work_on_group_and_command():
     def show() -> None:
         seen.append(verbosity())
 
-    for args, expected in [(["show"], 0), (["-v", "show"], 1), (["show", "-vv"], 2), (["-v", "show", "-q", "-q"], -1)]:
+    for args, expected in [
+        (["show"], 0),
+        (["-v", "show"], 1),
+        (["show", "-vv"], 2),
+        (["-v", "show", "-q", "-q"], -1),
+    ]:
         with pytest.raises(SystemExit):
             run(group, args)
         assert seen.pop() == expected, args
@@ -240,7 +276,10 @@ def test_device_resolution():
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message shown without CUDA")
 def test_cuda_request_without_cuda_exits_2(m3d):
     result = m3d("--device", "cuda", "cameras", "-n", "1")
-    assert result.returncode == 2 and "--device cuda: no CUDA device is available" in result.stderr.decode()
+    assert (
+        result.returncode == 2
+        and "--device cuda: no CUDA device is available" in result.stderr.decode()
+    )
 
 
 def _umask() -> int:
@@ -251,7 +290,19 @@ def _umask() -> int:
 
 def test_cameras_command_writes_json_lines(tmp_path, m3d):
     path = tmp_path / "cams.jsonl"
-    result = m3d("cameras", "--stage", "refine", "--preset", "paper", "-n", "5", "--seed", "3", "-o", str(path))
+    result = m3d(
+        "cameras",
+        "--stage",
+        "refine",
+        "--preset",
+        "paper",
+        "-n",
+        "5",
+        "--seed",
+        "3",
+        "-o",
+        str(path),
+    )
     assert result.returncode == 0 and result.stdout == b""
     records = [json.loads(line) for line in path.read_text().splitlines()]
     assert len(records) == 5 and all(1.2 <= r["focal"] <= 1.8 for r in records)

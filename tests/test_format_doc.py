@@ -1,4 +1,4 @@
-"""A reader written only from docs/checkpoint-format.md, with `json` and `struct` and no safetensors."""
+"""A reader written from docs/checkpoint-format.md alone, with `json` and `struct`."""
 
 import json
 import math
@@ -9,8 +9,28 @@ from builders import tiny_checkpoint
 
 from m3d.formats.checkpoint import checkpoint_to_bytes
 
-SIZES = {"F32": 4, "F16": 2, "BF16": 2, "F64": 8, "I64": 8, "I32": 4, "I16": 2, "I8": 1, "U8": 1, "BOOL": 1}
-FORMATS = {"F32": "f", "F64": "d", "I64": "q", "I32": "i", "I16": "h", "I8": "b", "U8": "B", "BOOL": "?"}
+SIZES = {
+    "F32": 4,
+    "F16": 2,
+    "BF16": 2,
+    "F64": 8,
+    "I64": 8,
+    "I32": 4,
+    "I16": 2,
+    "I8": 1,
+    "U8": 1,
+    "BOOL": 1,
+}
+FORMATS = {
+    "F32": "f",
+    "F64": "d",
+    "I64": "q",
+    "I32": "i",
+    "I16": "h",
+    "I8": "b",
+    "U8": "B",
+    "BOOL": "?",
+}
 DOC = Path(__file__).parents[1] / "docs" / "checkpoint-format.md"
 
 
@@ -25,7 +45,9 @@ def read_by_the_document(path: Path) -> tuple[dict, dict[str, tuple[list[int], l
         begin, end = record["data_offsets"]
         count = math.prod(record["shape"])
         assert end - begin == count * SIZES[record["dtype"]]
-        values = struct.unpack(f"<{count}{FORMATS[record['dtype']]}", data[start + begin : start + end])
+        values = struct.unpack(
+            f"<{count}{FORMATS[record['dtype']]}", data[start + begin : start + end]
+        )
         tensors[name] = (record["shape"], list(values))
     assert start + max(r["data_offsets"][1] for r in header.values()) == len(data)
     return manifest, tensors

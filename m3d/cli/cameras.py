@@ -9,21 +9,50 @@ from m3d.cli.io import Output, output_options
 from m3d.stages.config import PRESETS
 
 
-@click.command(context_settings=CONTEXT_SETTINGS, short_help="Show the cameras and lights a stage samples.")
-@click.option("--stage", type=click.Choice(["coarse", "refine"]), default="coarse", show_default=True,
-              help="Whose camera distribution: coarse (wide) or refine (close-ups).")  # fmt: skip
-@click.option("--preset", type=click.Choice(sorted(PRESETS)), default=None,
-              help="Settings preset [default: paper on CUDA, else cpu].")  # fmt: skip
-@click.option("-n", "--count", type=click.IntRange(1, 100_000), default=8, show_default=True,
-              help="How many cameras.")  # fmt: skip
+@click.command(
+    context_settings=CONTEXT_SETTINGS, short_help="Show the cameras and lights a stage samples."
+)
+@click.option(
+    "--stage",
+    type=click.Choice(["coarse", "refine"]),
+    default="coarse",
+    show_default=True,
+    help="Whose camera distribution: coarse (wide) or refine (close-ups).",
+)
+@click.option(
+    "--preset",
+    type=click.Choice(sorted(PRESETS)),
+    default=None,
+    help="Settings preset [default: paper on CUDA, else cpu].",
+)
+@click.option(
+    "-n",
+    "--count",
+    type=click.IntRange(1, 100_000),
+    default=8,
+    show_default=True,
+    help="How many cameras.",
+)
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
 @click.option("--orbit", is_flag=True, help="The fixed preview orbit instead of random cameras.")
-@click.option("--resolution", type=click.IntRange(1, 16384), default=None,
-              help="Image size for the MVP matrices [default: the stage's].")  # fmt: skip
+@click.option(
+    "--resolution",
+    type=click.IntRange(1, 16384),
+    default=None,
+    help="Image size for the MVP matrices [default: the stage's].",
+)
 @output_options
 @verbosity_options
-def cameras(stage: str, preset: str | None, count: int, seed: int, orbit: bool,
-            resolution: int | None, output_path: str | None, overwrite: bool) -> None:  # fmt: skip
+def cameras(
+    stage: str,
+    preset: str | None,
+    count: int,
+    seed: int,
+    orbit: bool,
+    resolution: int | None,
+    output_path: str | None,
+    overwrite: bool,
+) -> None:
     """Print the cameras and point lights a stage would render, one JSON object per line.
 
     Each line has the camera's azimuth, elevation (degrees), distance, focal multiplier, view
@@ -54,11 +83,17 @@ def cameras(stage: str, preset: str | None, count: int, seed: int, orbit: bool,
     lines = []
     for i, view in enumerate(batch.view_labels()):
         record = {
-            "index": i, "view": view, "resolution": size,
-            "azimuth": batch.azimuth[i].item(), "elevation": batch.elevation[i].item(),
-            "distance": batch.distance[i].item(), "focal": batch.focal[i].item(),
-            "position": batch.position[i].tolist(), "light_position": batch.light_position[i].tolist(),
-            "camera_to_world": c2w[i].tolist(), "mvp": mvp[i].tolist(),
-        }  # fmt: skip
+            "index": i,
+            "view": view,
+            "resolution": size,
+            "azimuth": batch.azimuth[i].item(),
+            "elevation": batch.elevation[i].item(),
+            "distance": batch.distance[i].item(),
+            "focal": batch.focal[i].item(),
+            "position": batch.position[i].tolist(),
+            "light_position": batch.light_position[i].tolist(),
+            "camera_to_world": c2w[i].tolist(),
+            "mvp": mvp[i].tolist(),
+        }
         lines.append(json.dumps(record, sort_keys=True))
     output.write("\n".join(lines) + "\n")

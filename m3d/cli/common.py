@@ -48,10 +48,22 @@ def _set_verbosity(delta: int) -> Callable[[click.Context, click.Parameter, Any]
 
 def verbosity_options(f: Callable) -> Callable:
     """-v/--verbose (repeatable: more detail, tracebacks) and -q/--quiet (warnings only)."""
-    f = click.option("-q", "--quiet", count=True, expose_value=False, callback=_set_verbosity(-1),
-                     help="Only print warnings and errors; no progress.")(f)  # fmt: skip
-    return click.option("-v", "--verbose", count=True, expose_value=False, callback=_set_verbosity(1),
-                        help="Print more detail; with an error, its traceback.")(f)  # fmt: skip
+    f = click.option(
+        "-q",
+        "--quiet",
+        count=True,
+        expose_value=False,
+        callback=_set_verbosity(-1),
+        help="Only print warnings and errors; no progress.",
+    )(f)
+    return click.option(
+        "-v",
+        "--verbose",
+        count=True,
+        expose_value=False,
+        callback=_set_verbosity(1),
+        help="Print more detail; with an error, its traceback.",
+    )(f)
 
 
 def _set_device(ctx: click.Context, param: click.Parameter, value: str | None) -> None:
@@ -61,9 +73,15 @@ def _set_device(ctx: click.Context, param: click.Parameter, value: str | None) -
 
 def device_option(f: Callable) -> Callable:
     """--device auto|cpu|cuda (auto: CUDA when present)."""
-    return click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default=None,
-                        expose_value=False, callback=_set_device, is_eager=True,
-                        help="Where to compute: auto (CUDA when present), cpu or cuda.")(f)  # fmt: skip
+    return click.option(
+        "--device",
+        type=click.Choice(["auto", "cpu", "cuda"]),
+        default=None,
+        expose_value=False,
+        callback=_set_device,
+        is_eager=True,
+        help="Where to compute: auto (CUDA when present), cpu or cuda.",
+    )(f)
 
 
 def resolve_device(name: str | None = None):  # -> torch.device
@@ -108,7 +126,9 @@ def run(group: click.Command, argv: list[str] | None = None) -> NoReturn:
     except click.ClickException as error:
         where = error.ctx.command_path if getattr(error, "ctx", None) else "m3d"
         hint = f" (see '{where} --help')" if isinstance(error, click.UsageError) else ""
-        code = _fail(f"{where}: error: {error.format_message()}{hint}", error.exit_code, prefix=False)
+        code = _fail(
+            f"{where}: error: {error.format_message()}{hint}", error.exit_code, prefix=False
+        )
     except M3dError as error:
         if settings.verbosity > 0:
             traceback.print_exc()

@@ -11,9 +11,14 @@ from m3d.cli.io import input_argument, read_input
 LISTED = 10
 
 
-@click.command(context_settings=CONTEXT_SETTINGS, short_help="Show a checkpoint's manifest and tensors as JSON.")
+@click.command(
+    context_settings=CONTEXT_SETTINGS,
+    short_help="Show a checkpoint's manifest and tensors as JSON.",
+)
 @input_argument
-@click.option("--tensors", "all_tensors", is_flag=True, help="List every tensor, not the first few.")
+@click.option(
+    "--tensors", "all_tensors", is_flag=True, help="List every tensor, not the first few."
+)
 @verbosity_options
 def info(input_path: str | None, all_tensors: bool) -> None:
     """Print the manifest and tensor summary of a checkpoint as JSON on stdout.
@@ -44,6 +49,10 @@ def info(input_path: str | None, all_tensors: bool) -> None:
         "listed": listed if all_tensors else listed[:LISTED],
         "omitted": 0 if all_tensors else max(0, len(listed) - LISTED),
     }
-    report = {"source": source, "bytes": len(data), "manifest": manifest_to_dict(manifest),
-              "tensors": summary}  # fmt: skip
+    report = {
+        "source": source,
+        "bytes": len(data),
+        "manifest": manifest_to_dict(manifest),
+        "tensors": summary,
+    }
     click.echo(json.dumps(report, indent=2, sort_keys=True))

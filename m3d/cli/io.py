@@ -25,8 +25,14 @@ def input_argument(f):
 def output_options(f):
     """-o/--output PATH (`-` or nothing: stdout) and --overwrite."""
     f = click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists.")(f)
-    return click.option("-o", "--output", "output_path", metavar="PATH", default=None,
-                        help="Where to write the result ('-' or nothing: stdout).")(f)  # fmt: skip
+    return click.option(
+        "-o",
+        "--output",
+        "output_path",
+        metavar="PATH",
+        default=None,
+        help="Where to write the result ('-' or nothing: stdout).",
+    )(f)
 
 
 def read_input(path: str | None) -> tuple[bytes, str]:
@@ -34,7 +40,7 @@ def read_input(path: str | None) -> tuple[bytes, str]:
     if path in STDIO:
         if sys.stdin is None or sys.stdin.isatty():
             raise InputError(
-                "no input: give a checkpoint path, or pipe one in (m3d coarse \"...\" | m3d info)"
+                'no input: give a checkpoint path, or pipe one in (m3d coarse "..." | m3d info)'
             )
         return sys.stdin.buffer.read(), "<stdin>"
     file = Path(path)

@@ -6,7 +6,7 @@ one plain line at the first iteration, then every `interval` seconds, and at the
 
 import sys
 import time
-from typing import TextIO
+from io import TextIOBase
 
 from m3d.stages.progress import ProgressEvent
 
@@ -14,13 +14,21 @@ from m3d.stages.progress import ProgressEvent
 class ProgressReporter:
     """A `Progress` callback; use as a context manager so the bar is closed."""
 
-    def __init__(self, label: str, *, stream: TextIO | None = None, enabled: bool = True,
-                 interval: float = 10.0, clock=time.monotonic) -> None:  # fmt: skip
+    def __init__(
+        self,
+        label: str,
+        *,
+        stream: TextIOBase | None = None,
+        enabled: bool = True,
+        interval: float = 10.0,
+        clock=time.monotonic,
+    ) -> None:
         self.label, self.stream, self.enabled = label, stream or sys.stderr, enabled
         self.interval, self.clock = interval, clock
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._bar = None
-        self._start: tuple[float, int] | None = None  # (time, steps done) at the first event
+        self._created = clock()
+        self._start: tuple[float, int] | None = None  # (time, steps done before this run)
         self._last_line = -float("inf")
 
     def __enter__(self) -> "ProgressReporter":
@@ -34,7 +42,7 @@ class ProgressReporter:
             return
         now = self.clock()
         if self._start is None:
-            self._start = (now, event.step - 1)
+            self._start = (self._created, event.step - 1)
         if self.tty:
             self._update_bar(event)
         elif now - self._last_line >= self.interval or event.step >= event.total:
@@ -45,7 +53,8 @@ class ProgressReporter:
     def line(self, event: ProgressEvent, now: float) -> str:
         """'coarse: iteration 120/5000 (2%), loss 0.1234, 3.20 it/s, ETA 0:25:24'."""
         rate = self._rate(event, now)
-        parts = [f"{self.label}: iteration {event.step}/{event.total} ({100 * event.step // max(event.total, 1)}%)"]
+        percent = 100 * event.step // max(event.total, 1)
+        parts = [f"{self.label}: iteration {event.step}/{event.total} ({percent}%)"]
         if event.loss is not None:
             parts.append(f"loss {event.loss:.4g}")
         parts += [f"{name} {value:.4g}" for name, value in event.metrics.items()]
@@ -68,8 +77,15 @@ class ProgressReporter:
         from tqdm import tqdm
 
         if self._bar is None:
-            self._bar = tqdm(total=event.total, initial=event.step - 1, desc=self.label,
-                             file=self.stream, unit="it", dynamic_ncols=True, leave=True)  # fmt: skip
+            self._bar = tqdm(
+                total=event.total,
+                initial=event.step - 1,
+                desc=self.label,
+                file=self.stream,
+                unit="it",
+                dynamic_ncols=True,
+                leave=True,
+            )
         postfix = {"loss": f"{event.loss:.4g}"} if event.loss is not None else {}
         postfix.update({k: f"{v:.4g}" for k, v in event.metrics.items()})
         self._bar.set_postfix(postfix, refresh=False)

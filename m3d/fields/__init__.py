@@ -1,1 +1,1 @@
-"""Neural fields: hash-grid encoding, MLP heads, the coarse neural field, environment-map background."""
+"""Neural fields: hash-grid encoding, MLP heads, the coarse field, environment-map background."""

@@ -46,7 +46,9 @@ def checkpoint_to_bytes(checkpoint: Checkpoint) -> bytes:
     return save(tensors, metadata={METADATA_KEY: manifest_to_json(checkpoint.manifest)})
 
 
-def read_manifest(data: bytes, source: str) -> tuple[Manifest, dict[str, tuple[str, tuple[int, ...]]]]:
+def read_manifest(
+    data: bytes, source: str
+) -> tuple[Manifest, dict[str, tuple[str, tuple[int, ...]]]]:
     """Validate container and manifest of `data` without decoding tensors.
 
     Returns the manifest and each tensor's (dtype, shape), as `m3d info` shows them.
@@ -84,10 +86,17 @@ def dtype_name(tensor: "torch.Tensor") -> str:
     import torch
 
     names = {
-        torch.float32: "F32", torch.float16: "F16", torch.bfloat16: "BF16", torch.float64: "F64",
-        torch.int64: "I64", torch.int32: "I32", torch.int16: "I16", torch.int8: "I8",
-        torch.uint8: "U8", torch.bool: "BOOL",
-    }  # fmt: skip
+        torch.float32: "F32",
+        torch.float16: "F16",
+        torch.bfloat16: "BF16",
+        torch.float64: "F64",
+        torch.int64: "I64",
+        torch.int32: "I32",
+        torch.int16: "I16",
+        torch.int8: "I8",
+        torch.uint8: "U8",
+        torch.bool: "BOOL",
+    }
     if tensor.dtype not in names:
         raise CheckpointError(f"cannot store a tensor of dtype {tensor.dtype} in a checkpoint")
     return names[tensor.dtype]

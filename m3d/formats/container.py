@@ -2,8 +2,8 @@
 
 Layout (little-endian): ``u64 N`` | ``N`` bytes of UTF-8 JSON header | tensor data.
 The header maps tensor names to ``{"dtype", "shape", "data_offsets": [begin, end]}`` (offsets
-relative to the start of the data) plus ``"__metadata__"``, a str -> str map. Parsing it here, before
-the safetensors library sees the bytes, is what lets every damaged input get a precise message.
+relative to the start of the data) plus ``"__metadata__"``, a str -> str map. Parsing it here,
+before the safetensors library sees the bytes, lets every damaged input get a precise message.
 """
 
 import json
@@ -16,11 +16,22 @@ from m3d.errors import CheckpointError
 MAX_HEADER_BYTES = 100_000_000  # the safetensors library's own limit
 
 DTYPE_SIZES = {
-    "BOOL": 1, "U8": 1, "I8": 1, "F8_E4M3": 1, "F8_E5M2": 1,
-    "I16": 2, "U16": 2, "F16": 2, "BF16": 2,
-    "I32": 4, "U32": 4, "F32": 4,
-    "I64": 8, "U64": 8, "F64": 8,
-}  # fmt: skip
+    "BOOL": 1,
+    "U8": 1,
+    "I8": 1,
+    "F8_E4M3": 1,
+    "F8_E5M2": 1,
+    "I16": 2,
+    "U16": 2,
+    "F16": 2,
+    "BF16": 2,
+    "I32": 4,
+    "U32": 4,
+    "F32": 4,
+    "I64": 8,
+    "U64": 8,
+    "F64": 8,
+}
 
 # Leading bytes of files people pipe in by mistake, and what to call them.
 _MAGIC = (

@@ -100,7 +100,9 @@ def manifest_from_json(text: str, source: str) -> Manifest:
         raise CheckpointError(f"{source}: damaged: invalid schema_version {version}")
     kind = check.key(data, "kind", str)
     if kind not in KINDS:
-        raise CheckpointError(f"{source}: unknown checkpoint kind {kind!r} (known: {', '.join(KINDS)})")
+        raise CheckpointError(
+            f"{source}: unknown checkpoint kind {kind!r} (known: {', '.join(KINDS)})"
+        )
     prior = check.optional(data, "prior", dict)
     optimizer = check.optional(data, "optimizer", dict)
     return Manifest(
@@ -118,8 +120,9 @@ def manifest_from_json(text: str, source: str) -> Manifest:
 
 
 def _prior(data: dict, check: "_Checker") -> PriorRef:
-    return PriorRef(id=check.key(data, "id", str, "prior"),
-                    sha256=check.optional(data, "sha256", str, "prior"))  # fmt: skip
+    return PriorRef(
+        id=check.key(data, "id", str, "prior"), sha256=check.optional(data, "sha256", str, "prior")
+    )
 
 
 def _record(data: object, index: int, check: "_Checker") -> StageRecord:
@@ -139,9 +142,12 @@ def _optimizer(data: dict, check: "_Checker") -> OptimizerState:
     groups = check.key(data, "param_groups", list, "optimizer")
     if not all(isinstance(p, str) for p in params) or not all(isinstance(g, dict) for g in groups):
         raise CheckpointError(f"{check.source}: damaged: manifest key 'optimizer' is malformed")
-    return OptimizerState(name=check.key(data, "name", str, "optimizer"),
-                          step=check.key(data, "step", int, "optimizer"),
-                          param_groups=groups, params=params)  # fmt: skip
+    return OptimizerState(
+        name=check.key(data, "name", str, "optimizer"),
+        step=check.key(data, "step", int, "optimizer"),
+        param_groups=groups,
+        params=params,
+    )
 
 
 @dataclass(frozen=True)
@@ -153,8 +159,8 @@ class _Checker:
         if not isinstance(value, expected) or (isinstance(value, bool) and expected is not bool):
             names = getattr(expected, "__name__", None) or " or ".join(t.__name__ for t in expected)
             raise CheckpointError(
-                f"{self.source}: damaged: manifest {where} must be {_JSON_NAMES.get(names, names)}, "
-                f"got {json.dumps(value)[:60]}"
+                f"{self.source}: damaged: manifest {where} must be "
+                f"{_JSON_NAMES.get(names, names)}, got {json.dumps(value)[:60]}"
             )
 
     def key(self, data: dict, name: str, expected: type | tuple, where: str = "") -> Any:
@@ -168,5 +174,10 @@ class _Checker:
         return None if data.get(name) is None else self.key(data, name, expected, where)
 
 
-_JSON_NAMES = {"str": "a string", "int": "an integer", "dict": "an object", "list": "a list",
-               "int or float": "a number"}  # fmt: skip
+_JSON_NAMES = {
+    "str": "a string",
+    "int": "an integer",
+    "dict": "an object",
+    "list": "a list",
+    "int or float": "a number",
+}

@@ -29,11 +29,16 @@ def pack_optimizer(
         for key, value in per_param.items()
     }
     groups = [
-        {**_jsonable({k: v for k, v in g.items() if k != "params"}), "params": [order[i] for i in g["params"]]}
+        {
+            **_jsonable({k: v for k, v in g.items() if k != "params"}),
+            "params": [order[i] for i in g["params"]],
+        }
         for g in state["param_groups"]
     ]
     step = max((int(s.get("step", 0)) for s in state["state"].values()), default=0)
-    record = OptimizerState(name=type(optimizer).__name__, step=step, param_groups=groups, params=order)
+    record = OptimizerState(
+        name=type(optimizer).__name__, step=step, param_groups=groups, params=order
+    )
     return record, tensors
 
 
@@ -66,10 +71,12 @@ def unpack_optimizer(
                 raise CheckpointError(f"{source}: optimizer tensor '{key}' names no parameter")
             state.setdefault(index[name], {})[field] = value
     groups = [
-        {**{k: tuple(v) if isinstance(v, list) else v for k, v in g.items() if k != "params"},
-         "params": [index[n] for n in g["params"]]}
+        {
+            **{k: tuple(v) if isinstance(v, list) else v for k, v in g.items() if k != "params"},
+            "params": [index[n] for n in g["params"]],
+        }
         for g in record.param_groups
-    ]  # fmt: skip
+    ]
     optimizer.load_state_dict({"state": state, "param_groups": groups})
 
 

@@ -75,12 +75,16 @@ SCHEMAS: dict[str, KindSchema] = {
 }
 
 
-def check_tensors(kind: str, tensors: Mapping[str, tuple[str, tuple[int, ...]]], source: str) -> None:
+def check_tensors(
+    kind: str, tensors: Mapping[str, tuple[str, tuple[int, ...]]], source: str
+) -> None:
     """Check `tensors` (name -> (dtype, shape)) against the schema of `kind`."""
     schema = SCHEMAS[kind]
     specs = {**schema.required, **schema.optional}
     missing = sorted(set(schema.required) - set(tensors))
-    missing += [f"{p}*" for p in schema.required_families if not any(n.startswith(p) for n in tensors)]
+    missing += [
+        f"{p}*" for p in schema.required_families if not any(n.startswith(p) for n in tensors)
+    ]
     if missing:
         raise CheckpointError(
             f"{source}: damaged {kind} checkpoint: missing tensor(s) {_names(missing)}"
@@ -100,11 +104,18 @@ def check_tensors(kind: str, tensors: Mapping[str, tuple[str, tuple[int, ...]]],
                 f"expected {' or '.join(allowed)}"
             )
         if name in specs:
-            _check_shape(name, shape, specs[name].shape, dims, f"{source}: damaged {kind} checkpoint")
+            _check_shape(
+                name, shape, specs[name].shape, dims, f"{source}: damaged {kind} checkpoint"
+            )
 
 
-def _check_shape(name: str, shape: tuple[int, ...], expected: tuple[int | str, ...],
-                 dims: dict[str, tuple[int, str]], where: str) -> None:  # fmt: skip
+def _check_shape(
+    name: str,
+    shape: tuple[int, ...],
+    expected: tuple[int | str, ...],
+    dims: dict[str, tuple[int, str]],
+    where: str,
+) -> None:
     bound = {w: dims[w] for w in expected if isinstance(w, str) and w in dims}
     ok = len(shape) == len(expected) and all(
         size == want if isinstance(want, int) else bound.get(want, (size,))[0] == size
@@ -112,11 +123,13 @@ def _check_shape(name: str, shape: tuple[int, ...], expected: tuple[int | str, .
     )
     if not ok:
         wanted = ", ".join(
-            str(w) if isinstance(w, int) else f"{w}={bound[w][0]}" if w in bound else w for w in expected
+            str(w) if isinstance(w, int) else f"{w}={bound[w][0]}" if w in bound else w
+            for w in expected
         )
         origin = "".join(f" ({w} as in '{t}')" for w, (_, t) in bound.items())
         raise CheckpointError(
-            f"{where}: tensor '{name}' has shape [{', '.join(map(str, shape))}], expected [{wanted}]{origin}"
+            f"{where}: tensor '{name}' has shape [{', '.join(map(str, shape))}], "
+            f"expected [{wanted}]{origin}"
         )
     for size, want in zip(shape, expected, strict=True):
         if isinstance(want, str):

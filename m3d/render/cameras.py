@@ -64,7 +64,10 @@ class Cameras:
 
     def view_labels(self) -> list[str]:
         """front, side, back or overhead for each camera, for view-dependent prompts."""
-        return [view_label(a, e) for a, e in zip(self.azimuth.tolist(), self.elevation.tolist(), strict=True)]
+        return [
+            view_label(a, e)
+            for a, e in zip(self.azimuth.tolist(), self.elevation.tolist(), strict=True)
+        ]
 
     def camera_to_world(self) -> Float[Tensor, "B 4 4"]:
         """Columns: camera right, up, back (= -forward) axes and centre, in world space."""
@@ -112,7 +115,11 @@ class Cameras:
         )
         f = (self.focal * width)[:, None, None]
         camera_dirs = torch.stack(
-            [(u - width / 2) / f, -(v - height / 2) / f, -torch.ones_like(f).expand(-1, height, width)],
+            [
+                (u - width / 2) / f,
+                -(v - height / 2) / f,
+                -torch.ones_like(f).expand(-1, height, width),
+            ],
             dim=-1,
         )
         rotation = self.camera_to_world()[:, :3, :3]
@@ -159,13 +166,19 @@ def orbit_cameras(
     return Cameras(elevations, azimuth, distances, torch.full((n,), float(focal)), light)
 
 
-def _direction(elevation: Float[Tensor, " B"], azimuth: Float[Tensor, " B"]) -> Float[Tensor, "B 3"]:
+def _direction(
+    elevation: Float[Tensor, " B"], azimuth: Float[Tensor, " B"]
+) -> Float[Tensor, "B 3"]:
     """Unit vector from the origin towards the given elevation and azimuth (degrees)."""
     e, a = torch.deg2rad(elevation), torch.deg2rad(azimuth)
-    return torch.stack([torch.cos(e) * torch.cos(a), torch.cos(e) * torch.sin(a), torch.sin(e)], dim=-1)
+    return torch.stack(
+        [torch.cos(e) * torch.cos(a), torch.cos(e) * torch.sin(a), torch.sin(e)], dim=-1
+    )
 
 
-def _random_perpendicular(axis: Float[Tensor, "B 3"], generator: torch.Generator) -> Float[Tensor, "B 3"]:
+def _random_perpendicular(
+    axis: Float[Tensor, "B 3"], generator: torch.Generator
+) -> Float[Tensor, "B 3"]:
     """A uniformly random unit vector perpendicular to each (unit) row of `axis`."""
     # Build an orthonormal basis (b1, b2) of the plane; a helper axis far from `axis` avoids b1 = 0.
     helper = torch.where(

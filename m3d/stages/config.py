@@ -187,13 +187,27 @@ class Presets:
 
 
 PRESETS: dict[str, Presets] = {
-    "paper": Presets(CoarseConfig(), ExtractConfig(), RefineConfig(), EditConfig(),
-                     PersonalizeConfig(), ExportConfig()),  # fmt: skip
+    "paper": Presets(
+        CoarseConfig(),
+        ExtractConfig(),
+        RefineConfig(),
+        EditConfig(),
+        PersonalizeConfig(),
+        ExportConfig(),
+    ),
     "cpu": Presets(
         # cpu: provisional until the coarse stage is measured (issue 6).
-        CoarseConfig(iters=400, batch=4, resolution=32, hash_levels=8, hash_log2_size=14,
-                     hash_features=2, hash_max_resolution=256, occupancy_resolution=64,
-                     samples_per_ray=128),  # fmt: skip
+        CoarseConfig(
+            iters=400,
+            batch=4,
+            resolution=32,
+            hash_levels=8,
+            hash_log2_size=14,
+            hash_features=2,
+            hash_max_resolution=256,
+            occupancy_resolution=64,
+            samples_per_ray=128,
+        ),
         # cpu: provisional until extract/refine are measured (issue 7).
         ExtractConfig(grid=48),
         RefineConfig(iters=300, batch=2, resolution=128),
@@ -236,7 +250,9 @@ def config_from_dict(cls: type, data: Mapping[str, Any], where: str) -> Any:
     unknown, missing = sorted(set(data) - names), sorted(names - set(data))
     if unknown or missing:
         problem = f"unknown key '{unknown[0]}'" if unknown else f"no key '{missing[0]}'"
-        raise CheckpointError(f"{where}: {cls.__name__} has {problem}; was it written by another m3d?")
+        raise CheckpointError(
+            f"{where}: {cls.__name__} has {problem}; was it written by another m3d?"
+        )
     try:
         return cls(**{name: coerce(data[name], hints[name], name) for name in sorted(names)})
     except InputError as error:

@@ -1,0 +1,125 @@
+"""Stage configs: documented fields, presets, strict round trips through checkpoint lineage."""
+
+import dataclasses
+import json
+
+import pytest
+
+from m3d.errors import CheckpointError, InputError
+from m3d.stages.config import (
+    PRESETS,
+    CoarseConfig,
+    Presets,
+    RefineConfig,
+    camera_distribution,
+    config_from_dict,
+    config_to_dict,
+    default_preset,
+    field_docs,
+    override,
+    preset_config,
+)
+
+STAGES = [f.name for f in dataclasses.fields(Presets)]
+CONFIG_CLASSES = [f.type for f in dataclasses.fields(Presets)]
+
+
+@pytest.mark.parametrize("cls", CONFIG_CLASSES, ids=lambda c: c.__name__)
+def test_every_field_has_a_help_docstring(cls):
+    docs = field_docs(cls)
+    assert set(docs) == {f.name for f in dataclasses.fields(cls)}
+    assert all(text.endswith(".") and len(text) > 10 for text in docs.values())
+
+
+@pytest.mark.parametrize("preset", sorted(PRESETS))
+@pytest.mark.parametrize("stage", STAGES)
+def test_configs_round_trip_through_json(preset, stage):
+    cfg = preset_config(preset, stage)
+    assert dataclasses.is_dataclass(cfg) and type(cfg).__dataclass_params__.frozen
+    recorded = json.loads(json.dumps(config_to_dict(cfg)))
+    assert config_from_dict(type(cfg), recorded, "x.m3d") == cfg
+
+
+def test_paper_preset_holds_the_paper_numbers():
+    coarse, refine = PRESETS["paper"].coarse, PRESETS["paper"].refine
+    assert (coarse.hash_levels, coarse.hash_log2_size, coarse.hash_features) == (16, 19, 4)
+    assert (coarse.hash_min_resolution, coarse.hash_max_resolution, coarse.mlp_hidden) == (
+        16,
+        4096,
+        32,
+    )
+    assert (coarse.occupancy_resolution, coarse.occupancy_init, coarse.occupancy_decay) == (
+        256,
+        20.0,
+        0.6,
+    )
+    assert (coarse.iters, coarse.batch, coarse.resolution, coarse.lr) == (5000, 32, 64, 1e-2)
+    assert (coarse.t_range, coarse.weighting, coarse.samples_per_ray) == (
+        (0.02, 0.98),
+        "uniform",
+        1024,
+    )
+    assert (refine.iters, refine.batch, refine.resolution) == (3000, 32, 512)
+    assert (refine.t_range, refine.weighting, refine.focal_range) == (
+        (0.02, 0.5),
+        "sigma2",
+        (1.2, 1.8),
+    )
+    assert PRESETS["paper"].extract.grid == 128
+
+
+def test_cpu_preset_is_the_same_method_scaled_down():
+    paper, cpu = PRESETS["paper"], PRESETS["cpu"]
+    for stage in STAGES:
+        a, b = getattr(paper, stage), getattr(cpu, stage)
+        for name in ("iters", "batch", "resolution", "grid"):
+            if hasattr(a, name):
+                assert getattr(b, name) <= getattr(a, name), (stage, name)
+    assert (
+        cpu.coarse.t_range == paper.coarse.t_range
+        and cpu.refine.focal_range == paper.refine.focal_range
+    )
+
+
+def test_stage_camera_distributions():
+    assert camera_distribution(PRESETS["paper"].coarse).focal_range == (0.7, 1.35)
+    assert camera_distribution(PRESETS["paper"].refine).focal_range == (1.2, 1.8)
+    assert camera_distribution(RefineConfig()).light_angle_max == 60.0
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"frobnicate": 1}, "CoarseConfig has unknown key 'frobnicate'"),
+        ({"iters": "many"}, "'iters' must be an integer, got 'many'"),
+        ({"iters": True}, "'iters' must be an integer, got True"),
+        ({"lr": float("nan")}, "'lr' must be a finite number"),
+        ({"t_range": [0.1]}, "'t_range' must be a list of 2 numbers"),
+    ],
+)
+def test_recorded_config_is_checked_strictly(change, message):
+    recorded = {**config_to_dict(CoarseConfig()), **change}
+    with pytest.raises(CheckpointError, match="^x.m3d: ") as caught:
+        config_from_dict(CoarseConfig, recorded, "x.m3d")
+    assert message in str(caught.value)
+
+
+def test_a_recorded_config_missing_a_key_is_refused():
+    recorded = config_to_dict(CoarseConfig())
+    del recorded["lr"]
+    with pytest.raises(CheckpointError, match="CoarseConfig has no key 'lr'"):
+        config_from_dict(CoarseConfig, recorded, "x.m3d")
+
+
+def test_override_replaces_given_values_only_and_checks_types():
+    cfg = override(CoarseConfig(), {"iters": 10, "lr": 1, "batch": None, "t_range": [0.1, 0.5]})
+    assert (cfg.iters, cfg.lr, cfg.batch, cfg.t_range) == (10, 1.0, 32, (0.1, 0.5))
+    assert isinstance(cfg.lr, float)
+    with pytest.raises(InputError, match="'iters' must be an integer, got 2.5"):
+        override(CoarseConfig(), {"iters": 2.5})
+
+
+def test_presets_by_name_and_device():
+    assert default_preset("cuda") == "paper" and default_preset("cpu") == "cpu"
+    with pytest.raises(InputError, match="unknown preset 'fast': choose one of paper, cpu"):
+        preset_config("fast", "coarse")
