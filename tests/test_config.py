@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+from pathlib import Path
 
 import pytest
 
@@ -123,3 +124,13 @@ def test_presets_by_name_and_device():
     assert default_preset("cuda") == "paper" and default_preset("cpu") == "cpu"
     with pytest.raises(InputError, match="unknown preset 'fast': choose one of paper, cpu"):
         preset_config("fast", "coarse")
+
+
+def test_configs_page_lists_every_field_with_its_values():
+    text = (Path(__file__).parents[1] / "docs" / "configs.md").read_text()
+    for stage in STAGES:
+        paper = config_to_dict(getattr(PRESETS["paper"], stage))
+        cpu = config_to_dict(getattr(PRESETS["cpu"], stage))
+        section = text.split(f"## `{stage}` ")[1].split("\n## ")[0]
+        for name in paper:
+            assert f"| `{name}` | `{paper[name]}` | `{cpu[name]}` |" in section, (stage, name)

@@ -55,7 +55,7 @@ class CoarseConfig:
     bound_radius: float = 2.0
     """Radius of the bounding sphere of the scene."""
     density_bias_scale: float = 10.0
-    """Scale of the pre-activation density bias scale*(1 - |x|/radius)."""
+    """Scale of the pre-activation density bias: scale * (1 - distance / radius)."""
     density_bias_radius: float = 0.5
     """Radius of the pre-activation density bias."""
     occupancy_resolution: int = 256
