@@ -134,3 +134,17 @@ def test_configs_page_lists_every_field_with_its_values():
         section = text.split(f"## `{stage}` ")[1].split("\n## ")[0]
         for name in paper:
             assert f"| `{name}` | `{paper[name]}` | `{cpu[name]}` |" in section, (stage, name)
+
+
+def test_resolved_config_travels_in_a_checkpoint_lineage():
+    from builders import tiny_tensors
+
+    from m3d.formats.checkpoint import Checkpoint, checkpoint_from_bytes, checkpoint_to_bytes
+    from m3d.formats.manifest import Manifest, StageRecord
+
+    cfg = override(PRESETS["cpu"].coarse, {"iters": 7, "t_range": (0.1, 0.9)})
+    record = StageRecord(stage="coarse", config=config_to_dict(cfg), iterations=7, seconds=1.5)
+    written = Checkpoint(Manifest(kind="field", lineage=(record,)), tiny_tensors("field"))
+    loaded = checkpoint_from_bytes(checkpoint_to_bytes(written), "x.m3d")
+    (entry,) = loaded.manifest.lineage
+    assert config_from_dict(CoarseConfig, entry.config, "x.m3d") == cfg

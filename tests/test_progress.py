@@ -69,3 +69,24 @@ def test_disabled_reporter_is_silent():
     with ProgressReporter("coarse", stream=stream, enabled=False) as reporter:
         reporter(ProgressEvent(step=1, total=2, loss=1.0))
     assert stream.getvalue() == ""
+
+
+def test_command_progress_follows_quiet(capsys):
+    import click
+    import pytest
+
+    from m3d.cli.common import run, verbosity_options
+    from m3d.cli.progress import command_progress
+
+    @click.command()
+    @verbosity_options
+    def work() -> None:
+        with command_progress("work") as report:
+            for step in (1, 2):
+                report(ProgressEvent(step=step, total=2, loss=0.5))
+
+    for args, expect_lines in [([], 2), (["-q"], 0)]:
+        with pytest.raises(SystemExit):
+            run(work, args)
+        lines = capsys.readouterr().err.splitlines()
+        assert len(lines) == expect_lines and all(line.startswith("work: iteration") for line in lines)

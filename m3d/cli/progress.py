@@ -97,3 +97,10 @@ def _clock(seconds: float) -> str:
         return "?"
     seconds = int(round(seconds))
     return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+def command_progress(label: str) -> ProgressReporter:
+    """The reporter for the running command: silent under -q."""
+    from m3d.cli.common import verbosity
+
+    return ProgressReporter(label, enabled=verbosity() >= 0)
