@@ -89,4 +89,5 @@ def test_command_progress_follows_quiet(capsys):
         with pytest.raises(SystemExit):
             run(work, args)
         lines = capsys.readouterr().err.splitlines()
-        assert len(lines) == expect_lines and all(line.startswith("work: iteration") for line in lines)
+        assert len(lines) == expect_lines
+        assert all(line.startswith("work: iteration") for line in lines)
