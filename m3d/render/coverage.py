@@ -1,0 +1,216 @@
+"""Which triangle each pixel sees: the non-differentiable half of rasterization.
+
+Triangles are clipped against the near plane in clip space, projected and snapped to a grid of
+1/256 pixel. Edge functions are then evaluated exactly (integers held in float64, which is exact
+below 2^53 and vectorizes where int64 multiplication does not) at pixel centres, with a top-left
+fill rule, so a pixel centre on an edge shared by two triangles is covered exactly once. Depth is
+resolved with one `scatter_reduce(amin)` over 64-bit keys (depth bits, triangle id).
+
+Triangles are binned by the power-of-two size of their bounding box, and each bin is evaluated
+as one dense broadcast (triangles x box rows x box columns), in chunks of at most `budget`
+candidates, which bounds memory.
+"""
+
+from dataclasses import dataclass
+
+import torch
+from jaxtyping import Float, Int
+from torch import Tensor
+
+SUBPIXEL = 256  # fixed-point steps per pixel
+GUARD = 2**16  # screen coordinates are clamped to +-GUARD pixels, keeping edge functions < 2^53
+EMPTY = torch.iinfo(torch.int64).max
+
+
+def visible_triangles(
+    clip_pos: Float[Tensor, "B V 4"],
+    faces: Int[Tensor, "F 3"],
+    height: int,
+    width: int,
+    budget: int = 1 << 20,
+) -> Int[Tensor, "B H W"]:
+    """The id of the nearest triangle at each pixel centre (-1: none), over a batch of images."""
+    with torch.no_grad():
+        batch, count, device = clip_pos.shape[0], clip_pos.shape[1], clip_pos.device
+        clip, f = clip_pos.detach().double(), faces.long()
+        corners = (torch.arange(batch, device=device)[:, None, None] * count + f).reshape(-1, 3)
+        # 1. Triangles wholly in front of the near plane use their vertices' projections...
+        behind = (clip[..., 2] + clip[..., 3] < 0).reshape(-1)
+        crossing = behind[corners].any(1)
+        front = torch.nonzero(~crossing).squeeze(1)
+        projected = torch.stack(_project(*clip.reshape(-1, 4).unbind(-1), height, width), -1)
+        per_corner = [projected.index_select(0, corners[front, k]) for k in range(3)]
+        xs, ys, ds = ([c[:, n] for c in per_corner] for n in range(3))
+        origin = front
+        # 2. ... the few that cross it are clipped in clip space first.
+        if bool(crossing.any()):
+            across = torch.nonzero(crossing).squeeze(1)
+            pieces, source = _clip_near(clip.reshape(-1, 4)[corners[across]])
+            extra = [_project(*pieces[:, k].unbind(-1), height, width) for k in range(3)]
+            xs, ys, ds = (
+                [torch.cat([old[k], extra[k][n]]) for k in range(3)]
+                for n, old in enumerate((xs, ys, ds))
+            )
+            origin = torch.cat([front, across[source]])
+        setup = _setup(list(xs), list(ys), list(ds), origin, faces.shape[0], height, width)
+        # 3. Depth-test the pixels of every bounding box, bin by bin.
+        keys = torch.full((batch * height * width,), EMPTY, dtype=torch.int64, device=device)
+        for part, box in _bins(setup, budget):
+            _splat(keys, part, box, height, width)
+        result = torch.where(keys != EMPTY, keys & 0xFFFFFFFF, torch.full_like(keys, -1))
+        return result.view(batch, height, width)
+
+
+def _project(x: Tensor, y: Tensor, z: Tensor, w: Tensor, height: int, width: int):
+    """Fixed-point screen x (right) and y (down), and NDC depth, of points with w > 0."""
+    inverse_w = 1.0 / w.clamp_min(1e-12)
+    sx = torch.round(((x * inverse_w + 1.0) * (width / 2)).clamp(-GUARD, GUARD) * SUBPIXEL)
+    sy = torch.round(((1.0 - y * inverse_w) * (height / 2)).clamp(-GUARD, GUARD) * SUBPIXEL)
+    return sx, sy, z * inverse_w
+
+
+@dataclass(frozen=True)
+class _Setup:
+    """Per screen triangle, what the pixel tests need, in bounding-box-local pixel coordinates.
+
+    At pixel (first_x + lx, first_y + ly), edge k's function with the top-left bias folded in is
+    ``coef[:, k] * lx + coef[:, 3 + k] * ly + coef[:, 6 + k]``, positive inside; the NDC depth is
+    ``coef[:, 9:12] . (lx, ly, 1)``. `ints` holds first_x, first_y, image, triangle id, box width
+    and box height. Two tables, so that reordering triangles costs two row gathers.
+    """
+
+    coef: Float[Tensor, "N 12"]
+    ints: Int[Tensor, "N 6"]
+
+    def select(self, index: Tensor) -> "_Setup":
+        return _Setup(self.coef.index_select(0, index), self.ints.index_select(0, index))
+
+    def slice(self, begin: int, end: int) -> "_Setup":
+        return _Setup(self.coef[begin:end], self.ints[begin:end])
+
+
+def _clip_near(tri: Float[Tensor, "N 3 4"]) -> tuple[Float[Tensor, "M 3 4"], Int[Tensor, " M"]]:
+    """Clip triangles to the half-space in front of the near plane (z > -w), in clip space.
+
+    Returns the pieces and, for each, the index of the triangle it came from. A triangle with one
+    vertex behind becomes a quad (two triangles), with two behind a smaller triangle; one
+    entirely behind is dropped. New vertices lie on the original edges.
+    """
+    distance = tri[..., 2] + tri[..., 3]  # >= 0 in front of the near plane
+    behind = distance < 0
+    count = behind.sum(dim=1)
+    index = torch.arange(tri.shape[0], device=tri.device)
+    if not bool(count.any()):
+        return tri, index
+    keep = count == 0
+    pieces, origins = [tri[keep]], [index[keep]]
+    for n_behind in (1, 2):
+        select = count == n_behind
+        if not select.any():
+            continue
+        t, d, b = tri[select], distance[select], behind[select]
+        # Rotate vertices so that the odd one out (behind if one, in front if two) comes first.
+        odd = torch.argmax((b if n_behind == 1 else ~b).int(), dim=1)
+        order = (odd[:, None] + torch.arange(3, device=t.device)) % 3
+        t = torch.gather(t, 1, order[..., None].expand(-1, -1, 4))
+        d = torch.gather(d, 1, order)
+        a, v1, v2 = t[:, 0], t[:, 1], t[:, 2]
+        p1 = a + (d[:, 0] / (d[:, 0] - d[:, 1]))[:, None] * (v1 - a)  # on edge a-v1, at d = 0
+        p2 = a + (d[:, 0] / (d[:, 0] - d[:, 2]))[:, None] * (v2 - a)  # on edge a-v2, at d = 0
+        if n_behind == 1:
+            new = [torch.stack([p1, v1, v2], 1), torch.stack([p1, v2, p2], 1)]
+        else:
+            new = [torch.stack([a, p1, p2], 1)]
+        pieces += new
+        origins += [index[select]] * len(new)
+    return torch.cat(pieces), torch.cat(origins)
+
+
+def _setup(
+    xs: list, ys: list, ds: list, origin: Tensor, faces: int, height: int, width: int
+) -> _Setup:
+    """Orient and bound each projected triangle (degenerate and off-screen ones get empty boxes).
+
+    Works on one contiguous vector per vertex and coordinate: on a CPU, tensors with a trailing
+    dimension of 3 make every operation slow.
+    """
+    # 1. The pixel centres in the bounding box, clipped to the image.
+    half = SUBPIXEL // 2
+    first_x = torch.ceil((torch.minimum(torch.minimum(xs[0], xs[1]), xs[2]) - half) / SUBPIXEL)
+    first_y = torch.ceil((torch.minimum(torch.minimum(ys[0], ys[1]), ys[2]) - half) / SUBPIXEL)
+    last_x = torch.floor((torch.maximum(torch.maximum(xs[0], xs[1]), xs[2]) - half) / SUBPIXEL)
+    last_y = torch.floor((torch.maximum(torch.maximum(ys[0], ys[1]), ys[2]) - half) / SUBPIXEL)
+    first_x, first_y = first_x.clamp_min(0), first_y.clamp_min(0)
+    size_x = last_x.clamp_max(width - 1) - first_x + 1
+    size_y = last_y.clamp_max(height - 1) - first_y + 1
+    area = (xs[1] - xs[0]) * (ys[2] - ys[0]) - (ys[1] - ys[0]) * (xs[2] - xs[0])
+    valid = (area != 0) & (size_x > 0) & (size_y > 0)
+    # 2. Counter-clockwise on screen (positive area): swap vertices 1 and 2 where it is not.
+    flip = area < 0
+    for v in (xs, ys, ds):
+        v[1], v[2] = torch.where(flip, v[2], v[1]), torch.where(flip, v[1], v[2])
+    area = torch.where(valid, area.abs(), torch.ones_like(area))
+    # 3. Edge k runs from vertex k+1 to k+2; its function is affine in the box-local pixel.
+    origin_x, origin_y = first_x * SUBPIXEL + half, first_y * SUBPIXEL + half
+    step_x, step_y, offset, plane = [], [], [], [0.0, 0.0, 0.0]
+    for k in range(3):
+        i, j = (k + 1) % 3, (k + 2) % 3
+        dx, dy = xs[j] - xs[i], ys[j] - ys[i]
+        edge = (-dy * SUBPIXEL, dx * SUBPIXEL, dx * (origin_y - ys[i]) - dy * (origin_x - xs[i]))
+        for n in range(3):
+            plane[n] = plane[n] + ds[k] * edge[n]
+        # Of an edge's two directions exactly one is "top-left": shared edges are drawn once.
+        top_left = (dy < 0) | ((dy == 0) & (dx > 0))
+        step_x.append(edge[0]), step_y.append(edge[1]), offset.append(edge[2] + top_left)
+    plane = [p / area for p in plane]
+    # Degenerate and off-screen triangles get an empty box, which _bins skips.
+    size_x, size_y = size_x * valid, size_y * valid
+    ints = [first_x, first_y, origin // faces, origin % faces, size_x, size_y]
+    coef = torch.stack([*step_x, *step_y, *offset, *plane], 1)
+    return _Setup(coef, torch.stack([v.long() for v in ints], 1))
+
+
+def _bins(setup: _Setup, budget: int):
+    """(triangles, (box rows, box columns)) groups, boxes rounded up to powers of two.
+
+    The setup is sorted by bin once, so every group is a slice (a view) of it.
+    """
+    size = setup.ints[:, 4:6]
+    present = torch.nonzero(size[:, 0] * size[:, 1] > 0).squeeze(1)
+    box = 2 ** torch.ceil(torch.log2(size[present].double())).long()
+    key = box[:, 1] * (1 << 20) + box[:, 0]
+    order = present[torch.argsort(key)]
+    ordered = setup.select(order)
+    keys, counts = torch.unique_consecutive(key.sort().values, return_counts=True)
+    start = 0
+    for value, count in zip(keys.tolist(), counts.tolist(), strict=True):
+        shape = (value >> 20, value & ((1 << 20) - 1))
+        per_chunk = max(1, budget // (shape[0] * shape[1]))
+        for begin in range(start, start + count, per_chunk):
+            yield ordered.slice(begin, min(begin + per_chunk, start + count)), shape
+        start += count
+
+
+def _splat(
+    keys: Int[Tensor, " P"], setup: _Setup, box: tuple[int, int], height: int, width: int
+) -> None:
+    """Depth-test every pixel of these triangles' boxes (all of shape `box`) into `keys`."""
+    # 1. Exact edge functions over the whole box at once: (triangles, rows, columns).
+    rows, cols = box
+    ly = torch.arange(rows, dtype=torch.float64, device=keys.device)[None, :, None]
+    lx = torch.arange(cols, dtype=torch.float64, device=keys.device)[None, None, :]
+    coef, ints = setup.coef[:, :, None, None], setup.ints[:, :, None, None]
+    inside = (lx < ints[:, 4]) & (ly < ints[:, 5])
+    for k in range(3):
+        inside &= coef[:, k] * lx + coef[:, 3 + k] * ly + coef[:, 6 + k] > 0
+    t, y, x = torch.nonzero(inside, as_tuple=True)
+    # 2. Depth (NDC z is affine on screen), kept inside [-1, 1].
+    plane = setup.coef[:, 9:12].index_select(0, t)
+    z = (plane[:, 0] * x + plane[:, 1] * y + plane[:, 2]).float()
+    in_range = (z >= -1) & (z <= 1)
+    t, x, y, z = t[in_range], x[in_range], y[in_range], z[in_range]
+    # 3. One min-reduction over (depth bits, triangle id) keys per pixel.
+    where = setup.ints.index_select(0, t)
+    pixel = (where[:, 2] * height + where[:, 1] + y) * width + where[:, 0] + x
+    depth_bits = ((z + 1) * 0.5).clamp(0, 1).abs().view(torch.int32).long()  # abs: -0.0 -> +0.0
+    keys.scatter_reduce_(0, pixel, (depth_bits << 32) | where[:, 3], reduce="amin")
