@@ -1,6 +1,7 @@
 """Rasterizer speed and memory on this CPU, against Embree ray casting of the same images.
 
-For each (resolution, faces, batch): forward (rasterize + interpolate) and forward+backward
+For each (resolution, faces, batch): visibility (`rasterize`: triangle ids, barycentrics and
+depth), forward (rasterize + interpolate colours) and forward+backward
 (rasterize, interpolate colours, antialias, backward to positions and colours), median of
 `--repeats`, and the peak resident memory of a fresh process doing forward+backward. Baseline in
 the same run: the visibility of the same pixels by Embree (trimesh.ray with embreex), building
@@ -73,8 +74,12 @@ def ours(size, faces, batch, repeats):
         image = antialias(interpolate(col, rast, tris), rast, pos, tris, topology)
         image.sum().backward()
 
-    coverage = rasterize(clip, tris, (size, size)).mask.float().mean().item()
-    return median_seconds(forward, repeats), median_seconds(forward_backward, repeats), coverage
+    def visibility():
+        return rasterize(clip, tris, (size, size))
+
+    coverage = visibility().mask.float().mean().item()
+    times = (median_seconds(f, repeats) for f in (visibility, forward, forward_backward))
+    return *times, coverage
 
 
 def embree(size, faces, batch, repeats):
@@ -117,7 +122,7 @@ def main() -> None:
     torch.set_num_threads(torch.get_num_threads())
     cases = [(256, 50_000, 1)] if args.quick else [(s, f, b) for s, f in CASES for b in (1, 4)]
     for size, faces, batch in cases:
-        fwd, fwd_bwd, coverage = ours(size, faces, batch, args.repeats)
+        visible, fwd, fwd_bwd, coverage = ours(size, faces, batch, args.repeats)
         baseline = embree(size, faces, batch, args.repeats)
         emit(
             bench="raster",
@@ -125,10 +130,11 @@ def main() -> None:
             faces=faces,
             batch=batch,
             coverage=round(coverage, 3),
+            rasterize_seconds=round(visible, 4),
             forward_seconds=round(fwd, 4),
             forward_backward_seconds=round(fwd_bwd, 4),
             embree_seconds=round(baseline, 4),
-            forward_vs_embree=round(fwd / baseline, 3),
+            rasterize_vs_embree=round(visible / baseline, 3),
             peak_rss_mib=round(peak_memory(size, faces, batch), 1),
             setup_rss_mib=round(peak_memory(size, faces, batch, run=False), 1),
             repeats=args.repeats,

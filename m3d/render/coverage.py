@@ -179,9 +179,9 @@ def _bins(setup: _Setup, budget: int):
     present = torch.nonzero(size[:, 0] * size[:, 1] > 0).squeeze(1)
     box = 2 ** torch.ceil(torch.log2(size[present].double())).long()
     key = box[:, 1] * (1 << 20) + box[:, 0]
-    order = present[torch.argsort(key)]
-    ordered = setup.select(order)
-    keys, counts = torch.unique_consecutive(key.sort().values, return_counts=True)
+    sorted_key, permutation = key.sort()
+    ordered = setup.select(present[permutation])
+    keys, counts = torch.unique_consecutive(sorted_key, return_counts=True)
     start = 0
     for value, count in zip(keys.tolist(), counts.tolist(), strict=True):
         shape = (value >> 20, value & ((1 << 20) - 1))
