@@ -20,6 +20,9 @@ from torch import Tensor
 SUBPIXEL = 256  # fixed-point steps per pixel
 GUARD = 2**16  # screen coordinates are clamped to +-GUARD pixels, keeping edge functions < 2^53
 EMPTY = torch.iinfo(torch.int64).max
+# A triangle spanning at most 8 pixels each way has edge functions below 2 * (8 * SUBPIXEL)^2
+# = 2^23 over its bounding box: exact in float32, which halves the work of testing its pixels.
+SMALL_BOX = 8
 
 
 def visible_triangles(
@@ -52,13 +55,29 @@ def visible_triangles(
                 for n, old in enumerate((xs, ys, ds))
             )
             origin = torch.cat([front, across[source]])
-        setup = _setup(list(xs), list(ys), list(ds), origin, faces.shape[0], height, width)
-        # 3. Depth-test the pixels of every bounding box, bin by bin.
+        # 3. Small triangles are set up and tested in float32 (exact for them), others in float64.
         keys = torch.full((batch * height * width,), EMPTY, dtype=torch.int64, device=device)
-        for part, box in _bins(setup, budget):
-            _splat(keys, part, box, height, width)
+        limit = SMALL_BOX * SUBPIXEL
+        small = (_highest(xs) - _lowest(xs) <= limit) & (_highest(ys) - _lowest(ys) <= limit)
+        for group, dtype in ((small, torch.float32), (~small, torch.float64)):
+            index = torch.nonzero(group).squeeze(1)
+            if index.numel() == 0:
+                continue
+            pick = [[v.index_select(0, index).to(dtype) for v in values] for values in (xs, ys, ds)]
+            setup = _setup(*pick, origin.index_select(0, index), faces.shape[0], height, width)
+            # 4. Depth-test the pixels of every bounding box, bin by bin.
+            for part, box in _bins(setup, budget):
+                _splat(keys, part, box, height, width)
         result = torch.where(keys != EMPTY, keys & 0xFFFFFFFF, torch.full_like(keys, -1))
         return result.view(batch, height, width)
+
+
+def _lowest(v: list[Tensor]) -> Tensor:
+    return torch.minimum(torch.minimum(v[0], v[1]), v[2])
+
+
+def _highest(v: list[Tensor]) -> Tensor:
+    return torch.maximum(torch.maximum(v[0], v[1]), v[2])
 
 
 def _project(x: Tensor, y: Tensor, z: Tensor, w: Tensor, height: int, width: int):
@@ -76,7 +95,8 @@ class _Setup:
     At pixel (first_x + lx, first_y + ly), edge k's function with the top-left bias folded in is
     ``coef[:, k] * lx + coef[:, 3 + k] * ly + coef[:, 6 + k]``, positive inside; the NDC depth is
     ``coef[:, 9:12] . (lx, ly, 1)``. `ints` holds first_x, first_y, image, triangle id, box width
-    and box height. Two tables, so that reordering triangles costs two row gathers.
+    and box height. Two tables, so that reordering triangles costs two row gathers. `coef` is
+    float32 for small triangles (exact there) and float64 for the others.
     """
 
     coef: Float[Tensor, "N 12"]
@@ -136,10 +156,10 @@ def _setup(
     """
     # 1. The pixel centres in the bounding box, clipped to the image.
     half = SUBPIXEL // 2
-    first_x = torch.ceil((torch.minimum(torch.minimum(xs[0], xs[1]), xs[2]) - half) / SUBPIXEL)
-    first_y = torch.ceil((torch.minimum(torch.minimum(ys[0], ys[1]), ys[2]) - half) / SUBPIXEL)
-    last_x = torch.floor((torch.maximum(torch.maximum(xs[0], xs[1]), xs[2]) - half) / SUBPIXEL)
-    last_y = torch.floor((torch.maximum(torch.maximum(ys[0], ys[1]), ys[2]) - half) / SUBPIXEL)
+    low_x, high_x = _lowest(xs), _highest(xs)
+    low_y, high_y = _lowest(ys), _highest(ys)
+    first_x, last_x = torch.ceil((low_x - half) / SUBPIXEL), torch.floor((high_x - half) / SUBPIXEL)
+    first_y, last_y = torch.ceil((low_y - half) / SUBPIXEL), torch.floor((high_y - half) / SUBPIXEL)
     first_x, first_y = first_x.clamp_min(0), first_y.clamp_min(0)
     size_x = last_x.clamp_max(width - 1) - first_x + 1
     size_y = last_y.clamp_max(height - 1) - first_y + 1
@@ -151,7 +171,7 @@ def _setup(
         v[1], v[2] = torch.where(flip, v[2], v[1]), torch.where(flip, v[1], v[2])
     area = torch.where(valid, area.abs(), torch.ones_like(area))
     # 3. Edge k runs from vertex k+1 to k+2; its function is affine in the box-local pixel.
-    origin_x, origin_y = first_x * SUBPIXEL + half, first_y * SUBPIXEL + half
+    origin_x, origin_y = first_x * SUBPIXEL + half, first_y * SUBPIXEL + half  # the first centre
     step_x, step_y, offset, plane = [], [], [], [0.0, 0.0, 0.0]
     for k in range(3):
         i, j = (k + 1) % 3, (k + 2) % 3
@@ -197,9 +217,10 @@ def _splat(
     """Depth-test every pixel of these triangles' boxes (all of shape `box`) into `keys`."""
     # 1. Exact edge functions over the whole box at once: (triangles, rows, columns).
     rows, cols = box
-    ly = torch.arange(rows, dtype=torch.float64, device=keys.device)[None, :, None]
-    lx = torch.arange(cols, dtype=torch.float64, device=keys.device)[None, None, :]
-    coef, ints = setup.coef[:, :, None, None], setup.ints[:, :, None, None]
+    dtype = setup.coef.dtype
+    ly = torch.arange(rows, dtype=dtype, device=keys.device)[None, :, None]
+    lx = torch.arange(cols, dtype=dtype, device=keys.device)[None, None, :]
+    coef, ints = setup.coef[:, :9, None, None], setup.ints[:, :, None, None]
     inside = (lx < ints[:, 4]) & (ly < ints[:, 5])
     for k in range(3):
         inside &= coef[:, k] * lx + coef[:, 3 + k] * ly + coef[:, 6 + k] > 0
