@@ -93,20 +93,20 @@ class _Setup:
     """Per screen triangle, what the pixel tests need, in bounding-box-local pixel coordinates.
 
     At pixel (first_x + lx, first_y + ly), edge k's function with the top-left bias folded in is
-    ``coef[:, k] * lx + coef[:, 3 + k] * ly + coef[:, 6 + k]``, positive inside; the NDC depth is
-    ``coef[:, 9:12] . (lx, ly, 1)``. `ints` holds first_x, first_y, image, triangle id, box width
-    and box height. Two tables, so that reordering triangles costs two row gathers. `coef` is
-    float32 for small triangles (exact there) and float64 for the others.
+    ``coef[k] * lx + coef[3 + k] * ly + coef[6 + k]``, positive inside; the NDC depth is
+    ``coef[9:12] . (lx, ly, 1)``. `ints` holds first_x, first_y, image, triangle id, box width and
+    box height. Quantities are rows and triangles columns, so that the pixel tests broadcast
+    along long contiguous rows. `coef` is float32 for small triangles (exact there), else float64.
     """
 
-    coef: Float[Tensor, "N 12"]
-    ints: Int[Tensor, "N 6"]
+    coef: Float[Tensor, "12 N"]
+    ints: Int[Tensor, "6 N"]
 
     def select(self, index: Tensor) -> "_Setup":
-        return _Setup(self.coef.index_select(0, index), self.ints.index_select(0, index))
+        return _Setup(self.coef.index_select(1, index), self.ints.index_select(1, index))
 
     def slice(self, begin: int, end: int) -> "_Setup":
-        return _Setup(self.coef[begin:end], self.ints[begin:end])
+        return _Setup(self.coef[:, begin:end], self.ints[:, begin:end])
 
 
 def _clip_near(tri: Float[Tensor, "N 3 4"]) -> tuple[Float[Tensor, "M 3 4"], Int[Tensor, " M"]]:
@@ -186,8 +186,8 @@ def _setup(
     # Degenerate and off-screen triangles get an empty box, which _bins skips.
     size_x, size_y = size_x * valid, size_y * valid
     ints = [first_x, first_y, origin // faces, origin % faces, size_x, size_y]
-    coef = torch.stack([*step_x, *step_y, *offset, *plane], 1)
-    return _Setup(coef, torch.stack([v.long() for v in ints], 1))
+    coef = torch.stack([*step_x, *step_y, *offset, *plane])
+    return _Setup(coef, torch.stack([v.long() for v in ints]))
 
 
 def _bins(setup: _Setup, budget: int):
@@ -195,10 +195,10 @@ def _bins(setup: _Setup, budget: int):
 
     The setup is sorted by bin once, so every group is a slice (a view) of it.
     """
-    size = setup.ints[:, 4:6]
-    present = torch.nonzero(size[:, 0] * size[:, 1] > 0).squeeze(1)
-    box = 2 ** torch.ceil(torch.log2(size[present].double())).long()
-    key = box[:, 1] * (1 << 20) + box[:, 0]
+    size = setup.ints[4:6]
+    present = torch.nonzero(size[0] * size[1] > 0).squeeze(1)
+    box = 2 ** torch.ceil(torch.log2(size[:, present].double())).long()
+    key = box[1] * (1 << 20) + box[0]
     sorted_key, permutation = key.sort()
     ordered = setup.select(present[permutation])
     keys, counts = torch.unique_consecutive(sorted_key, return_counts=True)
@@ -215,23 +215,24 @@ def _splat(
     keys: Int[Tensor, " P"], setup: _Setup, box: tuple[int, int], height: int, width: int
 ) -> None:
     """Depth-test every pixel of these triangles' boxes (all of shape `box`) into `keys`."""
-    # 1. Exact edge functions over the whole box at once: (triangles, rows, columns).
+    # 1. Exact edge functions over the whole box at once: (rows, columns, triangles), triangles
+    # innermost so that every operation runs along long contiguous rows.
     rows, cols = box
     dtype = setup.coef.dtype
-    ly = torch.arange(rows, dtype=dtype, device=keys.device)[None, :, None]
-    lx = torch.arange(cols, dtype=dtype, device=keys.device)[None, None, :]
-    coef, ints = setup.coef[:, :9, None, None], setup.ints[:, :, None, None]
-    inside = (lx < ints[:, 4]) & (ly < ints[:, 5])
-    for k in range(3):
-        inside &= coef[:, k] * lx + coef[:, 3 + k] * ly + coef[:, 6 + k] > 0
-    t, y, x = torch.nonzero(inside, as_tuple=True)
+    ly = torch.arange(rows, dtype=dtype, device=keys.device)[:, None, None]
+    lx = torch.arange(cols, dtype=dtype, device=keys.device)[None, :, None]
+    coef, ints = setup.coef[:, None, None, :], setup.ints[:, None, None, :]
+    inside = (lx < ints[4]) & (ly < ints[5])
+    for k in range(3):  # per edge: a (1, cols, T) and a (rows, 1, T) term, one full-size add
+        inside &= (coef[k] * lx) + (coef[3 + k] * ly + coef[6 + k]) > 0
+    y, x, t = torch.nonzero(inside, as_tuple=True)
     # 2. Depth (NDC z is affine on screen), kept inside [-1, 1].
-    plane = setup.coef[:, 9:12].index_select(0, t)
-    z = (plane[:, 0] * x + plane[:, 1] * y + plane[:, 2]).float()
-    in_range = (z >= -1) & (z <= 1)
+    plane = setup.coef[9:12].index_select(1, t)
+    z = (plane[0] * x + plane[1] * y + plane[2]).float()
+    in_range = torch.nonzero((z >= -1) & (z <= 1)).squeeze(1)
     t, x, y, z = t[in_range], x[in_range], y[in_range], z[in_range]
     # 3. One min-reduction over (depth bits, triangle id) keys per pixel.
-    where = setup.ints.index_select(0, t)
-    pixel = (where[:, 2] * height + where[:, 1] + y) * width + where[:, 0] + x
+    where = setup.ints.index_select(1, t)
+    pixel = (where[2] * height + where[1] + y) * width + where[0] + x
     depth_bits = ((z + 1) * 0.5).clamp(0, 1).abs().view(torch.int32).long()  # abs: -0.0 -> +0.0
-    keys.scatter_reduce_(0, pixel, (depth_bits << 32) | where[:, 3], reduce="amin")
+    keys.scatter_reduce_(0, pixel, (depth_bits << 32) | where[3], reduce="amin")
