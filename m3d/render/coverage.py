@@ -64,10 +64,13 @@ def visible_triangles(
             if index.numel() == 0:
                 continue
             pick = [[v.index_select(0, index).to(dtype) for v in values] for values in (xs, ys, ds)]
-            setup = _setup(*pick, origin.index_select(0, index), faces.shape[0], height, width)
-            # 4. Depth-test the pixels of every bounding box, bin by bin.
-            for part, box in _bins(setup, budget):
-                _splat(keys, part, box, height, width)
+            source = origin.index_select(0, index)
+            setup, bins = _setup(*pick, source, faces.shape[0], height, width)
+            # 4. Depth-test the pixels of every bounding box, bin by bin, in bounded chunks.
+            for begin, end, box in bins:
+                step = max(1, budget // (box[0] * box[1]))
+                for start in range(begin, end, step):
+                    _splat(keys, setup.slice(start, min(start + step, end)), box, height, width)
         result = torch.where(keys != EMPTY, keys & 0xFFFFFFFF, torch.full_like(keys, -1))
         return result.view(batch, height, width)
 
@@ -93,20 +96,21 @@ class _Setup:
     """Per screen triangle, what the pixel tests need, in bounding-box-local pixel coordinates.
 
     At pixel (first_x + lx, first_y + ly), edge k's function with the top-left bias folded in is
-    ``coef[k] * lx + coef[3 + k] * ly + coef[6 + k]``, positive inside; the NDC depth is
-    ``coef[9:12] . (lx, ly, 1)``. `ints` holds first_x, first_y, image, triangle id, box width and
-    box height. Quantities are rows and triangles columns, so that the pixel tests broadcast
-    along long contiguous rows. `coef` is float32 for small triangles (exact there), else float64.
+    ``edges[k] * lx + edges[3 + k] * ly + edges[6 + k]``, positive inside; the NDC depth is
+    ``plane . (lx, ly, 1)``. `ints` holds first_x, first_y, image and triangle id; `size` the box
+    width and height. `edges` has triangles along its rows, so that pixel tests broadcast along
+    long contiguous rows; the others have a row per triangle, to be gathered per pixel. `edges`
+    is float32 for small triangles (exact there), else float64. Triangles are sorted by bin.
     """
 
-    coef: Float[Tensor, "12 N"]
-    ints: Int[Tensor, "6 N"]
-
-    def select(self, index: Tensor) -> "_Setup":
-        return _Setup(self.coef.index_select(1, index), self.ints.index_select(1, index))
+    edges: Float[Tensor, "9 N"]
+    plane: Float[Tensor, "N 3"]
+    ints: Int[Tensor, "N 4"]
+    size: Int[Tensor, "N 2"]
 
     def slice(self, begin: int, end: int) -> "_Setup":
-        return _Setup(self.coef[:, begin:end], self.ints[:, begin:end])
+        rows = slice(begin, end)
+        return _Setup(self.edges[:, rows], self.plane[rows], self.ints[rows], self.size[rows])
 
 
 def _clip_near(tri: Float[Tensor, "N 3 4"]) -> tuple[Float[Tensor, "M 3 4"], Int[Tensor, " M"]]:
@@ -148,29 +152,40 @@ def _clip_near(tri: Float[Tensor, "N 3 4"]) -> tuple[Float[Tensor, "M 3 4"], Int
 
 def _setup(
     xs: list, ys: list, ds: list, origin: Tensor, faces: int, height: int, width: int
-) -> _Setup:
-    """Orient and bound each projected triangle (degenerate and off-screen ones get empty boxes).
+) -> tuple[_Setup, list[tuple[int, int, tuple[int, int]]]]:
+    """Bound, sort by bin, orient and describe the projected triangles.
 
-    Works on one contiguous vector per vertex and coordinate: on a CPU, tensors with a trailing
-    dimension of 3 make every operation slow.
+    Returns the setup of the triangles with an area and a non-empty box, sorted by bin, and the
+    bins as (begin, end, (box rows, box columns)), boxes rounded up to powers of two. Works on
+    one contiguous vector per vertex and coordinate: on a CPU, tensors with a trailing dimension
+    of 3 make every operation slow.
     """
     # 1. The pixel centres in the bounding box, clipped to the image.
     half = SUBPIXEL // 2
-    low_x, high_x = _lowest(xs), _highest(xs)
-    low_y, high_y = _lowest(ys), _highest(ys)
-    first_x, last_x = torch.ceil((low_x - half) / SUBPIXEL), torch.floor((high_x - half) / SUBPIXEL)
-    first_y, last_y = torch.ceil((low_y - half) / SUBPIXEL), torch.floor((high_y - half) / SUBPIXEL)
-    first_x, first_y = first_x.clamp_min(0), first_y.clamp_min(0)
-    size_x = last_x.clamp_max(width - 1) - first_x + 1
-    size_y = last_y.clamp_max(height - 1) - first_y + 1
+    first_x = torch.ceil((_lowest(xs) - half) / SUBPIXEL).clamp_min(0)
+    first_y = torch.ceil((_lowest(ys) - half) / SUBPIXEL).clamp_min(0)
+    size_x = torch.floor((_highest(xs) - half) / SUBPIXEL).clamp_max(width - 1) - first_x + 1
+    size_y = torch.floor((_highest(ys) - half) / SUBPIXEL).clamp_max(height - 1) - first_y + 1
     area = (xs[1] - xs[0]) * (ys[2] - ys[0]) - (ys[1] - ys[0]) * (xs[2] - xs[0])
-    valid = (area != 0) & (size_x > 0) & (size_y > 0)
-    # 2. Counter-clockwise on screen (positive area): swap vertices 1 and 2 where it is not.
+    # 2. Keep triangles with an area and a box, sorted by bin: gathering vectors is cheap here.
+    present = torch.nonzero((area != 0) & (size_x > 0) & (size_y > 0)).squeeze(1)
+    box_x = torch.exp2(torch.ceil(torch.log2(size_x.index_select(0, present)))).long()
+    box_y = torch.exp2(torch.ceil(torch.log2(size_y.index_select(0, present)))).long()
+    key, permutation = (box_y * (1 << 20) + box_x).sort()
+    order = present.index_select(0, permutation)
+
+    def pick(v: Tensor) -> Tensor:
+        return v.index_select(0, order)
+
+    xs, ys, ds = [pick(v) for v in xs], [pick(v) for v in ys], [pick(v) for v in ds]
+    first_x, first_y, size_x, size_y = map(pick, (first_x, first_y, size_x, size_y))
+    area, origin = pick(area), pick(origin)
+    # 3. Counter-clockwise on screen (positive area): swap vertices 1 and 2 where it is not.
     flip = area < 0
     for v in (xs, ys, ds):
         v[1], v[2] = torch.where(flip, v[2], v[1]), torch.where(flip, v[1], v[2])
-    area = torch.where(valid, area.abs(), torch.ones_like(area))
-    # 3. Edge k runs from vertex k+1 to k+2; its function is affine in the box-local pixel.
+    area = area.abs()
+    # 4. Edge k runs from vertex k+1 to k+2; its function is affine in the box-local pixel.
     origin_x, origin_y = first_x * SUBPIXEL + half, first_y * SUBPIXEL + half  # the first centre
     step_x, step_y, offset, plane = [], [], [], [0.0, 0.0, 0.0]
     for k in range(3):
@@ -182,33 +197,19 @@ def _setup(
         # Of an edge's two directions exactly one is "top-left": shared edges are drawn once.
         top_left = (dy < 0) | ((dy == 0) & (dx > 0))
         step_x.append(edge[0]), step_y.append(edge[1]), offset.append(edge[2] + top_left)
-    plane = [p / area for p in plane]
-    # Degenerate and off-screen triangles get an empty box, which _bins skips.
-    size_x, size_y = size_x * valid, size_y * valid
-    ints = [first_x, first_y, origin // faces, origin % faces, size_x, size_y]
-    coef = torch.stack([*step_x, *step_y, *offset, *plane])
-    return _Setup(coef, torch.stack([v.long() for v in ints]))
-
-
-def _bins(setup: _Setup, budget: int):
-    """(triangles, (box rows, box columns)) groups, boxes rounded up to powers of two.
-
-    The setup is sorted by bin once, so every group is a slice (a view) of it.
-    """
-    size = setup.ints[4:6]
-    present = torch.nonzero(size[0] * size[1] > 0).squeeze(1)
-    box = 2 ** torch.ceil(torch.log2(size[:, present].double())).long()
-    key = box[1] * (1 << 20) + box[0]
-    sorted_key, permutation = key.sort()
-    ordered = setup.select(present[permutation])
-    keys, counts = torch.unique_consecutive(sorted_key, return_counts=True)
-    start = 0
-    for value, count in zip(keys.tolist(), counts.tolist(), strict=True):
-        shape = (value >> 20, value & ((1 << 20) - 1))
-        per_chunk = max(1, budget // (shape[0] * shape[1]))
-        for begin in range(start, start + count, per_chunk):
-            yield ordered.slice(begin, min(begin + per_chunk, start + count)), shape
-        start += count
+    setup = _Setup(
+        edges=torch.stack([*step_x, *step_y, *offset]),
+        plane=torch.stack(plane, 1) / area[:, None],
+        ints=torch.stack([first_x.long(), first_y.long(), origin // faces, origin % faces], 1),
+        size=torch.stack([size_x, size_y], 1).long(),
+    )
+    values, counts = torch.unique_consecutive(key, return_counts=True)
+    ends = torch.cumsum(counts, 0).tolist()
+    bins = [
+        (end - n, end, (v >> 20, v & ((1 << 20) - 1)))
+        for v, n, end in zip(values.tolist(), counts.tolist(), ends, strict=True)
+    ]
+    return setup, bins
 
 
 def _splat(
@@ -218,21 +219,21 @@ def _splat(
     # 1. Exact edge functions over the whole box at once: (rows, columns, triangles), triangles
     # innermost so that every operation runs along long contiguous rows.
     rows, cols = box
-    dtype = setup.coef.dtype
+    dtype = setup.edges.dtype
     ly = torch.arange(rows, dtype=dtype, device=keys.device)[:, None, None]
     lx = torch.arange(cols, dtype=dtype, device=keys.device)[None, :, None]
-    coef, ints = setup.coef[:, None, None, :], setup.ints[:, None, None, :]
-    inside = (lx < ints[4]) & (ly < ints[5])
+    edges, size = setup.edges[:, None, None, :], setup.size.T[:, None, None, :]
+    inside = (lx < size[0]) & (ly < size[1])
     for k in range(3):  # per edge: a (1, cols, T) and a (rows, 1, T) term, one full-size add
-        inside &= (coef[k] * lx) + (coef[3 + k] * ly + coef[6 + k]) > 0
+        inside &= (edges[k] * lx) + (edges[3 + k] * ly + edges[6 + k]) > 0
     y, x, t = torch.nonzero(inside, as_tuple=True)
     # 2. Depth (NDC z is affine on screen), kept inside [-1, 1].
-    plane = setup.coef[9:12].index_select(1, t)
-    z = (plane[0] * x + plane[1] * y + plane[2]).float()
+    plane = setup.plane.index_select(0, t)
+    z = (plane[:, 0] * x + plane[:, 1] * y + plane[:, 2]).float()
     in_range = torch.nonzero((z >= -1) & (z <= 1)).squeeze(1)
     t, x, y, z = t[in_range], x[in_range], y[in_range], z[in_range]
     # 3. One min-reduction over (depth bits, triangle id) keys per pixel.
-    where = setup.ints.index_select(1, t)
-    pixel = (where[2] * height + where[1] + y) * width + where[0] + x
+    where = setup.ints.index_select(0, t)
+    pixel = (where[:, 2] * height + where[:, 1] + y) * width + where[:, 0] + x
     depth_bits = ((z + 1) * 0.5).clamp(0, 1).abs().view(torch.int32).long()  # abs: -0.0 -> +0.0
-    keys.scatter_reduce_(0, pixel, (depth_bits << 32) | where[3], reduce="amin")
+    keys.scatter_reduce_(0, pixel, (depth_bits << 32) | where[:, 3], reduce="amin")
