@@ -12,7 +12,6 @@ from m3d.stages.config import (
     CoarseConfig,
     Presets,
     RefineConfig,
-    camera_distribution,
     config_from_dict,
     config_to_dict,
     default_preset,
@@ -82,10 +81,16 @@ def test_cpu_preset_is_the_same_method_scaled_down():
     )
 
 
-def test_stage_camera_distributions():
-    assert camera_distribution(PRESETS["paper"].coarse).focal_range == (0.7, 1.35)
-    assert camera_distribution(PRESETS["paper"].refine).focal_range == (1.2, 1.8)
-    assert camera_distribution(RefineConfig()).light_angle_max == 60.0
+def test_stage_configs_are_their_camera_distributions():
+    from m3d.render.cameras import CLOSEUP_CAMERAS, COARSE_CAMERAS, CameraDistribution
+
+    names = [f.name for f in dataclasses.fields(CameraDistribution)]
+    for cfg, expected in (
+        (PRESETS["paper"].coarse, COARSE_CAMERAS),
+        (RefineConfig(), CLOSEUP_CAMERAS),
+    ):
+        assert isinstance(cfg, CameraDistribution)
+        assert {n: getattr(cfg, n) for n in names} == {n: getattr(expected, n) for n in names}
 
 
 @pytest.mark.parametrize(

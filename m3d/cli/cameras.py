@@ -70,7 +70,7 @@ def cameras(
 
     from m3d.cli.common import resolve_device
     from m3d.render.cameras import orbit_cameras, sample_cameras
-    from m3d.stages.config import camera_distribution, default_preset, preset_config
+    from m3d.stages.config import default_preset, preset_config
 
     output = Output.prepare(output_path, binary=False, overwrite=overwrite)
     cfg = preset_config(preset or default_preset(resolve_device().type), stage)
@@ -78,7 +78,9 @@ def cameras(
     if orbit:
         batch = orbit_cameras(count)
     else:
-        batch = sample_cameras(count, camera_distribution(cfg), torch.Generator().manual_seed(seed))
+        batch = sample_cameras(
+            count, cfg, torch.Generator().manual_seed(seed)
+        )  # cfg: a distribution
     c2w, mvp = batch.camera_to_world(), batch.mvp(size, size)
     lines = []
     for i, view in enumerate(batch.view_labels()):

@@ -119,8 +119,11 @@ def _crossings(p, q, rast, edges, facing, topology, clip_batch: int, walk: int =
         base = image * faces_count
         sign = facing[base + owner]
         # 2. Neighbours across an edge, facing the same way, share a surface: no silhouette.
-        same_surface = ((topology[owner] == other[:, None]).any(1) & (other >= 0)
-                        & (facing[base + other.clamp_min(0)] == sign))  # fmt: skip
+        same_surface = (
+            (topology[owner] == other[:, None]).any(1)
+            & (other >= 0)
+            & (facing[base + other.clamp_min(0)] == sign)
+        )
         active = torch.nonzero((sign != 0) & ~same_surface).squeeze(1)
         cin, cout = _centre(in_pix[active], height, width), _centre(out_pix[active], height, width)
         current = owner[active]

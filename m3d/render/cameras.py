@@ -9,29 +9,26 @@ principal point is the image centre.
 """
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 from jaxtyping import Float
 from torch import Tensor
 
+from m3d.render.camera_distribution import CLOSEUP_CAMERAS, COARSE_CAMERAS, CameraDistribution
+
+__all__ = [
+    "CLOSEUP_CAMERAS",
+    "COARSE_CAMERAS",
+    "CameraDistribution",
+    "Cameras",
+    "Rays",
+    "orbit_cameras",
+    "sample_cameras",
+    "view_label",
+]
+
 NEAR, FAR = 0.05, 100.0
-
-
-@dataclass(frozen=True)
-class CameraDistribution:
-    """Where random training cameras and their point light are drawn from (paper appendix)."""
-
-    elevation_range: tuple[float, float] = (-10.0, 90.0)
-    azimuth_range: tuple[float, float] = (-180.0, 180.0)
-    distance_range: tuple[float, float] = (1.5, 2.0)
-    focal_range: tuple[float, float] = (0.7, 1.35)
-    light_angle_max: float = 60.0
-    light_distance_range: tuple[float, float] = (0.8, 1.5)
-
-
-COARSE_CAMERAS = CameraDistribution()
-CLOSEUP_CAMERAS = replace(COARSE_CAMERAS, focal_range=(1.2, 1.8))
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,9 @@
 """Stage configs: one flat frozen dataclass per stage, presets as plain values.
 
-The docstring under each field is its ``--help`` text (`field_docs`). A stage records
-`config_to_dict(cfg)` in its output's lineage; a later run reads it back with `config_from_dict`,
-which refuses unknown keys and wrong types instead of guessing.
+The docstring under each field is its ``--help`` text (`field_docs`). The coarse and refine
+configs extend `CameraDistribution`, so a config is itself the camera distribution of its stage.
+A stage records `config_to_dict(cfg)` in its output's lineage; a later run reads it back with
+`config_from_dict`, which refuses unknown keys and wrong types instead of guessing.
 
 Presets: ``paper`` holds the paper's numbers (GPU, real diffusers priors); ``cpu`` is the same
 method scaled for a 2-core CPU and the builtin priors. Values marked "cpu: provisional" are
@@ -10,6 +11,7 @@ placeholders until the stage that uses them is measured (see docs/configs.md).
 """
 
 import ast
+import dataclasses
 import functools
 import inspect
 import math
@@ -20,12 +22,11 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from m3d.errors import CheckpointError, InputError
-
-Range = tuple[float, float]
+from m3d.render.camera_distribution import CameraDistribution, Range
 
 
 @dataclass(frozen=True)
-class CoarseConfig:
+class CoarseConfig(CameraDistribution):
     """The coarse stage: hash-grid neural field optimized with SDS from a pixel prior."""
 
     iters: int = 5000
@@ -76,18 +77,6 @@ class CoarseConfig:
     """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
     opacity_weight: float = 1e-3
     """Weight of the opacity (sparsity) regularizer (not given by the paper)."""
-    elevation_range: Range = (-10.0, 90.0)
-    """Camera elevation range in degrees."""
-    azimuth_range: Range = (-180.0, 180.0)
-    """Camera azimuth range in degrees (0 looks at the object's front)."""
-    distance_range: Range = (1.5, 2.0)
-    """Camera distance range from the origin."""
-    focal_range: Range = (0.7, 1.35)
-    """Focal length range, as a multiple of the image width."""
-    light_angle_max: float = 60.0
-    """Largest angle in degrees between the light and the camera direction."""
-    light_distance_range: Range = (0.8, 1.5)
-    """Point-light distance range from the origin."""
 
 
 @dataclass(frozen=True)
@@ -101,7 +90,7 @@ class ExtractConfig:
 
 
 @dataclass(frozen=True)
-class RefineConfig:
+class RefineConfig(CameraDistribution):
     """The fine stage: DMTet mesh optimized with SDS from a latent prior."""
 
     iters: int = 3000
@@ -120,18 +109,8 @@ class RefineConfig:
     """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
     normal_consistency_weight: float = 10000.0
     """Weight of the angular difference between adjacent faces."""
-    elevation_range: Range = (-10.0, 90.0)
-    """Camera elevation range in degrees."""
-    azimuth_range: Range = (-180.0, 180.0)
-    """Camera azimuth range in degrees (0 looks at the object's front)."""
-    distance_range: Range = (1.5, 2.0)
-    """Camera distance range from the origin."""
     focal_range: Range = (1.2, 1.8)
     """Focal length range, as a multiple of the image width (close-ups)."""
-    light_angle_max: float = 60.0
-    """Largest angle in degrees between the light and the camera direction."""
-    light_distance_range: Range = (0.8, 1.5)
-    """Point-light distance range from the origin."""
 
 
 @dataclass(frozen=True)
@@ -230,14 +209,6 @@ def preset_config(preset: str, stage: str) -> Any:
     return getattr(PRESETS[preset], stage)
 
 
-def camera_distribution(cfg: CoarseConfig | RefineConfig):  # -> CameraDistribution
-    """The `CameraDistribution` named by a stage config's camera fields."""
-    from m3d.render.cameras import CameraDistribution  # imports torch; this module must not
-
-    names = [f.name for f in fields(CameraDistribution)]
-    return CameraDistribution(**{name: getattr(cfg, name) for name in names})
-
-
 def config_to_dict(cfg: Any) -> dict[str, Any]:
     """JSON-ready values (tuples become lists), as recorded in a checkpoint's lineage."""
     return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()}
@@ -291,8 +262,14 @@ _TYPE_WORDS = {int: "an integer", float: "a finite number", str: "a string", boo
 @functools.cache
 def field_docs(cls: type) -> dict[str, str]:
     """The docstring under each field of a dataclass, read from its source."""
-    tree = ast.parse(inspect.getsource(cls))
-    body = tree.body[0].body
+    docs = {}
+    for base in reversed([c for c in cls.__mro__ if dataclasses.is_dataclass(c)]):
+        docs.update(_own_field_docs(base))
+    return docs
+
+
+def _own_field_docs(cls: type) -> dict[str, str]:
+    body = ast.parse(inspect.getsource(cls)).body[0].body
     docs = {}
     for node, following in zip(body, body[1:], strict=False):
         if (
