@@ -41,6 +41,8 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/cli_startup.py
 	$(BIN)/python bench/checkpoint_io.py
+	$(BIN)/python bench/raster.py
+	$(BIN)/python bench/world.py
 
 clean:
 	rm -rf $(VENV) demo .pytest_cache .ruff_cache

@@ -1,0 +1,133 @@
+"""Renders of world scenes with the project rasterizer: the builtin priors' training images.
+
+Cameras and lights come from the paper's distributions (m3d.render.cameras); shading is one of
+albedo-only, textureless, diffuse, or Magic3D's soft mix of albedo and diffuse; backgrounds are
+random solid colours or vertical gradients. Images are rendered at twice the size and averaged
+down (antialiasing, and prefiltering of patterns too fine for the resolution). Everything random
+comes from one generator: equal seeds give equal images.
+"""
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from jaxtyping import Float
+from torch import Tensor
+
+from m3d.render.cameras import Cameras
+from m3d.render.raster import antialias, edge_topology, interpolate, rasterize
+from m3d.world.appearance import COLORS, COVERAGE, PERIOD, pattern_mask, pattern_visibility
+from m3d.world.captions import Description
+from m3d.world.objects import object_mesh
+
+SHADINGS = ("albedo", "textureless", "diffuse", "soft")
+AMBIENT = 0.3
+SUPERSAMPLE = 2
+
+
+@dataclass(frozen=True)
+class Render:
+    """Images (B, H, W, 3) in [0, 1] (sRGB), object masks (B, H, W) and the shading of each."""
+
+    images: Float[Tensor, "B H W 3"]
+    masks: Float[Tensor, "B H W"]
+    shadings: tuple[str, ...]
+
+
+def render(
+    description: Description,
+    cameras: Cameras,
+    resolution: int,
+    generator: torch.Generator,
+    shading: str = "random",
+) -> Render:
+    """Render `description` from every camera; `shading` is one of SHADINGS or 'random'."""
+    # 1. Rasterize the canonical mesh at SUPERSAMPLE times the size.
+    mesh = object_mesh(description.object)
+    size = resolution * SUPERSAMPLE
+    vertices, faces = torch.from_numpy(mesh.vertices), torch.from_numpy(mesh.faces)
+    homogeneous = torch.cat([vertices, torch.ones(len(vertices), 1)], -1)
+    clip = torch.einsum("bij,vj->bvi", cameras.mvp(size, size), homogeneous)
+    rast = rasterize(clip, faces, (size, size))
+    points = interpolate(vertices[None], rast, faces)
+    # 2. Albedo from part colours and the pattern, at each pixel's 3D point; flat face normals.
+    distance = (points - cameras.position[:, None, None, :]).norm(dim=-1)
+    pixels_per_period = (
+        PERIOD * cameras.focal[:, None, None] * resolution / distance.clamp_min(1e-6)
+    )
+    albedo = _albedo(description, mesh, rast.triangle_id, points, pixels_per_period)
+    normals = _face_normals(vertices, faces)[rast.triangle_id.clamp_min(0)]
+    # 3. Shading and background, then antialiased compositing and downsampling.
+    batch = len(cameras)
+    modes = (
+        tuple(SHADINGS[int(i)] for i in torch.randint(0, 4, (batch,), generator=generator))
+        if shading == "random"
+        else (shading,) * batch
+    )
+    color = _shade(albedo, normals, points, cameras.light_position, modes, generator)
+    mask = rast.mask.float()[..., None]
+    background = _backgrounds(batch, size, generator)
+    image = mask * color + (1 - mask) * background
+    both = antialias(torch.cat([image, mask], -1), rast, clip, faces, _topology(description.object))
+    small = F.avg_pool2d(both.permute(0, 3, 1, 2), SUPERSAMPLE).permute(0, 2, 3, 1)
+    return Render(small[..., :3].clamp(0, 1), small[..., 3], modes)
+
+
+def _albedo(description, mesh, triangle_id, points, pixels_per_period) -> Tensor:
+    """Part colours, and the pattern on the main part, filtered to what the resolution shows."""
+    part_colors = torch.tensor([COLORS[description.color_of(p)] for p in mesh.parts])
+    part = torch.from_numpy(mesh.face_part)[triangle_id.clamp_min(0)]
+    albedo = part_colors[part]
+    if description.pattern == "plain":
+        return albedo
+    base, ink = part_colors[0], torch.tensor(COLORS[description.pattern_color])
+    shown = pattern_mask(description.pattern, points.reshape(-1, 3)).view(part.shape)
+    sharp = torch.where(shown[..., None], ink, base)
+    coverage = COVERAGE[description.pattern]
+    average = base * (1 - coverage) + ink * coverage
+    visible = pattern_visibility(pixels_per_period)[..., None]
+    patterned = average + visible * (sharp - average)
+    return torch.where((part == 0)[..., None], patterned, albedo)
+
+
+def _face_normals(vertices: Tensor, faces: Tensor) -> Tensor:
+    a, b, c = vertices[faces].unbind(1)
+    n = torch.linalg.cross(b - a, c - a)
+    return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def _shade(albedo, normals, points, light_position, modes, generator) -> Tensor:
+    to_light = light_position[:, None, None, :] - points
+    to_light = to_light / to_light.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    diffuse = (normals * to_light).sum(-1, keepdim=True).clamp_min(0)
+    lit = AMBIENT + (1 - AMBIENT) * diffuse
+    out = []
+    for b, mode in enumerate(modes):
+        if mode == "albedo":
+            out.append(albedo[b])
+        elif mode == "textureless":
+            out.append(lit[b].expand_as(albedo[b]))
+        elif mode == "diffuse":
+            out.append(albedo[b] * lit[b])
+        else:  # soft: a random amount of shading over the albedo
+            s = torch.rand((), generator=generator)
+            out.append(albedo[b] * (1 - s + s * lit[b]))
+    return torch.stack(out)
+
+
+def _backgrounds(batch: int, size: int, generator: torch.Generator) -> Tensor:
+    """Solid colours or vertical gradients between two random colours."""
+    top, bottom = torch.rand(batch, 2, 3, generator=generator).unbind(1)
+    gradient = torch.rand(batch, generator=generator) < 0.5
+    bottom = torch.where(gradient[:, None], bottom, top)
+    t = torch.linspace(0, 1, size)[None, :, None, None]
+    return top[:, None, None, :] * (1 - t) + bottom[:, None, None, :] * t
+
+
+_TOPOLOGY: dict[str, Tensor] = {}
+
+
+def _topology(name: str) -> Tensor:
+    if name not in _TOPOLOGY:
+        _TOPOLOGY[name] = edge_topology(torch.from_numpy(object_mesh(name).faces))
+    return _TOPOLOGY[name]
