@@ -113,7 +113,7 @@ OBJECTS: dict[str, ObjectSpec] = {
         "house",
         (
             Part("walls", "box", (0.8, 0.8, 0.6), offset=(0.0, 0.0, -0.2)),
-            Part("roof", "pyramid", (0.64, 0.42), offset=(0.0, 0.0, 0.1)),
+            Part("roof", "pyramid", (0.64, 0.44), offset=(0.0, 0.0, 0.08)),  # over the wall tops
             Part("door", "box", (0.06, 0.2, 0.34), offset=(0.41, 0.0, -0.33)),
         ),
         {"walls": "white", "roof": "red", "door": "brown"},

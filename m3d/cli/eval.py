@@ -1,0 +1,85 @@
+"""`m3d eval`: score a mesh against the ground truth of a builtin-world caption."""
+
+import json
+
+import click
+
+from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
+
+
+@click.command(
+    "eval",
+    context_settings=CONTEXT_SETTINGS,
+    short_help="Score a mesh against the builtin world.",
+)
+@click.argument("input_path", metavar="INPUT")
+@click.option("--prompt", required=True, help="The builtin-world caption it was made from.")
+@click.option(
+    "--resolution",
+    type=click.IntRange(16, 256),
+    default=64,
+    show_default=True,
+    help="Voxels per side for IoU.",
+)
+@click.option(
+    "--samples",
+    type=click.IntRange(100, 1_000_000),
+    default=20000,
+    show_default=True,
+    help="Surface samples for Chamfer, colour and pattern scores.",
+)
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the surface samples.")
+@verbosity_options
+def eval_command(input_path: str, prompt: str, resolution: int, samples: int, seed: int) -> None:
+    """Compare INPUT with the ground truth of a builtin-world caption; print JSON scores.
+
+    INPUT is a mesh file (.glb, .gltf, .obj, .ply, .off, .stl) in m3d's world frame (glTF's +Y up
+    is converted back). Keys: iou (voxel IoU; best over turns about the up axis for objects
+    without a front), chamfer (world units), color_error (mean CIEDE2000 of the albedo; null for
+    a mesh without colours), pattern_score (balanced accuracy of pattern against base colour;
+    patterned captions only), front_score (feature on the right side and not mirrored; objects
+    with a front only). See docs/world.md.
+
+    \b
+    Examples:
+      m3d eval cube.glb --prompt "a red cube"
+      m3d eval mug.ply --prompt "a mug with a red handle" | jq .front_score
+    """
+    from dataclasses import asdict
+
+    from m3d.formats.meshes import load_mesh
+    from m3d.world.captions import parse
+    from m3d.world.evaluate import evaluate
+
+    description = parse(prompt)
+    _refuse_checkpoints(input_path)
+    mesh = load_mesh(input_path)
+    scores = evaluate(mesh, description, resolution=resolution, samples=samples, seed=seed)
+    report = {
+        "input": input_path,
+        "prompt": prompt,
+        "resolution": resolution,
+        "samples": samples,
+        **asdict(scores),
+    }
+    click.echo(json.dumps(report, indent=2, sort_keys=True))
+
+
+def _refuse_checkpoints(path: str) -> None:
+    """Say plainly that checkpoints are not evaluable yet, rather than 'not a mesh file'."""
+    from pathlib import Path
+
+    from m3d.errors import CheckpointError, InputError
+    from m3d.formats.checkpoint import read_manifest
+
+    try:
+        with open(path, "rb") as file:
+            head = file.read()
+        manifest, _ = read_manifest(head, path)
+    except (OSError, CheckpointError):
+        return
+    if Path(path).suffix.lower() not in (".glb", ".gltf", ".obj", ".ply", ".off", ".stl"):
+        raise InputError(
+            f"{path}: is a {manifest.kind} checkpoint; m3d eval scores mesh files so far "
+            "(field and dmtet checkpoints become evaluable with the coarse and extract stages)"
+        )

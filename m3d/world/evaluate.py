@@ -1,0 +1,219 @@
+"""How close a generated mesh is to the ground truth of a world caption.
+
+Scores (docs/world.md): volumetric IoU of voxelized occupancy in the canonical frame (for objects
+without a front, the best over rotations about the up axis), symmetric Chamfer distance between
+outer-surface samples, mean CIEDE2000 between the predicted albedo and the ground-truth albedo at
+each predicted sample (the part is that of the nearest ground-truth sample), a pattern score
+(balanced accuracy of telling pattern from base colour, patterned captions only) and a front
+score (feature on the correct side and not on the mirrored one, objects with a front only).
+"""
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from jaxtyping import Float, Int
+from torch import Tensor
+
+from m3d.world.appearance import COLORS, pattern_mask
+from m3d.world.captions import Description
+from m3d.world.color import delta_e
+from m3d.world.objects import OBJECTS, object_mesh
+from m3d.world.voxels import occupancy, winding_number
+
+ROTATIONS = 24  # about the up axis, for objects without a front
+
+
+@dataclass(frozen=True)
+class SurfaceMesh:
+    """A mesh to evaluate, in m3d's world frame, with its albedo (sRGB in [0, 1]) if it has one.
+
+    The albedo is either per-vertex colours, or a function from surface points to colours (a
+    texture field, queried where the surface is sampled).
+    """
+
+    vertices: Float[Tensor, "V 3"]
+    faces: Int[Tensor, "F 3"]
+    vertex_colors: Float[Tensor, "V 3"] | None = None
+    albedo: Callable[[Tensor], Tensor] | None = None
+
+
+@dataclass(frozen=True)
+class Scores:
+    iou: float
+    chamfer: float
+    color_error: float | None
+    pattern_score: float | None
+    front_score: float | None
+
+
+def ground_truth(description: Description) -> SurfaceMesh:
+    mesh = object_mesh(description.object)
+    return SurfaceMesh(torch.from_numpy(mesh.vertices), torch.from_numpy(mesh.faces))
+
+
+def evaluate(
+    predicted: SurfaceMesh,
+    description: Description,
+    resolution: int = 64,
+    samples: int = 20000,
+    seed: int = 0,
+) -> Scores:
+    spec = OBJECTS[description.object]
+    truth = ground_truth(description)
+    target = occupancy(truth.vertices, truth.faces, resolution)
+    # 1. IoU, over rotations about z when the object has no front; the best pose is kept.
+    angles = [0.0] if spec.front else [2 * math.pi * k / ROTATIONS for k in range(ROTATIONS)]
+    best = max(
+        (
+            (
+                _iou(
+                    occupancy(_rotate(predicted.vertices, a), predicted.faces, resolution), target
+                ),
+                a,
+            )
+            for a in angles
+        ),
+        key=lambda pair: pair[0],
+    )
+    iou, angle = best
+    albedo = predicted.albedo
+    if albedo is not None and angle:  # the field is queried in the mesh's own frame
+        albedo = lambda points: predicted.albedo(_rotate(points, -angle))  # noqa: E731
+    posed = SurfaceMesh(
+        _rotate(predicted.vertices, angle), predicted.faces, predicted.vertex_colors, albedo
+    )
+    # 2. Surface samples of both; nearest ground-truth sample of each predicted one.
+    generator = torch.Generator().manual_seed(seed)
+    pred_points, pred_colors = _sample(posed, samples, generator)
+    true_points, true_face = _sample_faces(truth, samples, generator)
+    to_truth, nearest = _nearest(pred_points, true_points)
+    to_pred, _ = _nearest(true_points, pred_points)
+    chamfer = 0.5 * (to_truth.mean() + to_pred.mean()).item()
+    # 3. Colours against the ground-truth albedo there.
+    part = torch.from_numpy(object_mesh(description.object).face_part)[true_face[nearest]]
+    true_colors, shown = _albedo(description, pred_points, part)  # part from the nearest sample
+    color_error = (
+        delta_e(pred_colors, true_colors).mean().item() if pred_colors is not None else None
+    )
+    pattern = None
+    if description.pattern != "plain" and pred_colors is not None:
+        on_body = part == 0
+        base = torch.tensor(COLORS[description.color_of(spec.main)]).expand(int(on_body.sum()), 3)
+        ink = torch.tensor(COLORS[description.pattern_color]).expand_as(base)
+        said = delta_e(pred_colors[on_body], ink) < delta_e(pred_colors[on_body], base)
+        pattern = _balanced_accuracy(said, shown[on_body])
+    front = _front_score(posed, description, resolution, target) if spec.front else None
+    return Scores(iou, chamfer, color_error, pattern, front)
+
+
+def _front_score(
+    predicted: SurfaceMesh, description: Description, resolution: int, target: Tensor
+) -> float:
+    """Share of the feature's voxels filled, times the share of its mirror image left empty."""
+    spec, mesh = OBJECTS[description.object], object_mesh(description.object)
+    keep = torch.from_numpy(mesh.face_part == mesh.parts.index(spec.front.part))
+    feature = occupancy(
+        torch.from_numpy(mesh.vertices), torch.from_numpy(mesh.faces)[keep], resolution
+    )
+    feature &= ~_body_occupancy(mesh, spec.front.part, resolution)
+    mirror = torch.flip(feature, dims=(spec.front.mirror,)) & ~target
+    pred = occupancy(predicted.vertices, predicted.faces, resolution)
+    correct = (pred & feature).sum() / feature.sum().clamp_min(1)
+    wrong = (pred & mirror).sum() / mirror.sum().clamp_min(1)
+    return (correct * (1 - wrong)).item()
+
+
+def _body_occupancy(mesh, feature: str, resolution: int) -> Tensor:
+    """Occupancy of every part but the feature: its voxels inside the body do not count."""
+    keep = torch.from_numpy(mesh.face_part != mesh.parts.index(feature))
+    return occupancy(
+        torch.from_numpy(mesh.vertices), torch.from_numpy(mesh.faces)[keep], resolution
+    )
+
+
+def _albedo(description: Description, points: Tensor, part: Tensor) -> tuple[Tensor, Tensor]:
+    """Ground-truth colours at points on the given parts, and where the pattern shows."""
+    spec = OBJECTS[description.object]
+    colors = torch.tensor([COLORS[description.color_of(p)] for p in spec.part_names])[part]
+    shown = pattern_mask(description.pattern, points) & (part == 0)
+    if description.pattern != "plain":
+        colors = torch.where(
+            shown[:, None], torch.tensor(COLORS[description.pattern_color]), colors
+        )
+    return colors, shown
+
+
+def _iou(a: Tensor, b: Tensor) -> float:
+    return ((a & b).sum() / (a | b).sum().clamp_min(1)).item()
+
+
+def _rotate(vertices: Tensor, angle: float) -> Tensor:
+    c, s = math.cos(angle), math.sin(angle)
+    rotation = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=vertices.dtype)
+    return vertices @ rotation.T
+
+
+def _sample_faces(mesh: SurfaceMesh, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+    """Area-weighted uniform points on the outer surface, and their faces.
+
+    Points on faces that lie inside another part of the same mesh (the wall tops under a roof)
+    are not on the visible surface and are dropped.
+    """
+    tri = mesh.vertices.double()[mesh.faces.long()]
+    area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).norm(dim=-1)
+    face = torch.multinomial(area / area.sum(), n, replacement=True, generator=generator)
+    u, v = (
+        torch.rand(n, generator=generator, dtype=torch.float64),
+        torch.rand(n, generator=generator, dtype=torch.float64),
+    )
+    flip = u + v > 1
+    u, v = torch.where(flip, 1 - u, u), torch.where(flip, 1 - v, v)
+    t = tri[face]
+    points = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
+    normal = torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    outside = points + 1e-3 * normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-30)
+    visible = winding_number(outside.float(), mesh.vertices, mesh.faces) < 0.5
+    return points[visible].float(), face[visible]
+
+
+def _sample(mesh: SurfaceMesh, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor | None]:
+    points, face = _sample_faces(mesh, n, generator)
+    if mesh.albedo is not None:
+        return points, mesh.albedo(points).float()
+    if mesh.vertex_colors is None:
+        return points, None
+    corners = mesh.faces.long()[face]
+    tri = mesh.vertices.double()[corners]
+    weights = _barycentric(points.double(), tri)
+    colors = (weights[..., None] * mesh.vertex_colors.double()[corners]).sum(1)
+    return points, colors.float()
+
+
+def _barycentric(p: Tensor, tri: Tensor) -> Tensor:
+    a, b, c = tri.unbind(1)
+    v0, v1, v2 = b - a, c - a, p - a
+    d00, d01, d11 = (v0 * v0).sum(-1), (v0 * v1).sum(-1), (v1 * v1).sum(-1)
+    d20, d21 = (v2 * v0).sum(-1), (v2 * v1).sum(-1)
+    denominator = (d00 * d11 - d01 * d01).clamp_min(1e-30)
+    v = (d11 * d20 - d01 * d21) / denominator
+    w = (d00 * d21 - d01 * d20) / denominator
+    return torch.stack([1 - v - w, v, w], -1)
+
+
+def _nearest(queries: Tensor, points: Tensor, chunk: int = 4096) -> tuple[Tensor, Tensor]:
+    """Distance to, and index of, the nearest of `points` for every query."""
+    distances, indices = [], []
+    for start in range(0, len(queries), chunk):
+        d = torch.cdist(queries[start : start + chunk], points)
+        value, index = d.min(dim=1)
+        distances.append(value), indices.append(index)
+    return torch.cat(distances), torch.cat(indices)
+
+
+def _balanced_accuracy(said: Tensor, truth: Tensor) -> float:
+    positives, negatives = truth.sum().clamp_min(1), (~truth).sum().clamp_min(1)
+    true_positive = (said & truth).sum() / positives
+    true_negative = (~said & ~truth).sum() / negatives
+    return (0.5 * (true_positive + true_negative)).item()

@@ -1,0 +1,200 @@
+"""The world evaluator: CIEDE2000, voxelization and the scores of `m3d eval`."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from m3d.world.appearance import COLORS, pattern_mask
+from m3d.world.captions import parse
+from m3d.world.color import ciede2000, delta_e, srgb_to_lab
+from m3d.world.evaluate import SurfaceMesh, evaluate
+from m3d.world.objects import object_mesh
+from m3d.world.voxels import occupancy
+
+SAMPLES = 2000
+
+
+def test_ciede2000_matches_sharma_wu_dalal_reference_pairs():
+    pairs = [  # (Lab 1, Lab 2, dE00), from Sharma, Wu and Dalal (2005), Table 1
+        ((50.0, 2.6772, -79.7751), (50.0, 0.0, -82.7485), 2.0425),
+        ((50.0, 0.0, 0.0), (50.0, -1.0, 2.0), 2.3669),
+        ((50.0, 2.49, -0.001), (50.0, -2.49, 0.0009), 7.1792),
+        ((50.0, 2.5, 0.0), (73.0, 25.0, -18.0), 27.1492),
+        ((60.2574, -34.0099, 36.2677), (60.4626, -34.1751, 39.4387), 1.2644),
+        ((22.7233, 20.0904, -46.6940), (23.0331, 14.9730, -42.5619), 2.0373),
+    ]
+    first, second = torch.tensor([p[0] for p in pairs]), torch.tensor([p[1] for p in pairs])
+    expected = torch.tensor([p[2] for p in pairs], dtype=torch.float64)
+    assert torch.allclose(ciede2000(first, second), expected, atol=1e-4)
+    assert torch.allclose(ciede2000(second, first), expected, atol=1e-4)
+    white_black = srgb_to_lab(torch.tensor([[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]]))
+    assert torch.allclose(
+        white_black, torch.tensor([[100.0, 0, 0], [0.0, 0, 0]], dtype=torch.float64), atol=1e-3
+    )
+    red = torch.tensor([[0.85, 0.1, 0.1]])
+    assert delta_e(red, red).item() == 0.0
+
+
+def test_voxelization_matches_volume_and_counts_overlaps_once():
+    sphere = trimesh.creation.icosphere(4, 0.6)
+    occ = occupancy(
+        torch.tensor(sphere.vertices, dtype=torch.float32), torch.tensor(sphere.faces), 64
+    )
+    assert occ.sum().item() * (2 / 64) ** 3 == pytest.approx(sphere.volume, rel=0.02)
+    doubled = np.concatenate([sphere.vertices, sphere.vertices])
+    doubled_faces = np.concatenate([sphere.faces, sphere.faces + len(sphere.vertices)])
+    twice = occupancy(torch.tensor(doubled, dtype=torch.float32), torch.tensor(doubled_faces), 64)
+    assert torch.equal(occ, twice)
+    inside_out = occupancy(
+        torch.tensor(sphere.vertices, dtype=torch.float32),
+        torch.tensor(sphere.faces[:, ::-1].copy()),
+        64,
+    )
+    assert not inside_out.any()
+
+
+def painted(prompt: str, color: str | None = None, subdivide: int = 0) -> SurfaceMesh:
+    """The ground-truth mesh of a caption with per-vertex colours (optionally recoloured)."""
+    description = parse(prompt)
+    mesh = object_mesh(description.object)
+    vertices, faces, colors, count = [], [], [], 0
+    for index, part in enumerate(mesh.parts):
+        v, f = mesh.vertices, mesh.faces[mesh.face_part == index]
+        for _ in range(subdivide):
+            v, f = trimesh.remesh.subdivide(v, f)
+        used = np.unique(f)
+        v, f = v[used], np.searchsorted(used, f)
+        c = np.tile(np.array(COLORS[color or description.color_of(part)], np.float32), (len(v), 1))
+        if index == 0 and description.pattern != "plain":
+            shown = pattern_mask(description.pattern, torch.tensor(v, dtype=torch.float32)).numpy()
+            c[shown] = COLORS[description.pattern_color]
+        vertices.append(v), faces.append(f + count), colors.append(c)
+        count += len(v)
+    return SurfaceMesh(*(torch.tensor(np.concatenate(x)) for x in (vertices, faces, colors)))
+
+
+def test_ground_truth_scores_perfectly():
+    scores = evaluate(
+        painted("a mushroom with a blue cap"), parse("a mushroom with a blue cap"), samples=SAMPLES
+    )
+    assert scores.iou == 1.0 and scores.color_error < 1.0 and scores.chamfer < 0.02
+    assert scores.pattern_score is None and scores.front_score is None
+    cube = evaluate(painted("a red cube"), parse("a red cube"), samples=SAMPLES)
+    assert cube.iou == 1.0 and cube.color_error == 0.0
+
+
+def test_another_shape_and_a_wrong_colour_score_badly():
+    assert evaluate(painted("a red cube"), parse("a red torus"), samples=SAMPLES).iou < 0.5
+    assert evaluate(painted("a red cone"), parse("a red cylinder"), samples=SAMPLES).iou < 0.7
+    wrong = evaluate(painted("a red cube", color="blue"), parse("a red cube"), samples=SAMPLES)
+    assert wrong.iou == 1.0 and wrong.color_error > 30
+
+
+def test_rotated_objects_without_a_front_are_matched_in_their_best_pose():
+    truth = painted("a table")
+    c, s = np.cos(np.pi / 2), np.sin(np.pi / 2)
+    turned = (
+        truth.vertices @ torch.tensor([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=torch.float32).T
+    )
+    assert (
+        evaluate(
+            SurfaceMesh(turned, truth.faces, truth.vertex_colors), parse("a table"), samples=SAMPLES
+        ).iou
+        > 0.95
+    )
+
+
+def test_mirrored_and_janus_mugs_get_a_low_front_score():
+    truth = painted("a mug")
+    assert evaluate(truth, parse("a mug"), samples=SAMPLES).front_score == pytest.approx(1.0)
+    mirrored_vertices = truth.vertices * torch.tensor([1.0, -1.0, 1.0])
+    mirrored = SurfaceMesh(mirrored_vertices, truth.faces.flip(1), truth.vertex_colors)
+    assert evaluate(mirrored, parse("a mug"), samples=SAMPLES).front_score < 0.1
+    janus = SurfaceMesh(
+        torch.cat([truth.vertices, mirrored_vertices]),
+        torch.cat([truth.faces, truth.faces.flip(1) + len(truth.vertices)]),
+        torch.cat([truth.vertex_colors, truth.vertex_colors]),
+    )
+    assert evaluate(janus, parse("a mug"), samples=SAMPLES).front_score < 0.1
+
+
+def test_pattern_score_tells_a_patterned_surface_from_a_plain_one():
+    prompt = "a blue cylinder with white stripes"
+    description = parse(prompt)
+    blue, white = (torch.tensor(COLORS[c]) for c in ("blue", "white"))
+
+    def striped(points):
+        return torch.where(pattern_mask("stripes", points)[:, None], white, blue)
+
+    truth = painted(prompt)
+    exact = SurfaceMesh(truth.vertices, truth.faces, albedo=striped)
+    plain = evaluate(painted("a blue cylinder"), description, samples=SAMPLES)
+    scores = evaluate(exact, description, samples=SAMPLES)
+    assert scores.pattern_score > 0.95 and scores.color_error < plain.color_error
+    assert plain.pattern_score == pytest.approx(0.5)
+    shifted = SurfaceMesh(
+        truth.vertices, truth.faces, albedo=lambda p: striped(p + torch.tensor([0, 0, 0.03]))
+    )
+    assert evaluate(shifted, description, samples=SAMPLES).pattern_score < 0.1, (
+        "stripes in antiphase"
+    )
+
+
+def test_eval_command_reads_a_mesh_file_and_prints_json(tmp_path, m3d):
+    truth = painted("a house with a blue door")
+    colors = np.concatenate(
+        [truth.vertex_colors.numpy() * 255, np.full((len(truth.vertices), 1), 255)], 1
+    )
+    path = tmp_path / "house.ply"
+    trimesh.Trimesh(
+        truth.vertices.numpy(),
+        truth.faces.numpy(),
+        vertex_colors=colors.astype(np.uint8),
+        process=False,
+    ).export(path)
+    result = m3d("eval", str(path), "--prompt", "a house with a blue door", "--samples", "3000")
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    assert set(report) >= {"iou", "chamfer", "color_error", "pattern_score", "front_score"}
+    assert (
+        report["iou"] == 1.0
+        and report["front_score"] == pytest.approx(1.0)
+        and report["color_error"] < 2
+    )
+    glb = tmp_path / "house.glb"  # glTF is +Y up: world (x, y, z) is stored as (y, z, x)
+    yup = truth.vertices.numpy()[:, [1, 2, 0]]
+    trimesh.Trimesh(yup, truth.faces.numpy(), process=False).export(glb)
+    report = json.loads(m3d("eval", str(glb), "--prompt", "a house", "--samples", "3000").stdout)
+    assert report["iou"] == 1.0 and report["color_error"] is None
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--prompt", "a red dragon"], "not in the builtin world's vocabulary"),
+        (["--prompt", "a red cube"], "not a mesh file m3d reads"),
+    ],
+)
+def test_eval_command_errors(args, message, tmp_path, m3d):
+    path = tmp_path / "thing.txt"
+    path.write_text("hello")
+    result = m3d("eval", str(path), *args)
+    assert result.returncode == 2 and message in result.stderr.decode()
+    assert len(result.stderr.decode().splitlines()) == 1
+
+
+def test_eval_command_says_checkpoints_are_not_evaluable_yet(tmp_path, m3d):
+    from builders import tiny_checkpoint
+
+    from m3d.formats.checkpoint import checkpoint_to_bytes
+
+    path = tmp_path / "cube.field.m3d"
+    path.write_bytes(checkpoint_to_bytes(tiny_checkpoint("field")))
+    result = m3d("eval", str(path), "--prompt", "a red cube")
+    assert (
+        result.returncode == 2
+        and "is a field checkpoint; m3d eval scores mesh files so far" in result.stderr.decode()
+    )
