@@ -22,16 +22,19 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest
 
-# The most complete real job m3d can do today: sample the training cameras of both stages and
-# the preview orbit, as a stage would see them, and show their view labels.
+# The most complete real job m3d can do until the stages land: render builtin-world scenes with
+# the rasterizer (what the builtin priors train on), sample the cameras of both stages and the
+# preview orbit as a stage would see them, and show their view labels.
 demo: $(STAMP)
 	mkdir -p demo
+	$(BIN)/python -m m3d.world.gallery demo/world-renders.png
 	$(BIN)/m3d cameras --stage coarse -n 16 --seed 0 -o demo/coarse-cameras.jsonl --overwrite
 	$(BIN)/m3d cameras --stage refine -n 16 --seed 0 -o demo/refine-cameras.jsonl --overwrite
 	$(BIN)/m3d cameras --orbit -n 8 -o demo/orbit-cameras.jsonl --overwrite
 	$(BIN)/python -c 'import json, collections; \
 	  [print(f, dict(collections.Counter(json.loads(l)["view"] for l in open(f)))) \
 	   for f in ("demo/coarse-cameras.jsonl", "demo/refine-cameras.jsonl", "demo/orbit-cameras.jsonl")]'
+	@echo "demo: wrote demo/world-renders.png and demo/*-cameras.jsonl"
 
 lint: $(STAMP)
 	$(BIN)/ruff check m3d tests bench
