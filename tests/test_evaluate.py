@@ -198,3 +198,19 @@ def test_eval_command_says_checkpoints_are_not_evaluable_yet(tmp_path, m3d):
         result.returncode == 2
         and "is a field checkpoint; m3d eval scores mesh files so far" in result.stderr.decode()
     )
+
+
+def test_eval_command_reads_textured_gltf(tmp_path, m3d):
+    from PIL import Image
+
+    mesh = object_mesh("cube")
+    uv = np.random.default_rng(0).random((len(mesh.vertices), 2))
+    texture = Image.new("RGB", (8, 8), tuple(int(c * 255 + 0.5) for c in COLORS["red"]))
+    visual = trimesh.visual.TextureVisuals(uv=uv, image=texture)
+    path = tmp_path / "cube.glb"
+    trimesh.Trimesh(mesh.vertices[:, [1, 2, 0]], mesh.faces, visual=visual, process=False).export(
+        path
+    )
+    red = json.loads(m3d("eval", str(path), "--prompt", "a red cube", "--samples", "2000").stdout)
+    blue = json.loads(m3d("eval", str(path), "--prompt", "a blue cube", "--samples", "2000").stdout)
+    assert red["iou"] == 1.0 and red["color_error"] < 1.0 and blue["color_error"] > 30
