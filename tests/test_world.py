@@ -77,6 +77,9 @@ def test_renders_are_reproducible_for_a_seed():
     b = render(scene, cams, 32, torch.Generator().manual_seed(7))
     c = render(scene, cams, 32, torch.Generator().manual_seed(8))
     assert torch.equal(a.images, b.images) and a.shadings == b.shadings
+    assert a.prompts == tuple(
+        f"a green torus with black checks, {v} view" for v in cams.view_labels()
+    )
     assert not torch.equal(a.images, c.images)
     assert a.images.shape == (3, 32, 32, 3) and a.images.min() >= 0 and a.images.max() <= 1
     assert (a.masks.flatten(1).mean(1) > 0.05).all(), "the object is in view"

@@ -17,7 +17,7 @@ from torch import Tensor
 from m3d.render.cameras import Cameras
 from m3d.render.raster import antialias, edge_topology, interpolate, rasterize
 from m3d.world.appearance import COLORS, COVERAGE, PERIOD, pattern_mask, pattern_visibility
-from m3d.world.captions import Description
+from m3d.world.captions import Description, caption, with_view
 from m3d.world.objects import object_mesh
 
 SHADINGS = ("albedo", "textureless", "diffuse", "soft")
@@ -27,11 +27,13 @@ SUPERSAMPLE = 2
 
 @dataclass(frozen=True)
 class Render:
-    """Images (B, H, W, 3) in [0, 1] (sRGB), object masks (B, H, W) and the shading of each."""
+    """Images (B, H, W, 3) in [0, 1] (sRGB), object masks (B, H, W), the shading of each, and
+    each image's prompt: the caption with the view-dependent suffix of its camera."""
 
     images: Float[Tensor, "B H W 3"]
     masks: Float[Tensor, "B H W"]
     shadings: tuple[str, ...]
+    prompts: tuple[str, ...]
 
 
 def render(
@@ -70,7 +72,9 @@ def render(
     image = mask * color + (1 - mask) * background
     both = antialias(torch.cat([image, mask], -1), rast, clip, faces, _topology(description.object))
     small = F.avg_pool2d(both.permute(0, 3, 1, 2), SUPERSAMPLE).permute(0, 2, 3, 1)
-    return Render(small[..., :3].clamp(0, 1), small[..., 3], modes)
+    text = caption(description)
+    prompts = tuple(with_view(text, view) for view in cameras.view_labels())
+    return Render(small[..., :3].clamp(0, 1), small[..., 3], modes, prompts)
 
 
 def _albedo(description, mesh, triangle_id, points, pixels_per_period) -> Tensor:
