@@ -1,0 +1,82 @@
+"""The Prior protocol: what every prior (builtin, diffusers, ONNX) gives score distillation.
+
+A prior encodes prompts and images and predicts noise; SDS (m3d.priors.sds) and fine-tuning
+(DreamBooth, `m3d personalize`) are written against this protocol only, so that they work on any
+prior. `modules()` names the torch modules a fine-tuner may train and a prior file stores (a
+`prior` checkpoint keeps their weights under ``<name>.``).
+"""
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Literal, Protocol, runtime_checkable
+
+import torch
+from jaxtyping import Float, Int
+from torch import Tensor
+
+from m3d.priors.schedule import NoiseSchedule
+
+
+@dataclass(frozen=True)
+class PromptEmbedding:
+    """Conditional and unconditional (negative-prompt) embeddings, one row per view."""
+
+    cond: Tensor
+    uncond: Tensor
+
+
+@runtime_checkable
+class Prior(Protocol):
+    """A text-conditioned diffusion model seen as a source of scores."""
+
+    space: Literal["pixel", "latent"]
+    image_size: int  # images are resized to image_size x image_size before encode_images
+    schedule: NoiseSchedule
+
+    def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> PromptEmbedding:
+        """Embeddings of each view's prompt and negative prompt; unknown words: InputError."""
+        ...
+
+    def encode_images(self, images: Float[Tensor, "B 3 H W"]) -> Float[Tensor, "B C h w"]:
+        """Images in [0, 1] into the denoiser's space, differentiably (latent: by the encoder)."""
+        ...
+
+    def predict_noise(
+        self, noisy: Float[Tensor, "B C h w"], t: Int[Tensor, " B"], embedding: Tensor
+    ) -> Float[Tensor, "B C h w"]:
+        """The denoiser's noise prediction (SDS calls it without gradients)."""
+        ...
+
+    def modules(self) -> Mapping[str, torch.nn.Module]:
+        """The trainable parts by name (for example denoiser, text_encoder, vae)."""
+        ...
+
+
+def view_prompts(prompt: str, views: Sequence[str]) -> list[str]:
+    """DreamFusion's view-dependent prompts: 'a red cube, front view' for each camera's label."""
+    return [f"{prompt}, {view} view" for view in views]
+
+
+def add_noise(schedule: NoiseSchedule, x: Tensor, noise: Tensor, t: Int[Tensor, " B"]) -> Tensor:
+    """x_t = sqrt(abar_t) x + sqrt(1 - abar_t) noise."""
+    abar = schedule.alphas_cumprod.to(x.device)[t].view(-1, *([1] * (x.dim() - 1))).to(x.dtype)
+    return abar.sqrt() * x + (1 - abar).sqrt() * noise
+
+
+def denoising_loss(
+    prior: Prior,
+    images: Float[Tensor, "B 3 H W"],
+    prompts: Sequence[str],
+    generator: torch.Generator,
+) -> Tensor:
+    """The diffusion training objective (noise-prediction MSE), differentiable in the denoiser.
+
+    What fine-tuning (DreamBooth) minimizes on the subject's images and on class images.
+    """
+    x = prior.encode_images(images)
+    t = torch.randint(0, prior.schedule.steps, (x.shape[0],), generator=generator).to(x.device)
+    noise = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(x.device)
+    embedding = prior.encode_prompts(prompts, [""] * len(prompts)).cond
+    return torch.nn.functional.mse_loss(
+        prior.predict_noise(add_noise(prior.schedule, x, noise, t), t, embedding), noise
+    )

@@ -1,0 +1,90 @@
+"""Score distillation sampling (DreamFusion; Magic3D's settings in the stage configs).
+
+`sds` returns a loss whose backward gives exactly
+
+    d loss / d theta = (1 / B) * sum_b w(t_b) * (eps_hat_b - eps_b) . d x_b / d theta
+
+where x_b is the b-th view in the prior's space (pixels mapped to [-1, 1], or latents through
+the differentiable encoder), eps_b the noise added, and eps_hat_b the classifier-free-guided
+prediction of the denoiser, which is never differentiated.
+"""
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from jaxtyping import Float, Int
+from torch import Tensor
+
+from m3d.priors.protocol import Prior, add_noise
+from m3d.priors.schedule import TimestepRange
+
+
+@dataclass(frozen=True)
+class SDSConfig:
+    """How score distillation turns a prior into a loss."""
+
+    guidance_scale: float = 100.0
+    timesteps: TimestepRange = TimestepRange()
+    weighting: str = "uniform"
+    grad_clip: float | None = None  # clamp each element of w (eps_hat - eps) to +-grad_clip
+
+
+@dataclass(frozen=True)
+class SDSOutput:
+    """The loss to backpropagate and what went into it, for logging and tests."""
+
+    loss: Tensor
+    t: Int[Tensor, " B"]
+    noise: Tensor
+    gradient: Tensor  # w (eps_hat - eps), clipped, in the prior's space
+    finite: bool  # False: the prediction had NaN/Inf, the gradient was zeroed
+
+
+def sds(
+    prior: Prior,
+    images: Float[Tensor, "B 3 H W"],
+    prompts: Sequence[str],
+    config: SDSConfig,
+    generator: torch.Generator,
+    negative: Sequence[str] | None = None,
+    iteration: int = 0,
+) -> SDSOutput:
+    """The SDS loss of rendered views (images in [0, 1]), one prompt per view."""
+    batch = images.shape[0]
+    if len(prompts) != batch:
+        raise ValueError(f"sds: {len(prompts)} prompts for {batch} views")
+    # 1. Into the prior's space, with gradients (latent priors differentiate their encoder).
+    if images.shape[-1] != prior.image_size or images.shape[-2] != prior.image_size:
+        images = F.interpolate(
+            images, size=(prior.image_size,) * 2, mode="bilinear", align_corners=False
+        )
+    x = prior.encode_images(images)
+    # 2. Timesteps, then noise, from the generator (on the CPU: equal seeds, equal draws anywhere).
+    t = config.timesteps.sample(batch, prior.schedule.steps, iteration, generator).to(x.device)
+    noise = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(x.device)
+    # 3. The guided prediction on the noisy views, as one batch of (unconditional, conditional).
+    embedding = prior.encode_prompts(list(prompts), list(negative or [""] * batch))
+    with torch.no_grad():
+        noisy = add_noise(prior.schedule, x.detach(), noise, t)
+        both = prior.predict_noise(
+            torch.cat([noisy, noisy]),
+            torch.cat([t, t]),
+            torch.cat([embedding.uncond, embedding.cond]),
+        )
+        uncond, cond = both.chunk(2)
+        guided = uncond + config.guidance_scale * (cond - uncond)
+        # 4. w(t) (eps_hat - eps), clipped, with a guard against NaN and Inf.
+        weight = (
+            prior.schedule.weight(t, config.weighting).to(x.dtype).view(-1, *([1] * (x.dim() - 1)))
+        )
+        gradient = weight * (guided - noise)
+        if config.grad_clip is not None:
+            gradient = gradient.clamp(-config.grad_clip, config.grad_clip)
+        finite = bool(torch.isfinite(gradient).all())
+        if not finite:
+            gradient = torch.zeros_like(gradient)
+    # 5. A surrogate whose gradient with respect to x is exactly gradient / B.
+    loss = (gradient * x).sum() / batch
+    return SDSOutput(loss=loss, t=t, noise=noise, gradient=gradient, finite=finite)
