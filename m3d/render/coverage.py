@@ -7,8 +7,8 @@ fill rule, so a pixel centre on an edge shared by two triangles is covered exact
 resolved with one `scatter_reduce(amin)` over 64-bit keys (depth bits, triangle id).
 
 Triangles are binned by the power-of-two size of their bounding box, and each bin is evaluated
-as one dense broadcast (triangles x box rows x box columns), in chunks of at most `budget`
-candidates, which bounds memory.
+as one dense broadcast (box rows x box columns x triangles), in chunks of at most `budget`
+candidates, which bounds memory. Small triangles use float32, where their values are exact.
 """
 
 from dataclasses import dataclass
