@@ -1,0 +1,61 @@
+"""A builtin prior: the world-vocabulary text encoder and a small U-Net, behind the Prior protocol.
+
+Pixel priors denoise images mapped to [-1, 1]; the latent prior (with a VAE) is still to come.
+Weights are trained by the recipes of issue 5; a freshly built prior has random weights.
+"""
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+from jaxtyping import Float, Int
+from torch import Tensor, nn
+
+from m3d.priors.builtin.text import TextEncoder, tokenize
+from m3d.priors.builtin.unet import UNet, UNetConfig
+from m3d.priors.protocol import PromptEmbedding
+from m3d.priors.schedule import NoiseSchedule
+
+
+@dataclass(frozen=True)
+class BuiltinConfig:
+    """Everything needed to rebuild a builtin prior before loading its weights."""
+
+    image_size: int = 32
+    unet: UNetConfig = UNetConfig()
+    text_width: int = 64
+    steps: int = 1000
+
+
+class BuiltinPixelPrior:
+    """A pixel-space prior over the builtin world's captions."""
+
+    space = "pixel"
+
+    def __init__(self, config: BuiltinConfig = BuiltinConfig()) -> None:
+        self.config = config
+        self.image_size = config.image_size
+        self.schedule = NoiseSchedule.linear(config.steps)
+        self.text_encoder = TextEncoder(config.text_width)
+        self.denoiser = UNet(config.unet)
+
+    def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> PromptEmbedding:
+        ids = tokenize(list(prompts) + list(negative))
+        embedded = self.text_encoder(ids)
+        return PromptEmbedding(cond=embedded[: len(prompts)], uncond=embedded[len(prompts) :])
+
+    def encode_images(self, images: Float[Tensor, "B 3 H W"]) -> Float[Tensor, "B 3 H W"]:
+        return images * 2 - 1
+
+    def predict_noise(
+        self, noisy: Float[Tensor, "B C h w"], t: Int[Tensor, " B"], embedding: Tensor
+    ) -> Float[Tensor, "B C h w"]:
+        return self.denoiser(noisy, t, embedding)
+
+    def modules(self) -> Mapping[str, nn.Module]:
+        return {"denoiser": self.denoiser, "text_encoder": self.text_encoder}
+
+    def to(self, device: torch.device | str) -> "BuiltinPixelPrior":
+        for module in self.modules().values():
+            module.to(device)
+        return self

@@ -1,0 +1,64 @@
+"""The builtin priors' text side: a tokenizer over the world's vocabulary and a small encoder.
+
+The vocabulary is every word the world's captions and view suffixes use; a prompt with any other
+word is an input error that lists the vocabulary and points to real priors for free text.
+"""
+
+from functools import cache
+
+import torch
+from jaxtyping import Float, Int
+from torch import Tensor, nn
+
+from m3d.errors import InputError
+from m3d.world.appearance import COLORS, PATTERNS
+from m3d.world.captions import VIEWS
+from m3d.world.objects import OBJECTS
+
+PAD = "<pad>"
+MAX_TOKENS = 12  # "a mushroom with a blue cap, overhead view" is 9 words
+
+
+@cache
+def vocabulary() -> tuple[str, ...]:
+    """Every word of world captions and view suffixes, after the padding token (id 0)."""
+    words = ["a", "an", "with", "view", *COLORS, *OBJECTS, *PATTERNS[1:], *VIEWS]
+    words += sorted({p for spec in OBJECTS.values() for p in spec.part_names} - set(words))
+    return (PAD, *dict.fromkeys(words))
+
+
+def tokenize(prompts: list[str]) -> Int[Tensor, "B L"]:
+    """Token ids, padded with 0 to MAX_TOKENS; the empty prompt (unconditional) is all padding."""
+    index = {w: i for i, w in enumerate(vocabulary())}
+    rows = []
+    for prompt in prompts:
+        words = prompt.lower().replace(",", " ").replace(".", " ").split()
+        unknown = [w for w in words if w not in index]
+        if unknown:
+            raise InputError(
+                f"prompt {prompt!r}: {', '.join(repr(w) for w in unknown)} not in the builtin "
+                f"priors' vocabulary ({' '.join(vocabulary()[1:])}); use --prior diffusers:PATH "
+                "for free text"
+            )
+        if len(words) > MAX_TOKENS:
+            raise InputError(f"prompt {prompt!r}: more than {MAX_TOKENS} words")
+        rows.append([index[w] for w in words] + [0] * (MAX_TOKENS - len(words)))
+    return torch.tensor(rows, dtype=torch.long)
+
+
+class TextEncoder(nn.Module):
+    """Token and position embeddings through a small transformer: (B, L, width) and a mask."""
+
+    def __init__(self, width: int = 64, layers: int = 2, heads: int = 4) -> None:
+        super().__init__()
+        self.tokens = nn.Embedding(len(vocabulary()), width)
+        self.positions = nn.Parameter(torch.zeros(MAX_TOKENS, width))
+        layer = nn.TransformerEncoderLayer(width, heads, 2 * width, dropout=0.0, batch_first=True)
+        self.encoder = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(width)
+
+    def forward(self, ids: Int[Tensor, "B L"]) -> Float[Tensor, "B L D"]:
+        x = self.tokens(ids) + self.positions
+        padding = ids == 0
+        padding = padding & ~padding.all(1, keepdim=True)  # keep one slot for the empty prompt
+        return self.norm(self.encoder(x, src_key_padding_mask=padding))

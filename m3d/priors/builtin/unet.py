@@ -1,0 +1,103 @@
+"""A small text-conditioned U-Net denoiser for the builtin priors (pixel and latent).
+
+Three resolution levels with residual blocks modulated (FiLM) by the timestep and the pooled
+prompt, and cross-attention to the prompt's tokens at the two lowest levels. Sized by measurement
+so that one SDS step (the guided pair of a view) stays within the coarse stage's CPU budget
+(bench/priors.py, docs/performance.md).
+"""
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from jaxtyping import Float, Int
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class UNetConfig:
+    """Shape of the denoiser; stored in a prior file so the weights can be rebuilt."""
+
+    channels: int = 3  # image (pixel prior) or latent channels
+    widths: tuple[int, int, int] = (32, 64, 128)
+    text_width: int = 64
+    heads: int = 4
+
+
+class UNet(nn.Module):
+    """eps(x_t, t, text tokens)."""
+
+    def __init__(self, config: UNetConfig) -> None:
+        super().__init__()
+        w1, w2, w3 = config.widths
+        embed = 4 * w1
+        self.config = config
+        self.time = nn.Sequential(nn.Linear(w1, embed), nn.SiLU(), nn.Linear(embed, embed))
+        self.pooled = nn.Linear(config.text_width, embed)
+        self.stem = nn.Conv2d(config.channels, w1, 3, padding=1)
+        self.down1, self.down2 = Block(w1, w1, embed), Block(w1, w2, embed)
+        self.pool1, self.pool2 = nn.Conv2d(w1, w1, 3, 2, 1), nn.Conv2d(w2, w2, 3, 2, 1)
+        self.attend2 = CrossAttention(w2, config.text_width, config.heads)
+        self.middle = Block(w2, w3, embed)
+        self.attend3 = CrossAttention(w3, config.text_width, config.heads)
+        self.up2 = Block(w3 + w2, w2, embed)
+        self.up1 = Block(w2 + w1, w1, embed)
+        self.out = nn.Sequential(
+            nn.GroupNorm(8, w1), nn.SiLU(), nn.Conv2d(w1, config.channels, 3, padding=1)
+        )
+        nn.init.zeros_(self.out[-1].weight), nn.init.zeros_(self.out[-1].bias)
+
+    def forward(
+        self, x: Float[Tensor, "B C H W"], t: Int[Tensor, " B"], text: Float[Tensor, "B L D"]
+    ) -> Float[Tensor, "B C H W"]:
+        emb = self.time(_timestep_features(t, self.config.widths[0]).to(x.dtype))
+        emb = emb + self.pooled(text.mean(1))
+        h1 = self.down1(self.stem(x), emb)  # H
+        h2 = self.attend2(self.down2(self.pool1(h1), emb), text)  # H/2
+        h3 = self.attend3(self.middle(self.pool2(h2), emb), text)  # H/4
+        u2 = self.up2(torch.cat([F.interpolate(h3, scale_factor=2.0, mode="nearest"), h2], 1), emb)
+        u1 = self.up1(torch.cat([F.interpolate(u2, scale_factor=2.0, mode="nearest"), h1], 1), emb)
+        return self.out(u1)
+
+
+class Block(nn.Module):
+    """Residual block whose normalized features are scaled and shifted by the embedding."""
+
+    def __init__(self, inputs: int, outputs: int, embed: int) -> None:
+        super().__init__()
+        self.norm1, self.conv1 = nn.GroupNorm(8, inputs), nn.Conv2d(inputs, outputs, 3, padding=1)
+        self.film = nn.Linear(embed, 2 * outputs)
+        self.norm2, self.conv2 = nn.GroupNorm(8, outputs), nn.Conv2d(outputs, outputs, 3, padding=1)
+        self.skip = nn.Conv2d(inputs, outputs, 1) if inputs != outputs else nn.Identity()
+
+    def forward(self, x: Tensor, emb: Tensor) -> Tensor:
+        h = self.conv1(F.silu(self.norm1(x)))
+        scale, shift = self.film(F.silu(emb))[:, :, None, None].chunk(2, 1)
+        h = self.conv2(F.silu(self.norm2(h) * (1 + scale) + shift))
+        return self.skip(x) + h
+
+
+class CrossAttention(nn.Module):
+    """Image features attend to the prompt's token embeddings (residual)."""
+
+    def __init__(self, width: int, text_width: int, heads: int) -> None:
+        super().__init__()
+        self.norm = nn.GroupNorm(8, width)
+        self.attention = nn.MultiheadAttention(
+            width, heads, kdim=text_width, vdim=text_width, batch_first=True
+        )
+
+    def forward(self, x: Tensor, text: Tensor) -> Tensor:
+        b, c, h, w = x.shape
+        query = self.norm(x).flatten(2).transpose(1, 2)  # (B, HW, C)
+        attended, _ = self.attention(query, text, text, need_weights=False)
+        return x + attended.transpose(1, 2).reshape(b, c, h, w)
+
+
+def _timestep_features(t: Tensor, width: int) -> Tensor:
+    """Sinusoidal features of integer timesteps."""
+    half = width // 2
+    frequencies = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device) / half)
+    angles = t.float()[:, None] * frequencies[None]
+    return torch.cat([angles.sin(), angles.cos()], -1)
