@@ -17,14 +17,13 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import emit, median_seconds  # noqa: E402
 
 from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior  # noqa: E402
-from m3d.priors.builtin.unet import UNetConfig  # noqa: E402
 from m3d.priors.sds import SDSConfig, sds  # noqa: E402
 
 CANDIDATES = [(32, (32, 64, 128)), (32, (64, 128, 256)), (64, (32, 64, 128)), (64, (48, 96, 192))]
 
 
 def measure(size: int, widths: tuple[int, int, int], repeats: int) -> dict:
-    prior = BuiltinPixelPrior(BuiltinConfig(image_size=size, unet=UNetConfig(3, widths)))
+    prior = BuiltinPixelPrior(BuiltinConfig(image_size=size, widths=widths))
     for module in prior.modules().values():
         module.eval().requires_grad_(False)
     view = torch.rand(1, 3, size, size, requires_grad=True)

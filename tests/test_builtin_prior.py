@@ -40,10 +40,9 @@ def test_text_encoder_and_unet_shapes():
 
 def test_builtin_pixel_prior_follows_the_protocol_and_drives_sds():
     config = BuiltinConfig(
-        image_size=16, unet=UNetConfig(3, (16, 32, 64), text_width=32, heads=2), text_width=32
+        image_size=16, widths=(16, 32, 64), text_width=32, text_layers=1, heads=2
     )
     prior = BuiltinPixelPrior(config)
-    prior.text_encoder = TextEncoder(width=32, layers=1, heads=2)
     assert isinstance(prior, Prior) and set(prior.modules()) == {"denoiser", "text_encoder"}
     theta = torch.zeros(2, 3, 32, 32, requires_grad=True)
     out = sds(

@@ -19,12 +19,26 @@ from m3d.priors.schedule import NoiseSchedule
 
 @dataclass(frozen=True)
 class BuiltinConfig:
-    """Everything needed to rebuild a builtin prior before loading its weights."""
+    """Everything needed to rebuild a builtin prior before loading its weights (flat, so that
+    it travels in a checkpoint's lineage like any stage config)."""
 
     image_size: int = 32
-    unet: UNetConfig = UNetConfig()
+    """Image size the prior denoises (pixels)."""
+    widths: tuple[int, int, int] = (32, 64, 128)
+    """Channels of the U-Net's three levels."""
     text_width: int = 64
+    """Width of the text encoder and of the cross-attention keys."""
+    text_layers: int = 2
+    """Transformer layers of the text encoder."""
+    heads: int = 4
+    """Attention heads."""
     steps: int = 1000
+    """Diffusion timesteps of the (linear) noise schedule."""
+
+    def unet(self) -> UNetConfig:
+        return UNetConfig(
+            channels=3, widths=self.widths, text_width=self.text_width, heads=self.heads
+        )
 
 
 class BuiltinPixelPrior:
@@ -36,8 +50,8 @@ class BuiltinPixelPrior:
         self.config = config
         self.image_size = config.image_size
         self.schedule = NoiseSchedule.linear(config.steps)
-        self.text_encoder = TextEncoder(config.text_width)
-        self.denoiser = UNet(config.unet)
+        self.text_encoder = TextEncoder(config.text_width, config.text_layers, config.heads)
+        self.denoiser = UNet(config.unet())
 
     def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> PromptEmbedding:
         ids = tokenize(list(prompts) + list(negative))

@@ -1,0 +1,69 @@
+"""Training data for the builtin priors: world renders drawn on the fly, with a held-out split.
+
+Captions are split by colour x object combination: a fifth of the combinations (and of the
+composite recolourings) never appear in training, so that samples for them measure how the prior
+generalizes. Each training step draws its scenes, cameras, shading and backgrounds from a
+generator seeded by (seed, step), so a resumed run sees exactly the data of an uninterrupted one.
+"""
+
+from dataclasses import dataclass
+
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+from m3d.world.appearance import COLORS
+from m3d.world.captions import Description, all_descriptions
+from m3d.world.objects import OBJECTS
+from m3d.world.render import render
+
+HELD_OUT_EVERY = 5
+
+
+def split(description: Description) -> str:
+    """'heldout' for a fifth of the colour x object (or part recolouring) combinations."""
+    spec = OBJECTS[description.object]
+    changed = [(p, c) for p, c in description.colors if c != spec.colors[p]] or [
+        (spec.main, description.colors[0][1])
+    ]
+    part, color = changed[0]
+    code = (
+        list(OBJECTS).index(description.object) * 7
+        + list(COLORS).index(color)
+        + spec.part_names.index(part) * 3
+    )
+    return "heldout" if code % HELD_OUT_EVERY == 0 else "train"
+
+
+@dataclass(frozen=True)
+class Batch:
+    images: Float[Tensor, "B 3 H W"]  # in [0, 1]
+    prompts: list[str]  # with view suffixes; "" where the prompt is dropped
+
+
+def training_batch(
+    step: int, seed: int, size: int, scenes: int, views: int, drop: float = 0.1
+) -> Batch:
+    """`scenes` training scenes with `views` cameras each, rendered at `size`."""
+    generator = torch.Generator().manual_seed(seed * 1_000_003 + step)
+    pool = _training_pool()
+    images, prompts = [], []
+    for index in torch.randint(0, len(pool), (scenes,), generator=generator).tolist():
+        cameras = sample_cameras(views, COARSE_CAMERAS, generator)
+        result = render(pool[index], cameras, size, generator)
+        images.append(result.images.permute(0, 3, 1, 2))
+        prompts += list(result.prompts)
+    dropped = torch.rand(len(prompts), generator=generator) < drop  # for classifier-free guidance
+    return Batch(
+        torch.cat(images), ["" if d else p for p, d in zip(prompts, dropped.tolist(), strict=True)]
+    )
+
+
+_POOL: list[Description] = []
+
+
+def _training_pool() -> list[Description]:
+    if not _POOL:
+        _POOL.extend(d for d in all_descriptions() if split(d) == "train")
+    return _POOL

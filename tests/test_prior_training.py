@@ -1,0 +1,89 @@
+"""The builtin prior training recipe: held-out split, deterministic data, exact resume."""
+
+import sys
+
+import torch
+
+from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
+from m3d.priors.builtin.data import _training_pool, split, training_batch
+from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
+from m3d.priors.builtin.train import (
+    TrainConfig,
+    from_checkpoint,
+    named_parameters,
+    to_checkpoint,
+    train,
+)
+from m3d.world.captions import all_descriptions, parse
+from m3d.world.objects import OBJECTS
+
+
+def test_a_fifth_of_the_combinations_is_held_out_from_training():
+    descriptions = all_descriptions()
+    held = [d for d in descriptions if split(d) == "heldout"]
+    assert 0.12 < len(held) / len(descriptions) < 0.28
+    assert not set(held) & set(_training_pool())
+    assert {d.object for d in held} == set(OBJECTS), "every object has held-out captions"
+    # A pattern does not move a caption across the split: the colour x object pair decides.
+    assert split(parse("a red cube")) == split(parse("a red cube with white stripes"))
+
+
+def test_training_batches_are_deterministic_per_step():
+    a, b = training_batch(3, 0, 16, 2, 2), training_batch(3, 0, 16, 2, 2)
+    c = training_batch(4, 0, 16, 2, 2)
+    assert torch.equal(a.images, b.images) and a.prompts == b.prompts
+    assert not torch.equal(a.images, c.images)
+    assert a.images.shape == (4, 3, 16, 16) and all(
+        p == "" or p.endswith(" view") for p in a.prompts
+    )
+
+
+TINY = BuiltinConfig(image_size=16, widths=(16, 32, 64), text_width=32, text_layers=1, heads=2)
+
+
+def _fresh(cfg):
+    torch.manual_seed(cfg.seed)
+    prior = BuiltinPixelPrior(TINY)
+    return prior, torch.optim.Adam(named_parameters(prior).values(), lr=cfg.lr)
+
+
+def test_resumed_training_equals_uninterrupted_training():
+    cfg = TrainConfig(steps=4, scenes=2, views=2, lr=1e-3)
+    straight, optimizer = _fresh(cfg)
+    train(straight, cfg, 0, optimizer, lambda event: None)
+    first, optimizer = _fresh(cfg)
+    step = train(first, cfg, 0, optimizer, lambda event: None, stop_at=2)
+    data = checkpoint_to_bytes(to_checkpoint(first, cfg, optimizer, step, seconds=1.0))
+    resumed, cfg2, optimizer2, start, _ = from_checkpoint(
+        checkpoint_from_bytes(data, "x.prior"), "x.prior"
+    )
+    assert (cfg2, start) == (cfg, 2)
+    train(resumed, cfg2, start, optimizer2, lambda event: None)
+    for name, p in named_parameters(straight).items():
+        assert torch.equal(p, named_parameters(resumed)[name]), name
+
+
+def test_training_command_writes_a_prior_file_and_resumes(tmp_path, m3d):
+    from conftest import run
+
+    out = tmp_path / "pixel.prior"
+    base = [
+        sys.executable,
+        "-m",
+        "m3d.priors.builtin.train",
+        "pixel",
+        "--size",
+        "16",
+        "-o",
+        str(out),
+    ]
+    first = run([*base, "--steps", "1"])
+    assert first.returncode == 0, first.stderr
+    assert "train pixel: iteration 1/1" in first.stderr.decode()
+    refused = run([*base, "--steps", "2"])
+    assert refused.returncode == 2 and "already exists" in refused.stderr.decode()
+    again = run([*base, "--steps", "2", "--resume", str(out), "--overwrite"])
+    assert again.returncode == 0, again.stderr
+    assert "iteration 2/2" in again.stderr.decode() and "iteration 1/2" not in again.stderr.decode()
+    info = m3d("info", str(out))
+    assert info.returncode == 0 and b'"kind": "prior"' in info.stdout
