@@ -87,3 +87,74 @@ def test_training_command_writes_a_prior_file_and_resumes(tmp_path, m3d):
     assert "iteration 2/2" in again.stderr.decode() and "iteration 1/2" not in again.stderr.decode()
     info = m3d("info", str(out))
     assert info.returncode == 0 and b'"kind": "prior"' in info.stdout
+
+
+class _Oracle:
+    """A prior that knows the answer: its noise prediction points exactly at one image."""
+
+    space, image_size = "pixel", 8
+
+    def __init__(self, target):
+        from m3d.priors.schedule import NoiseSchedule
+
+        self.target, self.schedule = target, NoiseSchedule.linear(1000)
+
+    def encode_prompts(self, prompts, negative):
+        from m3d.priors.protocol import PromptEmbedding
+
+        return PromptEmbedding(torch.zeros(len(prompts), 1), torch.zeros(len(negative), 1))
+
+    def encode_images(self, images):
+        return images * 2 - 1
+
+    def predict_noise(self, noisy, t, embedding):
+        abar = self.schedule.alphas_cumprod[t].view(-1, 1, 1, 1)
+        return (noisy - abar.sqrt() * self.target) / (1 - abar).sqrt()
+
+    def modules(self):
+        return {}
+
+
+def test_ddim_sampling_reaches_the_image_an_exact_denoiser_points_to():
+    from m3d.priors.sample import sample
+
+    target = torch.rand(1, 3, 8, 8, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    images = sample(_Oracle(target), ["x", "y"], torch.Generator().manual_seed(1), steps=20)
+    assert torch.allclose(images * 2 - 1, target.expand(2, -1, -1, -1), atol=1e-5)
+
+
+def test_prior_commands_describe_and_sample_a_prior_file(tmp_path, m3d):
+    from m3d.formats.images import read_image
+
+    cfg = TrainConfig(steps=1, scenes=1, views=2)
+    prior, optimizer = _fresh(cfg)
+    path = tmp_path / "tiny.prior"
+    path.write_bytes(checkpoint_to_bytes(to_checkpoint(prior, cfg, optimizer, 1, seconds=0.1)))
+    info = m3d("prior", "info", "--prior", str(path))
+    assert info.returncode == 0, info.stderr
+    assert b'"resolution": 16' in info.stdout and b'"trained_steps": 1' in info.stdout
+    args = [
+        "prior",
+        "sample",
+        "a red cube, front view",
+        "--prior",
+        str(path),
+        "-n",
+        "3",
+        "--steps",
+        "4",
+    ]
+    assert m3d(*args, "-o", str(tmp_path / "a.png")).returncode == 0
+    assert m3d(*args, "-o", str(tmp_path / "b.png")).returncode == 0
+    assert read_image(tmp_path / "a.png").shape == (16, 48, 3)
+    assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes(), (
+        "same seed, same samples"
+    )
+    unknown = m3d(
+        "prior", "sample", "a red dragon", "--prior", str(path), "-o", str(tmp_path / "c.png")
+    )
+    assert (
+        unknown.returncode == 2
+        and "not in the builtin priors' vocabulary" in unknown.stderr.decode()
+    )
+    assert not (tmp_path / "c.png").exists()

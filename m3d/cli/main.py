@@ -7,6 +7,7 @@ from m3d.cli.cameras import cameras
 from m3d.cli.common import CONTEXT_SETTINGS, Settings, device_option, run, verbosity_options
 from m3d.cli.eval import eval_command
 from m3d.cli.info import info
+from m3d.cli.prior import prior
 
 
 @click.group(context_settings=CONTEXT_SETTINGS)
@@ -33,6 +34,7 @@ def cli(ctx: click.Context) -> None:
 cli.add_command(info)
 cli.add_command(cameras)
 cli.add_command(eval_command)
+cli.add_command(prior)
 
 
 def main() -> None:

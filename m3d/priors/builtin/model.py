@@ -73,3 +73,27 @@ class BuiltinPixelPrior:
         for module in self.modules().values():
             module.to(device)
         return self
+
+
+def load_builtin_prior(checkpoint, source: str) -> "BuiltinPixelPrior":
+    """The prior stored in a `prior` checkpoint written by the training recipe."""
+    from m3d.errors import CheckpointError
+    from m3d.stages.config import config_from_dict
+
+    record = checkpoint.manifest.lineage[-1] if checkpoint.manifest.lineage else None
+    if record is None or "prior" not in record.config:
+        raise CheckpointError(
+            f"{source}: a prior checkpoint without a builtin prior config in its lineage"
+        )
+    prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, record.config["prior"], source))
+    for name, module in prior.modules().items():
+        state = {
+            k[len(name) + 1 :]: v for k, v in checkpoint.tensors.items() if k.startswith(f"{name}.")
+        }
+        missing, unexpected = module.load_state_dict(state, strict=False)
+        if missing or unexpected:
+            raise CheckpointError(
+                f"{source}: {name} weights do not match its config ({(missing or unexpected)[0]})"
+            )
+        module.eval()
+    return prior

@@ -1,0 +1,50 @@
+"""Sampling from any prior (DDIM, deterministic for a seed): what a prior believes a prompt is."""
+
+from collections.abc import Sequence
+
+import torch
+from jaxtyping import Float
+from torch import Tensor
+
+from m3d.priors.protocol import Prior
+
+
+@torch.no_grad()
+def sample(
+    prior: Prior,
+    prompts: Sequence[str],
+    generator: torch.Generator,
+    steps: int = 50,
+    guidance_scale: float = 3.0,
+    negative: Sequence[str] | None = None,
+) -> Float[Tensor, "B 3 H W"]:
+    """Images in [0, 1] for each prompt: deterministic DDIM (eta 0), classifier-free guidance.
+
+    Pixel priors only for now: a latent prior also needs its decoder.
+    """
+    if prior.space != "pixel":
+        raise ValueError(
+            "sampling a latent prior needs its decoder, which latent priors do not offer yet"
+        )
+    batch, size = len(prompts), prior.image_size
+    embedding = prior.encode_prompts(list(prompts), list(negative or [""] * batch))
+    abar = prior.schedule.alphas_cumprod.double()
+    times = torch.linspace(prior.schedule.steps - 1, 0, steps).round().long()
+    x = torch.randn(batch, 3, size, size, generator=generator, dtype=torch.float64)
+    for index, t in enumerate(times.tolist()):
+        step = torch.full((batch,), t, dtype=torch.long)
+        both = prior.predict_noise(
+            torch.cat([x, x]).float(),
+            torch.cat([step, step]),
+            torch.cat([embedding.uncond, embedding.cond]),
+        ).double()
+        uncond, cond = both.chunk(2)
+        eps = uncond + guidance_scale * (cond - uncond)
+        x0 = ((x - (1 - abar[t]).sqrt() * eps) / abar[t].sqrt()).clamp(-1, 1)
+        previous = (
+            abar[times[index + 1]]
+            if index + 1 < len(times)
+            else torch.tensor(1.0, dtype=torch.float64)
+        )
+        x = previous.sqrt() * x0 + (1 - previous).sqrt() * eps
+    return ((x + 1) / 2).clamp(0, 1).float()
