@@ -21,7 +21,7 @@ from m3d.formats.checkpoint import Checkpoint, checkpoint_to_bytes
 from m3d.formats.manifest import Manifest, StageRecord
 from m3d.formats.optim import pack_optimizer, unpack_optimizer
 from m3d.priors.builtin.data import training_batch
-from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
+from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior, load_builtin_prior
 from m3d.priors.protocol import denoising_loss
 from m3d.stages.config import config_from_dict, config_to_dict
 from m3d.stages.progress import ProgressEvent
@@ -86,13 +86,13 @@ def to_checkpoint(prior, cfg: TrainConfig, optimizer, step: int, seconds: float)
 
 
 def from_checkpoint(checkpoint: Checkpoint, source: str):
+    """Prior (in training mode), training config, optimizer, next step and seconds spent."""
     (record,) = checkpoint.manifest.lineage[-1:]
-    prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, record.config["prior"], source))
+    prior = load_builtin_prior(checkpoint, source)
+    for module in prior.modules().values():
+        module.train()
     cfg = config_from_dict(TrainConfig, record.config["train"], source)
     params = named_parameters(prior)
-    with torch.no_grad():
-        for name, p in params.items():
-            p.copy_(checkpoint.tensors[name])
     optimizer = torch.optim.Adam(params.values(), lr=cfg.lr)
     unpack_optimizer(optimizer, params, checkpoint.manifest.optimizer, checkpoint.tensors, source)
     return prior, cfg, optimizer, int(record.config["step"]), record.seconds
