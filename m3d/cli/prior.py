@@ -32,7 +32,7 @@ def prior() -> None:
     """
 
 
-@prior.command(context_settings=CONTEXT_SETTINGS)
+@prior.command(context_settings=CONTEXT_SETTINGS, short_help="Describe a prior file as JSON.")
 @_prior_option
 @verbosity_options
 def info(prior_path: str) -> None:
@@ -58,7 +58,7 @@ def info(prior_path: str) -> None:
     click.echo(json.dumps(report, indent=2, sort_keys=True))
 
 
-@prior.command(context_settings=CONTEXT_SETTINGS)
+@prior.command(context_settings=CONTEXT_SETTINGS, short_help="Sample images of a prompt to a PNG.")
 @click.argument("prompt")
 @_prior_option
 @click.option(
