@@ -12,7 +12,7 @@ install: $(STAMP)
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "m3d needs Python >= 3.11; set PYTHON=python3.11")'
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test,dev,bench]'
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[test,dev]'
 	touch $(STAMP)
 
 # The default suite (CI runs this); slow tests are left to `make test-all`.
@@ -40,8 +40,10 @@ lint: $(STAMP)
 	$(BIN)/ruff check m3d tests bench
 	$(BIN)/ruff format --check m3d tests bench
 
-# Benchmarks print JSON lines; numbers are recorded in docs/performance.md.
+# Benchmarks print JSON lines; numbers are recorded in docs/performance.md. Their extra
+# dependencies (the Embree baseline) are installed here, not for the tests.
 bench: $(STAMP)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -e '.[bench]'
 	$(BIN)/python bench/cli_startup.py
 	$(BIN)/python bench/checkpoint_io.py
 	$(BIN)/python bench/raster.py
