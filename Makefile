@@ -48,6 +48,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/checkpoint_io.py
 	$(BIN)/python bench/raster.py
 	$(BIN)/python bench/world.py
+	$(BIN)/python bench/priors.py
 
 clean:
 	rm -rf $(VENV) demo .pytest_cache .ruff_cache
