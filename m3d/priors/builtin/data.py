@@ -4,6 +4,7 @@ Captions are split by colour x object combination: a fifth of the combinations (
 composite recolourings) never appear in training, so that samples for them measure how the prior
 generalizes. Each training step draws its scenes, cameras, shading and backgrounds from a
 generator seeded by (seed, step), so a resumed run sees exactly the data of an uninterrupted one.
+Images are lit and coloured (diffuse or soft shading), like the photographs real priors learn.
 """
 
 from dataclasses import dataclass
@@ -19,6 +20,9 @@ from m3d.world.objects import OBJECTS
 from m3d.world.render import render
 
 HELD_OUT_EVERY = 5
+# A prior learns what objects look like: lit and coloured. Textureless and albedo-only images are
+# augmentations of the renders that SDS scores, not pictures of "a red cube".
+PRIOR_SHADINGS = ("diffuse", "soft")
 
 
 def split(description: Description) -> str:
@@ -51,7 +55,10 @@ def training_batch(
     images, prompts = [], []
     for index in torch.randint(0, len(pool), (scenes,), generator=generator).tolist():
         cameras = sample_cameras(views, COARSE_CAMERAS, generator)
-        result = render(pool[index], cameras, size, generator)
+        shading = PRIOR_SHADINGS[
+            int(torch.randint(0, len(PRIOR_SHADINGS), (), generator=generator))
+        ]
+        result = render(pool[index], cameras, size, generator, shading)
         images.append(result.images.permute(0, 3, 1, 2))
         prompts += list(result.prompts)
     dropped = torch.rand(len(prompts), generator=generator) < drop  # for classifier-free guidance

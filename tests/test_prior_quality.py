@@ -1,0 +1,50 @@
+"""The judge of prior samples, tried on ground-truth renders, wrong captions and empty images."""
+
+import torch
+
+from m3d.priors.builtin.quality import judge, object_mask
+from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+from m3d.world.captions import parse
+from m3d.world.render import render
+
+
+def _renders(prompt, count=8, seed=0):
+    generator = torch.Generator().manual_seed(seed)
+    cameras = sample_cameras(count, COARSE_CAMERAS, generator)
+    return render(parse(prompt), cameras, 32, generator, "diffuse"), cameras.view_labels()
+
+
+def test_ground_truth_renders_are_judged_right():
+    right, good = [], []
+    for prompt in ("a red cube", "a mushroom", "a black sphere"):
+        images, views = _renders(prompt)
+        for image, view in zip(images.images, views, strict=True):
+            quality = judge(image, parse(prompt), view)
+            right.append(quality.color_right), good.append(quality.silhouette_iou >= 0.5)
+    assert sum(right) / len(right) >= 0.9 and sum(good) / len(good) >= 0.85
+
+
+def test_wrong_colour_and_wrong_shape_are_judged_wrong():
+    images, views = _renders("a red cube")
+    colours = [
+        judge(i, parse("a blue cube"), v).color_right
+        for i, v in zip(images.images, views, strict=True)
+    ]
+    assert not any(colours)
+    tori, views = _renders("a blue torus", seed=3)
+    shapes = [
+        judge(i, parse("a blue cylinder"), v).silhouette_iou
+        for i, v in zip(tori.images, views, strict=True)
+    ]
+    own = [
+        judge(i, parse("a blue torus"), v).silhouette_iou
+        for i, v in zip(tori.images, views, strict=True)
+    ]
+    assert sum(own) > sum(shapes)
+
+
+def test_an_empty_background_has_no_object():
+    background = torch.linspace(0, 1, 32)[:, None, None].expand(32, 32, 3).contiguous()
+    assert not object_mask(background).any()
+    quality = judge(background, parse("a red cube"), "front")
+    assert not quality.color_right and quality.silhouette_iou == 0.0
