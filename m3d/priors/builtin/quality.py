@@ -84,3 +84,23 @@ def _silhouettes(name: str, view: str, size: int) -> Tensor:
 
     masks = render(describe(name), cameras, size, torch.Generator().manual_seed(0), "albedo").masks
     return masks > 0.5
+
+
+def measure(
+    prior, descriptions: list[Description], samples: int, seed: int = 0, steps: int = 50
+) -> dict:
+    """Shares of samples with the right colour and with silhouette IoU >= 0.5 (captions x views)."""
+    from m3d.priors.sample import sample
+    from m3d.world.captions import VIEWS, caption, with_view
+
+    generator = torch.Generator().manual_seed(seed)
+    right, matched, count = 0, 0, 0
+    for description in descriptions:
+        for view in VIEWS:
+            prompts = [with_view(caption(description), view)] * samples
+            for image in sample(prior, prompts, generator, steps=steps).permute(0, 2, 3, 1):
+                quality = judge(image, description, view)
+                right += quality.color_right
+                matched += quality.silhouette_iou >= 0.5
+                count += 1
+    return {"samples": count, "color_right": right / count, "silhouette_ok": matched / count}
