@@ -71,15 +71,15 @@ def _refuse_checkpoints(path: str) -> None:
 
     from m3d.errors import CheckpointError, InputError
     from m3d.formats.checkpoint import read_manifest
+    from m3d.formats.meshes import MESH_SUFFIXES
 
-    try:
-        with open(path, "rb") as file:
-            head = file.read()
-        manifest, _ = read_manifest(head, path)
-    except (OSError, CheckpointError):
+    if Path(path).suffix.lower() in MESH_SUFFIXES:
         return
-    if Path(path).suffix.lower() not in (".glb", ".gltf", ".obj", ".ply", ".off", ".stl"):
-        raise InputError(
-            f"{path}: is a {manifest.kind} checkpoint; m3d eval scores mesh files so far "
-            "(field and dmtet checkpoints become evaluable with the coarse and extract stages)"
-        )
+    try:
+        manifest, _ = read_manifest(Path(path).read_bytes(), path)
+    except (OSError, CheckpointError):
+        return  # not a checkpoint: load_mesh says what it is not
+    raise InputError(
+        f"{path}: is a {manifest.kind} checkpoint; m3d eval scores mesh files so far "
+        "(field and dmtet checkpoints become evaluable with the coarse and extract stages)"
+    )
