@@ -8,6 +8,7 @@ comes from one generator: equal seeds give equal images.
 """
 
 from dataclasses import dataclass
+from functools import cache
 
 import torch
 import torch.nn.functional as F
@@ -128,10 +129,6 @@ def _backgrounds(batch: int, size: int, generator: torch.Generator) -> Tensor:
     return top[:, None, None, :] * (1 - t) + bottom[:, None, None, :] * t
 
 
-_TOPOLOGY: dict[str, Tensor] = {}
-
-
+@cache
 def _topology(name: str) -> Tensor:
-    if name not in _TOPOLOGY:
-        _TOPOLOGY[name] = edge_topology(torch.from_numpy(object_mesh(name).faces))
-    return _TOPOLOGY[name]
+    return edge_topology(torch.from_numpy(object_mesh(name).faces))

@@ -8,6 +8,7 @@ Images are lit and coloured (diffuse or soft shading), like the photographs real
 """
 
 from dataclasses import dataclass
+from functools import cache
 
 import torch
 from jaxtyping import Float
@@ -67,10 +68,6 @@ def training_batch(
     )
 
 
-_POOL: list[Description] = []
-
-
-def _training_pool() -> list[Description]:
-    if not _POOL:
-        _POOL.extend(d for d in all_descriptions() if split(d) == "train")
-    return _POOL
+@cache
+def _training_pool() -> tuple[Description, ...]:
+    return tuple(d for d in all_descriptions() if split(d) == "train")
