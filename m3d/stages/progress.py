@@ -15,7 +15,3 @@ class ProgressEvent:
 
 
 Progress = Callable[[ProgressEvent], None]
-
-
-def no_progress(event: ProgressEvent) -> None:
-    """The default callback: ignore progress."""
