@@ -169,9 +169,9 @@ BAD_INPUTS = {
         raw_checkpoint("dmtet", {**tiny_tensors("dmtet"), "deformation": torch.zeros(11, 3)}),
         "tensor 'sdf' has shape [10], expected [N=11] (N as in 'deformation')",
     ),
-    "prior-without-denoiser": (
-        raw_checkpoint("prior", {"vae.w": torch.zeros(1)}),
-        "missing tensor(s) 'denoiser.*'",
+    "prior-without-weights": (
+        raw_checkpoint("prior", {"text_encoder.w": torch.zeros(1)}),
+        "missing tensor(s) 'denoiser.* or vae.*'",
     ),
 }
 

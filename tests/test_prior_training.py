@@ -7,13 +7,8 @@ import torch
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.priors.builtin.data import _training_pool, split, training_batch
 from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
-from m3d.priors.builtin.train import (
-    TrainConfig,
-    from_checkpoint,
-    named_parameters,
-    to_checkpoint,
-    train,
-)
+from m3d.priors.builtin.recipes import PixelRecipe, TrainConfig
+from m3d.priors.builtin.train import from_checkpoint, named_parameters, to_checkpoint, train
 from m3d.world.captions import all_descriptions, parse
 from m3d.world.objects import OBJECTS
 
@@ -43,24 +38,28 @@ TINY = BuiltinConfig(image_size=16, widths=(16, 32, 64), text_width=32, text_lay
 
 def _fresh(cfg):
     torch.manual_seed(cfg.seed)
-    prior = BuiltinPixelPrior(TINY)
-    return prior, torch.optim.Adam(named_parameters(prior).values(), lr=cfg.lr)
+    recipe = PixelRecipe(BuiltinPixelPrior(TINY), cfg)
+    return recipe, torch.optim.Adam(named_parameters(recipe).values(), lr=cfg.lr)
+
+
+def assert_resume_is_exact(make, steps: int = 4):
+    """Training `steps` straight equals training half, saving, loading and training the rest."""
+    straight, optimizer = make()
+    train(straight, optimizer, 0, steps, steps, lambda event: None)
+    first, optimizer = make()
+    half = train(first, optimizer, 0, steps // 2, steps, lambda event: None)
+    data = checkpoint_to_bytes(to_checkpoint(first, optimizer, half, seconds=1.0))
+    resumed, optimizer2, start, _, _ = from_checkpoint(
+        checkpoint_from_bytes(data, "x.prior"), "x.prior"
+    )
+    assert (resumed.cfg, start) == (first.cfg, steps // 2)
+    train(resumed, optimizer2, start, steps, steps, lambda event: None)
+    for name, p in named_parameters(straight).items():
+        assert torch.equal(p, named_parameters(resumed)[name]), name
 
 
 def test_resumed_training_equals_uninterrupted_training():
-    cfg = TrainConfig(steps=4, scenes=2, views=2, lr=1e-3)
-    straight, optimizer = _fresh(cfg)
-    train(straight, cfg, 0, optimizer, lambda event: None)
-    first, optimizer = _fresh(cfg)
-    step = train(first, cfg, 0, optimizer, lambda event: None, stop_at=2)
-    data = checkpoint_to_bytes(to_checkpoint(first, cfg, optimizer, step, seconds=1.0))
-    resumed, cfg2, optimizer2, start, _ = from_checkpoint(
-        checkpoint_from_bytes(data, "x.prior"), "x.prior"
-    )
-    assert (cfg2, start) == (cfg, 2)
-    train(resumed, cfg2, start, optimizer2, lambda event: None)
-    for name, p in named_parameters(straight).items():
-        assert torch.equal(p, named_parameters(resumed)[name]), name
+    assert_resume_is_exact(lambda: _fresh(TrainConfig(steps=4, scenes=2, views=2, lr=1e-3)))
 
 
 def test_training_command_writes_a_prior_file_and_resumes(tmp_path, m3d):
@@ -126,10 +125,9 @@ def test_ddim_sampling_reaches_the_image_an_exact_denoiser_points_to():
 def test_prior_commands_describe_and_sample_a_prior_file(tmp_path, m3d):
     from m3d.formats.images import read_image
 
-    cfg = TrainConfig(steps=1, scenes=1, views=2)
-    prior, optimizer = _fresh(cfg)
+    recipe, optimizer = _fresh(TrainConfig(steps=1, scenes=1, views=2))
     path = tmp_path / "tiny.prior"
-    path.write_bytes(checkpoint_to_bytes(to_checkpoint(prior, cfg, optimizer, 1, seconds=0.1)))
+    path.write_bytes(checkpoint_to_bytes(to_checkpoint(recipe, optimizer, 1, seconds=0.1)))
     info = m3d("prior", "info", "--prior", str(path))
     assert info.returncode == 0, info.stderr
     assert b'"resolution": 16' in info.stdout and b'"trained_steps": 1' in info.stdout

@@ -31,6 +31,7 @@ class KindSchema:
     optional: Mapping[str, TensorSpec] = field(default_factory=dict)
     families: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
     required_families: tuple[str, ...] = ()
+    any_family: tuple[str, ...] = ()  # at least one of these families must be present
 
 
 def _mlp(prefix: str, out: int, hidden: str, inputs: str) -> dict[str, TensorSpec]:
@@ -70,7 +71,7 @@ SCHEMAS: dict[str, KindSchema] = {
     "prior": KindSchema(
         required={},
         families={"denoiser.": FLOATS, "text_encoder.": FLOATS, "vae.": FLOATS, **_OPTIMIZER},
-        required_families=("denoiser.",),
+        any_family=("denoiser.", "vae."),  # a prior, or the autoencoder a latent prior builds on
     ),
 }
 
@@ -85,6 +86,8 @@ def check_tensors(
     missing += [
         f"{p}*" for p in schema.required_families if not any(n.startswith(p) for n in tensors)
     ]
+    if schema.any_family and not any(n.startswith(p) for p in schema.any_family for n in tensors):
+        missing.append(" or ".join(f"{p}*" for p in schema.any_family))
     if missing:
         raise CheckpointError(
             f"{source}: damaged {kind} checkpoint: missing tensor(s) {_names(missing)}"

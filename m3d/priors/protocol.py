@@ -73,7 +73,13 @@ def denoising_loss(
 
     What fine-tuning (DreamBooth) minimizes on the subject's images and on class images.
     """
-    x = prior.encode_images(images)
+    return noise_prediction_loss(prior, prior.encode_images(images), prompts, generator)
+
+
+def noise_prediction_loss(
+    prior: Prior, x: Float[Tensor, "B C h w"], prompts: Sequence[str], generator: torch.Generator
+) -> Tensor:
+    """The same objective on inputs already in the denoiser's space (encoded latents)."""
     t = torch.randint(0, prior.schedule.steps, (x.shape[0],), generator=generator).to(x.device)
     noise = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(x.device)
     embedding = prior.encode_prompts(prompts, [""] * len(prompts)).cond

@@ -20,17 +20,15 @@ def sample(
 ) -> Float[Tensor, "B 3 H W"]:
     """Images in [0, 1] for each prompt: deterministic DDIM (eta 0), classifier-free guidance.
 
-    Pixel priors only for now: a latent prior also needs its decoder.
+    A latent prior is sampled in its latent space (`latent_shape`) and decoded at the end
+    (`decode_latents`); pixel predictions of x0 are clamped to the image range on the way.
     """
-    if prior.space != "pixel":
-        raise ValueError(
-            "sampling a latent prior needs its decoder, which latent priors do not offer yet"
-        )
-    batch, size = len(prompts), prior.image_size
+    batch, size, latent = len(prompts), prior.image_size, prior.space == "latent"
+    shape = tuple(prior.latent_shape) if latent else (3, size, size)
     embedding = prior.encode_prompts(list(prompts), list(negative or [""] * batch))
     abar = prior.schedule.alphas_cumprod.double()
     times = torch.linspace(prior.schedule.steps - 1, 0, steps).round().long()
-    x = torch.randn(batch, 3, size, size, generator=generator, dtype=torch.float64)
+    x = torch.randn(batch, *shape, generator=generator, dtype=torch.float64)
     for index, t in enumerate(times.tolist()):
         step = torch.full((batch,), t, dtype=torch.long)
         both = prior.predict_noise(
@@ -40,11 +38,14 @@ def sample(
         ).double()
         uncond, cond = both.chunk(2)
         eps = uncond + guidance_scale * (cond - uncond)
-        x0 = ((x - (1 - abar[t]).sqrt() * eps) / abar[t].sqrt()).clamp(-1, 1)
+        x0 = (x - (1 - abar[t]).sqrt() * eps) / abar[t].sqrt()
+        x0 = x0 if latent else x0.clamp(-1, 1)
         previous = (
             abar[times[index + 1]]
             if index + 1 < len(times)
             else torch.tensor(1.0, dtype=torch.float64)
         )
         x = previous.sqrt() * x0 + (1 - previous).sqrt() * eps
+    if latent:
+        return prior.decode_latents(x.float())
     return ((x + 1) / 2).clamp(0, 1).float()

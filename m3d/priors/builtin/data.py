@@ -71,3 +71,37 @@ def training_batch(
 @cache
 def _training_pool() -> tuple[Description, ...]:
     return tuple(d for d in all_descriptions() if split(d) == "train")
+
+
+@dataclass(frozen=True)
+class Pool:
+    """A fixed set of training renders (uint8, to keep thousands of 128² images small)."""
+
+    images: Tensor  # (N, 3, H, W) uint8
+    prompts: tuple[str, ...]
+
+    def batch(self, indices: Tensor) -> Float[Tensor, "B 3 H W"]:
+        return self.images[indices].float() / 255
+
+
+def rendered_pool(
+    scenes: int, views: int, size: int, seed: int, shadings: tuple[str, ...], progress=None
+) -> Pool:
+    """`scenes` training scenes x `views` cameras, rendered once (deterministic for `seed`).
+
+    The recipes whose images are too costly to render at every step (128² for the VAE and the
+    latent prior) draw their batches from such a pool.
+    """
+    generator = torch.Generator().manual_seed(seed * 1_000_003 + 2**40)
+    pool = _training_pool()
+    images, prompts = [], []
+    for index in range(scenes):
+        description = pool[int(torch.randint(0, len(pool), (), generator=generator))]
+        cameras = sample_cameras(views, COARSE_CAMERAS, generator)
+        shading = shadings[int(torch.randint(0, len(shadings), (), generator=generator))]
+        result = render(description, cameras, size, generator, shading)
+        images.append((result.images.permute(0, 3, 1, 2) * 255).round().to(torch.uint8))
+        prompts += list(result.prompts)
+        if progress is not None:
+            progress(index + 1, scenes)
+    return Pool(torch.cat(images), tuple(prompts))

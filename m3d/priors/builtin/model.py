@@ -1,7 +1,10 @@
-"""A builtin prior: the world-vocabulary text encoder and a small U-Net, behind the Prior protocol.
+"""The builtin priors: the world-vocabulary text encoder and a small U-Net, behind the protocol.
 
-Pixel priors denoise images mapped to [-1, 1]; the latent prior (with a VAE) is still to come.
-Weights are trained by the recipes of issue 5; a freshly built prior has random weights.
+The pixel prior denoises 32² images mapped to [-1, 1] (the coarse stage's prior); the latent
+prior denoises the latents of a small VAE (m3d.priors.builtin.vae) of 128² images, and score
+distillation differentiates its encoder (the refine stage's prior, as Stable Diffusion is the
+paper's). Weights come from the recipes in m3d.priors.builtin.train; a freshly built prior has
+random weights.
 """
 
 from collections.abc import Mapping, Sequence
@@ -13,6 +16,7 @@ from torch import Tensor, nn
 
 from m3d.priors.builtin.text import TextEncoder, tokenize
 from m3d.priors.builtin.unet import UNet, UNetConfig
+from m3d.priors.builtin.vae import VAE, VAEConfig
 from m3d.priors.protocol import PromptEmbedding
 from m3d.priors.schedule import NoiseSchedule
 
@@ -75,25 +79,101 @@ class BuiltinPixelPrior:
         return self
 
 
-def load_builtin_prior(checkpoint, source: str) -> "BuiltinPixelPrior":
-    """The prior stored in a `prior` checkpoint written by the training recipe."""
+@dataclass(frozen=True)
+class LatentConfig:
+    """A builtin latent prior: its VAE, and a denoiser of the VAE's latents (flat, like
+    BuiltinConfig)."""
+
+    image_size: int = 128
+    """Image size the prior scores (pixels); latents are a quarter of it."""
+    widths: tuple[int, int, int] = (32, 64, 128)
+    """Channels of the U-Net's three levels."""
+    text_width: int = 64
+    """Width of the text encoder and of the cross-attention keys."""
+    text_layers: int = 2
+    """Transformer layers of the text encoder."""
+    heads: int = 4
+    """Attention heads."""
+    steps: int = 1000
+    """Diffusion timesteps of the (linear) noise schedule."""
+    vae_widths: tuple[int, int, int] = VAEConfig.widths
+    """Channels of the VAE at full, half and quarter resolution."""
+    latent_channels: int = VAEConfig.latent_channels
+    """Channels of the latent image."""
+    latent_scale: float = 1.0
+    """Scale of the VAE's latents (one over their standard deviation on training renders)."""
+
+    def vae(self) -> VAEConfig:
+        return VAEConfig(self.vae_widths, self.latent_channels, self.latent_scale)
+
+    def unet(self) -> UNetConfig:
+        return UNetConfig(
+            channels=self.latent_channels,
+            widths=self.widths,
+            text_width=self.text_width,
+            heads=self.heads,
+        )
+
+
+class BuiltinLatentPrior(BuiltinPixelPrior):
+    """A latent-space prior over the builtin world's captions, at 128²."""
+
+    space = "latent"
+
+    def __init__(self, config: LatentConfig = LatentConfig()) -> None:
+        self.config = config
+        self.image_size = config.image_size
+        self.schedule = NoiseSchedule.linear(config.steps)
+        self.text_encoder = TextEncoder(config.text_width, config.text_layers, config.heads)
+        self.denoiser = UNet(config.unet())
+        self.vae = VAE(config.vae())
+        side = config.image_size // 4
+        self.latent_shape = (config.latent_channels, side, side)
+
+    def encode_images(self, images: Float[Tensor, "B 3 H W"]) -> Float[Tensor, "B C h w"]:
+        """Scaled latent means, differentiable through the encoder."""
+        return self.vae.encode(images * 2 - 1)[0] * self.config.latent_scale
+
+    def decode_latents(self, latents: Float[Tensor, "B C h w"]) -> Float[Tensor, "B 3 H W"]:
+        """Images in [0, 1] of scaled latents."""
+        return ((self.vae.decode(latents / self.config.latent_scale) + 1) / 2).clamp(0, 1)
+
+    def modules(self) -> Mapping[str, nn.Module]:
+        return {"denoiser": self.denoiser, "text_encoder": self.text_encoder, "vae": self.vae}
+
+
+RECIPES = {"train-pixel": "pixel", "train-latent": "latent", "train-vae": "vae"}
+
+
+def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
+    """The prior stored in a `prior` checkpoint written by a training recipe (pixel or latent)."""
     from m3d.errors import CheckpointError
     from m3d.stages.config import config_from_dict
 
     record = checkpoint.manifest.lineage[-1] if checkpoint.manifest.lineage else None
-    if record is None or "prior" not in record.config:
+    if record is None or RECIPES.get(record.stage) not in ("pixel", "latent"):
+        what = "an autoencoder, not a prior" if record and record.stage == "train-vae" else None
         raise CheckpointError(
-            f"{source}: a prior checkpoint without a builtin prior config in its lineage"
+            f"{source}: {what or 'a prior checkpoint without a builtin prior config'}; "
+            "give a file written by `python -m m3d.priors.builtin.train pixel|latent`"
         )
-    prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, record.config["prior"], source))
+    if record.stage == "train-latent":
+        prior = BuiltinLatentPrior(config_from_dict(LatentConfig, record.config["prior"], source))
+    else:
+        prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, record.config["prior"], source))
     for name, module in prior.modules().items():
-        state = {
-            k[len(name) + 1 :]: v for k, v in checkpoint.tensors.items() if k.startswith(f"{name}.")
-        }
-        missing, unexpected = module.load_state_dict(state, strict=False)
-        if missing or unexpected:
-            raise CheckpointError(
-                f"{source}: {name} weights do not match its config ({(missing or unexpected)[0]})"
-            )
-        module.eval()
+        load_weights(module, name, checkpoint.tensors, source)
+        module.eval().requires_grad_(False)  # a fine-tuner turns on what it trains
     return prior
+
+
+def load_weights(module: nn.Module, name: str, tensors: Mapping[str, Tensor], source: str) -> None:
+    """Load the tensors stored under `name.` into `module`; any mismatch is a CheckpointError."""
+    from m3d.errors import CheckpointError
+
+    state = {k[len(name) + 1 :]: v.float() for k, v in tensors.items() if k.startswith(f"{name}.")}
+    missing, unexpected = module.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{source}: {name} weights do not match its config ({(missing or unexpected)[0]})"
+        )

@@ -1,15 +1,17 @@
-"""Training recipes of the builtin priors: ``python -m m3d.priors.builtin.train pixel``.
+"""Training the builtin priors: ``python -m m3d.priors.builtin.train {pixel,vae,latent}``.
 
-Trains on world renders drawn on the fly (m3d.priors.builtin.data), reports progress on stderr,
-saves a resumable `prior` checkpoint every ``--save-every`` steps and on Ctrl-C, and resumes
-from one with ``--resume`` to the same result as an uninterrupted run.
+Runs a recipe of m3d.priors.builtin.recipes, reports progress on stderr, saves a resumable
+`prior` checkpoint every ``--save-every`` steps and on Ctrl-C, and resumes from one with
+``--resume`` to the same result as an uninterrupted run.
 
     python -m m3d.priors.builtin.train pixel --steps 12000 -o pixel.prior
+    python -m m3d.priors.builtin.train vae -o vae.prior
+    python -m m3d.priors.builtin.train latent --vae vae.prior -o latent.prior
     python -m m3d.priors.builtin.train pixel -o pixel.prior --resume pixel.prior --overwrite
 """
 
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import click
 import torch
@@ -17,97 +19,137 @@ import torch
 from m3d.cli.common import CONTEXT_SETTINGS, run, verbosity_options
 from m3d.cli.io import Output, read_checkpoint
 from m3d.cli.progress import command_progress
+from m3d.errors import CheckpointError, InputError
 from m3d.formats.checkpoint import Checkpoint, checkpoint_to_bytes
 from m3d.formats.manifest import Manifest, StageRecord
 from m3d.formats.optim import pack_optimizer, unpack_optimizer
-from m3d.priors.builtin.data import training_batch
-from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior, load_builtin_prior
-from m3d.priors.protocol import denoising_loss
+from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior, load_weights
+from m3d.priors.builtin.recipes import (
+    LatentRecipe,
+    LatentTrainConfig,
+    PixelRecipe,
+    TrainConfig,
+    VAERecipe,
+    VAETrainConfig,
+    latent_prior_from_vae,
+)
+from m3d.priors.builtin.vae import VAE, VAEConfig
 from m3d.stages.config import config_from_dict, config_to_dict
 from m3d.stages.progress import ProgressEvent
 
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """How a builtin pixel prior is trained."""
-
-    steps: int = 12000
-    """Optimizer steps."""
-    scenes: int = 8
-    """Scenes per batch."""
-    views: int = 4
-    """Views per scene."""
-    lr: float = 3e-4
-    """Adam learning rate."""
-    seed: int = 0
-    """Seed of the initial weights and of the data stream."""
+TRAIN_CONFIGS = {
+    "train-pixel": TrainConfig,
+    "train-vae": VAETrainConfig,
+    "train-latent": LatentTrainConfig,
+}
 
 
-def named_parameters(prior: BuiltinPixelPrior) -> dict[str, torch.nn.Parameter]:
+def named_parameters(recipe) -> dict[str, torch.nn.Parameter]:
+    """The parameters a recipe trains, by checkpoint name."""
     return {
         f"{name}.{key}": p
-        for name, module in prior.modules().items()
+        for name, module in recipe.modules.items()
         for key, p in module.named_parameters()
     }
 
 
-def train(
-    prior: BuiltinPixelPrior,
-    cfg: TrainConfig,
-    start: int,
-    optimizer,
-    progress,
-    stop_at: int | None = None,
-):
-    """Run steps `start`..`stop_at` (default: cfg.steps); returns the next step."""
-    end = cfg.steps if stop_at is None else min(stop_at, cfg.steps)
-    for step in range(start, end):
-        batch = training_batch(step, cfg.seed, prior.image_size, cfg.scenes, cfg.views)
-        generator = torch.Generator().manual_seed(cfg.seed * 7_919 + step)
-        loss = denoising_loss(prior, batch.images, batch.prompts, generator)
+def stored_tensors(recipe) -> dict[str, torch.Tensor]:
+    """Every weight the recipe's output holds (a latent prior also keeps its frozen VAE)."""
+    modules = recipe.prior.modules() if hasattr(recipe, "prior") else recipe.modules
+    return {
+        f"{name}.{key}": value.detach()
+        for name, module in modules.items()
+        for key, value in module.state_dict().items()
+    }
+
+
+def train(recipe, optimizer, start: int, stop: int, total: int, progress) -> int:
+    """Run steps `start`..`stop`; returns the next step (also kept in `recipe.done`, so that an
+    interrupted run saves the step its weights have reached)."""
+    for step in range(start, stop):
+        loss, metrics = recipe.loss(step)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        progress(ProgressEvent(step=step + 1, total=cfg.steps, loss=loss.item()))
-    return end
+        recipe.done = step + 1
+        progress(ProgressEvent(step=step + 1, total=total, loss=loss.item(), metrics=metrics))
+    return stop
 
 
-def to_checkpoint(prior, cfg: TrainConfig, optimizer, step: int, seconds: float) -> Checkpoint:
-    record, optim_tensors = pack_optimizer(optimizer, named_parameters(prior))
-    config = {"prior": config_to_dict(prior.config), "train": config_to_dict(cfg), "step": step}
+def to_checkpoint(recipe, optimizer, step: int, seconds: float, earlier=()) -> Checkpoint:
+    record, optim_tensors = pack_optimizer(optimizer, named_parameters(recipe))
+    config = {k: config_to_dict(v) for k, v in recipe.config().items()}
+    config |= {"train": config_to_dict(recipe.cfg), "step": step}
     manifest = Manifest(
         kind="prior",
-        seed=cfg.seed,
+        seed=recipe.cfg.seed,
         optimizer=record,
-        lineage=(StageRecord("train-pixel", config, iterations=step, seconds=seconds),),
+        lineage=(*earlier, StageRecord(recipe.name, config, iterations=step, seconds=seconds)),
     )
-    tensors = {name: p.detach() for name, p in named_parameters(prior).items()} | optim_tensors
-    return Checkpoint(manifest, tensors)
+    return Checkpoint(manifest, stored_tensors(recipe) | optim_tensors)
 
 
-def from_checkpoint(checkpoint: Checkpoint, source: str):
-    """Prior (in training mode), training config, optimizer, next step and seconds spent."""
-    (record,) = checkpoint.manifest.lineage[-1:]
-    prior = load_builtin_prior(checkpoint, source)
-    for module in prior.modules().values():
-        module.train()
-    cfg = config_from_dict(TrainConfig, record.config["train"], source)
-    params = named_parameters(prior)
+def from_checkpoint(checkpoint: Checkpoint, source: str, progress=None):
+    """Recipe (its modules in training mode), optimizer, next step and seconds spent."""
+    record = checkpoint.manifest.lineage[-1] if checkpoint.manifest.lineage else None
+    if record is None or record.stage not in TRAIN_CONFIGS:
+        raise CheckpointError(f"{source}: not a file written by a builtin training recipe")
+    cfg = config_from_dict(TRAIN_CONFIGS[record.stage], record.config["train"], source)
+    if record.stage == "train-pixel":
+        prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, record.config["prior"], source))
+        recipe = PixelRecipe(prior, cfg)
+    elif record.stage == "train-vae":
+        vae = VAE(config_from_dict(VAEConfig, record.config["vae"], source))
+        load_weights(vae, "vae", checkpoint.tensors, source)
+        recipe = VAERecipe(vae, cfg, progress)
+    else:
+        from m3d.priors.builtin.model import load_builtin_prior
+
+        prior = load_builtin_prior(checkpoint, source)
+        prior.vae.requires_grad_(False)
+        recipe = LatentRecipe(prior, cfg, progress)
+    for name, module in recipe.modules.items():
+        load_weights(module, name, checkpoint.tensors, source)
+        module.requires_grad_(True).train()
+    params = named_parameters(recipe)
     optimizer = torch.optim.Adam(params.values(), lr=cfg.lr)
     unpack_optimizer(optimizer, params, checkpoint.manifest.optimizer, checkpoint.tensors, source)
-    return prior, cfg, optimizer, int(record.config["step"]), record.seconds
+    earlier = checkpoint.manifest.lineage[:-1]
+    return recipe, optimizer, int(record.config["step"]), record.seconds, earlier
+
+
+def new_recipe(kind: str, size: int, seed: int, vae_path: str | None, progress):
+    """A fresh recipe of `kind` and the lineage its output inherits."""
+    torch.manual_seed(seed)
+    if kind == "pixel":
+        return PixelRecipe(
+            BuiltinPixelPrior(BuiltinConfig(image_size=size)), TrainConfig(seed=seed)
+        ), ()
+    if kind == "vae":
+        return VAERecipe(VAE(), VAETrainConfig(seed=seed), progress), ()
+    if vae_path is None:
+        raise InputError("train latent needs the autoencoder: pass --vae FILE from `train vae`")
+    checkpoint = read_checkpoint(vae_path, ("prior",), needed_by="--vae")
+    (record,) = checkpoint.manifest.lineage[-1:] or (None,)
+    if record is None or record.stage != "train-vae":
+        raise InputError(f"{vae_path}: not an autoencoder written by `train vae`")
+    vae = VAE(config_from_dict(VAEConfig, record.config["vae"], vae_path))
+    load_weights(vae, "vae", checkpoint.tensors, vae_path)
+    prior = latent_prior_from_vae(vae)
+    return LatentRecipe(prior, LatentTrainConfig(seed=seed), progress), (record,)
 
 
 @click.command(context_settings=CONTEXT_SETTINGS)
-@click.argument("kind", type=click.Choice(["pixel"]))
+@click.argument("kind", type=click.Choice(["pixel", "vae", "latent"]))
 @click.option("-o", "--output", "output_path", required=True, help="The prior file to write.")
 @click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists.")
 @click.option(
-    "--steps", type=click.IntRange(1), default=None, help="Optimizer steps [default: 12000]."
+    "--steps", type=click.IntRange(1), default=None, help="Optimizer steps [default: the recipe's]."
 )
 @click.option(
-    "--size", type=click.IntRange(8, 128), default=32, show_default=True, help="Image size."
+    "--size", type=click.IntRange(8, 128), default=32, show_default=True, help="Image size (pixel)."
 )
+@click.option("--vae", "vae_path", default=None, help="The autoencoder a new latent prior uses.")
 @click.option(
     "--save-every",
     type=click.IntRange(1),
@@ -118,45 +160,60 @@ def from_checkpoint(checkpoint: Checkpoint, source: str):
 @click.option("--resume", "resume_path", default=None, help="Continue from this prior file.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of weights and data.")
 @verbosity_options
-def main(kind, output_path, overwrite, steps, size, save_every, resume_path, seed) -> None:
-    """Train a builtin prior on world renders.
+def main(
+    kind, output_path, overwrite, steps, size, vae_path, save_every, resume_path, seed
+) -> None:
+    """Train a builtin prior (or the latent prior's autoencoder) on world renders.
 
     \b
     Examples:
       python -m m3d.priors.builtin.train pixel --steps 12000 -o pixel.prior
+      python -m m3d.priors.builtin.train vae -o vae.prior
+      python -m m3d.priors.builtin.train latent --vae vae.prior -o latent.prior
       python -m m3d.priors.builtin.train pixel -o pixel.prior --resume pixel.prior --overwrite
     """
-    torch.manual_seed(seed)
-    Output.prepare(
-        output_path, binary=True, overwrite=overwrite
-    )  # refuse now, not at the first save
-    if resume_path:
-        checkpoint = read_checkpoint(resume_path, ("prior",), needed_by="--resume")
-        prior, cfg, optimizer, start, spent = from_checkpoint(checkpoint, resume_path)
-    else:
-        prior, cfg, start, spent = (
-            BuiltinPixelPrior(BuiltinConfig(image_size=size)),
-            TrainConfig(seed=seed),
-            0,
-            0.0,
-        )
-        optimizer = torch.optim.Adam(named_parameters(prior).values(), lr=cfg.lr)
-    cfg = replace(cfg, steps=steps or cfg.steps)
-    began, step = time.monotonic(), start
+    Output.prepare(output_path, binary=True, overwrite=overwrite)  # refuse now, not at a save
     with command_progress(f"train {kind}") as progress:
+        pool_progress = _pool_reporter(kind)
+        if resume_path:
+            checkpoint = read_checkpoint(resume_path, ("prior",), needed_by="--resume")
+            recipe, optimizer, start, spent, earlier = from_checkpoint(
+                checkpoint, resume_path, pool_progress
+            )
+            if recipe.name != f"train-{kind}":
+                raise InputError(f"{resume_path}: written by {recipe.name}, not train {kind}")
+        else:
+            recipe, earlier = new_recipe(kind, size, seed, vae_path, pool_progress)
+            optimizer = torch.optim.Adam(named_parameters(recipe).values(), lr=recipe.cfg.lr)
+            start, spent = 0, 0.0
+        recipe.cfg = replace(recipe.cfg, steps=steps or recipe.cfg.steps)
+        total, began, recipe.done = recipe.cfg.steps, time.monotonic(), start
+
+        def save() -> None:
+            seconds = spent + time.monotonic() - began
+            checkpoint = to_checkpoint(recipe, optimizer, recipe.done, seconds, earlier)
+            Output.prepare(output_path, binary=True, overwrite=True).write(
+                checkpoint_to_bytes(checkpoint)
+            )
+
         try:
-            while step < cfg.steps:
-                step = train(prior, cfg, step, optimizer, progress, stop_at=step + save_every)
-                _save(output_path, prior, cfg, optimizer, step, spent + time.monotonic() - began)
+            while recipe.done < total:
+                stop = min(recipe.done + save_every, total)
+                train(recipe, optimizer, recipe.done, stop, total, progress)
+                save()
         except KeyboardInterrupt:  # keep what was learned; the run resumes from here
-            _save(output_path, prior, cfg, optimizer, step, spent + time.monotonic() - began)
+            save()
             raise
 
 
-def _save(path, prior, cfg, optimizer, step, seconds) -> None:
-    """Atomically (re)write the run's own output file."""
-    data = checkpoint_to_bytes(to_checkpoint(prior, cfg, optimizer, step, seconds))
-    Output.prepare(path, binary=True, overwrite=True).write(data)
+def _pool_reporter(kind: str):
+    from m3d.cli.common import verbosity
+
+    def report(done: int, total: int) -> None:
+        if verbosity() >= 0 and (done == total or done % max(1, total // 10) == 0):
+            click.echo(f"train {kind}: rendered {done}/{total} pool scenes", err=True)
+
+    return report
 
 
 if __name__ == "__main__":

@@ -1,0 +1,184 @@
+"""The builtin priors' training recipes: what each trains, on which data, with which loss.
+
+- `pixel`: the coarse stage's 32² prior, on world renders drawn afresh at every step;
+- `vae`: the latent prior's autoencoder, on random crops of a pool of 128² renders;
+- `latent`: the refine stage's prior, a denoiser of the (frozen) VAE's latents of a pool of 128²
+  renders, with its own text encoder.
+
+Every random draw of step k comes from a generator seeded by (seed, k), and pools are rendered
+from the seed alone, so a run resumed from its checkpoint reaches exactly the weights of an
+uninterrupted run. m3d.priors.builtin.train is the command line around these.
+"""
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from m3d.priors.builtin.data import PRIOR_SHADINGS, rendered_pool, training_batch
+from m3d.priors.builtin.model import BuiltinLatentPrior, BuiltinPixelPrior, LatentConfig
+from m3d.priors.builtin.vae import VAE, VAEConfig, vae_loss
+from m3d.priors.protocol import denoising_loss, noise_prediction_loss
+from m3d.world.render import SHADINGS
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How the builtin pixel prior is trained."""
+
+    steps: int = 12000
+    """Optimizer steps."""
+    scenes: int = 8
+    """Scenes per batch."""
+    views: int = 4
+    """Views per scene."""
+    lr: float = 3e-4
+    """Adam learning rate."""
+    seed: int = 0
+    """Seed of the initial weights and of the data stream."""
+
+
+@dataclass(frozen=True)
+class VAETrainConfig:
+    """How the builtin latent prior's autoencoder is trained."""
+
+    steps: int = 3000
+    """Optimizer steps."""
+    batch: int = 32
+    """Crops per batch."""
+    crop: int = 32
+    """Side of the random crops (pixels) the autoencoder trains on."""
+    scenes: int = 512
+    """Scenes in the pool of renders (every shading, since score distillation encodes all)."""
+    views: int = 4
+    """Views per pool scene."""
+    size: int = 128
+    """Resolution of the pool's renders."""
+    lr: float = 1e-3
+    """Adam learning rate."""
+    kl_weight: float = 1e-6
+    """Weight of the KL term (small: the latents only need to be smooth, not Gaussian)."""
+    seed: int = 0
+    """Seed of the initial weights, the pool and the data stream."""
+
+
+@dataclass(frozen=True)
+class LatentTrainConfig:
+    """How the builtin latent prior's denoiser and text encoder are trained."""
+
+    steps: int = 5000
+    """Optimizer steps."""
+    batch: int = 32
+    """Images per batch."""
+    scenes: int = 1536
+    """Scenes in the pool of 128² renders (lit: diffuse or soft)."""
+    views: int = 4
+    """Views per pool scene."""
+    lr: float = 4e-4
+    """Adam learning rate."""
+    drop: float = 0.1
+    """Share of prompts dropped for classifier-free guidance."""
+    seed: int = 0
+    """Seed of the initial weights, the pool and the data stream."""
+
+
+class PixelRecipe:
+    name = "train-pixel"
+
+    def __init__(self, prior: BuiltinPixelPrior, cfg: TrainConfig) -> None:
+        self.prior, self.cfg = prior, cfg
+        self.modules = dict(prior.modules())
+
+    def config(self) -> dict:
+        return {"prior": self.prior.config}
+
+    def loss(self, step: int) -> tuple[Tensor, dict]:
+        cfg = self.cfg
+        batch = training_batch(step, cfg.seed, self.prior.image_size, cfg.scenes, cfg.views)
+        generator = torch.Generator().manual_seed(cfg.seed * 7_919 + step)
+        return denoising_loss(self.prior, batch.images, batch.prompts, generator), {}
+
+
+class VAERecipe:
+    name = "train-vae"
+
+    def __init__(self, vae: VAE, cfg: VAETrainConfig, progress=None) -> None:
+        self.vae, self.cfg = vae, cfg
+        self.modules = {"vae": vae}
+        self.pool = rendered_pool(cfg.scenes, cfg.views, cfg.size, cfg.seed, SHADINGS, progress)
+
+    def config(self) -> dict:
+        return {
+            "vae": VAEConfig(
+                self.vae.config.widths, self.vae.config.latent_channels, self.latent_scale()
+            )
+        }
+
+    def loss(self, step: int) -> tuple[Tensor, dict]:
+        cfg = self.cfg
+        generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
+        count, size = len(self.pool.prompts), cfg.size
+        indices = torch.randint(0, count, (cfg.batch,), generator=generator)
+        corner = torch.randint(0, size - cfg.crop + 1, (cfg.batch, 2), generator=generator)
+        images = self.pool.batch(indices)
+        crops = torch.stack(
+            [
+                image[:, y : y + cfg.crop, x : x + cfg.crop]
+                for image, (y, x) in zip(images, corner.tolist(), strict=True)
+            ]
+        )
+        loss, l1 = vae_loss(self.vae, crops * 2 - 1, cfg.kl_weight, generator)
+        return loss, {"l1": l1.item()}
+
+    @torch.no_grad()
+    def latent_scale(self) -> float:
+        """One over the standard deviation of latent means of the first 256 pool images."""
+        images = self.pool.batch(torch.arange(min(256, len(self.pool.prompts))))
+        means = torch.cat([self.vae.encode(chunk * 2 - 1)[0] for chunk in images.split(32)])
+        return float(1 / means.std().clamp_min(1e-6))
+
+
+class LatentRecipe:
+    name = "train-latent"
+
+    def __init__(self, prior: BuiltinLatentPrior, cfg: LatentTrainConfig, progress=None) -> None:
+        self.prior, self.cfg = prior, cfg
+        self.modules = {"denoiser": prior.denoiser, "text_encoder": prior.text_encoder}
+        pool = rendered_pool(
+            cfg.scenes, cfg.views, prior.image_size, cfg.seed, PRIOR_SHADINGS, progress
+        )
+        with torch.no_grad():
+            self.latents = torch.cat(
+                [
+                    prior.encode_images(pool.batch(i))
+                    for i in torch.arange(len(pool.prompts)).split(64)
+                ]
+            )
+        self.prompts = pool.prompts
+
+    def config(self) -> dict:
+        return {"prior": self.prior.config}
+
+    def loss(self, step: int) -> tuple[Tensor, dict]:
+        cfg = self.cfg
+        generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
+        indices = torch.randint(0, len(self.prompts), (cfg.batch,), generator=generator)
+        dropped = (torch.rand(cfg.batch, generator=generator) < cfg.drop).tolist()
+        prompts = [
+            "" if d else self.prompts[i] for i, d in zip(indices.tolist(), dropped, strict=True)
+        ]
+        loss = noise_prediction_loss(self.prior, self.latents[indices], prompts, generator)
+        return loss, {}
+
+
+def latent_prior_from_vae(vae: VAE) -> BuiltinLatentPrior:
+    """A fresh latent prior around a trained autoencoder (whose weights it copies)."""
+    c = vae.config
+    prior = BuiltinLatentPrior(
+        LatentConfig(
+            vae_widths=c.widths, latent_channels=c.latent_channels, latent_scale=c.latent_scale
+        )
+    )
+    prior.vae.load_state_dict(vae.state_dict())
+    prior.vae.requires_grad_(False)
+    return prior

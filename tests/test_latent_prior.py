@@ -1,0 +1,114 @@
+"""The builtin latent prior: its VAE, the latent denoiser behind the protocol, their recipes."""
+
+import dataclasses
+
+import torch
+from test_prior_training import assert_resume_is_exact
+
+from m3d.priors.builtin.model import BuiltinLatentPrior, LatentConfig
+from m3d.priors.builtin.recipes import (
+    LatentRecipe,
+    LatentTrainConfig,
+    VAERecipe,
+    VAETrainConfig,
+    latent_prior_from_vae,
+)
+from m3d.priors.builtin.train import named_parameters
+from m3d.priors.builtin.vae import VAE, VAEConfig
+from m3d.priors.protocol import Prior
+from m3d.priors.sds import SDSConfig, sds
+
+TINY_VAE = VAEConfig(widths=(8, 16, 16), latent_channels=4)
+TINY = LatentConfig(
+    image_size=32,
+    widths=(16, 32, 64),
+    text_width=32,
+    text_layers=1,
+    heads=2,
+    vae_widths=TINY_VAE.widths,
+    latent_scale=0.5,
+)
+
+
+def test_vae_downsamples_by_four_and_decodes_back_to_image_size():
+    vae = VAE(TINY_VAE)
+    mean, log_variance = vae.encode(torch.rand(2, 3, 32, 32) * 2 - 1)
+    assert mean.shape == log_variance.shape == (2, 4, 8, 8)
+    assert vae.decode(mean).shape == (2, 3, 32, 32)
+
+
+def test_latent_prior_follows_the_protocol_and_sds_reaches_the_image_through_the_encoder():
+    prior = BuiltinLatentPrior(TINY)
+    assert isinstance(prior, Prior) and prior.space == "latent"
+    assert set(prior.modules()) == {"denoiser", "text_encoder", "vae"}
+    assert prior.latent_shape == (4, 8, 8)
+    for module in prior.modules().values():
+        module.requires_grad_(False)
+    theta = torch.zeros(2, 3, 32, 32, requires_grad=True)
+    out = sds(
+        prior,
+        torch.sigmoid(theta),
+        ["a red cube with white stripes, front view", "a red cube, side view"],
+        SDSConfig(guidance_scale=10.0, weighting="sigma2"),
+        torch.Generator().manual_seed(0),
+    )
+    out.loss.backward()
+    assert out.finite and torch.isfinite(theta.grad).all() and theta.grad.abs().sum() > 0
+    assert all(p.grad is None for m in prior.modules().values() for p in m.parameters())
+
+
+def test_latent_samples_are_decoded_images_deterministic_for_a_seed():
+    from m3d.priors.sample import sample
+
+    prior = BuiltinLatentPrior(TINY)
+    draw = [
+        sample(prior, ["a blue torus, side view"] * 2, torch.Generator().manual_seed(3), steps=3)
+        for _ in range(2)
+    ]
+    assert draw[0].shape == (2, 3, 32, 32) and torch.equal(draw[0], draw[1])
+    assert draw[0].min() >= 0 and draw[0].max() <= 1
+
+
+def _vae_recipe():
+    torch.manual_seed(0)
+    cfg = VAETrainConfig(steps=4, batch=4, crop=16, scenes=2, views=2, size=32)
+    recipe = VAERecipe(VAE(TINY_VAE), cfg)
+    return recipe, torch.optim.Adam(named_parameters(recipe).values(), lr=cfg.lr)
+
+
+def test_vae_training_resumes_exactly_and_records_the_latent_scale():
+    assert_resume_is_exact(_vae_recipe)
+    recipe, _ = _vae_recipe()
+    scale = recipe.config()["vae"].latent_scale
+    images = recipe.pool.batch(torch.arange(len(recipe.pool.prompts)))
+    means = recipe.vae.encode(images * 2 - 1)[0]
+    assert abs((means * scale).std().item() - 1) < 1e-4, "scaled latents have unit variance"
+
+
+def _latent_recipe():
+    vae, _ = _vae_recipe()
+    torch.manual_seed(1)
+    prior = latent_prior_from_vae(vae.vae)
+    small = BuiltinLatentPrior(dataclasses.replace(prior.config, **_small_fields()))
+    small.vae.load_state_dict(vae.vae.state_dict())
+    small.vae.requires_grad_(False)
+    cfg = LatentTrainConfig(steps=4, batch=4, scenes=2, views=2)
+    recipe = LatentRecipe(small, cfg)
+    return recipe, torch.optim.Adam(named_parameters(recipe).values(), lr=cfg.lr)
+
+
+def _small_fields():
+    return {
+        f: getattr(TINY, f) for f in ("image_size", "widths", "text_width", "text_layers", "heads")
+    }
+
+
+def test_latent_training_resumes_exactly_and_keeps_the_vae_frozen():
+    assert_resume_is_exact(_latent_recipe)
+    recipe, optimizer = _latent_recipe()
+    before = {k: v.clone() for k, v in recipe.prior.vae.state_dict().items()}
+    from m3d.priors.builtin.train import train
+
+    train(recipe, optimizer, 0, 2, 2, lambda event: None)
+    assert all(torch.equal(v, recipe.prior.vae.state_dict()[k]) for k, v in before.items())
+    assert recipe.latents.shape == (4, 4, 8, 8)
