@@ -12,9 +12,9 @@ def _prior_option(f):
     return click.option(
         "--prior",
         "prior_path",
-        required=True,
-        metavar="PATH",
-        help="A builtin prior file (from python -m m3d.priors.builtin.train).",
+        default=None,
+        metavar="PRIOR",
+        help="builtin:pixel (default), builtin:latent, or a prior file.",
     )(f)
 
 
@@ -22,13 +22,14 @@ def _prior_option(f):
 def prior() -> None:
     """Describe a prior or sample images from it.
 
-    No builtin prior weights ship with m3d yet: pass a file trained with
-    `python -m m3d.priors.builtin.train pixel -o pixel.prior`.
+    PRIOR is builtin:pixel (the coarse stage's default, 32²), builtin:latent (the refine
+    stage's, 128²), or a prior file written by `python -m m3d.priors.builtin.train`.
 
     \b
     Examples:
-      m3d prior info --prior pixel.prior
-      m3d prior sample "a red cube, front view" --prior pixel.prior -o cube.png
+      m3d prior info
+      m3d prior sample "a red cube, front view" -o cube.png
+      m3d prior sample "a red cube with white stripes, side view" --prior builtin:latent -o s.png
     """
 
 
@@ -40,14 +41,15 @@ def info(prior_path: str) -> None:
 
     \b
     Examples:
-      m3d prior info --prior pixel.prior | jq .resolution
+      m3d prior info | jq .resolution
+      m3d prior info --prior builtin:latent
     """
-    prior_model, record = _load(prior_path)
+    prior_model, record, source = _load(prior_path)
     from m3d.priors.builtin.text import vocabulary
 
     parameters = sum(p.numel() for m in prior_model.modules().values() for p in m.parameters())
     report = {
-        "prior": prior_path,
+        "prior": source,
         "kind": "builtin",
         "space": prior_model.space,
         "resolution": prior_model.image_size,
@@ -78,8 +80,9 @@ def sample(prompt, prior_path, count, seed, steps, guidance_scale, output_path, 
 
     \b
     Examples:
-      m3d prior sample "a red cube, front view" --prior pixel.prior -o cube.png
-      m3d prior sample "a mug with a red handle, side view" --prior pixel.prior -n 4 -o mug.png
+      m3d prior sample "a red cube, front view" -o cube.png
+      m3d prior sample "a mug with a red handle, side view" -n 4 -o mug.png
+      m3d prior sample "a green torus with white dots, front view" --prior builtin:latent -o t.png
     """
     from m3d.errors import InputError
 
@@ -94,7 +97,7 @@ def sample(prompt, prior_path, count, seed, steps, guidance_scale, output_path, 
     from m3d.formats.images import write_image
     from m3d.priors.sample import sample as draw
 
-    prior_model, _ = _load(prior_path)
+    prior_model, _, _ = _load(prior_path)
     images = draw(
         prior_model, [prompt] * count, torch.Generator().manual_seed(seed), steps, guidance_scale
     )
@@ -107,9 +110,9 @@ def sample(prompt, prior_path, count, seed, steps, guidance_scale, output_path, 
         output.write(temporary.read_bytes())
 
 
-def _load(path: str):
-    from m3d.cli.io import read_checkpoint
-    from m3d.priors.builtin.model import load_builtin_prior
+def _load(value: str | None):
+    """The prior, its training record and what to call it."""
+    from m3d.priors.load import load_prior, parse_prior
 
-    checkpoint = read_checkpoint(path, ("prior",), needed_by="--prior")
-    return load_builtin_prior(checkpoint, path), checkpoint.manifest.lineage[-1]
+    prior_model, checkpoint = load_prior(value, "pixel")
+    return prior_model, checkpoint.manifest.lineage[-1], parse_prior(value, "pixel").describe()

@@ -72,6 +72,52 @@ def object_mask(image: Float[Tensor, "H W 3"]) -> Bool[Tensor, "H W"]:
     return difference > OBJECT_THRESHOLD
 
 
+@dataclass(frozen=True)
+class PatternQuality:
+    ink_share: float  # of the main part's pixels, those showing the pattern colour
+    transitions: float  # share of neighbouring main-part pixel pairs that change base <-> ink
+    shown: bool
+
+
+INK_SHARE, TRANSITIONS = 0.1, 0.08  # calibrated on ground-truth renders (tests)
+
+
+def judge_pattern(image: Float[Tensor, "H W 3"], description: Description) -> PatternQuality:
+    """Whether a sample shows its caption's pattern: enough pixels in the pattern colour, finely
+    interleaved with the base colour (a two-tone object is not a pattern).
+
+    Pixels of the object are matched to the caption's colours under any light level; the main
+    part's are the base- or ink-coloured ones. The world evaluator's pattern score needs 3D
+    points; a sample has none, so this is its image-space counterpart.
+    """
+    mask = object_mask(image)
+    spec = OBJECTS[description.object]
+    base = description.color_of(spec.main)
+    ink = description.pattern_color or base
+    names = [base, ink] + [c for _, c in description.colors if c not in (base, ink)]
+    palette = torch.tensor([COLORS[n] for n in names])
+    shades = (torch.tensor(SHADES)[:, None, None] * palette[None]).reshape(-1, 3)
+    pixels = image.reshape(-1, 3)
+    n, m = pixels.shape[0], shades.shape[0]
+    distance = delta_e(
+        pixels[:, None].expand(n, m, 3).reshape(-1, 3), shades[None].expand(n, m, 3).reshape(-1, 3)
+    )
+    label = distance.view(n, len(SHADES), len(names)).amin(1).argmin(1).view(mask.shape)
+    label = torch.where(mask, label, torch.full_like(label, -1))
+    on_main = (label == 0) | (label == 1)
+    count = int(on_main.sum())
+    if ink == base or count == 0:
+        return PatternQuality(0.0, 0.0, False)
+    share = float((label == 1).sum()) / count
+    pairs, changes = 0, 0
+    for a, b in ((label[:, 1:], label[:, :-1]), (label[1:], label[:-1])):
+        both = ((a == 0) | (a == 1)) & ((b == 0) | (b == 1))
+        pairs += int(both.sum())
+        changes += int((both & (a != b)).sum())
+    rate = changes / max(pairs, 1)
+    return PatternQuality(share, rate, share >= INK_SHARE and rate >= TRANSITIONS)
+
+
 @cache
 def _silhouettes(name: str, view: str, size: int) -> Tensor:
     """Ground-truth masks over a grid of cameras that the view label covers."""
@@ -104,3 +150,21 @@ def measure(
                 matched += quality.silhouette_iou >= 0.5
                 count += 1
     return {"samples": count, "color_right": right / count, "silhouette_ok": matched / count}
+
+
+def measure_patterns(
+    prior, descriptions: list[Description], samples: int, seed: int = 0, steps: int = 50
+) -> dict:
+    """Share of samples of patterned captions (every view) that show their pattern."""
+    from m3d.priors.sample import sample
+    from m3d.world.captions import VIEWS, caption, with_view
+
+    generator = torch.Generator().manual_seed(seed)
+    shown, count = 0, 0
+    for description in descriptions:
+        for view in VIEWS:
+            prompts = [with_view(caption(description), view)] * samples
+            for image in sample(prior, prompts, generator, steps=steps).permute(0, 2, 3, 1):
+                shown += judge_pattern(image, description).shown
+                count += 1
+    return {"samples": count, "pattern_shown": shown / count}

@@ -66,11 +66,11 @@ class VAETrainConfig:
 class LatentTrainConfig:
     """How the builtin latent prior's denoiser and text encoder are trained."""
 
-    steps: int = 5000
+    steps: int = 4000
     """Optimizer steps."""
-    batch: int = 32
+    batch: int = 16
     """Images per batch."""
-    scenes: int = 1536
+    scenes: int = 1024
     """Scenes in the pool of 128² renders (lit: diffuse or soft)."""
     views: int = 4
     """Views per pool scene."""

@@ -1,0 +1,68 @@
+"""The compiled CPU kernel of the hash encoding (hashgrid.c), built at first use.
+
+The C source is compiled with the system's C compiler (`cc`, `gcc` or `clang`; `-O3 -fopenmp`)
+into the user's cache folder (`$XDG_CACHE_HOME/m3d/kernels`, keyed by the source's hash) and
+called through ctypes, so installing m3d needs no compiler and no torch headers. Without a
+compiler, or with ``M3D_KERNELS=0``, `library()` returns None and m3d uses the pure PyTorch
+version (same results, slower).
+"""
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from functools import cache
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+SOURCE = Path(__file__).with_name("hashgrid.c")
+
+
+def cache_folder() -> Path:
+    root = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(root) / "m3d" / "kernels"
+
+
+@cache
+def library() -> ctypes.CDLL | None:
+    """The loaded kernel, or None when it cannot be built here (then the fallback runs)."""
+    if os.environ.get("M3D_KERNELS", "1") == "0":
+        return None
+    try:
+        return _load(_build())
+    except (OSError, subprocess.SubprocessError, RuntimeError) as error:
+        log.info("hash-grid kernel unavailable (%s); using the PyTorch version", error)
+        return None
+
+
+def _build() -> Path:
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(source + platform.machine().encode()).hexdigest()[:16]
+    target = cache_folder() / f"hashgrid-{key}.so"
+    if target.is_file():
+        return target
+    compiler = next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)
+    if compiler is None:
+        raise RuntimeError("no C compiler found")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=target.parent) as folder:
+        built = Path(folder) / target.name
+        command = [compiler, "-O3", "-fPIC", "-shared", "-fopenmp", str(SOURCE), "-o", str(built)]
+        result = subprocess.run(command, capture_output=True, timeout=120)
+        if result.returncode != 0:
+            raise RuntimeError(result.stderr.decode(errors="replace").strip()[:200])
+        os.replace(built, target)  # atomic: concurrent builds leave one complete file
+    return target
+
+
+def _load(path: Path) -> ctypes.CDLL:
+    lib = ctypes.CDLL(str(path))
+    pointer, size = ctypes.c_void_p, ctypes.c_int64
+    lib.hashgrid_forward.argtypes = [pointer] * 4 + [size] * 4
+    lib.hashgrid_backward.argtypes = [pointer] * 4 + [size] * 4
+    lib.hashgrid_forward.restype = lib.hashgrid_backward.restype = None
+    return lib

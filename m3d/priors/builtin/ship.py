@@ -1,0 +1,48 @@
+"""Turn trained prior files into the weights shipped inside the package.
+
+    python -m m3d.priors.builtin.ship pixel.prior latent.prior
+
+Each file loses its optimizer state, its tensors become float16 (half the size; the priors run in
+float32, and the rounding is far below what their samples can show), and it is written to
+m3d/priors/builtin/weights/<space>.safetensors with its manifest and lineage, so that the
+shipped weights still say which recipe, config and step produced them.
+"""
+
+from dataclasses import replace
+
+import click
+import torch
+
+from m3d.cli.common import CONTEXT_SETTINGS, run, verbosity_options
+from m3d.cli.io import Output, read_checkpoint
+from m3d.formats.checkpoint import Checkpoint, checkpoint_to_bytes
+from m3d.priors.builtin.model import load_builtin_prior
+from m3d.priors.load import shipped_weights
+
+
+def shippable(checkpoint: Checkpoint) -> Checkpoint:
+    """The same prior without optimizer state, in float16."""
+    tensors = {
+        name: value.to(torch.float16)
+        for name, value in checkpoint.tensors.items()
+        if not name.startswith("optim.")
+    }
+    return Checkpoint(replace(checkpoint.manifest, optimizer=None), tensors)
+
+
+@click.command(context_settings=CONTEXT_SETTINGS)
+@click.argument("files", nargs=-1, required=True)
+@verbosity_options
+def main(files) -> None:
+    """Write trained prior FILES into the package as its builtin priors."""
+    for path in files:
+        checkpoint = read_checkpoint(path, ("prior",), needed_by="ship")
+        prior = load_builtin_prior(checkpoint, path)  # refuses what is not a trained prior
+        target = shipped_weights(prior.space)
+        data = checkpoint_to_bytes(shippable(checkpoint))
+        Output.prepare(str(target), binary=True, overwrite=True).write(data)
+        click.echo(f"{path} -> {target} ({len(data) / 2**20:.1f} MiB)", err=True)
+
+
+if __name__ == "__main__":
+    run(main)

@@ -1,0 +1,78 @@
+"""Which prior a `--prior` value means, and loading it.
+
+    (nothing)        the builtin prior of the stage's space (pixel for coarse, latent for refine)
+    builtin          the same, spelled out; builtin:pixel and builtin:latent pick one
+    PATH             a prior file (`prior` checkpoint) from the builtin recipes or personalize
+    diffusers:PATH   a diffusers pipeline folder or Hugging Face cache entry (issue 9)
+    onnx:PATH        a denoiser exported to ONNX (issue 9)
+
+The builtin priors' weights ship inside the package (m3d/priors/builtin/weights, safetensors in
+float16, written by m3d.priors.builtin.ship) and load in a fraction of a second.
+"""
+
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from m3d.errors import InputError
+
+SPACES = ("pixel", "latent")
+
+
+@dataclass(frozen=True)
+class PriorSpec:
+    """A parsed `--prior` value."""
+
+    backend: str  # builtin, file, diffusers, onnx
+    target: str  # the builtin's space, or the path
+
+    def describe(self) -> str:
+        return f"builtin:{self.target}" if self.backend == "builtin" else self.target
+
+
+def parse_prior(value: str | None, space: str) -> PriorSpec:
+    """The prior a `--prior` value names; `space` is what the stage needs by default."""
+    if value in (None, "", "builtin"):
+        return PriorSpec("builtin", space)
+    if value.startswith("builtin:"):
+        wanted = value.split(":", 1)[1]
+        if wanted not in SPACES:
+            raise InputError(
+                f"--prior {value}: no such builtin prior; use builtin:pixel or builtin:latent"
+            )
+        return PriorSpec("builtin", wanted)
+    for backend in ("diffusers", "onnx"):
+        if value.startswith(f"{backend}:"):
+            return PriorSpec(backend, value.split(":", 1)[1])
+    return PriorSpec("file", value)
+
+
+def shipped_weights(space: str) -> Path:
+    """The path of the builtin prior's weights inside the installed package."""
+    return Path(str(resources.files("m3d.priors.builtin") / "weights" / f"{space}.safetensors"))
+
+
+def load_prior(value: str | None, space: str, device: str = "cpu"):
+    """The prior `--prior value` names, on `device`; errors are InputError/CheckpointError."""
+    from m3d.cli.io import read_checkpoint
+    from m3d.priors.builtin.model import load_builtin_prior
+
+    spec = parse_prior(value, space)
+    if spec.backend in ("diffusers", "onnx"):
+        raise InputError(
+            f"--prior {value}: the {spec.backend} backend is not available in this version of "
+            "m3d; use the builtin priors (leave out --prior) or a prior file"
+        )
+    if spec.backend == "builtin":
+        path = shipped_weights(spec.target)
+        if not path.is_file():
+            raise InputError(
+                f"the builtin {spec.target} prior's weights are missing from this installation "
+                f"({path}); reinstall m3d, or pass --prior FILE"
+            )
+        source = spec.describe()
+    else:
+        path, source = spec.target, spec.target
+    checkpoint = read_checkpoint(str(path), ("prior",), needed_by="--prior")
+    prior = load_builtin_prior(checkpoint, source)
+    return prior.to(device), checkpoint

@@ -1,0 +1,97 @@
+"""The builtin priors shipped inside the package, and what `--prior` may name."""
+
+import json
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from m3d.errors import InputError
+from m3d.formats.container import read_header
+from m3d.priors.load import load_prior, parse_prior, shipped_weights
+
+
+def test_prior_values_name_builtin_priors_files_and_backends():
+    assert parse_prior(None, "pixel").describe() == "builtin:pixel"
+    assert parse_prior("builtin", "latent").describe() == "builtin:latent"
+    assert parse_prior("builtin:latent", "pixel").target == "latent"
+    assert parse_prior("my.prior", "pixel").backend == "file"
+    assert parse_prior("diffusers:/models/sd", "latent").backend == "diffusers"
+    with pytest.raises(InputError, match="use builtin:pixel or builtin:latent"):
+        parse_prior("builtin:huge", "pixel")
+
+
+def test_shipped_weights_are_small_float16_priors_without_optimizer_state():
+    sizes = 0
+    for space in ("pixel", "latent"):
+        path = shipped_weights(space)
+        sizes += path.stat().st_size
+        header = read_header(path.read_bytes(), str(path))
+        tensors = {k: v for k, v in header.items() if k != "__metadata__"}
+        assert all(v["dtype"] == "F16" for v in tensors.values())
+        assert not any(k.startswith("optim.") for k in tensors)
+    assert sizes <= 30 * 2**20, "all builtin priors together at most 30 MB"
+
+
+def test_shipped_priors_load_with_their_spaces_and_resolutions():
+    pixel, _ = load_prior(None, "pixel")
+    latent, checkpoint = load_prior(None, "latent")
+    assert (pixel.space, pixel.image_size) == ("pixel", 32)
+    assert (latent.space, latent.image_size, latent.latent_shape) == ("latent", 128, (4, 32, 32))
+    assert [r.stage for r in checkpoint.manifest.lineage] == ["train-vae", "train-latent"]
+
+
+def _psnr(a, b):
+    return float(10 * torch.log10(1 / F.mse_loss(a, b)))
+
+
+def test_shipped_vae_reconstructs_held_out_world_renders():
+    """Bound: the VAE must keep detail that its latent resolution alone cannot hold (it beats
+    shrinking the image to the latent's 32² and back by a clear margin), and reach 26 dB, where
+    the world's 3- to 7-pixel patterns stay visible (docs/builtin-priors.md)."""
+    from m3d.priors.builtin.data import split
+    from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+    from m3d.world.captions import all_descriptions
+    from m3d.world.render import render
+
+    latent, _ = load_prior(None, "latent")
+    generator = torch.Generator().manual_seed(0)
+    held = [d for d in all_descriptions() if split(d) == "heldout"][::40][:8]
+    images = torch.cat(
+        [
+            render(d, sample_cameras(2, COARSE_CAMERAS, generator), 128, generator).images
+            for d in held
+        ]
+    ).permute(0, 3, 1, 2)
+    with torch.no_grad():
+        decoded = latent.decode_latents(latent.encode_images(images))
+    shrunk = F.interpolate(
+        F.interpolate(images, size=32, mode="area"), size=128, mode="bilinear", align_corners=False
+    )
+    vae, baseline = _psnr(decoded, images), _psnr(shrunk, images)
+    assert vae >= 26.0 and vae >= baseline + 1.0, (vae, baseline)
+
+
+def test_prior_commands_default_to_the_builtin_pixel_prior(m3d, tmp_path):
+    info = m3d("prior", "info")
+    assert info.returncode == 0, info.stderr
+    report = json.loads(info.stdout)
+    assert (report["prior"], report["space"], report["resolution"]) == (
+        "builtin:pixel",
+        "pixel",
+        32,
+    )
+    latent = json.loads(m3d("prior", "info", "--prior", "builtin:latent").stdout)
+    assert (latent["space"], latent["resolution"]) == ("latent", 128)
+    args = ["prior", "sample", "a red cube, front view", "-n", "2", "--steps", "3"]
+    assert m3d(*args, "-o", str(tmp_path / "a.png")).returncode == 0
+    assert m3d(*args, "-o", str(tmp_path / "b.png")).returncode == 0
+    assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
+
+
+def test_unavailable_backends_are_refused_with_exit_code_2(m3d):
+    result = m3d("prior", "info", "--prior", "diffusers:/nowhere")
+    assert result.returncode == 2
+    assert "diffusers backend is not available" in result.stderr.decode()
+    missing = m3d("prior", "info", "--prior", "nowhere.prior")
+    assert missing.returncode == 2 and "nowhere.prior" in missing.stderr.decode()
