@@ -18,14 +18,16 @@ from m3d.priors.builtin.vae import VAE, VAEConfig
 from m3d.priors.protocol import Prior
 from m3d.priors.sds import SDSConfig, sds
 
-TINY_VAE = VAEConfig(widths=(8, 16, 16), latent_channels=4)
+TINY_VAE = VAEConfig(width=16, blocks=1, latent_channels=4)
 TINY = LatentConfig(
     image_size=32,
     widths=(16, 32, 64),
     text_width=32,
     text_layers=1,
     heads=2,
-    vae_widths=TINY_VAE.widths,
+    vae_width=TINY_VAE.width,
+    vae_blocks=TINY_VAE.blocks,
+    latent_channels=TINY_VAE.latent_channels,
     latent_scale=0.5,
 )
 

@@ -96,15 +96,17 @@ class LatentConfig:
     """Attention heads."""
     steps: int = 1000
     """Diffusion timesteps of the (linear) noise schedule."""
-    vae_widths: tuple[int, int, int] = VAEConfig.widths
-    """Channels of the VAE at full, half and quarter resolution."""
+    vae_width: int = VAEConfig.width
+    """Channels of the VAE's convolutions."""
+    vae_blocks: int = VAEConfig.blocks
+    """Residual blocks of the VAE's encoder and decoder."""
     latent_channels: int = VAEConfig.latent_channels
     """Channels of the latent image."""
     latent_scale: float = 1.0
     """Scale of the VAE's latents (one over their standard deviation on training renders)."""
 
     def vae(self) -> VAEConfig:
-        return VAEConfig(self.vae_widths, self.latent_channels, self.latent_scale)
+        return VAEConfig(self.vae_width, self.vae_blocks, self.latent_channels, self.latent_scale)
 
     def unet(self) -> UNetConfig:
         return UNetConfig(

@@ -10,14 +10,14 @@ from the seed alone, so a run resumed from its checkpoint reaches exactly the we
 uninterrupted run. m3d.priors.builtin.train is the command line around these.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import Tensor
 
 from m3d.priors.builtin.data import PRIOR_SHADINGS, rendered_pool, training_batch
 from m3d.priors.builtin.model import BuiltinLatentPrior, BuiltinPixelPrior, LatentConfig
-from m3d.priors.builtin.vae import VAE, VAEConfig, vae_loss
+from m3d.priors.builtin.vae import VAE, vae_loss
 from m3d.priors.protocol import denoising_loss, noise_prediction_loss
 from m3d.world.render import SHADINGS
 
@@ -42,7 +42,7 @@ class TrainConfig:
 class VAETrainConfig:
     """How the builtin latent prior's autoencoder is trained."""
 
-    steps: int = 3000
+    steps: int = 4000
     """Optimizer steps."""
     batch: int = 32
     """Crops per batch."""
@@ -54,7 +54,7 @@ class VAETrainConfig:
     """Views per pool scene."""
     size: int = 128
     """Resolution of the pool's renders."""
-    lr: float = 1e-3
+    lr: float = 5e-4
     """Adam learning rate."""
     kl_weight: float = 1e-6
     """Weight of the KL term (small: the latents only need to be smooth, not Gaussian)."""
@@ -108,18 +108,17 @@ class VAERecipe:
         self.pool = rendered_pool(cfg.scenes, cfg.views, cfg.size, cfg.seed, SHADINGS, progress)
 
     def config(self) -> dict:
-        return {
-            "vae": VAEConfig(
-                self.vae.config.widths, self.vae.config.latent_channels, self.latent_scale()
-            )
-        }
+        return {"vae": replace(self.vae.config, latent_scale=self.latent_scale())}
 
     def loss(self, step: int) -> tuple[Tensor, dict]:
         cfg = self.cfg
         generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         count, size = len(self.pool.prompts), cfg.size
         indices = torch.randint(0, count, (cfg.batch,), generator=generator)
-        corner = torch.randint(0, size - cfg.crop + 1, (cfg.batch, 2), generator=generator)
+        margin = min(size // 8, (size - cfg.crop) // 2)  # crops near the centre show the object
+        corner = torch.randint(
+            margin, size - cfg.crop - margin + 1, (cfg.batch, 2), generator=generator
+        )
         images = self.pool.batch(indices)
         crops = torch.stack(
             [
@@ -176,7 +175,10 @@ def latent_prior_from_vae(vae: VAE) -> BuiltinLatentPrior:
     c = vae.config
     prior = BuiltinLatentPrior(
         LatentConfig(
-            vae_widths=c.widths, latent_channels=c.latent_channels, latent_scale=c.latent_scale
+            vae_width=c.width,
+            vae_blocks=c.blocks,
+            latent_channels=c.latent_channels,
+            latent_scale=c.latent_scale,
         )
     )
     prior.vae.load_state_dict(vae.state_dict())

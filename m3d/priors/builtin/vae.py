@@ -1,6 +1,6 @@
 """The builtin latent prior's autoencoder: a small convolutional VAE with 4x downsampling.
 
-Images in [-1, 1] become latents of `latent_channels` x H/4 x W/4 (128² renders: 4 x 32 x 32),
+Images in [-1, 1] become latents of `latent_channels` x H/4 x W/4 (128² renders: 8 x 32 x 32),
 the way Stable Diffusion's VAE turns 512² images into 64² latents (8x there; 4x here, so that the
 world's patterns, a few pixels per period at 128², survive). The encoder is differentiated by
 score distillation, so it is kept small; latents are scaled by `latent_scale` (one over their
@@ -20,44 +20,45 @@ from torch import Tensor, nn
 class VAEConfig:
     """Shape of the autoencoder (stored in a prior file to rebuild it)."""
 
-    widths: tuple[int, int, int] = (16, 32, 64)
-    """Channels at full, half and quarter resolution."""
-    latent_channels: int = 4
+    width: int = 96
+    """Channels of the convolutions, all at a quarter of the image resolution."""
+    blocks: int = 2
+    """Residual blocks in the encoder and in the decoder."""
+    latent_channels: int = 8
     """Channels of the latent image."""
     latent_scale: float = 1.0
     """Factor applied to the encoder's mean so that latents have unit variance."""
 
 
 class VAE(nn.Module):
-    """encode: image -> (mean, log-variance); decode: latent -> image."""
+    """encode: image -> (mean, log-variance); decode: latent -> image.
+
+    Both halves work at a quarter of the image's resolution: the encoder folds each 4 x 4 block
+    of pixels into 48 channels (pixel unshuffle) before its convolutions, the decoder unfolds
+    48 channels back into pixels at the end, so the network is cheap enough to differentiate at
+    every score-distillation step. Eight latent channels per block keep the world's 3- to
+    7-pixel patterns, which four (Stable Diffusion's count, at 8x) lose.
+    """
 
     def __init__(self, config: VAEConfig = VAEConfig()) -> None:
         super().__init__()
-        w1, w2, w3 = config.widths
-        c = config.latent_channels
+        w, c = config.width, config.latent_channels
         self.config = config
         self.encoder = nn.Sequential(
-            nn.Conv2d(3, w1, 3, padding=1),
-            Residual(w1),
-            nn.Conv2d(w1, w2, 3, 2, 1),
-            Residual(w2),
-            nn.Conv2d(w2, w3, 3, 2, 1),
-            Residual(w3),
-            nn.GroupNorm(8, w3),
+            nn.PixelUnshuffle(4),
+            nn.Conv2d(48, w, 3, padding=1),
+            *[Residual(w) for _ in range(config.blocks)],
+            nn.GroupNorm(8, w),
             nn.SiLU(),
-            nn.Conv2d(w3, 2 * c, 3, padding=1),
+            nn.Conv2d(w, 2 * c, 3, padding=1),
         )
         self.decoder = nn.Sequential(
-            nn.Conv2d(c, w3, 3, padding=1),
-            Residual(w3),
-            Residual(w3),
-            Upsample(w3, w2),
-            Residual(w2),
-            Upsample(w2, w1),
-            Residual(w1),
-            nn.GroupNorm(8, w1),
+            nn.Conv2d(c, w, 3, padding=1),
+            *[Residual(w) for _ in range(config.blocks)],
+            nn.GroupNorm(8, w),
             nn.SiLU(),
-            nn.Conv2d(w1, 3, 3, padding=1),
+            nn.Conv2d(w, 48, 3, padding=1),
+            nn.PixelShuffle(4),
         )
 
     def encode(
@@ -86,15 +87,6 @@ class Residual(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return x + self.body(x)
-
-
-class Upsample(nn.Module):
-    def __init__(self, inputs: int, outputs: int) -> None:
-        super().__init__()
-        self.conv = nn.Conv2d(inputs, outputs, 3, padding=1)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.conv(F.interpolate(x, scale_factor=2.0, mode="nearest"))
 
 
 def vae_loss(
