@@ -4,6 +4,7 @@ import click
 
 from m3d import __version__
 from m3d.cli.cameras import cameras
+from m3d.cli.coarse import coarse
 from m3d.cli.common import CONTEXT_SETTINGS, Settings, device_option, run, verbosity_options
 from m3d.cli.eval import eval_command
 from m3d.cli.info import info
@@ -24,6 +25,7 @@ def cli(ctx: click.Context) -> None:
 
     \b
     Examples:
+      m3d coarse "a red cube" -o cube.field.m3d
       m3d info cube.field.m3d
       m3d cameras --stage refine -n 4 --seed 1
       m3d eval cube.glb --prompt "a red cube"
@@ -31,6 +33,7 @@ def cli(ctx: click.Context) -> None:
     ctx.ensure_object(Settings).command = ctx.invoked_subcommand or ""
 
 
+cli.add_command(coarse)
 cli.add_command(info)
 cli.add_command(cameras)
 cli.add_command(eval_command)

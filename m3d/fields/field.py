@@ -84,12 +84,12 @@ def direction_features(directions: Float[Tensor, "N 3"]) -> Float[Tensor, "N Db"
     return torch.cat(parts, -1)
 
 
-class Background(nn.Module):
+class Background(MLP):
     """Environment map: colour of a ray direction (an MLP of 16 hidden units)."""
 
     def __init__(self, hidden: int = 16) -> None:
-        super().__init__()
-        self.mlp = MLP(3 * (1 + 2 * DIRECTION_FREQUENCIES), hidden, 3)
+        super().__init__(3 * (1 + 2 * DIRECTION_FREQUENCIES), hidden, 3)
 
     def forward(self, directions: Float[Tensor, "N 3"]) -> Float[Tensor, "N 3"]:
-        return torch.sigmoid(self.mlp(direction_features(F.normalize(directions, dim=-1))))
+        features = direction_features(F.normalize(directions, dim=-1))
+        return torch.sigmoid(super().forward(features))

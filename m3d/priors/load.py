@@ -52,6 +52,18 @@ def shipped_weights(space: str) -> Path:
     return Path(str(resources.files("m3d.priors.builtin") / "weights" / f"{space}.safetensors"))
 
 
+def prior_ref(value: str | None, space: str):
+    """What a checkpoint records of the prior it was made with: its id and weights' hash."""
+    import hashlib
+
+    from m3d.formats.manifest import PriorRef
+
+    spec = parse_prior(value, space)
+    path = shipped_weights(spec.target) if spec.backend == "builtin" else Path(spec.target)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+    return PriorRef(spec.describe(), digest)
+
+
 def load_prior(value: str | None, space: str, device: str = "cpu"):
     """The prior `--prior value` names, on `device`; errors are InputError/CheckpointError."""
     from m3d.cli.io import read_checkpoint

@@ -55,6 +55,10 @@ class Cameras:
     def to(self, device: torch.device | str) -> "Cameras":
         return Cameras(*(getattr(self, name).to(device) for name in self.__dataclass_fields__))
 
+    def __getitem__(self, index: slice) -> "Cameras":
+        """The cameras of a slice of the batch."""
+        return Cameras(*(getattr(self, name)[index] for name in self.__dataclass_fields__))
+
     @property
     def position(self) -> Float[Tensor, "B 3"]:
         return self.distance[:, None] * _direction(self.elevation, self.azimuth)

@@ -77,6 +77,10 @@ class CoarseConfig(CameraDistribution):
     """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
     opacity_weight: float = 1e-3
     """Weight of the opacity (sparsity) regularizer (not given by the paper)."""
+    albedo_warmup: float = 0.2
+    """Fraction of the iterations rendered albedo-only before shading starts."""
+    textureless_prob: float = 0.5
+    """After the warm-up, chance that a view is rendered textureless (else soft-shaded)."""
 
 
 @dataclass(frozen=True)
@@ -185,6 +189,7 @@ PRESETS: dict[str, Presets] = {
             hash_features=2,
             hash_max_resolution=256,
             occupancy_resolution=64,
+            occupancy_update_every=5,
             samples_per_ray=128,
         ),
         # cpu: provisional until extract/refine are measured (issue 7).
