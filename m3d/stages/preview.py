@@ -13,9 +13,8 @@ from m3d.render.cameras import orbit_cameras
 @torch.no_grad()
 def field_turntable(run, path: Path, views: int = 8, size: int = 96) -> None:
     """Write a PNG: the field's shaded views on top, textureless views below."""
-    from m3d.render.volume import render_volume
-
     from m3d.geometry.occupancy import OccupancyGrid
+    from m3d.render.volume import render_volume
 
     cfg = run.cfg
     device = next(run.geometry.parameters()).device
