@@ -33,15 +33,17 @@ from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 def eval_command(input_path: str, prompt: str, resolution: int, samples: int, seed: int) -> None:
     """Compare INPUT with the ground truth of a builtin-world caption; print JSON scores.
 
-    INPUT is a mesh file (.glb, .gltf, .obj, .ply, .off, .stl) in m3d's world frame (glTF's +Y up
-    is converted back). Keys: iou (voxel IoU; best over turns about the up axis for objects
-    without a front), chamfer (world units), color_error (mean CIEDE2000 of the albedo; null for
-    a mesh without colours), pattern_score (balanced accuracy of pattern against base colour;
-    patterned captions only), front_score (feature on the right side and not mirrored; objects
-    with a front only). See docs/world.md.
+    INPUT is a field checkpoint (its surface at the extract stage's automatic density
+    threshold, coloured by its albedo field) or a mesh file (.glb, .gltf, .obj, .ply, .off,
+    .stl) in m3d's world frame (glTF's +Y up is converted back). Keys: iou (voxel IoU; best
+    over turns about the up axis for objects without a front), chamfer (world units),
+    color_error (mean CIEDE2000 of the albedo; null for a mesh without colours), pattern_score
+    (balanced accuracy of pattern against base colour; patterned captions only), front_score
+    (feature on the right side and not mirrored; objects with a front only). See docs/world.md.
 
     \b
     Examples:
+      m3d eval cube.field.m3d --prompt "a red cube"
       m3d eval cube.glb --prompt "a red cube"
       m3d eval mug.ply --prompt "a mug with a red handle" | jq .front_score
     """
@@ -52,8 +54,7 @@ def eval_command(input_path: str, prompt: str, resolution: int, samples: int, se
     from m3d.world.evaluate import evaluate
 
     description = parse(prompt)
-    _refuse_checkpoints(input_path)
-    mesh = load_mesh(input_path)
+    mesh = _checkpoint_surface(input_path) or load_mesh(input_path)
     scores = evaluate(mesh, description, resolution=resolution, samples=samples, seed=seed)
     report = {
         "input": input_path,
@@ -65,8 +66,8 @@ def eval_command(input_path: str, prompt: str, resolution: int, samples: int, se
     click.echo(json.dumps(report, indent=2, sort_keys=True))
 
 
-def _refuse_checkpoints(path: str) -> None:
-    """Say plainly that checkpoints are not evaluable yet, rather than 'not a mesh file'."""
+def _checkpoint_surface(path: str):
+    """The surface of a field checkpoint, with its albedo field; None for other files."""
     from pathlib import Path
 
     from m3d.errors import CheckpointError, InputError
@@ -74,12 +75,17 @@ def _refuse_checkpoints(path: str) -> None:
     from m3d.formats.meshes import MESH_SUFFIXES
 
     if Path(path).suffix.lower() in MESH_SUFFIXES:
-        return
+        return None
     try:
         manifest, _ = read_manifest(Path(path).read_bytes(), path)
     except (OSError, CheckpointError):
-        return  # not a checkpoint: load_mesh says what it is not
-    raise InputError(
-        f"{path}: is a {manifest.kind} checkpoint; m3d eval scores mesh files so far "
-        "(field and dmtet checkpoints become evaluable with the coarse and extract stages)"
-    )
+        return None  # not a checkpoint: load_mesh says what it is not
+    if manifest.kind != "field":
+        raise InputError(
+            f"{path}: is a {manifest.kind} checkpoint; m3d eval scores field checkpoints and "
+            "mesh files so far (dmtet checkpoints with the extract stage)"
+        )
+    from m3d.cli.io import read_checkpoint
+    from m3d.stages.field_mesh import field_surface_mesh
+
+    return field_surface_mesh(read_checkpoint(path, ("field",)), path)

@@ -5,7 +5,8 @@ vertex, at the zero of the SDF interpolated linearly along the edge, so vertex p
 differentiable in both the SDF values and the (deformed) grid positions. A tetrahedron with one
 vertex apart from the others gives a triangle, one with two and two a quad (two triangles).
 Each triangle is oriented afterwards so that its normal points from the inside end of one of its
-edges to the outside end: the surface is consistently oriented, outward.
+edges to the outside end (judged on the edges' midpoints): the surface is consistently oriented,
+outward.
 """
 
 from dataclasses import dataclass
@@ -51,6 +52,9 @@ def marching_tets(
     positions: Float[Tensor, "N 3"], sdf: Float[Tensor, " N"], tets: Int[Tensor, "T 4"]
 ) -> Surface:
     """The surface where `sdf` (per grid vertex, negative inside) crosses zero."""
+    # A value of exactly zero counts as just outside, so no surface vertex sits on a grid vertex
+    # (several edges would put coincident vertices there and tear the mesh).
+    sdf = torch.where(sdf == 0, torch.full_like(sdf, 1e-12), sdf)
     inside = sdf < 0
     bits = (inside[tets].long() * torch.tensor([1, 2, 4, 8], device=sdf.device)).sum(-1)
     active = (bits > 0) & (bits < 15)
@@ -75,7 +79,10 @@ def marching_tets(
     first = pairs[tet_of, local[:, 0]]  # (F, 2): the grid edge of each face's first vertex
     inner = torch.where(inside[first[:, 0]], first[:, 0], first[:, 1])
     outer = torch.where(inside[first[:, 0]], first[:, 1], first[:, 0])
-    p = vertices.detach()[faces]
+    # Orientation from the grid edges' midpoints, which never coincide (interpolated vertices
+    # can, where the SDF is nearly zero at a grid vertex), and lie on the same edges.
+    midpoints = (positions.detach()[a] + positions.detach()[b]) / 2
+    p = midpoints[faces]
     normal = torch.linalg.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     flip = (normal * (positions.detach()[outer] - positions.detach()[inner])).sum(-1) < 0
     faces = torch.where(flip[:, None], faces[:, [0, 2, 1]], faces)

@@ -37,6 +37,7 @@ class SurfaceMesh:
     faces: Int[Tensor, "F 3"]
     vertex_colors: Float[Tensor, "V 3"] | None = None
     albedo: Callable[[Tensor], Tensor] | None = None
+    single_surface: bool = False  # one level set (an extracted isosurface): no inner faces
 
 
 @dataclass(frozen=True)
@@ -82,7 +83,11 @@ def evaluate(
     if albedo is not None and angle:  # the field is queried in the mesh's own frame
         albedo = lambda points: predicted.albedo(_rotate(points, -angle))  # noqa: E731
     posed = SurfaceMesh(
-        _rotate(predicted.vertices, angle), predicted.faces, predicted.vertex_colors, albedo
+        _rotate(predicted.vertices, angle),
+        predicted.faces,
+        predicted.vertex_colors,
+        albedo,
+        predicted.single_surface,
     )
     # 2. Surface samples of both; nearest ground-truth sample of each predicted one.
     generator = torch.Generator().manual_seed(seed)
@@ -173,6 +178,8 @@ def _sample_faces(mesh: SurfaceMesh, n: int, generator: torch.Generator) -> tupl
     t = tri[face]
     points = t[:, 0] + u[:, None] * (t[:, 1] - t[:, 0]) + v[:, None] * (t[:, 2] - t[:, 0])
     normal = torch.linalg.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    if mesh.single_surface:
+        return points.float(), face
     outside = points + 1e-3 * normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-30)
     visible = winding_number(outside.float(), mesh.vertices, mesh.faces) < 0.5
     return points[visible].float(), face[visible]

@@ -69,7 +69,7 @@ def winding_number(
     points: Float[Tensor, "N 3"],
     vertices: Float[Tensor, "V 3"],
     faces: Int[Tensor, "F 3"],
-    chunk: int = 2048,
+    budget: int = 2**22,
 ) -> Float[Tensor, " N"]:
     """Generalized winding number of each point (1 inside a closed part, 0 outside; overlaps add).
 
@@ -77,6 +77,7 @@ def winding_number(
     Strackee's formula).
     """
     tri = vertices.double()[faces.long()]  # (F, 3, 3)
+    chunk = max(1, budget // max(1, len(faces)))  # points x faces per step stays bounded
     out = []
     for start in range(0, len(points), chunk):
         d = tri[None] - points[start : start + chunk].double()[:, None, None, :]  # (n, F, 3, 3)

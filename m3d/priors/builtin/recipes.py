@@ -70,7 +70,7 @@ class LatentTrainConfig:
     """Optimizer steps."""
     batch: int = 16
     """Images per batch."""
-    scenes: int = 1024
+    scenes: int = 640
     """Scenes in the pool of 128² renders (lit: diffuse or soft)."""
     views: int = 4
     """Views per pool scene."""

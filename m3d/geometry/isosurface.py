@@ -1,0 +1,90 @@
+"""The surface of a density field: where it crosses a threshold, on a tight tetrahedral grid.
+
+A first pass over the whole bounding cube at a low resolution finds the box that holds the
+density above the threshold; the second pass extracts the surface on a grid fitted to that box
+(padded by two cells), so the resolution is spent on the object. The automatic threshold is 10
+(threestudio's known-good iso-level for Magic3D's coarse density) when that gives a surface; a
+field whose density never reaches it, or exceeds it everywhere, falls back to half its peak
+density, and a field with no density at all is an error that suggests --threshold.
+"""
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from m3d.errors import InputError
+from m3d.geometry.marching_tets import Surface, marching_tets
+from m3d.geometry.tetgrid import tet_grid
+
+log = logging.getLogger("m3d")
+AUTO_THRESHOLD = 10.0
+
+
+@dataclass(frozen=True)
+class Isosurface:
+    surface: Surface
+    threshold: float
+    box: tuple[Tensor, Tensor]  # low and high corners of the grid used
+
+
+@torch.no_grad()
+def _densities(density: Callable[[Tensor], Tensor], points: Tensor, chunk: int = 2**17) -> Tensor:
+    return torch.cat([density(p).float().cpu() for p in points.split(chunk)])
+
+
+def density_isosurface(
+    density: Callable[[Tensor], Tensor],
+    radius: float,
+    threshold: float | str = "auto",
+    resolution: int = 64,
+    scout: int = 32,
+) -> Isosurface:
+    """The surface `density = threshold` of a field inside the cube [−radius, radius]³."""
+    grid = tet_grid(scout)
+    values = _densities(density, grid.vertices * radius)
+    level = _choose(values, threshold)
+    inside = values > level
+    points = grid.vertices[inside] * radius
+    cell = 2 * radius / scout
+    low = (points.min(0).values - 2 * cell).clamp_min(-radius)
+    high = (points.max(0).values + 2 * cell).clamp_max(radius)
+    fine = tet_grid(resolution)
+    positions = low + (fine.vertices + 1) / 2 * (high - low)
+    values = _densities(density, positions)
+    surface = marching_tets(positions, level - values, fine.tets)  # negative inside
+    if len(surface.faces) == 0:
+        raise InputError(
+            f"the field gives no surface at density {level:g}; pass --threshold with a lower value"
+        )
+    return Isosurface(surface, level, (low, high))
+
+
+def _choose(values: Tensor, threshold: float | str) -> float:
+    peak, floor = float(values.max()), float(values.min())
+    if threshold != "auto":
+        level = float(threshold)
+        if not floor < level < peak:
+            raise InputError(
+                f"--threshold {level:g}: the field's density spans {floor:.3g} to {peak:.3g}, "
+                "so that level gives an empty or all-full mesh; choose a value inside it or auto"
+            )
+        return level
+    if floor < AUTO_THRESHOLD < peak:
+        return AUTO_THRESHOLD
+    if peak <= 1e-3:
+        raise InputError(
+            f"the field is empty (peak density {peak:.3g}); nothing to extract. Train it longer, "
+            "or pass --threshold"
+        )
+    level = floor + 0.5 * (peak - floor)
+    log.warning(
+        "density never crosses %g (range %.3g to %.3g); using %.3g (pass --threshold to choose)",
+        AUTO_THRESHOLD,
+        floor,
+        peak,
+        level,
+    )
+    return level
