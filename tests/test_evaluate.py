@@ -186,18 +186,16 @@ def test_eval_command_errors(args, message, tmp_path, m3d):
     assert len(result.stderr.decode().splitlines()) == 1
 
 
-def test_eval_command_says_checkpoints_are_not_evaluable_yet(tmp_path, m3d):
+def test_eval_command_refuses_checkpoints_it_cannot_score_yet(tmp_path, m3d):
     from builders import tiny_checkpoint
 
     from m3d.formats.checkpoint import checkpoint_to_bytes
 
-    path = tmp_path / "cube.field.m3d"
-    path.write_bytes(checkpoint_to_bytes(tiny_checkpoint("field")))
+    path = tmp_path / "cube.mesh.m3d"
+    path.write_bytes(checkpoint_to_bytes(tiny_checkpoint("dmtet")))
     result = m3d("eval", str(path), "--prompt", "a red cube")
-    assert (
-        result.returncode == 2
-        and "is a field checkpoint; m3d eval scores mesh files so far" in result.stderr.decode()
-    )
+    assert result.returncode == 2
+    assert "is a dmtet checkpoint; m3d eval scores field checkpoints" in result.stderr.decode()
 
 
 def test_eval_command_reads_textured_gltf(tmp_path, m3d):

@@ -113,8 +113,12 @@ def coarse(
         ref = prior_ref(prior_value, "pixel")
         run = stage.start_run(prompt, cfg, seed, ref, str(device), negative_prompt)
 
+    from dataclasses import replace
+
     def save(current) -> None:
+        nonlocal output
         output.write(checkpoint_to_bytes(current.checkpoint(with_optimizer=True)))
+        output = replace(output, overwrite=True)  # the run's own file from now on
 
     with command_progress("coarse") as progress:
         try:
