@@ -22,19 +22,18 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest
 
-# The most complete real job m3d can do until the stages land: render builtin-world scenes with
-# the rasterizer (what the builtin priors train on), sample the cameras of both stages and the
-# preview orbit as a stage would see them, and show their view labels.
+# The main job as far as the stages exist: `m3d coarse` on the builtin pixel prior (with a
+# turntable preview) and its score against the builtin world's ground truth, plus what the
+# builtin priors believe and the world they learned from. Refine and export join with issues 7-8.
 demo: $(STAMP)
 	mkdir -p demo
+	$(BIN)/m3d coarse "a red cube" --seed 0 --preview demo -o demo/cube.field.m3d --overwrite
+	$(BIN)/m3d eval demo/cube.field.m3d --prompt "a red cube" | tee demo/cube.eval.json
+	$(BIN)/m3d prior sample "a red cube, front view" -n 8 -o demo/pixel-prior.png --overwrite
+	$(BIN)/m3d prior sample "a red cube with white stripes, front view" --prior builtin:latent \
+	  -n 4 -o demo/latent-prior.png --overwrite
 	$(BIN)/python -m m3d.world.gallery demo/world-renders.png
-	$(BIN)/m3d cameras --stage coarse -n 16 --seed 0 -o demo/coarse-cameras.jsonl --overwrite
-	$(BIN)/m3d cameras --stage refine -n 16 --seed 0 -o demo/refine-cameras.jsonl --overwrite
-	$(BIN)/m3d cameras --orbit -n 8 -o demo/orbit-cameras.jsonl --overwrite
-	$(BIN)/python -c 'import json, collections; \
-	  [print(f, dict(collections.Counter(json.loads(l)["view"] for l in open(f)))) \
-	   for f in ("demo/coarse-cameras.jsonl", "demo/refine-cameras.jsonl", "demo/orbit-cameras.jsonl")]'
-	@echo "demo: wrote demo/world-renders.png and demo/*-cameras.jsonl"
+	@echo "demo: wrote demo/cube.field.m3d, demo/coarse.png (turntable), demo/cube.eval.json, demo/*-prior.png"
 
 lint: $(STAMP)
 	$(BIN)/ruff check m3d tests bench
