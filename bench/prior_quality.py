@@ -29,23 +29,29 @@ def main() -> None:
     parser.add_argument("--captions", type=int, default=10)
     parser.add_argument("--samples", type=int, default=2)
     parser.add_argument("--steps", type=int, default=50, help="DDIM steps per sample")
+    parser.add_argument("--guidance-scale", type=float, default=3.0)
     args = parser.parse_args()
     prior, _ = load_prior(args.prior, "pixel")
+    g = args.guidance_scale
     primitives = [d for d in all_descriptions() if d.object in PRIMITIVES]
     for name in ("heldout", "train"):
         plain = [d for d in primitives if split(d) == name and d.pattern == "plain"]
         chosen = random.Random(0).sample(plain, min(args.captions, len(plain)))
-        result = measure(prior, chosen, args.samples, steps=args.steps)
-        emit(bench="prior_quality", prior=args.prior, split=name, captions=len(chosen), **result)
+        result = measure(prior, chosen, args.samples, steps=args.steps, guidance_scale=g)
+        emit(bench="prior_quality", prior=args.prior, split=name, captions=len(chosen),
+             guidance_scale=g, **result)  # fmt: skip
         if prior.space == "latent":
             patterned = [d for d in primitives if split(d) == name and d.pattern != "plain"]
             chosen = random.Random(1).sample(patterned, min(args.captions, len(patterned)))
-            result = measure_patterns(prior, chosen, args.samples, steps=args.steps)
+            result = measure_patterns(
+                prior, chosen, args.samples, steps=args.steps, guidance_scale=g
+            )
             emit(
                 bench="prior_patterns",
                 prior=args.prior,
                 split=name,
                 captions=len(chosen),
+                guidance_scale=g,
                 **result,
             )
 

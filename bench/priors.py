@@ -1,4 +1,7 @@
-"""One SDS step of candidate builtin pixel priors on this CPU (goal: at most ~60 ms).
+"""One SDS step of candidate builtin pixel priors, and of the latent prior, on this CPU.
+
+Goal for the pixel prior (issue 5): at most ~60 ms. The latent prior's step (refine, 128²)
+also differentiates the VAE's encoder; its baseline is likewise the denoiser's forward pass.
 
 An SDS step here is what the coarse stage pays per view: encode the prompt pair, run the
 denoiser on the guided pair (batch 2), form the gradient. Baseline in the same run: the
@@ -16,16 +19,22 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from common import emit, median_seconds  # noqa: E402
 
-from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior  # noqa: E402
+from m3d.priors.builtin.model import (  # noqa: E402
+    BuiltinConfig,
+    BuiltinLatentPrior,
+    BuiltinPixelPrior,
+    LatentConfig,
+)
 from m3d.priors.sds import SDSConfig, sds  # noqa: E402
 
 CANDIDATES = [(32, (32, 64, 128)), (32, (64, 128, 256)), (64, (32, 64, 128)), (64, (48, 96, 192))]
 
 
-def measure(size: int, widths: tuple[int, int, int], repeats: int) -> dict:
-    prior = BuiltinPixelPrior(BuiltinConfig(image_size=size, widths=widths))
+def measure(prior, repeats: int) -> dict:
     for module in prior.modules().values():
         module.eval().requires_grad_(False)
+    size = prior.image_size
+    shape = prior.latent_shape if prior.space == "latent" else (3, size, size)
     view = torch.rand(1, 3, size, size, requires_grad=True)
     generator = torch.Generator().manual_seed(0)
     text = prior.encode_prompts(["a red cube"], [""]).cond.repeat(2, 1, 1)
@@ -35,7 +44,7 @@ def measure(size: int, widths: tuple[int, int, int], repeats: int) -> dict:
 
     def forward():
         with torch.no_grad():
-            prior.predict_noise(torch.randn(2, 3, size, size), torch.tensor([500, 500]), text)
+            prior.predict_noise(torch.randn(2, *shape), torch.tensor([500, 500]), text)
 
     seconds, baseline = median_seconds(step, repeats), median_seconds(forward, repeats)
     parameters = sum(p.numel() for m in prior.modules().values() for p in m.parameters())
@@ -53,8 +62,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=9)
     repeats = parser.parse_args().repeats
     for size, widths in CANDIDATES:
-        result = measure(size, widths, repeats)
+        result = measure(BuiltinPixelPrior(BuiltinConfig(image_size=size, widths=widths)), repeats)
         emit(bench="sds_step", image_size=size, widths=list(widths), repeats=repeats, **result)
+    latent = LatentConfig()
+    result = measure(BuiltinLatentPrior(latent), repeats)
+    emit(bench="sds_step", space="latent", image_size=latent.image_size,
+         widths=list(latent.widths), repeats=repeats, **result)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -133,7 +133,12 @@ def _silhouettes(name: str, view: str, size: int) -> Tensor:
 
 
 def measure(
-    prior, descriptions: list[Description], samples: int, seed: int = 0, steps: int = 50
+    prior,
+    descriptions: list[Description],
+    samples: int,
+    seed: int = 0,
+    steps: int = 50,
+    guidance_scale: float = 3.0,
 ) -> dict:
     """Shares of samples with the right colour and with silhouette IoU >= 0.5 (captions x views)."""
     from m3d.priors.sample import sample
@@ -144,7 +149,8 @@ def measure(
     for description in descriptions:
         for view in VIEWS:
             prompts = [with_view(caption(description), view)] * samples
-            for image in sample(prior, prompts, generator, steps=steps).permute(0, 2, 3, 1):
+            images = sample(prior, prompts, generator, steps=steps, guidance_scale=guidance_scale)
+            for image in images.permute(0, 2, 3, 1):
                 quality = judge(image, description, view)
                 right += quality.color_right
                 matched += quality.silhouette_iou >= 0.5
@@ -153,7 +159,12 @@ def measure(
 
 
 def measure_patterns(
-    prior, descriptions: list[Description], samples: int, seed: int = 0, steps: int = 50
+    prior,
+    descriptions: list[Description],
+    samples: int,
+    seed: int = 0,
+    steps: int = 50,
+    guidance_scale: float = 3.0,
 ) -> dict:
     """Share of samples of patterned captions (every view) that show their pattern."""
     from m3d.priors.sample import sample
@@ -164,7 +175,8 @@ def measure_patterns(
     for description in descriptions:
         for view in VIEWS:
             prompts = [with_view(caption(description), view)] * samples
-            for image in sample(prior, prompts, generator, steps=steps).permute(0, 2, 3, 1):
+            images = sample(prior, prompts, generator, steps=steps, guidance_scale=guidance_scale)
+            for image in images.permute(0, 2, 3, 1):
                 shown += judge_pattern(image, description).shown
                 count += 1
     return {"samples": count, "pattern_shown": shown / count}
