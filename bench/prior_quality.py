@@ -17,7 +17,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import emit  # noqa: E402
 
 from m3d.priors.builtin.data import split  # noqa: E402
-from m3d.priors.builtin.quality import measure, measure_patterns  # noqa: E402
+from m3d.priors.builtin.quality import (  # noqa: E402
+    mean_denoising_loss,
+    measure,
+    measure_patterns,
+)
 from m3d.priors.load import load_prior  # noqa: E402
 from m3d.world.captions import all_descriptions  # noqa: E402
 from m3d.world.objects import PRIMITIVES  # noqa: E402
@@ -35,6 +39,9 @@ def main() -> None:
     g = args.guidance_scale
     primitives = [d for d in all_descriptions() if d.object in PRIMITIVES]
     for name in ("heldout", "train"):
+        every = [d for d in all_descriptions() if split(d) == name]
+        loss = mean_denoising_loss(prior, random.Random(2).sample(every, 32))
+        emit(bench="prior_loss", prior=args.prior, split=name, captions=32, loss=loss)
         plain = [d for d in primitives if split(d) == name and d.pattern == "plain"]
         chosen = random.Random(0).sample(plain, min(args.captions, len(plain)))
         result = measure(prior, chosen, args.samples, steps=args.steps, guidance_scale=g)

@@ -180,3 +180,22 @@ def measure_patterns(
                 shown += judge_pattern(image, description).shown
                 count += 1
     return {"samples": count, "pattern_shown": shown / count}
+
+
+@torch.no_grad()
+def mean_denoising_loss(prior, descriptions: list[Description], views: int = 4, seed: int = 0):
+    """The training objective on fixed renders of `descriptions` (lit, coarse-stage cameras),
+    averaged with fixed timesteps and noise: a loss comparable across runs and splits."""
+    from m3d.priors.builtin.data import PRIOR_SHADINGS
+    from m3d.priors.protocol import denoising_loss
+    from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+
+    generator = torch.Generator().manual_seed(seed)
+    losses = []
+    for description in descriptions:
+        cameras = sample_cameras(views, COARSE_CAMERAS, generator)
+        shading = PRIOR_SHADINGS[len(losses) % len(PRIOR_SHADINGS)]
+        result = render(description, cameras, prior.image_size, generator, shading)
+        images = result.images.permute(0, 3, 1, 2)
+        losses.append(float(denoising_loss(prior, images, list(result.prompts), generator)))
+    return sum(losses) / len(losses)
