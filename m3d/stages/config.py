@@ -191,6 +191,10 @@ PRESETS: dict[str, Presets] = {
             occupancy_resolution=64,
             occupancy_update_every=5,
             samples_per_ray=128,
+            # The builtin pixel prior learned lit images only: albedo-only renders are foreign
+            # to it (measured on "a red cube": IoU 0.51 with this, 0.36 with the paper's mix).
+            albedo_warmup=0.0,
+            textureless_prob=0.3,
         ),
         # cpu: provisional until extract/refine are measured (issue 7).
         ExtractConfig(grid=48),
