@@ -8,6 +8,8 @@ from torch import Tensor
 
 from m3d.priors.protocol import Prior
 
+LATENT_CLIP = 3.0
+
 
 @torch.no_grad()
 def sample(
@@ -21,7 +23,9 @@ def sample(
     """Images in [0, 1] for each prompt: deterministic DDIM (eta 0), classifier-free guidance.
 
     A latent prior is sampled in its latent space (`latent_shape`) and decoded at the end
-    (`decode_latents`); pixel predictions of x0 are clamped to the image range on the way.
+    (`decode_latents`). Predictions of x0 are clipped on the way: pixels to the image range,
+    unit-variance latents to ±LATENT_CLIP (without it, the first steps' near-pure-noise
+    predictions, amplified by 1/sqrt(abar_t), derail the builtin latent prior's samples).
     """
     batch, size, latent = len(prompts), prior.image_size, prior.space == "latent"
     shape = tuple(prior.latent_shape) if latent else (3, size, size)
@@ -39,7 +43,7 @@ def sample(
         uncond, cond = both.chunk(2)
         eps = uncond + guidance_scale * (cond - uncond)
         x0 = (x - (1 - abar[t]).sqrt() * eps) / abar[t].sqrt()
-        x0 = x0 if latent else x0.clamp(-1, 1)
+        x0 = x0.clamp(-LATENT_CLIP, LATENT_CLIP) if latent else x0.clamp(-1, 1)
         previous = (
             abar[times[index + 1]]
             if index + 1 < len(times)
