@@ -2,10 +2,15 @@
 
 A first pass over the whole bounding cube at a low resolution finds the box that holds the
 density above the threshold; the second pass extracts the surface on a grid fitted to that box
-(padded by two cells), so the resolution is spent on the object. The automatic threshold is 10
-(threestudio's known-good iso-level for Magic3D's coarse density) when that gives a surface; a
-field whose density never reaches it, or exceeds it everywhere, falls back to half its peak
-density, and a field with no density at all is an error that suggests --threshold.
+(padded by two cells), so the resolution is spent on the object.
+
+The automatic threshold is threestudio's known-good iso-level for Magic3D's coarse density, 10
+at 1024 samples per ray, scaled to the step the field was trained with (`auto_threshold`): a
+field rendered with an 8 times longer step only needs an 8 times lower density to look as
+opaque, so the iso-level keeps the per-sample opacity of the known-good one (1 − exp(−10 δ) with
+δ = 4/1024: 0.038). A field whose density never reaches it, or exceeds it everywhere, falls
+back to half its peak density, and a field with no density at all is an error that suggests
+--threshold.
 """
 
 import logging
@@ -20,7 +25,13 @@ from m3d.geometry.marching_tets import Surface, marching_tets
 from m3d.geometry.tetgrid import tet_grid
 
 log = logging.getLogger("m3d")
-AUTO_THRESHOLD = 10.0
+AUTO_THRESHOLD = 10.0  # at PAPER_SAMPLES samples per ray
+PAPER_SAMPLES = 1024
+
+
+def auto_threshold(samples_per_ray: int) -> float:
+    """The known-good iso-level 10, scaled to the ray-marching step of `samples_per_ray`."""
+    return AUTO_THRESHOLD * samples_per_ray / PAPER_SAMPLES
 
 
 @dataclass(frozen=True)
@@ -41,11 +52,13 @@ def density_isosurface(
     threshold: float | str = "auto",
     resolution: int = 64,
     scout: int = 32,
+    auto_level: float = AUTO_THRESHOLD,
 ) -> Isosurface:
-    """The surface `density = threshold` of a field inside the cube [−radius, radius]³."""
+    """The surface `density = threshold` of a field inside the cube [−radius, radius]³;
+    `threshold="auto"` tries `auto_level` first (see `auto_threshold`)."""
     grid = tet_grid(scout)
     values = _densities(density, grid.vertices * radius)
-    level = _choose(values, threshold)
+    level = _choose(values, threshold, auto_level)
     inside = values > level
     points = grid.vertices[inside] * radius
     cell = 2 * radius / scout
@@ -62,7 +75,7 @@ def density_isosurface(
     return Isosurface(surface, level, (low, high))
 
 
-def _choose(values: Tensor, threshold: float | str) -> float:
+def _choose(values: Tensor, threshold: float | str, auto_level: float) -> float:
     peak, floor = float(values.max()), float(values.min())
     if threshold != "auto":
         level = float(threshold)
@@ -72,8 +85,8 @@ def _choose(values: Tensor, threshold: float | str) -> float:
                 "so that level gives an empty or all-full mesh; choose a value inside it or auto"
             )
         return level
-    if floor < AUTO_THRESHOLD < peak:
-        return AUTO_THRESHOLD
+    if floor < auto_level < peak:
+        return auto_level
     if peak <= 1e-3:
         raise InputError(
             f"the field is empty (peak density {peak:.3g}); nothing to extract. Train it longer, "
@@ -82,7 +95,7 @@ def _choose(values: Tensor, threshold: float | str) -> float:
     level = floor + 0.5 * (peak - floor)
     log.warning(
         "density never crosses %g (range %.3g to %.3g); using %.3g (pass --threshold to choose)",
-        AUTO_THRESHOLD,
+        auto_level,
         floor,
         peak,
         level,

@@ -3,7 +3,7 @@
 import torch
 
 from m3d.fields.state import load_field
-from m3d.geometry.isosurface import density_isosurface
+from m3d.geometry.isosurface import auto_threshold, density_isosurface
 from m3d.stages.config import CoarseConfig, config_from_dict
 from m3d.world.evaluate import SurfaceMesh
 
@@ -16,7 +16,12 @@ def field_surface_mesh(
     geometry, _, _ = load_field(cfg, checkpoint.tensors, source)
     geometry.eval()
     # The world's objects fit in radius 0.8; the field's bounding sphere has radius 2.
-    found = density_isosurface(geometry.density, cfg.bound_radius, resolution=resolution)
+    found = density_isosurface(
+        geometry.density,
+        cfg.bound_radius,
+        resolution=resolution,
+        auto_level=auto_threshold(cfg.samples_per_ray),
+    )
 
     @torch.no_grad()
     def albedo(points: torch.Tensor) -> torch.Tensor:
