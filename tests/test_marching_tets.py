@@ -90,7 +90,7 @@ def test_auto_threshold_keeps_the_known_good_per_sample_opacity():
     from m3d.geometry.isosurface import auto_threshold
 
     assert auto_threshold(1024) == 10.0 and auto_threshold(128) == 1.25
-    step = lambda samples: 4.0 / samples  # noqa: E731: the bounding sphere's diameter / samples
-    assert math.isclose(auto_threshold(128) * step(128), 10.0 * step(1024))
+    diameter = 4.0  # of the bounding sphere: the step is diameter / samples
+    assert math.isclose(auto_threshold(128) * diameter / 128, 10.0 * diameter / 1024)
     found = density_isosurface(_ball(40.0), radius=2.0, auto_level=auto_threshold(128))
     assert found.threshold == 1.25
