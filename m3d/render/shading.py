@@ -14,15 +14,6 @@ SHADINGS = ("albedo", "textureless", "diffuse", "soft")
 AMBIENT = 0.3
 
 
-def pick_shadings(
-    views: int, generator: torch.Generator, choices: tuple[str, ...] = SHADINGS
-) -> tuple[tuple[str, ...], Float[Tensor, " B"]]:
-    """A shading mode per view, and the soft mode's mix per view (drawn for every view)."""
-    picks = torch.randint(0, len(choices), (views,), generator=generator).tolist()
-    mix = torch.rand(views, generator=generator)
-    return tuple(choices[i] for i in picks), mix
-
-
 def shade(
     albedo: Float[Tensor, "N 3"],
     normals: Float[Tensor, "N 3"],

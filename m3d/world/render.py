@@ -17,12 +17,11 @@ from torch import Tensor
 
 from m3d.render.cameras import Cameras
 from m3d.render.raster import antialias, edge_topology, interpolate, rasterize
+from m3d.render.shading import SHADINGS, shade
 from m3d.world.appearance import COLORS, COVERAGE, PERIOD, pattern_mask, pattern_visibility
 from m3d.world.captions import Description, caption, with_view
 from m3d.world.objects import object_mesh
 
-SHADINGS = ("albedo", "textureless", "diffuse", "soft")
-AMBIENT = 0.3
 SUPERSAMPLE = 2
 
 
@@ -67,7 +66,14 @@ def render(
         if shading == "random"
         else (shading,) * batch
     )
-    color = _shade(albedo, normals, points, cameras.light_position, modes, generator)
+    # One soft-shading mix per soft view, drawn in view order.
+    mix = torch.zeros(batch)
+    for b, mode in enumerate(modes):
+        if mode == "soft":
+            mix[b] = torch.rand((), generator=generator)
+    view = torch.arange(batch)[:, None, None].expand(albedo.shape[:3]).reshape(-1)
+    flat = [t.reshape(-1, 3) for t in (albedo, normals, points)]
+    color = shade(*flat, view, cameras.light_position, modes, mix).view(albedo.shape)
     mask = rast.mask.float()[..., None]
     background = _backgrounds(batch, size, generator)
     image = mask * color + (1 - mask) * background
@@ -99,25 +105,6 @@ def _face_normals(vertices: Tensor, faces: Tensor) -> Tensor:
     a, b, c = vertices[faces].unbind(1)
     n = torch.linalg.cross(b - a, c - a)
     return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-
-
-def _shade(albedo, normals, points, light_position, modes, generator) -> Tensor:
-    to_light = light_position[:, None, None, :] - points
-    to_light = to_light / to_light.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    diffuse = (normals * to_light).sum(-1, keepdim=True).clamp_min(0)
-    lit = AMBIENT + (1 - AMBIENT) * diffuse
-    out = []
-    for b, mode in enumerate(modes):
-        if mode == "albedo":
-            out.append(albedo[b])
-        elif mode == "textureless":
-            out.append(lit[b].expand_as(albedo[b]))
-        elif mode == "diffuse":
-            out.append(albedo[b] * lit[b])
-        else:  # soft: a random amount of shading over the albedo
-            s = torch.rand((), generator=generator)
-            out.append(albedo[b] * (1 - s + s * lit[b]))
-    return torch.stack(out)
 
 
 def _backgrounds(batch: int, size: int, generator: torch.Generator) -> Tensor:

@@ -132,54 +132,49 @@ def _silhouettes(name: str, view: str, size: int) -> Tensor:
     return masks > 0.5
 
 
-def measure(
+def samples_by_view(
     prior,
     descriptions: list[Description],
     samples: int,
     seed: int = 0,
     steps: int = 50,
     guidance_scale: float = 3.0,
-) -> dict:
-    """Shares of samples with the right colour and with silhouette IoU >= 0.5 (captions x views)."""
+):
+    """(description, view, image (H, W, 3)) for `samples` samples of every caption x view."""
     from m3d.priors.sample import sample
     from m3d.world.captions import VIEWS, caption, with_view
 
     generator = torch.Generator().manual_seed(seed)
-    right, matched, count = 0, 0, 0
     for description in descriptions:
         for view in VIEWS:
             prompts = [with_view(caption(description), view)] * samples
             images = sample(prior, prompts, generator, steps=steps, guidance_scale=guidance_scale)
             for image in images.permute(0, 2, 3, 1):
-                quality = judge(image, description, view)
-                right += quality.color_right
-                matched += quality.silhouette_iou >= 0.5
-                count += 1
-    return {"samples": count, "color_right": right / count, "silhouette_ok": matched / count}
+                yield description, view, image
 
 
-def measure_patterns(
-    prior,
-    descriptions: list[Description],
-    samples: int,
-    seed: int = 0,
-    steps: int = 50,
-    guidance_scale: float = 3.0,
-) -> dict:
+def measure(prior, descriptions: list[Description], samples: int, **options) -> dict:
+    """Shares of samples with the right colour and with silhouette IoU >= 0.5 (captions x views).
+
+    `options`: seed, steps, guidance_scale of `samples_by_view`."""
+    judged = [
+        judge(i, d, v) for d, v, i in samples_by_view(prior, descriptions, samples, **options)
+    ]
+    count = len(judged)
+    return {
+        "samples": count,
+        "color_right": sum(q.color_right for q in judged) / count,
+        "silhouette_ok": sum(q.silhouette_iou >= 0.5 for q in judged) / count,
+    }
+
+
+def measure_patterns(prior, descriptions: list[Description], samples: int, **options) -> dict:
     """Share of samples of patterned captions (every view) that show their pattern."""
-    from m3d.priors.sample import sample
-    from m3d.world.captions import VIEWS, caption, with_view
-
-    generator = torch.Generator().manual_seed(seed)
-    shown, count = 0, 0
-    for description in descriptions:
-        for view in VIEWS:
-            prompts = [with_view(caption(description), view)] * samples
-            images = sample(prior, prompts, generator, steps=steps, guidance_scale=guidance_scale)
-            for image in images.permute(0, 2, 3, 1):
-                shown += judge_pattern(image, description).shown
-                count += 1
-    return {"samples": count, "pattern_shown": shown / count}
+    shown = [
+        judge_pattern(i, d).shown
+        for d, _, i in samples_by_view(prior, descriptions, samples, **options)
+    ]
+    return {"samples": len(shown), "pattern_shown": sum(shown) / len(shown)}
 
 
 @torch.no_grad()
