@@ -6,7 +6,8 @@ the field against the prompt's ground truth. Issue 6's goals: mean IoU >= 0.6, c
 below 8.1 (half the CIEDE2000 distance of the closest two colour words, blue and purple), and
 at most 5 minutes per run on the 2-core CPU.
 
-    .venv/bin/python bench/coarse.py [--seeds 3] [--prompts 5] [--iters N]
+    .venv/bin/python bench/coarse.py [--seeds 3] [--prompts 5] [--iters N] [--guidance-scale G]
+        [--only "a green cylinder"] [--keep DIR]
 """
 
 import argparse
@@ -31,16 +32,20 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--prompts", type=int, default=len(PROMPTS))
     parser.add_argument("--iters", type=int, default=None)
+    parser.add_argument("--guidance-scale", type=float, default=None)
+    parser.add_argument("--only", action="append", default=None, help="Just this prompt.")
     parser.add_argument("--keep", default=None, help="Folder to keep the fields and previews in.")
     args = parser.parse_args()
     folder = Path(args.keep or tempfile.mkdtemp())
     folder.mkdir(parents=True, exist_ok=True)
     runs = []
-    for prompt in PROMPTS[: args.prompts]:
+    for prompt in args.only or PROMPTS[: args.prompts]:
         for seed in range(args.seeds):
             out = folder / f"{prompt.replace(' ', '-')}-{seed}.field.m3d"
             command = [M3D, "coarse", prompt, "--seed", str(seed), "-q", "-o", str(out)]
             command += ["--overwrite"] + (["--iters", str(args.iters)] if args.iters else [])
+            if args.guidance_scale is not None:
+                command += ["--guidance-scale", str(args.guidance_scale)]
             began = time.perf_counter()
             subprocess.run(command, check=True)
             seconds = time.perf_counter() - began
@@ -55,6 +60,7 @@ def main() -> None:
                  iou=scores["iou"], color_error=scores["color_error"])  # fmt: skip
     emit(
         bench="coarse_summary",
+        guidance_scale=args.guidance_scale,
         runs=len(runs),
         mean_iou=statistics.mean(r["iou"] for r in runs),
         mean_color_error=statistics.mean(r["color_error"] for r in runs),

@@ -28,6 +28,7 @@ def tiny_tensors(kind: str, seed: int = 0) -> dict[str, torch.Tensor]:
         }
     if kind == "dmtet":
         return {
+            "box": torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]),
             "sdf": torch.randn(10, generator=g),
             "deformation": torch.randn(10, 3, generator=g),
             "material.encoding": torch.randn(64, 2, generator=g),

@@ -153,3 +153,15 @@ def test_resolved_config_travels_in_a_checkpoint_lineage():
     loaded = checkpoint_from_bytes(checkpoint_to_bytes(written), "x.m3d")
     (entry,) = loaded.manifest.lineage
     assert config_from_dict(CoarseConfig, entry.config, "x.m3d") == cfg
+
+
+def test_variable_length_tuples_round_trip_and_are_checked():
+    from m3d.priors.builtin.model import LatentConfig
+
+    cfg = LatentConfig(latent_mean=(0.5, -1.0, 2.0), latent_std=(1.0, 2.0, 3.0))
+    assert config_from_dict(LatentConfig, config_to_dict(cfg), "x") == cfg
+    recorded = {**config_to_dict(cfg), "latent_std": [1.0, "wide"]}
+    with pytest.raises(CheckpointError, match="'latent_std' must be a finite number, got 'wide'"):
+        config_from_dict(LatentConfig, recorded, "x")
+    with pytest.raises(CheckpointError, match="'latent_mean' must be a list of numbers"):
+        config_from_dict(LatentConfig, {**config_to_dict(cfg), "latent_mean": 0.5}, "x")

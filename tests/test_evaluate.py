@@ -186,16 +186,16 @@ def test_eval_command_errors(args, message, tmp_path, m3d):
     assert len(result.stderr.decode().splitlines()) == 1
 
 
-def test_eval_command_refuses_checkpoints_it_cannot_score_yet(tmp_path, m3d):
+def test_eval_command_refuses_checkpoints_it_cannot_score(tmp_path, m3d):
     from builders import tiny_checkpoint
 
     from m3d.formats.checkpoint import checkpoint_to_bytes
 
-    path = tmp_path / "cube.mesh.m3d"
-    path.write_bytes(checkpoint_to_bytes(tiny_checkpoint("dmtet")))
+    path = tmp_path / "pixel.prior"
+    path.write_bytes(checkpoint_to_bytes(tiny_checkpoint("prior")))
     result = m3d("eval", str(path), "--prompt", "a red cube")
     assert result.returncode == 2
-    assert "is a dmtet checkpoint; m3d eval scores field checkpoints" in result.stderr.decode()
+    assert "is a prior checkpoint; m3d eval scores field and dmtet" in result.stderr.decode()
 
 
 def test_eval_command_reads_textured_gltf(tmp_path, m3d):

@@ -28,7 +28,8 @@ TINY = LatentConfig(
     vae_width=TINY_VAE.width,
     vae_blocks=TINY_VAE.blocks,
     latent_channels=TINY_VAE.latent_channels,
-    latent_scale=0.5,
+    latent_mean=(0.1, -0.2, 0.0, 0.3),
+    latent_std=(2.0, 0.5, 1.0, 1.5),
 )
 
 

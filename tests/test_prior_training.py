@@ -56,10 +56,38 @@ def assert_resume_is_exact(make, steps: int = 4):
     train(resumed, optimizer2, start, steps, steps, lambda event: None)
     for name, p in named_parameters(straight).items():
         assert torch.equal(p, named_parameters(resumed)[name]), name
+    if getattr(
+        straight.cfg, "ema", 0.0
+    ):  # the moving average resumes too, and differs from the last weights
+        assert straight.ema.keys() == resumed.ema.keys() == named_parameters(straight).keys()
+        for name, average in straight.ema.items():
+            assert torch.equal(average, resumed.ema[name]), name
+        assert any(
+            not torch.equal(a, named_parameters(straight)[n]) for n, a in straight.ema.items()
+        )
 
 
 def test_resumed_training_equals_uninterrupted_training():
     assert_resume_is_exact(lambda: _fresh(TrainConfig(steps=4, scenes=2, views=2, lr=1e-3)))
+
+
+def test_a_trained_prior_loads_and_ships_its_moving_average():
+    from m3d.priors.builtin.model import load_builtin_prior
+    from m3d.priors.builtin.ship import shippable
+
+    recipe, optimizer = _fresh(TrainConfig(steps=3, scenes=1, views=2, lr=1e-2, ema=0.5))
+    train(recipe, optimizer, 0, 3, 3, lambda event: None)
+    checkpoint = checkpoint_from_bytes(
+        checkpoint_to_bytes(to_checkpoint(recipe, optimizer, 3, seconds=1.0)), "x.prior"
+    )
+    name = next(n for n in recipe.ema if n.startswith("denoiser."))
+    average, last = recipe.ema[name], named_parameters(recipe)[name].detach()
+    assert not torch.allclose(average, last)
+    loaded = load_builtin_prior(checkpoint, "x.prior")
+    assert torch.equal(dict(loaded.denoiser.named_parameters())[name[9:]], average)
+    shipped = shippable(checkpoint)
+    assert not any(n.startswith(("ema.", "optim.")) for n in shipped.tensors)
+    assert torch.equal(shipped.tensors[name], average.half())
 
 
 def test_training_command_writes_a_prior_file_and_resumes(tmp_path, m3d):

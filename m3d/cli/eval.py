@@ -34,7 +34,8 @@ def eval_command(input_path: str, prompt: str, resolution: int, samples: int, se
     """Compare INPUT with the ground truth of a builtin-world caption; print JSON scores.
 
     INPUT is a field checkpoint (its surface at the extract stage's automatic density
-    threshold, coloured by its albedo field) or a mesh file (.glb, .gltf, .obj, .ply, .off,
+    threshold, coloured by its albedo field), a dmtet checkpoint (its marching-tetrahedra mesh,
+    coloured by its volume texture) or a mesh file (.glb, .gltf, .obj, .ply, .off,
     .stl) in m3d's world frame (glTF's +Y up is converted back). Keys: iou (voxel IoU; best
     over turns about the up axis for objects without a front), chamfer (world units),
     color_error (mean CIEDE2000 of the albedo; null for a mesh without colours), pattern_score
@@ -44,6 +45,7 @@ def eval_command(input_path: str, prompt: str, resolution: int, samples: int, se
     \b
     Examples:
       m3d eval cube.field.m3d --prompt "a red cube"
+      m3d eval cube.mesh.m3d --prompt "a red cube with white stripes" | jq .pattern_score
       m3d eval cube.glb --prompt "a red cube"
       m3d eval mug.ply --prompt "a mug with a red handle" | jq .front_score
     """
@@ -80,12 +82,15 @@ def _checkpoint_surface(path: str):
         manifest, _ = read_manifest(Path(path).read_bytes(), path)
     except (OSError, CheckpointError):
         return None  # not a checkpoint: load_mesh says what it is not
-    if manifest.kind != "field":
+    if manifest.kind not in ("field", "dmtet"):
         raise InputError(
-            f"{path}: is a {manifest.kind} checkpoint; m3d eval scores field checkpoints and "
-            "mesh files so far (dmtet checkpoints with the extract stage)"
+            f"{path}: is a {manifest.kind} checkpoint; m3d eval scores field and dmtet "
+            "checkpoints and mesh files"
         )
     from m3d.cli.io import read_checkpoint
-    from m3d.stages.field_mesh import field_surface_mesh
+    from m3d.stages.field_mesh import dmtet_surface_mesh, field_surface_mesh
 
-    return field_surface_mesh(read_checkpoint(path, ("field",)), path)
+    checkpoint = read_checkpoint(path, ("field", "dmtet"))
+    if manifest.kind == "dmtet":
+        return dmtet_surface_mesh(checkpoint, path)
+    return field_surface_mesh(checkpoint, path)

@@ -64,7 +64,14 @@ def info(prior_path: str) -> None:
 @click.argument("prompt")
 @_prior_option
 @click.option(
-    "-n", "--count", type=click.IntRange(1, 64), default=8, show_default=True, help="Samples."
+    "-n",
+    "--n",
+    "--count",
+    "count",
+    type=click.IntRange(1, 64),
+    default=8,
+    show_default=True,
+    help="Samples.",
 )
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
 @click.option(

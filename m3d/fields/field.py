@@ -93,3 +93,29 @@ class Background(MLP):
     def forward(self, directions: Float[Tensor, "N 3"]) -> Float[Tensor, "N 3"]:
         features = direction_features(F.normalize(directions, dim=-1))
         return torch.sigmoid(super().forward(features))
+
+
+class Material(nn.Module):
+    """The fine stage's volume texture: albedo at world points from a hash encoding and a
+    single-layer MLP (the coarse field's colour branch, kept when a field is extracted)."""
+
+    def __init__(self, encoding: HashGridConfig, hidden: int = 32, radius: float = 2.0) -> None:
+        super().__init__()
+        self.encoding = HashEncoding(encoding)
+        self.albedo = MLP(encoding.output_dim, hidden, 3)
+        self.radius = radius
+
+    @classmethod
+    def of_geometry(cls, geometry: Geometry) -> "Material":
+        """The coarse field's albedo as a material (same encoding, the MLP's colour rows)."""
+        hidden = geometry.density_albedo.hidden
+        material = cls(geometry.encoding.config, hidden.out_features, geometry.radius)
+        with torch.no_grad():
+            material.encoding.table.copy_(geometry.encoding.table)
+            material.albedo.hidden.load_state_dict(hidden.state_dict())
+            material.albedo.out.weight.copy_(geometry.density_albedo.out.weight[1:])
+            material.albedo.out.bias.copy_(geometry.density_albedo.out.bias[1:])
+        return material
+
+    def forward(self, points: Float[Tensor, "N 3"]) -> Float[Tensor, "N 3"]:
+        return torch.sigmoid(self.albedo(self.encoding((points / self.radius + 1) / 2)))

@@ -60,6 +60,7 @@ SCHEMAS: dict[str, KindSchema] = {
     ),
     "dmtet": KindSchema(
         required={
+            "box": TensorSpec((2, 3)),
             "sdf": TensorSpec(("N",)),
             "deformation": TensorSpec(("N", 3)),
             "material.encoding": TensorSpec(("E", "F")),
@@ -70,7 +71,13 @@ SCHEMAS: dict[str, KindSchema] = {
     ),
     "prior": KindSchema(
         required={},
-        families={"denoiser.": FLOATS, "text_encoder.": FLOATS, "vae.": FLOATS, **_OPTIMIZER},
+        families={
+            "denoiser.": FLOATS,
+            "text_encoder.": FLOATS,
+            "vae.": FLOATS,
+            "ema.": FLOATS,  # a training run's moving average of its weights
+            **_OPTIMIZER,
+        },
         any_family=("denoiser.", "vae."),  # a prior, or the autoencoder a latent prior builds on
     ),
 }

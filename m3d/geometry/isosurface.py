@@ -56,14 +56,7 @@ def density_isosurface(
 ) -> Isosurface:
     """The surface `density = threshold` of a field inside the cube [−radius, radius]³;
     `threshold="auto"` tries `auto_level` first (see `auto_threshold`)."""
-    grid = tet_grid(scout)
-    values = _densities(density, grid.vertices * radius)
-    level = _choose(values, threshold, auto_level)
-    inside = values > level
-    points = grid.vertices[inside] * radius
-    cell = 2 * radius / scout
-    low = (points.min(0).values - 2 * cell).clamp_min(-radius)
-    high = (points.max(0).values + 2 * cell).clamp_max(radius)
+    level, low, high = tight_box(density, radius, threshold, scout, auto_level)
     fine = tet_grid(resolution)
     positions = low + (fine.vertices + 1) / 2 * (high - low)
     values = _densities(density, positions)
@@ -73,6 +66,25 @@ def density_isosurface(
             f"the field gives no surface at density {level:g}; pass --threshold with a lower value"
         )
     return Isosurface(surface, level, (low, high))
+
+
+def tight_box(
+    density: Callable[[Tensor], Tensor],
+    radius: float,
+    threshold: float | str = "auto",
+    scout: int = 32,
+    auto_level: float = AUTO_THRESHOLD,
+) -> tuple[float, Tensor, Tensor]:
+    """The iso-level and the box (low and high corners) that holds the density above it,
+    found on a `scout`-cell grid over [−radius, radius]³ and padded by two of its cells."""
+    grid = tet_grid(scout)
+    values = _densities(density, grid.vertices * radius)
+    level = _choose(values, threshold, auto_level)
+    points = grid.vertices[values > level] * radius
+    cell = 2 * radius / scout
+    low = (points.min(0).values - 2 * cell).clamp_min(-radius)
+    high = (points.max(0).values + 2 * cell).clamp_max(radius)
+    return level, low, high
 
 
 def _choose(values: Tensor, threshold: float | str, auto_level: float) -> float:

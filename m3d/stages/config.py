@@ -71,6 +71,8 @@ class CoarseConfig(CameraDistribution):
     """Ray-marching steps per ray, before empty-space skipping."""
     guidance_scale: float = 100.0
     """Classifier-free guidance scale."""
+    guidance_scale_final: float | None = None
+    """Guidance scale at the last iteration, reached geometrically (None: constant)."""
     t_range: Range = (0.02, 0.98)
     """SDS timestep range, as fractions of the diffusion schedule."""
     weighting: str = "uniform"
@@ -115,6 +117,8 @@ class RefineConfig(CameraDistribution):
     """Weight of the angular difference between adjacent faces."""
     focal_range: Range = (1.2, 1.8)
     """Focal length range, as a multiple of the image width (close-ups)."""
+    textureless_prob: float = 0.5
+    """Share of views shaded textureless (white albedo); the rest are soft-lit."""
 
 
 @dataclass(frozen=True)
@@ -253,6 +257,10 @@ def coerce(value: Any, hint: Any, name: str) -> Any:
         if value is None and type(None) in args:
             return None
         return coerce(value, next(a for a in args if a is not type(None)), name)
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:  # any length
+        if not isinstance(value, list | tuple):
+            raise InputError(f"'{name}' must be a list of numbers, got {value!r}")
+        return tuple(coerce(v, args[0], name) for v in value)
     if origin is tuple:
         if not isinstance(value, list | tuple) or len(value) != len(args):
             raise InputError(f"'{name}' must be a list of {len(args)} numbers, got {value!r}")

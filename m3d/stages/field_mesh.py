@@ -40,3 +40,23 @@ def _simplify(vertices: torch.Tensor, faces: torch.Tensor, target: int):
     reduction = 1 - target / len(faces)
     v, f = fast_simplification.simplify(vertices.numpy(), faces.numpy().astype("int64"), reduction)
     return torch.from_numpy(v).float(), torch.from_numpy(f).long()
+
+
+def dmtet_surface_mesh(checkpoint, source: str, faces_max: int = 20000) -> SurfaceMesh:
+    """The mesh of a `dmtet` checkpoint (marching tetrahedra), coloured by its volume texture."""
+    from m3d.stages.mesh_state import load_mesh_model
+
+    model = load_mesh_model(checkpoint.manifest, checkpoint.tensors, source)
+    with torch.no_grad():
+        surface = model.dmtet.surface()
+    if len(surface.faces) == 0:
+        from m3d.errors import InputError
+
+        raise InputError(f"{source}: the mesh is empty (its SDF has no zero crossing)")
+
+    @torch.no_grad()
+    def albedo(points: torch.Tensor) -> torch.Tensor:
+        return torch.cat([model.material(p.float()) for p in points.split(2**16)]).to(points)
+
+    vertices, faces = _simplify(surface.vertices.detach(), surface.faces, faces_max)
+    return SurfaceMesh(vertices, faces, None, albedo, single_surface=True)

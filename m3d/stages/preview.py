@@ -58,3 +58,26 @@ def write_png(path: Path, pixels: torch.Tensor) -> None:
         temporary = Path(folder) / "preview.png"
         write_image(temporary, pixels.numpy())
         Output.prepare(str(path), binary=True, overwrite=True).write(temporary.read_bytes())
+
+
+@torch.no_grad()
+def mesh_turntable(model, path: Path, views: int = 8, size: int = 128) -> None:
+    """Write a PNG: the refined mesh's diffuse views on top, textureless views below."""
+    from m3d.render.surface import render_surface
+
+    surface = model.dmtet.surface()
+    cameras = orbit_cameras(views, elevation=15.0, distance=2.5, focal=1.0)
+    rows = []
+    for mode in ("diffuse", "textureless"):
+        out = render_surface(
+            surface.vertices,
+            surface.faces,
+            model.material,
+            model.background,
+            cameras.to(surface.vertices.device),
+            size,
+            (mode,) * views,
+            torch.zeros(views),
+        )
+        rows.append(torch.cat(list(out.images.cpu()), 1))
+    write_png(path, torch.cat(rows, 0).clamp(0, 1))

@@ -102,11 +102,13 @@ class LatentConfig:
     """Residual blocks of the VAE's encoder and decoder."""
     latent_channels: int = VAEConfig.latent_channels
     """Channels of the latent image."""
-    latent_scale: float = 1.0
-    """Scale of the VAE's latents (one over their standard deviation on training renders)."""
+    latent_mean: tuple[float, ...] = ()
+    """Per-channel mean of the VAE's latents on training renders (empty: not yet measured)."""
+    latent_std: tuple[float, ...] = ()
+    """Per-channel standard deviation of the VAE's latents on training renders."""
 
     def vae(self) -> VAEConfig:
-        return VAEConfig(self.vae_width, self.vae_blocks, self.latent_channels, self.latent_scale)
+        return VAEConfig(self.vae_width, self.vae_blocks, self.latent_channels)
 
     def unet(self) -> UNetConfig:
         return UNetConfig(
@@ -133,12 +135,25 @@ class BuiltinLatentPrior(BuiltinPixelPrior):
         self.latent_shape = (config.latent_channels, side, side)
 
     def encode_images(self, images: Float[Tensor, "B 3 H W"]) -> Float[Tensor, "B C h w"]:
-        """Scaled latent means, differentiable through the encoder."""
-        return self.vae.encode(images * 2 - 1)[0] * self.config.latent_scale
+        """Normalized latent means, differentiable through the encoder."""
+        mean, std = self._statistics(images)
+        return (self.vae.encode(images * 2 - 1)[0] - mean) / std
 
     def decode_latents(self, latents: Float[Tensor, "B C h w"]) -> Float[Tensor, "B 3 H W"]:
-        """Images in [0, 1] of scaled latents."""
-        return ((self.vae.decode(latents / self.config.latent_scale) + 1) / 2).clamp(0, 1)
+        """Images in [0, 1] of normalized latents."""
+        mean, std = self._statistics(latents)
+        return ((self.vae.decode(latents * std + mean) + 1) / 2).clamp(0, 1)
+
+    def _statistics(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-channel latent mean and standard deviation, shaped (1, C, 1, 1)."""
+        c = self.config.latent_channels
+        mean = self.config.latent_mean or (0.0,) * c
+        std = self.config.latent_std or (1.0,) * c
+        shape = (1, c, 1, 1)
+        return (
+            torch.tensor(mean, dtype=like.dtype, device=like.device).view(shape),
+            torch.tensor(std, dtype=like.dtype, device=like.device).view(shape),
+        )
 
     def modules(self) -> Mapping[str, nn.Module]:
         return {"denoiser": self.denoiser, "text_encoder": self.text_encoder, "vae": self.vae}
@@ -148,7 +163,8 @@ RECIPES = {"train-pixel": "pixel", "train-latent": "latent", "train-vae": "vae"}
 
 
 def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
-    """The prior stored in a `prior` checkpoint written by a training recipe (pixel or latent)."""
+    """The prior stored in a `prior` checkpoint written by a training recipe (pixel or latent),
+    with the moving average of its weights where the file has one."""
     from m3d.errors import CheckpointError
     from m3d.stages.config import config_from_dict
 
@@ -164,7 +180,8 @@ def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
     else:
         prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, record.config["prior"], source))
     for name, module in prior.modules().items():
-        load_weights(module, name, checkpoint.tensors, source)
+        averaged = any(k.startswith(f"ema.{name}.") for k in checkpoint.tensors)
+        load_weights(module, f"ema.{name}" if averaged else name, checkpoint.tensors, source)
         module.eval().requires_grad_(False)  # a fine-tuner turns on what it trains
     return prior
 

@@ -34,6 +34,8 @@ class TrainConfig:
     """Views per scene."""
     lr: float = 3e-4
     """Adam learning rate."""
+    ema: float = 0.999
+    """Decay of the exponential moving average of the weights that the prior ships (0: none)."""
     seed: int = 0
     """Seed of the initial weights and of the data stream."""
 
@@ -66,11 +68,11 @@ class VAETrainConfig:
 class LatentTrainConfig:
     """How the builtin latent prior's denoiser and text encoder are trained."""
 
-    steps: int = 4000
+    steps: int = 6000
     """Optimizer steps."""
-    batch: int = 16
+    batch: int = 32
     """Images per batch."""
-    scenes: int = 640
+    scenes: int = 2048
     """Scenes in the pool of 128² renders (lit: diffuse or soft)."""
     views: int = 4
     """Views per pool scene."""
@@ -78,6 +80,8 @@ class LatentTrainConfig:
     """Adam learning rate."""
     drop: float = 0.1
     """Share of prompts dropped for classifier-free guidance."""
+    ema: float = 0.999
+    """Decay of the exponential moving average of the weights that the prior ships (0: none)."""
     seed: int = 0
     """Seed of the initial weights, the pool and the data stream."""
 
@@ -146,6 +150,8 @@ class LatentRecipe:
         pool = rendered_pool(
             cfg.scenes, cfg.views, prior.image_size, cfg.seed, PRIOR_SHADINGS, progress
         )
+        if not prior.config.latent_std:  # a new prior: measure its latent statistics first
+            prior.config = replace(prior.config, **_latent_statistics(prior, pool))
         with torch.no_grad():
             self.latents = torch.cat(
                 [
@@ -170,6 +176,17 @@ class LatentRecipe:
         return loss, {}
 
 
+@torch.no_grad()
+def _latent_statistics(prior: BuiltinLatentPrior, pool, count: int = 512) -> dict:
+    """Per-channel mean and standard deviation of the VAE's latent means of pool images."""
+    images = pool.batch(torch.arange(min(count, len(pool.prompts))))
+    means = torch.cat([prior.vae.encode(chunk * 2 - 1)[0] for chunk in images.split(64)])
+    return {
+        "latent_mean": tuple(means.mean((0, 2, 3)).tolist()),
+        "latent_std": tuple(means.std(dim=(0, 2, 3)).clamp_min(1e-6).tolist()),
+    }
+
+
 def latent_prior_from_vae(vae: VAE) -> BuiltinLatentPrior:
     """A fresh latent prior around a trained autoencoder (whose weights it copies)."""
     c = vae.config
@@ -178,7 +195,6 @@ def latent_prior_from_vae(vae: VAE) -> BuiltinLatentPrior:
             vae_width=c.width,
             vae_blocks=c.blocks,
             latent_channels=c.latent_channels,
-            latent_scale=c.latent_scale,
         )
     )
     prior.vae.load_state_dict(vae.state_dict())

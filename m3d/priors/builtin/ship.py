@@ -2,7 +2,8 @@
 
     python -m m3d.priors.builtin.ship pixel.prior latent.prior
 
-Each file loses its optimizer state, its tensors become float16 (half the size; the priors run in
+Each file loses its optimizer state, the moving average of its weights (if it kept one)
+replaces its last weights, its tensors become float16 (half the size; the priors run in
 float32, and the rounding is far below what their samples can show), and it is written to
 m3d/priors/builtin/weights/<space>.safetensors with its manifest and lineage, so that the
 shipped weights still say which recipe, config and step produced them.
@@ -21,12 +22,19 @@ from m3d.priors.load import shipped_weights
 
 
 def shippable(checkpoint: Checkpoint) -> Checkpoint:
-    """The same prior without optimizer state, in float16."""
+    """The same prior without optimizer state, with the moving average of its weights (where
+    it has one) in place of the last weights, in float16."""
     tensors = {
-        name: value.to(torch.float16)
+        name: value
         for name, value in checkpoint.tensors.items()
-        if not name.startswith("optim.")
+        if not name.startswith(("optim.", "ema."))
     }
+    tensors |= {
+        name[len("ema.") :]: value
+        for name, value in checkpoint.tensors.items()
+        if name.startswith("ema.")
+    }
+    tensors = {name: value.to(torch.float16) for name, value in tensors.items()}
     return Checkpoint(replace(checkpoint.manifest, optimizer=None), tensors)
 
 

@@ -63,14 +63,33 @@ def stored_tensors(recipe) -> dict[str, torch.Tensor]:
     }
 
 
+def moving_average(recipe, stored: dict[str, torch.Tensor] | None = None):
+    """The recipe's moving average of its trained weights (checkpoint names): `stored` (from a
+    checkpoint) where given, else the current weights; None when its config keeps none."""
+    if not getattr(recipe.cfg, "ema", 0.0):
+        return None
+    params = named_parameters(recipe)
+    if stored and all(f"ema.{name}" in stored for name in params):
+        return {name: stored[f"ema.{name}"].float().clone() for name in params}
+    return {name: p.detach().clone() for name, p in params.items()}
+
+
 def train(recipe, optimizer, start: int, stop: int, total: int, progress) -> int:
     """Run steps `start`..`stop`; returns the next step (also kept in `recipe.done`, so that an
-    interrupted run saves the step its weights have reached)."""
+    interrupted run saves the step its weights have reached). Updates `recipe.ema`, if any."""
+    params = named_parameters(recipe)
+    if not hasattr(recipe, "ema"):  # a fresh run averages from its initial weights
+        recipe.ema = moving_average(recipe)
+    ema = recipe.ema
     for step in range(start, stop):
         loss, metrics = recipe.loss(step)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        if ema is not None:
+            with torch.no_grad():
+                for name, average in ema.items():
+                    average.lerp_(params[name].detach(), 1 - recipe.cfg.ema)
         recipe.done = step + 1
         progress(ProgressEvent(step=step + 1, total=total, loss=loss.item(), metrics=metrics))
     return stop
@@ -86,7 +105,8 @@ def to_checkpoint(recipe, optimizer, step: int, seconds: float, earlier=()) -> C
         optimizer=record,
         lineage=(*earlier, StageRecord(recipe.name, config, iterations=step, seconds=seconds)),
     )
-    return Checkpoint(manifest, stored_tensors(recipe) | optim_tensors)
+    averaged = {f"ema.{k}": v.clone() for k, v in (getattr(recipe, "ema", None) or {}).items()}
+    return Checkpoint(manifest, stored_tensors(recipe) | averaged | optim_tensors)
 
 
 def from_checkpoint(checkpoint: Checkpoint, source: str, progress=None):
@@ -114,6 +134,7 @@ def from_checkpoint(checkpoint: Checkpoint, source: str, progress=None):
     params = named_parameters(recipe)
     optimizer = torch.optim.Adam(params.values(), lr=cfg.lr)
     unpack_optimizer(optimizer, params, checkpoint.manifest.optimizer, checkpoint.tensors, source)
+    recipe.ema = moving_average(recipe, checkpoint.tensors)
     earlier = checkpoint.manifest.lineage[:-1]
     return recipe, optimizer, int(record.config["step"]), record.seconds, earlier
 

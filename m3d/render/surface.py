@@ -1,0 +1,60 @@
+"""Rendering a triangle mesh with a volume texture: the fine stage's renderer (Magic3D §4.2).
+
+The mesh is rasterized (m3d.render.raster); at each covered pixel the texture is queried at the
+pixel's 3D point and shaded with the interpolated vertex normal and the view's point light
+(m3d.render.shading); elsewhere the environment map gives the colour of the pixel's ray. The
+composite is antialiased along silhouettes, which is how image losses move the mesh's outline;
+inside it, gradients reach the vertices through the interpolated points and normals.
+"""
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+from jaxtyping import Float, Int
+from torch import Tensor
+
+from m3d.geometry.mesh_ops import vertex_normals
+from m3d.render.cameras import Cameras
+from m3d.render.raster import antialias, edge_topology, interpolate, rasterize
+from m3d.render.shading import shade
+
+
+@dataclass(frozen=True)
+class SurfaceRender:
+    images: Float[Tensor, "B H W 3"]  # composited over the background, antialiased
+    masks: Float[Tensor, "B H W"]  # antialiased coverage
+
+
+def render_surface(
+    vertices: Float[Tensor, "V 3"],
+    faces: Int[Tensor, "F 3"],
+    albedo: Callable[[Tensor], Tensor],
+    background: Callable[[Tensor], Tensor],
+    cameras: Cameras,
+    resolution: int,
+    modes: tuple[str, ...],
+    mix: Float[Tensor, " B"],
+    topology: Int[Tensor, "F 3"] | None = None,
+) -> SurfaceRender:
+    """Images of the mesh from `cameras`, one shading mode (and soft mix) per view."""
+    batch, size = len(cameras), resolution
+    homogeneous = torch.cat([vertices, torch.ones_like(vertices[:, :1])], -1)
+    clip = torch.einsum("bij,vj->bvi", cameras.mvp(size, size).to(vertices), homogeneous)
+    rast = rasterize(clip, faces, (size, size))
+    covered = rast.mask.reshape(-1)
+    points = interpolate(vertices[None], rast, faces).reshape(-1, 3)[covered]
+    normals = interpolate(vertex_normals(vertices, faces)[None], rast, faces)
+    normals = normals.reshape(-1, 3)[covered]
+    normals = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    view = torch.arange(batch, device=vertices.device)[:, None].expand(-1, size * size)
+    view = view.reshape(-1)[covered]
+    lights = cameras.light_position.to(vertices)
+    color = shade(albedo(points), normals, points, view, lights, modes, mix)
+    directions = cameras.rays(size, size).directions.to(vertices)
+    image = background(directions.reshape(-1, 3)).index_put((torch.nonzero(covered)[:, 0],), color)
+    image = image.view(batch, size, size, 3)
+    mask = rast.mask.to(vertices.dtype)[..., None]
+    topology = edge_topology(faces) if topology is None else topology
+    both = antialias(torch.cat([image, mask], -1), rast, clip, faces, topology)
+    return SurfaceRender(both[..., :3], both[..., 3])

@@ -1,0 +1,78 @@
+"""The fine stage's modules to and from the tensors of a `dmtet` checkpoint.
+
+A `dmtet` checkpoint holds the grid's box, SDF and deformation, the volume texture (`material.*`)
+and the environment map kept from the coarse stage (`background.*`); the grid resolution comes
+from the `extract` record of its lineage and the texture's hash grid from the `coarse` record
+(docs/checkpoint-format.md).
+"""
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from m3d.errors import CheckpointError
+from m3d.fields.field import Background, Material
+from m3d.fields.state import hash_config
+from m3d.geometry.dmtet import DMTet
+from m3d.stages.config import CoarseConfig, ExtractConfig, config_from_dict
+
+
+@dataclass
+class MeshModel:
+    dmtet: DMTet
+    material: Material
+    background: Background
+
+    def to(self, device: str) -> "MeshModel":
+        for module in (self.dmtet, self.material, self.background):
+            module.to(device)
+        return self
+
+
+def stage_config(manifest, stage: str, cls: type, source: str):
+    """The config of the last `stage` record of a lineage."""
+    record = next((r for r in reversed(manifest.lineage) if r.stage == stage), None)
+    if record is None:
+        raise CheckpointError(f"{source}: its lineage has no {stage} stage; was it written by m3d?")
+    return config_from_dict(cls, record.config, source)
+
+
+def parameters(model: MeshModel) -> dict[str, torch.nn.Parameter]:
+    """The tensors the fine stage optimizes, under their checkpoint names."""
+    named = {"sdf": model.dmtet.sdf, "deformation": model.dmtet.deformation}
+    named["material.encoding"] = model.material.encoding.table
+    named |= {f"material.albedo.{k}": p for k, p in model.material.albedo.named_parameters()}
+    return named
+
+
+def mesh_tensors(model: MeshModel) -> dict[str, Tensor]:
+    tensors = {k: p.detach().cpu() for k, p in parameters(model).items()}
+    table = tensors["material.encoding"]
+    tensors["material.encoding"] = table.reshape(-1, table.shape[-1])
+    tensors["box"] = torch.stack([model.dmtet.low, model.dmtet.high]).cpu()
+    tensors |= {f"background.{k}": p.detach().cpu() for k, p in model.background.named_parameters()}
+    return tensors
+
+
+def load_mesh_model(manifest, tensors: Mapping[str, Tensor], source: str) -> MeshModel:
+    """The modules a `dmtet` checkpoint describes, with its weights."""
+    coarse = stage_config(manifest, "coarse", CoarseConfig, source)
+    extract = stage_config(manifest, "extract", ExtractConfig, source)
+    box = tensors["box"].float()
+    dmtet = DMTet(extract.grid, box[0], box[1])
+    material = Material(hash_config(coarse), coarse.mlp_hidden, coarse.bound_radius)
+    background = Background(coarse.background_hidden)
+    model = MeshModel(dmtet, material, background)
+    named = parameters(model) | {f"background.{k}": p for k, p in background.named_parameters()}
+    for name, p in named.items():
+        value = tensors[name].float()
+        if value.numel() != p.numel():
+            raise CheckpointError(
+                f"{source}: tensor '{name}' has {value.numel()} values but its lineage asks for "
+                f"{p.numel()} (grid {extract.grid}); the file is damaged"
+            )
+        with torch.no_grad():
+            p.copy_(value.view_as(p))
+    return model
