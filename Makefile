@@ -22,18 +22,21 @@ test: $(STAMP)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest
 
-# The main job as far as the stages exist: `m3d coarse` on the builtin pixel prior (with a
-# turntable preview) and its score against the builtin world's ground truth, plus what the
-# builtin priors believe and the world they learned from. Refine and export join with issues 7-8.
+# The main job as far as the stages exist: `m3d coarse` on the builtin pixel prior piped into
+# `m3d refine` on the builtin latent prior (each with a turntable preview), both scored against
+# the builtin world's ground truth, plus what the builtin priors believe and the world they
+# learned from. Export joins with issue 8.
 demo: $(STAMP)
 	mkdir -p demo
 	$(BIN)/m3d coarse "a red cube" --seed 0 --preview demo -o demo/cube.field.m3d --overwrite
 	$(BIN)/m3d eval demo/cube.field.m3d --prompt "a red cube" | tee demo/cube.eval.json
+	$(BIN)/m3d refine demo/cube.field.m3d --preview demo -o demo/cube.mesh.m3d --overwrite
+	$(BIN)/m3d eval demo/cube.mesh.m3d --prompt "a red cube" | tee demo/cube.mesh.eval.json
 	$(BIN)/m3d prior sample "a red cube, front view" -n 8 -o demo/pixel-prior.png --overwrite
 	$(BIN)/m3d prior sample "a red cube with white stripes, front view" --prior builtin:latent \
 	  -n 4 -o demo/latent-prior.png --overwrite
 	$(BIN)/python -m m3d.world.gallery demo/world-renders.png
-	@echo "demo: wrote demo/cube.field.m3d, demo/coarse.png (turntable), demo/cube.eval.json, demo/*-prior.png"
+	@echo "demo: wrote demo/cube.field.m3d and demo/cube.mesh.m3d, their turntables demo/coarse.png and demo/refine.png, their scores demo/*.eval.json, demo/*-prior.png"
 
 lint: $(STAMP)
 	$(BIN)/ruff check m3d tests bench
@@ -48,6 +51,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/raster.py
 	$(BIN)/python bench/world.py
 	$(BIN)/python bench/priors.py
+	$(BIN)/python bench/marching_tets.py
 
 clean:
 	rm -rf $(VENV) demo .pytest_cache .ruff_cache

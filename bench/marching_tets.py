@@ -82,11 +82,16 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         for resolution in args.grids:
             grid = tet_grid(resolution)
-            theirs = threestudio_helper(args.threestudio, grid, Path(folder))
+            have_clone = Path(args.threestudio).exists()
+            theirs = (
+                threestudio_helper(args.threestudio, grid, Path(folder)) if have_clone else None
+            )
+            if not have_clone:
+                emit(bench="marching_tets", skipped=f"no threestudio clone at {args.threestudio}")
             for name, sdf in sdfs(grid, generator):
                 offsets = torch.randn(grid.vertices.shape, generator=generator) * 0.1
                 results = {}
-                for impl in ("m3d", "threestudio"):
+                for impl in ("m3d", "threestudio") if have_clone else ("m3d",):
                     values = sdf.clone().requires_grad_()
                     deformation = offsets.clone().requires_grad_()
 
@@ -107,8 +112,9 @@ def main() -> None:
                     results[impl] = seconds
                     emit(bench="marching_tets", impl=impl, grid=resolution, sdf=name,
                          tets=len(grid.tets), faces=faces, seconds=seconds)  # fmt: skip
-                emit(bench="marching_tets_ratio", grid=resolution, sdf=name,
-                     threestudio_over_m3d=results["threestudio"] / results["m3d"])  # fmt: skip
+                if have_clone:
+                    emit(bench="marching_tets_ratio", grid=resolution, sdf=name,
+                         threestudio_over_m3d=results["threestudio"] / results["m3d"])  # fmt: skip
 
 
 if __name__ == "__main__":

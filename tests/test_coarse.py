@@ -130,13 +130,3 @@ def test_coarse_refuses_bad_input_up_front(args, message, m3d, tmp_path, tiny_pr
     assert len(result.stderr.decode().strip().splitlines()) == 1
     assert not (tmp_path / "x.m3d").exists()
 
-
-def test_guidance_scale_moves_geometrically_to_its_final_value():
-    from m3d.stages.coarse import sds_config
-
-    constant = replace(CFG, iters=11, guidance_scale=100.0)
-    assert {sds_config(constant, k).guidance_scale for k in range(11)} == {100.0}
-    annealed = replace(constant, guidance_scale_final=1.0)
-    scales = [sds_config(annealed, k).guidance_scale for k in range(11)]
-    assert scales[0] == pytest.approx(100.0) and scales[-1] == pytest.approx(1.0)
-    assert scales[5] == pytest.approx(10.0), "half way in iterations, half way in log scale"

@@ -136,11 +136,25 @@ def test_pattern_score_tells_a_patterned_surface_from_a_plain_one():
     assert scores.pattern_score > 0.95 and scores.color_error < plain.color_error
     assert plain.pattern_score == pytest.approx(0.5)
     shifted = SurfaceMesh(
-        truth.vertices, truth.faces, albedo=lambda p: striped(p + torch.tensor([0, 0, 0.03]))
+        truth.vertices, truth.faces, albedo=lambda p: striped(p + torch.tensor([0, 0, 0.021]))
     )
-    assert evaluate(shifted, description, samples=SAMPLES).pattern_score < 0.1, (
-        "stripes in antiphase"
+    assert evaluate(shifted, description, samples=SAMPLES).pattern_score > 0.9, (
+        "stripes count wherever their bands fall"
     )
+    checked = SurfaceMesh(
+        truth.vertices,
+        truth.faces,
+        albedo=lambda p: torch.where(pattern_mask("checks", p)[:, None], white, blue),
+    )
+    assert evaluate(checked, description, samples=SAMPLES).pattern_score < 0.7, "wrong pattern"
+    noise = torch.Generator().manual_seed(0)
+
+    def speckled(points):
+        ink = torch.rand(len(points), generator=noise) < 0.5
+        return torch.where(ink[:, None], white, blue)
+
+    speckle = SurfaceMesh(truth.vertices, truth.faces, albedo=speckled)
+    assert evaluate(speckle, description, samples=SAMPLES).pattern_score < 0.6, "not a pattern"
 
 
 def test_eval_command_reads_a_mesh_file_and_prints_json(tmp_path, m3d):

@@ -15,6 +15,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <string.h>
 
 static inline uint32_t corner_index(uint32_t x, uint32_t y, uint32_t z, uint32_t res1,
                                     uint32_t size, int dense) {
@@ -77,14 +78,17 @@ void hashgrid_forward(const float *points, const float *table, const float *scal
 void hashgrid_backward(const float *points, const float *grad_out, const float *scales,
                        float *grad_table, int64_t n, int64_t levels, int64_t size,
                        int64_t features) {
-    /* Levels in parallel: each thread owns its levels' slices of the gradient table, so no
-     * atomic additions; blocks of points prefetch their corners as in the forward pass. */
+    /* Levels in parallel: each thread owns its levels' slices of the gradient table (which
+     * it zeroes itself: `grad_table` arrives uninitialized, and a fresh allocation's pages are
+     * then first touched by all threads at once instead of by one memset), so no atomic
+     * additions; blocks of points prefetch their corners as in the forward pass. */
 #pragma omp parallel for schedule(dynamic, 1)
     for (int64_t l = 0; l < levels; l++) {
         uint32_t res1, idx[BLOCK][8];
         float w[BLOCK][8];
         int dense = level_dense(scales[l], size, &res1);
         float *g = grad_table + l * size * features;
+        memset(g, 0, (size_t)(size * features) * sizeof(float));
         for (int64_t start = 0; start < n; start += BLOCK) {
             int64_t count = n - start < BLOCK ? n - start : BLOCK;
             for (int64_t b = 0; b < count; b++) {

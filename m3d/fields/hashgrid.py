@@ -116,7 +116,7 @@ class _KernelEncode(torch.autograd.Function):
 
         points, scales = ctx.saved_tensors
         levels, size, features = ctx.table_shape
-        grad_table = torch.zeros(ctx.table_shape, dtype=torch.float32)
+        grad_table = torch.empty(ctx.table_shape, dtype=torch.float32)  # the kernel zeroes it
         grad_out = grad_out.contiguous().float()
         library().hashgrid_backward(
             points.data_ptr(), grad_out.data_ptr(), scales.data_ptr(), grad_table.data_ptr(),

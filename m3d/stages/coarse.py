@@ -131,14 +131,8 @@ def _optimizer(cfg: CoarseConfig, geometry, background) -> torch.optim.Optimizer
     )
 
 
-def sds_config(cfg: CoarseConfig, iteration: int = 0) -> SDSConfig:
-    """Score distillation at `iteration`: the guidance scale moves geometrically from
-    `guidance_scale` to `guidance_scale_final` over the run, where that is set."""
-    scale = cfg.guidance_scale
-    if cfg.guidance_scale_final is not None and cfg.iters > 1:
-        progress = min(iteration / (cfg.iters - 1), 1.0)
-        scale = scale * (cfg.guidance_scale_final / scale) ** progress
-    return SDSConfig(scale, TimestepRange(tuple(cfg.t_range)), cfg.weighting)
+def sds_config(cfg: CoarseConfig) -> SDSConfig:
+    return SDSConfig(cfg.guidance_scale, TimestepRange(tuple(cfg.t_range)), cfg.weighting)
 
 
 def optimize(
@@ -152,9 +146,9 @@ def optimize(
     """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations."""
     cfg, began = run.cfg, time.monotonic() - run.seconds
     stop = cfg.iters if stop is None else stop
+    guidance = sds_config(cfg)
     while run.iteration < stop:
         k = run.iteration
-        guidance = sds_config(cfg, k)
         generator = torch.Generator().manual_seed(run.seed * 1_000_003 + k)
         if k % cfg.occupancy_update_every == 0 and k > 0:
             run.occupancy.update(_density(run.geometry), generator)

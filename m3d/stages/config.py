@@ -71,8 +71,6 @@ class CoarseConfig(CameraDistribution):
     """Ray-marching steps per ray, before empty-space skipping."""
     guidance_scale: float = 100.0
     """Classifier-free guidance scale."""
-    guidance_scale_final: float | None = None
-    """Guidance scale at the last iteration, reached geometrically (None: constant)."""
     t_range: Range = (0.02, 0.98)
     """SDS timestep range, as fractions of the diffusion schedule."""
     weighting: str = "uniform"

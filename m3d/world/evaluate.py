@@ -4,7 +4,8 @@ Scores (docs/world.md): volumetric IoU of voxelized occupancy in the canonical f
 without a front, the best over rotations about the up axis), symmetric Chamfer distance between
 outer-surface samples, mean CIEDE2000 between the predicted albedo and the ground-truth albedo at
 each predicted sample (the part is that of the nearest ground-truth sample), a pattern score
-(balanced accuracy of telling pattern from base colour, patterned captions only) and a front
+(balanced accuracy of telling pattern from base colour on the main part, best over shifts of
+the pattern within one period; patterned captions only) and a front
 score (feature on the correct side and not on the mirrored one, objects with a front only).
 """
 
@@ -16,7 +17,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from m3d.world.appearance import COLORS, pattern_mask
+from m3d.world.appearance import COLORS, PERIOD, pattern_mask
 from m3d.world.captions import Description
 from m3d.world.color import delta_e
 from m3d.world.objects import OBJECTS, object_mesh
@@ -108,7 +109,7 @@ def evaluate(
         base = torch.tensor(COLORS[description.color_of(spec.main)]).expand(int(on_body.sum()), 3)
         ink = torch.tensor(COLORS[description.pattern_color]).expand_as(base)
         said = delta_e(pred_colors[on_body], ink) < delta_e(pred_colors[on_body], base)
-        pattern = _balanced_accuracy(said, shown[on_body])
+        pattern = _pattern_score(description.pattern, said, pred_points[on_body])
     front = _front_score(posed, description, resolution, target) if spec.front else None
     return Scores(iou, chamfer, color_error, pattern, front)
 
@@ -217,6 +218,24 @@ def _nearest(queries: Tensor, points: Tensor, chunk: int = 4096) -> tuple[Tensor
         value, index = d.min(dim=1)
         distances.append(value), indices.append(index)
     return torch.cat(distances), torch.cat(indices)
+
+
+PHASES = 4  # shifts of the pattern per period and axis that the pattern score tries
+
+
+def _pattern_score(pattern: str, said: Tensor, points: Tensor) -> float:
+    """Balanced accuracy of `said` (ink or not, per point) against the pattern, best over
+    translations of the pattern by fractions of its period: a generated texture cannot know the
+    world's arbitrary phase, so stripes count as stripes wherever their bands fall."""
+    steps = torch.arange(PHASES, dtype=points.dtype) * PERIOD / PHASES
+    zero = torch.zeros((), dtype=points.dtype)
+    if pattern == "stripes":  # bands along z: only z shifts matter
+        shifts = [
+            torch.stack([zero, zero, dz]) for dz in torch.arange(2 * PHASES) * PERIOD / (2 * PHASES)
+        ]
+    else:
+        shifts = [torch.stack([dx, dy, dz]) for dx in steps for dy in steps for dz in steps]
+    return max(_balanced_accuracy(said, pattern_mask(pattern, points + d)) for d in shifts)
 
 
 def _balanced_accuracy(said: Tensor, truth: Tensor) -> float:
