@@ -129,4 +129,3 @@ def test_coarse_refuses_bad_input_up_front(args, message, m3d, tmp_path, tiny_pr
     assert result.returncode == 2 and message in result.stderr.decode(), result.stderr.decode()
     assert len(result.stderr.decode().strip().splitlines()) == 1
     assert not (tmp_path / "x.m3d").exists()
-

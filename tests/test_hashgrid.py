@@ -46,20 +46,21 @@ def test_the_encoding_interpolates_trilinearly_inside_a_cell():
     assert torch.allclose(encoding(points)[:, 0], expected, atol=1e-5)
 
 
-def _table(generator):
-    return torch.rand(SMALL.levels, 2**SMALL.log2_size, SMALL.features, generator=generator) * 2 - 1
+def _table(generator, features=SMALL.features):
+    return torch.rand(SMALL.levels, 2**SMALL.log2_size, features, generator=generator) * 2 - 1
 
 
+@pytest.mark.parametrize("features", [3, 1, 2, 4, 8])  # the kernel's generic and unrolled loops
 @pytest.mark.parametrize("implementation", ["kernel", "torch"])
-def test_implementations_match_the_reference_forward_and_backward(implementation):
+def test_implementations_match_the_reference_forward_and_backward(implementation, features):
     if implementation == "kernel" and library() is None:
         pytest.skip("no C compiler here: the kernel is not built")
     generator = torch.Generator().manual_seed(1)
-    table = _table(generator).requires_grad_()
+    table = _table(generator, features).requires_grad_()
     scales = level_scales(SMALL)
     points = torch.rand(3000, 3, generator=generator)
     points[:5] = torch.tensor([0.0, 1.0, 0.5])  # the box's faces are inside too
-    upstream = torch.randn(3000, SMALL.output_dim, generator=generator)
+    upstream = torch.randn(3000, SMALL.levels * features, generator=generator)
     expected = reference_encode(points, table, scales)
     (want,) = torch.autograd.grad((expected * upstream).sum(), table)
     run = encode if implementation == "kernel" else _TorchEncode.apply
