@@ -3,7 +3,9 @@
 Issue 7's baseline is threestudio's pure-PyTorch `MarchingTetrahedraHelper._forward`, read at
 run time from a local clone (`fetch` it; nothing of it is copied into m3d) and fed the same grid
 (m3d's Kuhn grid, written to the .npz file its constructor loads), the same vertex positions and
-the same SDF (negated: threestudio counts a positive SDF as inside). Each timing: extract the
+the same SDF (negated: threestudio counts a positive SDF as inside). m3d runs as
+`DMTet.surface` does: cells that the surface cannot cross are culled by pooling the vertex
+signs first (`crossing_tets`). Each timing: extract the
 surface, then backpropagate a random upstream gradient on the vertex positions to the SDF and
 the deformed grid. SDFs: an analytic sphere and a noisy blob (many more crossings).
 
@@ -27,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import emit, median_seconds  # noqa: E402
 
 from m3d.geometry.marching_tets import marching_tets  # noqa: E402
-from m3d.geometry.tetgrid import tet_grid  # noqa: E402
+from m3d.geometry.tetgrid import crossing_tets, tet_grid  # noqa: E402
 
 DEFAULT_CLONE = "/work/.mirror/threestudio-project+threestudio/repo"
 
@@ -98,8 +100,9 @@ def main() -> None:
                     def step(impl=impl, values=values, deformation=deformation, grid=grid,
                              resolution=resolution, theirs=theirs):  # fmt: skip
                         positions = grid.vertices + deformation / resolution
-                        if impl == "m3d":
-                            surface = marching_tets(positions, values, grid.tets)
+                        if impl == "m3d":  # as DMTet.surface: only the cells it crosses
+                            cut = grid.tets[crossing_tets(resolution, values.detach() < 0)]
+                            surface = marching_tets(positions, values, cut)
                             vertices, faces = surface.vertices, surface.faces
                         else:
                             vertices, faces = theirs._forward(positions, -values, grid.tets)

@@ -94,3 +94,22 @@ def test_auto_threshold_keeps_the_known_good_per_sample_opacity():
     assert math.isclose(auto_threshold(128) * diameter / 128, 10.0 * diameter / 1024)
     found = density_isosurface(_ball(40.0), radius=2.0, auto_level=auto_threshold(128))
     assert found.threshold == 1.25
+
+
+def test_visiting_only_crossed_cells_gives_the_same_surface():
+    from m3d.geometry.tetgrid import crossing_tets, tet_grid
+
+    grid = tet_grid(10)
+    generator = torch.Generator().manual_seed(3)
+    sdf = (
+        grid.vertices.norm(dim=-1)
+        - 0.6
+        + 0.2 * torch.randn(len(grid.vertices), generator=generator)
+    )
+    sdf[::17] = 0.0  # exact zeros count as outside in both
+    full = marching_tets(grid.vertices, sdf, grid.tets)
+    candidates = crossing_tets(10, sdf < 0)
+    assert len(candidates) < len(grid.tets) and torch.all(candidates[1:] > candidates[:-1])
+    culled = marching_tets(grid.vertices, sdf, grid.tets[candidates])
+    assert torch.equal(full.vertices, culled.vertices) and torch.equal(full.faces, culled.faces)
+    assert torch.equal(full.edges, culled.edges)

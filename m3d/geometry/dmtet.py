@@ -12,7 +12,7 @@ from jaxtyping import Float
 from torch import Tensor, nn
 
 from m3d.geometry.marching_tets import Surface, marching_tets
-from m3d.geometry.tetgrid import tet_grid
+from m3d.geometry.tetgrid import crossing_tets, tet_grid
 
 
 class DMTet(nn.Module):
@@ -42,4 +42,6 @@ class DMTet(nn.Module):
         return self.rest_positions + half_cell * torch.tanh(self.deformation)
 
     def surface(self) -> Surface:
-        return marching_tets(self.positions(), self.sdf, self.tets)
+        """The SDF's zero level set on the deformed grid (only cells it crosses are visited)."""
+        candidates = crossing_tets(self.resolution, self.sdf.detach() < 0)
+        return marching_tets(self.positions(), self.sdf, self.tets[candidates])

@@ -56,9 +56,11 @@ def marching_tets(
     # (several edges would put coincident vertices there and tear the mesh).
     sdf = torch.where(sdf == 0, torch.full_like(sdf, 1e-12), sdf)
     inside = sdf < 0
-    bits = (inside[tets].long() * torch.tensor([1, 2, 4, 8], device=sdf.device)).sum(-1)
-    active = (bits > 0) & (bits < 15)
-    tets, bits = tets[active], bits[active]
+    corner_inside = inside.to(torch.uint8)[tets]  # (T, 4)
+    bits = corner_inside[:, 0] | corner_inside[:, 1] << 1 | corner_inside[:, 2] << 2
+    bits = bits | corner_inside[:, 3] << 3
+    active = torch.nonzero((bits > 0) & (bits < 15)).squeeze(1)
+    tets, bits = tets[active], bits[active].long()
     # 1. Surface vertices: one per grid edge with a sign change, shared between tetrahedra.
     pairs = tets[:, torch.tensor(EDGES, device=sdf.device)]  # (T, 6, 2)
     pairs = torch.sort(pairs, dim=-1).values

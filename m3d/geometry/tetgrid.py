@@ -11,7 +11,8 @@ from dataclasses import dataclass
 from functools import cache
 
 import torch
-from jaxtyping import Float, Int
+import torch.nn.functional as F
+from jaxtyping import Bool, Float, Int
 from torch import Tensor
 
 # Corners of a cell by bits (x = 1, y = 2, z = 4); each tet walks from corner 0 to corner 7
@@ -41,3 +42,18 @@ def tet_grid(resolution: int) -> TetGrid:
     corners = base[:, None] + corner[None]  # (cells, 8)
     tets = corners[:, torch.tensor(KUHN)].reshape(-1, 4)
     return TetGrid(grid, tets, n)
+
+
+def crossing_tets(resolution: int, inside: Bool[Tensor, " V"]) -> Int[Tensor, " T"]:
+    """Indices (ascending) of the tetrahedra of `tet_grid(resolution)` in cells whose eight
+    corners are not all inside or all outside: the only ones marching tetrahedra can cut.
+    Found with 2×2×2 pooling over the vertex grid, so a surface that crosses few cells costs
+    a pass over the vertices rather than over all tetrahedra."""
+    n = resolution
+    volume = inside.view(1, 1, n + 1, n + 1, n + 1).to(
+        torch.float16 if inside.is_cuda else torch.float32
+    )
+    any_inside = F.max_pool3d(volume, 2, stride=1)
+    all_inside = -F.max_pool3d(-volume, 2, stride=1)
+    cells = torch.nonzero((any_inside != all_inside).reshape(-1)).squeeze(1)
+    return (cells[:, None] * len(KUHN) + torch.arange(len(KUHN), device=cells.device)).reshape(-1)
