@@ -116,6 +116,24 @@ def test_training_command_writes_a_prior_file_and_resumes(tmp_path, m3d):
     assert info.returncode == 0 and b'"kind": "prior"' in info.stdout
 
 
+def test_a_terminated_training_run_saves_the_step_it_reached(tmp_path):
+    import signal
+    import subprocess
+
+    out = tmp_path / "pixel.prior"
+    command = [sys.executable, "-m", "m3d.priors.builtin.train", "pixel", "--size", "16",
+               "--steps", "100000", "--save-every", "100000", "-o", str(out)]  # fmt: skip
+    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    for line in process.stderr:  # wait until steps are being taken
+        if "iteration" in line:
+            break
+    process.send_signal(signal.SIGTERM)
+    process.communicate(timeout=60)
+    assert process.returncode == 143
+    checkpoint = checkpoint_from_bytes(out.read_bytes(), str(out))
+    assert 1 <= checkpoint.manifest.lineage[-1].iterations < 100000
+
+
 class _Oracle:
     """A prior that knows the answer: its noise prediction points exactly at one image."""
 

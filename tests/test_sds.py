@@ -199,3 +199,27 @@ def test_denoising_loss_trains_the_denoiser():
     loss.backward()
     assert torch.isfinite(loss) and prior.denoiser.weight.grad.abs().sum() > 0
     assert set(prior.modules()) == {"denoiser", "text_encoder"}
+
+
+def test_min_snr_weighting_scales_each_sample_by_its_clamped_snr():
+    from m3d.priors.protocol import noise_prediction_loss
+
+    prior = TinyPrior()
+    x = torch.rand(4, 3, 8, 8, dtype=torch.float64) * 2 - 1
+    prompts = ["a red cube"] * 4
+    plain = noise_prediction_loss(prior, x, prompts, torch.Generator().manual_seed(5))
+    huge = noise_prediction_loss(prior, x, prompts, torch.Generator().manual_seed(5), 1e12)
+    assert torch.allclose(plain, huge), "a cap above every SNR changes nothing"
+    # The same draws, by hand: t, then noise, from the generator.
+    generator = torch.Generator().manual_seed(5)
+    t = torch.randint(0, prior.schedule.steps, (4,), generator=generator)
+    noise = torch.randn(x.shape, generator=generator, dtype=x.dtype)
+    predicted = prior.predict_noise(
+        add_noise(prior.schedule, x, noise, t), t, prior.encode_prompts(prompts, [""] * 4).cond
+    )
+    abar = prior.schedule.alphas_cumprod[t]
+    snr = abar / (1 - abar)
+    weight = torch.minimum(snr, torch.tensor(2.0)) / snr
+    expected = (weight * (predicted - noise).square().mean((1, 2, 3))).mean()
+    capped = noise_prediction_loss(prior, x, prompts, torch.Generator().manual_seed(5), 2.0)
+    assert torch.allclose(capped, expected) and capped < plain

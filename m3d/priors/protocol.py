@@ -77,12 +77,24 @@ def denoising_loss(
 
 
 def noise_prediction_loss(
-    prior: Prior, x: Float[Tensor, "B C h w"], prompts: Sequence[str], generator: torch.Generator
+    prior: Prior,
+    x: Float[Tensor, "B C h w"],
+    prompts: Sequence[str],
+    generator: torch.Generator,
+    min_snr: float = 0.0,
 ) -> Tensor:
-    """The same objective on inputs already in the denoiser's space (encoded latents)."""
+    """The same objective on inputs already in the denoiser's space (encoded latents).
+
+    `min_snr` > 0 weights each sample by min(SNR_t, min_snr) / SNR_t (Min-SNR-γ, Hang et al.
+    2023), which keeps the low-noise steps, whose noise is hardest to predict and least
+    dependent on the prompt, from dominating the gradient."""
     t = torch.randint(0, prior.schedule.steps, (x.shape[0],), generator=generator).to(x.device)
     noise = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(x.device)
     embedding = prior.encode_prompts(prompts, [""] * len(prompts)).cond
-    return torch.nn.functional.mse_loss(
-        prior.predict_noise(add_noise(prior.schedule, x, noise, t), t, embedding), noise
-    )
+    predicted = prior.predict_noise(add_noise(prior.schedule, x, noise, t), t, embedding)
+    if not min_snr:
+        return torch.nn.functional.mse_loss(predicted, noise)
+    abar = prior.schedule.alphas_cumprod.to(x.device)[t]
+    snr = abar / (1 - abar)
+    weight = (snr.clamp(max=min_snr) / snr).to(x.dtype)
+    return (weight * (predicted - noise).square().flatten(1).mean(1)).mean()

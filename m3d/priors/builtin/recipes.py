@@ -82,6 +82,8 @@ class LatentTrainConfig:
     """Share of prompts dropped for classifier-free guidance."""
     ema: float = 0.999
     """Decay of the exponential moving average of the weights that the prior ships (0: none)."""
+    min_snr: float = 5.0
+    """Min-SNR-γ loss weighting (0: the plain noise-prediction loss)."""
     seed: int = 0
     """Seed of the initial weights, the pool and the data stream."""
 
@@ -172,7 +174,8 @@ class LatentRecipe:
         prompts = [
             "" if d else self.prompts[i] for i, d in zip(indices.tolist(), dropped, strict=True)
         ]
-        loss = noise_prediction_loss(self.prior, self.latents[indices], prompts, generator)
+        latents = self.latents[indices]
+        loss = noise_prediction_loss(self.prior, latents, prompts, generator, self.cfg.min_snr)
         return loss, {}
 
 

@@ -1,7 +1,7 @@
 """Training the builtin priors: ``python -m m3d.priors.builtin.train {pixel,vae,latent}``.
 
 Runs a recipe of m3d.priors.builtin.recipes, reports progress on stderr, saves a resumable
-`prior` checkpoint every ``--save-every`` steps and on Ctrl-C, and resumes from one with
+`prior` checkpoint every ``--save-every`` steps and on Ctrl-C or SIGTERM, and resumes from one with
 ``--resume`` to the same result as an uninterrupted run.
 
     python -m m3d.priors.builtin.train pixel --steps 12000 -o pixel.prior
@@ -16,7 +16,7 @@ from dataclasses import replace
 import click
 import torch
 
-from m3d.cli.common import CONTEXT_SETTINGS, run, verbosity_options
+from m3d.cli.common import CONTEXT_SETTINGS, Terminated, run, verbosity_options
 from m3d.cli.io import Output, read_checkpoint
 from m3d.cli.progress import command_progress
 from m3d.errors import CheckpointError, InputError
@@ -222,7 +222,7 @@ def main(
                 stop = min(recipe.done + save_every, total)
                 train(recipe, optimizer, recipe.done, stop, total, progress)
                 save()
-        except KeyboardInterrupt:  # keep what was learned; the run resumes from here
+        except (KeyboardInterrupt, Terminated):  # keep what was learned; resume from here
             save()
             raise
 
