@@ -360,3 +360,21 @@ def test_refine_refuses_bad_input_in_one_line(args, message, m3d, tmp_path, prio
     assert result.returncode == 2 and message in result.stderr.decode(), result.stderr.decode()
     assert len(result.stderr.decode().strip().splitlines()) == 1
     assert not (tmp_path / "x.m3d").exists()
+
+
+def test_eval_scores_a_dmtet_checkpoint_of_a_known_sphere(tmp_path, m3d):
+    from m3d.stages.extract import extract
+
+    level = float(F.softplus(torch.tensor(-2.0)))  # the field's density there: radius 0.6
+    dmtet = extract(
+        _plain_field_checkpoint(), "f.m3d", ExtractConfig(grid=32, threshold=str(level))
+    )
+    path = tmp_path / "sphere.dmtet.m3d"
+    path.write_bytes(checkpoint_to_bytes(dmtet))
+    result = m3d("eval", str(path), "--prompt", "a red sphere", "--resolution", "48")
+    assert result.returncode == 0, result.stderr.decode()
+    scores = json.loads(result.stdout)
+    assert scores["iou"] > 0.9, "the world's sphere has radius 0.6 too"
+    assert scores["color_error"] < 5, "sigmoid(2, -2, -2) is close to the world's red"
+    other = m3d("eval", str(path), "--prompt", "a blue cube", "--resolution", "48")
+    assert json.loads(other.stdout)["iou"] < 0.8 and json.loads(other.stdout)["color_error"] > 30

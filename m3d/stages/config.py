@@ -198,7 +198,8 @@ PRESETS: dict[str, Presets] = {
             albedo_warmup=0.0,
             textureless_prob=0.3,
         ),
-        # cpu: provisional until extract/refine are measured (issue 7).
+        # Measured (docs/performance.md): a 300-iteration refine on a grid of 48 takes 1.5 to 3.5
+        # minutes on the 2-core CPU; 128² is the builtin latent prior's resolution.
         ExtractConfig(grid=48),
         RefineConfig(iters=300, batch=2, resolution=128),
         EditConfig(iters=200, batch=2, resolution=128),
