@@ -5,6 +5,7 @@ import click
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.extract import extract_options
 from m3d.cli.io import input_argument, output_options
+from m3d.cli.runs import run_options
 
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Refine a mesh with a latent prior.")
@@ -25,27 +26,7 @@ from m3d.cli.io import input_argument, output_options
 @click.option("--seed", type=int, default=None, help="Random seed [default: the input's].")
 @click.option("--guidance-scale", type=float, default=None, help="Classifier-free guidance.")
 @extract_options
-@click.option(
-    "--preview",
-    "preview_dir",
-    default=None,
-    metavar="DIR",
-    help="Also write a turntable of the result as DIR/refine.png.",
-)
-@click.option(
-    "--save-every",
-    type=click.IntRange(1),
-    default=None,
-    metavar="N",
-    help="Write a resumable checkpoint to OUTPUT every N iterations and on Ctrl-C.",
-)
-@click.option(
-    "--resume",
-    "resume_path",
-    default=None,
-    metavar="CKPT",
-    help="Continue the run saved in CKPT (with --iters: up to that many).",
-)
+@run_options("refine.png")
 @output_options
 @verbosity_options
 def refine(
@@ -83,19 +64,15 @@ def refine(
     """
     from pathlib import Path
 
-    from m3d.cli.common import Terminated, resolve_device
+    from m3d.cli.common import resolve_device
     from m3d.cli.io import Output, read_checkpoint
-    from m3d.cli.progress import command_progress
+    from m3d.cli.runs import check_run_outputs, optimize_and_write
     from m3d.errors import InputError
 
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
-    if save_every and output.path is None:
-        raise InputError("--save-every writes the checkpoint to OUTPUT: give -o PATH")
-    if preview_dir and not Path(preview_dir).is_dir():
-        raise InputError(f"--preview {preview_dir}: no such folder; create it first")
+    check_run_outputs(output, save_every, preview_dir)
     if resume_path and input_path:
         raise InputError("give INPUT or --resume CKPT, not both")
-    from m3d.formats.checkpoint import checkpoint_to_bytes
     from m3d.priors.load import load_prior, prior_ref
     from m3d.stages import refine as stage
     from m3d.stages.config import default_preset, override, preset_config
@@ -144,22 +121,11 @@ def refine(
         ref = prior_ref(prior_value, "latent")
         run = stage.start_run(checkpoint, source, cfg, seed, ref, str(device), the_prompt, negative)
 
-    from dataclasses import replace
-
-    def save(current) -> None:
-        nonlocal output
-        output.write(checkpoint_to_bytes(current.checkpoint(with_optimizer=True)))
-        output = replace(output, overwrite=True)  # the run's own file from now on
-
-    with command_progress("refine") as progress:
-        try:
-            stage.optimize(run, prior, progress, on_save=save, save_every=save_every or 0)
-        except (KeyboardInterrupt, Terminated):
-            if save_every:
-                save(run)  # keep the work so far; --resume continues it
-            raise
-    if preview_dir:
+    def preview() -> None:
         from m3d.stages.preview import mesh_turntable
 
         mesh_turntable(run.model, Path(preview_dir) / "refine.png")
-    output.write(checkpoint_to_bytes(run.checkpoint(with_optimizer=bool(save_every))))
+
+    optimize_and_write(
+        stage, run, prior, output, save_every, "refine", preview if preview_dir else None
+    )

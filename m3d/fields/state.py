@@ -64,17 +64,25 @@ def field_tensors(geometry, background, occupancy) -> dict[str, Tensor]:
 def load_field(cfg, tensors: Mapping[str, Tensor], source: str):
     """Modules of a coarse config with the checkpoint's weights."""
     geometry, background, occupancy = build_field(cfg)
-    for name, p in parameters(geometry, background).items():
-        value = tensors[name].float()
-        if value.numel() != p.numel():
-            raise CheckpointError(
-                f"{source}: tensor '{name}' has {value.numel()} values but its coarse config "
-                f"asks for {p.numel()}; the file is damaged"
-            )
-        with torch.no_grad():
-            p.copy_(value.view_as(p))
+    copy_weights(parameters(geometry, background), tensors, source, "its coarse config")
     density = tensors["occupancy.density"].float()
     if density.shape != occupancy.density.shape:
         raise CheckpointError(f"{source}: occupancy grid does not match its coarse config")
     occupancy.density = density.clone()
     return geometry, background, occupancy
+
+
+def copy_weights(
+    named: Mapping[str, torch.nn.Parameter], tensors: Mapping[str, Tensor], source: str, by: str
+) -> None:
+    """Copy each checkpoint tensor into the parameter of its name; a tensor whose size is not
+    the one `by` (what decided the shapes) asks for is a CheckpointError."""
+    for name, p in named.items():
+        value = tensors[name].float()
+        if value.numel() != p.numel():
+            raise CheckpointError(
+                f"{source}: tensor '{name}' has {value.numel()} values but {by} asks for "
+                f"{p.numel()}; the file is damaged"
+            )
+        with torch.no_grad():
+            p.copy_(value.view_as(p))

@@ -9,7 +9,6 @@ of iteration k comes from a generator seeded by (seed, k), so a resumed run cont
 where an uninterrupted one would be.
 """
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -25,7 +24,7 @@ from m3d.priors.sds import SDSConfig, sds
 from m3d.render.cameras import sample_cameras
 from m3d.render.volume import render_volume
 from m3d.stages.config import CoarseConfig, config_from_dict, config_to_dict
-from m3d.stages.progress import Progress, ProgressEvent
+from m3d.stages.progress import Progress, iterate
 
 
 @dataclass
@@ -144,20 +143,14 @@ def optimize(
     save_every: int = 0,
 ) -> CoarseRun:
     """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations."""
-    cfg, began = run.cfg, time.monotonic() - run.seconds
-    stop = cfg.iters if stop is None else stop
-    guidance = sds_config(cfg)
-    while run.iteration < stop:
-        k = run.iteration
-        generator = torch.Generator().manual_seed(run.seed * 1_000_003 + k)
+    cfg, guidance = run.cfg, sds_config(run.cfg)
+
+    def step(k: int, generator) -> tuple[float, dict]:
         if k % cfg.occupancy_update_every == 0 and k > 0:
             run.occupancy.update(_density(run.geometry), generator)
-        loss, metrics = _step(run, prior, guidance, generator)
-        run.iteration, run.seconds = k + 1, time.monotonic() - began
-        progress(ProgressEvent(k + 1, cfg.iters, loss, metrics))
-        if on_save is not None and save_every and run.iteration % save_every == 0:
-            on_save(run)
-    return run
+        return _step(run, prior, guidance, generator)
+
+    return iterate(run, cfg.iters, step, progress, stop, on_save, save_every)
 
 
 def _density(geometry):

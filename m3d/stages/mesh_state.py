@@ -14,7 +14,7 @@ from torch import Tensor
 
 from m3d.errors import CheckpointError
 from m3d.fields.field import Background, Material
-from m3d.fields.state import hash_config
+from m3d.fields.state import copy_weights, hash_config
 from m3d.geometry.dmtet import DMTet
 from m3d.stages.config import CoarseConfig, ExtractConfig, config_from_dict
 
@@ -66,13 +66,5 @@ def load_mesh_model(manifest, tensors: Mapping[str, Tensor], source: str) -> Mes
     background = Background(coarse.background_hidden)
     model = MeshModel(dmtet, material, background)
     named = parameters(model) | {f"background.{k}": p for k, p in background.named_parameters()}
-    for name, p in named.items():
-        value = tensors[name].float()
-        if value.numel() != p.numel():
-            raise CheckpointError(
-                f"{source}: tensor '{name}' has {value.numel()} values but its lineage asks for "
-                f"{p.numel()} (grid {extract.grid}); the file is damaged"
-            )
-        with torch.no_grad():
-            p.copy_(value.view_as(p))
+    copy_weights(named, tensors, source, f"its lineage (grid {extract.grid})")
     return model

@@ -10,7 +10,6 @@ draw of iteration k comes from a generator seeded by (seed, k), so a resumed run
 exactly where an uninterrupted one would be.
 """
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -29,7 +28,7 @@ from m3d.render.raster import edge_topology
 from m3d.render.surface import render_surface
 from m3d.stages.config import RefineConfig, config_from_dict, config_to_dict
 from m3d.stages.mesh_state import MeshModel, load_mesh_model, mesh_tensors, parameters
-from m3d.stages.progress import Progress, ProgressEvent
+from m3d.stages.progress import Progress, iterate
 
 
 @dataclass
@@ -131,18 +130,9 @@ def optimize(
     save_every: int = 0,
 ) -> RefineRun:
     """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations."""
-    cfg, began = run.cfg, time.monotonic() - run.seconds
-    stop = cfg.iters if stop is None else stop
-    guidance = sds_config(cfg)
-    while run.iteration < stop:
-        k = run.iteration
-        generator = torch.Generator().manual_seed(run.seed * 1_000_003 + k)
-        loss, metrics = _step(run, prior, guidance, generator)
-        run.iteration, run.seconds = k + 1, time.monotonic() - began
-        progress(ProgressEvent(k + 1, cfg.iters, loss, metrics))
-        if on_save is not None and save_every and run.iteration % save_every == 0:
-            on_save(run)
-    return run
+    guidance = sds_config(run.cfg)
+    step = lambda k, generator: _step(run, prior, guidance, generator)  # noqa: E731
+    return iterate(run, run.cfg.iters, step, progress, stop, on_save, save_every)
 
 
 def _step(run: RefineRun, prior, guidance: SDSConfig, generator) -> tuple[float, dict]:
