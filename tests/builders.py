@@ -57,3 +57,21 @@ def tiny_checkpoint(kind: str = "field", seed: int = 0) -> Checkpoint:
         ),
     )
     return Checkpoint(manifest=manifest, tensors=tiny_tensors(kind, seed))
+
+
+def sphere_field_checkpoint(seed: int = 0, rgb_logits=(2.0, -2.0, -2.0)) -> Checkpoint:
+    """A fresh coarse field whose MLP outputs are zero: density softplus(10 (1 - |x| / 0.5)),
+    albedo sigmoid(`rgb_logits`) everywhere (red by default), i.e. a sphere of known radius at
+    any level."""
+    from dataclasses import replace
+
+    from m3d.stages.coarse import start_run
+    from m3d.stages.config import PRESETS
+
+    cfg = replace(PRESETS["cpu"].coarse, iters=1, batch=1, resolution=16, samples_per_ray=64,
+                  occupancy_resolution=16)  # fmt: skip
+    run = start_run("a red sphere", cfg, seed=seed, prior_ref=PriorRef("test"))
+    with torch.no_grad():
+        run.geometry.density_albedo.out.weight.zero_()
+        run.geometry.density_albedo.out.bias.copy_(torch.tensor([0.0, *rgb_logits]))
+    return run.checkpoint(with_optimizer=False)

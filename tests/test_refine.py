@@ -119,17 +119,9 @@ def test_surface_render_shows_the_mesh_over_the_environment_map_and_moves_it():
 
 
 def _plain_field_checkpoint(seed: int = 0):
-    """A fresh coarse field whose MLP outputs are zero: density softplus(10 (1 - |x| / 0.5)),
-    albedo 0.5 grey plus a known tilt, i.e. a sphere of known radius at any level."""
-    from m3d.stages.coarse import start_run
+    from builders import sphere_field_checkpoint
 
-    cfg = replace(PRESETS["cpu"].coarse, iters=1, batch=1, resolution=16, samples_per_ray=64,
-                  occupancy_resolution=16)  # fmt: skip
-    run = start_run("a red sphere", cfg, seed=seed, prior_ref=PriorRef("test"))
-    with torch.no_grad():
-        run.geometry.density_albedo.out.weight.zero_()
-        run.geometry.density_albedo.out.bias.copy_(torch.tensor([0.0, 2.0, -2.0, -2.0]))
-    return run.checkpoint(with_optimizer=False)
+    return sphere_field_checkpoint(seed)
 
 
 def _level_radius(level: float) -> float:

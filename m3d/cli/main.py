@@ -7,10 +7,12 @@ from m3d.cli.cameras import cameras
 from m3d.cli.coarse import coarse
 from m3d.cli.common import CONTEXT_SETTINGS, Settings, device_option, run, verbosity_options
 from m3d.cli.eval import eval_command
+from m3d.cli.export import export
 from m3d.cli.extract import extract
 from m3d.cli.info import info
 from m3d.cli.prior import prior
 from m3d.cli.refine import refine
+from m3d.cli.render import render
 
 
 @click.group(context_settings=CONTEXT_SETTINGS)
@@ -28,7 +30,8 @@ def cli(ctx: click.Context) -> None:
     \b
     Examples:
       m3d coarse "a red cube" -o cube.field.m3d
-      m3d coarse "a red cube" | m3d refine > cube.mesh.m3d
+      m3d coarse "a red cube" | m3d refine | m3d export -o cube.glb
+      m3d render cube.glb -o cube.gif
       m3d info cube.field.m3d
       m3d cameras --stage refine -n 4 --seed 1
       m3d eval cube.glb --prompt "a red cube"
@@ -39,6 +42,8 @@ def cli(ctx: click.Context) -> None:
 cli.add_command(coarse)
 cli.add_command(extract)
 cli.add_command(refine)
+cli.add_command(export)
+cli.add_command(render)
 cli.add_command(info)
 cli.add_command(cameras)
 cli.add_command(eval_command)

@@ -1,4 +1,4 @@
-"""Image files, through OpenImageIO: 8-bit PNG now, EXR and others by extension later."""
+"""Image files, through OpenImageIO: 8-bit PNG (and the other 8-bit formats), half-float EXR."""
 
 from pathlib import Path
 
@@ -8,18 +8,24 @@ from m3d.errors import M3dError
 
 
 def write_image(path: str | Path, pixels: np.ndarray) -> None:
-    """Write (H, W, C) pixels in [0, 1] (or uint8) to `path`; the extension picks the format."""
+    """Write (H, W, C) pixels in [0, 1] (or uint8) to `path`; the extension picks the format
+    (.exr: linear half floats, unclamped; others: 8 bits)."""
     import OpenImageIO as oiio
 
-    data = (
-        pixels if pixels.dtype == np.uint8 else (np.clip(pixels, 0, 1) * 255 + 0.5).astype(np.uint8)
-    )
+    if Path(path).suffix.lower() == ".exr":
+        data, kind = np.asarray(pixels, dtype=np.float32), oiio.HALF
+        if pixels.dtype == np.uint8:
+            data = data / 255
+    else:
+        data, kind = pixels, oiio.UINT8
+        if pixels.dtype != np.uint8:
+            data = (np.clip(pixels, 0, 1) * 255 + 0.5).astype(np.uint8)
     height, width, channels = data.shape
     output = oiio.ImageOutput.create(str(path))
     if output is None:
         raise M3dError(f"{path}: cannot write this image format ({oiio.geterror()})")
     try:
-        if not output.open(str(path), oiio.ImageSpec(width, height, channels, oiio.UINT8)):
+        if not output.open(str(path), oiio.ImageSpec(width, height, channels, kind)):
             raise M3dError(f"{path}: cannot open for writing ({output.geterror()})")
         output.write_image(np.ascontiguousarray(data))
     finally:

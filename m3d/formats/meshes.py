@@ -5,6 +5,7 @@ facing +X, so their coordinates are permuted back: world (x, y, z) = glTF (z, x,
 formats (.obj, .ply, .off, .stl) are read as they are, in m3d's world frame.
 """
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -14,12 +15,36 @@ from m3d.errors import InputError
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".off", ".stl")
 
 
+@dataclass(frozen=True)
+class MeshData:
+    """A mesh file's contents in the world frame: vertices (n, 3) float32, faces (m, 3) int64,
+    vertex colours (n, 3) float32 in [0, 1] or None, and UVs (n, 2) float32 with their base
+    colour texture (h, w, 3) float32 in [0, 1] (row 0 the top), or None."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray | None
+    uv: np.ndarray | None = None
+    texture: np.ndarray | None = None
+
+
 def load_mesh(path: str | Path):  # -> m3d.world.evaluate.SurfaceMesh
     """Vertices, faces and per-vertex colours (when the file has any) of a mesh file."""
     import torch
-    import trimesh
 
     from m3d.world.evaluate import SurfaceMesh
+
+    data = read_mesh(path)
+    return SurfaceMesh(
+        torch.from_numpy(data.vertices),
+        torch.from_numpy(data.faces),
+        None if data.colors is None else torch.from_numpy(data.colors),
+    )
+
+
+def read_mesh(path: str | Path) -> MeshData:
+    """A mesh file through trimesh (textures of glTF PBR and OBJ materials are kept)."""
+    import trimesh
 
     file = Path(path)
     if file.suffix.lower() not in MESH_SUFFIXES:
@@ -37,12 +62,26 @@ def load_mesh(path: str | Path):  # -> m3d.world.evaluate.SurfaceMesh
     vertices = np.asarray(mesh.vertices, dtype=np.float32)
     if file.suffix.lower() in (".glb", ".gltf"):
         vertices = vertices[:, [2, 0, 1]]
-    colors = _vertex_colors(mesh)
-    return SurfaceMesh(
-        torch.from_numpy(np.ascontiguousarray(vertices)),
-        torch.from_numpy(np.asarray(mesh.faces, dtype=np.int64)),
-        None if colors is None else torch.from_numpy(colors),
+    uv, texture = _texture(mesh)
+    return MeshData(
+        np.ascontiguousarray(vertices),
+        np.asarray(mesh.faces, dtype=np.int64),
+        _vertex_colors(mesh),
+        uv,
+        texture,
     )
+
+
+def _texture(mesh) -> tuple[np.ndarray | None, np.ndarray | None]:
+    visual = mesh.visual
+    if visual is None or visual.kind != "texture" or getattr(visual, "uv", None) is None:
+        return None, None
+    material = visual.material
+    image = getattr(material, "baseColorTexture", None) or getattr(material, "image", None)
+    if image is None:
+        return None, None
+    pixels = np.asarray(image.convert("RGB"), dtype=np.float32) / 255.0
+    return np.asarray(visual.uv, dtype=np.float32)[:, :2], pixels
 
 
 def _vertex_colors(mesh) -> np.ndarray | None:

@@ -5,6 +5,9 @@ pixel's 3D point and shaded with the interpolated vertex normal and the view's p
 (m3d.render.shading); elsewhere the environment map gives the colour of the pixel's ray. The
 composite is antialiased along silhouettes, which is how image losses move the mesh's outline;
 inside it, gradients reach the vertices through the interpolated points and normals.
+
+A mesh file's colours are not a volume texture: `VertexAlbedo` gives per-vertex values (colours,
+or UVs) that are interpolated at each pixel and then looked up (identity, or a texture image).
 """
 
 from collections.abc import Callable
@@ -21,6 +24,30 @@ from m3d.render.shading import shade
 
 
 @dataclass(frozen=True)
+class VertexAlbedo:
+    """Albedo from per-vertex `values` interpolated at each pixel, then passed to `lookup`."""
+
+    values: Float[Tensor, "V C"]
+    lookup: Callable[[Tensor], Tensor] = lambda interpolated: interpolated
+
+
+def texture_lookup(texture: Float[Tensor, "H W 3"]) -> Callable[[Tensor], Tensor]:
+    """Bilinear samples of a texture image at UVs ((0, 0): bottom-left, repeating)."""
+    import torch.nn.functional as F
+
+    image = texture.permute(2, 0, 1)[None]
+
+    def lookup(uv: Float[Tensor, "N 2"]) -> Float[Tensor, "N 3"]:
+        inside = (uv >= 0) & (uv <= 1)
+        wrapped = torch.where(inside, uv, uv - uv.floor())  # glTF's default: repeat
+        grid = torch.stack([wrapped[:, 0] * 2 - 1, 1 - wrapped[:, 1] * 2], -1)[None, None]
+        sampled = F.grid_sample(image.to(uv), grid, align_corners=False, padding_mode="border")
+        return sampled[0, :, 0].T
+
+    return lookup
+
+
+@dataclass(frozen=True)
 class SurfaceRender:
     images: Float[Tensor, "B H W 3"]  # composited over the background, antialiased
     masks: Float[Tensor, "B H W"]  # antialiased coverage
@@ -29,7 +56,7 @@ class SurfaceRender:
 def render_surface(
     vertices: Float[Tensor, "V 3"],
     faces: Int[Tensor, "F 3"],
-    albedo: Callable[[Tensor], Tensor],
+    albedo: Callable[[Tensor], Tensor] | VertexAlbedo,
     background: Callable[[Tensor], Tensor],
     cameras: Cameras,
     resolution: int,
@@ -50,7 +77,12 @@ def render_surface(
     view = torch.arange(batch, device=vertices.device)[:, None].expand(-1, size * size)
     view = view.reshape(-1)[covered]
     lights = cameras.light_position.to(vertices)
-    color = shade(albedo(points), normals, points, view, lights, modes, mix)
+    if isinstance(albedo, VertexAlbedo):
+        values = interpolate(albedo.values[None].to(vertices), rast, faces)
+        colors = albedo.lookup(values.reshape(-1, values.shape[-1])[covered])
+    else:
+        colors = albedo(points)
+    color = shade(colors, normals, points, view, lights, modes, mix)
     directions = cameras.rays(size, size).directions.to(vertices)
     image = background(directions.reshape(-1, 3)).index_put((torch.nonzero(covered)[:, 0],), color)
     image = image.view(batch, size, size, 3)

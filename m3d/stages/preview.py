@@ -1,50 +1,100 @@
-"""Preview turntables: the object from evenly spaced azimuths, shaded and textureless.
+"""Turntables: an object from evenly spaced azimuths, shaded and textureless.
 
-The `--preview DIR` images of the stages, and (issue 8) what `m3d render` builds on.
+`turntable` renders any `Viewable` (a field through the volume renderer, a mesh through the
+rasterizer) into two rows of frames, shaded (diffuse) and textureless; `m3d render` writes them
+as a PNG grid, a GIF or an MP4, and the stages' `--preview DIR` images are the same grids.
 """
 
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
+from torch import Tensor
 
-from m3d.render.cameras import orbit_cameras
+from m3d.render.cameras import Cameras, orbit_cameras
+
+MODES = ("diffuse", "textureless")
 
 
-@torch.no_grad()
-def field_turntable(run, path: Path, views: int = 8, size: int = 96) -> None:
-    """Write a PNG: the field's shaded views on top, textureless views below."""
+@dataclass(frozen=True)
+class Viewable:
+    """Something to look at: `draw(cameras, size, mode)` gives (len(cameras), size, size, 3)."""
+
+    draw: Callable[[Cameras, int, str], Tensor]
+
+
+def field_viewable(geometry, background, cfg) -> Viewable:
+    """A coarse field, volume-rendered at twice its training samples per ray."""
     from m3d.geometry.occupancy import OccupancyGrid
     from m3d.render.volume import render_volume
 
-    cfg = run.cfg
-    device = next(run.geometry.parameters()).device
+    device = next(geometry.parameters()).device
     grid = OccupancyGrid(cfg.occupancy_resolution, cfg.bound_radius, init=0.0, decay=1.0)
-    for seed in range(2):  # the field as it is now, not the optimizer's lagging grid
-        grid.update(
-            lambda p: run.geometry.density(p.to(device)), torch.Generator().manual_seed(seed)
-        )
-    cameras = orbit_cameras(views, elevation=15.0, distance=2.5, focal=1.0)
-    rows = []
-    for mode in ("diffuse", "textureless"):
-        images = [
+    for seed in range(2):  # the field as it is now, not an optimizer's lagging grid
+        grid.update(lambda p: geometry.density(p.to(device)), torch.Generator().manual_seed(seed))
+
+    def draw(cameras: Cameras, size: int, mode: str) -> Tensor:
+        views = [
             render_volume(
-                run.geometry,
-                run.background,
-                cameras[i : i + 1],
-                size,
-                torch.Generator().manual_seed(0),
-                grid,
-                cfg.samples_per_ray * 2,
-                cfg.bound_radius,
-                (mode,),
-                torch.zeros(1),
-            )
-            .images[0]
-            .cpu()
-            for i in range(views)
-        ]
-        rows.append(torch.cat(images, 1))
-    write_png(path, torch.cat(rows, 0))
+                geometry, background, cameras[i : i + 1], size,
+                torch.Generator().manual_seed(0), grid, cfg.samples_per_ray * 2,
+                cfg.bound_radius, (mode,), torch.zeros(1),
+            ).images[0].cpu()
+            for i in range(len(cameras))
+        ]  # fmt: skip
+        return torch.stack(views)
+
+    return Viewable(draw)
+
+
+def mesh_viewable(vertices: Tensor, faces: Tensor, albedo, background, chunk: int = 4) -> Viewable:
+    """A triangle mesh, rasterized; `albedo` a volume texture or a VertexAlbedo."""
+    from m3d.render.raster import edge_topology
+    from m3d.render.surface import render_surface
+
+    topology = edge_topology(faces)
+
+    def draw(cameras: Cameras, size: int, mode: str) -> Tensor:
+        images = []
+        for start in range(0, len(cameras), chunk):
+            part = cameras[start : start + chunk].to(vertices.device)
+            out = render_surface(
+                vertices, faces, albedo, background, part, size, (mode,) * len(part),
+                torch.zeros(len(part)), topology,
+            )  # fmt: skip
+            images.append(out.images.cpu())
+        return torch.cat(images).clamp(0, 1)
+
+    return Viewable(draw)
+
+
+@torch.no_grad()
+def turntable(
+    viewable: Viewable, views: int = 8, size: int = 128, elevation: float = 15.0
+) -> Tensor:
+    """(2, views, size, size, 3): shaded frames, then textureless ones."""
+    cameras = orbit_cameras(views, elevation=elevation, distance=2.5, focal=1.0)
+    return torch.stack([viewable.draw(cameras, size, mode) for mode in MODES])
+
+
+def grid_image(frames: Tensor) -> Tensor:
+    """A turntable as one image: shaded views in the top row, textureless below."""
+    return torch.cat([torch.cat(list(row), 1) for row in frames], 0)
+
+
+def field_turntable(run, path: Path, views: int = 8, size: int = 96) -> None:
+    """The coarse stage's preview PNG."""
+    frames = turntable(field_viewable(run.geometry, run.background, run.cfg), views, size)
+    write_png(path, grid_image(frames))
+
+
+def mesh_turntable(model, path: Path, views: int = 8, size: int = 128) -> None:
+    """The refine stage's preview PNG."""
+    with torch.no_grad():
+        surface = model.dmtet.surface()
+    viewable = mesh_viewable(surface.vertices, surface.faces, model.material, model.background)
+    write_png(path, grid_image(turntable(viewable, views, size)))
 
 
 def write_png(path: Path, pixels: torch.Tensor) -> None:
@@ -58,26 +108,3 @@ def write_png(path: Path, pixels: torch.Tensor) -> None:
         temporary = Path(folder) / "preview.png"
         write_image(temporary, pixels.numpy())
         Output.prepare(str(path), binary=True, overwrite=True).write(temporary.read_bytes())
-
-
-@torch.no_grad()
-def mesh_turntable(model, path: Path, views: int = 8, size: int = 128) -> None:
-    """Write a PNG: the refined mesh's diffuse views on top, textureless views below."""
-    from m3d.render.surface import render_surface
-
-    surface = model.dmtet.surface()
-    cameras = orbit_cameras(views, elevation=15.0, distance=2.5, focal=1.0)
-    rows = []
-    for mode in ("diffuse", "textureless"):
-        out = render_surface(
-            surface.vertices,
-            surface.faces,
-            model.material,
-            model.background,
-            cameras.to(surface.vertices.device),
-            size,
-            (mode,) * views,
-            torch.zeros(views),
-        )
-        rows.append(torch.cat(list(out.images.cpu()), 1))
-    write_png(path, torch.cat(rows, 0).clamp(0, 1))

@@ -1,0 +1,132 @@
+"""Export speed: a 50k-face textured mesh (1024² texture) from a dmtet and from a field checkpoint.
+
+Issue 8's target: exporting a 50k-face mesh with a 1024² texture takes at most 30 s on the
+2-core CPU. The sources are built here, so the benchmark runs on a fresh clone: a coarse field
+whose density is a sphere of radius ~0.5 made bumpy by a random density head and whose colour
+varies (random hash-grid features), and its dmtet (extracted at `--grid`, about 60k faces at 64).
+Each is exported to .glb by the real command (`m3d export ... --faces 50000`, wall time of the
+process, median of `--repeats`), and each step is timed inside one run. The baseline in the same
+run is xatlas with its default options on the same 50k-face mesh, against the options of
+m3d.geometry.uv (the unwrap is the step that dominates).
+
+    .venv/bin/python bench/export.py [--grid 64] [--repeats 3]
+"""
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import emit  # noqa: E402
+
+from m3d.formats.checkpoint import checkpoint_to_bytes  # noqa: E402
+
+M3D = Path(sys.executable).parent / "m3d"
+
+
+def bumpy_field():
+    from dataclasses import replace
+
+    from m3d.formats.manifest import PriorRef
+    from m3d.stages.coarse import start_run
+    from m3d.stages.config import PRESETS
+
+    cfg = replace(PRESETS["cpu"].coarse, iters=1, batch=1)
+    run = start_run("a red sphere", cfg, seed=0, prior_ref=PriorRef("bench"))
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        head = run.geometry.density_albedo.out
+        head.weight.copy_(torch.randn(head.weight.shape, generator=g) * 0.3)
+        head.bias.copy_(torch.tensor([0.0, 0.0, 0.0, 0.0]))
+        table = run.geometry.encoding.table
+        table.copy_(torch.randn(table.shape, generator=g) * 0.5)
+    return run.checkpoint(with_optimizer=False)
+
+
+def command_seconds(args: list[str], repeats: int) -> tuple[float, str]:
+    times, stderr = [], ""
+    for _ in range(repeats):
+        start = time.perf_counter()
+        out = subprocess.run([str(M3D), *args, "--overwrite"], capture_output=True, text=True)
+        times.append(time.perf_counter() - start)
+        if out.returncode != 0:
+            raise SystemExit(out.stderr)
+        stderr = out.stderr
+    return float(np.median(times)), stderr.strip().splitlines()[-1]
+
+
+def step_seconds(checkpoint, source: str) -> dict:
+    from m3d.stages.export import STEPS, ExportConfig, export
+
+    marks, began = {}, time.perf_counter()
+    mesh = export(
+        checkpoint, source, ExportConfig(faces=50000),
+        lambda e: marks.setdefault(STEPS[e.step - 1], time.perf_counter() - began),
+    )  # fmt: skip
+    steps, last = {}, 0.0
+    for name in STEPS:
+        steps[name], last = round(marks[name] - last, 2), marks[name]
+    return {"faces": len(mesh.faces), "steps_s": steps}
+
+
+def unwrap_baseline(checkpoint, source: str) -> dict:
+    import xatlas
+
+    from m3d.geometry.cleanup import clean, decimate
+    from m3d.geometry.uv import unwrap
+    from m3d.stages.export import source_surface
+
+    surface = source_surface(checkpoint, source, 128)
+    vertices, faces = decimate(*clean(surface.vertices, surface.faces), 50000)
+    start = time.perf_counter()
+    ours = unwrap(vertices, faces, 1024)
+    ours_s = time.perf_counter() - start
+    start = time.perf_counter()
+    atlas = xatlas.Atlas()
+    atlas.add_mesh(vertices.astype(np.float32), faces.astype(np.uint32))
+    packing = xatlas.PackOptions()
+    packing.resolution, packing.padding, packing.bilinear = 1024, 2, True
+    atlas.generate(xatlas.ChartOptions(), packing)
+    default_s = time.perf_counter() - start
+    return {
+        "faces": len(faces),
+        "m3d_s": round(ours_s, 2),
+        "m3d_utilization": round(ours.utilization, 3),
+        "xatlas_default_s": round(default_s, 2),
+        "xatlas_default_utilization": round(float(atlas.utilization), 3),
+        "speedup": round(default_s / ours_s, 1),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--grid", type=int, default=64)
+    parser.add_argument("--repeats", type=int, default=3)
+    args = parser.parse_args()
+    from m3d.stages.config import ExtractConfig
+    from m3d.stages.extract import extract
+
+    field = bumpy_field()
+    dmtet = extract(field, "field", ExtractConfig(grid=args.grid))
+    with tempfile.TemporaryDirectory() as folder:
+        for name, checkpoint in (("dmtet", dmtet), ("field", field)):
+            path = Path(folder) / f"{name}.m3d"
+            path.write_bytes(checkpoint_to_bytes(checkpoint))
+            glb = str(Path(folder) / f"{name}.glb")
+            seconds, summary = command_seconds(
+                ["export", str(path), "-o", glb, "--faces", "50000", "--texture-size", "1024"],
+                args.repeats,
+            )
+            emit(bench="export", source=name, wall_s=round(seconds, 2), summary=summary,
+                 target_s=30, **step_seconds(checkpoint, str(path)))  # fmt: skip
+        emit(bench="export_unwrap", source="field", **unwrap_baseline(field, "field"))
+
+
+if __name__ == "__main__":
+    main()

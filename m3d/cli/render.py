@@ -1,0 +1,142 @@
+"""`m3d render`: a turntable of any checkpoint or mesh file, as a PNG grid, a GIF or an MP4."""
+
+import click
+
+from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
+from m3d.cli.io import input_argument
+
+FORMATS = (".png", ".gif", ".mp4")
+
+
+@click.command(context_settings=CONTEXT_SETTINGS, short_help="Render a turntable.")
+@input_argument
+@click.option(
+    "-o",
+    "--output",
+    "output_path",
+    metavar="PATH",
+    required=True,
+    help="The turntable: .png (a grid of views), .gif or .mp4 (an animation).",
+)
+@click.option(
+    "--views",
+    type=click.IntRange(1, 720),
+    default=None,
+    help="Views around the object [default: 8 for .png, 48 for .gif and .mp4].",
+)
+@click.option("--size", type=click.IntRange(16, 2048), default=256, show_default=True,
+              help="Side of each view (pixels).")  # fmt: skip
+@click.option("--elevation", type=click.FloatRange(-89, 89), default=15.0, show_default=True,
+              help="Camera elevation (degrees).")  # fmt: skip
+@click.option("--fps", type=click.FloatRange(1, 120), default=12.0, show_default=True,
+              help="Frames per second of .gif and .mp4.")  # fmt: skip
+@click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists.")
+@verbosity_options
+def render(input_path, output_path, views, size, elevation, fps, overwrite) -> None:
+    """Render INPUT (stdin by default) from evenly spaced azimuths, shaded and textureless.
+
+    INPUT is a field checkpoint (volume-rendered), a dmtet checkpoint (its mesh, rasterized,
+    coloured by its volume texture) or a mesh file (.glb, .gltf, .obj, .ply, .off, .stl;
+    coloured by its texture or vertex colours, else grey). A .png holds the shaded views in a
+    row above the textureless ones; each frame of a .gif or .mp4 shows both side by side. The
+    stages' --preview images are made by the same code.
+
+    \b
+    Examples:
+      m3d render cube.mesh.m3d -o cube.png
+      m3d render cube.glb -o cube.gif --views 36 --size 192
+      m3d coarse "a red cube" | m3d render -o coarse.mp4 --elevation 30
+    """
+    from pathlib import Path
+
+    from m3d.cli.io import Output
+    from m3d.errors import InputError
+
+    suffix = Path(output_path).suffix.lower()
+    if suffix not in FORMATS:
+        raise InputError(
+            f"{output_path}: unknown turntable format {suffix or '(no extension)'!r}; "
+            f"use one of {', '.join(FORMATS)}"
+        )
+    output = Output.prepare(output_path, binary=True, overwrite=overwrite)
+    views = views or (8 if suffix == ".png" else 48)
+    from m3d.stages.preview import grid_image, turntable
+
+    frames = turntable(_viewable(input_path), views, size, elevation).numpy()
+    if suffix == ".png":
+        from m3d.formats.mesh_export import encode_image
+
+        output.write(encode_image(grid_image(_tensor(frames)).numpy(), "png"))
+        return
+    from m3d.formats.video import encode_gif, encode_mp4
+
+    side_by_side = frames.transpose(1, 2, 0, 3, 4).reshape(views, size, 2 * size, 3)
+    output.write((encode_gif if suffix == ".gif" else encode_mp4)(side_by_side, fps))
+
+
+def _tensor(array):
+    import torch
+
+    return torch.from_numpy(array)
+
+
+def _viewable(path: str | None):
+    """What INPUT holds, ready to draw."""
+    from pathlib import Path
+
+    from m3d.formats.meshes import MESH_SUFFIXES
+
+    if path not in (None, "-") and Path(path).suffix.lower() in MESH_SUFFIXES:
+        return _mesh_file(path)
+    from m3d.cli.io import read_checkpoint
+
+    source = path or "<stdin>"
+    checkpoint = read_checkpoint(path, ("field", "dmtet"), needed_by="render")
+    if checkpoint.manifest.kind == "dmtet":
+        import torch
+
+        from m3d.errors import InputError
+        from m3d.stages.mesh_state import load_mesh_model
+        from m3d.stages.preview import mesh_viewable
+
+        model = load_mesh_model(checkpoint.manifest, checkpoint.tensors, source)
+        with torch.no_grad():
+            surface = model.dmtet.surface()
+        if len(surface.faces) == 0:
+            raise InputError(f"{source}: the mesh is empty (its SDF has no zero crossing)")
+        return mesh_viewable(surface.vertices, surface.faces, model.material, model.background)
+    from m3d.fields.state import load_field
+    from m3d.stages.config import CoarseConfig
+    from m3d.stages.mesh_state import stage_config
+    from m3d.stages.preview import field_viewable
+
+    cfg = stage_config(checkpoint.manifest, "coarse", CoarseConfig, source)
+    geometry, background, _ = load_field(cfg, checkpoint.tensors, source)
+    return field_viewable(geometry.eval(), background, cfg)
+
+
+def _mesh_file(path: str):
+    """A mesh file in the world frame on a white background; one that would not fit the view
+    (further than 2 from the origin, the coarse stage's bound) is centred and scaled to 0.8."""
+    import torch
+
+    from m3d.formats.meshes import read_mesh
+    from m3d.render.surface import VertexAlbedo, texture_lookup
+    from m3d.stages.preview import mesh_viewable
+
+    data = read_mesh(path)
+    vertices = torch.from_numpy(data.vertices).float()
+    if vertices.norm(dim=-1).max() > 2.0:
+        centre = (vertices.min(0).values + vertices.max(0).values) / 2
+        vertices = (vertices - centre) * (0.8 / (vertices - centre).norm(dim=-1).max())
+    if data.texture is not None:
+        albedo = VertexAlbedo(
+            torch.from_numpy(data.uv), texture_lookup(torch.from_numpy(data.texture))
+        )
+    elif data.colors is not None:
+        albedo = VertexAlbedo(torch.from_numpy(data.colors))
+    else:
+        albedo = VertexAlbedo(torch.full((len(vertices), 3), 0.7))
+    return mesh_viewable(
+        vertices, torch.from_numpy(data.faces), albedo, lambda d: torch.ones_like(d)
+    )

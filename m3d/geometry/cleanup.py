@@ -1,0 +1,56 @@
+"""Making an extracted surface fit for export: cleanup (pymeshlab) and decimation.
+
+Marching tetrahedra and cubes give meshes with duplicated and degenerate pieces, specks of
+stray surface and now and then a non-manifold edge. `clean` removes those with pymeshlab and
+makes the orientation consistent and outward; `decimate` reduces the face count with
+fast-simplification's quadric decimation and cleans again, since collapses can leave
+degenerate faces. Arrays are numpy: vertices (n, 3) float64, faces (m, 3) int64.
+"""
+
+import numpy as np
+
+
+def clean(
+    vertices: np.ndarray, faces: np.ndarray, min_component: float = 0.05
+) -> tuple[np.ndarray, np.ndarray]:
+    """Duplicates, degenerate faces, non-manifold edges and vertices removed; components whose
+    diameter is below `min_component` of the bounding-box diagonal dropped; faces oriented
+    coherently and, for a closed mesh, outwards."""
+    import pymeshlab
+
+    meshes = pymeshlab.MeshSet()
+    meshes.add_mesh(pymeshlab.Mesh(vertices.astype(np.float64), faces.astype(np.int32)))
+    meshes.meshing_remove_duplicate_vertices()
+    meshes.meshing_remove_duplicate_faces()
+    meshes.meshing_remove_null_faces()
+    meshes.meshing_repair_non_manifold_edges()
+    meshes.meshing_repair_non_manifold_vertices()
+    meshes.meshing_remove_connected_component_by_diameter(
+        mincomponentdiag=pymeshlab.PercentageValue(100 * min_component)
+    )
+    meshes.meshing_remove_unreferenced_vertices()
+    if meshes.current_mesh().face_number() > 0:
+        meshes.meshing_re_orient_faces_coherently()
+    mesh = meshes.current_mesh()
+    cleaned_vertices, cleaned_faces = mesh.vertex_matrix(), mesh.face_matrix().astype(np.int64)
+    if signed_volume(cleaned_vertices, cleaned_faces) < 0:  # coherent, but inwards
+        cleaned_faces = cleaned_faces[:, ::-1].copy()
+    return cleaned_vertices, cleaned_faces
+
+
+def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+    """At most about `target` faces (quadric decimation), cleaned again; unchanged if fewer."""
+    if len(faces) <= target:
+        return vertices, faces
+    import fast_simplification
+
+    reduced_vertices, reduced_faces = fast_simplification.simplify(
+        vertices.astype(np.float64), faces.astype(np.int64), target_count=target
+    )
+    return clean(reduced_vertices, reduced_faces, min_component=0.0)
+
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Volume enclosed by the faces (positive when they face outwards; meaningful if closed)."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6)

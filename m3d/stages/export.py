@@ -1,0 +1,147 @@
+"""The export stage: a field or dmtet checkpoint to a cleaned, decimated, UV-textured mesh.
+
+1. surface: a dmtet checkpoint's marching-tetrahedra mesh, or a field's density isosurface on a
+   grid of `resolution` cells at the extract stage's automatic level;
+2. cleanup with pymeshlab (m3d.geometry.cleanup);
+3. decimation with fast-simplification to `faces`, if asked;
+4. UV unwrapping with xatlas (m3d.geometry.uv);
+5. albedo baking: each texel's 3D point is looked up in the texture field, and the texels
+   between charts are filled from their neighbours (m3d.render.bake).
+The result is an `ExportMesh` that m3d.formats.mesh_export writes as .glb, .gltf, .obj or .ply.
+"""
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from m3d.errors import InputError
+from m3d.formats.mesh_export import ExportMesh
+from m3d.stages.progress import Progress, ProgressEvent
+
+STEPS = ("surface", "cleanup", "decimation", "unwrap", "bake")
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """How a checkpoint becomes a mesh file."""
+
+    texture_size: int = 1024
+    """Side of the baked base-colour texture (texels)."""
+    faces: int | None = None
+    """Decimate to about this many faces (None: keep the extracted surface's)."""
+    texture: bool = True
+    """Bake a base-colour texture (False: geometry only, or vertex colours)."""
+    vertex_colors: bool = False
+    """Store the colour per vertex instead of a texture."""
+    resolution: int = 128
+    """Grid cells per side for a field checkpoint's isosurface."""
+    min_component: float = 0.05
+    """Drop loose pieces smaller than this share of the bounding-box diagonal."""
+    texture_format: str = "png"
+    """png, or exr (linear half floats; .obj only)."""
+
+
+@dataclass(frozen=True)
+class SourceSurface:
+    vertices: np.ndarray  # (n, 3) float64, world frame
+    faces: np.ndarray  # (m, 3) int64
+    albedo: Callable[[torch.Tensor], torch.Tensor]  # (k, 3) points -> (k, 3) colours in [0, 1]
+
+
+def export(checkpoint, source: str, cfg: ExportConfig, progress: Progress | None = None):
+    """The `ExportMesh` of a field or dmtet checkpoint; steps are reported as progress."""
+
+    def report(step: str) -> None:
+        if progress is not None:
+            progress(ProgressEvent(STEPS.index(step) + 1, len(STEPS), metrics={}))
+
+    surface = source_surface(checkpoint, source, cfg.resolution)
+    report("surface")
+    from m3d.geometry.cleanup import clean, decimate
+
+    vertices, faces = clean(surface.vertices, surface.faces, cfg.min_component)
+    if len(faces) == 0:
+        raise InputError(f"{source}: nothing is left of the surface after removing specks")
+    report("cleanup")
+    if cfg.faces is not None:
+        vertices, faces = decimate(vertices, faces, cfg.faces)
+    report("decimation")
+    return textured(vertices, faces, surface.albedo, cfg, report)
+
+
+def textured(vertices, faces, albedo, cfg: ExportConfig, report=lambda step: None) -> ExportMesh:
+    """Steps 4 and 5 for a cleaned mesh: UVs and baked texture, or vertex colours, or neither."""
+    normals = _vertex_normals(vertices, faces)
+    if cfg.vertex_colors or not cfg.texture:
+        colors = _query(albedo, vertices) if cfg.vertex_colors else None
+        report("unwrap"), report("bake")
+        return ExportMesh(vertices.astype(np.float32), faces, vertex_colors=colors, normals=normals)
+    from m3d.geometry.uv import unwrap
+    from m3d.render.bake import bake
+
+    cut = unwrap(vertices, faces, cfg.texture_size)
+    report("unwrap")
+    positions = torch.from_numpy(vertices[cut.source]).float()
+    baked = bake(
+        positions, torch.from_numpy(cut.faces), torch.from_numpy(cut.uv), albedo, cfg.texture_size
+    )
+    report("bake")
+    return ExportMesh(
+        positions.numpy(),
+        cut.faces,
+        uv=cut.uv,
+        texture=baked.texture.numpy(),
+        normals=normals[cut.source],
+        texture_format=cfg.texture_format,
+    )
+
+
+def source_surface(checkpoint, source: str, resolution: int) -> SourceSurface:
+    """Step 1: the checkpoint's surface and its albedo field."""
+    if checkpoint.manifest.kind == "dmtet":
+        from m3d.stages.mesh_state import load_mesh_model
+
+        model = load_mesh_model(checkpoint.manifest, checkpoint.tensors, source)
+        with torch.no_grad():
+            found = model.dmtet.surface()
+        if len(found.faces) == 0:
+            raise InputError(f"{source}: the mesh is empty (its SDF has no zero crossing)")
+        albedo = model.material
+    else:
+        from m3d.fields.state import load_field
+        from m3d.geometry.isosurface import auto_threshold, density_isosurface
+        from m3d.stages.config import CoarseConfig
+        from m3d.stages.mesh_state import stage_config
+
+        cfg = stage_config(checkpoint.manifest, "coarse", CoarseConfig, source)
+        geometry, _, _ = load_field(cfg, checkpoint.tensors, source)
+        geometry.eval()
+        try:
+            found = density_isosurface(
+                geometry.density,
+                cfg.bound_radius,
+                resolution=resolution,
+                auto_level=auto_threshold(cfg.samples_per_ray),
+            ).surface
+        except InputError as error:
+            raise InputError(f"{source}: {error}") from None
+        albedo = geometry.albedo
+    return SourceSurface(
+        found.vertices.detach().double().numpy(), found.faces.long().numpy(), albedo
+    )
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    from m3d.geometry.mesh_ops import vertex_normals
+
+    normals = vertex_normals(torch.from_numpy(vertices).float(), torch.from_numpy(faces))
+    return normals.numpy()
+
+
+@torch.no_grad()
+def _query(albedo, vertices: np.ndarray, chunk: int = 2**16) -> np.ndarray:
+    points = torch.from_numpy(vertices).float()
+    colors = torch.cat([albedo(p).float() for p in points.split(chunk)])
+    return colors.clamp(0, 1).numpy()
