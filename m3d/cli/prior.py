@@ -14,7 +14,7 @@ def _prior_option(f):
         "prior_path",
         default=None,
         metavar="PRIOR",
-        help="builtin:pixel (default), builtin:latent, or a prior file.",
+        help="builtin:pixel (default), builtin:latent, a prior file, or onnx:DIR.",
     )(f)
 
 
@@ -23,13 +23,15 @@ def prior() -> None:
     """Describe a prior or sample images from it.
 
     PRIOR is builtin:pixel (the coarse stage's default, 32²), builtin:latent (the refine
-    stage's, 128²), or a prior file written by `python -m m3d.priors.builtin.train`.
+    stage's, 128²), a prior file written by `python -m m3d.priors.builtin.train`, or onnx:DIR,
+    a folder written by `m3d prior export-onnx` (the denoiser runs in ONNX Runtime).
 
     \b
     Examples:
       m3d prior info
       m3d prior sample "a red cube, front view" -o cube.png
       m3d prior sample "a red cube with white stripes, side view" --prior builtin:latent -o s.png
+      m3d prior export-onnx -o pixel-onnx && m3d coarse "a red cube" --prior onnx:pixel-onnx
     """
 
 
@@ -115,6 +117,52 @@ def sample(prompt, prior_path, count, seed, steps, guidance_scale, output_path, 
         temporary = Path(folder) / "grid.png"
         write_image(temporary, row)
         output.write(temporary.read_bytes())
+
+
+@prior.command("export-onnx", context_settings=CONTEXT_SETTINGS,
+               short_help="Write a prior's denoiser as ONNX.")  # fmt: skip
+@_prior_option
+@click.option("-o", "--output", "output_path", metavar="DIR", required=True,
+              help="The folder to write (created; must not exist unless --overwrite).")  # fmt: skip
+@click.option("--overwrite", is_flag=True, help="Replace DIR's files if it exists.")
+@verbosity_options
+def export_onnx(prior_path, output_path, overwrite) -> None:
+    """Write PRIOR's denoiser as ONNX into the folder DIR, for `--prior onnx:DIR`.
+
+    DIR gets denoiser.onnx, prior.m3d (the prior file, whose text encoder and autoencoder stay
+    in torch) and onnx.json. Score distillation then runs the denoiser in ONNX Runtime, which is
+    faster on a CPU (docs/performance.md); CUDA runs use its CUDA provider where installed.
+
+    \b
+    Examples:
+      m3d prior export-onnx -o pixel-onnx
+      m3d prior export-onnx --prior builtin:latent -o latent-onnx
+      m3d coarse "a red cube" --prior onnx:pixel-onnx | m3d refine --prior onnx:latent-onnx
+    """
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from m3d.errors import InputError
+    from m3d.priors.load import load_prior, parse_prior, shipped_weights
+    from m3d.priors.onnx_prior import FILES, export_onnx
+
+    target = Path(output_path)
+    if target.exists() and not (overwrite and target.is_dir()):
+        raise InputError(f"{output_path}: already exists; pass --overwrite to replace its files")
+    if not target.parent.is_dir():
+        raise InputError(f"{output_path}: folder {target.parent} does not exist; create it first")
+    spec = parse_prior(prior_path, "pixel")
+    if spec.backend not in ("builtin", "file"):
+        raise InputError(f"--prior {prior_path}: export-onnx takes a builtin prior or a prior file")
+    prior_model, _ = load_prior(prior_path, "pixel")
+    source = shipped_weights(spec.target) if spec.backend == "builtin" else Path(spec.target)
+    with tempfile.TemporaryDirectory(dir=target.parent, prefix=f".{target.name}.") as folder:
+        export_onnx(prior_model, source.read_bytes(), spec.describe(), Path(folder))
+        target.mkdir(exist_ok=True)
+        for name in FILES:  # whole files only: each is moved in when complete
+            shutil.move(str(Path(folder) / name), str(target / name))
+    click.echo(f"export-onnx: wrote {output_path}/ ({', '.join(FILES)})", err=True)
 
 
 def _load(value: str | None):

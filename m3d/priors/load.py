@@ -4,7 +4,7 @@
     builtin          the same, spelled out; builtin:pixel and builtin:latent pick one
     PATH             a prior file (`prior` checkpoint) from the builtin recipes or personalize
     diffusers:PATH   a diffusers pipeline folder or Hugging Face cache entry (issue 9)
-    onnx:PATH        a denoiser exported to ONNX (issue 9)
+    onnx:DIR         a prior whose denoiser runs in ONNX Runtime (`m3d prior export-onnx`)
 
 The builtin priors' weights ship inside the package (m3d/priors/builtin/weights, safetensors in
 float16, written by m3d.priors.builtin.ship) and load in a fraction of a second.
@@ -60,8 +60,10 @@ def prior_ref(value: str | None, space: str):
 
     spec = parse_prior(value, space)
     path = shipped_weights(spec.target) if spec.backend == "builtin" else Path(spec.target)
+    if spec.backend == "onnx":
+        path = path / "denoiser.onnx"
     digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
-    return PriorRef(spec.describe(), digest)
+    return PriorRef(spec.describe() if spec.backend != "onnx" else f"onnx:{spec.target}", digest)
 
 
 def load_prior(value: str | None, space: str, device: str = "cpu"):
@@ -70,7 +72,11 @@ def load_prior(value: str | None, space: str, device: str = "cpu"):
     from m3d.priors.builtin.model import load_builtin_prior
 
     spec = parse_prior(value, space)
-    if spec.backend in ("diffusers", "onnx"):
+    if spec.backend == "onnx":
+        from m3d.priors.onnx_prior import load_onnx_prior
+
+        return load_onnx_prior(spec.target, device)
+    if spec.backend == "diffusers":
         raise InputError(
             f"--prior {value}: the {spec.backend} backend is not available in this version of "
             "m3d; use the builtin priors (leave out --prior) or a prior file"

@@ -1,0 +1,75 @@
+"""One SDS step with the denoiser in ONNX Runtime against torch, side by side in one run.
+
+Issue 9's target: on this CPU the SDS step (the guided pair of one view, backward to the image
+included) with `--prior onnx:DIR` at least 1.5 times faster than with the torch denoiser. Both
+run the same builtin prior (pixel: 32² image; latent: 128² image through the differentiable
+VAE encoder), exported by the real `m3d prior export-onnx`, on `--threads` threads. Medians of
+`--repeats` steps; the outputs are also compared (largest difference of the noise prediction).
+
+    .venv/bin/python bench/onnx_sds.py [--threads 1 2] [--repeats 30]
+"""
+
+import argparse
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import emit, median_seconds  # noqa: E402
+
+from m3d.priors.load import load_prior  # noqa: E402
+from m3d.priors.sds import SDSConfig, sds  # noqa: E402
+
+M3D = Path(sys.executable).parent / "m3d"
+
+
+def step_seconds(prior, repeats: int) -> float:
+    size = prior.image_size
+    view = torch.rand(1, 3, size, size, requires_grad=True)
+    generator = torch.Generator().manual_seed(0)
+
+    def step():
+        sds(prior, view, ["a red cube, front view"], SDSConfig(), generator).loss.backward()
+
+    return median_seconds(step, repeats, warmup=3)
+
+
+def largest_difference(torch_prior, onnx_prior) -> float:
+    shape = torch_prior.latent_shape if torch_prior.space == "latent" else None
+    shape = shape or (3, torch_prior.image_size, torch_prior.image_size)
+    noisy = torch.randn(4, *shape, generator=torch.Generator().manual_seed(1))
+    t = torch.tensor([20, 300, 600, 980])
+    text = torch_prior.encode_prompts(["a red cube"] * 4, [""] * 4).cond
+    with torch.no_grad():
+        a = torch_prior.predict_noise(noisy, t, text)
+        b = onnx_prior.predict_noise(noisy, t, text)
+    return float((a - b).abs().max())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--repeats", type=int, default=30)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as folder:
+        for space in ("pixel", "latent"):
+            exported = Path(folder) / space
+            subprocess.run([str(M3D), "prior", "export-onnx", "--prior", f"builtin:{space}",
+                            "-o", str(exported), "-q"], check=True)  # fmt: skip
+            for threads in args.threads:
+                torch.set_num_threads(threads)
+                torch_prior, _ = load_prior(f"builtin:{space}", space)
+                onnx_prior, _ = load_prior(f"onnx:{exported}", space)
+                torch_s = step_seconds(torch_prior, args.repeats)
+                onnx_s = step_seconds(onnx_prior, args.repeats)
+                emit(bench="onnx_sds", prior=space, threads=threads,
+                     torch_ms=round(1000 * torch_s, 2), onnx_ms=round(1000 * onnx_s, 2),
+                     speedup=round(torch_s / onnx_s, 2), goal=1.5,
+                     max_difference=largest_difference(torch_prior, onnx_prior))  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

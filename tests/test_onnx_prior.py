@@ -1,0 +1,88 @@
+"""The ONNX Runtime backend: `m3d prior export-onnx` and `--prior onnx:DIR`."""
+
+import json
+
+import pytest
+import torch
+
+from m3d.errors import InputError
+from m3d.priors.load import load_prior
+from m3d.priors.sds import SDSConfig, sds
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """The shipped pixel and latent priors exported by the real command."""
+    from conftest import M3D, run
+
+    folder = tmp_path_factory.mktemp("onnx")
+    for space in ("pixel", "latent"):
+        out = run([str(M3D), "prior", "export-onnx", "--prior", f"builtin:{space}",
+                   "-o", str(folder / space)])  # fmt: skip
+        assert out.returncode == 0, out.stderr.decode()
+    return folder
+
+
+@pytest.mark.parametrize("space", ["pixel", "latent"])
+def test_onnx_denoiser_equals_torch(exported, space):
+    torch_prior, _ = load_prior(f"builtin:{space}", space)
+    onnx_prior, _ = load_prior(f"onnx:{exported / space}", space)
+    assert type(onnx_prior.denoiser).__name__ == "OnnxDenoiser"
+    assert "CPUExecutionProvider" in onnx_prior.denoiser.providers
+    shape = getattr(torch_prior, "latent_shape", (3, 32, 32))
+    g = torch.Generator().manual_seed(0)
+    noisy = torch.randn(3, *shape, generator=g)
+    t = torch.tensor([10, 400, 990])
+    text = torch_prior.encode_prompts(["a red cube", "a blue sphere", ""], [""] * 3).cond
+    with torch.no_grad():
+        expected = torch_prior.predict_noise(noisy, t, text)
+        got = onnx_prior.predict_noise(noisy, t, text)
+    assert expected.abs().mean() > 0.1, "a real prediction"
+    assert torch.allclose(got, expected, atol=1e-4), float((got - expected).abs().max())
+
+
+def test_onnx_prior_gives_the_same_sds_gradient(exported):
+    torch_prior, _ = load_prior("builtin:latent", "latent")
+    onnx_prior, _ = load_prior(f"onnx:{exported / 'latent'}", "latent")
+    gradients = []
+    for prior in (torch_prior, onnx_prior):
+        image = torch.rand(1, 3, 128, 128, generator=torch.Generator().manual_seed(1))
+        image.requires_grad_(True)
+        out = sds(
+            prior, image, ["a red cube, front view"], SDSConfig(), torch.Generator().manual_seed(2)
+        )
+        out.loss.backward()
+        gradients.append(image.grad)
+    assert gradients[0].abs().sum() > 0
+    # Guidance 100 multiplies the two backends' float rounding (1e-6) by a hundred.
+    difference = (gradients[0] - gradients[1]).abs().max()
+    assert difference <= 1e-3 * gradients[0].abs().max(), float(difference)
+
+
+def test_coarse_runs_with_an_onnx_prior(m3d, exported, tmp_path):
+    out = m3d("coarse", "a red cube", "--prior", f"onnx:{exported / 'pixel'}", "--iters", "2",
+              "--batch", "1", "--resolution", "16", "-o", str(tmp_path / "c.m3d"))  # fmt: skip
+    assert out.returncode == 0, out.stderr.decode()
+    info = json.loads(m3d("info", str(tmp_path / "c.m3d")).stdout)
+    assert info["manifest"]["prior"]["id"] == f"onnx:{exported / 'pixel'}"
+    assert info["manifest"]["prior"]["sha256"]
+
+
+def test_onnx_folder_errors(exported, tmp_path):
+    with pytest.raises(InputError, match="no such folder; write one with `m3d prior export-onnx"):
+        load_prior(f"onnx:{tmp_path / 'nowhere'}", "pixel")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="missing denoiser.onnx, prior.m3d, onnx.json"):
+        load_prior(f"onnx:{tmp_path / 'empty'}", "pixel")
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    for name in ("denoiser.onnx", "prior.m3d"):
+        (broken / name).write_bytes((exported / "pixel" / name).read_bytes())
+    (broken / "onnx.json").write_text('{"format": "something-else"}')
+    with pytest.raises(InputError, match="not a version-1 m3d-onnx-prior manifest"):
+        load_prior(f"onnx:{broken}", "pixel")
+
+
+def test_export_onnx_refuses_an_existing_folder(m3d, exported):
+    out = m3d("prior", "export-onnx", "-o", str(exported / "pixel"))
+    assert out.returncode == 2 and "already exists; pass --overwrite" in out.stderr.decode()
