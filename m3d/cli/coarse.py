@@ -58,7 +58,7 @@ def coarse(
 
     from m3d.cli.common import resolve_device
     from m3d.cli.io import Output, read_checkpoint
-    from m3d.cli.runs import check_run_outputs, optimize_and_write
+    from m3d.cli.runs import check_run_outputs, guidance_for, optimize_and_write
     from m3d.errors import InputError
 
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
@@ -86,7 +86,7 @@ def coarse(
         prior.encode_prompts([prompt], [negative_prompt])  # unknown words fail now, not later
         cfg = preset_config(preset or default_preset(device.type), "coarse")
         cfg = override(cfg, {"iters": iters, "batch": batch, "resolution": resolution,
-                             "guidance_scale": guidance_scale})  # fmt: skip
+                             "guidance_scale": guidance_for(guidance_scale, prior)})  # fmt: skip
         ref = prior_ref(prior_value, "pixel")
         run = stage.start_run(prompt, cfg, seed, ref, str(device), negative_prompt)
 

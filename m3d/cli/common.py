@@ -84,6 +84,25 @@ def device_option(f: Callable) -> Callable:
     )(f)
 
 
+def allow_download_option(f: Callable) -> Callable:
+    """--allow-download: let `--prior diffusers:ID` fetch a model missing from the cache."""
+
+    def allow(ctx, param, value):
+        if value:
+            import os
+
+            os.environ["M3D_ALLOW_DOWNLOAD"] = "1"
+
+    return click.option(
+        "--allow-download",
+        is_flag=True,
+        expose_value=False,
+        callback=allow,
+        is_eager=True,
+        help="Let --prior diffusers:ID download a model missing from the Hugging Face cache.",
+    )(f)
+
+
 def resolve_device(name: str | None = None):  # -> torch.device
     """The torch device for `name` (default: the current --device); cuda must exist."""
     import torch

@@ -5,7 +5,14 @@ import click
 from m3d import __version__
 from m3d.cli.cameras import cameras
 from m3d.cli.coarse import coarse
-from m3d.cli.common import CONTEXT_SETTINGS, Settings, device_option, run, verbosity_options
+from m3d.cli.common import (
+    CONTEXT_SETTINGS,
+    Settings,
+    allow_download_option,
+    device_option,
+    run,
+    verbosity_options,
+)
 from m3d.cli.eval import eval_command
 from m3d.cli.export import export
 from m3d.cli.extract import extract
@@ -19,6 +26,7 @@ from m3d.cli.render import render
 @click.version_option(__version__, "--version", prog_name="m3d")
 @verbosity_options
 @device_option
+@allow_download_option
 @click.pass_context
 def cli(ctx: click.Context) -> None:
     """Text to textured 3D meshes with the Magic3D method, one composable command per stage.

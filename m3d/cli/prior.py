@@ -14,7 +14,7 @@ def _prior_option(f):
         "prior_path",
         default=None,
         metavar="PRIOR",
-        help="builtin:pixel (default), builtin:latent, a prior file, or onnx:DIR.",
+        help="builtin:pixel (default), builtin:latent, a prior file, onnx:DIR or diffusers:PATH.",
     )(f)
 
 
@@ -48,16 +48,18 @@ def info(prior_path: str) -> None:
     """
     prior_model, record, source = _load(prior_path)
     from m3d.priors.builtin.text import vocabulary
+    from m3d.priors.load import parse_prior
 
+    backend = parse_prior(prior_path, "pixel").backend
     parameters = sum(p.numel() for m in prior_model.modules().values() for p in m.parameters())
     report = {
         "prior": source,
-        "kind": "builtin",
+        "kind": {"file": "builtin"}.get(backend, backend),
         "space": prior_model.space,
         "resolution": prior_model.image_size,
         "parameters": parameters,
-        "trained_steps": record.iterations,
-        "vocabulary": list(vocabulary()[1:]),
+        "trained_steps": record.iterations if record else None,
+        "vocabulary": list(vocabulary()[1:]) if record else None,  # None: free text
     }
     click.echo(json.dumps(report, indent=2, sort_keys=True))
 
@@ -170,4 +172,5 @@ def _load(value: str | None):
     from m3d.priors.load import load_prior, parse_prior
 
     prior_model, checkpoint = load_prior(value, "pixel")
-    return prior_model, checkpoint.manifest.lineage[-1], parse_prior(value, "pixel").describe()
+    record = checkpoint.manifest.lineage[-1] if checkpoint is not None else None
+    return prior_model, record, parse_prior(value, "pixel").describe()

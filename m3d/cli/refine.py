@@ -66,7 +66,7 @@ def refine(
 
     from m3d.cli.common import resolve_device
     from m3d.cli.io import Output, read_checkpoint
-    from m3d.cli.runs import check_run_outputs, optimize_and_write
+    from m3d.cli.runs import check_run_outputs, guidance_for, optimize_and_write
     from m3d.errors import InputError
 
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
@@ -116,7 +116,7 @@ def refine(
         prior.encode_prompts([the_prompt], [negative])  # unknown words fail now, not later
         cfg = preset_config(preset, "refine")
         cfg = override(cfg, {"iters": iters, "batch": batch, "resolution": resolution,
-                             "guidance_scale": guidance_scale})  # fmt: skip
+                             "guidance_scale": guidance_for(guidance_scale, prior)})  # fmt: skip
         seed = (checkpoint.manifest.seed or 0) if seed is None else seed
         ref = prior_ref(prior_value, "latent")
         run = stage.start_run(checkpoint, source, cfg, seed, ref, str(device), the_prompt, negative)

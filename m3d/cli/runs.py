@@ -73,3 +73,8 @@ def optimize_and_write(
     if preview is not None:
         preview()
     output.write(checkpoint_to_bytes(run.checkpoint(with_optimizer=bool(save_every))))
+
+
+def guidance_for(value: float | None, prior) -> float | None:
+    """--guidance-scale, else a real model's known-good scale (None: the preset's)."""
+    return value if value is not None else getattr(prior, "guidance_scale", None)

@@ -3,7 +3,8 @@
     (nothing)        the builtin prior of the stage's space (pixel for coarse, latent for refine)
     builtin          the same, spelled out; builtin:pixel and builtin:latent pick one
     PATH             a prior file (`prior` checkpoint) from the builtin recipes or personalize
-    diffusers:PATH   a diffusers pipeline folder or Hugging Face cache entry (issue 9)
+    diffusers:PATH   a diffusers pipeline folder or offline Hugging Face cache entry
+                     (m3d.priors.diffusers_prior: Stable Diffusion, DeepFloyd IF stage I)
     onnx:DIR         a prior whose denoiser runs in ONNX Runtime (`m3d prior export-onnx`)
 
 The builtin priors' weights ship inside the package (m3d/priors/builtin/weights, safetensors in
@@ -77,10 +78,9 @@ def load_prior(value: str | None, space: str, device: str = "cpu"):
 
         return load_onnx_prior(spec.target, device)
     if spec.backend == "diffusers":
-        raise InputError(
-            f"--prior {value}: the {spec.backend} backend is not available in this version of "
-            "m3d; use the builtin priors (leave out --prior) or a prior file"
-        )
+        from m3d.priors.diffusers_prior import load_diffusers_prior
+
+        return load_diffusers_prior(spec.target, device), None
     if spec.backend == "builtin":
         path = shipped_weights(spec.target)
         if not path.is_file():

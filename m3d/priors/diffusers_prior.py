@@ -1,0 +1,257 @@
+"""Real text-to-image models as priors: `--prior diffusers:PATH_OR_ID[#OPTIONS]`.
+
+PATH is a diffusers pipeline folder (`model_index.json` with its component folders); an ID such
+as `stabilityai/stable-diffusion-2-1-base` is looked up in the offline Hugging Face cache
+(nothing is downloaded unless `M3D_ALLOW_DOWNLOAD=1` or `--allow-download`). The pipeline's
+class decides the prior's space:
+
+- `StableDiffusionPipeline` (Stable Diffusion 1.x and 2.x): a latent prior. Images go through the
+  VAE encoder with gradients (its latent mean, times the VAE's scaling factor); the paper's
+  refine stage. v-prediction models (SD 2.x 768-v) are turned into noise predictions.
+- `IFPipeline` (DeepFloyd IF stage I): a pixel prior at 64²; its U-Net's learned-variance
+  channels are dropped. The paper's coarse stage used eDiff-I's base model, which is not open.
+
+fp16 on CUDA, fp32 on CPU. OPTIONS, comma-separated: `attention-slicing`, `vae-slicing` (on by
+default on CUDA), and `cpu-offload`, which keeps the text encoder on the CPU (prompts are encoded
+once and cached, so it is used only for new prompts). Prompt embeddings are cached in memory and
+on disk (`$M3D_CACHE`, else `$XDG_CACHE_HOME/m3d`, else ~/.cache/m3d, in `prompts/`), keyed by the
+model's text encoder and the prompt, as safetensors files.
+"""
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from m3d.errors import InputError
+from m3d.priors.protocol import PromptEmbedding
+from m3d.priors.schedule import NoiseSchedule
+
+LATENT_PIPELINES = ("StableDiffusionPipeline",)
+PIXEL_PIPELINES = ("IFPipeline",)
+NEEDS = {
+    "latent": ("unet", "vae", "text_encoder", "tokenizer", "scheduler"),
+    "pixel": ("unet", "text_encoder", "tokenizer", "scheduler"),
+}
+OPTIONS = ("attention-slicing", "vae-slicing", "cpu-offload")
+GUIDANCE = {"latent": 100.0, "pixel": 20.0}  # threestudio's known-good Magic3D settings
+
+
+def resolve_folder(target: str, allow_download: bool = False) -> Path:
+    """The pipeline folder `target` names: a path, or a Hugging Face id in the cache."""
+    path = Path(target).expanduser()
+    if path.exists():
+        if not path.is_dir():
+            raise InputError(f"--prior diffusers:{target}: is a file; give a pipeline folder")
+        return path
+    if target.startswith((".", "/", "~")) or target.count("/") != 1:
+        raise InputError(
+            f"--prior diffusers:{target}: no such folder (and not a Hugging Face id org/name)"
+        )
+    from huggingface_hub import constants, snapshot_download
+
+    try:
+        return Path(snapshot_download(target, local_files_only=not allow_download))
+    except Exception as error:  # the hub raises several types for a cache miss
+        raise InputError(
+            f"--prior diffusers:{target}: not in the offline Hugging Face cache "
+            f"({constants.HF_HUB_CACHE}; {type(error).__name__}). On a machine with internet run "
+            f"`huggingface-cli download {target}` and copy the cache folder here, or pass "
+            "--allow-download"
+        ) from None
+
+
+def pipeline_space(folder: Path, name: str) -> tuple[str, dict]:
+    """`pixel` or `latent` for the pipeline in `folder`, and its model_index.json."""
+    index_file = folder / "model_index.json"
+    if not index_file.is_file():
+        raise InputError(
+            f"--prior diffusers:{name}: {folder} is not a diffusers pipeline folder "
+            "(no model_index.json)"
+        )
+    try:
+        index = json.loads(index_file.read_text())
+    except json.JSONDecodeError as error:
+        raise InputError(f"{index_file}: not valid JSON ({error})") from None
+    kind = index.get("_class_name", "?")
+    if kind in LATENT_PIPELINES:
+        space = "latent"
+    elif kind in PIXEL_PIPELINES:
+        space = "pixel"
+    else:
+        raise InputError(
+            f"--prior diffusers:{name}: a {kind}, which m3d cannot use as a prior; use a Stable "
+            "Diffusion 1.x/2.x pipeline (latent: refine, edit) or DeepFloyd IF stage I (pixel: "
+            "coarse)"
+        )
+    missing = [c for c in NEEDS[space] if not (folder / c).is_dir() or c not in index]
+    if missing:
+        raise InputError(
+            f"--prior diffusers:{name}: the {kind} in {folder} lacks its {', '.join(missing)} "
+            "component; download the whole pipeline"
+        )
+    return space, index
+
+
+def load_diffusers_prior(value: str, device: str = "cpu", allow_download: bool = False):
+    """The prior `diffusers:value` names (value: PATH_OR_ID[#OPTIONS])."""
+    target, _, options = value.partition("#")
+    chosen = [o for o in options.split(",") if o]
+    unknown = [o for o in chosen if o not in OPTIONS]
+    if unknown:
+        raise InputError(
+            f"--prior diffusers:{value}: unknown option {unknown[0]!r}; use {', '.join(OPTIONS)}"
+        )
+    allow_download = allow_download or os.environ.get("M3D_ALLOW_DOWNLOAD") == "1"
+    folder = resolve_folder(target, allow_download)
+    space, index = pipeline_space(folder, target)
+    return DiffusersPrior(folder, space, index, torch.device(device), chosen)
+
+
+class DiffusersPrior:
+    """A diffusers pipeline's components behind the Prior protocol."""
+
+    def __init__(self, folder: Path, space: str, index: dict, device, options) -> None:
+        import diffusers
+        import transformers
+
+        self.space, self.folder, self.device = space, folder, device
+        self.dtype = torch.float16 if device.type == "cuda" else torch.float32
+        self.guidance_scale = GUIDANCE[space]
+
+        def component(name: str, library, weights: bool = True):
+            class_name = index[name][1]
+            cls = getattr(library, class_name, None)
+            if cls is None:
+                raise InputError(f"{folder / name}: unknown {library.__name__} class {class_name}")
+            if weights and not any((folder / name).glob("*.safetensors")):
+                raise InputError(
+                    f"{folder / name}: no .safetensors weights; m3d never loads pickled weights "
+                    "(.bin, .ckpt): convert them with diffusers' or transformers' save_pretrained"
+                    "(safe_serialization=True)"
+                )
+            options = {"use_safetensors": True} if weights else {}
+            try:
+                return cls.from_pretrained(folder / name, local_files_only=True, **options)
+            except (OSError, ValueError) as error:
+                raise InputError(f"{folder / name}: cannot load ({error})") from None
+
+        self.tokenizer = component("tokenizer", transformers, weights=False)
+        self.text_encoder = component("text_encoder", transformers).eval().requires_grad_(False)
+        self.denoiser = component("unet", diffusers).eval().requires_grad_(False)
+        scheduler = component("scheduler", diffusers, weights=False)
+        self.prediction = scheduler.config.get("prediction_type", "epsilon")
+        self.schedule = NoiseSchedule(scheduler.alphas_cumprod.float())
+        self.vae = None
+        side = self.denoiser.config.sample_size
+        if space == "latent":
+            self.vae = component("vae", diffusers).eval().requires_grad_(False)
+            factor = 2 ** (len(self.vae.config.block_out_channels) - 1)
+            self.latent_shape = (self.denoiser.config.in_channels, side, side)
+            self.image_size = side * factor
+            self.scaling = float(self.vae.config.get("scaling_factor", 0.18215))
+            if "vae-slicing" in options or device.type == "cuda":
+                self.vae.enable_slicing()
+        else:
+            self.image_size = side
+        if "attention-slicing" in options:
+            self.denoiser.set_attention_slice("auto")
+        self.offload = "cpu-offload" in options
+        self._memory: dict[str, Tensor] = {}
+        self._cache_key = _model_key(folder)
+        self.to(device)
+
+    # --- the Prior protocol ---------------------------------------------------------------------
+
+    def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> PromptEmbedding:
+        rows = [self._embedding(p) for p in list(prompts) + list(negative)]
+        embedded = torch.stack(rows).to(self.device, self.dtype)
+        return PromptEmbedding(cond=embedded[: len(prompts)], uncond=embedded[len(prompts) :])
+
+    def encode_images(self, images: Tensor) -> Tensor:
+        if self.vae is None:
+            return images * 2 - 1
+        x = (images * 2 - 1).to(self.dtype)
+        return self.vae.encode(x).latent_dist.mean.float() * self.scaling
+
+    def decode_latents(self, latents: Tensor) -> Tensor:
+        decoded = self.vae.decode((latents / self.scaling).to(self.dtype)).sample.float()
+        return ((decoded + 1) / 2).clamp(0, 1)
+
+    def predict_noise(self, noisy: Tensor, t: Tensor, embedding: Tensor) -> Tensor:
+        out = self.denoiser(noisy.to(self.dtype), t, encoder_hidden_states=embedding).sample
+        out = out[:, : noisy.shape[1]].float()  # IF: drop the learned-variance channels
+        if self.prediction == "v_prediction":
+            abar = self.schedule.alphas_cumprod.to(noisy.device)[t].view(-1, 1, 1, 1)
+            out = abar.sqrt() * out + (1 - abar).sqrt() * noisy
+        return out
+
+    def modules(self) -> Mapping[str, nn.Module]:
+        named = {"denoiser": self.denoiser, "text_encoder": self.text_encoder}
+        return named | ({"vae": self.vae} if self.vae is not None else {})
+
+    def to(self, device) -> "DiffusersPrior":
+        self.device = torch.device(device)
+        for name, module in self.modules().items():
+            keep_on_cpu = name == "text_encoder" and self.offload
+            module.to("cpu" if keep_on_cpu else self.device, self.dtype)
+        return self
+
+    # --- prompt embeddings, cached in memory and on disk -----------------------------------------
+
+    def _embedding(self, prompt: str) -> Tensor:
+        if prompt in self._memory:
+            return self._memory[prompt]
+        from safetensors.torch import load_file, save_file
+
+        key = hashlib.sha256((self._cache_key + prompt).encode()).hexdigest()
+        file = prompt_cache() / f"{key}.safetensors"
+        if file.is_file():
+            embedding = load_file(file)["embedding"]
+        else:
+            embedding = self._encode(prompt).cpu()
+            file.parent.mkdir(parents=True, exist_ok=True)
+            temporary = file.with_suffix(f".{os.getpid()}.partial")
+            save_file({"embedding": embedding.contiguous()}, temporary)
+            os.replace(temporary, file)
+        self._memory[prompt] = embedding
+        return embedding
+
+    @torch.no_grad()
+    def _encode(self, prompt: str) -> Tensor:
+        tokens = self.tokenizer(
+            prompt,
+            padding="max_length",
+            max_length=self.tokenizer.model_max_length,
+            truncation=True,
+            return_tensors="pt",
+        )
+        device = next(self.text_encoder.parameters()).device
+        mask = tokens.get("attention_mask") if self.space == "pixel" else None  # T5 masks padding
+        hidden = self.text_encoder(
+            tokens.input_ids.to(device),
+            attention_mask=None if mask is None else mask.to(device),
+        )[0]
+        return hidden[0].float()
+
+
+def prompt_cache() -> Path:
+    """Where prompt embeddings are cached."""
+    if os.environ.get("M3D_CACHE"):
+        return Path(os.environ["M3D_CACHE"]) / "prompts"
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "m3d" / "prompts"
+
+
+def _model_key(folder: Path) -> str:
+    """What identifies a text encoder: its config and the size and time of its weights."""
+    encoder = folder / "text_encoder"
+    parts = [(encoder / "config.json").read_text() if (encoder / "config.json").is_file() else ""]
+    for file in sorted(encoder.glob("*.safetensors")) + sorted(encoder.glob("*.bin")):
+        stat = file.stat()
+        parts.append(f"{file.name}:{stat.st_size}:{stat.st_mtime_ns}")
+    return str(folder.resolve()) + "\n" + "\n".join(parts) + "\n"

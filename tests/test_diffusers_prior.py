@@ -1,0 +1,196 @@
+"""Real diffusers pipelines as priors, on tiny random-weight models the tests build and save."""
+
+import json
+import shutil
+
+import pytest
+import torch
+
+from m3d.errors import InputError
+from m3d.priors.load import load_prior
+from m3d.priors.sds import SDSConfig, sds
+
+LETTERS = "abcdefghijklmnopqrstuvwxyz"
+
+
+def _tokenizer(folder):
+    """A CLIP tokenizer whose vocabulary (written here) spells every word letter by letter."""
+    from transformers import CLIPTokenizer
+
+    tokens = ["<|startoftext|>", "<|endoftext|>", "!", ","] + list(LETTERS)
+    tokens += [f"{c}</w>" for c in LETTERS + ",!"]
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "vocab.json").write_text(json.dumps({t: i for i, t in enumerate(tokens)}))
+    (folder / "merges.txt").write_text("#version: 0.2\n")
+    return CLIPTokenizer(
+        str(folder / "vocab.json"), str(folder / "merges.txt"), model_max_length=24,
+        pad_token="!",
+    )  # fmt: skip
+
+
+def _text_encoder(vocabulary: int):
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    config = CLIPTextConfig(vocab_size=vocabulary, hidden_size=16, intermediate_size=32,
+                            num_hidden_layers=1, num_attention_heads=2, max_position_embeddings=24,
+                            bos_token_id=0, eos_token_id=1, pad_token_id=2)  # fmt: skip
+    return CLIPTextModel(config)
+
+
+def _unet(channels_in: int, channels_out: int, size: int):
+    from diffusers import UNet2DConditionModel
+
+    return UNet2DConditionModel(
+        sample_size=size, in_channels=channels_in, out_channels=channels_out,
+        block_out_channels=(8, 16), layers_per_block=1, norm_num_groups=4,
+        down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"),
+        up_block_types=("CrossAttnUpBlock2D", "UpBlock2D"),
+        cross_attention_dim=16, attention_head_dim=2,
+    )  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def pipelines(tmp_path_factory):
+    """A tiny Stable Diffusion pipeline (latents 4 x 8 x 8 of 16² images) and a tiny IF-like
+    stage I pipeline (16² pixels, learned-variance output), saved with save_pretrained."""
+    from diffusers import AutoencoderKL, DDPMScheduler, IFPipeline, StableDiffusionPipeline
+
+    root = tmp_path_factory.mktemp("pipelines")
+    torch.manual_seed(0)
+    tokenizer = _tokenizer(root / "vocab")
+    vae = AutoencoderKL(
+        in_channels=3, out_channels=3, latent_channels=4, block_out_channels=(8, 16),
+        down_block_types=("DownEncoderBlock2D",) * 2, up_block_types=("UpDecoderBlock2D",) * 2,
+        norm_num_groups=4, sample_size=16,
+    )  # fmt: skip
+    scheduler = DDPMScheduler(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012,
+                              clip_sample=False, steps_offset=1)  # fmt: skip
+    sd = StableDiffusionPipeline(
+        vae=vae, text_encoder=_text_encoder(len(tokenizer)), tokenizer=tokenizer,
+        unet=_unet(4, 4, 8), scheduler=scheduler, safety_checker=None, feature_extractor=None,
+        requires_safety_checker=False,
+    )  # fmt: skip
+    sd.save_pretrained(root / "sd")
+    deepfloyd = IFPipeline(
+        tokenizer=tokenizer, text_encoder=_text_encoder(len(tokenizer)), unet=_unet(3, 6, 16),
+        scheduler=DDPMScheduler(beta_schedule="squaredcos_cap_v2", steps_offset=1),
+        safety_checker=None, feature_extractor=None, watermarker=None,
+        requires_safety_checker=False,
+    )  # fmt: skip
+    deepfloyd.save_pretrained(root / "if")
+    return root
+
+
+@pytest.fixture(autouse=True)
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("M3D_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+@pytest.mark.parametrize(
+    ("name", "space", "shape"), [("sd", "latent", (4, 8, 8)), ("if", "pixel", (3, 16, 16))]
+)
+def test_pipelines_load_as_priors_with_finite_sds(pipelines, name, space, shape):
+    prior, checkpoint = load_prior(f"diffusers:{pipelines / name}", space)
+    assert checkpoint is None and prior.space == space and prior.image_size == 16
+    assert prior.guidance_scale == (100.0 if space == "latent" else 20.0)
+    image = torch.rand(2, 3, 24, 24, generator=torch.Generator().manual_seed(0))
+    image.requires_grad_(True)
+    out = sds(prior, image, ["a red cube, front view", "a red cube, side view"], SDSConfig(),
+              torch.Generator().manual_seed(1))  # fmt: skip
+    assert out.finite and torch.isfinite(out.loss)
+    assert out.gradient.shape == (2, *shape)
+    out.loss.backward()
+    assert image.grad.shape == image.shape and image.grad.abs().sum() > 0
+    if space == "latent":  # the gradient passed through the VAE encoder
+        assert prior.vae.encoder.conv_in.weight.requires_grad is False
+
+
+def test_prompt_embeddings_are_cached_on_disk_and_reused(pipelines, cache):
+    path = f"diffusers:{pipelines / 'sd'}"
+    prior, _ = load_prior(path, "latent")
+    first = prior.encode_prompts(["a red cube"], [""]).cond
+    files = sorted((cache / "prompts").glob("*.safetensors"))
+    assert len(files) == 2  # the prompt and the empty negative
+    from safetensors.torch import load_file, save_file
+
+    stored = {f: load_file(f)["embedding"] for f in files}
+    target = next(f for f, e in stored.items() if torch.allclose(e, first[0]))
+    save_file({"embedding": torch.full_like(first[0], 7.0)}, target)  # a fresh prior reads it
+    again, _ = load_prior(path, "latent")
+    assert torch.equal(
+        again.encode_prompts(["a red cube"], [""]).cond[0], torch.full_like(first[0], 7.0)
+    )
+
+
+def test_two_iteration_coarse_and_refine_runs_use_them(m3d, pipelines, tmp_path):
+    field, mesh = tmp_path / "f.m3d", tmp_path / "m.m3d"
+    out = m3d("coarse", "a red cube", "--prior", f"diffusers:{pipelines / 'if'}", "--iters", "2",
+              "--batch", "1", "--resolution", "16", "-o", str(field))  # fmt: skip
+    assert out.returncode == 0, out.stderr.decode()
+    out = m3d("refine", str(field), "--prior", f"diffusers:{pipelines / 'sd'}", "--iters", "2",
+              "--batch", "1", "--resolution", "32", "--grid", "16", "-o", str(mesh))  # fmt: skip
+    assert out.returncode == 0, out.stderr.decode()
+    info = json.loads(m3d("info", str(mesh)).stdout)
+    assert info["manifest"]["prior"]["id"] == str(pipelines / "sd")
+    refine = info["manifest"]["lineage"][-1]
+    assert refine["stage"] == "refine" and refine["config"]["guidance_scale"] == 100.0
+
+
+def _copy(pipelines, tmp_path, name="sd", tag=""):
+    folder = tmp_path / f"copy-{name}{tag}"
+    shutil.copytree(pipelines / name, folder)
+    return folder
+
+
+def test_loading_errors_say_what_is_wrong(pipelines, tmp_path, monkeypatch):
+    with pytest.raises(InputError, match="no such folder"):
+        load_prior(f"diffusers:{tmp_path / 'nowhere'}", "latent")
+    (tmp_path / "plain").mkdir()
+    with pytest.raises(InputError, match="not a diffusers pipeline folder"):
+        load_prior(f"diffusers:{tmp_path / 'plain'}", "latent")
+    other = _copy(pipelines, tmp_path)
+    index = json.loads((other / "model_index.json").read_text())
+    (other / "model_index.json").write_text(json.dumps({**index, "_class_name": "DDPMPipeline"}))
+    with pytest.raises(InputError, match="a DDPMPipeline, which m3d cannot use as a prior"):
+        load_prior(f"diffusers:{other}", "latent")
+    missing = _copy(pipelines, tmp_path, "if")
+    shutil.rmtree(missing / "unet")
+    with pytest.raises(InputError, match="lacks its unet component"):
+        load_prior(f"diffusers:{missing}", "pixel")
+    pickled = _copy(pipelines, tmp_path, tag="-pickled")
+    for weights in (pickled / "unet").glob("*.safetensors"):
+        weights.rename(weights.with_suffix(".bin"))
+    with pytest.raises(InputError, match="never loads pickled weights"):
+        load_prior(f"diffusers:{pickled}", "latent")
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    with pytest.raises(
+        InputError, match="not in the offline Hugging Face cache.*huggingface-cli download"
+    ):
+        load_prior("diffusers:someone/no-such-model", "latent")
+    with pytest.raises(InputError, match="unknown option 'turbo'"):
+        load_prior(f"diffusers:{pipelines / 'sd'}#turbo", "latent")
+
+
+def test_stage_refuses_a_prior_of_the_wrong_space_with_exit_2(m3d, pipelines, tmp_path):
+    out = m3d("coarse", "a red cube", "--prior", f"diffusers:{pipelines / 'sd'}", "--iters", "1",
+              "-o", str(tmp_path / "f.m3d"))  # fmt: skip
+    assert out.returncode == 2 and "coarse needs a pixel prior" in out.stderr.decode()
+
+
+def test_v_prediction_is_turned_into_noise(pipelines, tmp_path):
+    folder = _copy(pipelines, tmp_path)
+    config_file = folder / "scheduler" / "scheduler_config.json"
+    config = json.loads(config_file.read_text())
+    config_file.write_text(json.dumps({**config, "prediction_type": "v_prediction"}))
+    v_prior, _ = load_prior(f"diffusers:{folder}", "latent")
+    eps_prior, _ = load_prior(f"diffusers:{pipelines / 'sd'}", "latent")
+    noisy = torch.randn(2, 4, 8, 8, generator=torch.Generator().manual_seed(0))
+    t = torch.tensor([100, 700])
+    text = eps_prior.encode_prompts(["a cube"] * 2, [""] * 2).cond
+    with torch.no_grad():
+        v = eps_prior.predict_noise(noisy, t, text)  # the raw output of the same U-Net
+        eps = v_prior.predict_noise(noisy, t, text)
+    abar = v_prior.schedule.alphas_cumprod[t].view(-1, 1, 1, 1)
+    assert torch.allclose(eps, abar.sqrt() * v + (1 - abar).sqrt() * noisy, atol=1e-6)
