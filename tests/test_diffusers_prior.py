@@ -194,3 +194,21 @@ def test_v_prediction_is_turned_into_noise(pipelines, tmp_path):
         eps = v_prior.predict_noise(noisy, t, text)
     abar = v_prior.schedule.alphas_cumprod[t].view(-1, 1, 1, 1)
     assert torch.allclose(eps, abar.sqrt() * v + (1 - abar).sqrt() * noisy, atol=1e-6)
+
+
+def test_a_diffusers_unet_exports_to_onnx_and_predicts_the_same(m3d, pipelines, tmp_path):
+    out = m3d("prior", "export-onnx", "--prior", f"diffusers:{pipelines / 'sd'}",
+              "-o", str(tmp_path / "onnx"))  # fmt: skip
+    assert out.returncode == 0, out.stderr.decode()
+    assert sorted(p.name for p in (tmp_path / "onnx").iterdir()) == ["denoiser.onnx", "onnx.json"]
+    torch_prior, _ = load_prior(f"diffusers:{pipelines / 'sd'}", "latent")
+    onnx_prior, _ = load_prior(f"onnx:{tmp_path / 'onnx'}", "latent")
+    assert type(onnx_prior.denoiser).__name__ == "OnnxDenoiser"
+    noisy = torch.randn(3, 4, 8, 8, generator=torch.Generator().manual_seed(0))
+    t = torch.tensor([5, 500, 995])
+    text = torch_prior.encode_prompts(["a red cube", "a cube", ""], [""] * 3).cond
+    with torch.no_grad():
+        expected = torch_prior.predict_noise(noisy, t, text)
+        got = onnx_prior.predict_noise(noisy, t, text)
+    assert expected.abs().mean() > 1e-3
+    assert torch.allclose(got, expected, atol=1e-4), float((got - expected).abs().max())

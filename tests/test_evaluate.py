@@ -226,3 +226,30 @@ def test_eval_command_reads_textured_gltf(tmp_path, m3d):
     red = json.loads(m3d("eval", str(path), "--prompt", "a red cube", "--samples", "2000").stdout)
     blue = json.loads(m3d("eval", str(path), "--prompt", "a blue cube", "--samples", "2000").stdout)
     assert red["iou"] == 1.0 and red["color_error"] < 1.0 and blue["color_error"] > 30
+
+
+def test_hidden_samples_of_closed_parts_match_the_full_winding_number():
+    """Two overlapping closed spheres, one with its vertices split along a seam as glTF files
+    have them: summing only the other parts' winding gives the full winding number's verdict."""
+    from m3d.world.evaluate import _face_parts, _winding_of_other_parts
+    from m3d.world.voxels import winding_number
+
+    a, b = trimesh.creation.icosphere(2, 0.5), trimesh.creation.icosphere(2, 0.4)
+    split = np.concatenate([a.vertices, a.vertices[:5]])  # duplicated seam vertices
+    faces_a = a.faces.copy()
+    faces_a[faces_a < 5] += len(a.vertices)  # some faces use the copies
+    faces_a[: len(faces_a) // 2] = a.faces[: len(faces_a) // 2]
+    vertices = torch.tensor(np.concatenate([split, b.vertices + [0.6, 0, 0]]), dtype=torch.float32)
+    faces = torch.tensor(np.concatenate([faces_a, b.faces + len(split)]))
+    mesh = SurfaceMesh(vertices, faces)
+    labels = _face_parts(vertices, faces)
+    assert labels is not None and len(labels.unique()) == 2
+    g = torch.Generator().manual_seed(0)
+    face = torch.randint(0, len(faces), (400,), generator=g)
+    tri = vertices[faces[face]]
+    normal = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    points = tri.mean(1) + 1e-3 * normal / normal.norm(dim=-1, keepdim=True)
+    fast = _winding_of_other_parts(points, face, mesh) < 0.5
+    full = winding_number(points, vertices, faces) < 0.5
+    assert torch.equal(fast, full) and 0 < int((~fast).sum()) < 200, "some hidden, not all"
+    assert _face_parts(vertices, faces[:-1]) is None, "an open part: the full sum is used"

@@ -132,8 +132,10 @@ def export_onnx(prior_path, output_path, overwrite) -> None:
     """Write PRIOR's denoiser as ONNX into the folder DIR, for `--prior onnx:DIR`.
 
     DIR gets denoiser.onnx, prior.m3d (the prior file, whose text encoder and autoencoder stay
-    in torch) and onnx.json. Score distillation then runs the denoiser in ONNX Runtime, which is
-    faster on a CPU (docs/performance.md); CUDA runs use its CUDA provider where installed.
+    in torch) and onnx.json; for a diffusers pipeline (its U-Net is exported) onnx.json names
+    the pipeline instead of a prior.m3d. Score distillation then runs the denoiser in ONNX
+    Runtime, which is faster on a CPU (docs/performance.md); CUDA runs use its CUDA provider
+    where installed.
 
     \b
     Examples:
@@ -155,15 +157,20 @@ def export_onnx(prior_path, output_path, overwrite) -> None:
     if not target.parent.is_dir():
         raise InputError(f"{output_path}: folder {target.parent} does not exist; create it first")
     spec = parse_prior(prior_path, "pixel")
-    if spec.backend not in ("builtin", "file"):
-        raise InputError(f"--prior {prior_path}: export-onnx takes a builtin prior or a prior file")
+    if spec.backend == "onnx":
+        raise InputError(f"--prior {prior_path}: is already an ONNX prior")
     prior_model, _ = load_prior(prior_path, "pixel")
-    source = shipped_weights(spec.target) if spec.backend == "builtin" else Path(spec.target)
+    if spec.backend == "diffusers":  # the folder stays where it is; onnx.json names it
+        prior_bytes, described = None, f"diffusers:{spec.target}"
+    else:
+        source = shipped_weights(spec.target) if spec.backend == "builtin" else Path(spec.target)
+        prior_bytes, described = source.read_bytes(), spec.describe()
     with tempfile.TemporaryDirectory(dir=target.parent, prefix=f".{target.name}.") as folder:
-        export_onnx(prior_model, source.read_bytes(), spec.describe(), Path(folder))
+        export_onnx(prior_model, prior_bytes, described, Path(folder))
         target.mkdir(exist_ok=True)
         for name in FILES:  # whole files only: each is moved in when complete
-            shutil.move(str(Path(folder) / name), str(target / name))
+            if (Path(folder) / name).exists():
+                shutil.move(str(Path(folder) / name), str(target / name))
     click.echo(f"export-onnx: wrote {output_path}/ ({', '.join(FILES)})", err=True)
 
 

@@ -142,16 +142,17 @@ class DiffusersPrior:
 
         self.tokenizer = component("tokenizer", transformers, weights=False)
         self.text_encoder = component("text_encoder", transformers).eval().requires_grad_(False)
-        self.denoiser = component("unet", diffusers).eval().requires_grad_(False)
+        self.denoiser = DiffusersUNet(component("unet", diffusers).eval().requires_grad_(False))
         scheduler = component("scheduler", diffusers, weights=False)
         self.prediction = scheduler.config.get("prediction_type", "epsilon")
         self.schedule = NoiseSchedule(scheduler.alphas_cumprod.float())
         self.vae = None
-        side = self.denoiser.config.sample_size
+        unet = self.denoiser.unet
+        side = unet.config.sample_size
         if space == "latent":
             self.vae = component("vae", diffusers).eval().requires_grad_(False)
             factor = 2 ** (len(self.vae.config.block_out_channels) - 1)
-            self.latent_shape = (self.denoiser.config.in_channels, side, side)
+            self.latent_shape = (unet.config.in_channels, side, side)
             self.image_size = side * factor
             self.scaling = float(self.vae.config.get("scaling_factor", 0.18215))
             if "vae-slicing" in options or device.type == "cuda":
@@ -159,7 +160,7 @@ class DiffusersPrior:
         else:
             self.image_size = side
         if "attention-slicing" in options:
-            self.denoiser.set_attention_slice("auto")
+            unet.set_attention_slice("auto")
         self.offload = "cpu-offload" in options
         self._memory: dict[str, Tensor] = {}
         self._cache_key = _model_key(folder)
@@ -183,8 +184,7 @@ class DiffusersPrior:
         return ((decoded + 1) / 2).clamp(0, 1)
 
     def predict_noise(self, noisy: Tensor, t: Tensor, embedding: Tensor) -> Tensor:
-        out = self.denoiser(noisy.to(self.dtype), t, encoder_hidden_states=embedding).sample
-        out = out[:, : noisy.shape[1]].float()  # IF: drop the learned-variance channels
+        out = self.denoiser(noisy.to(self.dtype), t, embedding).float()
         if self.prediction == "v_prediction":
             abar = self.schedule.alphas_cumprod.to(noisy.device)[t].view(-1, 1, 1, 1)
             out = abar.sqrt() * out + (1 - abar).sqrt() * noisy
@@ -237,6 +237,19 @@ class DiffusersPrior:
             attention_mask=None if mask is None else mask.to(device),
         )[0]
         return hidden[0].float()
+
+
+class DiffusersUNet(nn.Module):
+    """A diffusers U-Net behind the builtin denoisers' call: eps(x_t, t, text tokens), with IF's
+    learned-variance channels dropped (also what `m3d prior export-onnx` exports)."""
+
+    def __init__(self, unet: nn.Module) -> None:
+        super().__init__()
+        self.unet = unet
+
+    def forward(self, noisy: Tensor, t: Tensor, text: Tensor) -> Tensor:
+        out = self.unet(noisy, t, encoder_hidden_states=text).sample
+        return out[:, : noisy.shape[1]]
 
 
 def prompt_cache() -> Path:

@@ -3,7 +3,8 @@
 An ONNX prior folder holds:
 
     denoiser.onnx   the U-Net eps(x_t, t, text tokens), batch and prompt length dynamic
-    prior.m3d       the prior file it came from (text encoder, autoencoder, schedule: torch)
+    prior.m3d       the prior file it came from (text encoder, autoencoder, schedule: torch);
+                    absent for a diffusers pipeline, which onnx.json's source names instead
     onnx.json       {"format": "m3d-onnx-prior", "version": 1, "source": ..., "space": ...}
 
 Score distillation never differentiates the denoiser, so the denoiser alone moves to ONNX
@@ -26,14 +27,15 @@ FORMAT, VERSION = "m3d-onnx-prior", 1
 FILES = ("denoiser.onnx", "prior.m3d", "onnx.json")
 
 
-def export_onnx(prior, prior_bytes: bytes, source: str, folder: Path) -> None:
-    """Write `prior`'s denoiser as ONNX into `folder` (which must exist), with its prior file."""
+def export_onnx(prior, prior_bytes: bytes | None, source: str, folder: Path) -> None:
+    """Write `prior`'s denoiser as ONNX into `folder` (which must exist), with its prior file
+    (None for a diffusers pipeline: `source` is then its `diffusers:` value)."""
     import warnings
 
     denoiser = prior.denoiser
-    channels, size = denoiser.config.channels, _denoised_side(prior)
+    channels, size = _denoised_shape(prior)
     embedding = prior.encode_prompts(["a red cube"], [""])
-    text = torch.cat([embedding.cond, embedding.uncond]).detach()
+    text = torch.cat([embedding.cond, embedding.uncond]).detach().float()
     example = (torch.zeros(2, channels, size, size), torch.tensor([500, 500]), text)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -44,7 +46,8 @@ def export_onnx(prior, prior_bytes: bytes, source: str, folder: Path) -> None:
                           "text": {0: "batch", 1: "tokens"}, "eps": {0: "batch"}},
             opset_version=17, dynamo=False,
         )  # fmt: skip
-    (folder / "prior.m3d").write_bytes(prior_bytes)
+    if prior_bytes is not None:
+        (folder / "prior.m3d").write_bytes(prior_bytes)
     manifest = {"format": FORMAT, "version": VERSION, "source": source, "space": prior.space}
     (folder / "onnx.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
@@ -87,6 +90,8 @@ def load_onnx_prior(folder: str, device: str = "cpu"):
             f"--prior onnx:{folder}: no such folder; write one with `m3d prior export-onnx -o DIR`"
         )
     missing = [name for name in FILES if not (root / name).is_file()]
+    if missing == ["prior.m3d"] and _source(root).startswith("diffusers:"):
+        missing = []
     if missing:
         raise InputError(
             f"--prior onnx:{folder}: not an m3d ONNX prior folder (missing {', '.join(missing)}); "
@@ -100,15 +105,32 @@ def load_onnx_prior(folder: str, device: str = "cpu"):
         raise InputError(
             f"{root / 'onnx.json'}: not a version-{VERSION} {FORMAT} manifest; export it again"
         )
-    checkpoint = read_checkpoint(str(root / "prior.m3d"), ("prior",), needed_by="--prior onnx:")
-    prior = load_builtin_prior(checkpoint, str(root / "prior.m3d")).to(device)
+    if manifest.get("source", "").startswith("diffusers:"):
+        from m3d.priors.diffusers_prior import load_diffusers_prior
+
+        prior, checkpoint = (
+            load_diffusers_prior(manifest["source"][len("diffusers:") :], device),
+            None,
+        )
+    else:
+        checkpoint = read_checkpoint(str(root / "prior.m3d"), ("prior",), needed_by="--prior onnx:")
+        prior = load_builtin_prior(checkpoint, str(root / "prior.m3d")).to(device)
     prior.denoiser = OnnxDenoiser(root / "denoiser.onnx", device)
     return prior, checkpoint
 
 
-def _denoised_side(prior) -> int:
-    """Side of what the denoiser sees: the latents of a latent prior, else the image."""
-    return prior.latent_shape[-1] if hasattr(prior, "latent_shape") else prior.image_size
+def _denoised_shape(prior) -> tuple[int, int]:
+    """Channels and side of what the denoiser sees: a latent prior's latents, else the image."""
+    if prior.space == "latent":
+        return prior.latent_shape[0], prior.latent_shape[-1]
+    return 3, prior.image_size
+
+
+def _source(root: Path) -> str:
+    try:
+        return str(json.loads((root / "onnx.json").read_text()).get("source", ""))
+    except (OSError, json.JSONDecodeError, AttributeError):
+        return ""
 
 
 def _array(tensor: Tensor, dtype) -> np.ndarray:

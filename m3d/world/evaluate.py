@@ -182,8 +182,44 @@ def _sample_faces(mesh: SurfaceMesh, n: int, generator: torch.Generator) -> tupl
     if mesh.single_surface:
         return points.float(), face
     outside = points + 1e-3 * normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-30)
-    visible = winding_number(outside.float(), mesh.vertices, mesh.faces) < 0.5
+    visible = _winding_of_other_parts(outside.float(), face, mesh) < 0.5
     return points[visible].float(), face[visible]
+
+
+def _winding_of_other_parts(points: Tensor, face: Tensor, mesh: SurfaceMesh) -> Tensor:
+    """Winding number of each point (just outside its face) with respect to the mesh. When every
+    connected part is closed, a point outside its own part gets nothing from it, so only the
+    other parts are summed: the same number for far fewer point-triangle pairs (a 30k-face mesh
+    with a few specks: seconds instead of minutes)."""
+    labels = _face_parts(mesh.vertices, mesh.faces)
+    if labels is None:
+        return winding_number(points, mesh.vertices, mesh.faces)
+    out = torch.zeros(len(points))
+    for part in labels.unique():
+        mine, others = labels[face] == part, labels != part
+        if mine.any() and others.any():
+            out[mine] = winding_number(points[mine], mesh.vertices, mesh.faces[others])
+    return out
+
+
+def _face_parts(vertices: Tensor, faces: Tensor) -> Tensor | None:
+    """Connected part of each face (vertices welded by position: UV seams split them), or None
+    when some part is not closed (an edge not shared by exactly two faces)."""
+    _, welded = torch.unique(vertices, dim=0, return_inverse=True)
+    corners = welded[faces.long()]
+    edges = torch.cat([corners[:, [0, 1]], corners[:, [1, 2]], corners[:, [2, 0]]]).sort(1).values
+    _, counts = torch.unique(edges, dim=0, return_counts=True)
+    if not bool((counts == 2).all()):
+        return None
+    labels = torch.arange(int(welded.max()) + 1)
+    while True:  # each vertex takes the smallest label of the faces around it
+        face_label = labels[corners].min(1).values
+        updated = labels.scatter_reduce(
+            0, corners.reshape(-1), face_label.repeat_interleave(3), "amin"
+        )
+        if torch.equal(updated, labels):
+            return face_label
+        labels = updated
 
 
 def _sample(mesh: SurfaceMesh, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor | None]:
