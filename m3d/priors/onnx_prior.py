@@ -61,6 +61,9 @@ class OnnxDenoiser(nn.Module):
 
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads = threads or torch.get_num_threads()
+        # Idle ONNX Runtime threads would spin and steal the cores torch needs next (the
+        # autoencoder's backward of a latent SDS step): 0.67x torch's speed instead of 1.3x.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         providers = ["CPUExecutionProvider"]
         if str(device).startswith("cuda") and (
             "CUDAExecutionProvider" in onnxruntime.get_available_providers()
