@@ -88,9 +88,10 @@ def test_prior_commands_default_to_the_builtin_pixel_prior(m3d, tmp_path):
     assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
 
 
-def test_unavailable_backends_are_refused_with_exit_code_2(m3d):
-    result = m3d("prior", "info", "--prior", "diffusers:/nowhere")
-    assert result.returncode == 2
-    assert "diffusers backend is not available" in result.stderr.decode()
+def test_missing_priors_are_refused_with_exit_code_2(m3d):
+    for value in ("diffusers:/nowhere", "onnx:/nowhere"):
+        result = m3d("prior", "info", "--prior", value)
+        assert result.returncode == 2
+        assert f"--prior {value}: no such folder" in result.stderr.decode()
     missing = m3d("prior", "info", "--prior", "nowhere.prior")
     assert missing.returncode == 2 and "nowhere.prior" in missing.stderr.decode()
