@@ -17,11 +17,22 @@ from m3d.render.cameras import Cameras, orbit_cameras
 MODES = ("diffuse", "textureless")
 
 
+DISTANCE = 2.5  # the turntable cameras' distance; further for objects that would not fit
+
+
 @dataclass(frozen=True)
 class Viewable:
-    """Something to look at: `draw(cameras, size, mode)` gives (len(cameras), size, size, 3)."""
+    """Something to look at: `draw(cameras, size, mode)` gives (len(cameras), size, size, 3);
+    `radius`, where known, bounds it about the origin."""
 
     draw: Callable[[Cameras, int, str], Tensor]
+    radius: float | None = None
+
+
+def fitting_distance(radius: float | None) -> float:
+    """A camera distance at which a sphere of `radius` fits the view (focal 1: the half-width
+    subtends atan(1/2), so the sphere fits from sqrt(5) radius) with a little margin."""
+    return DISTANCE if radius is None else max(DISTANCE, 2.4 * radius)
 
 
 def field_viewable(geometry, background, cfg) -> Viewable:
@@ -66,15 +77,17 @@ def mesh_viewable(vertices: Tensor, faces: Tensor, albedo, background, chunk: in
             images.append(out.images.cpu())
         return torch.cat(images).clamp(0, 1)
 
-    return Viewable(draw)
+    return Viewable(draw, float(vertices.detach().norm(dim=-1).max()) if len(vertices) else None)
 
 
 @torch.no_grad()
 def turntable(
     viewable: Viewable, views: int = 8, size: int = 128, elevation: float = 15.0
 ) -> Tensor:
-    """(2, views, size, size, 3): shaded frames, then textureless ones."""
-    cameras = orbit_cameras(views, elevation=elevation, distance=2.5, focal=1.0)
+    """(2, views, size, size, 3): shaded frames, then textureless ones, from cameras far
+    enough for the whole object to show."""
+    distance = fitting_distance(viewable.radius)
+    cameras = orbit_cameras(views, elevation=elevation, distance=distance, focal=1.0)
     return torch.stack([viewable.draw(cameras, size, mode) for mode in MODES])
 
 
