@@ -212,3 +212,11 @@ def test_a_diffusers_unet_exports_to_onnx_and_predicts_the_same(m3d, pipelines, 
         got = onnx_prior.predict_noise(noisy, t, text)
     assert expected.abs().mean() > 1e-3
     assert torch.allclose(got, expected, atol=1e-4), float((got - expected).abs().max())
+
+
+def test_prior_info_describes_a_pipeline(m3d, pipelines):
+    out = m3d("prior", "info", "--prior", f"diffusers:{pipelines / 'sd'}")
+    assert out.returncode == 0, out.stderr.decode()
+    info = json.loads(out.stdout)
+    assert (info["kind"], info["space"], info["resolution"]) == ("diffusers", "latent", 16)
+    assert info["vocabulary"] is None and info["parameters"] > 0
