@@ -128,10 +128,12 @@ def test_a_terminated_training_run_saves_the_step_it_reached(tmp_path):
         if "iteration" in line:
             break
     process.send_signal(signal.SIGTERM)
-    process.communicate(timeout=60)
+    _, rest = process.communicate(timeout=60)
     assert process.returncode == 143
     checkpoint = checkpoint_from_bytes(out.read_bytes(), str(out))
-    assert 1 <= checkpoint.manifest.lineage[-1].iterations < 100000
+    step = checkpoint.manifest.lineage[-1].iterations
+    assert 1 <= step < 100000
+    assert f"terminated; saved {out} at step {step}; continue it with --resume" in rest
 
 
 class _Oracle:

@@ -319,6 +319,9 @@ def test_an_interrupted_refine_keeps_its_work_and_resumes(tmp_path, prior_files)
     saved = checkpoint_from_bytes(out.read_bytes(), str(out))
     done = saved.manifest.lineage[-1].iterations
     assert saved.manifest.optimizer is not None and 1 <= done < 10000
+    last = process.stderr.read().decode().strip().splitlines()[-1]
+    assert last == (f"m3d refine: interrupted; saved {out} at iteration {done}; continue it "
+                    f"with --resume {out}")  # fmt: skip
     again = run([str(M3D), "refine", "--resume", str(out), "--iters", str(done + 1), *args,
                  "--overwrite"])  # fmt: skip
     assert again.returncode == 0, again.stderr.decode()

@@ -26,6 +26,7 @@ class Settings:
     verbosity: int = 0
     device: str = "auto"
     command: str = ""
+    kept: str = ""  # what an interrupted command saved before it stopped
 
 
 class Terminated(BaseException):
@@ -141,7 +142,7 @@ def run(group: click.Command, argv: list[str] | None = None) -> NoReturn:
         result = group.main(args=argv, prog_name="m3d", standalone_mode=False, obj=settings)
         code = result if isinstance(result, int) else 0
     except (click.exceptions.Abort, KeyboardInterrupt):  # click turns Ctrl-C into Abort
-        code = _fail("interrupted; nothing was written", 130, settings)
+        code = _fail(f"interrupted; {settings.kept or 'nothing was written'}", 130, settings)
     except click.ClickException as error:
         where = error.ctx.command_path if getattr(error, "ctx", None) else "m3d"
         hint = f" (see '{where} --help')" if isinstance(error, click.UsageError) else ""
@@ -153,7 +154,7 @@ def run(group: click.Command, argv: list[str] | None = None) -> NoReturn:
             traceback.print_exc()
         code = _fail(f"error: {error}", error.exit_code, settings)
     except Terminated:
-        code = _fail("terminated; nothing was written", 143, settings)
+        code = _fail(f"terminated; {settings.kept or 'nothing was written'}", 143, settings)
     except BrokenPipeError:
         _silence_stdout()
         code = 141  # the reader went away, as `head` does; say nothing
@@ -167,6 +168,11 @@ def run(group: click.Command, argv: list[str] | None = None) -> NoReturn:
     except BrokenPipeError:
         _silence_stdout()
     sys.exit(code)
+
+
+def kept_on_interrupt(what: str) -> None:
+    """Say, when the command stops on Ctrl-C or SIGTERM, what it saved first."""
+    _settings().kept = what
 
 
 def _fail(message: str, code: int, settings: Settings | None = None, prefix: bool = True) -> int:

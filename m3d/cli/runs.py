@@ -54,7 +54,7 @@ def optimize_and_write(
     write the result (with optimizer state when the run saves as it goes)."""
     from dataclasses import replace
 
-    from m3d.cli.common import Terminated
+    from m3d.cli.common import Terminated, kept_on_interrupt
     from m3d.cli.progress import command_progress
     from m3d.formats.checkpoint import checkpoint_to_bytes
 
@@ -69,6 +69,10 @@ def optimize_and_write(
         except (KeyboardInterrupt, Terminated):
             if save_every:
                 save(run)  # keep the work so far; --resume continues it
+                kept_on_interrupt(
+                    f"saved {output.name} at iteration {run.iteration}; continue it with "
+                    f"--resume {output.name}"
+                )
             raise
     if preview is not None:
         preview()

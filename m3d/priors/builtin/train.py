@@ -16,7 +16,13 @@ from dataclasses import replace
 import click
 import torch
 
-from m3d.cli.common import CONTEXT_SETTINGS, Terminated, run, verbosity_options
+from m3d.cli.common import (
+    CONTEXT_SETTINGS,
+    Terminated,
+    kept_on_interrupt,
+    run,
+    verbosity_options,
+)
 from m3d.cli.io import Output, read_checkpoint
 from m3d.cli.progress import command_progress
 from m3d.errors import CheckpointError, InputError
@@ -224,6 +230,10 @@ def main(
                 save()
         except (KeyboardInterrupt, Terminated):  # keep what was learned; resume from here
             save()
+            kept_on_interrupt(
+                f"saved {output_path} at step {recipe.done}; continue it with --resume "
+                f"{output_path} --overwrite"
+            )
             raise
 
 
