@@ -132,7 +132,7 @@ def test_two_iteration_coarse_and_refine_runs_use_them(m3d, pipelines, tmp_path)
               "--batch", "1", "--resolution", "32", "--grid", "16", "-o", str(mesh))  # fmt: skip
     assert out.returncode == 0, out.stderr.decode()
     info = json.loads(m3d("info", str(mesh)).stdout)
-    assert info["manifest"]["prior"]["id"] == str(pipelines / "sd")
+    assert info["manifest"]["prior"]["id"] == f"diffusers:{pipelines / 'sd'}"  # --resume reuses it
     refine = info["manifest"]["lineage"][-1]
     assert refine["stage"] == "refine" and refine["config"]["guidance_scale"] == 100.0
 

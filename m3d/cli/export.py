@@ -3,18 +3,14 @@
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
-from m3d.cli.io import input_argument
+from m3d.cli.io import file_output_options, input_argument
 
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Write a textured mesh file.")
 @input_argument
-@click.option(
-    "-o",
-    "--output",
-    "output_path",
-    metavar="PATH",
-    required=True,
-    help="The mesh file; its extension picks the format (.glb, .gltf, .obj, .ply).",
+@file_output_options(
+    "The mesh file; its extension picks the format (.glb, .gltf, .obj, .ply).",
+    overwrite="Replace the output files if they exist.",
 )
 @click.option(
     "--texture-size",
@@ -46,7 +42,6 @@ from m3d.cli.io import input_argument
     show_default=True,
     help="Grid cells per side for a field checkpoint's surface.",
 )
-@click.option("--overwrite", is_flag=True, help="Replace the output files if they exist.")
 @verbosity_options
 def export(
     input_path,

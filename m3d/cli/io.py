@@ -35,6 +35,19 @@ def output_options(f):
     )(f)
 
 
+def file_output_options(what: str, overwrite: str = "Replace OUTPUT if it exists."):
+    """-o/--output PATH, a file that must be given (its extension picks the format), and
+    --overwrite."""
+
+    def decorate(f):
+        f = click.option("--overwrite", is_flag=True, help=overwrite)(f)
+        return click.option(
+            "-o", "--output", "output_path", metavar="PATH", required=True, help=what
+        )(f)
+
+    return decorate
+
+
 def read_input(path: str | None) -> tuple[bytes, str]:
     """The bytes of `path`, or of stdin; and the name to use for it in messages."""
     if path in STDIO:

@@ -100,12 +100,9 @@ def sample(prompt, prior_path, count, seed, steps, guidance_scale, output_path, 
     if output_path in (None, "-"):
         raise InputError("m3d prior sample writes a PNG: give -o PATH.png")
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
-    import tempfile
-    from pathlib import Path
-
     import torch
 
-    from m3d.formats.images import write_image
+    from m3d.formats.images import encode_image
     from m3d.priors.sample import sample as draw
 
     prior_model, _, _ = _load(prior_path)
@@ -113,12 +110,7 @@ def sample(prompt, prior_path, count, seed, steps, guidance_scale, output_path, 
         prior_model, [prompt] * count, torch.Generator().manual_seed(seed), steps, guidance_scale
     )
     row = torch.cat(list(images.permute(0, 2, 3, 1)), 1).numpy()
-    with (
-        tempfile.TemporaryDirectory() as folder
-    ):  # OpenImageIO writes files; Output makes it atomic
-        temporary = Path(folder) / "grid.png"
-        write_image(temporary, row)
-        output.write(temporary.read_bytes())
+    output.write(encode_image(row))
 
 
 @prior.command("export-onnx", context_settings=CONTEXT_SETTINGS,
@@ -160,13 +152,12 @@ def export_onnx(prior_path, output_path, overwrite) -> None:
     if spec.backend == "onnx":
         raise InputError(f"--prior {prior_path}: is already an ONNX prior")
     prior_model, _ = load_prior(prior_path, "pixel")
-    if spec.backend == "diffusers":  # the folder stays where it is; onnx.json names it
-        prior_bytes, described = None, f"diffusers:{spec.target}"
-    else:
+    prior_bytes = None  # a diffusers folder stays where it is; onnx.json names it
+    if spec.backend != "diffusers":
         source = shipped_weights(spec.target) if spec.backend == "builtin" else Path(spec.target)
-        prior_bytes, described = source.read_bytes(), spec.describe()
+        prior_bytes = source.read_bytes()
     with tempfile.TemporaryDirectory(dir=target.parent, prefix=f".{target.name}.") as folder:
-        export_onnx(prior_model, prior_bytes, described, Path(folder))
+        export_onnx(prior_model, prior_bytes, spec.describe(), Path(folder))
         target.mkdir(exist_ok=True)
         for name in FILES:  # whole files only: each is moved in when complete
             if (Path(folder) / name).exists():

@@ -3,21 +3,14 @@
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
-from m3d.cli.io import input_argument
+from m3d.cli.io import file_output_options, input_argument
 
 FORMATS = (".png", ".gif", ".mp4")
 
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Render a turntable.")
 @input_argument
-@click.option(
-    "-o",
-    "--output",
-    "output_path",
-    metavar="PATH",
-    required=True,
-    help="The turntable: .png (a grid of views), .gif or .mp4 (an animation).",
-)
+@file_output_options("The turntable: .png (a grid of views), .gif or .mp4 (an animation).")
 @click.option(
     "--views",
     type=click.IntRange(1, 720),
@@ -30,7 +23,6 @@ FORMATS = (".png", ".gif", ".mp4")
               help="Camera elevation (degrees).")  # fmt: skip
 @click.option("--fps", type=click.FloatRange(1, 120), default=12.0, show_default=True,
               help="Frames per second of .gif and .mp4.")  # fmt: skip
-@click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists.")
 @verbosity_options
 def render(input_path, output_path, views, size, elevation, fps, overwrite) -> None:
     """Render INPUT (stdin by default) from evenly spaced azimuths, shaded and textureless.
@@ -62,22 +54,16 @@ def render(input_path, output_path, views, size, elevation, fps, overwrite) -> N
     views = views or (8 if suffix == ".png" else 48)
     from m3d.stages.preview import grid_image, turntable
 
-    frames = turntable(_viewable(input_path), views, size, elevation).numpy()
+    frames = turntable(_viewable(input_path), views, size, elevation)
     if suffix == ".png":
-        from m3d.formats.mesh_export import encode_image
+        from m3d.formats.images import encode_image
 
-        output.write(encode_image(grid_image(_tensor(frames)).numpy(), "png"))
+        output.write(encode_image(grid_image(frames).numpy()))
         return
     from m3d.formats.video import encode_gif, encode_mp4
 
-    side_by_side = frames.transpose(1, 2, 0, 3, 4).reshape(views, size, 2 * size, 3)
+    side_by_side = frames.permute(1, 2, 0, 3, 4).reshape(views, size, 2 * size, 3).numpy()
     output.write((encode_gif if suffix == ".gif" else encode_mp4)(side_by_side, fps))
-
-
-def _tensor(array):
-    import torch
-
-    return torch.from_numpy(array)
 
 
 def _viewable(path: str | None):
@@ -89,30 +75,16 @@ def _viewable(path: str | None):
     if path not in (None, "-") and Path(path).suffix.lower() in MESH_SUFFIXES:
         return _mesh_file(path)
     from m3d.cli.io import read_checkpoint
+    from m3d.stages.field_mesh import dmtet_surface, field_modules
+    from m3d.stages.preview import field_viewable, mesh_viewable
 
     source = path or "<stdin>"
     checkpoint = read_checkpoint(path, ("field", "dmtet"), needed_by="render")
     if checkpoint.manifest.kind == "dmtet":
-        import torch
-
-        from m3d.errors import InputError
-        from m3d.stages.mesh_state import load_mesh_model
-        from m3d.stages.preview import mesh_viewable
-
-        model = load_mesh_model(checkpoint.manifest, checkpoint.tensors, source)
-        with torch.no_grad():
-            surface = model.dmtet.surface()
-        if len(surface.faces) == 0:
-            raise InputError(f"{source}: the mesh is empty (its SDF has no zero crossing)")
+        model, surface = dmtet_surface(checkpoint, source)
         return mesh_viewable(surface.vertices, surface.faces, model.material, model.background)
-    from m3d.fields.state import load_field
-    from m3d.stages.config import CoarseConfig
-    from m3d.stages.mesh_state import stage_config
-    from m3d.stages.preview import field_viewable
-
-    cfg = stage_config(checkpoint.manifest, "coarse", CoarseConfig, source)
-    geometry, background, _ = load_field(cfg, checkpoint.tensors, source)
-    return field_viewable(geometry.eval(), background, cfg)
+    cfg, geometry, background = field_modules(checkpoint, source)
+    return field_viewable(geometry, background, cfg)
 
 
 def _mesh_file(path: str):

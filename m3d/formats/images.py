@@ -17,9 +17,7 @@ def write_image(path: str | Path, pixels: np.ndarray) -> None:
         if pixels.dtype == np.uint8:
             data = data / 255
     else:
-        data, kind = pixels, oiio.UINT8
-        if pixels.dtype != np.uint8:
-            data = (np.clip(pixels, 0, 1) * 255 + 0.5).astype(np.uint8)
+        data, kind = as_uint8(pixels), oiio.UINT8
     height, width, channels = data.shape
     output = oiio.ImageOutput.create(str(path))
     if output is None:
@@ -30,6 +28,31 @@ def write_image(path: str | Path, pixels: np.ndarray) -> None:
         output.write_image(np.ascontiguousarray(data))
     finally:
         output.close()
+
+
+def encode_image(pixels: np.ndarray, file_format: str = "png") -> bytes:
+    """The bytes of an image file of sRGB `pixels`: 8-bit PNG, or EXR (half floats, converted
+    to the linear values EXR files hold), through OpenImageIO."""
+    import tempfile
+
+    if file_format == "exr":
+        pixels = srgb_to_linear(pixels)
+    with tempfile.TemporaryDirectory() as folder:  # OpenImageIO writes files, not bytes
+        path = Path(folder) / f"image.{file_format}"
+        write_image(path, pixels)
+        return path.read_bytes()
+
+
+def as_uint8(pixels: np.ndarray) -> np.ndarray:
+    """Pixels in [0, 1] (clamped) as 8-bit values, rounded; uint8 pixels as they are."""
+    if pixels.dtype == np.uint8:
+        return np.ascontiguousarray(pixels)
+    return np.ascontiguousarray((np.clip(pixels, 0, 1) * 255 + 0.5).astype(np.uint8))
+
+
+def srgb_to_linear(values: np.ndarray) -> np.ndarray:
+    values = np.clip(values, 0, 1)
+    return np.where(values <= 0.04045, values / 12.92, ((values + 0.055) / 1.055) ** 2.4)
 
 
 def read_image(path: str | Path) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 `EXPORTERS` maps an output extension to a function `(mesh, stem) -> {file name: bytes}`; the first
 file is the one named by the output path, the others (an OBJ's material and texture) go beside
-it. Files are assembled with trimesh, textures encoded with OpenImageIO.
+it. Files are assembled with trimesh; an OBJ's texture file is written with OpenImageIO, and a
+glTF file embeds the same 8-bit pixels as PNG through Pillow (trimesh embeds PIL images).
 
 Frames: an `ExportMesh` is in m3d's world frame (+Z up, front +X, docs/conventions.md). glTF is +Y
 up with its front +Z, so glTF files get the cyclic permutation (x, y, z) -> (y, z, x), which keeps
@@ -11,13 +12,13 @@ keep the world frame, as `m3d eval` reads them back. The material is PBR with th
 no metal and full roughness (the texture is albedo, lit by the renderer).
 """
 
-import io
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from m3d.errors import InputError
+from m3d.formats.images import as_uint8, encode_image
 
 
 @dataclass(frozen=True)
@@ -125,27 +126,6 @@ def exporter_for(path: str | Path):
     return EXPORTERS[suffix]
 
 
-def encode_image(pixels: np.ndarray, file_format: str = "png") -> bytes:
-    """A texture of sRGB values as PNG (8-bit) bytes, or as EXR (half float, converted to
-    linear values as EXR files hold), through OpenImageIO."""
-    import tempfile
-
-    from m3d.formats.images import write_image
-
-    if file_format == "exr":
-        pixels = srgb_to_linear(pixels)
-
-    with tempfile.TemporaryDirectory() as folder:
-        path = Path(folder) / f"texture.{file_format}"
-        write_image(path, pixels)
-        return path.read_bytes()
-
-
-def srgb_to_linear(values: np.ndarray) -> np.ndarray:
-    values = np.clip(values, 0, 1)
-    return np.where(values <= 0.04045, values / 12.92, ((values + 0.055) / 1.055) ** 2.4)
-
-
 def _trimesh(mesh: ExportMesh, gltf: bool = False):
     """The mesh as a trimesh object, in glTF's frame when `gltf` (with the PBR material)."""
     import trimesh
@@ -188,14 +168,12 @@ def _pbr(texture: np.ndarray):
     from PIL import Image
     from trimesh.visual.material import PBRMaterial
 
-    image = Image.open(io.BytesIO(encode_image(texture, "png")))
-    image.load()
     return PBRMaterial(
-        name="m3d", baseColorTexture=image, metallicFactor=0.0, roughnessFactor=1.0,
-        doubleSided=False,
+        name="m3d", baseColorTexture=Image.fromarray(as_uint8(texture)), metallicFactor=0.0,
+        roughnessFactor=1.0, doubleSided=False,
     )  # fmt: skip
 
 
 def _rgba8(colors: np.ndarray) -> np.ndarray:
-    rgb = (np.clip(colors, 0, 1) * 255 + 0.5).astype(np.uint8)
+    rgb = as_uint8(colors)
     return np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1)

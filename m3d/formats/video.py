@@ -9,13 +9,14 @@ import io
 import numpy as np
 
 from m3d.errors import M3dError
+from m3d.formats.images import as_uint8
 
 
 def encode_gif(frames: np.ndarray, fps: float) -> bytes:
     """An endlessly looping GIF (256-colour palette per frame)."""
     from PIL import Image
 
-    images = [Image.fromarray(_bytes(frame)) for frame in frames]
+    images = [Image.fromarray(as_uint8(frame)) for frame in frames]
     buffer = io.BytesIO()
     images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:],
                    duration=round(1000 / fps), loop=0)  # fmt: skip
@@ -30,7 +31,7 @@ def encode_mp4(frames: np.ndarray, fps: float) -> bytes:
         raise M3dError("writing .mp4 needs PyAV: pip install av") from None
     from fractions import Fraction
 
-    pixels = _bytes(frames)
+    pixels = as_uint8(frames)
     height, width = pixels.shape[1] + pixels.shape[1] % 2, pixels.shape[2] + pixels.shape[2] % 2
     pixels = np.pad(pixels, ((0, 0), (0, height - pixels.shape[1]), (0, width - pixels.shape[2]),
                              (0, 0)), mode="edge")  # fmt: skip
@@ -43,7 +44,3 @@ def encode_mp4(frames: np.ndarray, fps: float) -> bytes:
             container.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
         container.mux(stream.encode())
     return buffer.getvalue()
-
-
-def _bytes(pixels: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray((np.clip(pixels, 0, 1) * 255 + 0.5).astype(np.uint8))

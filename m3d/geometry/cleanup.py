@@ -42,12 +42,18 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
     """At most about `target` faces (quadric decimation), cleaned again; unchanged if fewer."""
     if len(faces) <= target:
         return vertices, faces
+    return clean(*quadric_decimation(vertices, faces, target), min_component=0.0)
+
+
+def quadric_decimation(
+    vertices: np.ndarray, faces: np.ndarray, target: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """fast-simplification's quadric decimation to about `target` faces, nothing else."""
     import fast_simplification
 
-    reduced_vertices, reduced_faces = fast_simplification.simplify(
+    return fast_simplification.simplify(
         vertices.astype(np.float64), faces.astype(np.int64), target_count=target
     )
-    return clean(reduced_vertices, reduced_faces, min_component=0.0)
 
 
 def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:

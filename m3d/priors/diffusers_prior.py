@@ -134,9 +134,9 @@ class DiffusersPrior:
                     "(.bin, .ckpt): convert them with diffusers' or transformers' save_pretrained"
                     "(safe_serialization=True)"
                 )
-            options = {"use_safetensors": True} if weights else {}
+            safe = {"use_safetensors": True} if weights else {}
             try:
-                return cls.from_pretrained(folder / name, local_files_only=True, **options)
+                return cls.from_pretrained(folder / name, local_files_only=True, **safe)
             except (OSError, ValueError) as error:
                 raise InputError(f"{folder / name}: cannot load ({error})") from None
 
@@ -264,7 +264,7 @@ def _model_key(folder: Path) -> str:
     """What identifies a text encoder: its config and the size and time of its weights."""
     encoder = folder / "text_encoder"
     parts = [(encoder / "config.json").read_text() if (encoder / "config.json").is_file() else ""]
-    for file in sorted(encoder.glob("*.safetensors")) + sorted(encoder.glob("*.bin")):
+    for file in sorted(encoder.glob("*.safetensors")):  # the only weights m3d loads
         stat = file.stat()
         parts.append(f"{file.name}:{stat.st_size}:{stat.st_mtime_ns}")
     return str(folder.resolve()) + "\n" + "\n".join(parts) + "\n"

@@ -28,7 +28,8 @@ class PriorSpec:
     target: str  # the builtin's space, or the path
 
     def describe(self) -> str:
-        return f"builtin:{self.target}" if self.backend == "builtin" else self.target
+        """The `--prior` value that names this prior again (a checkpoint records it)."""
+        return self.target if self.backend == "file" else f"{self.backend}:{self.target}"
 
 
 def parse_prior(value: str | None, space: str) -> PriorSpec:
@@ -64,7 +65,7 @@ def prior_ref(value: str | None, space: str):
     if spec.backend == "onnx":
         path = path / "denoiser.onnx"
     digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
-    return PriorRef(spec.describe() if spec.backend != "onnx" else f"onnx:{spec.target}", digest)
+    return PriorRef(spec.describe(), digest)
 
 
 def load_prior(value: str | None, space: str, device: str = "cpu"):

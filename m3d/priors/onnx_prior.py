@@ -93,28 +93,19 @@ def load_onnx_prior(folder: str, device: str = "cpu"):
             f"--prior onnx:{folder}: no such folder; write one with `m3d prior export-onnx -o DIR`"
         )
     missing = [name for name in FILES if not (root / name).is_file()]
-    if missing == ["prior.m3d"] and _source(root).startswith("diffusers:"):
-        missing = []
+    manifest = {} if "onnx.json" in missing else _manifest(root / "onnx.json")
+    source = str(manifest.get("source", ""))
+    if source.startswith("diffusers:") and "prior.m3d" in missing:
+        missing.remove("prior.m3d")  # the pipeline folder stands in for it
     if missing:
         raise InputError(
             f"--prior onnx:{folder}: not an m3d ONNX prior folder (missing {', '.join(missing)}); "
             "write one with `m3d prior export-onnx -o DIR`"
         )
-    try:
-        manifest = json.loads((root / "onnx.json").read_text())
-    except json.JSONDecodeError as error:
-        raise InputError(f"{root / 'onnx.json'}: not valid JSON ({error})") from None
-    if manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
-        raise InputError(
-            f"{root / 'onnx.json'}: not a version-{VERSION} {FORMAT} manifest; export it again"
-        )
-    if manifest.get("source", "").startswith("diffusers:"):
+    if source.startswith("diffusers:"):
         from m3d.priors.diffusers_prior import load_diffusers_prior
 
-        prior, checkpoint = (
-            load_diffusers_prior(manifest["source"][len("diffusers:") :], device),
-            None,
-        )
+        prior, checkpoint = load_diffusers_prior(source[len("diffusers:") :], device), None
     else:
         checkpoint = read_checkpoint(str(root / "prior.m3d"), ("prior",), needed_by="--prior onnx:")
         prior = load_builtin_prior(checkpoint, str(root / "prior.m3d")).to(device)
@@ -129,11 +120,18 @@ def _denoised_shape(prior) -> tuple[int, int]:
     return 3, prior.image_size
 
 
-def _source(root: Path) -> str:
+def _manifest(path: Path) -> dict:
     try:
-        return str(json.loads((root / "onnx.json").read_text()).get("source", ""))
-    except (OSError, json.JSONDecodeError, AttributeError):
-        return ""
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise InputError(f"{path}: not valid JSON ({error})") from None
+    if (
+        not isinstance(manifest, dict)
+        or manifest.get("format") != FORMAT
+        or (manifest.get("version") != VERSION)
+    ):
+        raise InputError(f"{path}: not a version-{VERSION} {FORMAT} manifest; export it again")
+    return manifest
 
 
 def _array(tensor: Tensor, dtype) -> np.ndarray:

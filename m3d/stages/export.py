@@ -76,7 +76,8 @@ def textured(vertices, faces, albedo, cfg: ExportConfig, report=lambda step: Non
     normals = _vertex_normals(vertices, faces)
     if cfg.vertex_colors or not cfg.texture:
         colors = _query(albedo, vertices) if cfg.vertex_colors else None
-        report("unwrap"), report("bake")
+        for step in ("unwrap", "bake"):
+            report(step)
         return ExportMesh(vertices.astype(np.float32), faces, vertex_colors=colors, normals=normals)
     from m3d.geometry.uv import unwrap
     from m3d.render.bake import bake
@@ -100,33 +101,13 @@ def textured(vertices, faces, albedo, cfg: ExportConfig, report=lambda step: Non
 
 def source_surface(checkpoint, source: str, resolution: int) -> SourceSurface:
     """Step 1: the checkpoint's surface and its albedo field."""
-    if checkpoint.manifest.kind == "dmtet":
-        from m3d.stages.mesh_state import load_mesh_model
+    from m3d.stages.field_mesh import dmtet_surface, field_isosurface
 
-        model = load_mesh_model(checkpoint.manifest, checkpoint.tensors, source)
-        with torch.no_grad():
-            found = model.dmtet.surface()
-        if len(found.faces) == 0:
-            raise InputError(f"{source}: the mesh is empty (its SDF has no zero crossing)")
+    if checkpoint.manifest.kind == "dmtet":
+        model, found = dmtet_surface(checkpoint, source)
         albedo = model.material
     else:
-        from m3d.fields.state import load_field
-        from m3d.geometry.isosurface import auto_threshold, density_isosurface
-        from m3d.stages.config import CoarseConfig
-        from m3d.stages.mesh_state import stage_config
-
-        cfg = stage_config(checkpoint.manifest, "coarse", CoarseConfig, source)
-        geometry, _, _ = load_field(cfg, checkpoint.tensors, source)
-        geometry.eval()
-        try:
-            found = density_isosurface(
-                geometry.density,
-                cfg.bound_radius,
-                resolution=resolution,
-                auto_level=auto_threshold(cfg.samples_per_ray),
-            ).surface
-        except InputError as error:
-            raise InputError(f"{source}: {error}") from None
+        geometry, found = field_isosurface(checkpoint, source, resolution)
         albedo = geometry.albedo
     return SourceSurface(
         found.vertices.detach().double().numpy(), found.faces.long().numpy(), albedo

@@ -1,62 +1,78 @@
-"""A field checkpoint as a surface mesh with its albedo field (for `m3d eval`, later export)."""
+"""The surface of a field or dmtet checkpoint, with its albedo field: what `m3d eval`, `m3d export`
+and `m3d render` look at.
+
+A field checkpoint's surface is its density isosurface at the extract stage's automatic level; a
+dmtet checkpoint's is its marching-tetrahedra mesh, coloured by its volume texture.
+"""
 
 import torch
 
-from m3d.fields.state import load_field
-from m3d.geometry.isosurface import auto_threshold, density_isosurface
-from m3d.stages.config import CoarseConfig, config_from_dict
+from m3d.errors import InputError
 from m3d.world.evaluate import SurfaceMesh
 
 
-def field_surface_mesh(
-    checkpoint, source: str, resolution: int = 64, faces_max: int = 20000
-) -> SurfaceMesh:
-    record = next(r for r in reversed(checkpoint.manifest.lineage) if r.stage == "coarse")
-    cfg = config_from_dict(CoarseConfig, record.config, source)
-    geometry, _, _ = load_field(cfg, checkpoint.tensors, source)
-    geometry.eval()
-    # The world's objects fit in radius 0.8; the field's bounding sphere has radius 2.
-    found = density_isosurface(
-        geometry.density,
-        cfg.bound_radius,
-        resolution=resolution,
-        auto_level=auto_threshold(cfg.samples_per_ray),
-    )
+def field_modules(checkpoint, source: str):
+    """The coarse config, geometry (in eval mode) and background of a field checkpoint."""
+    from m3d.fields.state import load_field
+    from m3d.stages.config import CoarseConfig
+    from m3d.stages.mesh_state import stage_config
 
-    @torch.no_grad()
-    def albedo(points: torch.Tensor) -> torch.Tensor:
-        return torch.cat([geometry.albedo(p.float()) for p in points.split(2**16)]).to(points)
-
-    vertices, faces = _simplify(found.surface.vertices.detach(), found.surface.faces, faces_max)
-    return SurfaceMesh(vertices, faces, None, albedo, single_surface=True)
+    cfg = stage_config(checkpoint.manifest, "coarse", CoarseConfig, source)
+    geometry, background, _ = load_field(cfg, checkpoint.tensors, source)
+    return cfg, geometry.eval(), background
 
 
-def _simplify(vertices: torch.Tensor, faces: torch.Tensor, target: int):
-    """At most `target` faces (fast-simplification's quadric decimation), for quick scoring."""
-    if len(faces) <= target:
-        return vertices, faces
-    import fast_simplification
+def field_isosurface(checkpoint, source: str, resolution: int):
+    """A field checkpoint's geometry and its density isosurface on a `resolution` grid."""
+    from m3d.geometry.isosurface import auto_threshold, density_isosurface
 
-    reduction = 1 - target / len(faces)
-    v, f = fast_simplification.simplify(vertices.numpy(), faces.numpy().astype("int64"), reduction)
-    return torch.from_numpy(v).float(), torch.from_numpy(f).long()
+    cfg, geometry, _ = field_modules(checkpoint, source)
+    try:
+        found = density_isosurface(
+            geometry.density,
+            cfg.bound_radius,
+            resolution=resolution,
+            auto_level=auto_threshold(cfg.samples_per_ray),
+        )
+    except InputError as error:
+        raise InputError(f"{source}: {error}") from None
+    return geometry, found.surface
 
 
-def dmtet_surface_mesh(checkpoint, source: str, faces_max: int = 20000) -> SurfaceMesh:
-    """The mesh of a `dmtet` checkpoint (marching tetrahedra), coloured by its volume texture."""
+def dmtet_surface(checkpoint, source: str):
+    """A dmtet checkpoint's modules and its mesh; an empty mesh is an InputError."""
     from m3d.stages.mesh_state import load_mesh_model
 
     model = load_mesh_model(checkpoint.manifest, checkpoint.tensors, source)
     with torch.no_grad():
         surface = model.dmtet.surface()
     if len(surface.faces) == 0:
-        from m3d.errors import InputError
-
         raise InputError(f"{source}: the mesh is empty (its SDF has no zero crossing)")
+    return model, surface
+
+
+def field_surface_mesh(
+    checkpoint, source: str, resolution: int = 64, faces_max: int = 20000
+) -> SurfaceMesh:
+    geometry, surface = field_isosurface(checkpoint, source, resolution)
+    return _scored_mesh(surface, geometry.albedo, faces_max)
+
+
+def dmtet_surface_mesh(checkpoint, source: str, faces_max: int = 20000) -> SurfaceMesh:
+    model, surface = dmtet_surface(checkpoint, source)
+    return _scored_mesh(surface, model.material, faces_max)
+
+
+def _scored_mesh(surface, albedo_field, faces_max: int) -> SurfaceMesh:
+    """At most `faces_max` faces (quadric decimation, for quick scoring), one level set."""
+    from m3d.geometry.cleanup import quadric_decimation
 
     @torch.no_grad()
     def albedo(points: torch.Tensor) -> torch.Tensor:
-        return torch.cat([model.material(p.float()) for p in points.split(2**16)]).to(points)
+        return torch.cat([albedo_field(p.float()) for p in points.split(2**16)]).to(points)
 
-    vertices, faces = _simplify(surface.vertices.detach(), surface.faces, faces_max)
+    vertices, faces = surface.vertices.detach(), surface.faces
+    if len(faces) > faces_max:
+        v, f = quadric_decimation(vertices.numpy(), faces.numpy(), faces_max)
+        vertices, faces = torch.from_numpy(v).float(), torch.from_numpy(f).long()
     return SurfaceMesh(vertices, faces, None, albedo, single_surface=True)

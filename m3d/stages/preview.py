@@ -111,13 +111,8 @@ def mesh_turntable(model, path: Path, views: int = 8, size: int = 128) -> None:
 
 
 def write_png(path: Path, pixels: torch.Tensor) -> None:
-    """Write (H, W, 3) pixels in [0, 1] atomically (OpenImageIO writes to a temporary file)."""
-    import tempfile
-
+    """Write (H, W, 3) pixels in [0, 1] as a PNG, atomically."""
     from m3d.cli.io import Output
-    from m3d.formats.images import write_image
+    from m3d.formats.images import encode_image
 
-    with tempfile.TemporaryDirectory() as folder:
-        temporary = Path(folder) / "preview.png"
-        write_image(temporary, pixels.numpy())
-        Output.prepare(str(path), binary=True, overwrite=True).write(temporary.read_bytes())
+    Output.prepare(str(path), binary=True, overwrite=True).write(encode_image(pixels.numpy()))
