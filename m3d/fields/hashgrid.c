@@ -11,8 +11,15 @@
  * A level whose (resolution + 1)^3 grid vertices fit in `size` entries is indexed densely,
  * others by the spatial hash of Teschner et al. (as instant-NGP). The forward pass runs points
  * in parallel; the backward pass runs levels in parallel, so that each thread owns its level's
- * slice of the gradient table and no atomic additions are needed. The common feature counts
- * (1, 2, 4, 8) get their own compiled loops, so the per-corner work is fully unrolled.
+ * slice of the gradient table and no atomic additions are needed. Both go level by level (one
+ * level's table at a time in cache; running all levels of a block of points before the next
+ * block measured slower) over blocks of points: a block's corners are found for all its points
+ * in SIMD lanes (the library is built with -march=native where the compiler takes it), the
+ * hashed entries prefetched, then blended or scattered. The common feature counts (1, 2, 4, 8)
+ * get their own compiled loops, so the per-corner work is fully unrolled.
+ *
+ * What bounds it (bench/hashgrid.py): the dense low levels cost about a quarter of a hashed
+ * one; the hashed levels wait on memory (about five scattered cache lines per point and level).
  */
 #include <math.h>
 #include <stdint.h>
@@ -35,48 +42,72 @@ static inline Level level_of(float scale, int64_t size) {
     return v;
 }
 
-/* The 8 corner entries of a point's cell and their trilinear weights; corner c has offsets
- * (c & 1, c >> 1 & 1, c >> 2 & 1) along (x, y, z). */
-static inline void corners(const float *p, Level v, uint32_t idx[8], float w[8]) {
-    float fx = p[0] * v.scale, fy = p[1] * v.scale, fz = p[2] * v.scale;
-    float gx = floorf(fx), gy = floorf(fy), gz = floorf(fz);
-    float tx = fx - gx, ty = fy - gy, tz = fz - gz;
-    uint32_t x = (uint32_t)gx, y = (uint32_t)gy, z = (uint32_t)gz;
-    uint32_t ix[2], iy[2], iz[2];
-    if (v.dense) {
-        ix[0] = x, ix[1] = x + 1;
-        iy[0] = y * v.res1, iy[1] = iy[0] + v.res1;
-        iz[0] = z * v.res1 * v.res1, iz[1] = iz[0] + v.res1 * v.res1;
-        for (int c = 0; c < 8; c++) idx[c] = ix[c & 1] + iy[(c >> 1) & 1] + iz[c >> 2];
-    } else {
-        ix[0] = x, ix[1] = x + 1;
-        iy[0] = y * 2654435761u, iy[1] = (y + 1) * 2654435761u;
-        iz[0] = z * 805459861u, iz[1] = (z + 1) * 805459861u;
-        for (int c = 0; c < 8; c++) idx[c] = (ix[c & 1] ^ iy[(c >> 1) & 1] ^ iz[c >> 2]) & v.mask;
+/* The 8 corner entries of the cells of points [start, start + count) and their trilinear
+ * weights, corner-major (idx[c][b]) so that the loops run over points in SIMD lanes; corner c
+ * has offsets (c & 1, c >> 1 & 1, c >> 2 & 1) along (x, y, z). Coordinates are non-negative, so
+ * truncation is the floor. */
+static inline void block_corners(const float *restrict points, Level v, int64_t count,
+                                 uint32_t idx[8][BLOCK], float w[8][BLOCK]) {
+    const float s = v.scale;
+    const uint32_t r1 = v.res1, r2 = v.res1 * v.res1, mask = v.mask;
+    const int dense = v.dense;
+#pragma omp simd
+    for (int64_t b = 0; b < count; b++) {
+        float fx = points[3 * b] * s, fy = points[3 * b + 1] * s, fz = points[3 * b + 2] * s;
+        uint32_t x = (uint32_t)fx, y = (uint32_t)fy, z = (uint32_t)fz;
+        float tx = fx - (float)x, ty = fy - (float)y, tz = fz - (float)z;
+        uint32_t x0 = x, x1 = x + 1, y0, y1, z0, z1;
+        if (dense) {
+            y0 = y * r1, y1 = y0 + r1, z0 = z * r2, z1 = z0 + r2;
+            idx[0][b] = x0 + y0 + z0, idx[1][b] = x1 + y0 + z0;
+            idx[2][b] = x0 + y1 + z0, idx[3][b] = x1 + y1 + z0;
+            idx[4][b] = x0 + y0 + z1, idx[5][b] = x1 + y0 + z1;
+            idx[6][b] = x0 + y1 + z1, idx[7][b] = x1 + y1 + z1;
+        } else {
+            y0 = y * 2654435761u, y1 = (y + 1) * 2654435761u;
+            z0 = z * 805459861u, z1 = (z + 1) * 805459861u;
+            idx[0][b] = (x0 ^ y0 ^ z0) & mask, idx[1][b] = (x1 ^ y0 ^ z0) & mask;
+            idx[2][b] = (x0 ^ y1 ^ z0) & mask, idx[3][b] = (x1 ^ y1 ^ z0) & mask;
+            idx[4][b] = (x0 ^ y0 ^ z1) & mask, idx[5][b] = (x1 ^ y0 ^ z1) & mask;
+            idx[6][b] = (x0 ^ y1 ^ z1) & mask, idx[7][b] = (x1 ^ y1 ^ z1) & mask;
+        }
+        float ux = 1 - tx, uy = 1 - ty, uz = 1 - tz;
+        float a0 = ux * uy, a1 = tx * uy, a2 = ux * ty, a3 = tx * ty;
+        w[0][b] = a0 * uz, w[1][b] = a1 * uz, w[2][b] = a2 * uz, w[3][b] = a3 * uz;
+        w[4][b] = a0 * tz, w[5][b] = a1 * tz, w[6][b] = a2 * tz, w[7][b] = a3 * tz;
     }
-    float wx[2] = {1 - tx, tx}, wy[2] = {1 - ty, ty}, wz[2] = {1 - tz, tz};
-    float wxy[4] = {wx[0] * wy[0], wx[1] * wy[0], wx[0] * wy[1], wx[1] * wy[1]};
-    for (int c = 0; c < 8; c++) w[c] = wxy[c & 3] * wz[c >> 2];
 }
 
-/* One level of the forward pass over points [start, stop), F features per entry. */
+/* Ask for the table entries of a whole block at once (for writing in the backward pass), so
+ * that the hashed levels' scattered accesses overlap instead of waiting one by one. */
+static inline void prefetch_block(const float *t, int64_t count, uint32_t idx[8][BLOCK],
+                                  int64_t F, int write) {
+    for (int c = 0; c < 8; c++)
+        for (int64_t b = 0; b < count; b++) {
+            if (write)
+                __builtin_prefetch(t + (int64_t)idx[c][b] * F, 1);
+            else
+                __builtin_prefetch(t + (int64_t)idx[c][b] * F, 0);
+        }
+}
+
+/* One level of the forward pass, F features per entry: blocks of points in parallel, the
+ * corners of a whole block found first, then blended. */
 #define FORWARD_LEVEL(F)                                                                       \
     static void forward_level_##F(const float *points, const float *t, Level v, float *out,    \
                                   int64_t n, int64_t stride) {                                  \
         _Pragma("omp parallel for schedule(static)")                                           \
         for (int64_t start = 0; start < n; start += BLOCK) {                                   \
-            uint32_t idx[BLOCK][8];                                                            \
-            float w[BLOCK][8];                                                                 \
+            uint32_t idx[8][BLOCK];                                                            \
+            float w[8][BLOCK];                                                                 \
             int64_t count = n - start < BLOCK ? n - start : BLOCK;                             \
-            for (int64_t b = 0; b < count; b++) {                                              \
-                corners(points + 3 * (start + b), v, idx[b], w[b]);                            \
-                for (int c = 0; c < 8; c++) __builtin_prefetch(t + (int64_t)idx[b][c] * F);    \
-            }                                                                                  \
+            block_corners(points + 3 * start, v, count, idx, w);                               \
+            if (!v.dense) prefetch_block(t, count, idx, F, 0);                                 \
             for (int64_t b = 0; b < count; b++) {                                              \
                 float acc[F] = {0};                                                            \
                 for (int c = 0; c < 8; c++) {                                                  \
-                    const float *e = t + (int64_t)idx[b][c] * F;                               \
-                    for (int f = 0; f < F; f++) acc[f] += w[b][c] * e[f];                      \
+                    const float *e = t + (int64_t)idx[c][b] * F;                               \
+                    for (int f = 0; f < F; f++) acc[f] += w[c][b] * e[f];                      \
                 }                                                                              \
                 float *o = out + (start + b) * stride;                                         \
                 for (int f = 0; f < F; f++) o[f] = acc[f];                                     \
@@ -88,21 +119,19 @@ static inline void corners(const float *p, Level v, uint32_t idx[8], float w[8])
 #define BACKWARD_LEVEL(F)                                                                      \
     static void backward_level_##F(const float *points, const float *go, Level v, float *g,    \
                                    int64_t n, int64_t stride) {                                 \
-        uint32_t idx[BLOCK][8];                                                                \
-        float w[BLOCK][8];                                                                     \
+        uint32_t idx[8][BLOCK];                                                                \
+        float w[8][BLOCK];                                                                     \
         for (int64_t start = 0; start < n; start += BLOCK) {                                   \
             int64_t count = n - start < BLOCK ? n - start : BLOCK;                             \
-            for (int64_t b = 0; b < count; b++) {                                              \
-                corners(points + 3 * (start + b), v, idx[b], w[b]);                            \
-                for (int c = 0; c < 8; c++) __builtin_prefetch(g + (int64_t)idx[b][c] * F, 1); \
-            }                                                                                  \
+            block_corners(points + 3 * start, v, count, idx, w);                               \
+            if (!v.dense) prefetch_block(g, count, idx, F, 1);                                 \
             for (int64_t b = 0; b < count; b++) {                                              \
                 const float *d = go + (start + b) * stride;                                    \
                 float up[F];                                                                   \
                 for (int f = 0; f < F; f++) up[f] = d[f];                                      \
                 for (int c = 0; c < 8; c++) {                                                  \
-                    float *e = g + (int64_t)idx[b][c] * F;                                     \
-                    for (int f = 0; f < F; f++) e[f] += w[b][c] * up[f];                       \
+                    float *e = g + (int64_t)idx[c][b] * F;                                     \
+                    for (int f = 0; f < F; f++) e[f] += w[c][b] * up[f];                       \
                 }                                                                              \
             }                                                                                  \
         }                                                                                      \
@@ -121,34 +150,37 @@ BACKWARD_LEVEL(8)
 static void forward_level_any(const float *points, const float *t, Level v, float *out,
                               int64_t n, int64_t stride, int64_t F) {
 #pragma omp parallel for schedule(static)
-    for (int64_t i = 0; i < n; i++) {
-        uint32_t idx[8];
-        float w[8];
-        corners(points + 3 * i, v, idx, w);
-        for (int64_t f = 0; f < F; f++) {
-            float acc = 0.f;
-            for (int c = 0; c < 8; c++) acc += w[c] * t[(int64_t)idx[c] * F + f];
-            out[i * stride + f] = acc;
-        }
+    for (int64_t start = 0; start < n; start += BLOCK) {
+        uint32_t idx[8][BLOCK];
+        float w[8][BLOCK];
+        int64_t count = n - start < BLOCK ? n - start : BLOCK;
+        block_corners(points + 3 * start, v, count, idx, w);
+        for (int64_t b = 0; b < count; b++)
+            for (int64_t f = 0; f < F; f++) {
+                float acc = 0.f;
+                for (int c = 0; c < 8; c++) acc += w[c][b] * t[(int64_t)idx[c][b] * F + f];
+                out[(start + b) * stride + f] = acc;
+            }
     }
 }
 
 static void backward_level_any(const float *points, const float *go, Level v, float *g,
                                int64_t n, int64_t stride, int64_t F) {
-    for (int64_t i = 0; i < n; i++) {
-        uint32_t idx[8];
-        float w[8];
-        corners(points + 3 * i, v, idx, w);
-        for (int c = 0; c < 8; c++)
-            for (int64_t f = 0; f < F; f++) g[(int64_t)idx[c] * F + f] += w[c] * go[i * stride + f];
+    uint32_t idx[8][BLOCK];
+    float w[8][BLOCK];
+    for (int64_t start = 0; start < n; start += BLOCK) {
+        int64_t count = n - start < BLOCK ? n - start : BLOCK;
+        block_corners(points + 3 * start, v, count, idx, w);
+        for (int64_t b = 0; b < count; b++)
+            for (int c = 0; c < 8; c++)
+                for (int64_t f = 0; f < F; f++)
+                    g[(int64_t)idx[c][b] * F + f] += w[c][b] * go[(start + b) * stride + f];
     }
 }
 
 void hashgrid_forward(const float *points, const float *table, const float *scales, float *out,
                       int64_t n, int64_t levels, int64_t size, int64_t features) {
-    /* Level by level (one level's table at a time in cache), blocks of points in parallel:
-     * the corners of a whole block are computed and prefetched first, then blended, so that
-     * the hashed levels' scattered reads overlap instead of waiting one by one. */
+    /* Level by level, blocks of points in parallel. */
     int64_t stride = levels * features;
     for (int64_t l = 0; l < levels; l++) {
         Level v = level_of(scales[l], size);

@@ -1,7 +1,10 @@
 """The compiled CPU kernel of the hash encoding (hashgrid.c), built at first use.
 
-The C source is compiled with the system's C compiler (`cc`, `gcc` or `clang`; `-O3 -fopenmp`)
-into the user's cache folder (`$XDG_CACHE_HOME/m3d/kernels`, keyed by the source's hash) and
+The C source is compiled with the system's C compiler (`cc`, `gcc` or `clang`; `-O3 -fopenmp`,
+and `-march=native` where the compiler takes it, so the corner loops use the machine's widest
+SIMD) into the user's cache folder (`$XDG_CACHE_HOME/m3d/kernels`, keyed by the source's hash
+and the processor's model and feature flags, so a shared home folder never hands one machine a
+library built for another's instructions) and
 called through ctypes, so installing m3d needs no compiler and no torch headers. Without a
 compiler, or with ``M3D_KERNELS=0``, `library()` returns None and m3d uses the pure PyTorch
 version (same results, slower).
@@ -41,7 +44,7 @@ def library() -> ctypes.CDLL | None:
 
 def _build() -> Path:
     source = SOURCE.read_bytes()
-    key = hashlib.sha256(source + platform.machine().encode()).hexdigest()[:16]
+    key = hashlib.sha256(source + _processor().encode()).hexdigest()[:16]
     target = cache_folder() / f"hashgrid-{key}.so"
     if target.is_file():
         return target
@@ -52,11 +55,26 @@ def _build() -> Path:
     with tempfile.TemporaryDirectory(dir=target.parent) as folder:
         built = Path(folder) / target.name
         command = [compiler, "-O3", "-fPIC", "-shared", "-fopenmp", str(SOURCE), "-o", str(built)]
-        result = subprocess.run(command, capture_output=True, timeout=120)
+        result = subprocess.run(
+            command[:2] + ["-march=native"] + command[2:], capture_output=True, timeout=120
+        )
+        if result.returncode != 0:  # a compiler or processor without -march=native
+            result = subprocess.run(command, capture_output=True, timeout=120)
         if result.returncode != 0:
             raise RuntimeError(result.stderr.decode(errors="replace").strip()[:200])
         os.replace(built, target)  # atomic: concurrent builds leave one complete file
     return target
+
+
+def _processor() -> str:
+    """The machine's architecture, and on Linux its processor model and instruction flags."""
+    described = platform.machine()
+    try:
+        info = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return described + platform.processor()
+    wanted = ("model name", "flags", "Features")
+    return described + "".join(dict.fromkeys(line for line in info if line.startswith(wanted)))
 
 
 def _load(path: Path) -> ctypes.CDLL:
