@@ -2,7 +2,9 @@
 
 Captions: primitives in one colour that training never showed (held out) and, for comparison,
 as many training ones; every view label; `--samples` samples each. For a latent prior, also
-patterned captions of both splits: the share of samples showing the prompted pattern.
+patterned captions of both splits: the share of samples showing the prompted pattern. And how
+much the denoiser uses its prompt (`prompt_use`: noise-prediction error with the right caption
+against another one, at t = 300).
 
     .venv/bin/python bench/prior_quality.py [builtin:pixel|builtin:latent|FILE] \
         [--captions 10] [--samples 2]
@@ -21,6 +23,7 @@ from m3d.priors.builtin.quality import (  # noqa: E402
     mean_denoising_loss,
     measure,
     measure_patterns,
+    prompt_use,
 )
 from m3d.priors.load import load_prior  # noqa: E402
 from m3d.world.captions import all_descriptions  # noqa: E402
@@ -42,6 +45,8 @@ def main() -> None:
         every = [d for d in all_descriptions() if split(d) == name]
         loss = mean_denoising_loss(prior, random.Random(2).sample(every, 32))
         emit(bench="prior_loss", prior=args.prior, split=name, captions=32, loss=loss)
+        used = prompt_use(prior, random.Random(3).sample(every, 8))
+        emit(bench="prior_prompt_use", prior=args.prior, split=name, captions=8, **used)
         plain = [d for d in primitives if split(d) == name and d.pattern == "plain"]
         chosen = random.Random(0).sample(plain, min(args.captions, len(plain)))
         result = measure(prior, chosen, args.samples, steps=args.steps, guidance_scale=g)

@@ -48,3 +48,23 @@ def test_an_empty_background_has_no_object():
     assert not object_mask(background).any()
     quality = judge(background, parse("a red cube"), "front")
     assert not quality.color_right and quality.silhouette_iou == 0.0
+
+
+def test_prompt_use_is_zero_for_a_prior_that_ignores_its_prompt_and_high_for_the_shipped_one():
+    import random
+
+    from m3d.priors.builtin.data import split
+    from m3d.priors.builtin.quality import prompt_use
+    from m3d.priors.load import load_prior
+    from m3d.world.captions import all_descriptions
+
+    heldout = [d for d in all_descriptions() if split(d) == "heldout"]
+    chosen = random.Random(0).sample(heldout, 4)
+    prior, _ = load_prior("builtin:pixel", "pixel")
+    used = prompt_use(prior, chosen)
+    assert used["error_right"] < used["error_wrong"] and used["gain"] > 0.2
+
+    denoise = prior.predict_noise
+    prior.predict_noise = lambda noisy, t, embedding: denoise(noisy, t, embedding * 0)
+    blind = prompt_use(prior, chosen)
+    assert blind["gain"] == 0.0 and blind["error_right"] == blind["error_wrong"]

@@ -19,7 +19,7 @@ from torch import Tensor
 
 from m3d.render.cameras import Cameras
 from m3d.world.appearance import COLORS
-from m3d.world.captions import Description
+from m3d.world.captions import Description, caption, with_view
 from m3d.world.color import delta_e
 from m3d.world.objects import OBJECTS
 from m3d.world.render import render
@@ -194,3 +194,37 @@ def mean_denoising_loss(prior, descriptions: list[Description], views: int = 4, 
         images = result.images.permute(0, 3, 1, 2)
         losses.append(float(denoising_loss(prior, images, list(result.prompts), generator)))
     return sum(losses) / len(losses)
+
+
+def prompt_use(
+    prior, descriptions: list[Description], timestep: int = 300, views: int = 2, seed: int = 0
+) -> dict:
+    """How much the denoiser's noise prediction depends on its prompt: the prediction error
+    with each render's own caption against the caption of the next description (rotated), at
+    one noise level, with fixed cameras and noise. `gain` = 1 − right / wrong: 0 for a prior that
+    ignores its prompt, near 1 for one that can hardly denoise without it."""
+    from m3d.priors.builtin.data import PRIOR_SHADINGS
+    from m3d.priors.protocol import add_noise
+    from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+
+    generator = torch.Generator().manual_seed(seed)
+    images, prompts, others = [], [], []
+    for k, description in enumerate(descriptions):
+        cameras = sample_cameras(views, COARSE_CAMERAS, generator)
+        shading = PRIOR_SHADINGS[k % len(PRIOR_SHADINGS)]
+        result = render(description, cameras, prior.image_size, generator, shading)
+        other = caption(descriptions[(k + 1) % len(descriptions)])
+        images.append(result.images.permute(0, 3, 1, 2))
+        prompts += list(result.prompts)
+        others += [with_view(other, view) for view in cameras.view_labels()]
+    with torch.no_grad():
+        x = prior.encode_images(torch.cat(images))
+        t = torch.full((len(x),), timestep)
+        noise = torch.randn(x.shape, generator=generator)
+        noisy = add_noise(prior.schedule, x, noise, t)
+        right = prior.encode_prompts(prompts, [""] * len(prompts)).cond
+        wrong = prior.encode_prompts(others, [""] * len(others)).cond
+        error_right = (prior.predict_noise(noisy, t, right) - noise).square().mean().item()
+        error_wrong = (prior.predict_noise(noisy, t, wrong) - noise).square().mean().item()
+    return {"timestep": timestep, "error_right": error_right, "error_wrong": error_wrong,
+            "gain": 1 - error_right / error_wrong}  # fmt: skip
