@@ -115,3 +115,33 @@ def test_latent_training_resumes_exactly_and_keeps_the_vae_frozen():
     train(recipe, optimizer, 0, 2, 2, lambda event: None)
     assert all(torch.equal(v, recipe.prior.vae.state_dict()[k]) for k, v in before.items())
     assert recipe.latents.shape == (4, 4, 8, 8)
+
+
+def test_the_latent_recipe_sees_the_refine_close_ups_and_older_files_resume_as_they_were():
+    from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
+    from m3d.priors.builtin.data import rendered_pool
+    from m3d.priors.builtin.recipes import FOCAL_BEFORE_CLOSEUPS
+    from m3d.priors.builtin.train import from_checkpoint, to_checkpoint
+    from m3d.render.camera_distribution import CLOSEUP_CAMERAS, COARSE_CAMERAS
+
+    low, high = LatentTrainConfig().focal_range
+    assert low <= COARSE_CAMERAS.focal_range[0] and high >= CLOSEUP_CAMERAS.focal_range[1]
+    near = dataclasses.replace(COARSE_CAMERAS, focal_range=(1.7, 1.8))
+    far = dataclasses.replace(COARSE_CAMERAS, focal_range=(0.7, 0.8))
+    pools = [rendered_pool(2, 2, 16, 0, ("diffuse",), cameras=c) for c in (near, near, far)]
+    assert torch.equal(pools[0].images, pools[1].images)
+    assert not torch.equal(pools[0].images, pools[2].images)
+
+    recipe, optimizer = _latent_recipe()
+    saved = to_checkpoint(recipe, optimizer, 0, seconds=1.0)
+    record = saved.manifest.lineage[-1]
+    old_train = {k: v for k, v in record.config["train"].items() if k != "focal_range"}
+    old_record = dataclasses.replace(record, config={**record.config, "train": old_train})
+    manifest = dataclasses.replace(saved.manifest, lineage=(old_record,))
+    old = checkpoint_from_bytes(
+        checkpoint_to_bytes(dataclasses.replace(saved, manifest=manifest)), "old.prior"
+    )
+    assert from_checkpoint(old, "old.prior")[0].cfg.focal_range == FOCAL_BEFORE_CLOSEUPS
+    tuned = from_checkpoint(old, "old.prior", focal_range=(1.2, 1.8))[0]
+    assert tuned.cfg.focal_range == (1.2, 1.8)
+    assert not torch.equal(tuned.latents, recipe.latents)  # its pool was rendered anew

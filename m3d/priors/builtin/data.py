@@ -14,6 +14,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
+from m3d.render.camera_distribution import CameraDistribution
 from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
 from m3d.world.appearance import COLORS
 from m3d.world.captions import Description, all_descriptions
@@ -85,7 +86,13 @@ class Pool:
 
 
 def rendered_pool(
-    scenes: int, views: int, size: int, seed: int, shadings: tuple[str, ...], progress=None
+    scenes: int,
+    views: int,
+    size: int,
+    seed: int,
+    shadings: tuple[str, ...],
+    progress=None,
+    cameras: CameraDistribution = COARSE_CAMERAS,
 ) -> Pool:
     """`scenes` training scenes x `views` cameras, rendered once (deterministic for `seed`).
 
@@ -97,9 +104,9 @@ def rendered_pool(
     images, prompts = [], []
     for index in range(scenes):
         description = pool[int(torch.randint(0, len(pool), (), generator=generator))]
-        cameras = sample_cameras(views, COARSE_CAMERAS, generator)
+        shot = sample_cameras(views, cameras, generator)
         shading = shadings[int(torch.randint(0, len(shadings), (), generator=generator))]
-        result = render(description, cameras, size, generator, shading)
+        result = render(description, shot, size, generator, shading)
         images.append((result.images.permute(0, 3, 1, 2) * 255).round().to(torch.uint8))
         prompts += list(result.prompts)
         if progress is not None:

@@ -19,6 +19,7 @@ from m3d.priors.builtin.data import PRIOR_SHADINGS, rendered_pool, training_batc
 from m3d.priors.builtin.model import BuiltinLatentPrior, BuiltinPixelPrior, LatentConfig
 from m3d.priors.builtin.vae import VAE, vae_loss
 from m3d.priors.protocol import denoising_loss, noise_prediction_loss
+from m3d.render.camera_distribution import COARSE_CAMERAS
 from m3d.world.render import SHADINGS
 
 
@@ -84,8 +85,14 @@ class LatentTrainConfig:
     """Decay of the exponential moving average of the weights that the prior ships (0: none)."""
     min_snr: float = 5.0
     """Min-SNR-γ loss weighting (0: the plain noise-prediction loss)."""
+    focal_range: tuple[float, float] = (0.7, 1.8)
+    """Focal lengths of the pool's cameras: the coarse stage's (0.7 to 1.35) and the refine
+    stage's close-ups (1.2 to 1.8), whose renders score distillation hands this prior."""
     seed: int = 0
     """Seed of the initial weights, the pool and the data stream."""
+
+
+FOCAL_BEFORE_CLOSEUPS = (0.7, 1.35)  # what a latent recipe recorded without focal_range used
 
 
 class PixelRecipe:
@@ -149,8 +156,9 @@ class LatentRecipe:
     def __init__(self, prior: BuiltinLatentPrior, cfg: LatentTrainConfig, progress=None) -> None:
         self.prior, self.cfg = prior, cfg
         self.modules = {"denoiser": prior.denoiser, "text_encoder": prior.text_encoder}
+        cameras = replace(COARSE_CAMERAS, focal_range=tuple(cfg.focal_range))
         pool = rendered_pool(
-            cfg.scenes, cfg.views, prior.image_size, cfg.seed, PRIOR_SHADINGS, progress
+            cfg.scenes, cfg.views, prior.image_size, cfg.seed, PRIOR_SHADINGS, progress, cameras
         )
         if not prior.config.latent_std:  # a new prior: measure its latent statistics first
             prior.config = replace(prior.config, **_latent_statistics(prior, pool))

@@ -31,6 +31,7 @@ from m3d.formats.manifest import Manifest, StageRecord
 from m3d.formats.optim import pack_optimizer, unpack_optimizer
 from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior, load_weights
 from m3d.priors.builtin.recipes import (
+    FOCAL_BEFORE_CLOSEUPS,
     LatentRecipe,
     LatentTrainConfig,
     PixelRecipe,
@@ -115,12 +116,18 @@ def to_checkpoint(recipe, optimizer, step: int, seconds: float, earlier=()) -> C
     return Checkpoint(manifest, stored_tensors(recipe) | averaged | optim_tensors)
 
 
-def from_checkpoint(checkpoint: Checkpoint, source: str, progress=None):
-    """Recipe (its modules in training mode), optimizer, next step and seconds spent."""
+def from_checkpoint(checkpoint: Checkpoint, source: str, progress=None, focal_range=None):
+    """Recipe (its modules in training mode), optimizer, next step and seconds spent;
+    `focal_range` replaces a latent recipe's cameras from here on (fine-tuning on new views)."""
     record = checkpoint.manifest.lineage[-1] if checkpoint.manifest.lineage else None
     if record is None or record.stage not in TRAIN_CONFIGS:
         raise CheckpointError(f"{source}: not a file written by a builtin training recipe")
-    cfg = config_from_dict(TRAIN_CONFIGS[record.stage], record.config["train"], source)
+    recorded = dict(record.config["train"])
+    if record.stage == "train-latent":  # files from before the close-ups trained on these
+        recorded.setdefault("focal_range", list(FOCAL_BEFORE_CLOSEUPS))
+        if focal_range is not None:
+            recorded["focal_range"] = list(focal_range)
+    cfg = config_from_dict(TRAIN_CONFIGS[record.stage], recorded, source)
     if record.stage == "train-pixel":
         prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, record.config["prior"], source))
         recipe = PixelRecipe(prior, cfg)
@@ -145,7 +152,7 @@ def from_checkpoint(checkpoint: Checkpoint, source: str, progress=None):
     return recipe, optimizer, int(record.config["step"]), record.seconds, earlier
 
 
-def new_recipe(kind: str, size: int, seed: int, vae_path: str | None, progress):
+def new_recipe(kind: str, size: int, seed: int, vae_path: str | None, progress, focal_range=None):
     """A fresh recipe of `kind` and the lineage its output inherits."""
     torch.manual_seed(seed)
     if kind == "pixel":
@@ -163,7 +170,9 @@ def new_recipe(kind: str, size: int, seed: int, vae_path: str | None, progress):
     vae = VAE(config_from_dict(VAEConfig, record.config["vae"], vae_path))
     load_weights(vae, "vae", checkpoint.tensors, vae_path)
     prior = latent_prior_from_vae(vae)
-    return LatentRecipe(prior, LatentTrainConfig(seed=seed), progress), (record,)
+    cfg = LatentTrainConfig(seed=seed)
+    cfg = replace(cfg, focal_range=tuple(focal_range)) if focal_range else cfg
+    return LatentRecipe(prior, cfg, progress), (record,)
 
 
 @click.command(context_settings=CONTEXT_SETTINGS)
@@ -185,10 +194,16 @@ def new_recipe(kind: str, size: int, seed: int, vae_path: str | None, progress):
     help="Steps between saves.",
 )
 @click.option("--resume", "resume_path", default=None, help="Continue from this prior file.")
+@click.option(
+    "--focal-range",
+    type=(click.FloatRange(0.1), click.FloatRange(0.1)),
+    default=None,
+    help="Latent: focal lengths of the pool's cameras [default: the recipe's, 0.7 1.8].",
+)
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of weights and data.")
 @verbosity_options
 def main(
-    kind, output_path, overwrite, steps, size, vae_path, save_every, resume_path, seed
+    kind, output_path, overwrite, steps, size, vae_path, save_every, resume_path, focal_range, seed
 ) -> None:
     """Train a builtin prior (or the latent prior's autoencoder) on world renders.
 
@@ -198,6 +213,8 @@ def main(
       python -m m3d.priors.builtin.train vae -o vae.prior
       python -m m3d.priors.builtin.train latent --vae vae.prior -o latent.prior
       python -m m3d.priors.builtin.train pixel -o pixel.prior --resume pixel.prior --overwrite
+      python -m m3d.priors.builtin.train latent --resume old.prior --focal-range 0.7 1.8 \\
+          --steps 18000 -o tuned.prior
     """
     Output.prepare(output_path, binary=True, overwrite=overwrite)  # refuse now, not at a save
     with command_progress(f"train {kind}") as progress:
@@ -205,12 +222,12 @@ def main(
         if resume_path:
             checkpoint = read_checkpoint(resume_path, ("prior",), needed_by="--resume")
             recipe, optimizer, start, spent, earlier = from_checkpoint(
-                checkpoint, resume_path, pool_progress
+                checkpoint, resume_path, pool_progress, focal_range
             )
             if recipe.name != f"train-{kind}":
                 raise InputError(f"{resume_path}: written by {recipe.name}, not train {kind}")
         else:
-            recipe, earlier = new_recipe(kind, size, seed, vae_path, pool_progress)
+            recipe, earlier = new_recipe(kind, size, seed, vae_path, pool_progress, focal_range)
             optimizer = torch.optim.Adam(named_parameters(recipe).values(), lr=recipe.cfg.lr)
             start, spent = 0, 0.0
         recipe.cfg = replace(recipe.cfg, steps=steps or recipe.cfg.steps)
