@@ -84,6 +84,10 @@ def test_coarse_command_writes_a_field_that_info_and_eval_read(tmp_path, m3d, ti
     info = json.loads(m3d("info", str(out)).stdout)
     assert info["manifest"]["kind"] == "field" and info["manifest"]["prompt"] == "a red cube"
     assert info["manifest"]["prior"]["id"] == tiny_prior_file
+    from m3d.priors.builtin.model import BuiltinPixelPrior
+
+    coarse = info["manifest"]["lineage"][-1]  # the builtin prior's own scale, not the preset's
+    assert coarse["config"]["guidance_scale"] == BuiltinPixelPrior.guidance_scale != 100.0
     assert (preview / "coarse.png").stat().st_size > 1000
     scores = m3d("eval", str(out), "--prompt", "a red cube", "--resolution", "32")
     assert scores.returncode == 0, scores.stderr.decode()

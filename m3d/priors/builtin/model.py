@@ -49,6 +49,12 @@ class BuiltinPixelPrior:
     """A pixel-space prior over the builtin world's captions."""
 
     space = "pixel"
+    guidance_scale = 2.0
+    """The SDS guidance a stage uses with this prior unless told otherwise. Measured on the
+    builtin world (docs/performance.md, "Coarse stage end to end"): at the paper's 100, and
+    still at 10, the albedo runs to the corners of the RGB cube (pure red, green, blue) and
+    every colour error sits at its saturated value; at 1 colours are right but a torus loses
+    its hole or vanishes; 2 keeps both."""
 
     def __init__(self, config: BuiltinConfig = BuiltinConfig()) -> None:
         self.config = config
@@ -123,6 +129,9 @@ class BuiltinLatentPrior(BuiltinPixelPrior):
     """A latent-space prior over the builtin world's captions, at 128²."""
 
     space = "latent"
+    guidance_scale = None
+    """None: the stage preset's scale (100). Refine with 7.5 or 20 instead spoiled the colours
+    of a red cube more (colour error 17.2 and 17.8 against 14.4 at 100, seed-0 field)."""
 
     def __init__(self, config: LatentConfig = LatentConfig()) -> None:
         self.config = config
