@@ -75,10 +75,19 @@ def test_cpu_preset_is_the_same_method_scaled_down():
         for name in ("iters", "batch", "resolution", "grid"):
             if hasattr(a, name):
                 assert getattr(b, name) <= getattr(a, name), (stage, name)
-    assert (
-        cpu.coarse.t_range == paper.coarse.t_range
-        and cpu.refine.focal_range == paper.refine.focal_range
-    )
+    assert cpu.coarse.t_range == paper.coarse.t_range and cpu.refine.t_range == paper.refine.t_range
+
+
+def test_cpu_refine_frames_its_views_as_the_shipped_latent_prior_learned():
+    from m3d.cli.io import read_checkpoint
+    from m3d.priors.builtin.recipes import FOCAL_BEFORE_CLOSEUPS
+    from m3d.priors.load import shipped_weights
+
+    shipped = read_checkpoint(str(shipped_weights("latent")))
+    train = shipped.manifest.lineage[-1].config["train"]
+    learned = tuple(train.get("focal_range", FOCAL_BEFORE_CLOSEUPS))
+    assert PRESETS["cpu"].refine.focal_range == learned  # revisit when a close-up prior ships
+    assert PRESETS["paper"].refine.focal_range == (1.2, 1.8)  # the paper's close-ups
 
 
 def test_stage_configs_are_their_camera_distributions():

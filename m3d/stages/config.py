@@ -201,7 +201,11 @@ PRESETS: dict[str, Presets] = {
         # Measured (docs/performance.md): a 300-iteration refine on a grid of 48 takes 1.5 to 3.5
         # minutes on the 2-core CPU; 128² is the builtin latent prior's resolution.
         ExtractConfig(grid=48),
-        RefineConfig(iters=300, batch=2, resolution=128),
+        # Framed as the coarse stage frames (focal 0.7 to 1.35), not in the paper's close-ups:
+        # the shipped builtin latent prior learned that framing only, and on close-ups it drove
+        # plain colours off (a red cube's colour error 8.2 -> 14.4; 8.0 framed so; seed-0
+        # fields of bench/refine.py, docs/performance.md).
+        RefineConfig(iters=300, batch=2, resolution=128, focal_range=(0.7, 1.35)),
         EditConfig(iters=200, batch=2, resolution=128),
         PersonalizeConfig(iters=400),
         ExportConfig(texture_size=512, marching_cubes_resolution=128),
