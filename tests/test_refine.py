@@ -283,7 +283,7 @@ def test_coarse_pipes_into_refine_and_the_result_is_scored(tmp_path, m3d, prior_
     assert [r["stage"] for r in info["lineage"]] == ["coarse", "extract", "refine"]
     assert info["prior"]["id"] == latent
     coarse_cfg, refine_cfg = info["lineage"][0]["config"], info["lineage"][-1]["config"]
-    assert coarse_cfg["guidance_scale"] == 2.0 and refine_cfg["guidance_scale"] == 100.0
+    assert coarse_cfg["guidance_scale"] == refine_cfg["guidance_scale"] == 2.0  # the priors' own
     scores = m3d("eval", str(out), "--prompt", "a red cube", "--resolution", "32")
     assert scores.returncode == 0, scores.stderr.decode()
     assert 0 <= json.loads(scores.stdout)["iou"] <= 1

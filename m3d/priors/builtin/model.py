@@ -129,9 +129,10 @@ class BuiltinLatentPrior(BuiltinPixelPrior):
     """A latent-space prior over the builtin world's captions, at 128²."""
 
     space = "latent"
-    guidance_scale = None
-    """None: the stage preset's scale (100). Refine with 7.5 or 20 instead spoiled the colours
-    of a red cube more (colour error 17.2 and 17.8 against 14.4 at 100, seed-0 field)."""
+    guidance_scale = 2.0
+    """As the pixel prior's, measured in refine (views framed as this prior learned, fields
+    from the coarse stage at 2): a red cube's colour error 2.2 before refine ended at 8.2 (pure
+    red) with guidance 100, 7.0 with 7.5 and 4.2 with 2; a blue sphere's 4.0 at 6.2, 5.1, 3.2."""
 
     def __init__(self, config: LatentConfig = LatentConfig()) -> None:
         self.config = config
