@@ -109,6 +109,8 @@ def test_training_command_writes_a_prior_file_and_resumes(tmp_path, m3d):
     assert "train pixel: iteration 1/1" in first.stderr.decode()
     refused = run([*base, "--steps", "2"])
     assert refused.returncode == 2 and "already exists" in refused.stderr.decode()
+    cameras = run([*base, "--steps", "2", "--focal-range", "1", "2", "--overwrite"])
+    assert cameras.returncode == 2 and "only the latent recipe" in cameras.stderr.decode()
     again = run([*base, "--steps", "2", "--resume", str(out), "--overwrite"])
     assert again.returncode == 0, again.stderr
     assert "iteration 2/2" in again.stderr.decode() and "iteration 1/2" not in again.stderr.decode()

@@ -125,11 +125,8 @@ def _manifest(path: Path) -> dict:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as error:
         raise InputError(f"{path}: not valid JSON ({error})") from None
-    if (
-        not isinstance(manifest, dict)
-        or manifest.get("format") != FORMAT
-        or (manifest.get("version") != VERSION)
-    ):
+    found = (manifest.get("format"), manifest.get("version")) if isinstance(manifest, dict) else ()
+    if found != (FORMAT, VERSION):
         raise InputError(f"{path}: not a version-{VERSION} {FORMAT} manifest; export it again")
     return manifest
 

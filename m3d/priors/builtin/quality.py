@@ -181,19 +181,27 @@ def measure_patterns(prior, descriptions: list[Description], samples: int, **opt
 def mean_denoising_loss(prior, descriptions: list[Description], views: int = 4, seed: int = 0):
     """The training objective on fixed renders of `descriptions` (lit, coarse-stage cameras),
     averaged with fixed timesteps and noise: a loss comparable across runs and splits."""
-    from m3d.priors.builtin.data import PRIOR_SHADINGS
     from m3d.priors.protocol import denoising_loss
-    from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
 
     generator = torch.Generator().manual_seed(seed)
     losses = []
-    for description in descriptions:
-        cameras = sample_cameras(views, COARSE_CAMERAS, generator)
-        shading = PRIOR_SHADINGS[len(losses) % len(PRIOR_SHADINGS)]
-        result = render(description, cameras, prior.image_size, generator, shading)
+    for result, _ in _fixed_renders(prior, descriptions, views, generator):
         images = result.images.permute(0, 3, 1, 2)
         losses.append(float(denoising_loss(prior, images, list(result.prompts), generator)))
     return sum(losses) / len(losses)
+
+
+def _fixed_renders(prior, descriptions: list[Description], views: int, generator):
+    """Each description from `views` coarse-stage cameras at the prior's size, lit with the
+    prior's training shadings in turn; with its cameras. Lazy: draws interleave with the
+    caller's."""
+    from m3d.priors.builtin.data import PRIOR_SHADINGS
+    from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+
+    for k, description in enumerate(descriptions):
+        cameras = sample_cameras(views, COARSE_CAMERAS, generator)
+        shading = PRIOR_SHADINGS[k % len(PRIOR_SHADINGS)]
+        yield render(description, cameras, prior.image_size, generator, shading), cameras
 
 
 def prompt_use(
@@ -203,16 +211,12 @@ def prompt_use(
     with each render's own caption against the caption of the next description (rotated), at
     one noise level, with fixed cameras and noise. `gain` = 1 − right / wrong: 0 for a prior that
     ignores its prompt, near 1 for one that can hardly denoise without it."""
-    from m3d.priors.builtin.data import PRIOR_SHADINGS
     from m3d.priors.protocol import add_noise
-    from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
 
     generator = torch.Generator().manual_seed(seed)
     images, prompts, others = [], [], []
-    for k, description in enumerate(descriptions):
-        cameras = sample_cameras(views, COARSE_CAMERAS, generator)
-        shading = PRIOR_SHADINGS[k % len(PRIOR_SHADINGS)]
-        result = render(description, cameras, prior.image_size, generator, shading)
+    renders = _fixed_renders(prior, descriptions, views, generator)
+    for k, (result, cameras) in enumerate(renders):
         other = caption(descriptions[(k + 1) % len(descriptions)])
         images.append(result.images.permute(0, 3, 1, 2))
         prompts += list(result.prompts)

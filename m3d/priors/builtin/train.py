@@ -170,9 +170,8 @@ def new_recipe(kind: str, size: int, seed: int, vae_path: str | None, progress, 
     vae = VAE(config_from_dict(VAEConfig, record.config["vae"], vae_path))
     load_weights(vae, "vae", checkpoint.tensors, vae_path)
     prior = latent_prior_from_vae(vae)
-    cfg = LatentTrainConfig(seed=seed)
-    cfg = replace(cfg, focal_range=tuple(focal_range)) if focal_range else cfg
-    return LatentRecipe(prior, cfg, progress), (record,)
+    cameras = {"focal_range": tuple(focal_range)} if focal_range else {}
+    return LatentRecipe(prior, LatentTrainConfig(seed=seed, **cameras), progress), (record,)
 
 
 @click.command(context_settings=CONTEXT_SETTINGS)
@@ -216,6 +215,8 @@ def main(
       python -m m3d.priors.builtin.train latent --resume old.prior --focal-range 0.7 1.8 \\
           --steps 18000 -o tuned.prior
     """
+    if focal_range and kind != "latent":
+        raise InputError(f"--focal-range: only the latent recipe has cameras to set, not {kind}")
     Output.prepare(output_path, binary=True, overwrite=overwrite)  # refuse now, not at a save
     with command_progress(f"train {kind}") as progress:
         pool_progress = _pool_reporter(kind)
