@@ -117,6 +117,34 @@ def test_latent_training_resumes_exactly_and_keeps_the_vae_frozen():
     assert recipe.latents.shape == (4, 4, 8, 8)
 
 
+def test_a_cached_pool_is_read_back_as_rendered_and_a_damaged_one_is_rendered_again(
+    tmp_path, caplog
+):
+    from m3d.priors.builtin.data import rendered_pool
+
+    calls = []
+    first = rendered_pool(2, 2, 16, 0, ("diffuse",), lambda d, n: calls.append(d), cache=tmp_path)
+    (file,) = tmp_path.glob("pool-*.safetensors")
+    assert calls == [1, 2]  # rendered scene by scene
+    calls.clear()
+    again = rendered_pool(2, 2, 16, 0, ("diffuse",), lambda d, n: calls.append(d), cache=tmp_path)
+    assert calls == [2]  # read at once
+    assert torch.equal(again.images, first.images) and again.prompts == first.prompts
+    assert again.images.dtype == torch.uint8
+    other = rendered_pool(2, 2, 16, 1, ("diffuse",), cache=tmp_path)  # another seed, another file
+    assert len(list(tmp_path.glob("pool-*.safetensors"))) == 2
+    assert not torch.equal(other.images, first.images)
+    file.write_bytes(file.read_bytes()[:100])
+    with caplog.at_level("WARNING"):
+        repaired = rendered_pool(2, 2, 16, 0, ("diffuse",), cache=tmp_path)
+    assert "damaged pool cache" in caplog.text
+    assert torch.equal(repaired.images, first.images)
+    assert torch.equal(
+        rendered_pool(2, 2, 16, 0, ("diffuse",), cache=tmp_path).images, first.images
+    )
+    assert not list(tmp_path.glob("*.partial"))
+
+
 def test_the_latent_recipe_sees_the_refine_close_ups_and_older_files_resume_as_they_were():
     from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
     from m3d.priors.builtin.data import rendered_pool

@@ -111,6 +111,8 @@ def test_training_command_writes_a_prior_file_and_resumes(tmp_path, m3d):
     assert refused.returncode == 2 and "already exists" in refused.stderr.decode()
     cameras = run([*base, "--steps", "2", "--focal-range", "1", "2", "--overwrite"])
     assert cameras.returncode == 2 and "only the latent recipe" in cameras.stderr.decode()
+    pool = run([*base, "--steps", "2", "--pool-cache", str(tmp_path / "pools"), "--overwrite"])
+    assert pool.returncode == 2 and "--pool-cache: the pixel recipe" in pool.stderr.decode()
     again = run([*base, "--steps", "2", "--resume", str(out), "--overwrite"])
     assert again.returncode == 0, again.stderr
     assert "iteration 2/2" in again.stderr.decode() and "iteration 1/2" not in again.stderr.decode()

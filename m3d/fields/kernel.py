@@ -2,9 +2,9 @@
 
 The C source is compiled with the system's C compiler (`cc`, `gcc` or `clang`; `-O3 -fopenmp`,
 and `-march=native` where the compiler takes it, so the corner loops use the machine's widest
-SIMD) into the user's cache folder (`$XDG_CACHE_HOME/m3d/kernels`, keyed by the source's hash
+SIMD) into m3d's cache folder (`kernels/` under m3d.cache's folder), keyed by the source's hash
 and the processor's model and feature flags, so a shared home folder never hands one machine a
-library built for another's instructions) and
+library built for another's instructions. The library is
 called through ctypes, so installing m3d needs no compiler and no torch headers. Without a
 compiler, or with ``M3D_KERNELS=0``, `library()` returns None and m3d uses the pure PyTorch
 version (same results, slower).
@@ -21,13 +21,10 @@ import tempfile
 from functools import cache
 from pathlib import Path
 
+from m3d.cache import cache_folder
+
 log = logging.getLogger(__name__)
 SOURCE = Path(__file__).with_name("hashgrid.c")
-
-
-def cache_folder() -> Path:
-    root = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(root) / "m3d" / "kernels"
 
 
 @cache
@@ -45,7 +42,7 @@ def library() -> ctypes.CDLL | None:
 def _build() -> Path:
     source = SOURCE.read_bytes()
     key = hashlib.sha256(source + _processor().encode()).hexdigest()[:16]
-    target = cache_folder() / f"hashgrid-{key}.so"
+    target = cache_folder("kernels") / f"hashgrid-{key}.so"
     if target.is_file():
         return target
     compiler = next((c for c in ("cc", "gcc", "clang") if shutil.which(c)), None)

@@ -27,6 +27,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
+from m3d.cache import cache_folder
 from m3d.errors import InputError
 from m3d.priors.protocol import PromptEmbedding
 from m3d.priors.schedule import NoiseSchedule
@@ -209,7 +210,7 @@ class DiffusersPrior:
         from safetensors.torch import load_file, save_file
 
         key = hashlib.sha256((self._cache_key + prompt).encode()).hexdigest()
-        file = prompt_cache() / f"{key}.safetensors"
+        file = cache_folder("prompts") / f"{key}.safetensors"
         if file.is_file():
             embedding = load_file(file)["embedding"]
         else:
@@ -250,14 +251,6 @@ class DiffusersUNet(nn.Module):
     def forward(self, noisy: Tensor, t: Tensor, text: Tensor) -> Tensor:
         out = self.unet(noisy, t, encoder_hidden_states=text).sample
         return out[:, : noisy.shape[1]]
-
-
-def prompt_cache() -> Path:
-    """Where prompt embeddings are cached."""
-    if os.environ.get("M3D_CACHE"):
-        return Path(os.environ["M3D_CACHE"]) / "prompts"
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base) / "m3d" / "prompts"
 
 
 def _model_key(folder: Path) -> str:

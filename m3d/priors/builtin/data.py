@@ -7,8 +7,13 @@ generator seeded by (seed, step), so a resumed run sees exactly the data of an u
 Images are lit and coloured (diffuse or soft shading), like the photographs real priors learn.
 """
 
-from dataclasses import dataclass
+import hashlib
+import json
+import logging
+import os
+from dataclasses import asdict, dataclass
 from functools import cache
+from pathlib import Path
 
 import torch
 from jaxtyping import Float
@@ -21,6 +26,7 @@ from m3d.world.captions import Description, all_descriptions
 from m3d.world.objects import OBJECTS
 from m3d.world.render import render
 
+log = logging.getLogger(__name__)
 HELD_OUT_EVERY = 5
 # A prior learns what objects look like: lit and coloured. Textureless and albedo-only images are
 # augmentations of the renders that SDS scores, not pictures of "a red cube".
@@ -93,12 +99,26 @@ def rendered_pool(
     shadings: tuple[str, ...],
     progress=None,
     cameras: CameraDistribution = COARSE_CAMERAS,
+    cache: Path | None = None,
 ) -> Pool:
     """`scenes` training scenes x `views` cameras, rendered once (deterministic for `seed`).
 
     The recipes whose images are too costly to render at every step (128² for the VAE and the
-    latent prior) draw their batches from such a pool.
+    latent prior) draw their batches from such a pool. With `cache` (a folder), the pool is
+    read from there when an earlier run rendered it with the same arguments and the same world
+    and renderer code, and written there otherwise.
     """
+    file = None
+    if cache is not None:
+        file = (
+            Path(cache)
+            / f"pool-{_pool_key(scenes, views, size, seed, shadings, cameras)}.safetensors"
+        )
+        kept = _read_pool(file, scenes * views)
+        if kept is not None:
+            if progress is not None:
+                progress(scenes, scenes)
+            return kept
     generator = torch.Generator().manual_seed(seed * 1_000_003 + 2**40)
     pool = _training_pool()
     images, prompts = [], []
@@ -111,4 +131,53 @@ def rendered_pool(
         prompts += list(result.prompts)
         if progress is not None:
             progress(index + 1, scenes)
-    return Pool(torch.cat(images), tuple(prompts))
+    rendered = Pool(torch.cat(images), tuple(prompts))
+    if file is not None:
+        _write_pool(file, rendered)
+    return rendered
+
+
+def _pool_key(scenes, views, size, seed, shadings, cameras: CameraDistribution) -> str:
+    """What a pool depends on: its arguments and the source of the world and the renderer."""
+    digest = hashlib.sha256(
+        json.dumps([scenes, views, size, seed, list(shadings), asdict(cameras)]).encode()
+    )
+    package = Path(__file__).resolve().parents[2]
+    for folder in ("world", "render"):
+        for source in sorted((package / folder).glob("*.py")):
+            digest.update(source.name.encode() + source.read_bytes())
+    digest.update(Path(__file__).read_bytes())
+    return digest.hexdigest()[:24]
+
+
+def _read_pool(file: Path, count: int) -> Pool | None:
+    """The pool kept in `file`, or None (missing, unreadable or not `count` images)."""
+    from safetensors import safe_open
+
+    if not file.is_file():
+        return None
+    try:
+        with safe_open(str(file), framework="pt") as handle:
+            images = handle.get_tensor("images")
+            prompts = tuple(json.loads((handle.metadata() or {})["prompts"]))
+    except Exception as error:  # noqa: BLE001 - a damaged cache is rendered again
+        log.warning("ignoring the damaged pool cache %s (%s)", file, error)
+        return None
+    if images.dtype != torch.uint8 or len(images) != count or len(prompts) != count:
+        log.warning("ignoring the pool cache %s: it does not hold %d images", file, count)
+        return None
+    return Pool(images, prompts)
+
+
+def _write_pool(file: Path, pool: Pool) -> None:
+    """Write the pool atomically (a partial file never takes its name)."""
+    from safetensors.torch import save_file
+
+    file.parent.mkdir(parents=True, exist_ok=True)
+    partial = file.with_suffix(f".{os.getpid()}.partial")
+    save_file(
+        {"images": pool.images.contiguous()},
+        str(partial),
+        metadata={"prompts": json.dumps(list(pool.prompts))},
+    )
+    os.replace(partial, file)

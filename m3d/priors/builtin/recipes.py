@@ -115,10 +115,12 @@ class PixelRecipe:
 class VAERecipe:
     name = "train-vae"
 
-    def __init__(self, vae: VAE, cfg: VAETrainConfig, progress=None) -> None:
+    def __init__(self, vae: VAE, cfg: VAETrainConfig, progress=None, pool_cache=None) -> None:
         self.vae, self.cfg = vae, cfg
         self.modules = {"vae": vae}
-        self.pool = rendered_pool(cfg.scenes, cfg.views, cfg.size, cfg.seed, SHADINGS, progress)
+        self.pool = rendered_pool(
+            cfg.scenes, cfg.views, cfg.size, cfg.seed, SHADINGS, progress, cache=pool_cache
+        )
 
     def config(self) -> dict:
         return {"vae": replace(self.vae.config, latent_scale=self.latent_scale())}
@@ -153,12 +155,21 @@ class VAERecipe:
 class LatentRecipe:
     name = "train-latent"
 
-    def __init__(self, prior: BuiltinLatentPrior, cfg: LatentTrainConfig, progress=None) -> None:
+    def __init__(
+        self, prior: BuiltinLatentPrior, cfg: LatentTrainConfig, progress=None, pool_cache=None
+    ) -> None:
         self.prior, self.cfg = prior, cfg
         self.modules = {"denoiser": prior.denoiser, "text_encoder": prior.text_encoder}
         cameras = replace(COARSE_CAMERAS, focal_range=tuple(cfg.focal_range))
         pool = rendered_pool(
-            cfg.scenes, cfg.views, prior.image_size, cfg.seed, PRIOR_SHADINGS, progress, cameras
+            cfg.scenes,
+            cfg.views,
+            prior.image_size,
+            cfg.seed,
+            PRIOR_SHADINGS,
+            progress,
+            cameras,
+            cache=pool_cache,
         )
         if not prior.config.latent_std:  # a new prior: measure its latent statistics first
             prior.config = replace(prior.config, **_latent_statistics(prior, pool))

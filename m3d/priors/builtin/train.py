@@ -116,9 +116,12 @@ def to_checkpoint(recipe, optimizer, step: int, seconds: float, earlier=()) -> C
     return Checkpoint(manifest, stored_tensors(recipe) | averaged | optim_tensors)
 
 
-def from_checkpoint(checkpoint: Checkpoint, source: str, progress=None, focal_range=None):
+def from_checkpoint(
+    checkpoint: Checkpoint, source: str, progress=None, focal_range=None, pool_cache=None
+):
     """Recipe (its modules in training mode), optimizer, next step and seconds spent;
-    `focal_range` replaces a latent recipe's cameras from here on (fine-tuning on new views)."""
+    `focal_range` replaces a latent recipe's cameras from here on (fine-tuning on new views),
+    `pool_cache` is the folder that keeps rendered pools between runs."""
     record = checkpoint.manifest.lineage[-1] if checkpoint.manifest.lineage else None
     if record is None or record.stage not in TRAIN_CONFIGS:
         raise CheckpointError(f"{source}: not a file written by a builtin training recipe")
@@ -134,13 +137,13 @@ def from_checkpoint(checkpoint: Checkpoint, source: str, progress=None, focal_ra
     elif record.stage == "train-vae":
         vae = VAE(config_from_dict(VAEConfig, record.config["vae"], source))
         load_weights(vae, "vae", checkpoint.tensors, source)
-        recipe = VAERecipe(vae, cfg, progress)
+        recipe = VAERecipe(vae, cfg, progress, pool_cache)
     else:
         from m3d.priors.builtin.model import load_builtin_prior
 
         prior = load_builtin_prior(checkpoint, source)
         prior.vae.requires_grad_(False)
-        recipe = LatentRecipe(prior, cfg, progress)
+        recipe = LatentRecipe(prior, cfg, progress, pool_cache)
     for name, module in recipe.modules.items():
         load_weights(module, name, checkpoint.tensors, source)
         module.requires_grad_(True).train()
@@ -152,7 +155,15 @@ def from_checkpoint(checkpoint: Checkpoint, source: str, progress=None, focal_ra
     return recipe, optimizer, int(record.config["step"]), record.seconds, earlier
 
 
-def new_recipe(kind: str, size: int, seed: int, vae_path: str | None, progress, focal_range=None):
+def new_recipe(
+    kind: str,
+    size: int,
+    seed: int,
+    vae_path: str | None,
+    progress,
+    focal_range=None,
+    pool_cache=None,
+):
     """A fresh recipe of `kind` and the lineage its output inherits."""
     torch.manual_seed(seed)
     if kind == "pixel":
@@ -160,7 +171,7 @@ def new_recipe(kind: str, size: int, seed: int, vae_path: str | None, progress, 
             BuiltinPixelPrior(BuiltinConfig(image_size=size)), TrainConfig(seed=seed)
         ), ()
     if kind == "vae":
-        return VAERecipe(VAE(), VAETrainConfig(seed=seed), progress), ()
+        return VAERecipe(VAE(), VAETrainConfig(seed=seed), progress, pool_cache), ()
     if vae_path is None:
         raise InputError("train latent needs the autoencoder: pass --vae FILE from `train vae`")
     checkpoint = read_checkpoint(vae_path, ("prior",), needed_by="--vae")
@@ -171,7 +182,8 @@ def new_recipe(kind: str, size: int, seed: int, vae_path: str | None, progress, 
     load_weights(vae, "vae", checkpoint.tensors, vae_path)
     prior = latent_prior_from_vae(vae)
     cameras = {"focal_range": tuple(focal_range)} if focal_range else {}
-    return LatentRecipe(prior, LatentTrainConfig(seed=seed, **cameras), progress), (record,)
+    cfg = LatentTrainConfig(seed=seed, **cameras)
+    return LatentRecipe(prior, cfg, progress, pool_cache), (record,)
 
 
 @click.command(context_settings=CONTEXT_SETTINGS)
@@ -199,10 +211,29 @@ def new_recipe(kind: str, size: int, seed: int, vae_path: str | None, progress, 
     default=None,
     help="Latent: focal lengths of the pool's cameras [default: the recipe's, 0.7 1.8].",
 )
+@click.option(
+    "--pool-cache",
+    "pool_cache",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="VAE and latent: keep the rendered pool in this folder, and read it from there when "
+    "an earlier run rendered the same one (a resume then starts at once; the latent pool "
+    "takes about 400 MB).",
+)
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of weights and data.")
 @verbosity_options
 def main(
-    kind, output_path, overwrite, steps, size, vae_path, save_every, resume_path, focal_range, seed
+    kind,
+    output_path,
+    overwrite,
+    steps,
+    size,
+    vae_path,
+    save_every,
+    resume_path,
+    focal_range,
+    pool_cache,
+    seed,
 ) -> None:
     """Train a builtin prior (or the latent prior's autoencoder) on world renders.
 
@@ -214,21 +245,27 @@ def main(
       python -m m3d.priors.builtin.train pixel -o pixel.prior --resume pixel.prior --overwrite
       python -m m3d.priors.builtin.train latent --resume old.prior --focal-range 0.7 1.8 \\
           --steps 18000 -o tuned.prior
+      python -m m3d.priors.builtin.train latent --resume tuned.prior -o tuned.prior \
+          --overwrite --pool-cache ~/.cache/m3d/pools
     """
     if focal_range and kind != "latent":
         raise InputError(f"--focal-range: only the latent recipe has cameras to set, not {kind}")
+    if pool_cache and kind == "pixel":
+        raise InputError("--pool-cache: the pixel recipe renders its images at every step, no pool")
     Output.prepare(output_path, binary=True, overwrite=overwrite)  # refuse now, not at a save
     with command_progress(f"train {kind}") as progress:
         pool_progress = _pool_reporter(kind)
         if resume_path:
             checkpoint = read_checkpoint(resume_path, ("prior",), needed_by="--resume")
             recipe, optimizer, start, spent, earlier = from_checkpoint(
-                checkpoint, resume_path, pool_progress, focal_range
+                checkpoint, resume_path, pool_progress, focal_range, pool_cache
             )
             if recipe.name != f"train-{kind}":
                 raise InputError(f"{resume_path}: written by {recipe.name}, not train {kind}")
         else:
-            recipe, earlier = new_recipe(kind, size, seed, vae_path, pool_progress, focal_range)
+            recipe, earlier = new_recipe(
+                kind, size, seed, vae_path, pool_progress, focal_range, pool_cache
+            )
             optimizer = torch.optim.Adam(named_parameters(recipe).values(), lr=recipe.cfg.lr)
             start, spent = 0, 0.0
         recipe.cfg = replace(recipe.cfg, steps=steps or recipe.cfg.steps)
