@@ -222,6 +222,27 @@ def test_refine_iterations_change_the_mesh_and_texture_and_record_their_run():
     assert after.manifest.lineage[-1].iterations == 4
 
 
+def test_the_texture_and_the_geometry_learn_at_their_own_rates():
+    from m3d.stages.refine import optimize, start_run
+
+    prior, dmtet = _latent_prior(), _dmtet_checkpoint()
+    for lr, texture_lr in ((1e-2, 0.0), (0.0, 1e-2)):
+        run = start_run(
+            dmtet,
+            "d.m3d",
+            replace(REFINE, lr=lr, texture_lr=texture_lr, textureless_prob=0.0),
+            1,
+            None,
+        )
+        before = {k: v.clone() for k, v in run.checkpoint().tensors.items()}
+        optimize(run, prior, lambda e: None, stop=2)
+        after = run.checkpoint().tensors
+        moved = {k for k in ("sdf", "deformation", "material.encoding") if not torch.equal(
+            before[k], after[k])}  # fmt: skip
+        assert moved == ({"sdf", "deformation"} if lr else {"material.encoding"}), (lr, moved)
+    assert PRESETS["cpu"].refine.texture_lr < PRESETS["cpu"].refine.lr  # measured, see config
+
+
 def test_a_resumed_refine_equals_an_uninterrupted_one():
     from m3d.stages.refine import optimize, resume_run, start_run
 
@@ -283,7 +304,10 @@ def test_coarse_pipes_into_refine_and_the_result_is_scored(tmp_path, m3d, prior_
     assert [r["stage"] for r in info["lineage"]] == ["coarse", "extract", "refine"]
     assert info["prior"]["id"] == latent
     coarse_cfg, refine_cfg = info["lineage"][0]["config"], info["lineage"][-1]["config"]
-    assert coarse_cfg["guidance_scale"] == refine_cfg["guidance_scale"] == 2.0  # the priors' own
+    from m3d.priors.builtin.model import BuiltinLatentPrior, BuiltinPixelPrior
+
+    assert coarse_cfg["guidance_scale"] == BuiltinPixelPrior.guidance_scale  # the priors' own
+    assert refine_cfg["guidance_scale"] == BuiltinLatentPrior.guidance_scale != 100.0
     scores = m3d("eval", str(out), "--prompt", "a red cube", "--resolution", "32")
     assert scores.returncode == 0, scores.stderr.decode()
     assert 0 <= json.loads(scores.stdout)["iou"] <= 1

@@ -104,7 +104,9 @@ class RefineConfig(CameraDistribution):
     resolution: int = 512
     """Rendered image size in pixels (square)."""
     lr: float = 1e-2
-    """Adam learning rate (not given by the paper)."""
+    """Adam learning rate of the SDF and the deformation (not given by the paper)."""
+    texture_lr: float = 1e-2
+    """Adam learning rate of the volume texture (not given by the paper)."""
     guidance_scale: float = 100.0
     """Classifier-free guidance scale."""
     t_range: Range = (0.02, 0.5)
@@ -205,7 +207,10 @@ PRESETS: dict[str, Presets] = {
         # the shipped builtin latent prior learned that framing only, and on close-ups it drove
         # plain colours off (a red cube's colour error 8.2 -> 14.4; 8.0 framed so; seed-0
         # fields of bench/refine.py, docs/performance.md).
-        RefineConfig(iters=300, batch=2, resolution=128, focal_range=(0.7, 1.35)),
+        # A fifth of the geometry's learning rate for the texture: at the full rate the builtin
+        # latent prior's pull darkened bright colours (docs/performance.md, "Refine on the
+        # builtin world"); the coarse colours are already close, and SDS keeps nudging them.
+        RefineConfig(iters=300, batch=2, resolution=128, focal_range=(0.7, 1.35), texture_lr=2e-3),
         EditConfig(iters=200, batch=2, resolution=128),
         PersonalizeConfig(iters=400),
         ExportConfig(texture_size=512, marching_cubes_resolution=128),

@@ -114,7 +114,11 @@ def resume_run(checkpoint: Checkpoint, source: str, device: str = "cpu", iters=N
 
 def _optimizer(cfg: RefineConfig, model: MeshModel) -> torch.optim.Optimizer:
     model.background.requires_grad_(False)  # the coarse environment map is kept
-    return torch.optim.Adam(list(parameters(model).values()), lr=cfg.lr, eps=1e-15)
+    named = parameters(model)
+    texture = [p for name, p in named.items() if name.startswith("material.")]
+    geometry = [p for name, p in named.items() if not name.startswith("material.")]
+    groups = [{"params": geometry}, {"params": texture, "lr": cfg.texture_lr}]
+    return torch.optim.Adam(groups, lr=cfg.lr, eps=1e-15)
 
 
 def sds_config(cfg: RefineConfig) -> SDSConfig:

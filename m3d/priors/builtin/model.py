@@ -129,10 +129,13 @@ class BuiltinLatentPrior(BuiltinPixelPrior):
     """A latent-space prior over the builtin world's captions, at 128²."""
 
     space = "latent"
-    guidance_scale = 2.0
-    """As the pixel prior's, measured in refine (views framed as this prior learned, fields
-    from the coarse stage at 2): a red cube's colour error 2.2 before refine ended at 8.2 (pure
-    red) with guidance 100, 7.0 with 7.5 and 4.2 with 2; a blue sphere's 4.0 at 6.2, 5.1, 3.2."""
+    guidance_scale = 5.0
+    """As the pixel prior's, measured in refine (`cpu` preset, fields from the coarse stage at
+    2; docs/performance.md, "Refine on the builtin world"): lower guidance lets the prior's
+    pull darken bright colours (a red cube held at one colour drifts 6.6 colour units from its
+    true red in 200 steps at 2, 2.9 at 5; 3 seeds of refine at full texture rate: red cubes
+    4.7 -> 8.6 at 2, 5.1 at 3.5, 3.9 at 5), higher guidance saturates them (pure red at 100,
+    blue spheres begin to at 5)."""
 
     def __init__(self, config: LatentConfig = LatentConfig()) -> None:
         self.config = config
