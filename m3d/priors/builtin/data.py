@@ -10,7 +10,6 @@ Images are lit and coloured (diffuse or soft shading), like the photographs real
 import hashlib
 import json
 import logging
-import os
 from dataclasses import asdict, dataclass
 from functools import cache
 from pathlib import Path
@@ -171,13 +170,10 @@ def _read_pool(file: Path, count: int) -> Pool | None:
 
 def _write_pool(file: Path, pool: Pool) -> None:
     """Write the pool atomically (a partial file never takes its name)."""
-    from safetensors.torch import save_file
+    from safetensors.torch import save
+
+    from m3d.cli.io import atomic_write
 
     file.parent.mkdir(parents=True, exist_ok=True)
-    partial = file.with_suffix(f".{os.getpid()}.partial")
-    save_file(
-        {"images": pool.images.contiguous()},
-        str(partial),
-        metadata={"prompts": json.dumps(list(pool.prompts))},
-    )
-    os.replace(partial, file)
+    data = save({"images": pool.images.contiguous()}, {"prompts": json.dumps(list(pool.prompts))})
+    atomic_write(file, data, overwrite=True)

@@ -245,7 +245,7 @@ def main(
       python -m m3d.priors.builtin.train pixel -o pixel.prior --resume pixel.prior --overwrite
       python -m m3d.priors.builtin.train latent --resume old.prior --focal-range 0.7 1.8 \\
           --steps 18000 -o tuned.prior
-      python -m m3d.priors.builtin.train latent --resume tuned.prior -o tuned.prior \
+      python -m m3d.priors.builtin.train latent --resume tuned.prior -o tuned.prior \\
           --overwrite --pool-cache ~/.cache/m3d/pools
     """
     if focal_range and kind != "latent":
