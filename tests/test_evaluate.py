@@ -157,6 +157,29 @@ def test_pattern_score_tells_a_patterned_surface_from_a_plain_one():
     assert evaluate(speckle, description, samples=SAMPLES).pattern_score < 0.6, "not a pattern"
 
 
+def test_a_dot_lattice_counts_at_any_azimuth_on_an_object_without_a_front():
+    prompt = "a blue sphere with yellow dots"
+    description = parse(prompt)
+    blue, yellow = (torch.tensor(COLORS[c]) for c in ("blue", "yellow"))
+    turn = torch.tensor([[0.866, 0.5, 0.0], [-0.5, 0.866, 0.0], [0.0, 0.0, 1.0]])  # 30 degrees
+    truth = painted(prompt)
+
+    def dotted(points):
+        return torch.where(pattern_mask("dots", points @ turn.T)[:, None], yellow, blue)
+
+    turned = SurfaceMesh(truth.vertices, truth.faces, albedo=dotted)
+    assert evaluate(turned, description, samples=SAMPLES).pattern_score > 0.95
+    noise = torch.Generator().manual_seed(0)
+    speckle = SurfaceMesh(
+        truth.vertices,
+        truth.faces,
+        albedo=lambda p: torch.where(
+            (torch.rand(len(p), generator=noise) < 0.1)[:, None], yellow, blue
+        ),
+    )
+    assert evaluate(speckle, description, samples=SAMPLES).pattern_score < 0.6, "not a pattern"
+
+
 def test_eval_command_reads_a_mesh_file_and_prints_json(tmp_path, m3d):
     truth = painted("a house with a blue door")
     colors = np.concatenate(

@@ -5,7 +5,8 @@ without a front, the best over rotations about the up axis), symmetric Chamfer d
 outer-surface samples, mean CIEDE2000 between the predicted albedo and the ground-truth albedo at
 each predicted sample (the part is that of the nearest ground-truth sample), a pattern score
 (balanced accuracy of telling pattern from base colour on the main part, best over shifts of
-the pattern within one period; patterned captions only) and a front
+the pattern within one period and, for objects without a front, over the same turns about the
+up axis as the IoU; patterned captions only) and a front
 score (feature on the correct side and not on the mirrored one, objects with a front only).
 """
 
@@ -109,7 +110,11 @@ def evaluate(
         base = torch.tensor(COLORS[description.color_of(spec.main)]).expand(int(on_body.sum()), 3)
         ink = torch.tensor(COLORS[description.pattern_color]).expand_as(base)
         said = delta_e(pred_colors[on_body], ink) < delta_e(pred_colors[on_body], base)
-        pattern = _pattern_score(description.pattern, said, pred_points[on_body])
+        turns = angles if description.pattern != "stripes" else [0.0]  # bands: turn-invariant
+        pattern = max(
+            _pattern_score(description.pattern, said, _rotate(pred_points[on_body], a))
+            for a in turns
+        )
     front = _front_score(posed, description, resolution, target) if spec.front else None
     return Scores(iou, chamfer, color_error, pattern, front)
 
@@ -262,7 +267,8 @@ PHASES = 4  # shifts of the pattern per period and axis that the pattern score t
 def _pattern_score(pattern: str, said: Tensor, points: Tensor) -> float:
     """Balanced accuracy of `said` (ink or not, per point) against the pattern, best over
     translations of the pattern by fractions of its period: a generated texture cannot know the
-    world's arbitrary phase, so stripes count as stripes wherever their bands fall."""
+    world's arbitrary phase, so stripes count as stripes wherever their bands fall. (The caller
+    also turns the points: on an object without a front the lattice's azimuth is as arbitrary.)"""
     steps = torch.arange(PHASES, dtype=points.dtype) * PERIOD / PHASES
     zero = torch.zeros((), dtype=points.dtype)
     if pattern == "stripes":  # bands along z: only z shifts matter
