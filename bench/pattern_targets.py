@@ -3,8 +3,9 @@
 A field is extracted as `m3d refine` would (cpu preset); then only its volume texture is
 optimized, geometry fixed, by pixel MSE towards a target made from each render by the latent
 prior: the render is brought to noise level t (annealed linearly from --t-start to --t-end),
-then denoised back with the prompt in --steps DDIM steps (classifier-free guidance). How the
-render reaches t is the question asked (docs/performance.md, "Patterns"):
+then denoised back with the prompt in --steps DDIM steps (classifier-free guidance against
+--negative, empty by default). How the render reaches t is the question asked
+(docs/performance.md, "Patterns"):
 
 - `fresh`: fresh Gaussian noise, as SDS and SDEdit draw it;
 - `consistent`: noise fixed in 3D (one Gaussian per cell of --cell world units, looked up at
@@ -65,6 +66,7 @@ def main() -> None:
     parser.add_argument("--focal", type=float, nargs=2, default=(1.2, 1.8))
     parser.add_argument("--cell", type=float, default=0.05)
     parser.add_argument("--rho", type=float, default=1.0)
+    parser.add_argument("--negative", default="", help="Negative prompt of the guidance.")
     parser.add_argument("--out", default=None, help="Write the textured dmtet checkpoint here.")
     args = parser.parse_args()
     began = time.perf_counter()
@@ -121,11 +123,12 @@ class Targets:
         prior, args, abar = self.prior, self.args, self.abar
         x = prior.encode_images(images).double()
         top = int(t * prior.schedule.steps)
-        embedding = prior.encode_prompts(prompts, [""] * len(prompts))
-        if args.noise == "inverted":
+        embedding = prior.encode_prompts(prompts, [args.negative] * len(prompts))
+        if args.noise == "inverted":  # up the unconditional path (the empty prompt)
+            empty = prior.encode_prompts(prompts, [""] * len(prompts)).uncond
             up = torch.linspace(0, top, args.steps + 1).round().long().tolist()
             for a, b in zip(up[:-1], up[1:], strict=True):
-                eps = prior.predict_noise(x.float(), torch.full((len(x),), a), embedding.uncond)
+                eps = prior.predict_noise(x.float(), torch.full((len(x),), a), empty)
                 x0 = (x - (1 - abar[a]).sqrt() * eps.double()) / abar[a].sqrt()
                 x = abar[b].sqrt() * x0 + (1 - abar[b]).sqrt() * eps.double()
         else:
