@@ -207,10 +207,20 @@ PRESETS: dict[str, Presets] = {
         # the shipped builtin latent prior learned that framing only, and on close-ups it drove
         # plain colours off (a red cube's colour error 8.2 -> 14.4; 8.0 framed so; seed-0
         # fields of bench/refine.py, docs/performance.md).
-        # A fifth of the geometry's learning rate for the texture: at the full rate the builtin
-        # latent prior's pull darkened bright colours (docs/performance.md, "Refine on the
-        # builtin world"); the coarse colours are already close, and SDS keeps nudging them.
-        RefineConfig(iters=300, batch=2, resolution=128, focal_range=(0.7, 1.35), texture_lr=2e-3),
+        # The texture at 2e-3, not 1e-2: at 1e-2 the builtin latent prior's pull darkened bright
+        # colours (docs/performance.md, "Refine on the builtin world"); the coarse colours are
+        # already close, and SDS keeps nudging them.
+        # The geometry at 3e-3, not 1e-2: the builtin latent prior adds little shape at 128², and
+        # at 1e-2 IoU fell by up to 0.012 over the plain benchmark runs (up to 0.008 at 3e-3,
+        # about 0.002 of which is the extraction itself; colours unchanged).
+        RefineConfig(
+            iters=300,
+            batch=2,
+            resolution=128,
+            focal_range=(0.7, 1.35),
+            lr=3e-3,
+            texture_lr=2e-3,
+        ),
         EditConfig(iters=200, batch=2, resolution=128),
         PersonalizeConfig(iters=400),
         ExportConfig(texture_size=512, marching_cubes_resolution=128),
