@@ -38,7 +38,7 @@ from m3d.cli.io import read_checkpoint  # noqa: E402
 from m3d.formats.checkpoint import checkpoint_to_bytes  # noqa: E402
 from m3d.priors.load import load_prior, prior_ref  # noqa: E402
 from m3d.priors.protocol import add_noise, view_prompts  # noqa: E402
-from m3d.priors.sample import LATENT_CLIP  # noqa: E402
+from m3d.priors.sample import denoise  # noqa: E402
 from m3d.render.cameras import sample_cameras  # noqa: E402
 from m3d.render.raster import edge_topology, interpolate, rasterize  # noqa: E402
 from m3d.render.surface import render_surface  # noqa: E402
@@ -135,19 +135,7 @@ class Targets:
             noise = self._noise(cameras, x.shape)
             x = add_noise(prior.schedule, x.float(), noise, torch.full((len(x),), top)).double()
         times = torch.linspace(top, 0, args.steps + 1).round().long()[:-1].tolist()
-        for i, step in enumerate(times):
-            s = torch.full((len(x),), step)
-            both = prior.predict_noise(
-                torch.cat([x, x]).float(),
-                torch.cat([s, s]),
-                torch.cat([embedding.uncond, embedding.cond]),
-            ).double()
-            uncond, cond = both.chunk(2)
-            eps = uncond + args.guidance * (cond - uncond)
-            x0 = (x - (1 - abar[step]).sqrt() * eps) / abar[step].sqrt()
-            x0 = x0.clamp(-LATENT_CLIP, LATENT_CLIP)
-            after = abar[times[i + 1]] if i + 1 < len(times) else torch.ones((), dtype=x.dtype)
-            x = after.sqrt() * x0 + (1 - after).sqrt() * eps
+        x = denoise(prior, x, embedding, times, args.guidance)
         return prior.decode_latents(x.float()).clamp(0, 1)
 
     def _noise(self, cameras, shape):

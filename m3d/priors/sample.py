@@ -6,7 +6,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
-from m3d.priors.protocol import Prior
+from m3d.priors.protocol import Prior, PromptEmbedding
 
 LATENT_CLIP = 3.0
 
@@ -30,10 +30,28 @@ def sample(
     batch, size, latent = len(prompts), prior.image_size, prior.space == "latent"
     shape = tuple(prior.latent_shape) if latent else (3, size, size)
     embedding = prior.encode_prompts(list(prompts), list(negative or [""] * batch))
-    abar = prior.schedule.alphas_cumprod.double()
-    times = torch.linspace(prior.schedule.steps - 1, 0, steps).round().long()
+    times = torch.linspace(prior.schedule.steps - 1, 0, steps).round().long().tolist()
     x = torch.randn(batch, *shape, generator=generator, dtype=torch.float64)
-    for index, t in enumerate(times.tolist()):
+    x = denoise(prior, x, embedding, times, guidance_scale)
+    if latent:
+        return prior.decode_latents(x.float())
+    return ((x + 1) / 2).clamp(0, 1).float()
+
+
+@torch.no_grad()
+def denoise(
+    prior: Prior,
+    x: Float[Tensor, "B C h w"],
+    embedding: PromptEmbedding,
+    times: Sequence[int],
+    guidance_scale: float,
+) -> Float[Tensor, "B C h w"]:
+    """Deterministic DDIM from `x` (float64, at noise level times[0]) through `times` (falling)
+    to a clean sample, with classifier-free guidance and `sample`'s clipping of x0."""
+    latent = prior.space == "latent"
+    abar = prior.schedule.alphas_cumprod.double()
+    batch = len(x)
+    for index, t in enumerate(times):
         step = torch.full((batch,), t, dtype=torch.long)
         both = prior.predict_noise(
             torch.cat([x, x]).float(),
@@ -50,6 +68,4 @@ def sample(
             else torch.tensor(1.0, dtype=torch.float64)
         )
         x = previous.sqrt() * x0 + (1 - previous).sqrt() * eps
-    if latent:
-        return prior.decode_latents(x.float())
-    return ((x + 1) / 2).clamp(0, 1).float()
+    return x
