@@ -1,7 +1,7 @@
 """Sample grids of the shipped builtin priors for the model card (docs/builtin-priors.md).
 
 One row per prompt (listed in the card, in this order), `--samples` samples per row, DDIM 50
-steps, guidance 3, seed 0.
+steps, each prior's own sampling guidance (pixel 3, latent 5), seed 0.
 
     .venv/bin/python bench/prior_card.py docs/
 """
@@ -43,7 +43,7 @@ def main(folder: str, samples: int = 6) -> None:
         generator = torch.Generator().manual_seed(0)
         rows = []
         for prompt in prompts:
-            images = sample(prior, [prompt] * samples, generator, steps=50, guidance_scale=3.0)
+            images = sample(prior, [prompt] * samples, generator, steps=50)
             rows.append(torch.cat(list(images.permute(0, 2, 3, 1)), 1))
         write_png(Path(folder) / f"builtin-priors-{space}.png", torch.cat(rows, 0))
         print(f"wrote {folder}/builtin-priors-{space}.png", file=sys.stderr)

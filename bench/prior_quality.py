@@ -7,7 +7,10 @@ much the denoiser uses its prompt (`prompt_use`: noise-prediction error with the
 against another one, at t = 300).
 
     .venv/bin/python bench/prior_quality.py [builtin:pixel|builtin:latent|FILE] \
-        [--captions 10] [--samples 2]
+        [--captions 10] [--samples 2] [--guidance-scale G (default: the prior's own)]
+
+For a latent prior it also judges ground-truth renders of the same patterned captions (8 views
+each): the share a perfect prior would reach.
 """
 
 import argparse
@@ -20,12 +23,14 @@ from common import emit  # noqa: E402
 
 from m3d.priors.builtin.data import split  # noqa: E402
 from m3d.priors.builtin.quality import (  # noqa: E402
+    ground_truth_patterns,
     mean_denoising_loss,
     measure,
     measure_patterns,
     prompt_use,
 )
 from m3d.priors.load import load_prior  # noqa: E402
+from m3d.priors.sample import sample_guidance  # noqa: E402
 from m3d.world.captions import all_descriptions  # noqa: E402
 from m3d.world.objects import PRIMITIVES  # noqa: E402
 
@@ -36,10 +41,12 @@ def main() -> None:
     parser.add_argument("--captions", type=int, default=10)
     parser.add_argument("--samples", type=int, default=2)
     parser.add_argument("--steps", type=int, default=50, help="DDIM steps per sample")
-    parser.add_argument("--guidance-scale", type=float, default=3.0)
+    parser.add_argument(
+        "--guidance-scale", type=float, default=None, help="default: the prior's own"
+    )
     args = parser.parse_args()
     prior, _ = load_prior(args.prior, "pixel")
-    g = args.guidance_scale
+    g = sample_guidance(prior) if args.guidance_scale is None else args.guidance_scale
     primitives = [d for d in all_descriptions() if d.object in PRIMITIVES]
     for name in ("heldout", "train"):
         every = [d for d in all_descriptions() if split(d) == name]
@@ -66,6 +73,8 @@ def main() -> None:
                 guidance_scale=g,
                 **result,
             )
+            truth = ground_truth_patterns(chosen, views=8)
+            emit(bench="prior_patterns_ground_truth", split=name, captions=len(chosen), **truth)
 
 
 if __name__ == "__main__":

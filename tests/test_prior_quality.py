@@ -2,8 +2,9 @@
 
 import torch
 
-from m3d.priors.builtin.quality import judge, object_mask
+from m3d.priors.builtin.quality import ground_truth_patterns, judge, judge_pattern, object_mask
 from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+from m3d.world.appearance import COLORS
 from m3d.world.captions import parse
 from m3d.world.render import render
 
@@ -68,3 +69,27 @@ def test_prompt_use_is_zero_for_a_prior_that_ignores_its_prompt_and_high_for_the
     prior.predict_noise = lambda noisy, t, embedding: denoise(noisy, t, embedding * 0)
     blind = prompt_use(prior, chosen)
     assert blind["gain"] == 0.0 and blind["error_right"] == blind["error_wrong"]
+
+
+def test_the_pattern_judge_finds_ground_truth_patterns_and_never_plain_or_two_tone_ones():
+    patterned = [
+        parse(p)
+        for p in (
+            "a red cube with white stripes",
+            "a green cylinder with black checks",
+            "a blue torus with yellow checks",
+            "a white sphere with red stripes",
+        )
+    ]
+    truth = ground_truth_patterns(patterned, views=4)
+    assert truth["samples"] == 16
+    assert truth["pattern_shown"] >= 0.75 and truth["plain_shown"] == 0.0
+    # A two-tone object is not a pattern: a square half red, half white, on a blue background.
+    red, white = torch.tensor(COLORS["red"]), torch.tensor(COLORS["white"])
+    image = torch.zeros(64, 64, 3) + torch.tensor(COLORS["blue"])
+    image[16:48, 16:32], image[16:48, 32:48] = white, red
+    assert not judge_pattern(image, patterned[0]).shown
+    # The same square in red with white bands one pixel in four: stripes.
+    image[16:48, 16:48] = red
+    image[16:48:4, 16:48] = white
+    assert judge_pattern(image, patterned[0]).shown

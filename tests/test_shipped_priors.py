@@ -95,3 +95,17 @@ def test_missing_priors_are_refused_with_exit_code_2(m3d):
         assert f"--prior {value}: no such folder" in result.stderr.decode()
     missing = m3d("prior", "info", "--prior", "nowhere.prior")
     assert missing.returncode == 2 and "nowhere.prior" in missing.stderr.decode()
+
+
+def test_prior_sample_draws_with_each_priors_own_guidance(m3d, tmp_path):
+    for space, own, other in (("pixel", 3, 5), ("latent", 5, 3)):
+        args = ["prior", "sample", "a red cube with white stripes", "--prior", f"builtin:{space}"]
+        args += ["-n", "1", "--steps", "3", "--overwrite", "-o"]
+        drawn = {}
+        for name, extra in (("default", []), ("own", ["--guidance-scale", str(own)])):
+            path = tmp_path / f"{space}-{name}.png"
+            assert m3d(*args, str(path), *extra).returncode == 0
+            drawn[name] = path.read_bytes()
+        path = tmp_path / f"{space}-other.png"
+        assert m3d(*args, str(path), "--guidance-scale", str(other)).returncode == 0
+        assert drawn["default"] == drawn["own"] != path.read_bytes(), space

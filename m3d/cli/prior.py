@@ -82,7 +82,11 @@ def info(prior_path: str) -> None:
     "--steps", type=click.IntRange(2, 1000), default=50, show_default=True, help="DDIM steps."
 )
 @click.option(
-    "--guidance-scale", type=float, default=3.0, show_default=True, help="Classifier-free guidance."
+    "--guidance-scale",
+    type=float,
+    default=None,
+    help="Classifier-free guidance [default: the prior's own: builtin pixel 3, builtin latent 5, "
+    "diffusers 7.5].",
 )
 @output_options
 @verbosity_options

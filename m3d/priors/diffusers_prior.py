@@ -123,6 +123,7 @@ class DiffusersPrior:
         self.space, self.folder, self.device = space, folder, device
         self.dtype = torch.float16 if device.type == "cuda" else torch.float32
         self.guidance_scale = GUIDANCE[space]
+        self.sample_guidance_scale = 7.5  # the diffusers pipelines' own default
 
         def component(name: str, library, weights: bool = True):
             class_name = index[name][1]

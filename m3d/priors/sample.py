@@ -9,6 +9,12 @@ from torch import Tensor
 from m3d.priors.protocol import Prior, PromptEmbedding
 
 LATENT_CLIP = 3.0
+SAMPLE_GUIDANCE = 3.0  # for a prior that states no `sample_guidance_scale` of its own
+
+
+def sample_guidance(prior: Prior) -> float:
+    """The classifier-free guidance `sample` uses unless told: the prior's own, else 3."""
+    return float(getattr(prior, "sample_guidance_scale", SAMPLE_GUIDANCE))
 
 
 @torch.no_grad()
@@ -17,10 +23,11 @@ def sample(
     prompts: Sequence[str],
     generator: torch.Generator,
     steps: int = 50,
-    guidance_scale: float = 3.0,
+    guidance_scale: float | None = None,
     negative: Sequence[str] | None = None,
 ) -> Float[Tensor, "B 3 H W"]:
-    """Images in [0, 1] for each prompt: deterministic DDIM (eta 0), classifier-free guidance.
+    """Images in [0, 1] for each prompt: deterministic DDIM (eta 0), classifier-free guidance
+    (None: the prior's own, `sample_guidance`).
 
     A latent prior is sampled in its latent space (`latent_shape`) and decoded at the end
     (`decode_latents`). Predictions of x0 are clipped on the way: pixels to the image range,
@@ -32,7 +39,8 @@ def sample(
     embedding = prior.encode_prompts(list(prompts), list(negative or [""] * batch))
     times = torch.linspace(prior.schedule.steps - 1, 0, steps).round().long().tolist()
     x = torch.randn(batch, *shape, generator=generator, dtype=torch.float64)
-    x = denoise(prior, x, embedding, times, guidance_scale)
+    scale = sample_guidance(prior) if guidance_scale is None else guidance_scale
+    x = denoise(prior, x, embedding, times, scale)
     if latent:
         return prior.decode_latents(x.float())
     return ((x + 1) / 2).clamp(0, 1).float()

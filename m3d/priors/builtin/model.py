@@ -55,6 +55,8 @@ class BuiltinPixelPrior:
     still at 10, the albedo runs to the corners of the RGB cube (pure red, green, blue) and
     every colour error sits at its saturated value; at 1 colours are right but a torus loses
     its hole or vanishes; 2 keeps both."""
+    sample_guidance_scale = 3.0
+    """The guidance `m3d prior sample` and the quality judge draw samples with (model card)."""
 
     def __init__(self, config: BuiltinConfig = BuiltinConfig()) -> None:
         self.config = config
@@ -136,6 +138,11 @@ class BuiltinLatentPrior(BuiltinPixelPrior):
     true red in 200 steps at 2, 2.9 at 5; 3 seeds of refine at full texture rate: red cubes
     4.7 -> 8.6 at 2, 5.1 at 3.5, 3.9 at 5), higher guidance saturates them (pure red at 100,
     blue spheres begin to at 5)."""
+    sample_guidance_scale = 5.0
+    """Measured on 40 held-out patterned captions x 4 views x 2 samples (docs/builtin-priors.md):
+    the judge finds the prompted pattern in 60% of samples at 3, 75% at 5 (73% of ground-truth
+    renders of the same captions) and 79% at 7.5, where the held-out colour falls from 78% to
+    66%."""
 
     def __init__(self, config: LatentConfig = LatentConfig()) -> None:
         self.config = config

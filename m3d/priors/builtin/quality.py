@@ -10,7 +10,7 @@ ranges.
 """
 
 import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cache
 
 import torch
@@ -138,7 +138,7 @@ def samples_by_view(
     samples: int,
     seed: int = 0,
     steps: int = 50,
-    guidance_scale: float = 3.0,
+    guidance_scale: float | None = None,
 ):
     """(description, view, image (H, W, 3)) for `samples` samples of every caption x view."""
     from m3d.priors.sample import sample
@@ -175,6 +175,32 @@ def measure_patterns(prior, descriptions: list[Description], samples: int, **opt
         for d, _, i in samples_by_view(prior, descriptions, samples, **options)
     ]
     return {"samples": len(shown), "pattern_shown": sum(shown) / len(shown)}
+
+
+def ground_truth_patterns(
+    descriptions: list[Description], views: int, size: int = 128, seed: int = 0
+) -> dict:
+    """The judge on the world itself: shares of ground-truth renders of patterned captions
+    (`views` coarse-stage cameras each, the prior's training shadings in turn) said to show
+    their pattern, and of the same views rendered plain (should be none). The ceiling a
+    prior's `measure_patterns` is read against."""
+    from m3d.priors.builtin.data import PRIOR_SHADINGS
+    from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+
+    generator = torch.Generator().manual_seed(seed)
+    shown, plain_shown = [], []
+    for k, description in enumerate(descriptions):
+        cameras = sample_cameras(views, COARSE_CAMERAS, generator)
+        shading = PRIOR_SHADINGS[k % len(PRIOR_SHADINGS)]
+        plain = replace(description, pattern="plain", pattern_color=None)
+        for scene, out in ((description, shown), (plain, plain_shown)):
+            images = render(scene, cameras, size, generator, shading).images
+            out += [judge_pattern(image, description).shown for image in images]
+    return {
+        "samples": len(shown),
+        "pattern_shown": sum(shown) / len(shown),
+        "plain_shown": sum(plain_shown) / len(plain_shown),
+    }
 
 
 @torch.no_grad()
