@@ -78,7 +78,7 @@ def test_cpu_preset_is_the_same_method_scaled_down():
     assert cpu.coarse.t_range == paper.coarse.t_range and cpu.refine.t_range == paper.refine.t_range
 
 
-def test_cpu_refine_frames_its_views_as_the_shipped_latent_prior_learned():
+def test_cpu_refine_frames_its_views_within_what_the_shipped_latent_prior_learned():
     from m3d.cli.io import read_checkpoint
     from m3d.priors.builtin.recipes import FOCAL_BEFORE_CLOSEUPS
     from m3d.priors.load import shipped_weights
@@ -86,7 +86,9 @@ def test_cpu_refine_frames_its_views_as_the_shipped_latent_prior_learned():
     shipped = read_checkpoint(str(shipped_weights("latent")))
     train = shipped.manifest.lineage[-1].config["train"]
     learned = tuple(train.get("focal_range", FOCAL_BEFORE_CLOSEUPS))
-    assert PRESETS["cpu"].refine.focal_range == learned  # revisit when a close-up prior ships
+    # Close-ups the prior never saw drove plain colours off (docs/performance.md).
+    low, high = PRESETS["cpu"].refine.focal_range
+    assert learned[0] <= low < high <= learned[1], (learned, (low, high))
     assert PRESETS["paper"].refine.focal_range == (1.2, 1.8)  # the paper's close-ups
 
 

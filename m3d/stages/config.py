@@ -204,9 +204,10 @@ PRESETS: dict[str, Presets] = {
         # minutes on the 2-core CPU; 128² is the builtin latent prior's resolution.
         ExtractConfig(grid=48),
         # Framed as the coarse stage frames (focal 0.7 to 1.35), not in the paper's close-ups:
-        # the shipped builtin latent prior learned that framing only, and on close-ups it drove
+        # the builtin latent prior first learned that framing only, and on close-ups it drove
         # plain colours off (a red cube's colour error 8.2 -> 14.4; 8.0 framed so; seed-0
-        # fields of bench/refine.py, docs/performance.md).
+        # fields of bench/refine.py, docs/performance.md). The shipped prior has also learned
+        # close-ups (0.7 to 1.8); refine with it is measured at this framing.
         # The texture at 2e-3, not 1e-2: at 1e-2 the builtin latent prior's pull darkened bright
         # colours (docs/performance.md, "Refine on the builtin world"); the coarse colours are
         # already close, and SDS keeps nudging them.
