@@ -184,18 +184,13 @@ def ground_truth_patterns(
     (`views` coarse-stage cameras each, the prior's training shadings in turn) said to show
     their pattern, and of the same views rendered plain (should be none). The ceiling a
     prior's `measure_patterns` is read against."""
-    from m3d.priors.builtin.data import PRIOR_SHADINGS
-    from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
-
     generator = torch.Generator().manual_seed(seed)
     shown, plain_shown = [], []
-    for k, description in enumerate(descriptions):
-        cameras = sample_cameras(views, COARSE_CAMERAS, generator)
-        shading = PRIOR_SHADINGS[k % len(PRIOR_SHADINGS)]
-        plain = replace(description, pattern="plain", pattern_color=None)
-        for scene, out in ((description, shown), (plain, plain_shown)):
-            images = render(scene, cameras, size, generator, shading).images
-            out += [judge_pattern(image, description).shown for image in images]
+    for k, (result, cameras) in enumerate(_fixed_renders(size, descriptions, views, generator)):
+        plain = replace(descriptions[k], pattern="plain", pattern_color=None)
+        twin = render(plain, cameras, size, generator, result.shadings[0]).images
+        shown += [judge_pattern(image, descriptions[k]).shown for image in result.images]
+        plain_shown += [judge_pattern(image, descriptions[k]).shown for image in twin]
     return {
         "samples": len(shown),
         "pattern_shown": sum(shown) / len(shown),
@@ -211,15 +206,15 @@ def mean_denoising_loss(prior, descriptions: list[Description], views: int = 4, 
 
     generator = torch.Generator().manual_seed(seed)
     losses = []
-    for result, _ in _fixed_renders(prior, descriptions, views, generator):
+    for result, _ in _fixed_renders(prior.image_size, descriptions, views, generator):
         images = result.images.permute(0, 3, 1, 2)
         losses.append(float(denoising_loss(prior, images, list(result.prompts), generator)))
     return sum(losses) / len(losses)
 
 
-def _fixed_renders(prior, descriptions: list[Description], views: int, generator):
-    """Each description from `views` coarse-stage cameras at the prior's size, lit with the
-    prior's training shadings in turn; with its cameras. Lazy: draws interleave with the
+def _fixed_renders(size: int, descriptions: list[Description], views: int, generator):
+    """Each description from `views` coarse-stage cameras at `size`², lit with the priors'
+    training shadings in turn; with its cameras. Lazy: draws interleave with the
     caller's."""
     from m3d.priors.builtin.data import PRIOR_SHADINGS
     from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
@@ -227,7 +222,7 @@ def _fixed_renders(prior, descriptions: list[Description], views: int, generator
     for k, description in enumerate(descriptions):
         cameras = sample_cameras(views, COARSE_CAMERAS, generator)
         shading = PRIOR_SHADINGS[k % len(PRIOR_SHADINGS)]
-        yield render(description, cameras, prior.image_size, generator, shading), cameras
+        yield render(description, cameras, size, generator, shading), cameras
 
 
 def prompt_use(
@@ -241,7 +236,7 @@ def prompt_use(
 
     generator = torch.Generator().manual_seed(seed)
     images, prompts, others = [], [], []
-    renders = _fixed_renders(prior, descriptions, views, generator)
+    renders = _fixed_renders(prior.image_size, descriptions, views, generator)
     for k, (result, cameras) in enumerate(renders):
         other = caption(descriptions[(k + 1) % len(descriptions)])
         images.append(result.images.permute(0, 3, 1, 2))
