@@ -20,3 +20,10 @@ class InputError(M3dError):
 
 class CheckpointError(InputError):
     """A file or stream that is not a valid checkpoint for the request; exit code 2."""
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that `finally` blocks and atomic writes clean up.
+
+    Like KeyboardInterrupt it is not an Exception: a run's loop saves its state on either one
+    and lets it through."""

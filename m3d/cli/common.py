@@ -13,7 +13,7 @@ from typing import Any, NoReturn
 
 import click
 
-from m3d.errors import InputError, M3dError
+from m3d.errors import InputError, M3dError, Terminated
 
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 log = logging.getLogger("m3d")
@@ -27,10 +27,6 @@ class Settings:
     device: str = "auto"
     command: str = ""
     kept: str = ""  # what an interrupted command saved before it stopped
-
-
-class Terminated(BaseException):
-    """SIGTERM, raised in the main thread so that `finally` blocks and atomic writes clean up."""
 
 
 def _settings() -> Settings:

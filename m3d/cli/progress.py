@@ -1,6 +1,6 @@
 """The progress callback that commands hand to stages.
 
-On a terminal: a bar with iteration, loss, it/s and ETA (tqdm). Elsewhere (CI logs, files, pipes):
+On a terminal: a bar with iteration, the stage's named scalars, it/s and ETA (tqdm). Elsewhere (CI logs, files, pipes):
 one plain line at the first iteration, then every `interval` seconds, and at the last.
 """
 
@@ -51,12 +51,10 @@ class ProgressReporter:
             self.stream.flush()
 
     def line(self, event: ProgressEvent, now: float) -> str:
-        """'coarse: iteration 120/5000 (2%), loss 0.1234, 3.20 it/s, ETA 0:25:24'."""
+        """'coarse: iteration 120/5000 (2%), sds_grad2 0.1234, 3.20 it/s, ETA 0:25:24'."""
         rate = self._rate(event, now)
         percent = 100 * event.step // max(event.total, 1)
         parts = [f"{self.label}: iteration {event.step}/{event.total} ({percent}%)"]
-        if event.loss is not None:
-            parts.append(f"loss {event.loss:.4g}")
         parts += [f"{name} {value:.4g}" for name, value in event.metrics.items()]
         if rate is not None:
             eta = (event.total - event.step) / rate if rate > 0 else float("inf")
@@ -86,8 +84,7 @@ class ProgressReporter:
                 dynamic_ncols=True,
                 leave=True,
             )
-        postfix = {"loss": f"{event.loss:.4g}"} if event.loss is not None else {}
-        postfix.update({k: f"{v:.4g}" for k, v in event.metrics.items()})
+        postfix = {k: f"{v:.4g}" for k, v in event.metrics.items()}
         self._bar.set_postfix(postfix, refresh=False)
         self._bar.update(event.step - self._bar.n)
 

@@ -24,7 +24,8 @@ from m3d.priors.sds import SDSConfig, sds
 from m3d.render.cameras import sample_cameras
 from m3d.render.volume import render_volume
 from m3d.stages.config import CoarseConfig, config_from_dict, config_to_dict
-from m3d.stages.progress import Progress, iterate
+from m3d.stages.loop import iterate
+from m3d.stages.progress import Progress
 
 
 @dataclass
@@ -145,12 +146,12 @@ def optimize(
     """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations."""
     cfg, guidance = run.cfg, sds_config(run.cfg)
 
-    def step(k: int, generator) -> tuple[float, dict]:
+    def step(k: int, generator) -> dict[str, float]:
         if k % cfg.occupancy_update_every == 0 and k > 0:
             run.occupancy.update(_density(run.geometry), generator)
         return _step(run, prior, guidance, generator)
 
-    return iterate(run, cfg.iters, step, progress, stop, on_save, save_every)
+    return iterate(run, cfg.iters, step, progress, stop=stop, on_save=on_save, save_every=save_every)
 
 
 def _density(geometry):
@@ -158,7 +159,7 @@ def _density(geometry):
     return lambda points: geometry.density(points.to(device))
 
 
-def _step(run: CoarseRun, prior, guidance: SDSConfig, generator) -> tuple[float, dict]:
+def _step(run: CoarseRun, prior, guidance: SDSConfig, generator) -> dict[str, float]:
     cfg = run.cfg
     cameras = sample_cameras(cfg.batch, cfg, generator)
     if run.iteration < cfg.albedo_warmup * cfg.iters:
@@ -188,7 +189,8 @@ def _step(run: CoarseRun, prior, guidance: SDSConfig, generator) -> tuple[float,
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     run.optimizer.step()
-    return float(scored.gradient.square().mean()), {
+    return {
+        "sds_grad2": float(scored.gradient.square().mean()),
         "opacity": float(opacity.detach()),
         "samples": float(out.samples),
     }

@@ -28,7 +28,8 @@ from m3d.render.raster import edge_topology
 from m3d.render.surface import render_surface
 from m3d.stages.config import RefineConfig, config_from_dict, config_to_dict
 from m3d.stages.mesh_state import MeshModel, load_mesh_model, mesh_tensors, parameters
-from m3d.stages.progress import Progress, iterate
+from m3d.stages.loop import iterate
+from m3d.stages.progress import Progress
 
 
 @dataclass
@@ -136,10 +137,10 @@ def optimize(
     """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations."""
     guidance = sds_config(run.cfg)
     step = lambda k, generator: _step(run, prior, guidance, generator)  # noqa: E731
-    return iterate(run, run.cfg.iters, step, progress, stop, on_save, save_every)
+    return iterate(run, run.cfg.iters, step, progress, stop=stop, on_save=on_save, save_every=save_every)
 
 
-def _step(run: RefineRun, prior, guidance: SDSConfig, generator) -> tuple[float, dict]:
+def _step(run: RefineRun, prior, guidance: SDSConfig, generator) -> dict[str, float]:
     cfg, model = run.cfg, run.model
     surface = model.dmtet.surface()
     if len(surface.faces) == 0:
@@ -172,7 +173,8 @@ def _step(run: RefineRun, prior, guidance: SDSConfig, generator) -> tuple[float,
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     run.optimizer.step()
-    return float(scored.gradient.square().mean()), {
+    return {
+        "sds_grad2": float(scored.gradient.square().mean()),
         "normal_consistency": float(smoothness.detach()),
         "faces": float(len(surface.faces)),
     }

@@ -98,7 +98,7 @@ def train(recipe, optimizer, start: int, stop: int, total: int, progress) -> int
                 for name, average in ema.items():
                     average.lerp_(params[name].detach(), 1 - recipe.cfg.ema)
         recipe.done = step + 1
-        progress(ProgressEvent(step=step + 1, total=total, loss=loss.item(), metrics=metrics))
+        progress(ProgressEvent(step=step + 1, total=total, metrics={"loss": loss.item(), **metrics}))
     return stop
 
 
