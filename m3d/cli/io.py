@@ -6,13 +6,13 @@ its first second, not after an hour; the bytes are written at the end, atomicall
 
 import os
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import click
 
 from m3d.errors import InputError
+from m3d.formats.atomic import atomic_write
 
 STDIO = (None, "-")
 
@@ -50,27 +50,23 @@ def file_output_options(what: str, overwrite: str = "Replace OUTPUT if it exists
 
 def read_input(path: str | None) -> tuple[bytes, str]:
     """The bytes of `path`, or of stdin; and the name to use for it in messages."""
+    from m3d.formats.checkpoint import read_file
+
     if path in STDIO:
         if sys.stdin is None or sys.stdin.isatty():
             raise InputError(
                 'no input: give a checkpoint path, or pipe one in (m3d coarse "..." | m3d info)'
             )
         return sys.stdin.buffer.read(), "<stdin>"
-    file = Path(path)
-    try:
-        return file.read_bytes(), path
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a directory, expected a checkpoint file") from None
-    except PermissionError:
-        raise InputError(f"{path}: permission denied") from None
+    return read_file(path), path
 
 
 def read_checkpoint(path: str | None, kinds: tuple[str, ...] | None = None, needed_by: str = ""):
     """Read and validate a checkpoint from `path` or stdin (see formats.checkpoint)."""
-    from m3d.formats.checkpoint import checkpoint_from_bytes
+    from m3d.formats.checkpoint import checkpoint_from_bytes, read_checkpoint_file
 
+    if path not in STDIO:
+        return read_checkpoint_file(path, kinds=kinds, needed_by=needed_by)
     data, source = read_input(path)
     return checkpoint_from_bytes(data, source, kinds=kinds, needed_by=needed_by)
 
@@ -117,45 +113,3 @@ class Output:
             sys.stdout.buffer.flush()
         else:
             atomic_write(self.path, payload, overwrite=self.overwrite)
-
-
-def atomic_write(path: Path, data: bytes, *, overwrite: bool) -> None:
-    """Write `data` to `path` so that readers see the old file, or the whole new one, never a part.
-
-    The temporary file lives beside `path` (same filesystem, so the rename is atomic) and is removed
-    on any failure, Ctrl-C or SIGTERM included.
-    """
-    fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
-    try:
-        with os.fdopen(fd, "wb") as file:
-            file.write(data)
-            file.flush()
-            os.fsync(file.fileno())
-        os.chmod(temporary, 0o666 & ~_umask())
-        if overwrite:
-            os.replace(temporary, path)
-        else:
-            _link_new(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
-
-
-def _link_new(temporary: str, path: Path) -> None:
-    """Rename without replacing: a file that appeared since `prepare` is not clobbered."""
-    try:
-        os.link(temporary, path)
-    except FileExistsError:
-        raise InputError(f"{path}: already exists; pass --overwrite to replace it") from None
-    except OSError:  # no hard links on this filesystem: check, then rename
-        if path.exists():
-            raise InputError(f"{path}: already exists; pass --overwrite to replace it") from None
-        os.replace(temporary, path)
-        return
-    os.unlink(temporary)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask

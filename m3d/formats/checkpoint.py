@@ -8,9 +8,10 @@ bytes decoded, by the safetensors library, which executes no code.
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING
 
-from m3d.errors import CheckpointError, M3dError
+from m3d.errors import CheckpointError, InputError, M3dError
 from m3d.formats.container import parse_container
 from m3d.formats.manifest import METADATA_KEY, Manifest, manifest_from_json, manifest_to_json
 from m3d.formats.schema import check_tensors
@@ -79,6 +80,25 @@ def checkpoint_from_bytes(
         )
     check_tensors(manifest.kind, entries, source)
     return Checkpoint(manifest=manifest, tensors=load(data))
+
+
+def read_checkpoint_file(
+    path: str | Path, kinds: tuple[str, ...] | None = None, needed_by: str = ""
+) -> Checkpoint:
+    """Read and validate the checkpoint file at `path` (see `checkpoint_from_bytes`)."""
+    return checkpoint_from_bytes(read_file(path), str(path), kinds=kinds, needed_by=needed_by)
+
+
+def read_file(path: str | Path) -> bytes:
+    """The bytes of the file at `path`; a missing, directory or unreadable path is an InputError."""
+    try:
+        return Path(path).read_bytes()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a directory, expected a checkpoint file") from None
+    except PermissionError:
+        raise InputError(f"{path}: permission denied") from None
 
 
 def dtype_name(tensor: "torch.Tensor") -> str:

@@ -70,7 +70,7 @@ def prior_ref(value: str | None, space: str):
 
 def load_prior(value: str | None, space: str, device: str = "cpu"):
     """The prior `--prior value` names, on `device`; errors are InputError/CheckpointError."""
-    from m3d.cli.io import read_checkpoint
+    from m3d.formats.checkpoint import read_checkpoint_file
     from m3d.priors.builtin.model import load_builtin_prior
 
     spec = parse_prior(value, space)
@@ -92,6 +92,6 @@ def load_prior(value: str | None, space: str, device: str = "cpu"):
         source = spec.describe()
     else:
         path, source = spec.target, spec.target
-    checkpoint = read_checkpoint(str(path), ("prior",), needed_by="--prior")
+    checkpoint = read_checkpoint_file(path, ("prior",), needed_by="--prior")
     prior = load_builtin_prior(checkpoint, source)
     return prior.to(device), checkpoint

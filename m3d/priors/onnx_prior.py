@@ -84,7 +84,7 @@ class OnnxDenoiser(nn.Module):
 
 def load_onnx_prior(folder: str, device: str = "cpu"):
     """The prior of an ONNX prior folder, its denoiser an `OnnxDenoiser`; and its prior file."""
-    from m3d.cli.io import read_checkpoint
+    from m3d.formats.checkpoint import read_checkpoint_file as read_checkpoint
     from m3d.priors.builtin.model import load_builtin_prior
 
     root = Path(folder)
