@@ -2,7 +2,7 @@
 
 For each prompt (the five primitives in five colours) and seed: `m3d coarse PROMPT --seed S`
 with the `cpu` preset and the builtin pixel prior, timed as a whole process, then `m3d eval` of
-the field against the prompt's ground truth. Issue 6's goals: mean IoU >= 0.6, colour error
+the field against the prompt's ground truth. The goals: mean IoU >= 0.6, colour error
 below 8.1 (half the CIEDE2000 distance of the closest two colour words, blue and purple), and
 at most 5 minutes per run on the 2-core CPU.
 

@@ -1,6 +1,6 @@
 """Export speed: a 50k-face textured mesh (1024² texture) from a dmtet and from a field checkpoint.
 
-Issue 8's target: exporting a 50k-face mesh with a 1024² texture takes at most 30 s on the
+The target: exporting a 50k-face mesh with a 1024² texture takes at most 30 s on the
 2-core CPU. The sources are built here, so the benchmark runs on a fresh clone: a coarse field
 whose density is a sphere of radius ~0.5 made bumpy by a random density head and whose colour
 varies (random hash-grid features), and its dmtet (extracted at `--grid`, about 60k faces at 64).

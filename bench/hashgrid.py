@@ -1,11 +1,14 @@
 """Hash-encoding forward+backward throughput: m3d's kernel and fallback against the naive gather.
 
-Baseline (issue 6): the naive PyTorch implementation (`reference_encode`: per-level gathers
+Baseline: the naive PyTorch implementation (`reference_encode`: per-level gathers
 under autograd) at the same settings, same points, same run. Points: uniform in the cube (the
 worst case for caches) and samples along the rays of coarse-stage cameras (what rendering
 queries). Each timing: encode, backward of a random upstream gradient, gradient freed.
 
-    .venv/bin/python bench/hashgrid.py [--points 131072] [--repeats 5]
+    .venv/bin/python bench/hashgrid.py [--points 131072] [--repeats 5] [--device cpu|cuda]
+
+On CUDA there is no C kernel: `encode` runs the vectorized PyTorch implementation (the
+`torch_fallback_s` column), timed with the device synchronized around each step.
 """
 
 import argparse
@@ -50,22 +53,30 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--points", type=int, default=2**17)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--device", choices=["cpu", "cuda"], default="cpu")
     args = parser.parse_args()
+    if args.device == "cuda" and not torch.cuda.is_available():
+        sys.exit("hashgrid.py: --device cuda: no CUDA device is available to torch here")
+    device = torch.device(args.device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else lambda: None
     generator = torch.Generator().manual_seed(0)
     clouds = {
-        "uniform": torch.rand(args.points, 3, generator=generator),
-        "rays": ray_points(args.points, generator),
+        "uniform": torch.rand(args.points, 3, generator=generator).to(device),
+        "rays": ray_points(args.points, generator).to(device),
     }
-    kernel = library() is not None
+    kernel = device.type == "cpu" and library() is not None
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     for setting, config in SETTINGS.items():
-        encoding = HashEncoding(config)
+        encoding = HashEncoding(config).to(device)
         for cloud, points in clouds.items():
             upstream = torch.randn(len(points), config.output_dim, generator=generator)
+            upstream = upstream.to(device)
 
             def timed(fn, encoding=encoding, points=points, upstream=upstream):
                 def step():
                     encoding.table.grad = None
                     (fn(points, encoding.table, encoding.scales) * upstream).sum().backward()
+                    sync()
 
                 return median_seconds(step, repeats=args.repeats)
 
@@ -83,6 +94,7 @@ def main() -> None:
                 fallback_speedup=naive / fallback,
                 kernel_speedup=naive / fused if fused else None,
                 threads=torch.get_num_threads(),
+                device=name,
             )
 
 

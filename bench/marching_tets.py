@@ -1,7 +1,7 @@
 """Marching tetrahedra forward+backward: m3d's implementation against threestudio's, side by side.
 
-Issue 7's baseline is threestudio's pure-PyTorch `MarchingTetrahedraHelper._forward`, read at
-run time from a local clone (`fetch` it; nothing of it is copied into m3d) and fed the same grid
+The baseline is threestudio's pure-PyTorch `MarchingTetrahedraHelper._forward`, read at
+run time from a local git clone (nothing of it is copied into m3d) and fed the same grid
 (m3d's Kuhn grid, written to the .npz file its constructor loads), the same vertex positions and
 the same SDF (negated: threestudio counts a positive SDF as inside). m3d runs as
 `DMTet.surface` does: cells that the surface cannot cross are culled by pooling the vertex
@@ -9,12 +9,15 @@ signs first (`crossing_tets`). Each timing: extract the
 surface, then backpropagate a random upstream gradient on the vertex positions to the SDF and
 the deformed grid. SDFs: an analytic sphere and a noisy blob (many more crossings).
 
-    .venv/bin/python bench/marching_tets.py [--threestudio CLONE] [--grids 48 128] [--repeats 5]
+    git clone https://github.com/threestudio-project/threestudio CLONE
+    .venv/bin/python bench/marching_tets.py --threestudio CLONE [--grids 48 128] [--repeats 5]
 
-CLONE defaults to where the `fetch` tool puts threestudio-project/threestudio.
+CLONE may also come from the environment variable THREESTUDIO_CLONE. Without either, only m3d
+is timed and a `skipped` line (and a message on stderr) says that the baseline is missing.
 """
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -31,7 +34,10 @@ from common import emit, median_seconds  # noqa: E402
 from m3d.geometry.marching_tets import marching_tets  # noqa: E402
 from m3d.geometry.tetgrid import crossing_tets, tet_grid  # noqa: E402
 
-DEFAULT_CLONE = "/work/.mirror/threestudio-project+threestudio/repo"
+NO_CLONE = (
+    "no threestudio clone: pass --threestudio CLONE or set THREESTUDIO_CLONE "
+    "(git clone https://github.com/threestudio-project/threestudio CLONE); timing m3d alone"
+)
 
 
 def threestudio_helper(clone: str, grid, folder: Path):
@@ -76,20 +82,29 @@ def sdfs(grid, generator):
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--threestudio", default=DEFAULT_CLONE)
+    parser.add_argument(
+        "--threestudio",
+        metavar="CLONE",
+        default=os.environ.get("THREESTUDIO_CLONE"),
+        help="a git clone of threestudio (default: $THREESTUDIO_CLONE)",
+    )
     parser.add_argument("--grids", type=int, nargs="+", default=[48, 128])
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
+    if args.threestudio is None:
+        print(f"marching_tets.py: {NO_CLONE}", file=sys.stderr)
+    elif not Path(args.threestudio).exists():
+        parser.error(f"--threestudio {args.threestudio}: no such folder")
+    have_clone = args.threestudio is not None
     generator = torch.Generator().manual_seed(0)
     with tempfile.TemporaryDirectory() as folder:
         for resolution in args.grids:
             grid = tet_grid(resolution)
-            have_clone = Path(args.threestudio).exists()
             theirs = (
                 threestudio_helper(args.threestudio, grid, Path(folder)) if have_clone else None
             )
             if not have_clone:
-                emit(bench="marching_tets", skipped=f"no threestudio clone at {args.threestudio}")
+                emit(bench="marching_tets", skipped="no threestudio clone (--threestudio CLONE)")
             for name, sdf in sdfs(grid, generator):
                 offsets = torch.randn(grid.vertices.shape, generator=generator) * 0.1
                 results = {}

@@ -1,6 +1,6 @@
 """One SDS step with the denoiser in ONNX Runtime against torch, side by side in one run.
 
-Issue 9's target: on this CPU the SDS step (the guided pair of one view, backward to the image
+The target: on this CPU the SDS step (the guided pair of one view, backward to the image
 included) with `--prior onnx:DIR` at least 1.5 times faster than with the torch denoiser. Both
 run the same builtin prior (pixel: 32² image; latent: 128² image through the differentiable
 VAE encoder), exported by the real `m3d prior export-onnx`, on `--threads` threads. Medians of

@@ -1,6 +1,6 @@
 """One SDS step of candidate builtin pixel priors, and of the latent prior, on this CPU.
 
-Goal for the pixel prior (issue 5): at most ~60 ms. The latent prior's step (refine, 128²)
+Goal for the pixel prior: at most ~60 ms. The latent prior's step (refine, 128²)
 also differentiates the VAE's encoder; its baseline is likewise the denoiser's forward pass.
 
 An SDS step here is what the coarse stage pays per view: encode the prompt pair, run the

@@ -4,8 +4,8 @@ For each prompt and seed: a coarse field (`m3d coarse PROMPT --seed S`, or the o
 the `--keep` folder under bench/coarse.py's name), then `m3d refine` of it with the `cpu` preset
 and the builtin latent prior, timed as a whole process; both are scored by `m3d eval`. Prompts:
 patterned primitives (whose pattern score refine should raise, without losing more than 0.05
-IoU) and plain ones (whose IoU and colour error should not get worse), issue 7's goals; and at
-most 5 minutes per refine run on the 2-core CPU.
+IoU) and plain ones (whose IoU and colour error should not get worse); and at most 5
+minutes per refine run on the 2-core CPU.
 
     .venv/bin/python bench/refine.py [--seeds 3] [--keep DIR] [--only PROMPT] [-- REFINE ARGS]
 """

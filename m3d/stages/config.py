@@ -183,7 +183,7 @@ PRESETS: dict[str, Presets] = {
         ExportConfig(),
     ),
     "cpu": Presets(
-        # cpu: provisional until the coarse stage is measured (issue 6).
+        # cpu: measured by bench/coarse.py (docs/performance.md: mean IoU 0.65 in about 3 minutes).
         CoarseConfig(
             iters=400,
             batch=4,
