@@ -1,4 +1,5 @@
-"""Small valid checkpoints of every kind, shared by the tests and the test helper script."""
+"""Small valid checkpoints of every kind, DMTet grids and tiny priors, shared by the tests and the
+test helper script."""
 
 import torch
 
@@ -75,3 +76,64 @@ def sphere_field_checkpoint(seed: int = 0, rgb_logits=(2.0, -2.0, -2.0)) -> Chec
         run.geometry.density_albedo.out.weight.zero_()
         run.geometry.density_albedo.out.bias.copy_(torch.tensor([0.0, *rgb_logits]))
     return run.checkpoint(with_optimizer=False)
+
+
+def sphere_dmtet(resolution: int = 16, radius: float = 0.5):
+    """A DMTet grid on [-0.8, 0.8]^3 whose SDF is that of a sphere of `radius`."""
+    from m3d.geometry.dmtet import DMTet
+
+    dmtet = DMTet(resolution, torch.full((3,), -0.8), torch.full((3,), 0.8))
+    with torch.no_grad():
+        dmtet.sdf.copy_(dmtet.rest_positions.norm(dim=-1) - radius)
+    return dmtet
+
+
+def sphere_dmtet_checkpoint(grid: int = 12) -> Checkpoint:
+    """The dmtet checkpoint that `extract` makes of `sphere_field_checkpoint()` at level 2."""
+    from m3d.stages import extract
+    from m3d.stages.config import ExtractConfig
+
+    return extract.run(
+        sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=grid, threshold="2")
+    )
+
+
+def tiny_pixel_prior():
+    """A small random builtin pixel prior (16x16 images), frozen, whose SDS gradients are not
+    zero."""
+    from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
+
+    torch.manual_seed(0)
+    prior = BuiltinPixelPrior(
+        BuiltinConfig(image_size=16, widths=(16, 32, 64), text_width=32, text_layers=1, heads=2)
+    )
+    with torch.no_grad():  # a denoiser with an opinion, so that SDS gradients are not zero
+        prior.denoiser.out[-1].weight.normal_(0, 0.05)
+    for module in prior.modules().values():
+        module.eval().requires_grad_(False)
+    return prior
+
+
+def tiny_latent_prior():
+    """A small random builtin latent prior (32x32 images, 8x8 latents), frozen, whose SDS
+    gradients are not zero."""
+    from m3d.priors.builtin.model import BuiltinLatentPrior, LatentConfig
+
+    torch.manual_seed(0)
+    prior = BuiltinLatentPrior(
+        LatentConfig(
+            image_size=32,
+            widths=(16, 32, 64),
+            text_width=32,
+            text_layers=1,
+            heads=2,
+            vae_width=16,
+            vae_blocks=1,
+            latent_channels=4,
+        )  # fmt: skip
+    )
+    with torch.no_grad():  # a denoiser with an opinion, so that SDS gradients are not zero
+        prior.denoiser.out[-1].weight.normal_(0, 0.05)
+    for module in prior.modules().values():
+        module.eval().requires_grad_(False)
+    return prior

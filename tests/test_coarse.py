@@ -6,32 +6,20 @@ from dataclasses import replace
 
 import pytest
 import torch
+from builders import tiny_pixel_prior
+from helpers import M3D
 
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.formats.manifest import PriorRef
-from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
 from m3d.stages.coarse import optimize, resume_run, start_run
 from m3d.stages.config import PRESETS
 
-TINY_PRIOR = BuiltinConfig(
-    image_size=16, widths=(16, 32, 64), text_width=32, text_layers=1, heads=2
-)
 CFG = replace(PRESETS["cpu"].coarse, iters=4, batch=1, resolution=16, samples_per_ray=64,
               occupancy_resolution=16, occupancy_update_every=2, albedo_warmup=0.25)  # fmt: skip
 
 
-def _prior():
-    torch.manual_seed(0)
-    prior = BuiltinPixelPrior(TINY_PRIOR)
-    with torch.no_grad():  # a denoiser with an opinion, so that SDS gradients are not zero
-        prior.denoiser.out[-1].weight.normal_(0, 0.05)
-    for module in prior.modules().values():
-        module.eval().requires_grad_(False)
-    return prior
-
-
 def test_coarse_iterations_change_the_field_and_record_their_run():
-    prior = _prior()
+    prior = tiny_pixel_prior()
     run = start_run("a red cube", CFG, seed=1, prior_ref=PriorRef("test"))
     before = run.geometry.encoding.table.detach().clone()
     events = []
@@ -45,7 +33,7 @@ def test_coarse_iterations_change_the_field_and_record_their_run():
 
 
 def test_a_resumed_run_equals_an_uninterrupted_one():
-    prior = _prior()
+    prior = tiny_pixel_prior()
     straight = start_run("a red cube", CFG, seed=2, prior_ref=PriorRef("test"))
     optimize(straight, prior, lambda e: None)
     first = start_run("a red cube", CFG, seed=2, prior_ref=PriorRef("test"))
@@ -63,7 +51,7 @@ def tiny_prior_file(tmp_path_factory):
     from m3d.priors.builtin.recipes import PixelRecipe, TrainConfig
     from m3d.priors.builtin.train import named_parameters, to_checkpoint
 
-    recipe = PixelRecipe(_prior(), TrainConfig(steps=1))
+    recipe = PixelRecipe(tiny_pixel_prior(), TrainConfig(steps=1))
     optimizer = torch.optim.Adam(named_parameters(recipe).values())
     path = tmp_path_factory.mktemp("prior") / "tiny.prior"
     path.write_bytes(checkpoint_to_bytes(to_checkpoint(recipe, optimizer, 1, seconds=0.1)))
@@ -95,8 +83,6 @@ def test_coarse_command_writes_a_field_that_info_and_eval_read(tmp_path, m3d, ti
 
 
 def test_coarse_pipes_into_info(tmp_path, tiny_prior_file):
-    from conftest import M3D
-
     coarse = subprocess.Popen([str(M3D), "coarse", "a blue torus", "--prior", tiny_prior_file,
                                *FAST, "-q"], stdout=subprocess.PIPE)  # fmt: skip
     info = subprocess.run([str(M3D), "info"], stdin=coarse.stdout, capture_output=True, timeout=120)

@@ -251,6 +251,28 @@ def test_eval_command_reads_textured_gltf(tmp_path, m3d):
     assert red["iou"] == 1.0 and red["color_error"] < 1.0 and blue["color_error"] > 30
 
 
+def test_eval_scores_a_dmtet_checkpoint_of_a_known_sphere(tmp_path, m3d):
+    import torch.nn.functional as F
+    from builders import sphere_field_checkpoint
+
+    from m3d.formats.checkpoint import checkpoint_to_bytes
+    from m3d.stages.config import ExtractConfig
+    from m3d.stages import extract
+
+    level = float(F.softplus(torch.tensor(-2.0)))  # the field's density there: radius 0.6
+    dmtet = extract.run(sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=32, threshold=str(level))
+    )
+    path = tmp_path / "sphere.dmtet.m3d"
+    path.write_bytes(checkpoint_to_bytes(dmtet))
+    result = m3d("eval", str(path), "--prompt", "a red sphere", "--resolution", "48")
+    assert result.returncode == 0, result.stderr.decode()
+    scores = json.loads(result.stdout)
+    assert scores["iou"] > 0.9, "the world's sphere has radius 0.6 too"
+    assert scores["color_error"] < 5, "sigmoid(2, -2, -2) is close to the world's red"
+    other = m3d("eval", str(path), "--prompt", "a blue cube", "--resolution", "48")
+    assert json.loads(other.stdout)["iou"] < 0.8 and json.loads(other.stdout)["color_error"] > 30
+
+
 def test_hidden_samples_of_closed_parts_match_the_full_winding_number():
     """Two overlapping closed spheres, one with its vertices split along a seam as glTF files
     have them: summing only the other parts' winding gives the full winding number's verdict."""

@@ -1,0 +1,86 @@
+"""How the tests run m3d: in-process, or as a real process.
+
+`invoke` runs a command line in this process, through the same `m3d.cli.common.run` that the
+console script calls, and returns what a user sees: the exit code, stdout and stderr as bytes.
+Tests of pipes, signals, terminals and stdin run the real console script through `run([M3D, ...])`.
+"""
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import click
+from click.testing import CliRunner
+
+TESTS = Path(__file__).parent
+M3D = Path(sys.executable).parent / "m3d"  # the installed console script
+TOOL = TESTS / "ckpt_tool.py"
+
+
+def run(args: list[str], *, input: bytes | None = None, **kwargs) -> subprocess.CompletedProcess:
+    """Run a command to completion, capturing bytes; stdin is empty unless `input` is given."""
+    env = {**os.environ, "COLUMNS": "100"}
+    return subprocess.run(
+        args,
+        input=input if input is not None else b"",
+        capture_output=True,
+        timeout=120,
+        env=env,
+        **kwargs,
+    )
+
+
+@dataclass(frozen=True)
+class Result:
+    """What one command line left for its user; named as `subprocess.CompletedProcess` does."""
+
+    returncode: int
+    stdout: bytes
+    stderr: bytes
+
+
+def invoke(
+    args: list[str],
+    input: bytes | None = None,
+    *,
+    cwd: str | os.PathLike | None = None,
+    group: click.Command | None = None,
+) -> Result:
+    """Run `m3d ARGS` (or another `group` built on m3d's CLI machinery) in this process.
+
+    stdin holds `input` (empty by default) and is not a terminal, as neither are stdout and
+    stderr; the working folder, the environment, the SIGTERM handler and the m3d logger are
+    restored afterwards, so one command leaves nothing behind for the next.
+    """
+    from m3d.cli.common import run as run_cli
+
+    if group is None:
+        from m3d.cli.main import cli as group
+    logger = logging.getLogger("m3d")
+    saved = (logger.handlers[:], logger.level, logger.propagate)
+    sigterm, environ, folder = signal.getsignal(signal.SIGTERM), dict(os.environ), os.getcwd()
+    logger.handlers.clear()  # the command logs to the stderr it is given, not a stale one
+    code = 0
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        runner = CliRunner()
+        with runner.isolation(input=input or b"", env={"COLUMNS": "100"}) as (out, err, _):
+            try:
+                run_cli(group, list(args))
+            except SystemExit as exit_:
+                code = exit_.code  # run() always exits with an int
+            sys.stdout.flush()
+            sys.stderr.flush()
+            stdout, stderr = out.getvalue(), err.getvalue()
+    finally:
+        os.chdir(folder)
+        os.environ.clear()
+        os.environ.update(environ)
+        signal.signal(signal.SIGTERM, sigterm)
+        logger.handlers[:], logger.level, logger.propagate = saved
+    return Result(code, stdout, stderr)
