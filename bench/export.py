@@ -110,10 +110,10 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
     from m3d.stages.config import ExtractConfig
-    from m3d.stages.extract import extract
+    from m3d.stages import extract
 
     field = bumpy_field()
-    dmtet = extract(field, "field", ExtractConfig(grid=args.grid))
+    dmtet = extract.run(field, source="field", cfg=ExtractConfig(grid=args.grid))
     with tempfile.TemporaryDirectory() as folder:
         for name, checkpoint in (("dmtet", dmtet), ("field", field)):
             path = Path(folder) / f"{name}.m3d"

@@ -33,7 +33,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import emit  # noqa: E402
 
 from m3d.cli.eval import _checkpoint_surface  # noqa: E402
-from m3d.cli.extract import extract_config  # noqa: E402
 from m3d.cli.io import read_checkpoint  # noqa: E402
 from m3d.formats.checkpoint import checkpoint_to_bytes  # noqa: E402
 from m3d.priors.load import load_prior, prior_ref  # noqa: E402
@@ -44,7 +43,7 @@ from m3d.render.raster import edge_topology, interpolate, rasterize  # noqa: E40
 from m3d.render.surface import render_surface  # noqa: E402
 from m3d.stages import refine as stage  # noqa: E402
 from m3d.stages.config import PRESETS  # noqa: E402
-from m3d.stages.extract import extract  # noqa: E402
+from m3d.stages import extract  # noqa: E402
 from m3d.world import evaluate as world_eval  # noqa: E402
 from m3d.world.appearance import COLORS, PERIOD  # noqa: E402
 from m3d.world.captions import parse  # noqa: E402
@@ -72,7 +71,7 @@ def main() -> None:
     began = time.perf_counter()
     torch.manual_seed(0)
     field = read_checkpoint(args.field)
-    dmtet = extract(field, args.field, extract_config("cpu", None, None, "cpu"))
+    dmtet = extract.run(field, source=args.field, cfg=PRESETS["cpu"].extract)
     prior = load_prior(args.prior, "latent")[0]
     cfg = replace(PRESETS["cpu"].refine, focal_range=tuple(args.focal))
     run = stage.start_run(dmtet, args.field, cfg, 0, prior_ref(args.prior, "latent"), "cpu",

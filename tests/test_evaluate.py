@@ -7,10 +7,11 @@ import pytest
 import torch
 import trimesh
 
+from m3d.geometry.mesh import Mesh
 from m3d.world.appearance import COLORS, pattern_mask
 from m3d.world.captions import parse
 from m3d.world.color import ciede2000, delta_e, srgb_to_lab
-from m3d.world.evaluate import SurfaceMesh, evaluate
+from m3d.world.evaluate import evaluate
 from m3d.world.objects import object_mesh
 from m3d.world.voxels import occupancy
 
@@ -56,7 +57,7 @@ def test_voxelization_matches_volume_and_counts_overlaps_once():
     assert not inside_out.any()
 
 
-def painted(prompt: str, color: str | None = None, subdivide: int = 0) -> SurfaceMesh:
+def painted(prompt: str, color: str | None = None, subdivide: int = 0) -> Mesh:
     """The ground-truth mesh of a caption with per-vertex colours (optionally recoloured)."""
     description = parse(prompt)
     mesh = object_mesh(description.object)
@@ -73,7 +74,7 @@ def painted(prompt: str, color: str | None = None, subdivide: int = 0) -> Surfac
             c[shown] = COLORS[description.pattern_color]
         vertices.append(v), faces.append(f + count), colors.append(c)
         count += len(v)
-    return SurfaceMesh(*(torch.tensor(np.concatenate(x)) for x in (vertices, faces, colors)))
+    return Mesh(*(torch.tensor(np.concatenate(x)) for x in (vertices, faces, colors)))
 
 
 def test_ground_truth_scores_perfectly():
@@ -101,7 +102,7 @@ def test_rotated_objects_without_a_front_are_matched_in_their_best_pose():
     )
     assert (
         evaluate(
-            SurfaceMesh(turned, truth.faces, truth.vertex_colors), parse("a table"), samples=SAMPLES
+            Mesh(turned, truth.faces, truth.vertex_colors), parse("a table"), samples=SAMPLES
         ).iou
         > 0.95
     )
@@ -111,9 +112,9 @@ def test_mirrored_and_janus_mugs_get_a_low_front_score():
     truth = painted("a mug")
     assert evaluate(truth, parse("a mug"), samples=SAMPLES).front_score == pytest.approx(1.0)
     mirrored_vertices = truth.vertices * torch.tensor([1.0, -1.0, 1.0])
-    mirrored = SurfaceMesh(mirrored_vertices, truth.faces.flip(1), truth.vertex_colors)
+    mirrored = Mesh(mirrored_vertices, truth.faces.flip(1), truth.vertex_colors)
     assert evaluate(mirrored, parse("a mug"), samples=SAMPLES).front_score < 0.1
-    janus = SurfaceMesh(
+    janus = Mesh(
         torch.cat([truth.vertices, mirrored_vertices]),
         torch.cat([truth.faces, truth.faces.flip(1) + len(truth.vertices)]),
         torch.cat([truth.vertex_colors, truth.vertex_colors]),
@@ -130,18 +131,18 @@ def test_pattern_score_tells_a_patterned_surface_from_a_plain_one():
         return torch.where(pattern_mask("stripes", points)[:, None], white, blue)
 
     truth = painted(prompt)
-    exact = SurfaceMesh(truth.vertices, truth.faces, albedo=striped)
+    exact = Mesh(truth.vertices, truth.faces, albedo=striped)
     plain = evaluate(painted("a blue cylinder"), description, samples=SAMPLES)
     scores = evaluate(exact, description, samples=SAMPLES)
     assert scores.pattern_score > 0.95 and scores.color_error < plain.color_error
     assert plain.pattern_score == pytest.approx(0.5)
-    shifted = SurfaceMesh(
+    shifted = Mesh(
         truth.vertices, truth.faces, albedo=lambda p: striped(p + torch.tensor([0, 0, 0.021]))
     )
     assert evaluate(shifted, description, samples=SAMPLES).pattern_score > 0.9, (
         "stripes count wherever their bands fall"
     )
-    checked = SurfaceMesh(
+    checked = Mesh(
         truth.vertices,
         truth.faces,
         albedo=lambda p: torch.where(pattern_mask("checks", p)[:, None], white, blue),
@@ -153,7 +154,7 @@ def test_pattern_score_tells_a_patterned_surface_from_a_plain_one():
         ink = torch.rand(len(points), generator=noise) < 0.5
         return torch.where(ink[:, None], white, blue)
 
-    speckle = SurfaceMesh(truth.vertices, truth.faces, albedo=speckled)
+    speckle = Mesh(truth.vertices, truth.faces, albedo=speckled)
     assert evaluate(speckle, description, samples=SAMPLES).pattern_score < 0.6, "not a pattern"
 
 
@@ -167,10 +168,10 @@ def test_a_dot_lattice_counts_at_any_azimuth_on_an_object_without_a_front():
     def dotted(points):
         return torch.where(pattern_mask("dots", points @ turn.T)[:, None], yellow, blue)
 
-    turned = SurfaceMesh(truth.vertices, truth.faces, albedo=dotted)
+    turned = Mesh(truth.vertices, truth.faces, albedo=dotted)
     assert evaluate(turned, description, samples=SAMPLES).pattern_score > 0.95
     noise = torch.Generator().manual_seed(0)
-    speckle = SurfaceMesh(
+    speckle = Mesh(
         truth.vertices,
         truth.faces,
         albedo=lambda p: torch.where(
@@ -286,7 +287,7 @@ def test_hidden_samples_of_closed_parts_match_the_full_winding_number():
     faces_a[: len(faces_a) // 2] = a.faces[: len(faces_a) // 2]
     vertices = torch.tensor(np.concatenate([split, b.vertices + [0.6, 0, 0]]), dtype=torch.float32)
     faces = torch.tensor(np.concatenate([faces_a, b.faces + len(split)]))
-    mesh = SurfaceMesh(vertices, faces)
+    mesh = Mesh(vertices, faces)
     labels = _face_parts(vertices, faces)
     assert labels is not None and len(labels.unique()) == 2
     g = torch.Generator().manual_seed(0)

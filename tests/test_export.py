@@ -26,9 +26,9 @@ RADIUS = 0.5 * (1 - float(torch.log(torch.expm1(torch.tensor(2.0)))) / 10)  # le
 @pytest.fixture(scope="module")
 def sphere_dmtet():
     """The dmtet checkpoint of a red sphere (grid 32, surface at density 2)."""
-    from m3d.stages.extract import extract
+    from m3d.stages import extract
 
-    return extract(sphere_field_checkpoint(), "f.m3d", ExtractConfig(grid=32, threshold="2"))
+    return extract.run(sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=32, threshold="2"))
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +93,7 @@ def test_obj_and_ply_reload(sphere_dmtet, tmp_path):
     ply = read_mesh(_write(EXPORTERS[".ply"](colours, "sphere"), tmp_path))
     assert len(ply.vertices) == len(colours.vertices) and len(ply.faces) == len(colours.faces)
     red = torch.sigmoid(torch.tensor([2.0, -2.0, -2.0])).numpy()
-    assert np.abs(ply.colors - red).max() < 1 / 255 + 1e-6
+    assert np.abs(ply.vertex_colors - red).max() < 1 / 255 + 1e-6
 
 
 def test_baked_texture_agrees_with_the_texture_field_after_a_round_trip(sphere_mesh, tmp_path):
@@ -196,7 +196,7 @@ def test_extract_export_render_through_real_pipes(m3d, sphere_files, tmp_path):
     assert b"wrote s.glb" in out.stderr
     assert _validate(tmp_path / "s.glb")["issues"]["numErrors"] == 0
     shell(f"{M3D} export {field} --resolution 32 -o f.ply")  # a field, through its isosurface
-    assert read_mesh(tmp_path / "f.ply").colors is not None
+    assert read_mesh(tmp_path / "f.ply").vertex_colors is not None
     shell(f"{M3D} render s.glb -o s.gif --views 6 --size 48")
     from PIL import Image
 

@@ -3,51 +3,31 @@
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
-from m3d.cli.extract import extract_options
+from m3d.cli.extract import EXTRACT_OPTIONS
 from m3d.cli.io import input_argument, output_options
+from m3d.cli.options import config_options, given, preset_option
 from m3d.cli.runs import run_options
+from m3d.stages.config import ExtractConfig, RefineConfig
+
+OPTIONS = ("iters", "batch", "resolution", "guidance_scale")
 
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Refine a mesh with a latent prior.")
 @input_argument
 @click.option("--prompt", default=None, help="What to refine towards [default: the input's].")
 @click.option("--negative-prompt", default=None, help="What the views should not look like.")
-@click.option(
-    "--prior",
-    "prior_value",
-    default=None,
-    metavar="PRIOR",
-    help="builtin (default: the builtin latent prior) or a prior file.",
-)
-@click.option("--preset", default=None, help="paper or cpu [default: cpu, paper on CUDA].")
-@click.option("--iters", type=click.IntRange(1), default=None, help="Iterations.")
-@click.option("--batch", type=click.IntRange(1), default=None, help="Views per iteration.")
-@click.option("--resolution", type=click.IntRange(16, 2048), default=None, help="Render size.")
+@click.option("--prior", "prior_value", default=None, metavar="PRIOR",
+              help="builtin (default: the builtin latent prior), a prior file, onnx:DIR or "
+              "diffusers:PATH.")  # fmt: skip
+@preset_option
+@config_options(RefineConfig, OPTIONS)
 @click.option("--seed", type=int, default=None, help="Random seed [default: the input's].")
-@click.option("--guidance-scale", type=float, default=None, help="Classifier-free guidance.")
-@extract_options
+@config_options(ExtractConfig, EXTRACT_OPTIONS, {"threshold": "auto|X"})
 @run_options("refine.png")
 @output_options
 @verbosity_options
-def refine(
-    input_path,
-    prompt,
-    negative_prompt,
-    prior_value,
-    preset,
-    iters,
-    batch,
-    resolution,
-    seed,
-    guidance_scale,
-    grid,
-    threshold,
-    preview_dir,
-    save_every,
-    resume_path,
-    output_path,
-    overwrite,
-) -> None:
+def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, preview_dir,
+           save_every, resume_path, output_path, overwrite, **values) -> None:  # fmt: skip
     """Optimize the mesh of INPUT (stdin by default) so that its renders match the prompt.
 
     INPUT is a dmtet checkpoint from `m3d extract` (or an earlier refine), or a field checkpoint
@@ -62,70 +42,37 @@ def refine(
       m3d refine cube.field.m3d -o cube.mesh.m3d --save-every 50 --preview previews/
       m3d refine --resume cube.mesh.m3d -o cube.mesh.m3d --overwrite
     """
-    from pathlib import Path
-
     from m3d.cli.common import resolve_device
     from m3d.cli.io import Output, read_checkpoint
-    from m3d.cli.runs import check_run_outputs, guidance_for, optimize_and_write
+    from m3d.cli.progress import command_progress
+    from m3d.cli.runs import check_run_outputs, saver, stage_prior, write_result
     from m3d.errors import InputError
 
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
     check_run_outputs(output, save_every, preview_dir)
     if resume_path and input_path:
         raise InputError("give INPUT or --resume CKPT, not both")
-    from m3d.priors.load import load_prior, prior_ref
     from m3d.stages import refine as stage
     from m3d.stages.config import default_preset, override, preset_config
 
-    device = resolve_device()
+    device, checkpoint, resume, extract = resolve_device(), None, None, None
     preset = preset or default_preset(device.type)
     if resume_path:
-        checkpoint = read_checkpoint(resume_path, ("dmtet",), needed_by="--resume")
-        if prompt and prompt != checkpoint.manifest.prompt:
-            raise InputError(
-                f"--resume {resume_path}: the run is for {checkpoint.manifest.prompt!r}, not "
-                f"{prompt!r}; leave --prompt out to continue it"
-            )
-        run = stage.resume_run(checkpoint, resume_path, str(device), iters)
-        prior_value = prior_value or (run.prior_ref.id if run.prior_ref else None)
+        resume = read_checkpoint(resume_path, ("dmtet",), needed_by="--resume")
+        cfg = override(stage.recorded_config(resume, resume_path), given(values, OPTIONS))
+        prior_value = prior_value or (resume.manifest.prior.id if resume.manifest.prior else None)
     else:
-        source = input_path or "<stdin>"
         checkpoint = read_checkpoint(input_path, ("field", "dmtet"), needed_by="refine")
-        if checkpoint.manifest.kind == "field":
-            from m3d.cli.extract import extract_config
-            from m3d.stages.extract import extract
-
-            checkpoint = extract(
-                checkpoint, source, extract_config(preset, grid, threshold, device.type)
-            )
-        elif grid is not None or threshold is not None:
-            raise InputError(
-                f"{source}: is already a dmtet checkpoint; --grid and --threshold apply to a "
-                "field checkpoint"
-            )
-    prior, _ = load_prior(prior_value, "latent", str(device))
-    if prior.space != "latent":
-        raise InputError(f"--prior {prior_value}: refine needs a latent prior, not a pixel one")
-    if not resume_path:
-        the_prompt = prompt or checkpoint.manifest.prompt
-        negative = (
-            checkpoint.manifest.negative_prompt if negative_prompt is None else negative_prompt
-        )
-        if not the_prompt:
-            raise InputError(f"{source}: the checkpoint has no prompt; pass --prompt")
-        prior.encode_prompts([the_prompt], [negative])  # unknown words fail now, not later
-        cfg = preset_config(preset, "refine")
-        cfg = override(cfg, {"iters": iters, "batch": batch, "resolution": resolution,
-                             "guidance_scale": guidance_for(guidance_scale, prior)})  # fmt: skip
-        seed = (checkpoint.manifest.seed or 0) if seed is None else seed
-        ref = prior_ref(prior_value, "latent")
-        run = stage.start_run(checkpoint, source, cfg, seed, ref, str(device), the_prompt, negative)
-
-    def preview() -> None:
-        from m3d.stages.preview import mesh_turntable
-
-        mesh_turntable(run.model, Path(preview_dir) / "refine.png")
-
-    optimize_and_write(
-        stage, run, prior, output, save_every, "refine", preview if preview_dir else None
-    )
+        cfg = override(preset_config(preset, "refine"), given(values, OPTIONS))
+        extract_values = given(values, EXTRACT_OPTIONS)
+        if checkpoint.manifest.kind == "field" or any(v is not None for v in extract_values.values()):
+            extract = override(preset_config(preset, "extract"), extract_values)
+    prior, ref = stage_prior(prior_value, "latent", device)
+    with command_progress("refine") as progress:
+        result = stage.run(
+            checkpoint, cfg, prior, progress=progress, resume=resume,
+            on_save=saver(output, save_every), save_every=save_every or 0, extract=extract,
+            prompt=prompt, negative_prompt=negative_prompt, seed=seed, prior_ref=ref,
+            prior_name=prior_value, device=str(device), source=resume_path or input_path or "<stdin>",
+        )  # fmt: skip
+    write_result(result, output, save_every, preview_dir, "refine.png", size=128)

@@ -1,10 +1,12 @@
 """What the optimizing commands (`coarse`, `refine`) share: the --preview, --save-every and
---resume options, their up-front checks, and the loop that saves as it goes and on interruption.
+--resume options, their up-front checks, saving as the run goes, and writing the result.
 """
 
 from pathlib import Path
 
 import click
+
+from m3d.cli.io import Output
 
 
 def run_options(preview_file: str):
@@ -46,39 +48,51 @@ def check_run_outputs(output, save_every: int | None, preview_dir: str | None) -
         raise InputError(f"--preview {preview_dir}: no such folder; create it first")
 
 
-def optimize_and_write(
-    stage, run, prior, output, save_every: int | None, name: str, preview=None
-) -> None:
-    """Run `stage.optimize`, saving a resumable checkpoint to `output` every `save_every`
-    iterations and when interrupted (Ctrl-C, SIGTERM); then call `preview()`, if given, and
-    write the result (with optimizer state when the run saves as it goes)."""
+def saver(output, save_every: int | None):
+    """The stage's `on_save`: write the resumable checkpoint to `output` (None without
+    --save-every), and say so if the command is then interrupted."""
+    if not save_every:
+        return None
     from dataclasses import replace
 
-    from m3d.cli.common import Terminated, kept_on_interrupt
-    from m3d.cli.progress import command_progress
+    from m3d.cli.common import kept_on_interrupt
     from m3d.formats.checkpoint import checkpoint_to_bytes
 
-    def save(current) -> None:
+    def save(checkpoint) -> None:
         nonlocal output
-        output.write(checkpoint_to_bytes(current.checkpoint(with_optimizer=True)))
+        output.write(checkpoint_to_bytes(checkpoint))
         output = replace(output, overwrite=True)  # the run's own file from now on
+        iteration = checkpoint.manifest.lineage[-1].iterations
+        kept_on_interrupt(
+            f"saved {output.name} at iteration {iteration}; continue it with "
+            f"--resume {output.name}"
+        )
 
-    with command_progress(name) as progress:
-        try:
-            stage.optimize(run, prior, progress, on_save=save, save_every=save_every or 0)
-        except (KeyboardInterrupt, Terminated):
-            if save_every:
-                save(run)  # keep the work so far; --resume continues it
-                kept_on_interrupt(
-                    f"saved {output.name} at iteration {run.iteration}; continue it with "
-                    f"--resume {output.name}"
-                )
-            raise
-    if preview is not None:
-        preview()
-    output.write(checkpoint_to_bytes(run.checkpoint(with_optimizer=bool(save_every))))
+    return save
 
 
-def guidance_for(value: float | None, prior) -> float | None:
-    """--guidance-scale, else a real model's known-good scale (None: the preset's)."""
-    return value if value is not None else getattr(prior, "guidance_scale", None)
+def write_result(checkpoint, output, save_every, preview_dir, preview_file: str, size: int):
+    """The preview, if asked, then the checkpoint (over the run's own saves, if any)."""
+    from dataclasses import replace
+
+    from m3d.formats.checkpoint import checkpoint_to_bytes
+
+    if preview_dir:
+        from m3d.formats.images import encode_image
+        from m3d.render.turntable import preview_image
+        from m3d.stages.field_mesh import checkpoint_viewable
+
+        pixels = preview_image(checkpoint_viewable(checkpoint, preview_file), size=size)
+        target = Output.prepare(str(Path(preview_dir) / preview_file), binary=True, overwrite=True)
+        target.write(encode_image(pixels.numpy()))
+    output = replace(output, overwrite=True) if save_every else output
+    output.write(checkpoint_to_bytes(checkpoint))
+
+
+def stage_prior(value: str | None, space: str, device):
+    """The prior `--prior value` names, and what a checkpoint records of it."""
+    from m3d.priors.load import load_prior, prior_ref
+
+    prior, _ = load_prior(value, space, str(device))
+    return prior, prior_ref(value, space)
+

@@ -32,6 +32,11 @@ class Prior(Protocol):
     space: Literal["pixel", "latent"]
     image_size: int  # images are resized to image_size x image_size before encode_images
     schedule: NoiseSchedule
+    guidance_scale: float
+    """The SDS guidance a stage uses with this prior unless it is given one (a stage config's
+    `guidance_scale`, `--guidance-scale`)."""
+    sample_guidance_scale: float
+    """The guidance `m3d prior sample` draws samples with unless it is given one."""
 
     def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> PromptEmbedding:
         """Embeddings of each view's prompt and negative prompt; unknown words: InputError."""

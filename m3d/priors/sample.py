@@ -9,12 +9,11 @@ from torch import Tensor
 from m3d.priors.protocol import Prior, PromptEmbedding
 
 LATENT_CLIP = 3.0
-SAMPLE_GUIDANCE = 3.0  # for a prior that states no `sample_guidance_scale` of its own
 
 
 def sample_guidance(prior: Prior) -> float:
-    """The classifier-free guidance `sample` uses unless told: the prior's own, else 3."""
-    return float(getattr(prior, "sample_guidance_scale", SAMPLE_GUIDANCE))
+    """The classifier-free guidance `sample` uses unless told: the prior's own."""
+    return float(prior.sample_guidance_scale)
 
 
 @torch.no_grad()

@@ -4,9 +4,12 @@ Each iteration draws `batch` cameras and point lights from the config's distribu
 the field by volume rendering over occupancy-filtered samples, shades each view (albedo-only for
 the first `albedo_warmup` of the run, then textureless or soft-lit), scores the views with SDS
 from a pixel prior using DreamFusion's view-dependent prompts, adds the opacity regularizer, and
-takes one Adam step (the background at `background_lr_scale` times the rate). Every random draw
-of iteration k comes from a generator seeded by (seed, k), so a resumed run continues exactly
-where an uninterrupted one would be.
+takes one Adam step (the background at `background_lr_scale` times the rate), in the loop that
+coarse and refine share (m3d.stages.sds_loop). Every random draw of iteration k comes from a
+generator seeded by (seed, k), so a resumed run continues exactly where an uninterrupted one
+would be.
+
+`run` is the stage: what `m3d coarse` calls, with the same defaults and checks.
 """
 
 from collections.abc import Callable
@@ -14,110 +17,130 @@ from dataclasses import dataclass
 
 import torch
 
+from m3d.errors import InputError
 from m3d.fields.state import build_field, field_tensors, load_field, parameters
 from m3d.formats.checkpoint import Checkpoint
-from m3d.formats.manifest import Manifest, PriorRef, StageRecord
-from m3d.formats.optim import pack_optimizer, unpack_optimizer
-from m3d.priors.protocol import view_prompts
-from m3d.priors.schedule import TimestepRange
-from m3d.priors.sds import SDSConfig, sds
-from m3d.render.cameras import sample_cameras
+from m3d.formats.manifest import PriorRef
+from m3d.formats.optim import unpack_optimizer
 from m3d.render.volume import render_volume
-from m3d.stages.config import CoarseConfig, config_from_dict, config_to_dict
-from m3d.stages.loop import iterate
+from m3d.stages import sds_loop
+from m3d.stages.config import CoarseConfig, check, config_from_dict
 from m3d.stages.progress import Progress
+from m3d.stages.sds_loop import Rendered, SDSRun
 
 
-@dataclass
-class CoarseRun:
+def run(
+    prompt: str | None,
+    cfg: CoarseConfig | None,
+    prior,
+    *,
+    progress: Progress | None = None,
+    resume: Checkpoint | None = None,
+    on_save: Callable[[Checkpoint], None] | None = None,
+    save_every: int = 0,
+    seed: int = 0,
+    negative_prompt: str = "",
+    prior_ref: PriorRef | None = None,
+    prior_name: str | None = None,
+    device: str = "cpu",
+    source: str = "<resume>",
+) -> Checkpoint:
+    """The `field` checkpoint of a coarse run for `prompt`, or of the run saved in `resume`
+    (continued; `cfg`, if given, may only extend its `iters`). The guidance is `cfg`'s, else the
+    prior's own. `on_save` gets a resumable checkpoint every `save_every` iterations and on
+    Ctrl-C or SIGTERM; the result keeps the optimizer's state when the run saves as it goes."""
+    sds_loop.check_prior(prior, "pixel", "coarse", prior_name)
+    if resume is not None:
+        state = resume_run(resume, source, device, cfg)
+        if prompt and prompt != state.prompt:
+            raise InputError(
+                f"--resume {source}: the run is for {state.prompt!r}, not {prompt!r}; "
+                "leave PROMPT out to continue it"
+            )
+    else:
+        missing = "give a PROMPT, or --resume CKPT to continue a run"
+        prompt = sds_loop.check_prompt(prompt, prior, negative_prompt, missing)
+        cfg = check(cfg)
+        state = start_run(prompt, cfg, seed, prior_ref, device, negative_prompt)
+    save = None if on_save is None else lambda r: on_save(r.checkpoint(with_optimizer=True))
+    optimize(state, prior, progress, on_save=save, save_every=save_every)
+    return state.checkpoint(with_optimizer=bool(save_every))
+
+
+@dataclass(kw_only=True)
+class CoarseRun(SDSRun):
     """Everything an interrupted run needs to continue: modules, optimizer, iteration."""
 
-    prompt: str
-    negative_prompt: str
-    cfg: CoarseConfig
-    seed: int
-    prior_ref: PriorRef
+    stage = "coarse"
+    kind = "field"
     geometry: torch.nn.Module
     background: torch.nn.Module
     occupancy: object
-    optimizer: torch.optim.Optimizer
-    iteration: int = 0
-    seconds: float = 0.0
 
-    def checkpoint(self, with_optimizer: bool = True) -> Checkpoint:
-        tensors = field_tensors(self.geometry, self.background, self.occupancy)
-        record = None
-        if with_optimizer:
-            params = parameters(self.geometry, self.background)
-            record, optim_tensors = pack_optimizer(self.optimizer, params)
-            tensors |= optim_tensors
-        stage = StageRecord("coarse", config_to_dict(self.cfg), self.iteration, self.seconds)
-        manifest = Manifest(
-            kind="field",
-            prompt=self.prompt,
-            negative_prompt=self.negative_prompt,
-            prior=self.prior_ref,
-            seed=self.seed,
-            lineage=(stage,),
-            optimizer=record,
-        )
-        return Checkpoint(manifest, tensors)
+    def tensors(self) -> dict[str, torch.Tensor]:
+        return field_tensors(self.geometry, self.background, self.occupancy)
+
+    def parameters(self) -> dict[str, torch.nn.Parameter]:
+        return parameters(self.geometry, self.background)
 
 
 def start_run(
     prompt: str,
     cfg: CoarseConfig,
     seed: int,
-    prior_ref: PriorRef,
+    prior_ref: PriorRef | None,
     device: str = "cpu",
     negative_prompt: str = "",
 ) -> CoarseRun:
+    """A new run (its config's guidance already resolved)."""
     torch.manual_seed(seed)
     geometry, background, occupancy = build_field(cfg)
     geometry.to(device), background.to(device)
     return CoarseRun(
-        prompt,
-        negative_prompt,
-        cfg,
-        seed,
-        prior_ref,
-        geometry,
-        background,
-        occupancy,
-        _optimizer(cfg, geometry, background),
+        prompt=prompt,
+        negative_prompt=negative_prompt,
+        cfg=cfg,
+        seed=seed,
+        prior_ref=prior_ref,
+        geometry=geometry,
+        background=background,
+        occupancy=occupancy,
+        optimizer=_optimizer(cfg, geometry, background),
     )
 
 
-def resume_run(checkpoint: Checkpoint, source: str, device: str = "cpu", iters=None) -> CoarseRun:
-    """The run a resumable field checkpoint was saved from (`iters` extends it)."""
-    from m3d.errors import InputError
-
+def recorded_config(checkpoint: Checkpoint, source: str) -> CoarseConfig:
+    """The config of the run a resumable field checkpoint was saved from."""
     manifest = checkpoint.manifest
     if manifest.optimizer is None or not manifest.lineage:
         raise InputError(f"{source}: not resumable (written without optimizer state)")
-    record = manifest.lineage[-1]
-    cfg = config_from_dict(CoarseConfig, record.config, source)
-    if iters is not None:
-        from dataclasses import replace
+    return config_from_dict(CoarseConfig, manifest.lineage[-1].config, source)
 
-        cfg = replace(cfg, iters=iters)
+
+def resume_run(
+    checkpoint: Checkpoint, source: str, device: str = "cpu", cfg: CoarseConfig | None = None
+) -> CoarseRun:
+    """The run a resumable field checkpoint was saved from (`cfg` may extend its iters)."""
+    manifest = checkpoint.manifest
+    record = manifest.lineage[-1] if manifest.lineage else None
+    cfg = sds_loop.resumed_config(recorded_config(checkpoint, source), cfg, source)
     geometry, background, occupancy = load_field(cfg, checkpoint.tensors, source)
     geometry.to(device), background.to(device)
     optimizer = _optimizer(cfg, geometry, background)
     params = parameters(geometry, background)
     unpack_optimizer(optimizer, params, manifest.optimizer, checkpoint.tensors, source)
     return CoarseRun(
-        manifest.prompt,
-        manifest.negative_prompt,
-        cfg,
-        manifest.seed or 0,
-        manifest.prior,
-        geometry,
-        background,
-        occupancy,
-        optimizer,
-        record.iterations,
-        record.seconds,
+        prompt=manifest.prompt,
+        negative_prompt=manifest.negative_prompt,
+        cfg=cfg,
+        seed=manifest.seed or 0,
+        prior_ref=manifest.prior,
+        geometry=geometry,
+        background=background,
+        occupancy=occupancy,
+        optimizer=optimizer,
+        iteration=record.iterations,
+        seconds=record.seconds,
     )
 
 
@@ -131,66 +154,51 @@ def _optimizer(cfg: CoarseConfig, geometry, background) -> torch.optim.Optimizer
     )
 
 
-def sds_config(cfg: CoarseConfig) -> SDSConfig:
-    return SDSConfig(cfg.guidance_scale, TimestepRange(tuple(cfg.t_range)), cfg.weighting)
-
-
 def optimize(
     run: CoarseRun,
     prior,
-    progress: Progress,
+    progress: Progress | None = None,
     stop: int | None = None,
     on_save: Callable[[CoarseRun], None] | None = None,
     save_every: int = 0,
 ) -> CoarseRun:
     """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations."""
-    cfg, guidance = run.cfg, sds_config(run.cfg)
+    cfg = run.cfg
 
-    def step(k: int, generator) -> dict[str, float]:
+    def prepare(k: int, generator) -> None:
         if k % cfg.occupancy_update_every == 0 and k > 0:
             run.occupancy.update(_density(run.geometry), generator)
-        return _step(run, prior, guidance, generator)
 
-    return iterate(run, cfg.iters, step, progress, stop=stop, on_save=on_save, save_every=save_every)
+    def render(cameras, modes, mix, generator) -> Rendered:
+        out = render_volume(
+            run.geometry,
+            run.background,
+            cameras,
+            cfg.resolution,
+            generator,
+            run.occupancy,
+            cfg.samples_per_ray,
+            cfg.bound_radius,
+            modes,
+            mix,
+        )
+        opacity = out.opacity.mean()
+        metrics = {"opacity": float(opacity.detach()), "samples": float(out.samples)}
+        return Rendered(out.images, cfg.opacity_weight * opacity, metrics)
+
+    return sds_loop.optimize(
+        run,
+        prior,
+        render,
+        progress,
+        prepare=prepare,
+        warmup=cfg.albedo_warmup * cfg.iters,
+        stop=stop,
+        on_save=on_save,
+        save_every=save_every,
+    )
 
 
 def _density(geometry):
     device = next(geometry.parameters()).device
     return lambda points: geometry.density(points.to(device))
-
-
-def _step(run: CoarseRun, prior, guidance: SDSConfig, generator) -> dict[str, float]:
-    cfg = run.cfg
-    cameras = sample_cameras(cfg.batch, cfg, generator)
-    if run.iteration < cfg.albedo_warmup * cfg.iters:
-        modes, mix = ("albedo",) * cfg.batch, torch.zeros(cfg.batch)
-    else:
-        mix = torch.rand(cfg.batch, generator=generator)  # the soft mode's amount of shading
-        textureless = torch.rand(cfg.batch, generator=generator) < cfg.textureless_prob
-        modes = tuple("textureless" if t else "soft" for t in textureless.tolist())
-    out = render_volume(
-        run.geometry,
-        run.background,
-        cameras,
-        cfg.resolution,
-        generator,
-        run.occupancy,
-        cfg.samples_per_ray,
-        cfg.bound_radius,
-        modes,
-        mix,
-    )
-    images = out.images.permute(0, 3, 1, 2)
-    prompts = view_prompts(run.prompt, cameras.view_labels())
-    negative = [run.negative_prompt] * cfg.batch
-    scored = sds(prior, images, prompts, guidance, generator, negative, run.iteration)
-    opacity = out.opacity.mean()
-    loss = scored.loss + cfg.opacity_weight * opacity
-    run.optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    run.optimizer.step()
-    return {
-        "sds_grad2": float(scored.gradient.square().mean()),
-        "opacity": float(opacity.detach()),
-        "samples": float(out.samples),
-    }

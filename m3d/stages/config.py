@@ -1,13 +1,16 @@
 """Stage configs: one flat frozen dataclass per stage, presets as plain values.
 
-The docstring under each field is its ``--help`` text (`field_docs`). The coarse and refine
-configs extend `CameraDistribution`, so a config is itself the camera distribution of its stage.
-A stage records `config_to_dict(cfg)` in its output's lineage; a later run reads it back with
-`config_from_dict`, which refuses unknown keys and wrong types instead of guessing.
+The docstring under each field is its ``--help`` text (`field_docs`), and a field's bounds and
+choices are declared on its type (``Annotated[int, Between(1)]``, ``Annotated[str,
+OneOf(...)]``): the commands' options are generated from them (m3d.cli.options) and every
+config is checked against them (`check`), from the command line, from Python and when read
+back from a checkpoint. The coarse and refine configs extend `CameraDistribution`, so a config
+is itself the camera distribution of its stage. A stage records `config_to_dict(cfg)` in its
+output's lineage; a later run reads it back with `config_from_dict`, which refuses unknown keys,
+wrong types and values out of bounds instead of guessing.
 
 Presets: ``paper`` holds the paper's numbers (GPU, real diffusers priors); ``cpu`` is the same
-method scaled for a 2-core CPU and the builtin priors. Values marked "cpu: provisional" are
-placeholders until the stage that uses them is measured (see docs/configs.md).
+method scaled for a 2-core CPU and the builtin priors (docs/configs.md, docs/performance.md).
 """
 
 import ast
@@ -19,67 +22,112 @@ import types
 import typing
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Any
+from typing import Annotated, Any
 
 from m3d.errors import CheckpointError, InputError
 from m3d.render.camera_distribution import CameraDistribution, Range
 
 
 @dataclass(frozen=True)
+class Between:
+    """Bounds of a number field (inclusive; None: unbounded)."""
+
+    low: int | float | None = None
+    high: int | float | None = None
+
+    def check(self, value: int | float) -> str | None:
+        if self.low is not None and value < self.low:
+            return f"at least {self.low:g}"
+        if self.high is not None and value > self.high:
+            return f"at most {self.high:g}"
+        return None
+
+
+@dataclass(frozen=True)
+class OneOf:
+    """The values a string field takes."""
+
+    choices: tuple[str, ...]
+
+    def check(self, value: str) -> str | None:
+        return None if value in self.choices else f"one of {', '.join(self.choices)}"
+
+
+@dataclass(frozen=True)
+class AutoOrNumber:
+    """'auto', or a finite number written as a string."""
+
+    def check(self, value: str) -> str | None:
+        try:
+            ok = value == "auto" or math.isfinite(float(value))
+        except ValueError:
+            ok = False
+        return None if ok else "'auto' or a number, e.g. 1.5"
+
+
+Count = Annotated[int, Between(1)]
+Size = Annotated[int, Between(8, 4096)]
+Positive = Annotated[float, Between(0.0)]
+Guidance = Annotated[float, Between(0.0)] | None
+Weighting = Annotated[str, OneOf(("uniform", "sigma2", "one-minus-alpha-bar"))]
+
+
+@dataclass(frozen=True)
 class CoarseConfig(CameraDistribution):
     """The coarse stage: hash-grid neural field optimized with SDS from a pixel prior."""
 
-    iters: int = 5000
+    iters: Count = 5000
     """Optimization iterations."""
-    batch: int = 32
+    batch: Annotated[int, Between(1, 4096)] = 32
     """Views rendered per iteration."""
-    resolution: int = 64
+    resolution: Size = 64
     """Rendered image size in pixels (square)."""
-    lr: float = 1e-2
+    lr: Positive = 1e-2
     """Adam learning rate."""
-    background_lr_scale: float = 0.1
+    background_lr_scale: Positive = 0.1
     """Learning-rate multiplier of the environment-map background."""
-    hash_levels: int = 16
+    hash_levels: Annotated[int, Between(1, 32)] = 16
     """Hash-grid levels."""
-    hash_log2_size: int = 19
+    hash_log2_size: Annotated[int, Between(4, 24)] = 19
     """log2 of the entries per hash-grid level."""
-    hash_features: int = 4
+    hash_features: Annotated[int, Between(1, 8)] = 4
     """Features per hash-grid entry."""
-    hash_min_resolution: int = 16
+    hash_min_resolution: Annotated[int, Between(1, 65536)] = 16
     """Resolution of the coarsest hash-grid level."""
-    hash_max_resolution: int = 4096
+    hash_max_resolution: Annotated[int, Between(1, 65536)] = 4096
     """Resolution of the finest hash-grid level (levels grow exponentially)."""
-    mlp_hidden: int = 32
+    mlp_hidden: Annotated[int, Between(1, 1024)] = 32
     """Hidden units of the density/albedo and normal MLPs."""
-    background_hidden: int = 16
+    background_hidden: Annotated[int, Between(1, 1024)] = 16
     """Hidden units of the environment-map MLP."""
-    bound_radius: float = 2.0
+    bound_radius: Annotated[float, Between(0.01, 1000.0)] = 2.0
     """Radius of the bounding sphere of the scene."""
     density_bias_scale: float = 10.0
     """Scale of the pre-activation density bias: scale * (1 - distance / radius)."""
     density_bias_radius: float = 0.5
     """Radius of the pre-activation density bias."""
-    occupancy_resolution: int = 256
+    occupancy_resolution: Annotated[int, Between(1, 1024)] = 256
     """Cells per side of the occupancy grid."""
     occupancy_init: float = 20.0
     """Initial density of every occupancy cell."""
-    occupancy_update_every: int = 10
+    occupancy_update_every: Count = 10
     """Iterations between occupancy-grid updates."""
-    occupancy_decay: float = 0.6
+    occupancy_decay: Annotated[float, Between(0.0, 1.0)] = 0.6
     """Decay of the occupancy densities at each update."""
-    samples_per_ray: int = 1024
+    samples_per_ray: Annotated[int, Between(1, 65536)] = 1024
     """Ray-marching steps per ray, before empty-space skipping."""
-    guidance_scale: float = 100.0
-    """Classifier-free guidance scale."""
+    guidance_scale: Guidance = None
+    """Classifier-free guidance scale [default: the prior's own: builtin pixel 2, Stable
+    Diffusion 100, DeepFloyd IF 20]."""
     t_range: Range = (0.02, 0.98)
     """SDS timestep range, as fractions of the diffusion schedule."""
-    weighting: str = "uniform"
+    weighting: Weighting = "uniform"
     """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
-    opacity_weight: float = 1e-3
+    opacity_weight: Positive = 1e-3
     """Weight of the opacity (sparsity) regularizer (not given by the paper)."""
-    albedo_warmup: float = 0.2
+    albedo_warmup: Annotated[float, Between(0.0, 1.0)] = 0.2
     """Fraction of the iterations rendered albedo-only before shading starts."""
-    textureless_prob: float = 0.5
+    textureless_prob: Annotated[float, Between(0.0, 1.0)] = 0.5
     """After the warm-up, chance that a view is rendered textureless (else soft-shaded)."""
 
 
@@ -87,9 +135,9 @@ class CoarseConfig(CameraDistribution):
 class ExtractConfig:
     """Extract: coarse density field to an SDF on a deformable tetrahedral grid."""
 
-    grid: int = 128
+    grid: Annotated[int, Between(4, 512)] = 128
     """Tetrahedral grid resolution (cells per side)."""
-    threshold: str = "auto"
+    threshold: Annotated[str, AutoOrNumber()] = "auto"
     """Density iso-level of the surface: 'auto' or a number."""
 
 
@@ -97,27 +145,28 @@ class ExtractConfig:
 class RefineConfig(CameraDistribution):
     """The fine stage: DMTet mesh optimized with SDS from a latent prior."""
 
-    iters: int = 3000
+    iters: Count = 3000
     """Optimization iterations."""
-    batch: int = 32
+    batch: Annotated[int, Between(1, 4096)] = 32
     """Views rendered per iteration."""
-    resolution: int = 512
+    resolution: Size = 512
     """Rendered image size in pixels (square)."""
-    lr: float = 1e-2
+    lr: Positive = 1e-2
     """Adam learning rate of the SDF and the deformation (not given by the paper)."""
-    texture_lr: float = 1e-2
+    texture_lr: Positive = 1e-2
     """Adam learning rate of the volume texture (not given by the paper)."""
-    guidance_scale: float = 100.0
-    """Classifier-free guidance scale."""
+    guidance_scale: Guidance = None
+    """Classifier-free guidance scale [default: the prior's own: builtin latent 5, Stable
+    Diffusion 100]."""
     t_range: Range = (0.02, 0.5)
     """SDS timestep range, as fractions of the diffusion schedule."""
-    weighting: str = "sigma2"
+    weighting: Weighting = "sigma2"
     """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
-    normal_consistency_weight: float = 10000.0
+    normal_consistency_weight: Positive = 10000.0
     """Weight of the angular difference between adjacent faces."""
     focal_range: Range = (1.2, 1.8)
     """Focal length range, as a multiple of the image width (close-ups)."""
-    textureless_prob: float = 0.5
+    textureless_prob: Annotated[float, Between(0.0, 1.0)] = 0.5
     """Share of views shaded textureless (white albedo); the rest are soft-lit."""
 
 
@@ -151,14 +200,22 @@ class PersonalizeConfig:
 
 @dataclass(frozen=True)
 class ExportConfig:
-    """Export: mesh cleanup, decimation, UV unwrapping and texture baking."""
+    """Export: surface, cleanup, decimation, UV unwrapping and texture baking."""
 
-    texture_size: int = 1024
-    """Baked texture size in texels (square)."""
-    faces: int = 0
-    """Target face count after decimation; 0 keeps every face."""
-    marching_cubes_resolution: int = 256
-    """Marching-cubes grid size when exporting a field checkpoint."""
+    texture_size: Annotated[int, Between(16, 8192)] = 1024
+    """Side of the baked texture (texels)."""
+    faces: Annotated[int, Between(0)] = 50000
+    """Decimate to about this many faces (0: keep all)."""
+    texture: bool = True
+    """Bake the colour into a texture (--no-texture: geometry only, no colours)."""
+    vertex_colors: bool = False
+    """Colour per vertex instead of a texture."""
+    texture_format: Annotated[str, OneOf(("png", "exr"))] = "png"
+    """Texture file type (exr: linear half floats, .obj only)."""
+    resolution: Annotated[int, Between(16, 512)] = 128
+    """Grid cells per side for a field checkpoint's surface."""
+    min_component: Annotated[float, Between(0.0, 1.0)] = 0.05
+    """Drop loose pieces smaller than this share of the bounding-box diagonal."""
 
 
 @dataclass(frozen=True)
@@ -224,7 +281,7 @@ PRESETS: dict[str, Presets] = {
         ),
         EditConfig(iters=200, batch=2, resolution=128),
         PersonalizeConfig(iters=400),
-        ExportConfig(texture_size=512, marching_cubes_resolution=128),
+        ExportConfig(),
     ),
 }
 
@@ -247,8 +304,9 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
 
 
 def config_from_dict(cls: type, data: Mapping[str, Any], where: str) -> Any:
-    """Rebuild a config recorded by `config_to_dict`; refuse unknown, missing or mistyped keys."""
-    hints = typing.get_type_hints(cls)
+    """Rebuild a config recorded by `config_to_dict`; refuse unknown, missing or mistyped keys
+    and values out of bounds."""
+    hints = _hints(cls)
     names = {f.name for f in fields(cls)}
     unknown, missing = sorted(set(data) - names), sorted(names - set(data))
     if unknown or missing:
@@ -263,15 +321,35 @@ def config_from_dict(cls: type, data: Mapping[str, Any], where: str) -> Any:
 
 
 def override(cfg: Any, values: Mapping[str, Any]) -> Any:
-    """`cfg` with the given fields replaced (None means "not given"), each checked for its type."""
-    hints = typing.get_type_hints(type(cfg))
+    """`cfg` with the given fields replaced (None means "not given"), each checked for its type
+    and bounds."""
+    hints = _hints(type(cfg))
     given = {k: coerce(v, hints[k], k) for k, v in values.items() if v is not None}
     return replace(cfg, **given)
+
+
+def check(cfg: Any) -> Any:
+    """`cfg` itself, once every field is checked for its type and bounds (InputError if not)."""
+    hints = _hints(type(cfg))
+    for f in fields(cfg):
+        coerce(getattr(cfg, f.name), hints[f.name], f.name)
+    return cfg
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls, include_extras=True)
 
 
 def coerce(value: Any, hint: Any, name: str) -> Any:
     """Check `value` against a config field type; ints pass as floats, lists as tuples."""
     origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Annotated:
+        value = coerce(value, args[0], name)
+        for rule in hint.__metadata__:
+            problem = rule.check(value)
+            if problem:
+                raise InputError(f"'{name}' must be {problem}, got {value!r}")
+        return value
     if origin in (types.UnionType, typing.Union):
         if value is None and type(None) in args:
             return None

@@ -8,39 +8,23 @@
 5. albedo baking: each texel's 3D point is looked up in the texture field, and the texels
    between charts are filled from their neighbours (m3d.render.bake).
 The result is an `ExportMesh` that m3d.formats.mesh_export writes as .glb, .gltf, .obj or .ply.
+
+`run` is the stage: what `m3d export` calls; it returns the files to write, by name.
 """
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from m3d.errors import InputError
-from m3d.formats.mesh_export import ExportMesh
+from m3d.formats.mesh_export import ExportMesh, exporter_for
+from m3d.stages.config import ExportConfig, check
 from m3d.stages.progress import Progress, ProgressEvent
 
 STEPS = ("surface", "cleanup", "decimation", "unwrap", "bake")
-
-
-@dataclass(frozen=True)
-class ExportConfig:
-    """How a checkpoint becomes a mesh file."""
-
-    texture_size: int = 1024
-    """Side of the baked base-colour texture (texels)."""
-    faces: int | None = None
-    """Decimate to about this many faces (None: keep the extracted surface's)."""
-    texture: bool = True
-    """Bake a base-colour texture (False: geometry only, or vertex colours)."""
-    vertex_colors: bool = False
-    """Store the colour per vertex instead of a texture."""
-    resolution: int = 128
-    """Grid cells per side for a field checkpoint's isosurface."""
-    min_component: float = 0.05
-    """Drop loose pieces smaller than this share of the bounding-box diagonal."""
-    texture_format: str = "png"
-    """png, or exr (linear half floats; .obj only)."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +32,40 @@ class SourceSurface:
     vertices: np.ndarray  # (n, 3) float64, world frame
     faces: np.ndarray  # (m, 3) int64
     albedo: Callable[[torch.Tensor], torch.Tensor]  # (k, 3) points -> (k, 3) colours in [0, 1]
+
+
+def run(
+    checkpoint, cfg: ExportConfig, *, target: str, progress: Progress | None = None,
+    source: str = "<stdin>",
+) -> tuple[dict[str, bytes], ExportMesh]:
+    """The files (name: bytes, the main file first) of the mesh file `target` (its extension
+    picks the format) for a field or dmtet checkpoint, and the mesh they hold."""
+    exporter = exporter_for(target)
+    cfg = resolved(cfg, target)
+    mesh = export(checkpoint, source, cfg, progress)
+    return exporter(mesh, Path(target).stem), mesh
+
+
+def resolved(cfg: ExportConfig, target: str) -> ExportConfig:
+    """`cfg` checked against the format of `target` (a .ply carries colour per vertex)."""
+    check(cfg)
+    suffix = Path(target).suffix.lower()
+    if not cfg.texture and cfg.vertex_colors:
+        raise InputError("--no-texture and --vertex-colors: choose one")
+    if cfg.texture_format == "exr" and suffix != ".obj":
+        raise InputError(f"--texture-format exr: {suffix} files take PNG textures; use .obj")
+    if suffix == ".ply" and cfg.texture:
+        cfg = replace(cfg, vertex_colors=True)  # PLY has no texture maps
+    return cfg
+
+
+def file_names(cfg: ExportConfig, target: str) -> list[str]:
+    """The names of the files `run` gives for `target`: OUT.obj has OUT.mtl and its texture
+    beside it, unless it has no texture."""
+    cfg, path = resolved(cfg, target), Path(target)
+    if path.suffix.lower() != ".obj" or not cfg.texture or cfg.vertex_colors:
+        return [path.name]
+    return [path.name, f"{path.stem}.mtl", f"{path.stem}.{cfg.texture_format}"]
 
 
 def export(checkpoint, source: str, cfg: ExportConfig, progress: Progress | None = None):
@@ -65,7 +83,7 @@ def export(checkpoint, source: str, cfg: ExportConfig, progress: Progress | None
     if len(faces) == 0:
         raise InputError(f"{source}: nothing is left of the surface after removing specks")
     report("cleanup")
-    if cfg.faces is not None:
+    if cfg.faces:
         vertices, faces = decimate(vertices, faces, cfg.faces)
     report("decimation")
     return textured(vertices, faces, surface.albedo, cfg, report)

@@ -5,6 +5,8 @@ tight box that holds the density above it; a grid of `grid`³ cells is fitted to
 vertex gets SDF = clamp(level − density, −1, 1) (negative inside: the known-good
 initialization). The coarse colour branch becomes the volume texture and the environment map
 is kept. A level that gives no surface is an input error that suggests --threshold.
+
+`run` is the stage: what `m3d extract` (and `m3d refine` given a field) calls.
 """
 
 import torch
@@ -16,13 +18,19 @@ from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import Manifest, StageRecord
 from m3d.geometry.dmtet import DMTet
 from m3d.geometry.isosurface import auto_threshold, tight_box
-from m3d.stages.config import CoarseConfig, ExtractConfig, config_to_dict
+from m3d.stages.config import CoarseConfig, ExtractConfig, check, config_to_dict
 from m3d.stages.mesh_state import MeshModel, mesh_tensors, stage_config
 
 
 @torch.no_grad()
-def extract(checkpoint: Checkpoint, source: str, cfg: ExtractConfig) -> Checkpoint:
-    """The `dmtet` checkpoint of a `field` checkpoint."""
+def run(checkpoint: Checkpoint, cfg: ExtractConfig, *, source: str = "<stdin>") -> Checkpoint:
+    """The `dmtet` checkpoint of a `field` checkpoint (`source` names it in messages)."""
+    if checkpoint.manifest.kind != "field":
+        raise InputError(
+            f"{source}: is a {checkpoint.manifest.kind} checkpoint; extract takes a field "
+            "checkpoint (from m3d coarse)"
+        )
+    check(cfg)
     coarse = stage_config(checkpoint.manifest, "coarse", CoarseConfig, source)
     geometry, background, _ = load_field(coarse, checkpoint.tensors, source)
     geometry.eval()

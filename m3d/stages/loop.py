@@ -9,7 +9,7 @@ interruption is let through.
 
 import time
 from collections.abc import Callable, Mapping
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 from m3d.errors import Terminated
 from m3d.stages.progress import Progress, ProgressEvent
@@ -17,6 +17,7 @@ from m3d.stages.progress import Progress, ProgressEvent
 INTERRUPTIONS = (KeyboardInterrupt, Terminated)
 
 
+@runtime_checkable
 class Resumable(Protocol):
     iteration: int
     seconds: float

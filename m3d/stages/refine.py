@@ -5,65 +5,107 @@ Each iteration extracts the mesh with differentiable marching tetrahedra, draws 
 cameras and point lights, rasterizes the mesh at high resolution with the texture queried at
 each pixel's 3D point over the coarse environment map (kept, not optimized), scores the views
 with SDS from a latent prior (gradients through its encoder), adds the normal-consistency
-regularizer, and takes one Adam step on the SDF, the deformation and the texture. Every random
-draw of iteration k comes from a generator seeded by (seed, k), so a resumed run continues
-exactly where an uninterrupted one would be.
+regularizer, and takes one Adam step on the SDF, the deformation and the texture, in the loop
+that coarse and refine share (m3d.stages.sds_loop). Every random draw of iteration k comes from
+a generator seeded by (seed, k), so a resumed run continues exactly where an uninterrupted one
+would be.
+
+`run` is the stage: what `m3d refine` calls, with the same defaults and checks (a field
+checkpoint is extracted first; prompt, negative prompt and seed default to the input's).
 """
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import torch
 
 from m3d.errors import InputError
 from m3d.formats.checkpoint import Checkpoint
-from m3d.formats.manifest import Manifest, PriorRef, StageRecord
-from m3d.formats.optim import pack_optimizer, unpack_optimizer
+from m3d.formats.manifest import PriorRef
+from m3d.formats.optim import unpack_optimizer
 from m3d.geometry.mesh_ops import normal_consistency
-from m3d.priors.protocol import view_prompts
-from m3d.priors.schedule import TimestepRange
-from m3d.priors.sds import SDSConfig, sds
-from m3d.render.cameras import sample_cameras
 from m3d.render.raster import edge_topology
 from m3d.render.surface import render_surface
-from m3d.stages.config import RefineConfig, config_from_dict, config_to_dict
+from m3d.stages import sds_loop
+from m3d.stages.config import ExtractConfig, RefineConfig, check, config_from_dict
 from m3d.stages.mesh_state import MeshModel, load_mesh_model, mesh_tensors, parameters
-from m3d.stages.loop import iterate
 from m3d.stages.progress import Progress
+from m3d.stages.sds_loop import Rendered, SDSRun
 
 
-@dataclass
-class RefineRun:
+def run(
+    checkpoint: Checkpoint | None,
+    cfg: RefineConfig | None,
+    prior,
+    *,
+    progress: Progress | None = None,
+    resume: Checkpoint | None = None,
+    on_save: Callable[[Checkpoint], None] | None = None,
+    save_every: int = 0,
+    extract: ExtractConfig | None = None,
+    prompt: str | None = None,
+    negative_prompt: str | None = None,
+    seed: int | None = None,
+    prior_ref: PriorRef | None = None,
+    prior_name: str | None = None,
+    device: str = "cpu",
+    source: str = "<stdin>",
+) -> Checkpoint:
+    """The refined `dmtet` checkpoint of `checkpoint` (a dmtet checkpoint, or a field one,
+    extracted first with `extract`), or of the run saved in `resume` (continued; `cfg`, if given,
+    may only extend its `iters`). Prompt, negative prompt and seed default to the input's; the
+    guidance is `cfg`'s, else the prior's own. `on_save` as in m3d.stages.coarse.run."""
+    sds_loop.check_prior(prior, "latent", "refine", prior_name)
+    if resume is not None:
+        if checkpoint is not None:
+            raise InputError("give INPUT or --resume CKPT, not both")
+        state = resume_run(resume, source, device, cfg)
+        if prompt and prompt != state.prompt:
+            raise InputError(
+                f"--resume {source}: the run is for {state.prompt!r}, not {prompt!r}; "
+                "leave --prompt out to continue it"
+            )
+    else:
+        checkpoint = _dmtet_of(checkpoint, extract, source)
+        manifest = checkpoint.manifest
+        negative = manifest.negative_prompt if negative_prompt is None else negative_prompt
+        missing = f"{source}: the checkpoint has no prompt; pass --prompt"
+        prompt = sds_loop.check_prompt(prompt or manifest.prompt, prior, negative, missing)
+        cfg = check(cfg)
+        seed = (manifest.seed or 0) if seed is None else seed
+        state = start_run(checkpoint, source, cfg, seed, prior_ref, device, prompt, negative)
+    save = None if on_save is None else lambda r: on_save(r.checkpoint(with_optimizer=True))
+    optimize(state, prior, progress, on_save=save, save_every=save_every)
+    return state.checkpoint(with_optimizer=bool(save_every))
+
+
+def _dmtet_of(checkpoint: Checkpoint, extract: ExtractConfig | None, source: str) -> Checkpoint:
+    """A dmtet input as it is; a field input extracted first, with `extract`."""
+    from m3d.stages import extract as extraction
+
+    if checkpoint.manifest.kind == "field":
+        return extraction.run(checkpoint, extract or ExtractConfig(), source=source)
+    if extract is not None:
+        raise InputError(
+            f"{source}: is already a dmtet checkpoint; --grid and --threshold apply to a "
+            "field checkpoint"
+        )
+    return checkpoint
+
+
+@dataclass(kw_only=True)
+class RefineRun(SDSRun):
     """Everything an interrupted run needs to continue: modules, optimizer, iteration."""
 
-    prompt: str
-    negative_prompt: str
-    cfg: RefineConfig
-    seed: int
-    prior_ref: PriorRef | None
+    stage = "refine"
+    kind = "dmtet"
     model: MeshModel
-    optimizer: torch.optim.Optimizer
-    earlier: tuple[StageRecord, ...]  # the lineage of the input (coarse, extract, ...)
-    iteration: int = 0
-    seconds: float = 0.0
 
-    def checkpoint(self, with_optimizer: bool = True) -> Checkpoint:
-        tensors = mesh_tensors(self.model)
-        record = None
-        if with_optimizer:
-            record, optim_tensors = pack_optimizer(self.optimizer, parameters(self.model))
-            tensors |= optim_tensors
-        stage = StageRecord("refine", config_to_dict(self.cfg), self.iteration, self.seconds)
-        manifest = Manifest(
-            kind="dmtet",
-            prompt=self.prompt,
-            negative_prompt=self.negative_prompt,
-            prior=self.prior_ref,
-            seed=self.seed,
-            lineage=(*self.earlier, stage),
-            optimizer=record,
-        )
-        return Checkpoint(manifest, tensors)
+    def tensors(self) -> dict[str, torch.Tensor]:
+        return mesh_tensors(self.model)
+
+    def parameters(self) -> dict[str, torch.nn.Parameter]:
+        return parameters(self.model)
 
 
 def start_run(
@@ -84,32 +126,47 @@ def start_run(
         raise InputError(f"{source}: the checkpoint has no prompt; pass --prompt")
     negative = manifest.negative_prompt if negative_prompt is None else negative_prompt
     return RefineRun(
-        prompt, negative, cfg, seed, prior_ref, model, _optimizer(cfg, model), manifest.lineage
+        prompt=prompt,
+        negative_prompt=negative,
+        cfg=cfg,
+        seed=seed,
+        prior_ref=prior_ref,
+        model=model,
+        optimizer=_optimizer(cfg, model),
+        earlier=manifest.lineage,
     )
 
 
-def resume_run(checkpoint: Checkpoint, source: str, device: str = "cpu", iters=None) -> RefineRun:
-    """The run a resumable refine checkpoint was saved from (`iters` extends it)."""
+def recorded_config(checkpoint: Checkpoint, source: str) -> RefineConfig:
+    """The config of the run a resumable refine checkpoint was saved from."""
     manifest = checkpoint.manifest
     last = manifest.lineage[-1] if manifest.lineage else None
     if manifest.optimizer is None or last is None or last.stage != "refine":
         raise InputError(f"{source}: not a resumable refine run (written without optimizer state)")
-    cfg = config_from_dict(RefineConfig, last.config, source)
-    cfg = cfg if iters is None else replace(cfg, iters=iters)
+    return config_from_dict(RefineConfig, last.config, source)
+
+
+def resume_run(
+    checkpoint: Checkpoint, source: str, device: str = "cpu", cfg: RefineConfig | None = None
+) -> RefineRun:
+    """The run a resumable refine checkpoint was saved from (`cfg` may extend its iters)."""
+    manifest = checkpoint.manifest
+    cfg = sds_loop.resumed_config(recorded_config(checkpoint, source), cfg, source)
+    last = manifest.lineage[-1]
     model = load_mesh_model(manifest, checkpoint.tensors, source).to(device)
     optimizer = _optimizer(cfg, model)
     unpack_optimizer(optimizer, parameters(model), manifest.optimizer, checkpoint.tensors, source)
     return RefineRun(
-        manifest.prompt,
-        manifest.negative_prompt,
-        cfg,
-        manifest.seed or 0,
-        manifest.prior,
-        model,
-        optimizer,
-        manifest.lineage[:-1],
-        last.iterations,
-        last.seconds,
+        prompt=manifest.prompt,
+        negative_prompt=manifest.negative_prompt,
+        cfg=cfg,
+        seed=manifest.seed or 0,
+        prior_ref=manifest.prior,
+        model=model,
+        optimizer=optimizer,
+        earlier=manifest.lineage[:-1],
+        iteration=last.iterations,
+        seconds=last.seconds,
     )
 
 
@@ -122,59 +179,40 @@ def _optimizer(cfg: RefineConfig, model: MeshModel) -> torch.optim.Optimizer:
     return torch.optim.Adam(groups, lr=cfg.lr, eps=1e-15)
 
 
-def sds_config(cfg: RefineConfig) -> SDSConfig:
-    return SDSConfig(cfg.guidance_scale, TimestepRange(tuple(cfg.t_range)), cfg.weighting)
-
-
 def optimize(
     run: RefineRun,
     prior,
-    progress: Progress,
+    progress: Progress | None = None,
     stop: int | None = None,
     on_save: Callable[[RefineRun], None] | None = None,
     save_every: int = 0,
 ) -> RefineRun:
     """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations."""
-    guidance = sds_config(run.cfg)
-    step = lambda k, generator: _step(run, prior, guidance, generator)  # noqa: E731
-    return iterate(run, run.cfg.iters, step, progress, stop=stop, on_save=on_save, save_every=save_every)
-
-
-def _step(run: RefineRun, prior, guidance: SDSConfig, generator) -> dict[str, float]:
     cfg, model = run.cfg, run.model
-    surface = model.dmtet.surface()
-    if len(surface.faces) == 0:
-        raise RuntimeError(
-            f"refine: the mesh vanished at iteration {run.iteration}; lower --guidance-scale or "
-            "the learning rate, or resume from an earlier save"
+
+    def render(cameras, modes, mix, generator) -> Rendered:
+        surface = model.dmtet.surface()
+        if len(surface.faces) == 0:
+            raise RuntimeError(
+                f"refine: the mesh vanished at iteration {run.iteration}; lower "
+                "--guidance-scale or the learning rate, or resume from an earlier save"
+            )
+        topology = edge_topology(surface.faces)
+        out = render_surface(
+            surface.vertices,
+            surface.faces,
+            model.material,
+            model.background,
+            cameras,
+            cfg.resolution,
+            modes,
+            mix,
+            topology,
         )
-    cameras = sample_cameras(cfg.batch, cfg, generator)
-    mix = torch.rand(cfg.batch, generator=generator)  # the soft mode's amount of shading
-    textureless = torch.rand(cfg.batch, generator=generator) < cfg.textureless_prob
-    modes = tuple("textureless" if t else "soft" for t in textureless.tolist())
-    topology = edge_topology(surface.faces)
-    out = render_surface(
-        surface.vertices,
-        surface.faces,
-        model.material,
-        model.background,
-        cameras,
-        cfg.resolution,
-        modes,
-        mix,
-        topology,
+        smoothness = normal_consistency(surface.vertices, surface.faces, topology)
+        metrics = {"normal_consistency": float(smoothness.detach()), "faces": float(len(surface.faces))}
+        return Rendered(out.images, cfg.normal_consistency_weight * smoothness, metrics)
+
+    return sds_loop.optimize(
+        run, prior, render, progress, stop=stop, on_save=on_save, save_every=save_every
     )
-    images = out.images.permute(0, 3, 1, 2)
-    prompts = view_prompts(run.prompt, cameras.view_labels())
-    negative = [run.negative_prompt] * cfg.batch
-    scored = sds(prior, images, prompts, guidance, generator, negative, run.iteration)
-    smoothness = normal_consistency(surface.vertices, surface.faces, topology)
-    loss = scored.loss + cfg.normal_consistency_weight * smoothness
-    run.optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    run.optimizer.step()
-    return {
-        "sds_grad2": float(scored.gradient.square().mean()),
-        "normal_consistency": float(smoothness.detach()),
-        "faces": float(len(surface.faces)),
-    }

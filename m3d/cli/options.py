@@ -1,0 +1,111 @@
+"""Command-line options generated from the stage configs, so that `--help`, docs/configs.md and
+the code cannot drift: a field's option is `--field-name`, of the field's type and bounds, with
+the field's docstring as help and the presets' values as its default. An option left out is
+None: the preset's value (or, on --resume, the run's) stands."""
+
+import typing
+from collections.abc import Callable, Sequence
+from typing import Annotated
+
+import click
+
+from m3d.cli.common import device_option
+
+
+def config_options(cls: type, names: Sequence[str], metavars: dict[str, str] | None = None):
+    """Options for the fields `names` of the config class `cls`, in that order."""
+
+    def decorate(f: Callable) -> Callable:
+        for name in reversed(names):
+            f = _option(cls, name, (metavars or {}).get(name))(f)
+        return f
+
+    return decorate
+
+
+def option_help(cls: type, name: str) -> str:
+    """A field's docstring, then the presets' values when the docstring does not give them."""
+    from m3d.stages.config import field_docs
+
+    text = " ".join(field_docs(cls)[name].split())
+    values = _preset_values(cls, name)
+    if "[default:" in text or not values:
+        return text
+    if len(set(values.values())) == 1:
+        return f"{text} [default: {next(iter(values.values()))}]"
+    return f"{text} [default: {', '.join(f'{v} ({p})' for p, v in values.items())}]"
+
+
+def preset_option(f: Callable) -> Callable:
+    """--preset paper|cpu, and --device (a preset's default depends on it)."""
+    from m3d.stages.config import PRESETS
+
+    f = click.option(
+        "--preset",
+        metavar="|".join(PRESETS),
+        default=None,
+        help="paper or cpu [default: cpu, paper on CUDA].",
+    )(f)
+    return device_option(f)
+
+
+def _option(cls: type, name: str, metavar: str | None):
+    hint = typing.get_type_hints(cls, include_extras=True)[name]
+    base, rules = _unwrap(hint)
+    flag = "--" + name.replace("_", "-")
+    help_text = option_help(cls, name)
+    if base is bool:
+        return click.option(f"{flag}/--no-{flag[2:]}", name, default=None, help=help_text)
+    kind = _click_type(base, rules)
+    return click.option(flag, name, type=kind, default=None, metavar=metavar, help=help_text)
+
+
+def _unwrap(hint) -> tuple[type, tuple]:
+    """The base type of a field and its bounds or choices (Optional and Annotated removed)."""
+    rules: tuple = ()
+    while True:
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if origin is Annotated:
+            rules += tuple(hint.__metadata__)
+            hint = args[0]
+        elif origin is not None and type(None) in args:
+            hint = next(a for a in args if a is not type(None))
+        else:
+            return hint, rules
+
+
+def _click_type(base: type, rules: tuple):
+    from m3d.stages.config import Between, OneOf
+
+    for rule in rules:
+        if isinstance(rule, OneOf):
+            return click.Choice(rule.choices)
+        if isinstance(rule, Between):
+            lo, hi = rule.low, rule.high
+            if base is int:
+                low, high = (None if v is None else int(v) for v in (lo, hi))
+                return click.IntRange(low, high)
+            return click.FloatRange(lo, hi)
+    if base in (int, float, str):
+        return base
+    raise TypeError(f"no command-line option for a field of type {base!r}")
+
+
+def _preset_values(cls: type, name: str) -> dict[str, object]:
+    from dataclasses import fields
+
+    from m3d.stages.config import PRESETS
+
+    values = {}
+    for preset, configs in PRESETS.items():
+        for f in fields(configs):
+            cfg = getattr(configs, f.name)
+            if type(cfg) is cls and getattr(cfg, name) is not None:
+                values[preset] = getattr(cfg, name)
+    return values
+
+
+def given(values: dict, names: Sequence[str]) -> dict:
+    """The config values a command was given, by field name (None: not given)."""
+    return {name: values[name] for name in names}
+

@@ -1,0 +1,184 @@
+"""The optimisation that coarse and refine share: seeded draws, render, SDS, step, save, resume.
+
+Iteration k, with the generator of (seed, k) (m3d.stages.loop):
+1. the stage's `prepare` (the coarse stage updates its occupancy grid here);
+2. `batch` cameras and point lights from the config's distributions;
+3. each view's shading: albedo-only for the first `warmup` iterations, then textureless with
+   probability `textureless_prob`, else soft-lit with a random amount of shading;
+4. the stage's `render`: the views, its regularizer loss and its metrics;
+5. SDS on the views with DreamFusion's view-dependent prompts;
+6. one optimizer step on SDS plus the regularizer.
+A run is saved as a checkpoint of its stage's kind, with the optimizer's state when it is to be
+resumed; `SDSRun.checkpoint` writes what every stage shares (prompt, prior, seed, lineage).
+"""
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor
+
+from m3d.errors import InputError
+from m3d.formats.checkpoint import Checkpoint
+from m3d.formats.manifest import Manifest, PriorRef, StageRecord
+from m3d.formats.optim import pack_optimizer
+from m3d.priors.protocol import Prior, view_prompts
+from m3d.priors.schedule import TimestepRange
+from m3d.priors.sds import SDSConfig, sds
+from m3d.render.cameras import Cameras, sample_cameras
+from m3d.stages.config import config_to_dict
+from m3d.stages.loop import iterate
+from m3d.stages.progress import Progress
+
+
+@dataclass(frozen=True)
+class Rendered:
+    """What a stage's render gives the loop: (B, H, W, 3) views, a regularizer, metrics."""
+
+    images: Tensor
+    regularizer: Tensor
+    metrics: Mapping[str, float]
+
+
+Render = Callable[[Cameras, tuple[str, ...], Tensor, torch.Generator], Rendered]
+
+
+@dataclass(kw_only=True)
+class SDSRun:
+    """What every resumable SDS run holds; a stage adds its modules, `tensors` and
+    `parameters` (the optimized tensors under their checkpoint names)."""
+
+    stage: ClassVar[str]
+    kind: ClassVar[str]
+    prompt: str
+    negative_prompt: str
+    cfg: Any
+    seed: int
+    prior_ref: PriorRef | None
+    optimizer: torch.optim.Optimizer
+    earlier: tuple[StageRecord, ...] = ()  # the lineage of the input
+    iteration: int = 0
+    seconds: float = 0.0
+
+    def tensors(self) -> dict[str, Tensor]:
+        raise NotImplementedError
+
+    def parameters(self) -> dict[str, torch.nn.Parameter]:
+        raise NotImplementedError
+
+    def checkpoint(self, with_optimizer: bool = True) -> Checkpoint:
+        tensors, record = self.tensors(), None
+        if with_optimizer:
+            record, optim_tensors = pack_optimizer(self.optimizer, self.parameters())
+            tensors |= optim_tensors
+        stage = StageRecord(self.stage, config_to_dict(self.cfg), self.iteration, self.seconds)
+        manifest = Manifest(
+            kind=self.kind,
+            prompt=self.prompt,
+            negative_prompt=self.negative_prompt,
+            prior=self.prior_ref,
+            seed=self.seed,
+            lineage=(*self.earlier, stage),
+            optimizer=record,
+        )
+        return Checkpoint(manifest, tensors)
+
+
+def sds_config(cfg) -> SDSConfig:
+    """Score distillation as a stage config sets it (its guidance already resolved)."""
+    return SDSConfig(cfg.guidance_scale, TimestepRange(tuple(cfg.t_range)), cfg.weighting)
+
+
+def optimize(
+    run: SDSRun,
+    prior: Prior,
+    render: Render,
+    progress: Progress | None = None,
+    *,
+    prepare: Callable[[int, torch.Generator], None] | None = None,
+    warmup: float = 0,
+    stop: int | None = None,
+    on_save: Callable[[SDSRun], None] | None = None,
+    save_every: int = 0,
+) -> SDSRun:
+    """Iterate `run` until `stop` (default its cfg.iters); see the module's steps. A config
+    without a guidance scale takes the prior's own, which the run then records."""
+    run.cfg = with_guidance(run.cfg, prior)
+    guidance = sds_config(run.cfg)
+
+    def step(k: int, generator: torch.Generator) -> dict[str, float]:
+        if prepare is not None:
+            prepare(k, generator)
+        return _step(run, prior, render, guidance, generator, warmup)
+
+    return iterate(
+        run, run.cfg.iters, step, progress, stop=stop, on_save=on_save, save_every=save_every
+    )
+
+
+def _step(run: SDSRun, prior, render: Render, guidance, generator, warmup: float):
+    cfg = run.cfg
+    cameras = sample_cameras(cfg.batch, cfg, generator)
+    if run.iteration < warmup:
+        modes, mix = ("albedo",) * cfg.batch, torch.zeros(cfg.batch)
+    else:
+        mix = torch.rand(cfg.batch, generator=generator)  # the soft mode's amount of shading
+        textureless = torch.rand(cfg.batch, generator=generator) < cfg.textureless_prob
+        modes = tuple("textureless" if t else "soft" for t in textureless.tolist())
+    out = render(cameras, modes, mix, generator)
+    prompts = view_prompts(run.prompt, cameras.view_labels())
+    negative = [run.negative_prompt] * cfg.batch
+    images = out.images.permute(0, 3, 1, 2)
+    scored = sds(prior, images, prompts, guidance, generator, negative, run.iteration)
+    loss = scored.loss + out.regularizer
+    run.optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    run.optimizer.step()
+    return {"sds_grad2": float(scored.gradient.square().mean()), **out.metrics}
+
+
+def check_prior(prior: Prior, space: str, stage: str, named: str | None) -> None:
+    """A stage's prior must work in its space."""
+    if prior.space != space:
+        other = "latent" if space == "pixel" else "pixel"
+        raise InputError(
+            f"--prior {named or 'builtin'}: {stage} needs a {space} prior, not a {other} one"
+        )
+
+
+def check_prompt(prompt: str | None, prior: Prior, negative: str, missing: str) -> str:
+    """A prompt the prior can encode (unknown words fail now, not after the first step);
+    `missing` is the message for no prompt, or one of blanks only."""
+    if not prompt or not prompt.strip():
+        raise InputError(missing)
+    prior.encode_prompts([prompt], [negative])
+    return prompt
+
+
+def with_guidance(cfg, prior: Prior):
+    """`cfg` with its guidance resolved: its own if set, else the prior's (recorded as used)."""
+    from dataclasses import replace
+
+    if cfg.guidance_scale is not None:
+        return cfg
+    return replace(cfg, guidance_scale=float(prior.guidance_scale))
+
+
+def resumed_config(recorded, cfg, source: str):
+    """The config a resumed run continues with: the recorded one, whose `iters` `cfg` may
+    extend; any other difference is refused, not applied."""
+    from dataclasses import fields, replace
+
+    if cfg is None:
+        return recorded
+    for f in fields(recorded):
+        if f.name == "iters":
+            continue
+        mine, theirs = getattr(cfg, f.name), getattr(recorded, f.name)
+        if mine is not None and mine != theirs:
+            raise InputError(
+                f"--resume {source}: the run was made with {f.name} {theirs!r}, not {mine!r}; "
+                "a resumed run keeps its settings (only --iters may change)"
+            )
+    return replace(recorded, iters=cfg.iters)
