@@ -51,12 +51,12 @@ def eval_command(input_path: str, prompt: str, resolution: int, samples: int, se
     """
     from dataclasses import asdict
 
-    from m3d.formats.meshes import load_mesh
+    from m3d.stages.field_mesh import file_surface
     from m3d.world.captions import parse
     from m3d.world.evaluate import evaluate
 
     description = parse(prompt)
-    mesh = _checkpoint_surface(input_path) or load_mesh(input_path)
+    mesh = file_surface(input_path)
     scores = evaluate(mesh, description, resolution=resolution, samples=samples, seed=seed)
     report = {
         "input": input_path,
@@ -66,31 +66,3 @@ def eval_command(input_path: str, prompt: str, resolution: int, samples: int, se
         **asdict(scores),
     }
     click.echo(json.dumps(report, indent=2, sort_keys=True))
-
-
-def _checkpoint_surface(path: str):
-    """The surface of a field checkpoint, with its albedo field; None for other files."""
-    from pathlib import Path
-
-    from m3d.errors import CheckpointError, InputError
-    from m3d.formats.checkpoint import read_manifest
-    from m3d.formats.meshes import MESH_SUFFIXES
-
-    if Path(path).suffix.lower() in MESH_SUFFIXES:
-        return None
-    try:
-        manifest, _ = read_manifest(Path(path).read_bytes(), path)
-    except (OSError, CheckpointError):
-        return None  # not a checkpoint: load_mesh says what it is not
-    if manifest.kind not in ("field", "dmtet"):
-        raise InputError(
-            f"{path}: is a {manifest.kind} checkpoint; m3d eval scores field and dmtet "
-            "checkpoints and mesh files"
-        )
-    from m3d.cli.io import read_checkpoint
-    from m3d.stages.field_mesh import dmtet_surface_mesh, field_surface_mesh
-
-    checkpoint = read_checkpoint(path, ("field", "dmtet"))
-    if manifest.kind == "dmtet":
-        return dmtet_surface_mesh(checkpoint, path)
-    return field_surface_mesh(checkpoint, path)

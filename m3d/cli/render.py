@@ -52,7 +52,7 @@ def render(input_path, output_path, views, size, elevation, fps, overwrite) -> N
         )
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
     views = views or (8 if suffix == ".png" else 48)
-    from m3d.stages.preview import grid_image, turntable
+    from m3d.render.turntable import animation_frames, grid_image, turntable
 
     frames = turntable(_viewable(input_path), views, size, elevation)
     if suffix == ".png":
@@ -62,8 +62,8 @@ def render(input_path, output_path, views, size, elevation, fps, overwrite) -> N
         return
     from m3d.formats.video import encode_gif, encode_mp4
 
-    side_by_side = frames.permute(1, 2, 0, 3, 4).reshape(views, size, 2 * size, 3).numpy()
-    output.write((encode_gif if suffix == ".gif" else encode_mp4)(side_by_side, fps))
+    encode = encode_gif if suffix == ".gif" else encode_mp4
+    output.write(encode(animation_frames(frames).numpy(), fps))
 
 
 def _viewable(path: str | None):
@@ -73,42 +73,11 @@ def _viewable(path: str | None):
     from m3d.formats.meshes import MESH_SUFFIXES
 
     if path not in (None, "-") and Path(path).suffix.lower() in MESH_SUFFIXES:
-        return _mesh_file(path)
+        from m3d.render.turntable import mesh_file_viewable
+
+        return mesh_file_viewable(path)
     from m3d.cli.io import read_checkpoint
-    from m3d.stages.field_mesh import dmtet_surface, field_modules
-    from m3d.stages.preview import field_viewable, mesh_viewable
+    from m3d.stages.field_mesh import checkpoint_viewable
 
-    source = path or "<stdin>"
     checkpoint = read_checkpoint(path, ("field", "dmtet"), needed_by="render")
-    if checkpoint.manifest.kind == "dmtet":
-        model, surface = dmtet_surface(checkpoint, source)
-        return mesh_viewable(surface.vertices, surface.faces, model.material, model.background)
-    cfg, geometry, background = field_modules(checkpoint, source)
-    return field_viewable(geometry, background, cfg)
-
-
-def _mesh_file(path: str):
-    """A mesh file in the world frame on a white background; one that would not fit the view
-    (further than 2 from the origin, the coarse stage's bound) is centred and scaled to 0.8."""
-    import torch
-
-    from m3d.formats.meshes import read_mesh
-    from m3d.render.surface import VertexAlbedo, texture_lookup
-    from m3d.stages.preview import mesh_viewable
-
-    data = read_mesh(path)
-    vertices = torch.from_numpy(data.vertices).float()
-    if vertices.norm(dim=-1).max() > 2.0:
-        centre = (vertices.min(0).values + vertices.max(0).values) / 2
-        vertices = (vertices - centre) * (0.8 / (vertices - centre).norm(dim=-1).max())
-    if data.texture is not None:
-        albedo = VertexAlbedo(
-            torch.from_numpy(data.uv), texture_lookup(torch.from_numpy(data.texture))
-        )
-    elif data.colors is not None:
-        albedo = VertexAlbedo(torch.from_numpy(data.colors))
-    else:
-        albedo = VertexAlbedo(torch.full((len(vertices), 3), 0.7))
-    return mesh_viewable(
-        vertices, torch.from_numpy(data.faces), albedo, lambda d: torch.ones_like(d)
-    )
+    return checkpoint_viewable(checkpoint, path or "<stdin>")

@@ -23,7 +23,8 @@ from m3d.formats.images import as_uint8, encode_image
 
 @dataclass(frozen=True)
 class ExportMesh:
-    """What an exporter writes. Arrays: vertices (n, 3) float32, faces (m, 3) int64, uv (n, 2)
+    """What a mesh file holds: what an exporter writes and `m3d.formats.meshes.read_mesh` reads
+    back (in the world frame). Arrays: vertices (n, 3) float32, faces (m, 3) int64, uv (n, 2)
     float32 with (0, 0) the texture's bottom-left corner, texture (h, w, 3) float32 in [0, 1],
     vertex_colors (n, 3) float32 in [0, 1], normals (n, 3) float32 unit vertex normals (equal on
     both sides of a UV seam, so shading shows no seams)."""

@@ -3,46 +3,23 @@
 glTF files (.glb, .gltf) are +Y up with the front facing +Z; m3d's world is +Z up with the front
 facing +X, so their coordinates are permuted back: world (x, y, z) = glTF (z, x, y). Other
 formats (.obj, .ply, .off, .stl) are read as they are, in m3d's world frame.
+
+What is read is an `ExportMesh`, the type the exporters write: vertices (n, 3) float32, faces
+(m, 3) int64, vertex colours (n, 3) float32 in [0, 1] or None, and UVs (n, 2) float32 with their
+base colour texture (h, w, 3) float32 in [0, 1] (row 0 the top), or None; no normals.
 """
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from m3d.errors import InputError
+from m3d.formats.mesh_export import ExportMesh
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".off", ".stl")
 
 
-@dataclass(frozen=True)
-class MeshData:
-    """A mesh file's contents in the world frame: vertices (n, 3) float32, faces (m, 3) int64,
-    vertex colours (n, 3) float32 in [0, 1] or None, and UVs (n, 2) float32 with their base
-    colour texture (h, w, 3) float32 in [0, 1] (row 0 the top), or None."""
-
-    vertices: np.ndarray
-    faces: np.ndarray
-    colors: np.ndarray | None
-    uv: np.ndarray | None = None
-    texture: np.ndarray | None = None
-
-
-def load_mesh(path: str | Path):  # -> m3d.world.evaluate.SurfaceMesh
-    """Vertices, faces and per-vertex colours (when the file has any) of a mesh file."""
-    import torch
-
-    from m3d.world.evaluate import SurfaceMesh
-
-    data = read_mesh(path)
-    return SurfaceMesh(
-        torch.from_numpy(data.vertices),
-        torch.from_numpy(data.faces),
-        None if data.colors is None else torch.from_numpy(data.colors),
-    )
-
-
-def read_mesh(path: str | Path) -> MeshData:
+def read_mesh(path: str | Path) -> ExportMesh:
     """A mesh file through trimesh (textures of glTF PBR and OBJ materials are kept)."""
     import trimesh
 
@@ -63,12 +40,12 @@ def read_mesh(path: str | Path) -> MeshData:
     if file.suffix.lower() in (".glb", ".gltf"):
         vertices = vertices[:, [2, 0, 1]]
     uv, texture = _texture(mesh)
-    return MeshData(
+    return ExportMesh(
         np.ascontiguousarray(vertices),
         np.asarray(mesh.faces, dtype=np.int64),
-        _vertex_colors(mesh),
-        uv,
-        texture,
+        uv=uv,
+        texture=texture,
+        vertex_colors=_vertex_colors(mesh),
     )
 
 

@@ -1,1 +1,2 @@
-"""Geometry: occupancy grid, tetrahedral grid, marching tetrahedra, mesh operations."""
+"""Geometry: occupancy grid, tetrahedral grid, marching tetrahedra, the one mesh type (mesh.py),
+mesh operations."""

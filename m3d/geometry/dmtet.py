@@ -11,7 +11,8 @@ import torch
 from jaxtyping import Float
 from torch import Tensor, nn
 
-from m3d.geometry.marching_tets import Surface, marching_tets
+from m3d.geometry.marching_tets import marching_tets
+from m3d.geometry.mesh import Mesh
 from m3d.geometry.tetgrid import crossing_tets, tet_grid
 
 
@@ -41,7 +42,7 @@ class DMTet(nn.Module):
         half_cell = (self.high - self.low) / (2 * self.resolution)
         return self.rest_positions + half_cell * torch.tanh(self.deformation)
 
-    def surface(self) -> Surface:
+    def surface(self) -> Mesh:
         """The SDF's zero level set on the deformed grid (only cells it crosses are visited)."""
         candidates = crossing_tets(self.resolution, self.sdf.detach() < 0)
         return marching_tets(self.positions(), self.sdf, self.tets[candidates])

@@ -21,7 +21,8 @@ import torch
 from torch import Tensor
 
 from m3d.errors import InputError
-from m3d.geometry.marching_tets import Surface, marching_tets
+from m3d.geometry.marching_tets import marching_tets
+from m3d.geometry.mesh import Mesh
 from m3d.geometry.tetgrid import tet_grid
 
 log = logging.getLogger("m3d")
@@ -36,7 +37,7 @@ def auto_threshold(samples_per_ray: int) -> float:
 
 @dataclass(frozen=True)
 class Isosurface:
-    surface: Surface
+    surface: Mesh
     threshold: float
     box: tuple[Tensor, Tensor]  # low and high corners of the grid used
 

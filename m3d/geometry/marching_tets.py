@@ -9,11 +9,11 @@ edges to the outside end (judged on the edges' midpoints): the surface is consis
 outward.
 """
 
-from dataclasses import dataclass
-
 import torch
 from jaxtyping import Float, Int
 from torch import Tensor
+
+from m3d.geometry.mesh import Mesh
 
 EDGES = ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
 # Triangles (as tet-edge numbers) for each inside-bit pattern of the four vertices; -1: none.
@@ -41,17 +41,11 @@ def _table() -> Tensor:
 TABLE = _table()
 
 
-@dataclass(frozen=True)
-class Surface:
-    vertices: Float[Tensor, "V 3"]
-    faces: Int[Tensor, "F 3"]
-    edges: Int[Tensor, "V 2"]  # the grid edge each surface vertex lies on (for texture lookups)
-
-
 def marching_tets(
     positions: Float[Tensor, "N 3"], sdf: Float[Tensor, " N"], tets: Int[Tensor, "T 4"]
-) -> Surface:
-    """The surface where `sdf` (per grid vertex, negative inside) crosses zero."""
+) -> Mesh:
+    """The surface where `sdf` (per grid vertex, negative inside) crosses zero; its `edges` are
+    the grid edge each surface vertex lies on."""
     # A value of exactly zero counts as just outside, so no surface vertex sits on a grid vertex
     # (several edges would put coincident vertices there and tear the mesh).
     sdf = torch.where(sdf == 0, torch.full_like(sdf, 1e-12), sdf)
@@ -88,4 +82,4 @@ def marching_tets(
     normal = torch.linalg.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     flip = (normal * (positions.detach()[outer] - positions.detach()[inner])).sum(-1) < 0
     faces = torch.where(flip[:, None], faces[:, [0, 2, 1]], faces)
-    return Surface(vertices, faces, torch.stack([a, b], -1))
+    return Mesh(vertices, faces, edges=torch.stack([a, b], -1))

@@ -2,13 +2,18 @@
 and `m3d render` look at.
 
 A field checkpoint's surface is its density isosurface at the extract stage's automatic level; a
-dmtet checkpoint's is its marching-tetrahedra mesh, coloured by its volume texture.
+dmtet checkpoint's is its marching-tetrahedra mesh, coloured by its volume texture. `m3d render`
+draws a field itself (volume-rendered) and a dmtet checkpoint's mesh (`checkpoint_viewable`);
+`m3d eval` scores the surface of a checkpoint or mesh file (`file_surface`).
 """
+
+from pathlib import Path
 
 import torch
 
 from m3d.errors import InputError
-from m3d.world.evaluate import SurfaceMesh
+from m3d.geometry.mesh import Mesh
+from m3d.render.turntable import Viewable
 
 
 def field_modules(checkpoint, source: str):
@@ -51,19 +56,84 @@ def dmtet_surface(checkpoint, source: str):
     return model, surface
 
 
+def checkpoint_viewable(checkpoint, source: str) -> Viewable:
+    """A field checkpoint (volume-rendered) or a dmtet checkpoint (its mesh, rasterized,
+    coloured by its volume texture), ready to draw."""
+    if checkpoint.manifest.kind == "dmtet":
+        model, surface = dmtet_surface(checkpoint, source)
+        return surface_viewable(model, surface)
+    from m3d.render.turntable import field_viewable
+
+    cfg, geometry, background = field_modules(checkpoint, source)
+    return field_viewable(geometry, background, cfg)
+
+
+def mesh_model_viewable(model) -> Viewable:
+    """The mesh of a dmtet model (a `MeshModel`) as it is now, coloured by its volume texture."""
+    with torch.no_grad():
+        surface = model.dmtet.surface()
+    return surface_viewable(model, surface)
+
+
+def surface_viewable(model, surface: Mesh) -> Viewable:
+    from m3d.render.turntable import mesh_viewable
+
+    return mesh_viewable(surface.vertices, surface.faces, model.material, model.background)
+
+
+def file_surface(path: str) -> Mesh:
+    """What `m3d eval` scores in the file at `path`: a field or dmtet checkpoint's surface (see
+    `field_surface_mesh`, `dmtet_surface_mesh`), or a mesh file's triangles and vertex colours."""
+    from m3d.formats.checkpoint import read_checkpoint_file
+    from m3d.formats.meshes import read_mesh
+
+    kind = _checkpoint_kind(path)
+    if kind is None:  # not a checkpoint: read_mesh says what it is not
+        data = read_mesh(path)
+        colors = data.vertex_colors
+        return Mesh(
+            torch.from_numpy(data.vertices),
+            torch.from_numpy(data.faces),
+            None if colors is None else torch.from_numpy(colors),
+        )
+    if kind not in ("field", "dmtet"):
+        raise InputError(
+            f"{path}: is a {kind} checkpoint; m3d eval scores field and dmtet "
+            "checkpoints and mesh files"
+        )
+    checkpoint = read_checkpoint_file(path, ("field", "dmtet"))
+    if kind == "dmtet":
+        return dmtet_surface_mesh(checkpoint, path)
+    return field_surface_mesh(checkpoint, path)
+
+
+def _checkpoint_kind(path: str) -> str | None:
+    """The kind of the checkpoint at `path`; None for a mesh file name or what is no checkpoint."""
+    from m3d.errors import CheckpointError
+    from m3d.formats.checkpoint import read_manifest
+    from m3d.formats.meshes import MESH_SUFFIXES
+
+    if Path(path).suffix.lower() in MESH_SUFFIXES:
+        return None
+    try:
+        return read_manifest(Path(path).read_bytes(), path)[0].kind
+    except (OSError, CheckpointError):
+        return None
+
+
 def field_surface_mesh(
     checkpoint, source: str, resolution: int = 64, faces_max: int = 20000
-) -> SurfaceMesh:
+) -> Mesh:
     geometry, surface = field_isosurface(checkpoint, source, resolution)
     return _scored_mesh(surface, geometry.albedo, faces_max)
 
 
-def dmtet_surface_mesh(checkpoint, source: str, faces_max: int = 20000) -> SurfaceMesh:
+def dmtet_surface_mesh(checkpoint, source: str, faces_max: int = 20000) -> Mesh:
     model, surface = dmtet_surface(checkpoint, source)
     return _scored_mesh(surface, model.material, faces_max)
 
 
-def _scored_mesh(surface, albedo_field, faces_max: int) -> SurfaceMesh:
+def _scored_mesh(surface: Mesh, albedo_field, faces_max: int) -> Mesh:
     """At most `faces_max` faces (quadric decimation, for quick scoring), one level set."""
     from m3d.geometry.cleanup import quadric_decimation
 
@@ -75,4 +145,4 @@ def _scored_mesh(surface, albedo_field, faces_max: int) -> SurfaceMesh:
     if len(faces) > faces_max:
         v, f = quadric_decimation(vertices.numpy(), faces.numpy(), faces_max)
         vertices, faces = torch.from_numpy(v).float(), torch.from_numpy(f).long()
-    return SurfaceMesh(vertices, faces, None, albedo, single_surface=True)
+    return Mesh(vertices, faces, None, albedo, single_surface=True)

@@ -11,13 +11,12 @@ score (feature on the correct side and not on the mirrored one, objects with a f
 """
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
-from jaxtyping import Float, Int
 from torch import Tensor
 
+from m3d.geometry.mesh import Mesh
 from m3d.world.appearance import COLORS, PERIOD, pattern_mask
 from m3d.world.captions import Description
 from m3d.world.color import delta_e
@@ -25,21 +24,6 @@ from m3d.world.objects import OBJECTS, object_mesh
 from m3d.world.voxels import occupancy, winding_number
 
 ROTATIONS = 24  # about the up axis, for objects without a front
-
-
-@dataclass(frozen=True)
-class SurfaceMesh:
-    """A mesh to evaluate, in m3d's world frame, with its albedo (sRGB in [0, 1]) if it has one.
-
-    The albedo is either per-vertex colours, or a function from surface points to colours (a
-    texture field, queried where the surface is sampled).
-    """
-
-    vertices: Float[Tensor, "V 3"]
-    faces: Int[Tensor, "F 3"]
-    vertex_colors: Float[Tensor, "V 3"] | None = None
-    albedo: Callable[[Tensor], Tensor] | None = None
-    single_surface: bool = False  # one level set (an extracted isosurface): no inner faces
 
 
 @dataclass(frozen=True)
@@ -51,13 +35,13 @@ class Scores:
     front_score: float | None
 
 
-def ground_truth(description: Description) -> SurfaceMesh:
+def ground_truth(description: Description) -> Mesh:
     mesh = object_mesh(description.object)
-    return SurfaceMesh(torch.from_numpy(mesh.vertices), torch.from_numpy(mesh.faces))
+    return Mesh(torch.from_numpy(mesh.vertices), torch.from_numpy(mesh.faces))
 
 
 def evaluate(
-    predicted: SurfaceMesh,
+    predicted: Mesh,
     description: Description,
     resolution: int = 64,
     samples: int = 20000,
@@ -84,7 +68,7 @@ def evaluate(
     albedo = predicted.albedo
     if albedo is not None and angle:  # the field is queried in the mesh's own frame
         albedo = lambda points: predicted.albedo(_rotate(points, -angle))  # noqa: E731
-    posed = SurfaceMesh(
+    posed = Mesh(
         _rotate(predicted.vertices, angle),
         predicted.faces,
         predicted.vertex_colors,
@@ -120,7 +104,7 @@ def evaluate(
 
 
 def _front_score(
-    predicted: SurfaceMesh, description: Description, resolution: int, target: Tensor
+    predicted: Mesh, description: Description, resolution: int, target: Tensor
 ) -> float:
     """Share of the feature's voxels filled, times the share of its mirror image left empty."""
     spec, mesh = OBJECTS[description.object], object_mesh(description.object)
@@ -166,7 +150,7 @@ def _rotate(vertices: Tensor, angle: float) -> Tensor:
     return vertices @ rotation.T
 
 
-def _sample_faces(mesh: SurfaceMesh, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+def _sample_faces(mesh: Mesh, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor]:
     """Area-weighted uniform points on the outer surface, and their faces.
 
     Points on faces that lie inside another part of the same mesh (the wall tops under a roof)
@@ -191,7 +175,7 @@ def _sample_faces(mesh: SurfaceMesh, n: int, generator: torch.Generator) -> tupl
     return points[visible].float(), face[visible]
 
 
-def _winding_of_other_parts(points: Tensor, face: Tensor, mesh: SurfaceMesh) -> Tensor:
+def _winding_of_other_parts(points: Tensor, face: Tensor, mesh: Mesh) -> Tensor:
     """Winding number of each point (just outside its face) with respect to the mesh. When every
     connected part is closed, a point outside its own part gets nothing from it, so only the
     other parts are summed: the same number for far fewer point-triangle pairs (a 30k-face mesh
@@ -227,7 +211,7 @@ def _face_parts(vertices: Tensor, faces: Tensor) -> Tensor | None:
         labels = updated
 
 
-def _sample(mesh: SurfaceMesh, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor | None]:
+def _sample(mesh: Mesh, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor | None]:
     points, face = _sample_faces(mesh, n, generator)
     if mesh.albedo is not None:
         return points, mesh.albedo(points).float()
