@@ -4,14 +4,16 @@ Marching tetrahedra and cubes give meshes with duplicated and degenerate pieces,
 stray surface and now and then a non-manifold edge. `clean` removes those with pymeshlab and
 makes the orientation consistent and outward; `decimate` reduces the face count with
 fast-simplification's quadric decimation and cleans again, since collapses can leave
-degenerate faces. Arrays are numpy: vertices (n, 3) float64, faces (m, 3) int64.
+degenerate faces. Arrays are numpy: vertices (n, 3) float64, faces (m, 3) int64; `clean` also
+takes a `Mesh`'s CPU tensors.
 """
 
 import numpy as np
+from torch import Tensor
 
 
 def clean(
-    vertices: np.ndarray, faces: np.ndarray, min_component: float = 0.05
+    vertices: np.ndarray | Tensor, faces: np.ndarray | Tensor, min_component: float = 0.05
 ) -> tuple[np.ndarray, np.ndarray]:
     """Duplicates, degenerate faces, non-manifold edges and vertices removed; components whose
     diameter is below `min_component` of the bounding-box diagonal dropped; faces oriented
@@ -19,7 +21,8 @@ def clean(
     import pymeshlab
 
     meshes = pymeshlab.MeshSet()
-    meshes.add_mesh(pymeshlab.Mesh(vertices.astype(np.float64), faces.astype(np.int32)))
+    vertices, faces = np.array(vertices, dtype=np.float64), np.array(faces, dtype=np.int32)
+    meshes.add_mesh(pymeshlab.Mesh(vertices, faces))
     meshes.meshing_remove_duplicate_vertices()
     meshes.meshing_remove_duplicate_faces()
     meshes.meshing_remove_null_faces()

@@ -12,8 +12,7 @@ The result is an `ExportMesh` that m3d.formats.mesh_export writes as .glb, .gltf
 `run` is the stage: what `m3d export` calls; it returns the files to write, by name.
 """
 
-from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -21,17 +20,11 @@ import torch
 
 from m3d.errors import InputError
 from m3d.formats.mesh_export import ExportMesh, exporter_for
+from m3d.geometry.mesh import Mesh
 from m3d.stages.config import ExportConfig, check
 from m3d.stages.progress import Progress, ProgressEvent
 
 STEPS = ("surface", "cleanup", "decimation", "unwrap", "bake")
-
-
-@dataclass(frozen=True)
-class SourceSurface:
-    vertices: np.ndarray  # (n, 3) float64, world frame
-    faces: np.ndarray  # (m, 3) int64
-    albedo: Callable[[torch.Tensor], torch.Tensor]  # (k, 3) points -> (k, 3) colours in [0, 1]
 
 
 def run(
@@ -117,8 +110,8 @@ def textured(vertices, faces, albedo, cfg: ExportConfig, report=lambda step: Non
     )
 
 
-def source_surface(checkpoint, source: str, resolution: int) -> SourceSurface:
-    """Step 1: the checkpoint's surface and its albedo field."""
+def source_surface(checkpoint, source: str, resolution: int) -> Mesh:
+    """Step 1: the checkpoint's surface (float64 vertices, for cleanup) and its albedo field."""
     from m3d.stages.field_mesh import dmtet_surface, field_isosurface
 
     if checkpoint.manifest.kind == "dmtet":
@@ -127,9 +120,7 @@ def source_surface(checkpoint, source: str, resolution: int) -> SourceSurface:
     else:
         geometry, found = field_isosurface(checkpoint, source, resolution)
         albedo = geometry.albedo
-    return SourceSurface(
-        found.vertices.detach().double().numpy(), found.faces.long().numpy(), albedo
-    )
+    return Mesh(found.vertices.detach().double(), found.faces.long(), albedo=albedo)
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
