@@ -19,20 +19,21 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(1, str(Path(__file__).parents[1]))  # the repository root: the training package
 from common import emit  # noqa: E402
 
-from m3d.priors.builtin.data import split  # noqa: E402
-from m3d.priors.builtin.quality import (  # noqa: E402
+from m3d.priors.load import load_prior  # noqa: E402
+from m3d.priors.sample import sample_guidance  # noqa: E402
+from m3d.world.captions import all_descriptions  # noqa: E402
+from m3d.world.objects import PRIMITIVES  # noqa: E402
+from training.pools import split  # noqa: E402
+from training.quality import (  # noqa: E402
     ground_truth_patterns,
     mean_denoising_loss,
     measure,
     measure_patterns,
     prompt_use,
 )
-from m3d.priors.load import load_prior  # noqa: E402
-from m3d.priors.sample import sample_guidance  # noqa: E402
-from m3d.world.captions import all_descriptions  # noqa: E402
-from m3d.world.objects import PRIMITIVES  # noqa: E402
 
 
 def main() -> None:

@@ -48,8 +48,8 @@ def test_a_resumed_run_equals_an_uninterrupted_one():
 
 @pytest.fixture(scope="module")
 def tiny_prior_file(tmp_path_factory):
-    from m3d.priors.builtin.recipes import PixelRecipe, TrainConfig
-    from m3d.priors.builtin.train import named_parameters, to_checkpoint
+    from training.recipes import PixelRecipe, TrainConfig
+    from training.run import named_parameters, to_checkpoint
 
     recipe = PixelRecipe(tiny_pixel_prior(), TrainConfig(steps=1))
     optimizer = torch.optim.Adam(named_parameters(recipe).values())

@@ -80,8 +80,8 @@ def test_cpu_preset_is_the_same_method_scaled_down():
 
 def test_cpu_refine_frames_its_views_within_what_the_shipped_latent_prior_learned():
     from m3d.cli.io import read_checkpoint
-    from m3d.priors.builtin.recipes import FOCAL_BEFORE_CLOSEUPS
     from m3d.priors.load import shipped_weights
+    from training.recipes import FOCAL_BEFORE_CLOSEUPS
 
     shipped = read_checkpoint(str(shipped_weights("latent")))
     train = shipped.manifest.lineage[-1].config["train"]

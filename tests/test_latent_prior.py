@@ -2,21 +2,23 @@
 
 import dataclasses
 
+import pytest
 import torch
 from test_prior_training import assert_resume_is_exact
 
+from m3d.errors import CheckpointError
 from m3d.priors.builtin.model import BuiltinLatentPrior, LatentConfig
-from m3d.priors.builtin.recipes import (
+from m3d.priors.builtin.vae import VAE, VAEConfig
+from m3d.priors.protocol import Prior
+from m3d.priors.sds import SDSConfig, sds
+from training.recipes import (
     LatentRecipe,
     LatentTrainConfig,
     VAERecipe,
     VAETrainConfig,
     latent_prior_from_vae,
 )
-from m3d.priors.builtin.train import named_parameters
-from m3d.priors.builtin.vae import VAE, VAEConfig
-from m3d.priors.protocol import Prior
-from m3d.priors.sds import SDSConfig, sds
+from training.run import start, train
 
 TINY_VAE = VAEConfig(width=16, blocks=1, latent_channels=4)
 TINY = LatentConfig(
@@ -75,13 +77,12 @@ def test_latent_samples_are_decoded_images_deterministic_for_a_seed():
 def _vae_recipe():
     torch.manual_seed(0)
     cfg = VAETrainConfig(steps=4, batch=4, crop=16, scenes=2, views=2, size=32)
-    recipe = VAERecipe(VAE(TINY_VAE), cfg)
-    return recipe, torch.optim.Adam(named_parameters(recipe).values(), lr=cfg.lr)
+    return start(VAERecipe(VAE(TINY_VAE), cfg))
 
 
 def test_vae_training_resumes_exactly_and_records_the_latent_scale():
     assert_resume_is_exact(_vae_recipe)
-    recipe, _ = _vae_recipe()
+    recipe = _vae_recipe().recipe
     scale = recipe.config()["vae"].latent_scale
     images = recipe.pool.batch(torch.arange(len(recipe.pool.prompts)))
     means = recipe.vae.encode(images * 2 - 1)[0]
@@ -89,15 +90,14 @@ def test_vae_training_resumes_exactly_and_records_the_latent_scale():
 
 
 def _latent_recipe():
-    vae, _ = _vae_recipe()
+    vae = _vae_recipe().recipe.vae
     torch.manual_seed(1)
-    prior = latent_prior_from_vae(vae.vae)
+    prior = latent_prior_from_vae(vae)
     small = BuiltinLatentPrior(dataclasses.replace(prior.config, **_small_fields()))
-    small.vae.load_state_dict(vae.vae.state_dict())
+    small.vae.load_state_dict(vae.state_dict())
     small.vae.requires_grad_(False)
     cfg = LatentTrainConfig(steps=4, batch=4, scenes=2, views=2)
-    recipe = LatentRecipe(small, cfg)
-    return recipe, torch.optim.Adam(named_parameters(recipe).values(), lr=cfg.lr)
+    return start(LatentRecipe(small, cfg))
 
 
 def _small_fields():
@@ -108,11 +108,10 @@ def _small_fields():
 
 def test_latent_training_resumes_exactly_and_keeps_the_vae_frozen():
     assert_resume_is_exact(_latent_recipe)
-    recipe, optimizer = _latent_recipe()
+    run = _latent_recipe()
+    recipe = run.recipe
     before = {k: v.clone() for k, v in recipe.prior.vae.state_dict().items()}
-    from m3d.priors.builtin.train import train
-
-    train(recipe, optimizer, 0, 2, 2, lambda event: None)
+    train(run, stop=2)
     assert all(torch.equal(v, recipe.prior.vae.state_dict()[k]) for k, v in before.items())
     assert recipe.latents.shape == (4, 4, 8, 8)
 
@@ -120,7 +119,7 @@ def test_latent_training_resumes_exactly_and_keeps_the_vae_frozen():
 def test_a_cached_pool_is_read_back_as_rendered_and_a_damaged_one_is_rendered_again(
     tmp_path, caplog
 ):
-    from m3d.priors.builtin.data import rendered_pool
+    from training.pools import rendered_pool
 
     calls = []
     first = rendered_pool(2, 2, 16, 0, ("diffuse",), lambda d, n: calls.append(d), cache=tmp_path)
@@ -145,12 +144,14 @@ def test_a_cached_pool_is_read_back_as_rendered_and_a_damaged_one_is_rendered_ag
     assert not list(tmp_path.glob("*.partial"))
 
 
-def test_the_latent_recipe_sees_the_refine_close_ups_and_older_files_resume_as_they_were():
+def test_the_latent_recipe_sees_the_refine_close_ups_and_older_files_resume_as_they_were(
+    caplog,
+):
     from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
-    from m3d.priors.builtin.data import rendered_pool
-    from m3d.priors.builtin.recipes import FOCAL_BEFORE_CLOSEUPS
-    from m3d.priors.builtin.train import from_checkpoint, to_checkpoint
     from m3d.render.camera_distribution import CLOSEUP_CAMERAS, COARSE_CAMERAS
+    from training.pools import rendered_pool
+    from training.recipes import FOCAL_BEFORE_CLOSEUPS
+    from training.run import from_checkpoint
 
     low, high = LatentTrainConfig().focal_range
     assert low <= COARSE_CAMERAS.focal_range[0] and high >= CLOSEUP_CAMERAS.focal_range[1]
@@ -160,8 +161,8 @@ def test_the_latent_recipe_sees_the_refine_close_ups_and_older_files_resume_as_t
     assert torch.equal(pools[0].images, pools[1].images)
     assert not torch.equal(pools[0].images, pools[2].images)
 
-    recipe, optimizer = _latent_recipe()
-    saved = to_checkpoint(recipe, optimizer, 0, seconds=1.0)
+    run = _latent_recipe()
+    saved = run.checkpoint()
     record = saved.manifest.lineage[-1]
     old_train = {k: v for k, v in record.config["train"].items() if k != "focal_range"}
     old_record = dataclasses.replace(record, config={**record.config, "train": old_train})
@@ -169,7 +170,24 @@ def test_the_latent_recipe_sees_the_refine_close_ups_and_older_files_resume_as_t
     old = checkpoint_from_bytes(
         checkpoint_to_bytes(dataclasses.replace(saved, manifest=manifest)), "old.prior"
     )
-    assert from_checkpoint(old, "old.prior")[0].cfg.focal_range == FOCAL_BEFORE_CLOSEUPS
-    tuned = from_checkpoint(old, "old.prior", focal_range=(1.2, 1.8))[0]
+    with caplog.at_level("INFO"):
+        assert from_checkpoint(old, "old.prior").recipe.cfg.focal_range == FOCAL_BEFORE_CLOSEUPS
+    assert "old.prior: a latent training file from before the close-ups" in caplog.text
+    tuned = from_checkpoint(old, "old.prior", focal_range=(1.2, 1.8)).recipe
     assert tuned.cfg.focal_range == (1.2, 1.8)
-    assert not torch.equal(tuned.latents, recipe.latents)  # its pool was rendered anew
+    assert not torch.equal(tuned.latents, run.recipe.latents)  # its pool was rendered anew
+
+
+def test_an_old_latent_config_is_converted_explicitly_and_a_current_one_is_not_touched():
+    from m3d.stages.config import config_from_dict, config_to_dict
+    from training.recipes import FOCAL_BEFORE_CLOSEUPS, LatentTrainConfig
+    from training.run import from_before_closeups
+
+    current = config_to_dict(LatentTrainConfig())
+    old = {k: v for k, v in current.items() if k != "focal_range"}
+    converted = from_before_closeups(old, "old.prior")
+    assert "focal_range" not in old, "the recorded config itself is left as it was"
+    cfg = config_from_dict(LatentTrainConfig, converted, "old.prior")
+    assert cfg == dataclasses.replace(LatentTrainConfig(), focal_range=FOCAL_BEFORE_CLOSEUPS)
+    with pytest.raises(CheckpointError, match="no key 'focal_range'"):  # never filled silently
+        config_from_dict(LatentTrainConfig, old, "old.prior")

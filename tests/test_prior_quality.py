@@ -2,11 +2,11 @@
 
 import torch
 
-from m3d.priors.builtin.quality import ground_truth_patterns, judge, judge_pattern, object_mask
 from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
 from m3d.world.appearance import COLORS
 from m3d.world.captions import parse
 from m3d.world.render import render
+from training.quality import ground_truth_patterns, judge, judge_pattern, object_mask
 
 
 def _renders(prompt, count=8, seed=0):
@@ -54,10 +54,10 @@ def test_an_empty_background_has_no_object():
 def test_prompt_use_is_zero_for_a_prior_that_ignores_its_prompt_and_high_for_the_shipped_one():
     import random
 
-    from m3d.priors.builtin.data import split
-    from m3d.priors.builtin.quality import prompt_use
     from m3d.priors.load import load_prior
     from m3d.world.captions import all_descriptions
+    from training.pools import split
+    from training.quality import prompt_use
 
     heldout = [d for d in all_descriptions() if split(d) == "heldout"]
     chosen = random.Random(0).sample(heldout, 4)

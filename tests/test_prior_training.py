@@ -1,16 +1,21 @@
 """The builtin prior training recipe: held-out split, deterministic data, exact resume."""
 
 import sys
+from pathlib import Path
 
+import pytest
 import torch
 
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
-from m3d.priors.builtin.data import _training_pool, split, training_batch
 from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
-from m3d.priors.builtin.recipes import PixelRecipe, TrainConfig
-from m3d.priors.builtin.train import from_checkpoint, named_parameters, to_checkpoint, train
+from m3d.stages.loop import generator_for, iterate
 from m3d.world.captions import all_descriptions, parse
 from m3d.world.objects import OBJECTS
+from training.pools import _training_pool, split, training_batch
+from training.recipes import PixelRecipe, TrainConfig
+from training.run import from_checkpoint, named_parameters, start, train
+
+ROOT = Path(__file__).resolve().parents[1]  # where `python -m training` finds the package
 
 
 def test_a_fifth_of_the_combinations_is_held_out_from_training():
@@ -24,8 +29,8 @@ def test_a_fifth_of_the_combinations_is_held_out_from_training():
 
 
 def test_training_batches_are_deterministic_per_step():
-    a, b = training_batch(3, 0, 16, 2, 2), training_batch(3, 0, 16, 2, 2)
-    c = training_batch(4, 0, 16, 2, 2)
+    a, b = (training_batch(generator_for(0, 3), 16, 2, 2) for _ in range(2))
+    c = training_batch(generator_for(0, 4), 16, 2, 2)
     assert torch.equal(a.images, b.images) and a.prompts == b.prompts
     assert not torch.equal(a.images, c.images)
     assert a.images.shape == (4, 3, 16, 16) and all(
@@ -38,33 +43,46 @@ TINY = BuiltinConfig(image_size=16, widths=(16, 32, 64), text_width=32, text_lay
 
 def _fresh(cfg):
     torch.manual_seed(cfg.seed)
-    recipe = PixelRecipe(BuiltinPixelPrior(TINY), cfg)
-    return recipe, torch.optim.Adam(named_parameters(recipe).values(), lr=cfg.lr)
+    return start(PixelRecipe(BuiltinPixelPrior(TINY), cfg))
 
 
 def assert_resume_is_exact(make, steps: int = 4):
-    """Training `steps` straight equals training half, saving, loading and training the rest."""
-    straight, optimizer = make()
-    train(straight, optimizer, 0, steps, steps, lambda event: None)
-    first, optimizer = make()
-    half = train(first, optimizer, 0, steps // 2, steps, lambda event: None)
-    data = checkpoint_to_bytes(to_checkpoint(first, optimizer, half, seconds=1.0))
-    resumed, optimizer2, start, _, _ = from_checkpoint(
-        checkpoint_from_bytes(data, "x.prior"), "x.prior"
-    )
-    assert (resumed.cfg, start) == (first.cfg, steps // 2)
-    train(resumed, optimizer2, start, steps, steps, lambda event: None)
-    for name, p in named_parameters(straight).items():
-        assert torch.equal(p, named_parameters(resumed)[name]), name
-    if getattr(
-        straight.cfg, "ema", 0.0
-    ):  # the moving average resumes too, and differs from the last weights
-        assert straight.ema.keys() == resumed.ema.keys() == named_parameters(straight).keys()
+    """Training `steps` straight equals training half, saving, loading and training the rest;
+    and a run interrupted mid-way saves, through the loop, what a resume continues exactly."""
+    straight = train(make())
+    assert straight.iteration == steps
+    first = train(make(), stop=steps // 2)
+    data = checkpoint_to_bytes(first.checkpoint())
+    resumed = from_checkpoint(checkpoint_from_bytes(data, "x.prior"), "x.prior")
+    assert (resumed.recipe.cfg, resumed.iteration) == (first.recipe.cfg, steps // 2)
+    _assert_same_weights(straight, train(resumed))
+
+    saved = []
+
+    def save(run):
+        saved.append(checkpoint_to_bytes(run.checkpoint()))
+
+    def interrupted(k, generator):
+        raise KeyboardInterrupt
+
+    stopped = train(make(), stop=steps // 2 + 1, on_save=save, save_every=steps // 2)
+    with pytest.raises(KeyboardInterrupt):  # the loop saves the step the weights have reached
+        iterate(stopped, steps, interrupted, on_save=save, save_every=steps // 2)
+    assert len(saved) == 2
+    again = from_checkpoint(checkpoint_from_bytes(saved[-1], "x.prior"), "x.prior")
+    assert again.iteration == steps // 2 + 1
+    _assert_same_weights(straight, train(again))
+
+
+def _assert_same_weights(straight, resumed):
+    for name, p in named_parameters(straight.recipe).items():
+        assert torch.equal(p, named_parameters(resumed.recipe)[name]), name
+    if straight.ema is not None:  # the moving average resumes too, and differs from the weights
+        weights = named_parameters(straight.recipe)
+        assert straight.ema.keys() == resumed.ema.keys() == weights.keys()
         for name, average in straight.ema.items():
             assert torch.equal(average, resumed.ema[name]), name
-        assert any(
-            not torch.equal(a, named_parameters(straight)[n]) for n, a in straight.ema.items()
-        )
+        assert any(not torch.equal(a, weights[n]) for n, a in straight.ema.items())
 
 
 def test_resumed_training_equals_uninterrupted_training():
@@ -73,15 +91,12 @@ def test_resumed_training_equals_uninterrupted_training():
 
 def test_a_trained_prior_loads_and_ships_its_moving_average():
     from m3d.priors.builtin.model import load_builtin_prior
-    from m3d.priors.builtin.ship import shippable
+    from training.ship import shippable
 
-    recipe, optimizer = _fresh(TrainConfig(steps=3, scenes=1, views=2, lr=1e-2, ema=0.5))
-    train(recipe, optimizer, 0, 3, 3, lambda event: None)
-    checkpoint = checkpoint_from_bytes(
-        checkpoint_to_bytes(to_checkpoint(recipe, optimizer, 3, seconds=1.0)), "x.prior"
-    )
-    name = next(n for n in recipe.ema if n.startswith("denoiser."))
-    average, last = recipe.ema[name], named_parameters(recipe)[name].detach()
+    run = train(_fresh(TrainConfig(steps=3, scenes=1, views=2, lr=1e-2, ema=0.5)))
+    checkpoint = checkpoint_from_bytes(checkpoint_to_bytes(run.checkpoint()), "x.prior")
+    name = next(n for n in run.ema if n.startswith("denoiser."))
+    average, last = run.ema[name], named_parameters(run.recipe)[name].detach()
     assert not torch.allclose(average, last)
     loaded = load_builtin_prior(checkpoint, "x.prior")
     assert torch.equal(dict(loaded.denoiser.named_parameters())[name[9:]], average)
@@ -97,23 +112,25 @@ def test_training_command_writes_a_prior_file_and_resumes(tmp_path, m3d):
     base = [
         sys.executable,
         "-m",
-        "m3d.priors.builtin.train",
+        "training",
         "pixel",
         "--size",
         "16",
         "-o",
         str(out),
     ]
-    first = run([*base, "--steps", "1"])
+    first = run([*base, "--steps", "1"], cwd=ROOT)
     assert first.returncode == 0, first.stderr
     assert "train pixel: iteration 1/1" in first.stderr.decode()
-    refused = run([*base, "--steps", "2"])
+    refused = run([*base, "--steps", "2"], cwd=ROOT)
     assert refused.returncode == 2 and "already exists" in refused.stderr.decode()
-    cameras = run([*base, "--steps", "2", "--focal-range", "1", "2", "--overwrite"])
+    cameras = run([*base, "--steps", "2", "--focal-range", "1", "2", "--overwrite"], cwd=ROOT)
     assert cameras.returncode == 2 and "only the latent recipe" in cameras.stderr.decode()
-    pool = run([*base, "--steps", "2", "--pool-cache", str(tmp_path / "pools"), "--overwrite"])
+    pool = run(
+        [*base, "--steps", "2", "--pool-cache", str(tmp_path / "pools"), "--overwrite"], cwd=ROOT
+    )
     assert pool.returncode == 2 and "--pool-cache: the pixel recipe" in pool.stderr.decode()
-    again = run([*base, "--steps", "2", "--resume", str(out), "--overwrite"])
+    again = run([*base, "--steps", "2", "--resume", str(out), "--overwrite"], cwd=ROOT)
     assert again.returncode == 0, again.stderr
     assert "iteration 2/2" in again.stderr.decode() and "iteration 1/2" not in again.stderr.decode()
     info = m3d("info", str(out))
@@ -125,9 +142,9 @@ def test_a_terminated_training_run_saves_the_step_it_reached(tmp_path):
     import subprocess
 
     out = tmp_path / "pixel.prior"
-    command = [sys.executable, "-m", "m3d.priors.builtin.train", "pixel", "--size", "16",
+    command = [sys.executable, "-m", "training", "pixel", "--size", "16",
                "--steps", "100000", "--save-every", "100000", "-o", str(out)]  # fmt: skip
-    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     for line in process.stderr:  # wait until steps are being taken
         if "iteration" in line:
             break
@@ -143,7 +160,7 @@ def test_a_terminated_training_run_saves_the_step_it_reached(tmp_path):
 class _Oracle:
     """A prior that knows the answer: its noise prediction points exactly at one image."""
 
-    space, image_size = "pixel", 8
+    space, image_size, guidance_scale, sample_guidance_scale = "pixel", 8, 3.0, 3.0
 
     def __init__(self, target):
         from m3d.priors.schedule import NoiseSchedule
@@ -177,9 +194,9 @@ def test_ddim_sampling_reaches_the_image_an_exact_denoiser_points_to():
 def test_prior_commands_describe_and_sample_a_prior_file(tmp_path, m3d):
     from m3d.formats.images import read_image
 
-    recipe, optimizer = _fresh(TrainConfig(steps=1, scenes=1, views=2))
+    run = train(_fresh(TrainConfig(steps=1, scenes=1, views=2)))
     path = tmp_path / "tiny.prior"
-    path.write_bytes(checkpoint_to_bytes(to_checkpoint(recipe, optimizer, 1, seconds=0.1)))
+    path.write_bytes(checkpoint_to_bytes(run.checkpoint()))
     info = m3d("prior", "info", "--prior", str(path))
     assert info.returncode == 0, info.stderr
     assert b'"resolution": 16' in info.stdout and b'"trained_steps": 1' in info.stdout

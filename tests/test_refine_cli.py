@@ -21,8 +21,8 @@ from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 @pytest.fixture(scope="module")
 def prior_files(tmp_path_factory):
     """(pixel, latent) tiny random prior files written by the training recipes' code."""
-    from m3d.priors.builtin.recipes import LatentRecipe, LatentTrainConfig, PixelRecipe, TrainConfig
-    from m3d.priors.builtin.train import named_parameters, to_checkpoint
+    from training.recipes import LatentRecipe, LatentTrainConfig, PixelRecipe, TrainConfig
+    from training.run import named_parameters, to_checkpoint
 
     folder = tmp_path_factory.mktemp("priors")
     pixel = PixelRecipe(tiny_pixel_prior(), TrainConfig(steps=1))

@@ -48,10 +48,10 @@ def test_shipped_vae_reconstructs_held_out_world_renders():
     """Bound: the VAE must keep detail that its latent grid alone cannot hold: it beats shrinking
     the image to the latent's 32² and back (what 3 of its 8 channels could store without any
     learning) by at least 0.5 dB, and reaches 22 dB (measured: docs/builtin-priors.md)."""
-    from m3d.priors.builtin.data import split
     from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
     from m3d.world.captions import all_descriptions
     from m3d.world.render import render
+    from training.pools import split
 
     latent, _ = load_prior(None, "latent")
     generator = torch.Generator().manual_seed(0)

@@ -23,7 +23,7 @@ def prior() -> None:
     """Describe a prior or sample images from it.
 
     PRIOR is builtin:pixel (the coarse stage's default, 32²), builtin:latent (the refine
-    stage's, 128²), a prior file written by `python -m m3d.priors.builtin.train`, or onnx:DIR,
+    stage's, 128²), a prior file written by the training (`python -m training`), or onnx:DIR,
     a folder written by `m3d prior export-onnx` (the denoiser runs in ONNX Runtime).
 
     \b

@@ -3,8 +3,8 @@
 The pixel prior denoises 32² images mapped to [-1, 1] (the coarse stage's prior); the latent
 prior denoises the latents of a small VAE (m3d.priors.builtin.vae) of 128² images, and score
 distillation differentiates its encoder (the refine stage's prior, as Stable Diffusion is the
-paper's). Weights come from the recipes in m3d.priors.builtin.train; a freshly built prior has
-random weights.
+paper's). Weights come from the training recipes (the repository's `training` package,
+`python -m training`, outside the installed package); a freshly built prior has random weights.
 """
 
 from collections.abc import Mapping, Sequence
@@ -179,7 +179,11 @@ class BuiltinLatentPrior(BuiltinPixelPrior):
         return {"denoiser": self.denoiser, "text_encoder": self.text_encoder, "vae": self.vae}
 
 
-RECIPES = {"train-pixel": "pixel", "train-latent": "latent", "train-vae": "vae"}
+# What a training recipe records as the stage of the last lineage record of the file it writes:
+# the kind of a prior file is read from there.
+PIXEL_RECIPE = "train-pixel"
+LATENT_RECIPE = "train-latent"
+VAE_RECIPE = "train-vae"  # an autoencoder alone: what a latent recipe starts from, not a prior
 
 
 def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
@@ -189,13 +193,15 @@ def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
     from m3d.stages.config import config_from_dict
 
     record = checkpoint.manifest.lineage[-1] if checkpoint.manifest.lineage else None
-    if record is None or RECIPES.get(record.stage) not in ("pixel", "latent"):
-        what = "an autoencoder, not a prior" if record and record.stage == "train-vae" else None
+    stage = record.stage if record is not None else None
+    if stage not in (PIXEL_RECIPE, LATENT_RECIPE):
+        what = "an autoencoder, not a prior" if stage == VAE_RECIPE else None
         raise CheckpointError(
             f"{source}: {what or 'a prior checkpoint without a builtin prior config'}; "
-            "give a file written by `python -m m3d.priors.builtin.train pixel|latent`"
+            "give a file written by the builtin training recipes "
+            "(`python -m training pixel|latent` in the m3d repository)"
         )
-    if record.stage == "train-latent":
+    if stage == LATENT_RECIPE:
         prior = BuiltinLatentPrior(config_from_dict(LatentConfig, record.config["prior"], source))
     else:
         prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, record.config["prior"], source))

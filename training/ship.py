@@ -1,6 +1,6 @@
 """Turn trained prior files into the weights shipped inside the package.
 
-    python -m m3d.priors.builtin.ship pixel.prior latent.prior
+    python -m training.ship pixel.prior latent.prior
 
 Each file loses its optimizer state, the moving average of its weights (if it kept one)
 replaces its last weights, its tensors become float16 (half the size; the priors run in

@@ -1,9 +1,11 @@
-"""Training data for the builtin priors: world renders drawn on the fly, with a held-out split.
+"""Training data for the builtin priors: world renders drawn on the fly or rendered once into a
+pool, with a held-out split.
 
 Captions are split by colour x object combination: a fifth of the combinations (and of the
 composite recolourings) never appear in training, so that samples for them measure how the prior
-generalizes. Each training step draws its scenes, cameras, shading and backgrounds from a
-generator seeded by (seed, step), so a resumed run sees exactly the data of an uninterrupted one.
+generalizes. Each training step draws its scenes, cameras, shading and backgrounds from the
+generator the run's loop gives that step (seeded by (seed, step)), so a resumed run sees exactly
+the data of an uninterrupted one.
 Images are lit and coloured (diffuse or soft shading), like the photographs real priors learn.
 """
 
@@ -18,6 +20,7 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
+import m3d
 from m3d.render.camera_distribution import CameraDistribution
 from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
 from m3d.world.appearance import COLORS
@@ -25,7 +28,7 @@ from m3d.world.captions import Description, all_descriptions
 from m3d.world.objects import OBJECTS
 from m3d.world.render import render
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("m3d.training")  # through the command line's "m3d: " handler
 HELD_OUT_EVERY = 5
 # A prior learns what objects look like: lit and coloured. Textureless and albedo-only images are
 # augmentations of the renders that SDS scores, not pictures of "a red cube".
@@ -54,10 +57,10 @@ class Batch:
 
 
 def training_batch(
-    step: int, seed: int, size: int, scenes: int, views: int, drop: float = 0.1
+    generator: torch.Generator, size: int, scenes: int, views: int, drop: float = 0.1
 ) -> Batch:
-    """`scenes` training scenes with `views` cameras each, rendered at `size`."""
-    generator = torch.Generator().manual_seed(seed * 1_000_003 + step)
+    """`scenes` training scenes with `views` cameras each, rendered at `size`, all drawn from
+    `generator`."""
     pool = _training_pool()
     images, prompts = [], []
     for index in torch.randint(0, len(pool), (scenes,), generator=generator).tolist():
@@ -141,7 +144,7 @@ def _pool_key(scenes, views, size, seed, shadings, cameras: CameraDistribution) 
     digest = hashlib.sha256(
         json.dumps([scenes, views, size, seed, list(shadings), asdict(cameras)]).encode()
     )
-    package = Path(__file__).resolve().parents[2]
+    package = Path(m3d.__file__).resolve().parent
     for folder in ("world", "render"):
         for source in sorted((package / folder).glob("*.py")):
             digest.update(source.name.encode() + source.read_bytes())

@@ -216,8 +216,8 @@ def _fixed_renders(size: int, descriptions: list[Description], views: int, gener
     """Each description from `views` coarse-stage cameras at `size`², lit with the priors'
     training shadings in turn; with its cameras. Lazy: draws interleave with the
     caller's."""
-    from m3d.priors.builtin.data import PRIOR_SHADINGS
     from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+    from training.pools import PRIOR_SHADINGS
 
     for k, description in enumerate(descriptions):
         cameras = sample_cameras(views, COARSE_CAMERAS, generator)

@@ -5,22 +5,31 @@
 - `latent`: the refine stage's prior, a denoiser of the (frozen) VAE's latents of a pool of 128²
   renders, with its own text encoder.
 
-Every random draw of step k comes from a generator seeded by (seed, k), and pools are rendered
-from the seed alone, so a run resumed from its checkpoint reaches exactly the weights of an
-uninterrupted run. m3d.priors.builtin.train is the command line around these.
+A recipe's `loss(generator)` draws every random number of a step from the generator the run's
+loop gives it (seeded by (seed, step)), and pools are rendered from the seed alone, so a run
+resumed from its checkpoint reaches exactly the weights of an uninterrupted run. training.run
+trains them, training.cli is the command line around these.
 """
 
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
-from m3d.priors.builtin.data import PRIOR_SHADINGS, rendered_pool, training_batch
-from m3d.priors.builtin.model import BuiltinLatentPrior, BuiltinPixelPrior, LatentConfig
+from m3d.priors.builtin.model import (
+    LATENT_RECIPE,
+    PIXEL_RECIPE,
+    VAE_RECIPE,
+    BuiltinLatentPrior,
+    BuiltinPixelPrior,
+    LatentConfig,
+)
 from m3d.priors.builtin.vae import VAE, vae_loss
 from m3d.priors.protocol import denoising_loss, noise_prediction_loss
 from m3d.render.camera_distribution import COARSE_CAMERAS
 from m3d.world.render import SHADINGS
+from training.pools import PRIOR_SHADINGS, Pool, rendered_pool, training_batch
 
 
 @dataclass(frozen=True)
@@ -92,28 +101,50 @@ class LatentTrainConfig:
     """Seed of the initial weights, the pool and the data stream."""
 
 
-FOCAL_BEFORE_CLOSEUPS = (0.7, 1.35)  # what a latent recipe recorded without focal_range used
+# The cameras of the latent recipe's pool before it recorded `focal_range` (the coarse stage's):
+# what a latent training file without that key was trained on.
+FOCAL_BEFORE_CLOSEUPS = (0.7, 1.35)
 
 
 class PixelRecipe:
-    name = "train-pixel"
+    """The pixel prior's denoiser and text encoder, on renders drawn afresh at every step."""
+
+    name = PIXEL_RECIPE
+    prior: BuiltinPixelPrior
+    cfg: TrainConfig
+    modules: dict[str, nn.Module]
+    """What it trains, by checkpoint name."""
 
     def __init__(self, prior: BuiltinPixelPrior, cfg: TrainConfig) -> None:
         self.prior, self.cfg = prior, cfg
         self.modules = dict(prior.modules())
 
+    @property
+    def ema_decay(self) -> float:
+        return self.cfg.ema
+
+    def stored(self) -> Mapping[str, nn.Module]:
+        """Every module the output file holds."""
+        return self.prior.modules()
+
     def config(self) -> dict:
         return {"prior": self.prior.config}
 
-    def loss(self, step: int) -> tuple[Tensor, dict]:
+    def loss(self, generator: torch.Generator) -> tuple[Tensor, dict]:
         cfg = self.cfg
-        batch = training_batch(step, cfg.seed, self.prior.image_size, cfg.scenes, cfg.views)
-        generator = torch.Generator().manual_seed(cfg.seed * 7_919 + step)
+        batch = training_batch(generator, self.prior.image_size, cfg.scenes, cfg.views)
         return denoising_loss(self.prior, batch.images, batch.prompts, generator), {}
 
 
 class VAERecipe:
-    name = "train-vae"
+    """The latent prior's autoencoder, on random crops of a pool of renders."""
+
+    name = VAE_RECIPE
+    vae: VAE
+    cfg: VAETrainConfig
+    modules: dict[str, nn.Module]
+    pool: Pool
+    ema_decay = 0.0  # the autoencoder ships its last weights
 
     def __init__(self, vae: VAE, cfg: VAETrainConfig, progress=None, pool_cache=None) -> None:
         self.vae, self.cfg = vae, cfg
@@ -122,12 +153,14 @@ class VAERecipe:
             cfg.scenes, cfg.views, cfg.size, cfg.seed, SHADINGS, progress, cache=pool_cache
         )
 
+    def stored(self) -> Mapping[str, nn.Module]:
+        return self.modules
+
     def config(self) -> dict:
         return {"vae": replace(self.vae.config, latent_scale=self.latent_scale())}
 
-    def loss(self, step: int) -> tuple[Tensor, dict]:
+    def loss(self, generator: torch.Generator) -> tuple[Tensor, dict]:
         cfg = self.cfg
-        generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         count, size = len(self.pool.prompts), cfg.size
         indices = torch.randint(0, count, (cfg.batch,), generator=generator)
         margin = min(size // 8, (size - cfg.crop) // 2)  # crops near the centre show the object
@@ -153,7 +186,14 @@ class VAERecipe:
 
 
 class LatentRecipe:
-    name = "train-latent"
+    """The latent prior's denoiser and text encoder, on the frozen VAE's latents of a pool."""
+
+    name = LATENT_RECIPE
+    prior: BuiltinLatentPrior
+    cfg: LatentTrainConfig
+    modules: dict[str, nn.Module]
+    latents: Tensor
+    prompts: tuple[str, ...]
 
     def __init__(
         self, prior: BuiltinLatentPrior, cfg: LatentTrainConfig, progress=None, pool_cache=None
@@ -182,12 +222,19 @@ class LatentRecipe:
             )
         self.prompts = pool.prompts
 
+    @property
+    def ema_decay(self) -> float:
+        return self.cfg.ema
+
+    def stored(self) -> Mapping[str, nn.Module]:
+        """The trained modules and the frozen autoencoder."""
+        return self.prior.modules()
+
     def config(self) -> dict:
         return {"prior": self.prior.config}
 
-    def loss(self, step: int) -> tuple[Tensor, dict]:
+    def loss(self, generator: torch.Generator) -> tuple[Tensor, dict]:
         cfg = self.cfg
-        generator = torch.Generator().manual_seed(cfg.seed * 1_000_003 + step)
         indices = torch.randint(0, len(self.prompts), (cfg.batch,), generator=generator)
         dropped = (torch.rand(cfg.batch, generator=generator) < cfg.drop).tolist()
         prompts = [
@@ -222,3 +269,6 @@ def latent_prior_from_vae(vae: VAE) -> BuiltinLatentPrior:
     prior.vae.load_state_dict(vae.state_dict())
     prior.vae.requires_grad_(False)
     return prior
+
+
+Recipe = PixelRecipe | VAERecipe | LatentRecipe

@@ -1,0 +1,6 @@
+"""``python -m training {pixel,vae,latent}``: train a builtin prior (see training.cli)."""
+
+from m3d.cli.common import run
+from training.cli import main
+
+run(main)

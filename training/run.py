@@ -1,0 +1,220 @@
+"""A training run: a recipe, its optimizer, the moving average of its weights and where it stands.
+
+`train` runs it through the loop every resumable run of m3d uses (m3d.stages.loop): step k draws
+from a generator seeded by (seed, k), `on_save` is called every `save_every` steps and once more on
+Ctrl-C or SIGTERM. `to_checkpoint` and `from_checkpoint` write and read the `prior` checkpoint that
+keeps it (weights, optimizer state, moving average, the recipe's config and the step reached), so
+that a resumed run ends with exactly the weights of an uninterrupted one.
+"""
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor
+
+from m3d.errors import CheckpointError
+from m3d.formats.checkpoint import Checkpoint
+from m3d.formats.manifest import Manifest, StageRecord
+from m3d.formats.optim import pack_optimizer, unpack_optimizer
+from m3d.priors.builtin.model import (
+    LATENT_RECIPE,
+    PIXEL_RECIPE,
+    VAE_RECIPE,
+    BuiltinConfig,
+    BuiltinPixelPrior,
+    load_builtin_prior,
+    load_weights,
+)
+from m3d.priors.builtin.vae import VAE, VAEConfig
+from m3d.stages.config import config_from_dict, config_to_dict
+from m3d.stages.loop import iterate
+from m3d.stages.progress import Progress
+from training.recipes import (
+    FOCAL_BEFORE_CLOSEUPS,
+    LatentRecipe,
+    LatentTrainConfig,
+    PixelRecipe,
+    Recipe,
+    TrainConfig,
+    VAERecipe,
+    VAETrainConfig,
+)
+
+log = logging.getLogger("m3d.training")
+
+
+@dataclass
+class TrainingRun:
+    """What a training run holds between steps (and its checkpoint keeps)."""
+
+    recipe: Recipe
+    optimizer: torch.optim.Optimizer
+    ema: dict[str, Tensor] | None = None
+    """Moving average of the trained weights, by checkpoint name (None: the recipe keeps none)."""
+    earlier: tuple[StageRecord, ...] = field(default=())
+    """The lineage the output inherits (a latent prior: the record of its autoencoder)."""
+    iteration: int = 0
+    """Steps taken."""
+    seconds: float = 0.0
+    """Time spent on them, over every session of the run."""
+
+    @property
+    def seed(self) -> int:
+        return self.recipe.cfg.seed
+
+    def checkpoint(self) -> Checkpoint:
+        return to_checkpoint(
+            self.recipe, self.optimizer, self.iteration, self.seconds, self.earlier, ema=self.ema
+        )
+
+
+def start(recipe: Recipe, earlier: tuple[StageRecord, ...] = ()) -> TrainingRun:
+    """A fresh run of `recipe`: Adam at the recipe's rate, averaging from its initial weights."""
+    params = named_parameters(recipe)
+    optimizer = torch.optim.Adam(params.values(), lr=recipe.cfg.lr)
+    return TrainingRun(recipe, optimizer, moving_average(recipe), earlier)
+
+
+def train(
+    run: TrainingRun,
+    progress: Progress | None = None,
+    *,
+    stop: int | None = None,
+    on_save: Callable[[TrainingRun], None] | None = None,
+    save_every: int = 0,
+) -> TrainingRun:
+    """Take steps until `stop` (default: the recipe's `steps`), updating the moving average."""
+    recipe, optimizer = run.recipe, run.optimizer
+    params = named_parameters(recipe)
+
+    def step(k: int, generator: torch.Generator) -> dict[str, float]:
+        loss, metrics = recipe.loss(generator)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if run.ema is not None:
+            with torch.no_grad():
+                for name, average in run.ema.items():
+                    average.lerp_(params[name].detach(), 1 - recipe.ema_decay)
+        return {"loss": loss.item(), **metrics}
+
+    return iterate(
+        run, recipe.cfg.steps, step, progress, stop=stop, on_save=on_save, save_every=save_every
+    )
+
+
+def named_parameters(recipe: Recipe) -> dict[str, torch.nn.Parameter]:
+    """The parameters a recipe trains, by checkpoint name."""
+    return {
+        f"{name}.{key}": p
+        for name, module in recipe.modules.items()
+        for key, p in module.named_parameters()
+    }
+
+
+def moving_average(recipe: Recipe, stored: dict[str, Tensor] | None = None):
+    """The recipe's moving average of its trained weights (checkpoint names): `stored` (from a
+    checkpoint) where given, else the current weights; None when its config keeps none."""
+    if not recipe.ema_decay:
+        return None
+    params = named_parameters(recipe)
+    if stored and all(f"ema.{name}" in stored for name in params):
+        return {name: stored[f"ema.{name}"].float().clone() for name in params}
+    return {name: p.detach().clone() for name, p in params.items()}
+
+
+def to_checkpoint(
+    recipe: Recipe,
+    optimizer: torch.optim.Optimizer,
+    step: int,
+    seconds: float,
+    earlier: tuple[StageRecord, ...] = (),
+    *,
+    ema: dict[str, Tensor] | None = None,
+) -> Checkpoint:
+    """The `prior` checkpoint of a recipe at `step`: its weights (a latent prior's frozen VAE
+    too), optimizer state, moving average (`ema.*`, where given) and configs."""
+    record, optim_tensors = pack_optimizer(optimizer, named_parameters(recipe))
+    config = {k: config_to_dict(v) for k, v in recipe.config().items()}
+    config |= {"train": config_to_dict(recipe.cfg), "step": step}
+    manifest = Manifest(
+        kind="prior",
+        seed=recipe.cfg.seed,
+        optimizer=record,
+        lineage=(*earlier, StageRecord(recipe.name, config, iterations=step, seconds=seconds)),
+    )
+    stored = {
+        f"{name}.{key}": value.detach()
+        for name, module in recipe.stored().items()
+        for key, value in module.state_dict().items()
+    }
+    averaged = {f"ema.{k}": v.clone() for k, v in (ema or {}).items()}
+    return Checkpoint(manifest, stored | averaged | optim_tensors)
+
+
+def from_checkpoint(
+    checkpoint: Checkpoint,
+    source: str,
+    progress=None,
+    *,
+    steps: int | None = None,
+    focal_range: tuple[float, float] | None = None,
+    pool_cache=None,
+) -> TrainingRun:
+    """The run a checkpoint keeps, its modules in training mode. `steps` replaces the recipe's
+    total, `focal_range` a latent recipe's cameras from here on (fine-tuning on new views),
+    `pool_cache` is the folder that keeps rendered pools between runs (`progress` reports the
+    rendering of a pool)."""
+    record = checkpoint.manifest.lineage[-1] if checkpoint.manifest.lineage else None
+    stage = record.stage if record is not None else None
+    if stage not in (PIXEL_RECIPE, VAE_RECIPE, LATENT_RECIPE):
+        raise CheckpointError(f"{source}: not a file written by a builtin training recipe")
+    recorded = dict(record.config["train"])
+    if steps is not None:
+        recorded["steps"] = steps
+    if stage == PIXEL_RECIPE:
+        cfg = config_from_dict(TrainConfig, recorded, source)
+        prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, record.config["prior"], source))
+        recipe = PixelRecipe(prior, cfg)
+    elif stage == VAE_RECIPE:
+        cfg = config_from_dict(VAETrainConfig, recorded, source)
+        vae = VAE(config_from_dict(VAEConfig, record.config["vae"], source))
+        load_weights(vae, "vae", checkpoint.tensors, source)
+        recipe = VAERecipe(vae, cfg, progress, pool_cache)
+    else:
+        if "focal_range" not in recorded:
+            recorded = from_before_closeups(recorded, source)
+        if focal_range is not None:
+            recorded["focal_range"] = list(focal_range)
+        cfg = config_from_dict(LatentTrainConfig, recorded, source)
+        prior = load_builtin_prior(checkpoint, source)
+        prior.vae.requires_grad_(False)
+        recipe = LatentRecipe(prior, cfg, progress, pool_cache)
+    for name, module in recipe.modules.items():
+        load_weights(module, name, checkpoint.tensors, source)
+        module.requires_grad_(True).train()
+    params = named_parameters(recipe)
+    optimizer = torch.optim.Adam(params.values(), lr=cfg.lr)
+    unpack_optimizer(optimizer, params, checkpoint.manifest.optimizer, checkpoint.tensors, source)
+    return TrainingRun(
+        recipe,
+        optimizer,
+        moving_average(recipe, checkpoint.tensors),
+        checkpoint.manifest.lineage[:-1],
+        int(record.config["step"]),
+        record.seconds,
+    )
+
+
+def from_before_closeups(recorded: dict, source: str) -> dict:
+    """A latent recipe's config recorded before it kept `focal_range` (its pool then used the
+    coarse stage's cameras), with that range written out; says so in the log."""
+    log.info(
+        "%s: a latent training file from before the close-ups: its pool's cameras were "
+        "focal %.2f to %.2f, and it resumes on those (--focal-range changes them)",
+        source,
+        *FOCAL_BEFORE_CLOSEUPS,
+    )
+    return recorded | {"focal_range": list(FOCAL_BEFORE_CLOSEUPS)}
