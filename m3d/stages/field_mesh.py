@@ -60,25 +60,14 @@ def checkpoint_viewable(checkpoint, source: str) -> Viewable:
     """A field checkpoint (volume-rendered) or a dmtet checkpoint (its mesh, rasterized,
     coloured by its volume texture), ready to draw."""
     if checkpoint.manifest.kind == "dmtet":
+        from m3d.render.turntable import mesh_viewable
+
         model, surface = dmtet_surface(checkpoint, source)
-        return surface_viewable(model, surface)
+        return mesh_viewable(surface.vertices, surface.faces, model.material, model.background)
     from m3d.render.turntable import field_viewable
 
     cfg, geometry, background = field_modules(checkpoint, source)
     return field_viewable(geometry, background, cfg)
-
-
-def mesh_model_viewable(model) -> Viewable:
-    """The mesh of a dmtet model (a `MeshModel`) as it is now, coloured by its volume texture."""
-    with torch.no_grad():
-        surface = model.dmtet.surface()
-    return surface_viewable(model, surface)
-
-
-def surface_viewable(model, surface: Mesh) -> Viewable:
-    from m3d.render.turntable import mesh_viewable
-
-    return mesh_viewable(surface.vertices, surface.faces, model.material, model.background)
 
 
 def file_surface(path: str) -> Mesh:
