@@ -4,6 +4,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import click
 import pytest
 
 from m3d.errors import CheckpointError, InputError
@@ -142,14 +143,45 @@ def test_presets_by_name_and_device():
         preset_config("fast", "coarse")
 
 
-def test_configs_page_lists_every_field_with_its_values():
+def config_table(stage: str) -> str:
+    """The table docs/configs.md shows for `stage`: every field, its preset values, its help."""
+    from m3d.stages.config import field_docs
+
+    paper, cpu = getattr(PRESETS["paper"], stage), getattr(PRESETS["cpu"], stage)
+    docs = field_docs(type(paper))
+    rows = ["| field | paper | cpu | meaning |", "| --- | --- | --- | --- |"]
+    a, b = config_to_dict(paper), config_to_dict(cpu)
+    for name in a:
+        rows.append(f"| `{name}` | `{a[name]}` | `{b[name]}` | {' '.join(docs[name].split())} |")
+    return "\n".join(rows)
+
+
+def test_configs_page_shows_every_field_as_the_code_has_it():
     text = (Path(__file__).parents[1] / "docs" / "configs.md").read_text()
     for stage in STAGES:
-        paper = config_to_dict(getattr(PRESETS["paper"], stage))
-        cpu = config_to_dict(getattr(PRESETS["cpu"], stage))
-        section = text.split(f"## `{stage}` ")[1].split("\n## ")[0]
-        for name in paper:
-            assert f"| `{name}` | `{paper[name]}` | `{cpu[name]}` |" in section, (stage, name)
+        cls = type(getattr(PRESETS["paper"], stage)).__name__
+        section = text.split(f"## `{stage}` ({cls})\n\n")[1]
+        assert section.startswith(config_table(stage) + "\n"), stage
+
+
+@pytest.mark.parametrize("command", ["coarse", "extract", "refine", "export"])
+def test_command_options_are_the_config_fields_with_their_help(command):
+    from m3d.cli.main import cli
+    from m3d.cli.options import option_help
+    from m3d.stages.config import field_docs
+
+    click_command = cli.commands[command]
+    generated = 0
+    for stage in STAGES:
+        cls = type(getattr(PRESETS["paper"], stage))
+        for param in click_command.params:
+            if param.name in field_docs(cls) and param.help == option_help(cls, param.name):
+                generated += 1
+                assert " ".join(field_docs(cls)[param.name].split()) in param.help
+                assert param.opts[0] == "--" + param.name.replace("_", "-")
+    assert generated >= 2, command
+    help_text = click_command.get_help(click.Context(click_command, info_name=command))
+    assert "--iters" in help_text or "--grid" in help_text or "--faces" in help_text
 
 
 def test_resolved_config_travels_in_a_checkpoint_lineage():

@@ -38,7 +38,7 @@ def prior() -> None:
 @prior.command(context_settings=CONTEXT_SETTINGS, short_help="Describe a prior file as JSON.")
 @_prior_option
 @verbosity_options
-def info(prior_path: str) -> None:
+def info(prior_path: str | None) -> None:
     """Print a prior's kind, space, resolution, size and vocabulary as JSON.
 
     \b

@@ -97,7 +97,7 @@ def optimize(
     progress: Progress | None = None,
     *,
     prepare: Callable[[int, torch.Generator], None] | None = None,
-    warmup: float = 0,
+    warmup: float = 0.0,
     stop: int | None = None,
     on_save: Callable[[SDSRun], None] | None = None,
     save_every: int = 0,
