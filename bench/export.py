@@ -109,8 +109,8 @@ def main() -> None:
     parser.add_argument("--grid", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args()
-    from m3d.stages.config import ExtractConfig
     from m3d.stages import extract
+    from m3d.stages.config import ExtractConfig
 
     field = bumpy_field()
     dmtet = extract.run(field, source="field", cfg=ExtractConfig(grid=args.grid))

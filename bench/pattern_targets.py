@@ -32,7 +32,6 @@ import torch
 sys.path.insert(0, str(Path(__file__).parent))
 from common import emit  # noqa: E402
 
-from m3d.cli.eval import _checkpoint_surface  # noqa: E402
 from m3d.cli.io import read_checkpoint  # noqa: E402
 from m3d.formats.checkpoint import checkpoint_to_bytes  # noqa: E402
 from m3d.priors.load import load_prior, prior_ref  # noqa: E402
@@ -41,9 +40,10 @@ from m3d.priors.sample import denoise  # noqa: E402
 from m3d.render.cameras import sample_cameras  # noqa: E402
 from m3d.render.raster import edge_topology, interpolate, rasterize  # noqa: E402
 from m3d.render.surface import render_surface  # noqa: E402
+from m3d.stages import extract  # noqa: E402
 from m3d.stages import refine as stage  # noqa: E402
 from m3d.stages.config import PRESETS  # noqa: E402
-from m3d.stages import extract  # noqa: E402
+from m3d.stages.field_mesh import file_surface  # noqa: E402
 from m3d.world import evaluate as world_eval  # noqa: E402
 from m3d.world.appearance import COLORS, PERIOD  # noqa: E402
 from m3d.world.captions import parse  # noqa: E402
@@ -99,7 +99,7 @@ def main() -> None:
     path = args.out or str(Path(args.field).with_suffix(".targets.m3d"))
     Path(path).write_bytes(checkpoint_to_bytes(checkpoint))
     description = parse(args.prompt)
-    mesh = _checkpoint_surface(path)
+    mesh = file_surface(str(path))
     scores = world_eval.evaluate(mesh, description)
     emit(bench="pattern_targets", **{k: v for k, v in vars(args).items() if k != "out"},
          iou=scores.iou, color_error=scores.color_error, pattern_score=scores.pattern_score,

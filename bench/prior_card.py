@@ -11,9 +11,10 @@ from pathlib import Path
 
 import torch
 
+from m3d.formats.atomic import atomic_write
+from m3d.formats.images import encode_image
 from m3d.priors.load import load_prior
 from m3d.priors.sample import sample
-from m3d.stages.preview import write_png
 
 PROMPTS = {
     "pixel": [
@@ -45,7 +46,8 @@ def main(folder: str, samples: int = 6) -> None:
         for prompt in prompts:
             images = sample(prior, [prompt] * samples, generator, steps=50)
             rows.append(torch.cat(list(images.permute(0, 2, 3, 1)), 1))
-        write_png(Path(folder) / f"builtin-priors-{space}.png", torch.cat(rows, 0))
+        png = encode_image(torch.cat(rows, 0).numpy())
+        atomic_write(Path(folder) / f"builtin-priors-{space}.png", png, overwrite=True)
         print(f"wrote {folder}/builtin-priors-{space}.png", file=sys.stderr)
 
 

@@ -65,7 +65,9 @@ def export(input_path, output_path, preset, overwrite, **values) -> None:
     )
     for name in list(files)[1:] + list(files)[:1]:  # the main file last: once it exists, all do
         outputs[name].write(files[name])
-    texture = "" if mesh.texture is None else f", {mesh.texture.shape[1]}x{mesh.texture.shape[0]} texture"
+    texture = (
+        "" if mesh.texture is None else f", {mesh.texture.shape[1]}x{mesh.texture.shape[0]} texture"
+    )
     _status(f"export: wrote {', '.join(files)} ({len(mesh.faces)} faces, {len(mesh.vertices)} "
             f"vertices{texture})")  # fmt: skip
 

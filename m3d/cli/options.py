@@ -108,4 +108,3 @@ def _preset_values(cls: type, name: str) -> dict[str, object]:
 def given(values: dict, names: Sequence[str]) -> dict:
     """The config values a command was given, by field name (None: not given)."""
     return {name: values[name] for name in names}
-

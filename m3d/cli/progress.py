@@ -1,7 +1,8 @@
 """The progress callback that commands hand to stages.
 
-On a terminal: a bar with iteration, the stage's named scalars, it/s and ETA (tqdm). Elsewhere (CI logs, files, pipes):
-one plain line at the first iteration, then every `interval` seconds, and at the last.
+On a terminal: a bar with iteration, the stage's named scalars, it/s and ETA (tqdm). Elsewhere
+(CI logs, files, pipes): one plain line at the first iteration, then every `interval` seconds,
+and at the last.
 """
 
 import sys

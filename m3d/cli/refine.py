@@ -65,14 +65,17 @@ def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, previ
         checkpoint = read_checkpoint(input_path, ("field", "dmtet"), needed_by="refine")
         cfg = override(preset_config(preset, "refine"), given(values, OPTIONS))
         extract_values = given(values, EXTRACT_OPTIONS)
-        if checkpoint.manifest.kind == "field" or any(v is not None for v in extract_values.values()):
+        if checkpoint.manifest.kind == "field" or any(
+            v is not None for v in extract_values.values()
+        ):
             extract = override(preset_config(preset, "extract"), extract_values)
     prior, ref = stage_prior(prior_value, "latent", device)
+    source = resume_path or input_path or "<stdin>"
     with command_progress("refine") as progress:
         result = stage.run(
             checkpoint, cfg, prior, progress=progress, resume=resume,
             on_save=saver(output, save_every), save_every=save_every or 0, extract=extract,
             prompt=prompt, negative_prompt=negative_prompt, seed=seed, prior_ref=ref,
-            prior_name=prior_value, device=str(device), source=resume_path or input_path or "<stdin>",
+            prior_name=prior_value, device=str(device), source=source,
         )  # fmt: skip
     write_result(result, output, save_every, preview_dir, "refine.png", size=128)

@@ -64,8 +64,7 @@ def saver(output, save_every: int | None):
         output = replace(output, overwrite=True)  # the run's own file from now on
         iteration = checkpoint.manifest.lineage[-1].iterations
         kept_on_interrupt(
-            f"saved {output.name} at iteration {iteration}; continue it with "
-            f"--resume {output.name}"
+            f"saved {output.name} at iteration {iteration}; continue it with --resume {output.name}"
         )
 
     return save
@@ -95,4 +94,3 @@ def stage_prior(value: str | None, space: str, device):
 
     prior, _ = load_prior(value, space, str(device))
     return prior, prior_ref(value, space)
-

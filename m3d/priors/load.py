@@ -8,7 +8,7 @@
     onnx:DIR         a prior whose denoiser runs in ONNX Runtime (`m3d prior export-onnx`)
 
 The builtin priors' weights ship inside the package (m3d/priors/builtin/weights, safetensors in
-float16, written by m3d.priors.builtin.ship) and load in a fraction of a second.
+float16, written by `python -m training.ship`) and load in a fraction of a second.
 """
 
 from dataclasses import dataclass

@@ -28,7 +28,11 @@ STEPS = ("surface", "cleanup", "decimation", "unwrap", "bake")
 
 
 def run(
-    checkpoint, cfg: ExportConfig, *, target: str, progress: Progress | None = None,
+    checkpoint,
+    cfg: ExportConfig,
+    *,
+    target: str,
+    progress: Progress | None = None,
     source: str = "<stdin>",
 ) -> tuple[dict[str, bytes], ExportMesh]:
     """The files (name: bytes, the main file first) of the mesh file `target` (its extension

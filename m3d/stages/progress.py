@@ -14,4 +14,3 @@ class ProgressEvent:
 
 
 Progress = Callable[[ProgressEvent], None]
-

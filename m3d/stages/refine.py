@@ -210,7 +210,10 @@ def optimize(
             topology,
         )
         smoothness = normal_consistency(surface.vertices, surface.faces, topology)
-        metrics = {"normal_consistency": float(smoothness.detach()), "faces": float(len(surface.faces))}
+        metrics = {
+            "normal_consistency": float(smoothness.detach()),
+            "faces": float(len(surface.faces)),
+        }
         return Rendered(out.images, cfg.normal_consistency_weight * smoothness, metrics)
 
     return sds_loop.optimize(

@@ -190,7 +190,7 @@ def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
     """The prior stored in a `prior` checkpoint written by a training recipe (pixel or latent),
     with the moving average of its weights where the file has one."""
     from m3d.errors import CheckpointError
-    from m3d.stages.config import config_from_dict
+    from m3d.formats.configs import config_from_dict
 
     record = checkpoint.manifest.lineage[-1] if checkpoint.manifest.lineage else None
     stage = record.stage if record is not None else None
