@@ -1,4 +1,5 @@
-"""How the tests run m3d: in-process, or as a real process.
+"""How the tests run m3d (in-process, or as a real process), and checks that several test files
+share.
 
 `invoke` runs a command line in this process, through the same `m3d.cli.common.run` that the
 console script calls, and returns what a user sees: the exit code, stdout and stderr as bytes.
@@ -84,3 +85,52 @@ def invoke(
         signal.signal(signal.SIGTERM, sigterm)
         logger.handlers[:], logger.level, logger.propagate = saved
     return Result(code, stdout, stderr)
+
+
+def assert_resume_is_exact(make, steps: int = 4):
+    """Training `steps` straight equals training half, saving, loading and training the rest;
+    and a run interrupted mid-way saves, through the loop, what a resume continues exactly."""
+    import pytest
+
+    from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
+    from m3d.stages.loop import iterate
+    from training.run import from_checkpoint, train
+
+    straight = train(make())
+    assert straight.iteration == steps
+    first = train(make(), stop=steps // 2)
+    data = checkpoint_to_bytes(first.checkpoint())
+    resumed = from_checkpoint(checkpoint_from_bytes(data, "x.prior"), "x.prior")
+    assert (resumed.recipe.cfg, resumed.iteration) == (first.recipe.cfg, steps // 2)
+    _assert_same_weights(straight, train(resumed))
+
+    saved = []
+
+    def save(run):
+        saved.append(checkpoint_to_bytes(run.checkpoint()))
+
+    def interrupted(k, generator):
+        raise KeyboardInterrupt
+
+    stopped = train(make(), stop=steps // 2 + 1, on_save=save, save_every=steps // 2)
+    with pytest.raises(KeyboardInterrupt):  # the loop saves the step the weights have reached
+        iterate(stopped, steps, interrupted, on_save=save, save_every=steps // 2)
+    assert len(saved) == 2
+    again = from_checkpoint(checkpoint_from_bytes(saved[-1], "x.prior"), "x.prior")
+    assert again.iteration == steps // 2 + 1
+    _assert_same_weights(straight, train(again))
+
+
+def _assert_same_weights(straight, resumed):
+    import torch
+
+    from training.run import named_parameters
+
+    for name, p in named_parameters(straight.recipe).items():
+        assert torch.equal(p, named_parameters(resumed.recipe)[name]), name
+    if straight.ema is not None:  # the moving average resumes too, and differs from the weights
+        weights = named_parameters(straight.recipe)
+        assert straight.ema.keys() == resumed.ema.keys() == weights.keys()
+        for name, average in straight.ema.items():
+            assert torch.equal(average, resumed.ema[name]), name
+        assert any(not torch.equal(a, weights[n]) for n, a in straight.ema.items())

@@ -4,7 +4,7 @@ import dataclasses
 
 import pytest
 import torch
-from test_prior_training import assert_resume_is_exact
+from helpers import assert_resume_is_exact
 
 from m3d.errors import CheckpointError
 from m3d.priors.builtin.model import BuiltinLatentPrior, LatentConfig

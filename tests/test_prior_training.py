@@ -3,17 +3,17 @@
 import sys
 from pathlib import Path
 
-import pytest
 import torch
+from helpers import assert_resume_is_exact
 
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
-from m3d.stages.loop import generator_for, iterate
+from m3d.stages.loop import generator_for
 from m3d.world.captions import all_descriptions, parse
 from m3d.world.objects import OBJECTS
 from training.pools import _training_pool, split, training_batch
 from training.recipes import PixelRecipe, TrainConfig
-from training.run import from_checkpoint, named_parameters, start, train
+from training.run import named_parameters, start, train
 
 ROOT = Path(__file__).resolve().parents[1]  # where `python -m training` finds the package
 
@@ -46,45 +46,6 @@ def _fresh(cfg):
     return start(PixelRecipe(BuiltinPixelPrior(TINY), cfg))
 
 
-def assert_resume_is_exact(make, steps: int = 4):
-    """Training `steps` straight equals training half, saving, loading and training the rest;
-    and a run interrupted mid-way saves, through the loop, what a resume continues exactly."""
-    straight = train(make())
-    assert straight.iteration == steps
-    first = train(make(), stop=steps // 2)
-    data = checkpoint_to_bytes(first.checkpoint())
-    resumed = from_checkpoint(checkpoint_from_bytes(data, "x.prior"), "x.prior")
-    assert (resumed.recipe.cfg, resumed.iteration) == (first.recipe.cfg, steps // 2)
-    _assert_same_weights(straight, train(resumed))
-
-    saved = []
-
-    def save(run):
-        saved.append(checkpoint_to_bytes(run.checkpoint()))
-
-    def interrupted(k, generator):
-        raise KeyboardInterrupt
-
-    stopped = train(make(), stop=steps // 2 + 1, on_save=save, save_every=steps // 2)
-    with pytest.raises(KeyboardInterrupt):  # the loop saves the step the weights have reached
-        iterate(stopped, steps, interrupted, on_save=save, save_every=steps // 2)
-    assert len(saved) == 2
-    again = from_checkpoint(checkpoint_from_bytes(saved[-1], "x.prior"), "x.prior")
-    assert again.iteration == steps // 2 + 1
-    _assert_same_weights(straight, train(again))
-
-
-def _assert_same_weights(straight, resumed):
-    for name, p in named_parameters(straight.recipe).items():
-        assert torch.equal(p, named_parameters(resumed.recipe)[name]), name
-    if straight.ema is not None:  # the moving average resumes too, and differs from the weights
-        weights = named_parameters(straight.recipe)
-        assert straight.ema.keys() == resumed.ema.keys() == weights.keys()
-        for name, average in straight.ema.items():
-            assert torch.equal(average, resumed.ema[name]), name
-        assert any(not torch.equal(a, weights[n]) for n, a in straight.ema.items())
-
-
 def test_resumed_training_equals_uninterrupted_training():
     assert_resume_is_exact(lambda: _fresh(TrainConfig(steps=4, scenes=2, views=2, lr=1e-3)))
 
@@ -106,7 +67,7 @@ def test_a_trained_prior_loads_and_ships_its_moving_average():
 
 
 def test_training_command_writes_a_prior_file_and_resumes(tmp_path, m3d):
-    from conftest import run
+    from helpers import run
 
     out = tmp_path / "pixel.prior"
     base = [
