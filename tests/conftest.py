@@ -1,37 +1,33 @@
-import os
-import subprocess
 import sys
-from pathlib import Path
 
 import pytest
-
-TESTS = Path(__file__).parent
-M3D = Path(sys.executable).parent / "m3d"  # the installed console script
-TOOL = TESTS / "ckpt_tool.py"
-
-
-def run(args: list[str], *, input: bytes | None = None, **kwargs) -> subprocess.CompletedProcess:
-    """Run a command to completion, capturing bytes; stdin is empty unless `input` is given."""
-    env = {**os.environ, "COLUMNS": "100"}
-    return subprocess.run(
-        args,
-        input=input if input is not None else b"",
-        capture_output=True,
-        timeout=120,
-        env=env,
-        **kwargs,
-    )
+from helpers import M3D, TOOL, invoke, run
 
 
 @pytest.fixture
 def m3d():
-    """Run the real `m3d` console script: m3d("info", "x.m3d", input=b"...")."""
-    return lambda *args, **kw: run([str(M3D), *args], **kw)
+    """Run an m3d command line in this process: m3d("info", "x.m3d", input=b"...") gives its
+    exit code, stdout and stderr (bytes) as a user would see them (see helpers.invoke)."""
+    return lambda *args, **kw: invoke(list(args), **kw)
 
 
 @pytest.fixture
 def tool():
-    """Run tests/ckpt_tool.py, a stand-in stage built on m3d's CLI machinery."""
+    """Run tests/ckpt_tool.py, a stand-in stage built on m3d's CLI machinery, in this process."""
+    from ckpt_tool import tool as group
+
+    return lambda *args, **kw: invoke(list(args), group=group, **kw)
+
+
+@pytest.fixture
+def m3d_process():
+    """Run the real `m3d` console script as a process (for stdin, pipes, signals, terminals)."""
+    return lambda *args, **kw: run([str(M3D), *args], **kw)
+
+
+@pytest.fixture
+def tool_process():
+    """Run tests/ckpt_tool.py as a process."""
     return lambda *args, **kw: run([sys.executable, str(TOOL), *args], **kw)
 
 

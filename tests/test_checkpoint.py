@@ -205,8 +205,8 @@ def test_bad_input_on_the_command_line_exits_2_with_one_line(name, tmp_path, m3d
     assert len(lines) == 1 and lines[0].startswith("m3d info: error: ") and message in lines[0]
 
 
-def test_wrong_kind_on_the_command_line_exits_2(tool):
-    result = tool("check", "--kind", "field", "-", input=DMTET)
+def test_wrong_kind_on_the_command_line_exits_2(tool_process):
+    result = tool_process("check", "--kind", "field", "-", input=DMTET)
     assert result.returncode == 2
     assert result.stderr.decode().strip() == (
         "m3d check: error: <stdin>: is a dmtet checkpoint, "

@@ -12,7 +12,7 @@ import click
 import pytest
 import torch
 from builders import tiny_tensors
-from conftest import M3D, TOOL
+from helpers import M3D, TOOL
 
 from m3d import __version__
 from m3d.cli import io as cli_io
@@ -64,14 +64,14 @@ def test_checkpoint_round_trips_through_a_pipe(tmp_path):
     assert report["tensors"]["count"] == len(tiny_tensors("field"))
 
 
-def test_checkpoint_round_trips_through_a_file_and_stdin(tmp_path, tool, m3d):
+def test_checkpoint_round_trips_through_a_file_and_stdin(tmp_path, tool, m3d, m3d_process):
     path = tmp_path / "x.field.m3d"
     assert tool("write", "--seed", "2", "-o", str(path)).returncode == 0
     loaded = checkpoint_from_bytes(path.read_bytes(), str(path))
     for name, tensor in tiny_tensors("field", seed=2).items():
         assert torch.equal(loaded.tensors[name], tensor), name
     by_path = json.loads(m3d("info", str(path)).stdout)
-    by_stdin = json.loads(m3d("info", "-", input=path.read_bytes()).stdout)
+    by_stdin = json.loads(m3d_process("info", "-", input=path.read_bytes()).stdout)
     assert by_path["manifest"] == by_stdin["manifest"] and by_path["tensors"] == by_stdin["tensors"]
     assert by_path["bytes"] == path.stat().st_size
     stat = path.stat()

@@ -183,7 +183,7 @@ def sphere_files(sphere_dmtet, tmp_path_factory):
 
 
 def test_extract_export_render_through_real_pipes(m3d, sphere_files, tmp_path):
-    from conftest import M3D
+    from helpers import M3D
 
     def shell(command: str) -> subprocess.CompletedProcess:
         out = subprocess.run(command, shell=True, capture_output=True, timeout=120, cwd=tmp_path)

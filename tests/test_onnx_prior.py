@@ -13,7 +13,7 @@ from m3d.priors.sds import SDSConfig, sds
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     """The shipped pixel and latent priors exported by the real command."""
-    from conftest import M3D, run
+    from helpers import M3D, run
 
     folder = tmp_path_factory.mktemp("onnx")
     for space in ("pixel", "latent"):

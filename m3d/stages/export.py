@@ -116,15 +116,10 @@ def textured(vertices, faces, albedo, cfg: ExportConfig, report=lambda step: Non
 
 def source_surface(checkpoint, source: str, resolution: int) -> Mesh:
     """Step 1: the checkpoint's surface (float64 vertices, for cleanup) and its albedo field."""
-    from m3d.stages.field_mesh import dmtet_surface, field_isosurface
+    from m3d.stages.field_mesh import checkpoint_surface
 
-    if checkpoint.manifest.kind == "dmtet":
-        model, found = dmtet_surface(checkpoint, source)
-        albedo = model.material
-    else:
-        geometry, found = field_isosurface(checkpoint, source, resolution)
-        albedo = geometry.albedo
-    return Mesh(found.vertices.detach().double(), found.faces.long(), albedo=albedo)
+    found = checkpoint_surface(checkpoint, source, resolution)
+    return Mesh(found.vertices.double(), found.faces.long(), albedo=found.albedo)
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -71,8 +71,9 @@ def checkpoint_viewable(checkpoint, source: str) -> Viewable:
 
 
 def file_surface(path: str) -> Mesh:
-    """What `m3d eval` scores in the file at `path`: a field or dmtet checkpoint's surface (see
-    `field_surface_mesh`, `dmtet_surface_mesh`), or a mesh file's triangles and vertex colours."""
+    """What `m3d eval` scores in the file at `path`: a field or dmtet checkpoint's surface
+    (`checkpoint_surface`, decimated by `scored_mesh`), or a mesh file's triangles and vertex
+    colours."""
     from m3d.formats.checkpoint import read_checkpoint_file
     from m3d.formats.meshes import read_mesh
 
@@ -90,10 +91,7 @@ def file_surface(path: str) -> Mesh:
             f"{path}: is a {kind} checkpoint; m3d eval scores field and dmtet "
             "checkpoints and mesh files"
         )
-    checkpoint = read_checkpoint_file(path, ("field", "dmtet"))
-    if kind == "dmtet":
-        return dmtet_surface_mesh(checkpoint, path)
-    return field_surface_mesh(checkpoint, path)
+    return scored_mesh(checkpoint_surface(read_checkpoint_file(path, ("field", "dmtet")), path))
 
 
 def _checkpoint_kind(path: str) -> str | None:
@@ -110,25 +108,26 @@ def _checkpoint_kind(path: str) -> str | None:
         return None
 
 
-def field_surface_mesh(
-    checkpoint, source: str, resolution: int = 64, faces_max: int = 20000
-) -> Mesh:
-    geometry, surface = field_isosurface(checkpoint, source, resolution)
-    return _scored_mesh(surface, geometry.albedo, faces_max)
+def checkpoint_surface(checkpoint, source: str, resolution: int = 64) -> Mesh:
+    """A dmtet checkpoint's mesh coloured by its volume texture, or a field checkpoint's
+    density isosurface on a `resolution` grid coloured by its albedo field."""
+    if checkpoint.manifest.kind == "dmtet":
+        model, found = dmtet_surface(checkpoint, source)
+        albedo = model.material
+    else:
+        geometry, found = field_isosurface(checkpoint, source, resolution)
+        albedo = geometry.albedo
+    return Mesh(found.vertices.detach(), found.faces, albedo=albedo)
 
 
-def dmtet_surface_mesh(checkpoint, source: str, faces_max: int = 20000) -> Mesh:
-    model, surface = dmtet_surface(checkpoint, source)
-    return _scored_mesh(surface, model.material, faces_max)
-
-
-def _scored_mesh(surface: Mesh, albedo_field, faces_max: int) -> Mesh:
-    """At most `faces_max` faces (quadric decimation, for quick scoring), one level set."""
+def scored_mesh(surface: Mesh, faces_max: int = 20000) -> Mesh:
+    """What m3d eval scores of a checkpoint's surface: at most `faces_max` faces (quadric
+    decimation, for quick scoring), one level set."""
     from m3d.geometry.cleanup import quadric_decimation
 
     @torch.no_grad()
     def albedo(points: torch.Tensor) -> torch.Tensor:
-        return torch.cat([albedo_field(p.float()) for p in points.split(2**16)]).to(points)
+        return torch.cat([surface.albedo(p.float()) for p in points.split(2**16)]).to(points)
 
     vertices, faces = surface.vertices.detach(), surface.faces
     if len(faces) > faces_max:
