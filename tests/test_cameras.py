@@ -1,5 +1,6 @@
 """Camera and light sampling (paper appendix), view labels, rays and clip-space matrices."""
 
+import json
 import math
 
 import pytest
@@ -9,6 +10,7 @@ from m3d.render.cameras import (
     CLOSEUP_CAMERAS,
     COARSE_CAMERAS,
     Cameras,
+    camera_records,
     orbit_cameras,
     sample_cameras,
     view_label,
@@ -165,3 +167,13 @@ def test_cameras_on_cuda_match_cpu():
     cpu, gpu = cams.rays(6, 6), cams.to("cuda").rays(6, 6)
     assert torch.allclose(cpu.directions, gpu.directions.cpu(), atol=1e-5)
     assert torch.allclose(cams.mvp(6, 6), cams.to("cuda").mvp(6, 6).cpu(), atol=1e-5)
+
+
+def test_camera_records_are_json_ready_rows_of_the_batch():
+    cams = sample(3, seed=4)
+    records = camera_records(cams, 64)
+    assert [r["index"] for r in records] == [0, 1, 2]
+    assert [r["view"] for r in records] == cams.view_labels()
+    assert records[1]["resolution"] == 64 and records[1]["azimuth"] == cams.azimuth[1].item()
+    assert records[2]["mvp"] == cams.mvp(64, 64)[2].tolist()
+    assert json.loads(json.dumps(records)) == records

@@ -86,3 +86,35 @@ def test_onnx_folder_errors(exported, tmp_path):
 def test_export_onnx_refuses_an_existing_folder(m3d, exported):
     out = m3d("prior", "export-onnx", "-o", str(exported / "pixel"))
     assert out.returncode == 2 and "already exists; pass --overwrite" in out.stderr.decode()
+
+
+def test_read_onnx_folder_refuses_a_bad_manifest(tmp_path):
+    from m3d.formats.onnx_folder import FILES, read_onnx_folder
+
+    for name in FILES:
+        (tmp_path / name).write_bytes(b"")
+    (tmp_path / "onnx.json").write_text("{not json")
+    with pytest.raises(InputError, match="onnx.json: not valid JSON"):
+        read_onnx_folder(str(tmp_path))
+    (tmp_path / "onnx.json").write_text('{"format": "m3d-onnx-prior", "version": 2}')
+    with pytest.raises(InputError, match="not a version-1 m3d-onnx-prior manifest; export it"):
+        read_onnx_folder(str(tmp_path))
+
+
+def test_write_folder_is_all_or_nothing(tmp_path):
+    from m3d.formats.onnx_folder import manifest_bytes, read_onnx_folder, write_folder
+
+    target = tmp_path / "onnx"
+    files = {"denoiser.onnx": b"net", "onnx.json": manifest_bytes("diffusers:/sd", "latent")}
+    write_folder(target, files, overwrite=False)
+    found = read_onnx_folder(str(target))
+    assert (found.pipeline, found.space, found.prior_file) == ("/sd", "latent", None)
+    assert found.denoiser.read_bytes() == b"net"
+    with pytest.raises(InputError, match="already exists; pass --overwrite to replace its files"):
+        write_folder(target, files, overwrite=False)
+    write_folder(target, {**files, "denoiser.onnx": b"new"}, overwrite=True)
+    assert (target / "denoiser.onnx").read_bytes() == b"new"
+    with pytest.raises(TypeError):  # the second file fails to write
+        write_folder(tmp_path / "failed", {"denoiser.onnx": b"net", "onnx.json": None},
+                     overwrite=False)  # fmt: skip
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["onnx"], "no partial folder left"

@@ -69,33 +69,12 @@ def cameras(
     import torch
 
     from m3d.cli.common import resolve_device
-    from m3d.render.cameras import orbit_cameras, sample_cameras
+    from m3d.render.cameras import camera_records, orbit_cameras, sample_cameras
     from m3d.stages.config import default_preset, preset_config
 
     output = Output.prepare(output_path, binary=False, overwrite=overwrite)
-    cfg = preset_config(preset or default_preset(resolve_device().type), stage)
-    size = resolution or cfg.resolution
-    if orbit:
-        batch = orbit_cameras(count)
-    else:
-        batch = sample_cameras(
-            count, cfg, torch.Generator().manual_seed(seed)
-        )  # cfg: a distribution
-    c2w, mvp = batch.camera_to_world(), batch.mvp(size, size)
-    lines = []
-    for i, view in enumerate(batch.view_labels()):
-        record = {
-            "index": i,
-            "view": view,
-            "resolution": size,
-            "azimuth": batch.azimuth[i].item(),
-            "elevation": batch.elevation[i].item(),
-            "distance": batch.distance[i].item(),
-            "focal": batch.focal[i].item(),
-            "position": batch.position[i].tolist(),
-            "light_position": batch.light_position[i].tolist(),
-            "camera_to_world": c2w[i].tolist(),
-            "mvp": mvp[i].tolist(),
-        }
-        lines.append(json.dumps(record, sort_keys=True))
-    output.write("\n".join(lines) + "\n")
+    cfg = preset_config(preset or default_preset(resolve_device().type), stage)  # a distribution
+    generator = torch.Generator().manual_seed(seed)
+    batch = orbit_cameras(count) if orbit else sample_cameras(count, cfg, generator)
+    records = camera_records(batch, resolution or cfg.resolution)
+    output.write("".join(json.dumps(record, sort_keys=True) + "\n" for record in records))

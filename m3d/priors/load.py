@@ -95,3 +95,22 @@ def load_prior(value: str | None, space: str, device: str = "cpu"):
     checkpoint = read_checkpoint_file(path, ("prior",), needed_by="--prior")
     prior = load_builtin_prior(checkpoint, source)
     return prior.to(device), checkpoint
+
+
+def describe(prior, checkpoint, source: str) -> dict:
+    """What `m3d prior info` reports of a loaded prior: kind, space, resolution, parameter
+    count, and for a prior file its training steps and vocabulary (None: free text)."""
+    from m3d.priors.builtin.text import vocabulary
+
+    backend = parse_prior(source, prior.space).backend
+    record = checkpoint.manifest.lineage[-1] if checkpoint is not None else None
+    parameters = sum(p.numel() for m in prior.modules().values() for p in m.parameters())
+    return {
+        "prior": source,
+        "kind": {"file": "builtin"}.get(backend, backend),
+        "space": prior.space,
+        "resolution": prior.image_size,
+        "parameters": parameters,
+        "trained_steps": record.iterations if record else None,
+        "vocabulary": list(vocabulary()[1:]) if record else None,
+    }

@@ -1,11 +1,6 @@
 """Denoisers run by ONNX Runtime: `m3d prior export-onnx` writes them, `--prior onnx:DIR` loads.
 
-An ONNX prior folder holds:
-
-    denoiser.onnx   the U-Net eps(x_t, t, text tokens), batch and prompt length dynamic
-    prior.m3d       the prior file it came from (text encoder, autoencoder, schedule: torch);
-                    absent for a diffusers pipeline, which onnx.json's source names instead
-    onnx.json       {"format": "m3d-onnx-prior", "version": 1, "source": ..., "space": ...}
+The folder's files and its onnx.json live in m3d.formats.onnx_folder.
 
 Score distillation never differentiates the denoiser, so the denoiser alone moves to ONNX
 Runtime, which fuses the small U-Net's convolutions and normalizations better than eager torch
@@ -14,7 +9,7 @@ autoencoder that latent SDS differentiates, stays in torch. CUDA runs use ONNX R
 execution provider when the installed onnxruntime has it, otherwise its CPU one.
 """
 
-import json
+import io
 from pathlib import Path
 
 import numpy as np
@@ -22,13 +17,26 @@ import torch
 from torch import Tensor, nn
 
 from m3d.errors import InputError
-
-FORMAT, VERSION = "m3d-onnx-prior", 1
-FILES = ("denoiser.onnx", "prior.m3d", "onnx.json")
+from m3d.formats.onnx_folder import manifest_bytes, read_onnx_folder
 
 
-def export_onnx(prior, prior_bytes: bytes | None, source: str, folder: Path) -> None:
-    """Write `prior`'s denoiser as ONNX into `folder` (which must exist), with its prior file
+def onnx_files(value: str | None) -> dict[str, bytes]:
+    """The ONNX prior folder's files (name: bytes) for the prior `--prior value` names."""
+    from m3d.priors.load import load_prior, parse_prior, shipped_weights
+
+    spec = parse_prior(value, "pixel")
+    if spec.backend == "onnx":
+        raise InputError(f"--prior {value}: is already an ONNX prior")
+    prior, _ = load_prior(value, "pixel")
+    prior_bytes = None  # a diffusers folder stays where it is; onnx.json names it
+    if spec.backend != "diffusers":
+        source = shipped_weights(spec.target) if spec.backend == "builtin" else Path(spec.target)
+        prior_bytes = source.read_bytes()
+    return export_onnx(prior, prior_bytes, spec.describe())
+
+
+def export_onnx(prior, prior_bytes: bytes | None, source: str) -> dict[str, bytes]:
+    """The ONNX prior folder's files (name: bytes) for `prior`'s denoiser, with its prior file
     (None for a diffusers pipeline: `source` is then its `diffusers:` value)."""
     import warnings
 
@@ -37,19 +45,21 @@ def export_onnx(prior, prior_bytes: bytes | None, source: str, folder: Path) -> 
     embedding = prior.encode_prompts(["a red cube"], [""])
     text = torch.cat([embedding.cond, embedding.uncond]).detach().float()
     example = (torch.zeros(2, channels, size, size), torch.tensor([500, 500]), text)
+    onnx = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            denoiser.eval(), example, str(folder / "denoiser.onnx"),
+            denoiser.eval(), example, onnx,
             input_names=["noisy", "t", "text"], output_names=["eps"],
             dynamic_axes={"noisy": {0: "batch", 2: "height", 3: "width"}, "t": {0: "batch"},
                           "text": {0: "batch", 1: "tokens"}, "eps": {0: "batch"}},
             opset_version=17, dynamo=False,
         )  # fmt: skip
+    files = {"denoiser.onnx": onnx.getvalue()}
     if prior_bytes is not None:
-        (folder / "prior.m3d").write_bytes(prior_bytes)
-    manifest = {"format": FORMAT, "version": VERSION, "source": source, "space": prior.space}
-    (folder / "onnx.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+        files["prior.m3d"] = prior_bytes
+    files["onnx.json"] = manifest_bytes(source, prior.space)
+    return files
 
 
 class OnnxDenoiser(nn.Module):
@@ -87,29 +97,15 @@ def load_onnx_prior(folder: str, device: str = "cpu"):
     from m3d.formats.checkpoint import read_checkpoint_file as read_checkpoint
     from m3d.priors.builtin.model import load_builtin_prior
 
-    root = Path(folder)
-    if not root.is_dir():
-        raise InputError(
-            f"--prior onnx:{folder}: no such folder; write one with `m3d prior export-onnx -o DIR`"
-        )
-    missing = [name for name in FILES if not (root / name).is_file()]
-    manifest = {} if "onnx.json" in missing else _manifest(root / "onnx.json")
-    source = str(manifest.get("source", ""))
-    if source.startswith("diffusers:") and "prior.m3d" in missing:
-        missing.remove("prior.m3d")  # the pipeline folder stands in for it
-    if missing:
-        raise InputError(
-            f"--prior onnx:{folder}: not an m3d ONNX prior folder (missing {', '.join(missing)}); "
-            "write one with `m3d prior export-onnx -o DIR`"
-        )
-    if source.startswith("diffusers:"):
+    found = read_onnx_folder(folder)
+    if found.pipeline is not None:
         from m3d.priors.diffusers_prior import load_diffusers_prior
 
-        prior, checkpoint = load_diffusers_prior(source[len("diffusers:") :], device), None
+        prior, checkpoint = load_diffusers_prior(found.pipeline, device), None
     else:
-        checkpoint = read_checkpoint(str(root / "prior.m3d"), ("prior",), needed_by="--prior onnx:")
-        prior = load_builtin_prior(checkpoint, str(root / "prior.m3d")).to(device)
-    prior.denoiser = OnnxDenoiser(root / "denoiser.onnx", device)
+        checkpoint = read_checkpoint(str(found.prior_file), ("prior",), needed_by="--prior onnx:")
+        prior = load_builtin_prior(checkpoint, str(found.prior_file)).to(device)
+    prior.denoiser = OnnxDenoiser(found.denoiser, device)
     return prior, checkpoint
 
 
@@ -118,17 +114,6 @@ def _denoised_shape(prior) -> tuple[int, int]:
     if prior.space == "latent":
         return prior.latent_shape[0], prior.latent_shape[-1]
     return 3, prior.image_size
-
-
-def _manifest(path: Path) -> dict:
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise InputError(f"{path}: not valid JSON ({error})") from None
-    found = (manifest.get("format"), manifest.get("version")) if isinstance(manifest, dict) else ()
-    if found != (FORMAT, VERSION):
-        raise InputError(f"{path}: not a version-{VERSION} {FORMAT} manifest; export it again")
-    return manifest
 
 
 def _array(tensor: Tensor, dtype) -> np.ndarray:

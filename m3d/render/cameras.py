@@ -23,6 +23,7 @@ __all__ = [
     "CameraDistribution",
     "Cameras",
     "Rays",
+    "camera_records",
     "orbit_cameras",
     "sample_cameras",
     "view_label",
@@ -165,6 +166,29 @@ def orbit_cameras(
     distances = torch.full((n,), float(distance))
     light = distances[:, None] * _direction(elevations, azimuth)
     return Cameras(elevations, azimuth, distances, torch.full((n,), float(focal)), light)
+
+
+def camera_records(cameras: Cameras, size: int) -> list[dict]:
+    """One JSON-ready record per camera (`m3d cameras`): index, view label, resolution `size`,
+    angles (degrees), distance, focal multiplier, centre, light position, and the camera-to-world
+    and model-view-projection (for a `size`-square image) matrices as nested lists."""
+    c2w, mvp = cameras.camera_to_world(), cameras.mvp(size, size)
+    return [
+        {
+            "index": i,
+            "view": view,
+            "resolution": size,
+            "azimuth": cameras.azimuth[i].item(),
+            "elevation": cameras.elevation[i].item(),
+            "distance": cameras.distance[i].item(),
+            "focal": cameras.focal[i].item(),
+            "position": cameras.position[i].tolist(),
+            "light_position": cameras.light_position[i].tolist(),
+            "camera_to_world": c2w[i].tolist(),
+            "mvp": mvp[i].tolist(),
+        }
+        for i, view in enumerate(cameras.view_labels())
+    ]
 
 
 def _direction(
