@@ -5,8 +5,15 @@ with a generator seeded by (seed, k), so a resumed run draws exactly what an uni
 would; progress is reported after each iteration, `on_save(run)` is called every `save_every`
 iterations and, when the run saves as it goes, once more on Ctrl-C or SIGTERM before the
 interruption is let through.
+
+An interruption is honoured only between iterations: Ctrl-C or SIGTERM during a step sets a
+flag, the step finishes, and the loop stops at the boundary, so a saved run is always one
+consistent iteration (never one parameter group a step ahead of another). A second Ctrl-C or
+SIGTERM during the same step stops at once, and then nothing is saved.
 """
 
+import signal
+import threading
 import time
 from collections.abc import Callable, Mapping
 from typing import Protocol, runtime_checkable
@@ -45,17 +52,59 @@ def iterate(
     progress reports for its iteration."""
     began = time.monotonic() - run.seconds
     stop = total if stop is None else stop
+    held = HeldInterruptions()
     try:
-        while run.iteration < stop:
-            k = run.iteration
-            metrics = step(k, generator_for(run.seed, k))
-            run.iteration, run.seconds = k + 1, time.monotonic() - began
-            if progress is not None:
-                progress(ProgressEvent(k + 1, total, metrics))
-            if on_save is not None and save_every and run.iteration % save_every == 0:
-                on_save(run)
+        with held:
+            while run.iteration < stop:
+                k = run.iteration
+                metrics = step(k, generator_for(run.seed, k))
+                run.iteration, run.seconds = k + 1, time.monotonic() - began
+                if progress is not None:
+                    progress(ProgressEvent(k + 1, total, metrics))
+                if on_save is not None and save_every and run.iteration % save_every == 0:
+                    on_save(run)
+                held.let_through()
     except INTERRUPTIONS:
-        if on_save is not None and save_every:
-            on_save(run)  # the work so far; --resume continues it
+        if on_save is not None and save_every and not held.torn:
+            on_save(run)  # the work so far, whole iterations only; --resume continues it
         raise
     return run
+
+
+class HeldInterruptions:
+    """Ctrl-C and SIGTERM held until `let_through` (in the main thread; elsewhere signals are
+    not delivered to this code anyway). A second one while held is raised at once: `torn`."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.pending: int | None = None
+        self.torn = False
+        self.previous: dict = {}
+
+    def __enter__(self) -> "HeldInterruptions":
+        if threading.current_thread() is threading.main_thread():
+            self.previous = {s: signal.getsignal(s) for s in self.SIGNALS}
+            self.previous = {s: h for s, h in self.previous.items() if h is not signal.SIG_IGN}
+            for s in self.previous:
+                signal.signal(s, self._hold)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for s, handler in self.previous.items():
+            signal.signal(s, handler)
+
+    def let_through(self) -> None:
+        """Raise the interruption that arrived during the iteration just finished, if any."""
+        if self.pending is not None:
+            raise _interruption(self.pending)
+
+    def _hold(self, signum: int, frame: object) -> None:
+        if self.pending is not None:  # asked twice: stop now, mid-step
+            self.torn = True
+            raise _interruption(signum)
+        self.pending = signum
+
+
+def _interruption(signum: int) -> BaseException:
+    return KeyboardInterrupt() if signum == signal.SIGINT else Terminated()
