@@ -3,4 +3,4 @@
 from m3d.cli.common import run
 from training.cli import main
 
-run(main)
+run(main, prog_name="python -m training")

@@ -53,4 +53,4 @@ def main(files) -> None:
 
 
 if __name__ == "__main__":
-    run(main)
+    run(main, prog_name="python -m training.ship")

@@ -128,14 +128,14 @@ def configure_logging(level: int) -> None:
     log.setLevel(logging.DEBUG if level > 0 else logging.WARNING if level < 0 else logging.INFO)
 
 
-def run(group: click.Command, argv: list[str] | None = None) -> NoReturn:
+def run(group: click.Command, argv: list[str] | None = None, prog_name: str = "m3d") -> NoReturn:
     """Run the command line: one-line errors, exit codes 0/1/2, 130 on Ctrl-C, 143 on SIGTERM."""
     settings = Settings()
     configure_logging(0)
     signal.signal(signal.SIGTERM, _raise_terminated)
     code = 0
     try:
-        result = group.main(args=argv, prog_name="m3d", standalone_mode=False, obj=settings)
+        result = group.main(args=argv, prog_name=prog_name, standalone_mode=False, obj=settings)
         code = result if isinstance(result, int) else 0
     except (click.exceptions.Abort, KeyboardInterrupt):  # click turns Ctrl-C into Abort
         code = _fail(f"interrupted; {settings.kept or 'nothing was written'}", 130, settings)
