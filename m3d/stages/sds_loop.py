@@ -12,6 +12,7 @@ A run is saved as a checkpoint of its stage's kind, with the optimizer's state w
 resumed; `SDSRun.checkpoint` writes what every stage shares (prompt, prior, seed, lineage).
 """
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -45,7 +46,7 @@ Render = Callable[[Cameras, tuple[str, ...], Tensor, torch.Generator], Rendered]
 
 
 @dataclass(kw_only=True)
-class SDSRun:
+class SDSRun(ABC):
     """What every resumable SDS run holds; a stage adds its modules, `tensors` and
     `parameters` (the optimized tensors under their checkpoint names)."""
 
@@ -61,11 +62,13 @@ class SDSRun:
     iteration: int = 0
     seconds: float = 0.0
 
+    @abstractmethod
     def tensors(self) -> dict[str, Tensor]:
-        raise NotImplementedError
+        """The checkpoint's tensors (without the optimizer's)."""
 
+    @abstractmethod
     def parameters(self) -> dict[str, torch.nn.Parameter]:
-        raise NotImplementedError
+        """The optimized tensors, under their checkpoint names."""
 
     def checkpoint(self, with_optimizer: bool = True) -> Checkpoint:
         tensors, record = self.tensors(), None
