@@ -64,11 +64,9 @@ def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, previ
     else:
         checkpoint = read_checkpoint(input_path, ("field", "dmtet"), needed_by="refine")
         cfg = override(preset_config(preset, "refine"), given(values, OPTIONS))
-        extract_values = given(values, EXTRACT_OPTIONS)
-        if checkpoint.manifest.kind == "field" or any(
-            v is not None for v in extract_values.values()
-        ):
-            extract = override(preset_config(preset, "extract"), extract_values)
+        grid_options = {k: v for k, v in given(values, EXTRACT_OPTIONS).items() if v is not None}
+        if checkpoint.manifest.kind == "field" or grid_options:  # a dmtet input refuses them
+            extract = override(preset_config(preset, "extract"), grid_options)
     prior, ref = stage_prior(prior_value, "latent", device)
     source = resume_path or input_path or "<stdin>"
     with command_progress("refine") as progress:
