@@ -40,6 +40,7 @@ COARSE = ["--iters", "2", "--batch", "1", "--resolution", "16"]
 FAST = ["--iters", "2", "--batch", "1", "--resolution", "32"]
 
 
+@pytest.mark.slow
 def test_coarse_pipes_into_refine_and_the_result_is_scored(tmp_path, m3d, prior_files):
     pixel, latent = prior_files
     coarse = subprocess.Popen([str(M3D), "-q", "coarse", "a red cube", "--prior", pixel, *COARSE],
