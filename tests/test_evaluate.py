@@ -257,11 +257,12 @@ def test_eval_scores_a_dmtet_checkpoint_of_a_known_sphere(tmp_path, m3d):
     from builders import sphere_field_checkpoint
 
     from m3d.formats.checkpoint import checkpoint_to_bytes
-    from m3d.stages.config import ExtractConfig
     from m3d.stages import extract
+    from m3d.stages.config import ExtractConfig
 
     level = float(F.softplus(torch.tensor(-2.0)))  # the field's density there: radius 0.6
-    dmtet = extract.run(sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=32, threshold=str(level))
+    dmtet = extract.run(
+        sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=32, threshold=str(level))
     )
     path = tmp_path / "sphere.dmtet.m3d"
     path.write_bytes(checkpoint_to_bytes(dmtet))

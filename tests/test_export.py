@@ -28,7 +28,9 @@ def sphere_dmtet():
     """The dmtet checkpoint of a red sphere (grid 32, surface at density 2)."""
     from m3d.stages import extract
 
-    return extract.run(sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=32, threshold="2"))
+    return extract.run(
+        sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=32, threshold="2")
+    )
 
 
 @pytest.fixture(scope="module")
