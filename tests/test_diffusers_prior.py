@@ -158,11 +158,11 @@ def test_loading_errors_say_what_is_wrong(pipelines, tmp_path, monkeypatch):
     shutil.rmtree(missing / "unet")
     with pytest.raises(InputError, match="lacks its unet component"):
         load_prior(f"diffusers:{missing}", "pixel")
-    pickled = _copy(pipelines, tmp_path, tag="-pickled")
-    for weights in (pickled / "unet").glob("*.safetensors"):
-        weights.rename(weights.with_suffix(".bin"))
-    with pytest.raises(InputError, match="never loads pickled weights"):
-        load_prior(f"diffusers:{pickled}", "latent")
+    unweighted = _copy(pipelines, tmp_path, tag="-unweighted")
+    for weights in (unweighted / "unet").glob("*.safetensors"):
+        weights.unlink()
+    with pytest.raises(InputError, match="unet: no .safetensors weights"):
+        load_prior(f"diffusers:{unweighted}", "latent")
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hub"))
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     with pytest.raises(
@@ -220,3 +220,96 @@ def test_prior_info_describes_a_pipeline(m3d, pipelines):
     info = json.loads(out.stdout)
     assert (info["kind"], info["space"], info["resolution"]) == ("diffusers", "latent", 16)
     assert info["vocabulary"] is None and info["parameters"] > 0
+
+
+def _payload(marker) -> bytes:
+    """A pickle whose unpickling creates the file `marker`."""
+    import pickle
+
+    class Payload:
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    return pickle.dumps(Payload())
+
+
+def test_the_payload_creates_its_marker_when_unpickled(tmp_path):
+    import pickle
+
+    pickle.loads(_payload(tmp_path / "marker")).close()
+    assert (tmp_path / "marker").exists()
+
+
+@pytest.mark.parametrize(
+    "planted",
+    ["unet/diffusion_pytorch_model.bin", "tokenizer/pytorch_model.bin", "scheduler/x.pt",
+     "text_encoder/model.pth", "v1-5-pruned.ckpt", "safety_checker/deep/state.PKL"],
+)  # fmt: skip
+def test_a_pickle_anywhere_in_the_folder_is_refused_before_loading(pipelines, tmp_path, planted):
+    folder, marker = _copy(pipelines, tmp_path), tmp_path / "unpickled"
+    (folder / planted).parent.mkdir(parents=True, exist_ok=True)
+    (folder / planted).write_bytes(_payload(marker))
+    if planted.startswith("tokenizer/"):  # the index makes the tokenizer slot a model
+        index = json.loads((folder / "model_index.json").read_text())
+        index["tokenizer"] = ["transformers", "CLIPTextModel"]
+        (folder / "model_index.json").write_text(json.dumps(index))
+    with pytest.raises(InputError, match="a pickle file in a diffusers folder") as error:
+        load_prior(f"diffusers:{folder}", "latent")
+    message = str(error.value)
+    assert str(folder / planted) in message and "convert it to safetensors" in message
+    assert "\n" not in message and not marker.exists()
+
+
+def test_a_pickle_in_a_symlinked_component_folder_is_refused(pipelines, tmp_path):
+    folder, outside = _copy(pipelines, tmp_path), tmp_path / "elsewhere"
+    shutil.move(folder / "unet", outside)
+    (outside / "diffusion_pytorch_model.bin").write_bytes(_payload(tmp_path / "unpickled"))
+    (folder / "unet").symlink_to(outside, target_is_directory=True)
+    with pytest.raises(InputError, match="diffusion_pytorch_model.bin: a pickle file"):
+        load_prior(f"diffusers:{folder}", "latent")
+    assert not (tmp_path / "unpickled").exists()
+
+
+def test_symlinks_out_of_the_folder_are_not_followed_elsewhere(pipelines, tmp_path):
+    folder, outside = _copy(pipelines, tmp_path), tmp_path / "elsewhere"
+    outside.mkdir()
+    (outside / "model.bin").write_bytes(_payload(tmp_path / "unpickled"))
+    (folder / "extras").symlink_to(outside, target_is_directory=True)
+    prior, _ = load_prior(f"diffusers:{folder}", "latent")  # m3d opens nothing in extras/
+    assert prior.space == "latent" and not (tmp_path / "unpickled").exists()
+
+
+@pytest.mark.parametrize(
+    ("component", "entry"),
+    [("tokenizer", ["transformers", "CLIPTextModel"]),
+     ("tokenizer", ["diffusers", "CLIPTokenizer"]),
+     ("scheduler", ["diffusers", "UNet2DConditionModel"]),
+     ("unet", ["diffusers", "AutoencoderKL"]),
+     ("text_encoder", ["transformers", "AutoModel"]),
+     ("vae", "AutoencoderKL")],
+)  # fmt: skip
+def test_a_component_of_an_unknown_class_is_refused(pipelines, tmp_path, component, entry):
+    folder = _copy(pipelines, tmp_path)
+    index = json.loads((folder / "model_index.json").read_text())
+    (folder / "model_index.json").write_text(json.dumps({**index, component: entry}))
+    with pytest.raises(InputError, match=f"the {component} component is .*; m3d loads it only as"):
+        load_prior(f"diffusers:{folder}", "latent")
+
+
+def test_garbage_safetensors_are_refused_with_their_name(pipelines, tmp_path):
+    for component in ("unet", "vae", "text_encoder"):
+        folder = _copy(pipelines, tmp_path, tag=f"-{component}")
+        weights = next((folder / component).glob("*.safetensors"))
+        weights.write_bytes(b"not a safetensors file")
+        with pytest.raises(InputError, match="not a readable safetensors file") as error:
+            load_prior(f"diffusers:{folder}", "latent")
+        assert str(weights) in str(error.value)
+
+
+def test_garbage_safetensors_exit_2_from_the_command_line(m3d, pipelines, tmp_path):
+    folder = _copy(pipelines, tmp_path)
+    (folder / "unet" / "diffusion_pytorch_model.safetensors").write_bytes(b"\xff" * 64)
+    out = m3d("prior", "info", "--prior", f"diffusers:{folder}")
+    stderr = out.stderr.decode()
+    assert out.returncode == 2 and "diffusion_pytorch_model.safetensors" in stderr
+    assert "Traceback" not in stderr

@@ -11,6 +11,9 @@ class decides the prior's space:
 - `IFPipeline` (DeepFloyd IF stage I): a pixel prior at 64²; its U-Net's learned-variance
   channels are dropped. The paper's coarse stage used eDiff-I's base model, which is not open.
 
+The folder is checked before anything is loaded (m3d.priors.diffusers_folder): no pickle file
+anywhere in it, each component of a class known for it, weights in readable safetensors only.
+
 fp16 on CUDA, fp32 on CPU. OPTIONS, comma-separated: `attention-slicing`, `vae-slicing` (on by
 default on CUDA), and `cpu-offload`, which keeps the text encoder on the CPU (prompts are encoded
 once and cached, so it is used only for new prompts). Prompt embeddings are cached in memory and
@@ -19,7 +22,6 @@ model's text encoder and the prompt, as safetensors files.
 """
 
 import hashlib
-import json
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -29,73 +31,12 @@ from torch import Tensor, nn
 
 from m3d.cache import cache_folder
 from m3d.errors import InputError
+from m3d.priors.diffusers_folder import WEIGHTS, pipeline_space, resolve_folder
 from m3d.priors.protocol import PromptEmbedding
 from m3d.priors.schedule import NoiseSchedule
 
-LATENT_PIPELINES = ("StableDiffusionPipeline",)
-PIXEL_PIPELINES = ("IFPipeline",)
-NEEDS = {
-    "latent": ("unet", "vae", "text_encoder", "tokenizer", "scheduler"),
-    "pixel": ("unet", "text_encoder", "tokenizer", "scheduler"),
-}
 OPTIONS = ("attention-slicing", "vae-slicing", "cpu-offload")
 GUIDANCE = {"latent": 100.0, "pixel": 20.0}  # threestudio's known-good Magic3D settings
-
-
-def resolve_folder(target: str, allow_download: bool = False) -> Path:
-    """The pipeline folder `target` names: a path, or a Hugging Face id in the cache."""
-    path = Path(target).expanduser()
-    if path.exists():
-        if not path.is_dir():
-            raise InputError(f"--prior diffusers:{target}: is a file; give a pipeline folder")
-        return path
-    if target.startswith((".", "/", "~")) or target.count("/") != 1:
-        raise InputError(
-            f"--prior diffusers:{target}: no such folder (and not a Hugging Face id org/name)"
-        )
-    from huggingface_hub import constants, snapshot_download
-
-    try:
-        return Path(snapshot_download(target, local_files_only=not allow_download))
-    except Exception as error:  # the hub raises several types for a cache miss
-        raise InputError(
-            f"--prior diffusers:{target}: not in the offline Hugging Face cache "
-            f"({constants.HF_HUB_CACHE}; {type(error).__name__}). On a machine with internet run "
-            f"`huggingface-cli download {target}` and copy the cache folder here, or pass "
-            "--allow-download"
-        ) from None
-
-
-def pipeline_space(folder: Path, name: str) -> tuple[str, dict]:
-    """`pixel` or `latent` for the pipeline in `folder`, and its model_index.json."""
-    index_file = folder / "model_index.json"
-    if not index_file.is_file():
-        raise InputError(
-            f"--prior diffusers:{name}: {folder} is not a diffusers pipeline folder "
-            "(no model_index.json)"
-        )
-    try:
-        index = json.loads(index_file.read_text())
-    except json.JSONDecodeError as error:
-        raise InputError(f"{index_file}: not valid JSON ({error})") from None
-    kind = index.get("_class_name", "?")
-    if kind in LATENT_PIPELINES:
-        space = "latent"
-    elif kind in PIXEL_PIPELINES:
-        space = "pixel"
-    else:
-        raise InputError(
-            f"--prior diffusers:{name}: a {kind}, which m3d cannot use as a prior; use a Stable "
-            "Diffusion 1.x/2.x pipeline (latent: refine, edit) or DeepFloyd IF stage I (pixel: "
-            "coarse)"
-        )
-    missing = [c for c in NEEDS[space] if not (folder / c).is_dir() or c not in index]
-    if missing:
-        raise InputError(
-            f"--prior diffusers:{name}: the {kind} in {folder} lacks its {', '.join(missing)} "
-            "component; download the whole pipeline"
-        )
-    return space, index
 
 
 def load_diffusers_prior(value: str, device: str = "cpu", allow_download: bool = False):
@@ -125,27 +66,25 @@ class DiffusersPrior:
         self.guidance_scale = GUIDANCE[space]
         self.sample_guidance_scale = 7.5  # the diffusers pipelines' own default
 
-        def component(name: str, library, weights: bool = True):
-            class_name = index[name][1]
-            cls = getattr(library, class_name, None)
+        def component(name: str, library):
+            """A component, of a class and with weights that pipeline_space checked."""
+            from safetensors import SafetensorError
+
+            cls = getattr(library, index[name][1], None)
             if cls is None:
-                raise InputError(f"{folder / name}: unknown {library.__name__} class {class_name}")
-            if weights and not any((folder / name).glob("*.safetensors")):
                 raise InputError(
-                    f"{folder / name}: no .safetensors weights; m3d never loads pickled weights "
-                    "(.bin, .ckpt): convert them with diffusers' or transformers' save_pretrained"
-                    "(safe_serialization=True)"
+                    f"{folder / name}: unknown {library.__name__} class {index[name][1]}"
                 )
-            safe = {"use_safetensors": True} if weights else {}
+            safe = {"use_safetensors": True} if name in WEIGHTS else {}
             try:
                 return cls.from_pretrained(folder / name, local_files_only=True, **safe)
-            except (OSError, ValueError) as error:
+            except (OSError, ValueError, SafetensorError) as error:
                 raise InputError(f"{folder / name}: cannot load ({error})") from None
 
-        self.tokenizer = component("tokenizer", transformers, weights=False)
+        self.tokenizer = component("tokenizer", transformers)
         self.text_encoder = component("text_encoder", transformers).eval().requires_grad_(False)
         self.denoiser = DiffusersUNet(component("unet", diffusers).eval().requires_grad_(False))
-        scheduler = component("scheduler", diffusers, weights=False)
+        scheduler = component("scheduler", diffusers)
         self.prediction = scheduler.config.get("prediction_type", "epsilon")
         self.schedule = NoiseSchedule(scheduler.alphas_cumprod.float())
         self.vae = None
