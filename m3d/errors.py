@@ -22,6 +22,11 @@ class CheckpointError(InputError):
     """A file or stream that is not a valid checkpoint for the request; exit code 2."""
 
 
+class NotACheckpointError(CheckpointError):
+    """Input that is no m3d checkpoint at all (another kind of file), as opposed to a damaged
+    one; a command that also reads other files can say what else it expected."""
+
+
 class Terminated(BaseException):
     """SIGTERM, raised in the main thread so that `finally` blocks and atomic writes clean up.
 

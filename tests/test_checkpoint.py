@@ -63,11 +63,14 @@ def test_writer_refuses_an_invalid_checkpoint_as_a_runtime_error():
     assert caught.value.exit_code == 1
 
 
+A, B = "background.out.bias", "geometry.normal.out.weight"  # two tensors of a field checkpoint
+
+
 def _adam(params):
     return torch.optim.Adam(
         [
-            {"params": [params["a"]], "lr": 0.1},
-            {"params": [params["b"]], "lr": 0.01, "betas": (0.8, 0.9)},
+            {"params": [params[A]], "lr": 0.1},
+            {"params": [params[B]], "lr": 0.01, "betas": (0.8, 0.9)},
         ]
     )
 
@@ -75,27 +78,39 @@ def _adam(params):
 def _steps(optimizer, params, n):
     for _ in range(n):
         optimizer.zero_grad()
-        ((params["a"] ** 2).sum() + (params["b"] - 1).abs().sum()).backward()
+        ((params[A] ** 2).sum() + (params[B] - 1).abs().sum()).backward()
         optimizer.step()
 
 
-def test_optimizer_state_resumes_exactly():
+def _trained(steps=3):
+    """Two parameters shaped like tensors of a field checkpoint, after `steps` Adam steps."""
     torch.manual_seed(0)
-    params = {"a": torch.randn(5, requires_grad=True), "b": torch.randn(2, 3, requires_grad=True)}
+    params = {A: torch.randn(3, requires_grad=True), B: torch.randn(3, 8, requires_grad=True)}
     optimizer = _adam(params)
-    _steps(optimizer, params, 3)
+    _steps(optimizer, params, steps)
+    return params, optimizer
+
+
+def resumable_checkpoint():
+    """A field checkpoint whose optimizer state is that of `_trained`, as bytes."""
+    params, optimizer = _trained()
+    record, tensors = pack_optimizer(optimizer, params)
+    ckpt = tiny_checkpoint()
+    weights = {**ckpt.tensors, **{k: v.detach() for k, v in params.items()}}
+    manifest = type(ckpt.manifest)(**{**vars(ckpt.manifest), "optimizer": record})
+    return checkpoint_to_bytes(Checkpoint(manifest, {**weights, **tensors}))
+
+
+def test_optimizer_state_resumes_exactly():
+    params, optimizer = _trained()
     record, tensors = pack_optimizer(optimizer, params)
     snapshot = {k: v.detach().clone().requires_grad_() for k, v in params.items()}
-    assert record.step == 3 and record.params == ["a", "b"]
+    assert record.step == 3 and record.params == [A, B]
     assert set(tensors) == {
-        f"optim.{p}.{k}" for p in "ab" for k in ("step", "exp_avg", "exp_avg_sq")
+        f"optim.{p}.{k}" for p in (A, B) for k in ("step", "exp_avg", "exp_avg_sq")
     }
     # Through a real checkpoint file: the JSON record and the tensors survive serialization.
-    ckpt = tiny_checkpoint()
-    manifest = type(ckpt.manifest)(**{**vars(ckpt.manifest), "optimizer": record})
-    loaded = checkpoint_from_bytes(
-        checkpoint_to_bytes(Checkpoint(manifest, {**ckpt.tensors, **tensors})), "mem"
-    )
+    loaded = checkpoint_from_bytes(resumable_checkpoint(), "mem")
     resumed = _adam(snapshot)
     unpack_optimizer(resumed, snapshot, loaded.manifest.optimizer, loaded.tensors, "mem")
     _steps(optimizer, params, 2)
@@ -105,11 +120,9 @@ def test_optimizer_state_resumes_exactly():
 
 
 def test_optimizer_state_for_other_parameters_is_refused():
-    params = {"a": torch.zeros(2, requires_grad=True), "b": torch.zeros(1, requires_grad=True)}
-    optimizer = _adam(params)
-    _steps(optimizer, params, 1)
+    params, optimizer = _trained(1)
     record, tensors = pack_optimizer(optimizer, params)
-    other = {"a": torch.zeros(2, requires_grad=True), "c": torch.zeros(1, requires_grad=True)}
+    other = {A: torch.zeros(3, requires_grad=True), "c": torch.zeros(1, requires_grad=True)}
     with pytest.raises(CheckpointError, match="does not match this run's parameters"):
         unpack_optimizer(torch.optim.Adam(other.values()), other, record, tensors, "x.m3d")
 

@@ -2,18 +2,21 @@
 
 `checkpoint_to_bytes` and `checkpoint_from_bytes` are the only way m3d writes or reads one. Reading
 checks, in order: the container (empty, foreign, truncated, damaged), the manifest (format, schema
-version, keys), the kind the caller expects, and the tensors of that kind; only then are tensor
-bytes decoded, by the safetensors library, which executes no code.
+version, keys), the kind the caller expects, the tensors of that kind, the optimizer state and the
+tensors' values (no NaN, no infinity); only then are tensor bytes decoded, by the safetensors
+library, which executes no code.
 """
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from m3d.errors import CheckpointError, InputError, M3dError
-from m3d.formats.container import parse_container
+from m3d.errors import CheckpointError, InputError, M3dError, NotACheckpointError
+from m3d.formats.container import nonfinite_count, parse_container
 from m3d.formats.manifest import METADATA_KEY, Manifest, manifest_from_json, manifest_to_json
+from m3d.formats.optim import check_optimizer
 from m3d.formats.schema import check_tensors
 
 if TYPE_CHECKING:
@@ -42,43 +45,68 @@ def checkpoint_to_bytes(checkpoint: Checkpoint) -> bytes:
     try:
         entries = {name: (dtype_name(t), tuple(t.shape)) for name, t in tensors.items()}
         check_tensors(checkpoint.kind, entries, "internal error, refusing to write")
+        check_optimizer(checkpoint.manifest.optimizer, entries, "internal error, refusing to write")
     except CheckpointError as error:  # a bug in the producer, not in the user's input
         raise M3dError(str(error)) from None
+    for name, tensor in sorted(tensors.items()):
+        if tensor.is_floating_point() and not bool(tensor.isfinite().all()):
+            raise M3dError(
+                f"refusing to write a checkpoint whose tensor '{name}' holds NaN or infinite values"
+            )
     return save(tensors, metadata={METADATA_KEY: manifest_to_json(checkpoint.manifest)})
 
 
 def read_manifest(
-    data: bytes, source: str
+    data: bytes, source: str, *, kinds: tuple[str, ...] | None = None, needed_by: str = ""
 ) -> tuple[Manifest, dict[str, tuple[str, tuple[int, ...]]]]:
-    """Validate container and manifest of `data` without decoding tensors.
+    """Validate `data` as a checkpoint without decoding its tensors into torch; `kinds` are the
+    kinds the caller accepts (None: any).
 
-    Returns the manifest and each tensor's (dtype, shape), as `m3d info` shows them.
+    Checks, in order: the container (empty, foreign, truncated, damaged, overlapping or gapped
+    tensor bytes), the manifest, the kind, the tensors of that kind, the optimizer state against
+    the parameters it claims, and that no float tensor holds NaN or infinity. Every command reads
+    checkpoints through this one validator. Returns the manifest and each tensor's
+    (dtype, shape), as `m3d info` shows them.
     """
+    # 1. The container and its manifest.
     container = parse_container(data, source)
     text = container.metadata.get(METADATA_KEY)
     if text is None:
-        raise CheckpointError(
+        raise NotACheckpointError(
             f"{source}: a safetensors file but not an m3d checkpoint (no '{METADATA_KEY}' metadata)"
         )
     manifest = manifest_from_json(text, source)
-    entries = {name: (e.dtype, e.shape) for name, e in container.tensors.items()}
-    return manifest, entries
-
-
-def checkpoint_from_bytes(
-    data: bytes, source: str, *, kinds: tuple[str, ...] | None = None, needed_by: str = ""
-) -> Checkpoint:
-    """Parse and validate a checkpoint; `kinds` are the kinds the caller accepts."""
-    from safetensors.torch import load
-
-    manifest, entries = read_manifest(data, source)
+    # 2. The kind the caller needs, then the tensors of that kind.
     if kinds is not None and manifest.kind not in kinds:
         wanted = " or ".join(KIND_ARTICLES[k] for k in kinds)
         by = f"{needed_by} needs" if needed_by else "expected"
         raise CheckpointError(
             f"{source}: is {KIND_ARTICLES[manifest.kind]} checkpoint, but {by} {wanted} checkpoint"
         )
+    entries = {name: (e.dtype, e.shape) for name, e in container.tensors.items()}
     check_tensors(manifest.kind, entries, source)
+    # 3. The optimizer state against the parameters it names.
+    check_optimizer(manifest.optimizer, entries, source)
+    # 4. Values: a NaN or infinity anywhere would spread through every later stage.
+    for name, entry in sorted(container.tensors.items()):
+        bad = nonfinite_count(data, container, entry)
+        if bad:
+            raise CheckpointError(
+                f"{source}: damaged: tensor '{name}' holds {bad} NaN or infinite value"
+                f"{'s' if bad > 1 else ''} (of {math.prod(entry.shape)}); the run that wrote it "
+                "diverged: use an earlier save, or rerun with a lower learning rate"
+            )
+    return manifest, entries
+
+
+def checkpoint_from_bytes(
+    data: bytes, source: str, *, kinds: tuple[str, ...] | None = None, needed_by: str = ""
+) -> Checkpoint:
+    """Parse and validate a checkpoint (`read_manifest`), then decode its tensors; `kinds` are
+    the kinds the caller accepts."""
+    from safetensors.torch import load
+
+    manifest, _ = read_manifest(data, source, kinds=kinds, needed_by=needed_by)
     return Checkpoint(manifest=manifest, tensors=load(data))
 
 

@@ -11,7 +11,7 @@ import math
 import struct
 from dataclasses import dataclass
 
-from m3d.errors import CheckpointError
+from m3d.errors import CheckpointError, NotACheckpointError
 
 MAX_HEADER_BYTES = 100_000_000  # the safetensors library's own limit
 
@@ -90,7 +90,7 @@ def parse_container(data: bytes, source: str) -> Container:
     header_len = struct.unpack("<Q", data[:8])[0] if len(data) >= 8 else None
     looks_like_header = data[8:9] == b"{" and header_len is not None and header_len >= 2
     if not looks_like_header or header_len > MAX_HEADER_BYTES:
-        raise CheckpointError(f"{source}: {_not_a_checkpoint(data)}")
+        raise NotACheckpointError(f"{source}: {_not_a_checkpoint(data)}")
     if 8 + header_len > len(data):
         raise CheckpointError(
             f"{source}: truncated: its header says {header_len} bytes but only {len(data) - 8} "
@@ -100,9 +100,11 @@ def parse_container(data: bytes, source: str) -> Container:
     try:
         header = json.loads(data[8 : 8 + header_len].decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError):
-        raise CheckpointError(f"{source}: {_not_a_checkpoint(data)}") from None
+        raise NotACheckpointError(f"{source}: {_not_a_checkpoint(data)}") from None
     if not isinstance(header, dict):
-        raise CheckpointError(f"{source}: not an m3d checkpoint (its header is not a JSON object)")
+        raise NotACheckpointError(
+            f"{source}: not an m3d checkpoint (its header is not a JSON object)"
+        )
     metadata = header.pop("__metadata__", None) or {}
     if not isinstance(metadata, dict) or not all(isinstance(v, str) for v in metadata.values()):
         raise CheckpointError(f"{source}: damaged: '__metadata__' must map strings to strings")
@@ -116,12 +118,64 @@ def parse_container(data: bytes, source: str) -> Container:
             f"{source}: truncated: tensor data ends at byte {data_start + needed} but the input "
             f"has only {len(data)} bytes (interrupted copy or download?)"
         )
+    _check_layout(tensors, source)
     if available > needed:
         raise CheckpointError(
             f"{source}: damaged: {available - needed} unexpected bytes follow the tensor data "
             "(were two files concatenated?)"
         )
     return Container(metadata=metadata, tensors=tensors, data_start=data_start)
+
+
+def _check_layout(tensors: dict[str, TensorEntry], source: str) -> None:
+    """The tensors' byte ranges tile the data: back to back from byte 0, no overlap, no gap."""
+    position, previous = 0, None
+    for entry in sorted(tensors.values(), key=lambda e: (e.begin, e.end, e.name)):
+        if entry.begin < position:
+            raise CheckpointError(
+                f"{source}: damaged: the bytes of tensors '{previous}' and '{entry.name}' overlap "
+                f"(data bytes {entry.begin}..{min(position, entry.end)})"
+            )
+        if entry.begin > position:
+            raise CheckpointError(
+                f"{source}: damaged: data bytes {position}..{entry.begin} belong to no tensor "
+                f"(before tensor '{entry.name}')"
+            )
+        position, previous = entry.end, entry.name
+
+
+# Float dtypes and the bits of their exponent: all set means NaN or infinity (for F8_E4M3,
+# which has no infinity, the bits of its one NaN pattern but for the sign).
+_NONFINITE_MASKS = {
+    "F64": ("<u8", 0x7FF0_0000_0000_0000),
+    "F32": ("<u4", 0x7F80_0000),
+    "F16": ("<u2", 0x7C00),
+    "BF16": ("<u2", 0x7F80),
+    "F8_E5M2": ("u1", 0x7C),
+    "F8_E4M3": ("u1", 0x7F),
+}
+_CHUNK = 1 << 22  # elements checked at a time, to bound the temporary memory
+
+
+def nonfinite_count(data: bytes, container: Container, entry: TensorEntry) -> int:
+    """How many NaN or infinite values the tensor `entry` holds (0 for integer dtypes); read
+    from the raw bytes, without decoding the tensor."""
+    import numpy as np
+
+    if entry.dtype not in _NONFINITE_MASKS:
+        return 0
+    layout, mask = _NONFINITE_MASKS[entry.dtype]
+    bits = np.frombuffer(
+        data,
+        dtype=np.dtype(layout),
+        count=math.prod(entry.shape),
+        offset=container.data_start + entry.begin,
+    )
+    mask = bits.dtype.type(mask)
+    return sum(
+        int(np.count_nonzero((bits[i : i + _CHUNK] & mask) == mask))
+        for i in range(0, len(bits), _CHUNK)
+    )
 
 
 def _not_a_checkpoint(data: bytes) -> str:

@@ -11,7 +11,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 from m3d import __version__
-from m3d.errors import CheckpointError
+from m3d.errors import CheckpointError, NotACheckpointError
 
 FORMAT_NAME = "m3d-checkpoint"
 SCHEMA_VERSION = 1
@@ -81,13 +81,13 @@ def manifest_to_dict(manifest: Manifest) -> dict[str, Any]:
 def manifest_from_json(text: str, source: str) -> Manifest:
     """Parse and check a manifest; raise CheckpointError naming `source` and the bad key."""
     try:
-        data = json.loads(text)
+        data = json.loads(text, parse_constant=_no_constant)
     except json.JSONDecodeError:
         raise CheckpointError(f"{source}: damaged: its m3d manifest is not valid JSON") from None
     check = _Checker(source)
     check.kind(data, dict, "manifest")
     if data.get("format") != FORMAT_NAME:
-        raise CheckpointError(
+        raise NotACheckpointError(
             f"{source}: not an m3d checkpoint (manifest format is {data.get('format')!r})"
         )
     version = check.key(data, "schema_version", int)
@@ -117,6 +117,11 @@ def manifest_from_json(text: str, source: str) -> Manifest:
         m3d_version=check.key(data, "m3d_version", str),
         schema_version=version,
     )
+
+
+def _no_constant(name: str) -> None:
+    """NaN, Infinity and -Infinity are not JSON; Python's parser would accept them."""
+    raise json.JSONDecodeError(f"{name} is not JSON", name, 0)
 
 
 def _prior(data: dict, check: "_Checker") -> PriorRef:

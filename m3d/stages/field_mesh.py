@@ -71,14 +71,14 @@ def checkpoint_viewable(checkpoint, source: str) -> Viewable:
 
 
 def file_surface(path: str) -> Mesh:
-    """What `m3d eval` scores in the file at `path`: a field or dmtet checkpoint's surface
-    (`checkpoint_surface`, decimated by `scored_mesh`), or a mesh file's triangles and vertex
-    colours."""
+    """What `m3d eval` scores in the file at `path`: a mesh file's triangles and vertex colours
+    (by its extension), or else a checkpoint's (`scored_surface`); a file that is neither gets
+    the checkpoint reader's message."""
+    from m3d.errors import NotACheckpointError
     from m3d.formats.checkpoint import read_checkpoint_file
-    from m3d.formats.meshes import read_mesh
+    from m3d.formats.meshes import MESH_SUFFIXES, read_mesh
 
-    kind = _checkpoint_kind(path)
-    if kind is None:  # not a checkpoint: read_mesh says what it is not
+    if Path(path).suffix.lower() in MESH_SUFFIXES:
         data = read_mesh(path)
         colors = data.vertex_colors
         return Mesh(
@@ -86,26 +86,24 @@ def file_surface(path: str) -> Mesh:
             torch.from_numpy(data.faces),
             None if colors is None else torch.from_numpy(colors),
         )
-    if kind not in ("field", "dmtet"):
+    try:
+        checkpoint = read_checkpoint_file(path)
+    except NotACheckpointError as error:
+        raise NotACheckpointError(
+            f"{error}; it is not a mesh file m3d reads either (use {', '.join(MESH_SUFFIXES)})"
+        ) from None
+    return scored_surface(checkpoint, path)
+
+
+def scored_surface(checkpoint, source: str) -> Mesh:
+    """What `m3d eval` scores of a field or dmtet checkpoint: its surface (`checkpoint_surface`),
+    decimated by `scored_mesh`."""
+    if checkpoint.kind not in ("field", "dmtet"):
         raise InputError(
-            f"{path}: is a {kind} checkpoint; m3d eval scores field and dmtet "
+            f"{source}: is a {checkpoint.kind} checkpoint; m3d eval scores field and dmtet "
             "checkpoints and mesh files"
         )
-    return scored_mesh(checkpoint_surface(read_checkpoint_file(path, ("field", "dmtet")), path))
-
-
-def _checkpoint_kind(path: str) -> str | None:
-    """The kind of the checkpoint at `path`; None for a mesh file name or what is no checkpoint."""
-    from m3d.errors import CheckpointError
-    from m3d.formats.checkpoint import read_manifest
-    from m3d.formats.meshes import MESH_SUFFIXES
-
-    if Path(path).suffix.lower() in MESH_SUFFIXES:
-        return None
-    try:
-        return read_manifest(Path(path).read_bytes(), path)[0].kind
-    except (OSError, CheckpointError):
-        return None
+    return scored_mesh(checkpoint_surface(checkpoint, source))
 
 
 def checkpoint_surface(checkpoint, source: str, resolution: int = 64) -> Mesh:
