@@ -44,6 +44,7 @@ def coarse(prompt, prior_value, preset, seed, negative_prompt, preview_dir, save
 
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
     check_run_outputs(output, save_every, preview_dir)
+    from m3d.priors.load import resume_prior
     from m3d.stages import coarse as stage
     from m3d.stages.config import default_preset, override, preset_config
 
@@ -51,7 +52,7 @@ def coarse(prompt, prior_value, preset, seed, negative_prompt, preview_dir, save
     if resume_path:
         resume = read_checkpoint(resume_path, ("field",), needed_by="--resume")
         cfg = override(stage.recorded_config(resume, resume_path), given(values, OPTIONS))
-        prior_value = prior_value or (resume.manifest.prior.id if resume.manifest.prior else None)
+        prior_value = resume_prior(resume.manifest.prior, prior_value, "pixel")
     else:
         cfg = preset_config(preset or default_preset(device.type), "coarse")
         cfg = override(cfg, given(values, OPTIONS))

@@ -52,6 +52,7 @@ def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, previ
     check_run_outputs(output, save_every, preview_dir)
     if resume_path and input_path:
         raise InputError("give INPUT or --resume CKPT, not both")
+    from m3d.priors.load import resume_prior
     from m3d.stages import refine as stage
     from m3d.stages.config import default_preset, override, preset_config
 
@@ -60,7 +61,7 @@ def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, previ
     if resume_path:
         resume = read_checkpoint(resume_path, ("dmtet",), needed_by="--resume")
         cfg = override(stage.recorded_config(resume, resume_path), given(values, OPTIONS))
-        prior_value = prior_value or (resume.manifest.prior.id if resume.manifest.prior else None)
+        prior_value = resume_prior(resume.manifest.prior, prior_value, "latent")
     else:
         checkpoint = read_checkpoint(input_path, ("field", "dmtet"), needed_by="refine")
         cfg = override(preset_config(preset, "refine"), given(values, OPTIONS))

@@ -9,13 +9,21 @@
 
 The builtin priors' weights ship inside the package (m3d/priors/builtin/weights, safetensors in
 float16, written by `python -m training.ship`) and load in a fraction of a second.
+
+`--resume` loads the prior given on its command line, or the one its checkpoint records only when
+that is a builtin prior with the recorded weights (`resume_prior`): a checkpoint never makes m3d
+open a file or folder it names.
 """
 
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from m3d.errors import InputError
+
+if TYPE_CHECKING:
+    from m3d.formats.manifest import PriorRef
 
 SPACES = ("pixel", "latent")
 
@@ -66,6 +74,56 @@ def prior_ref(value: str | None, space: str):
         path = path / "denoiser.onnx"
     digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
     return PriorRef(spec.describe(), digest)
+
+
+BUILTIN_IDS = ("builtin", "builtin:pixel", "builtin:latent")
+STAGES = {"pixel": "coarse", "latent": "refine"}
+
+
+def resume_prior(recorded: "PriorRef | None", given: str | None, space: str) -> str | None:
+    """The `--prior` value a `--resume` run loads, or None for the builtin prior of `space`.
+
+    `recorded` is the checkpoint's PriorRef (or None), `given` the command line's --prior. A
+    checkpoint never chooses what m3d opens: a given prior is loaded if its weights' hash is the
+    recorded one (or none is recorded); without one, only a recorded builtin prior of `space`
+    whose shipped weights are the recorded ones is reloaded. A recorded file, onnx: or diffusers:
+    prior is refused with a message saying to pass --prior."""
+    if given is not None:
+        if recorded is not None and recorded.sha256 is not None:
+            _check_same_weights(recorded, given, space, f"--prior {given}")
+        return given
+    if recorded is None:
+        return None
+    if recorded.id not in BUILTIN_IDS:
+        raise InputError(
+            f"--resume: the run was made with the prior {recorded.id!r}; m3d does not open a "
+            "prior because a checkpoint names it: pass --prior explicitly to continue the run "
+            "(the same prior, if you trust it)"
+        )
+    wanted = parse_prior(recorded.id, space).target
+    if wanted != space:
+        raise InputError(
+            f"--resume: the run was made with {recorded.id}, but {STAGES[space]} needs a "
+            f"{space} prior; pass --prior explicitly to continue it"
+        )
+    if recorded.sha256 is not None:
+        _check_same_weights(recorded, recorded.id, space, f"this installation's {recorded.id}")
+    return recorded.id
+
+
+def _check_same_weights(recorded: "PriorRef", value: str, space: str, named: str) -> None:
+    """Refuse to continue a run with weights other than the recorded ones."""
+    spec = parse_prior(value, space)
+    if spec.backend == "file" and not Path(spec.target).is_file():
+        return  # loading it says what is wrong
+    digest = prior_ref(value, space).sha256
+    if digest != recorded.sha256:
+        raise InputError(
+            f"--resume: the run was made with {recorded.id} (weights sha256 "
+            f"{recorded.sha256[:12]}…), but {named} has "
+            f"{'no weights file to compare' if digest is None else f'weights {digest[:12]}…'}; "
+            "continue it with the prior it was made with, or start a new run"
+        )
 
 
 def load_prior(value: str | None, space: str, device: str = "cpu"):
