@@ -43,7 +43,7 @@ def coarse(prompt, prior_value, preset, seed, negative_prompt, preview_dir, save
     from m3d.cli.runs import check_run_outputs, saver, stage_prior, write_result
 
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
-    check_run_outputs(output, save_every, preview_dir)
+    preview = check_run_outputs(output, save_every, preview_dir, "coarse.png")
     from m3d.priors.load import resume_prior
     from m3d.stages import coarse as stage
     from m3d.stages.config import default_preset, override, preset_config
@@ -64,4 +64,4 @@ def coarse(prompt, prior_value, preset, seed, negative_prompt, preview_dir, save
             negative_prompt=negative_prompt, prior_ref=ref, prior_name=prior_value,
             device=str(device), source=resume_path or "<stdin>",
         )  # fmt: skip
-    write_result(result, output, save_every, preview_dir, "coarse.png", size=96)
+    write_result(result, output, save_every, preview, size=96)

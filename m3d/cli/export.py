@@ -42,6 +42,7 @@ def export(input_path, output_path, preset, overwrite, **values) -> None:
 
     from m3d.cli.common import resolve_device
     from m3d.cli.io import Output, read_checkpoint
+    from m3d.formats.atomic import atomic_write_set
     from m3d.formats.mesh_export import exporter_for
     from m3d.stages import export as stage
     from m3d.stages.config import default_preset, override, preset_config
@@ -63,8 +64,8 @@ def export(input_path, output_path, preset, overwrite, **values) -> None:
     files, mesh = stage.run(
         checkpoint, cfg, target=output_path, progress=progress, source=input_path or "<stdin>"
     )
-    for name in list(files)[1:] + list(files)[:1]:  # the main file last: once it exists, all do
-        outputs[name].write(files[name])
+    order = list(files)[1:] + list(files)[:1]  # the main file last: once it exists, all do
+    atomic_write_set({outputs[name].path: files[name] for name in order}, overwrite=overwrite)
     texture = (
         "" if mesh.texture is None else f", {mesh.texture.shape[1]}x{mesh.texture.shape[0]} texture"
     )

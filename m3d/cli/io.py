@@ -2,9 +2,13 @@
 
 An `Output` is prepared before any work starts, so a run that could not write its result fails in
 its first second, not after an hour; the bytes are written at the end, atomically.
+A special file given as -o is never replaced: text goes into a named pipe or terminal, and
+anything else is refused.
 """
 
 import os
+import re
+import stat
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,9 +16,10 @@ from pathlib import Path
 import click
 
 from m3d.errors import InputError
-from m3d.formats.atomic import atomic_write
+from m3d.formats.atomic import atomic_write, refuse_special
 
 STDIO = (None, "-")
+TERMINAL_NAMES = re.compile(r"/dev/(tty|pts/|console$)")
 
 
 def input_argument(f):
@@ -73,11 +78,13 @@ def read_checkpoint(path: str | None, kinds: tuple[str, ...] | None = None, need
 
 @dataclass(frozen=True)
 class Output:
-    """Where a command's result goes: a file (written atomically) or stdout."""
+    """Where a command's result goes: a file (written atomically) or stdout; or, for text, a named
+    pipe or terminal given as `-o`, written into (`stream`) rather than replaced."""
 
     path: Path | None
     binary: bool
     overwrite: bool
+    stream: bool = False
 
     @classmethod
     def prepare(cls, path: str | None, *, binary: bool, overwrite: bool = False) -> "Output":
@@ -92,6 +99,14 @@ class Output:
         target = Path(path)
         if target.is_dir():
             raise InputError(f"{path}: is a directory; give a file name for -o")
+        if target.is_symlink() and not target.exists():
+            raise InputError(
+                f"{path}: is a symbolic link to {os.readlink(target)}, which does not exist; "
+                "remove the link or give another path"
+            )
+        if not binary and _text_stream(target):
+            return cls(target, binary, overwrite, stream=True)
+        refuse_special(target)
         if target.exists() and not overwrite:
             raise InputError(f"{path}: already exists; pass --overwrite to replace it")
         parent = target.parent
@@ -111,5 +126,30 @@ class Output:
         if self.path is None:
             sys.stdout.buffer.write(payload)
             sys.stdout.buffer.flush()
+        elif self.stream:
+            with open(self.path, "wb") as stream:
+                stream.write(payload)
         else:
             atomic_write(self.path, payload, overwrite=self.overwrite)
+
+
+def _text_stream(path: Path) -> bool:
+    """Whether `path` is a named pipe or a terminal, which text is written into."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return False
+    if stat.S_ISFIFO(mode):
+        return True
+    # Opening a device can act (a watchdog starts, a tape rewinds): only terminals' names are
+    # opened, to ask whether they are terminals.
+    if not stat.S_ISCHR(mode) or not TERMINAL_NAMES.match(os.path.realpath(path)):
+        return False
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_NOCTTY | os.O_NONBLOCK)
+    except OSError:
+        return False
+    try:
+        return os.isatty(fd)
+    finally:
+        os.close(fd)

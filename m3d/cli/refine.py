@@ -49,7 +49,7 @@ def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, previ
     from m3d.errors import InputError
 
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
-    check_run_outputs(output, save_every, preview_dir)
+    preview = check_run_outputs(output, save_every, preview_dir, "refine.png")
     if resume_path and input_path:
         raise InputError("give INPUT or --resume CKPT, not both")
     from m3d.priors.load import resume_prior
@@ -77,4 +77,4 @@ def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, previ
             prompt=prompt, negative_prompt=negative_prompt, seed=seed, prior_ref=ref,
             prior_name=prior_value, device=str(device), source=source,
         )  # fmt: skip
-    write_result(result, output, save_every, preview_dir, "refine.png", size=128)
+    write_result(result, output, save_every, preview, size=128)

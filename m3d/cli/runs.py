@@ -38,14 +38,21 @@ def run_options(preview_file: str):
     return decorate
 
 
-def check_run_outputs(output, save_every: int | None, preview_dir: str | None) -> None:
-    """Refuse now, not after the run, what its outputs could not do."""
+def check_run_outputs(
+    output, save_every: int | None, preview_dir: str | None, preview_file: str
+) -> Output | None:
+    """Refuse now, not after the run, what its outputs could not do; the preview's output
+    (DIR/`preview_file`, None without --preview), refused too if it exists without --overwrite."""
     from m3d.errors import InputError
 
     if save_every and output.path is None:
         raise InputError("--save-every writes the checkpoint to OUTPUT: give -o PATH")
-    if preview_dir and not Path(preview_dir).is_dir():
+    if not preview_dir:
+        return None
+    if not Path(preview_dir).is_dir():
         raise InputError(f"--preview {preview_dir}: no such folder; create it first")
+    target = str(Path(preview_dir) / preview_file)
+    return Output.prepare(target, binary=True, overwrite=output.overwrite)
 
 
 def saver(output, save_every: int | None):
@@ -70,22 +77,22 @@ def saver(output, save_every: int | None):
     return save
 
 
-def write_result(checkpoint, output, save_every, preview_dir, preview_file: str, size: int):
-    """The preview, if asked, then the checkpoint (over the run's own saves, if any)."""
+def write_result(checkpoint, output, save_every, preview: Output | None, size: int):
+    """The checkpoint (over the run's own saves, if any), then the preview if asked: a preview
+    that cannot be drawn or written loses nothing of the run."""
     from dataclasses import replace
 
     from m3d.formats.checkpoint import checkpoint_to_bytes
 
-    if preview_dir:
+    output = replace(output, overwrite=True) if save_every else output
+    output.write(checkpoint_to_bytes(checkpoint))
+    if preview is not None:
         from m3d.formats.images import encode_image
         from m3d.render.turntable import preview_image
         from m3d.stages.field_mesh import checkpoint_viewable
 
-        pixels = preview_image(checkpoint_viewable(checkpoint, preview_file), size=size)
-        target = Output.prepare(str(Path(preview_dir) / preview_file), binary=True, overwrite=True)
-        target.write(encode_image(pixels.numpy()))
-    output = replace(output, overwrite=True) if save_every else output
-    output.write(checkpoint_to_bytes(checkpoint))
+        pixels = preview_image(checkpoint_viewable(checkpoint, preview.path.name), size=size)
+        preview.write(encode_image(pixels.numpy()))
 
 
 def stage_prior(value: str | None, space: str, device):

@@ -1,14 +1,38 @@
-"""Atomic writes of single files: every output m3d writes goes through `atomic_write`.
+"""Atomic writes: every output m3d writes goes through `atomic_write` (one file) or
+`atomic_write_set` (files that belong together, such as an OBJ with its material and texture).
 
-Without `overwrite` an existing file is never replaced, even one that appeared while the data
-was being written.
+- A file is written to a hidden temporary beside it, `.NAME.PID.XXXXXXXX.partial` (PID: the
+  writer's process id), flushed to disk, then renamed into place: readers see the old file or the
+  whole new one. On any failure, Ctrl-C or SIGTERM included, the temporaries are removed.
+- A set is written whole or not at all: every file goes to its temporary first, and only then
+  are they renamed, in the order given (put the main file last: once it exists, all do).
+- Without `overwrite` an existing file is never replaced, even one that appeared while the data
+  was being written. With it, the new file keeps the replaced one's permission bits and, where
+  the writer may set them, its owner and group.
+- Only regular files are replaced: a named pipe, socket or device is refused (`InputError`).
+- Temporaries left by a writer that was killed (`kill -9`, a power cut) are removed by the next
+  write to the same target, once their writer's process id no longer runs.
+- A full disk is one line naming the path (`M3dError`, exit 1).
 """
 
+import contextlib
+import errno
 import os
+import re
+import stat
 import tempfile
 from pathlib import Path
 
-from m3d.errors import InputError
+from m3d.errors import InputError, M3dError
+
+SUFFIX = ".partial"
+_FULL = {errno.ENOSPC, errno.EDQUOT}
+_SPECIAL = {
+    stat.S_IFIFO: "named pipe (FIFO)",
+    stat.S_IFSOCK: "socket",
+    stat.S_IFCHR: "character device",
+    stat.S_IFBLK: "block device",
+}
 
 
 def atomic_write(path: Path, data: bytes, *, overwrite: bool) -> None:
@@ -17,21 +41,116 @@ def atomic_write(path: Path, data: bytes, *, overwrite: bool) -> None:
     The temporary file lives beside `path` (same filesystem, so the rename is atomic) and is removed
     on any failure, Ctrl-C or SIGTERM included.
     """
+    atomic_write_set({Path(path): data}, overwrite=overwrite)
+
+
+def atomic_write_set(files: dict[Path, bytes], *, overwrite: bool) -> None:
+    """Write `files` (path: bytes) all or none: every temporary first, then the renames in order.
+
+    On a failure no temporary is left, and without `overwrite` no new file either (those already
+    renamed are removed again). With `overwrite`, a failure of a rename itself, after every byte
+    is on disk, can leave the earlier files of the set replaced.
+    """
+    targets = {Path(path): data for path, data in files.items()}
+    for path in targets:
+        refuse_special(path)
+    temporaries: dict[Path, str] = {}
+    placed: list[Path] = []
+    current = next(iter(targets), None)
+    try:
+        for current, data in targets.items():
+            remove_stale_temporaries(current)
+            temporaries[current] = _write_temporary(current, data, overwrite)
+        for current, temporary in list(temporaries.items()):
+            _place(temporary, current, overwrite)
+            del temporaries[current]
+            placed.append(current)
+    except BaseException as error:
+        for temporary in temporaries.values():
+            Path(temporary).unlink(missing_ok=True)
+        if not overwrite:
+            for path in placed:
+                path.unlink(missing_ok=True)
+        if isinstance(error, OSError) and error.errno in _FULL:
+            raise M3dError(
+                f"{current}: no space left on device; free some space or write elsewhere"
+            ) from None
+        raise
+
+
+def special_kind(path: Path) -> str | None:
+    """What `path` is if it is a named pipe, socket or device (links followed), else None."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return None
+    return _SPECIAL.get(stat.S_IFMT(mode))
+
+
+def refuse_special(path: Path) -> None:
+    """Raise InputError if `path` is something that replacing would destroy (not a plain file)."""
+    kind = special_kind(path)
+    if kind is not None:
+        raise InputError(
+            f"{path}: is a {kind}, not a file; m3d replaces only regular files "
+            f"(to send the data there, write to stdout and redirect: > {path})"
+        )
+    if Path(path).is_dir():
+        raise InputError(f"{path}: is a directory; give a file name")
+
+
+def remove_stale_temporaries(path: Path) -> None:
+    """Remove the temporaries of `path` (m3d's naming) whose writer's process no longer runs."""
     path = Path(path)
-    fd, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
+    prefix = f".{path.name}."
+    try:
+        names = os.listdir(path.parent)
+    except OSError:
+        return
+    for name in names:
+        if not (name.startswith(prefix) and name.endswith(SUFFIX)):
+            continue
+        found = re.fullmatch(r"(\d+)\.[a-z0-9_]{8}", name[len(prefix) : -len(SUFFIX)])
+        if found and not _running(int(found.group(1))):
+            (path.parent / name).unlink(missing_ok=True)
+
+
+def _write_temporary(path: Path, data: bytes, overwrite: bool) -> str:
+    """A flushed temporary beside `path` holding `data`, with the mode the new file should have."""
+    fd, temporary = tempfile.mkstemp(
+        dir=path.parent, prefix=f".{path.name}.{os.getpid()}.", suffix=SUFFIX
+    )
     try:
         with os.fdopen(fd, "wb") as file:
             file.write(data)
             file.flush()
             os.fsync(file.fileno())
-        os.chmod(temporary, 0o666 & ~_umask())
-        if overwrite:
-            os.replace(temporary, path)
-        else:
-            _link_new(temporary, path)
+        _set_mode(temporary, path if overwrite else None)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
+    return temporary
+
+
+def _set_mode(temporary: str, replaced: Path | None) -> None:
+    """The replaced file's owner, group and mode bits if there is one; else 0666 less umask."""
+    try:
+        old = os.stat(replaced) if replaced is not None else None
+    except OSError:
+        old = None
+    if old is None:
+        os.chmod(temporary, 0o666 & ~_umask())
+        return
+    with contextlib.suppress(OSError):  # not ours to give away: the writer's, with the old mode
+        os.chown(temporary, old.st_uid, old.st_gid)
+    os.chmod(temporary, stat.S_IMODE(old.st_mode))
+
+
+def _place(temporary: str, path: Path, overwrite: bool) -> None:
+    if overwrite:
+        os.replace(temporary, path)
+    else:
+        _link_new(temporary, path)
 
 
 def _link_new(temporary: str, path: Path) -> None:
@@ -40,12 +159,26 @@ def _link_new(temporary: str, path: Path) -> None:
         os.link(temporary, path)
     except FileExistsError:
         raise InputError(f"{path}: already exists; pass --overwrite to replace it") from None
-    except OSError:  # no hard links on this filesystem: check, then rename
-        if path.exists():
+    except OSError as error:  # no hard links on this filesystem: check, then rename
+        if error.errno in _FULL:
+            raise
+        if os.path.lexists(path):
             raise InputError(f"{path}: already exists; pass --overwrite to replace it") from None
         os.replace(temporary, path)
         return
     os.unlink(temporary)
+
+
+def _running(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # someone else's process, or a pid this platform cannot check
+        return True
+    return True
 
 
 def _umask() -> int:

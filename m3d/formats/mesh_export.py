@@ -13,6 +13,7 @@ no metal and full roughness (the texture is albedo, lit by the renderer).
 """
 
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -118,13 +119,23 @@ EXPORTERS = {".glb": export_glb, ".gltf": export_gltf, ".obj": export_obj, ".ply
 
 
 def exporter_for(path: str | Path):
-    suffix = Path(path).suffix.lower()
-    if suffix not in EXPORTERS:
+    """The exporter of `path`'s extension, in any case; the main file it gives is named with the
+    extension as `path` spells it (UP.OBJ, beside UP.mtl and UP.png)."""
+    suffix = Path(path).suffix
+    if suffix.lower() not in EXPORTERS:
         raise InputError(
-            f"{path}: unknown mesh format {suffix or '(no extension)'!r}; "
+            f"{path}: unknown mesh format {suffix.lower() or '(no extension)'!r}; "
             f"use one of {', '.join(EXPORTERS)}"
         )
-    return EXPORTERS[suffix]
+    exporter = EXPORTERS[suffix.lower()]
+    return exporter if suffix == suffix.lower() else partial(_spelled, exporter, suffix)
+
+
+def _spelled(exporter, suffix: str, mesh: ExportMesh, stem: str) -> dict[str, bytes]:
+    """`exporter`'s files with the main one (the first) named `stem` + `suffix`."""
+    files = exporter(mesh, stem)
+    main = next(iter(files))
+    return {(stem + suffix if name == main else name): data for name, data in files.items()}
 
 
 def _trimesh(mesh: ExportMesh, gltf: bool = False):
