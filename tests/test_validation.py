@@ -4,6 +4,7 @@ line and exit code 2, by `m3d info` as by the commands that use the tensors."""
 
 import json
 import struct
+import time
 
 import pytest
 import torch
@@ -106,8 +107,8 @@ BAD = {
         f"tensor 'optim.{A}.exp_avg_sq' holds 1 NaN",
     ),
     "reshaped-moment": (
-        with_tensor(RESUMABLE, f"optim.{A}.exp_avg", torch.zeros(1, 3)),
-        f"tensor 'optim.{A}.exp_avg' has shape [1, 3], expected [3] like '{A}'",
+        with_tensor(RESUMABLE, f"optim.{A}.exp_avg", torch.zeros(1, 2)),
+        f"tensor 'optim.{A}.exp_avg' has shape [1, 2], which does not fit '{A}' [3]",
     ),
     "moment-of-nothing": (
         with_tensor(RESUMABLE, "optim.geometry.encoding.exp_avg", torch.zeros(64, 2)),
@@ -220,3 +221,86 @@ def test_eval_keeps_the_checkpoint_readers_messages(data, message, m3d, tmp_path
     result = m3d("eval", str(path), "--prompt", "a red cube")
     lines = result.stderr.decode().splitlines()
     assert result.returncode == 2 and len(lines) == 1 and message in lines[0], lines
+
+
+def test_a_run_whose_step_goes_nan_stops_with_one_line_and_saves_no_nan():
+    from dataclasses import replace
+
+    from builders import tiny_pixel_prior
+
+    from m3d.stages import coarse
+    from m3d.stages.config import PRESETS
+
+    cfg = replace(PRESETS["cpu"].coarse, iters=6, batch=1, resolution=16, samples_per_ray=64,
+                  occupancy_resolution=16)  # fmt: skip
+    prior = tiny_pixel_prior()
+    predict, calls = prior.predict_noise, []
+
+    def diverging(*args):  # the prior's prediction goes NaN from the third step on
+        calls.append(1)
+        out = predict(*args)
+        return out if len(calls) < 3 else out * torch.nan
+
+    prior.predict_noise = diverging
+    saved = []
+    with pytest.raises(M3dError) as caught:
+        coarse.run("a red cube", cfg, prior, on_save=saved.append, save_every=1)
+    assert caught.value.exit_code == 1
+    assert str(caught.value) == (
+        "coarse: the SDS gradient is not finite at iteration 3; lower --guidance-scale or the "
+        "learning rate, or resume from an earlier save"
+    )
+    assert [c.manifest.lineage[-1].iterations for c in saved] == [1, 2]
+    for checkpoint in saved:  # what was saved before is whole and finite
+        checkpoint_from_bytes(checkpoint_to_bytes(checkpoint), "saved.m3d")
+
+
+def _with_coarse_config(checkpoint, **changes) -> bytes:
+    from dataclasses import replace
+
+    records = list(checkpoint.manifest.lineage)
+    index = next(i for i, r in enumerate(records) if r.stage == "coarse")
+    records[index] = replace(records[index], config={**records[index].config, **changes})
+    return checkpoint_to_bytes(Checkpoint(replace(checkpoint.manifest, lineage=tuple(records)),
+                                          checkpoint.tensors))  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "command",
+    [["extract"], ["export", "-o", "x.glb"], ["refine", "--iters", "1"], ["info"]],
+)
+def test_huge_recorded_sizes_are_refused_before_allocation(command, m3d, tmp_path):
+    from builders import sphere_field_checkpoint
+
+    data = _with_coarse_config(sphere_field_checkpoint(), hash_log2_size=40)
+    began = time.monotonic()
+    result = m3d(*command, input=data, cwd=tmp_path)
+    if command == ["info"]:  # info shows the manifest; the config is checked where it is used
+        assert result.returncode == 0
+        return
+    lines = result.stderr.decode().splitlines()
+    assert result.returncode == 2 and len(lines) == 1, lines
+    assert "'hash_log2_size' must be at most 24, got 40" in lines[0]
+    assert time.monotonic() - began < 10
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"widths": [32, 64, 1 << 30]}, "'widths' must be at most 2048"),
+        ({"image_size": 1 << 20}, "'image_size' must be at most 1024"),
+        ({"text_layers": 0}, "'text_layers' must be at least 1"),
+    ],
+)
+def test_huge_builtin_prior_configs_are_refused(changes, message):
+    from dataclasses import asdict, replace
+
+    from m3d.formats.manifest import StageRecord
+    from m3d.priors.builtin.model import PIXEL_RECIPE, BuiltinConfig, load_builtin_prior
+
+    config = {**asdict(BuiltinConfig()), **changes}
+    ckpt = tiny_checkpoint("prior")
+    record = StageRecord(PIXEL_RECIPE, {"prior": config})
+    ckpt = Checkpoint(replace(ckpt.manifest, lineage=(record,)), ckpt.tensors)
+    with pytest.raises(CheckpointError, match=message):
+        load_builtin_prior(ckpt, "p.prior")

@@ -137,13 +137,14 @@ def check_optimizer(
         param, _, key = name[len(PREFIX) :].rpartition(".")
         if param not in params:
             raise CheckpointError(f"{where}: tensor '{name}' is for no parameter it optimizes")
-        shape, wanted = entries[name][1], entries[param][1]
-        if key == "step":
-            wanted = (1,) if shape == (1,) else ()
-        if shape != wanted:
+        shape, like = entries[name][1], entries[param][1]
+        if key == "step" and shape not in ((), (1,)):
+            raise CheckpointError(f"{where}: tensor '{name}' has shape {list(shape)}, not []")
+        # A parameter may be stored flattened (a hash grid's levels): its size must agree.
+        if key != "step" and math.prod(shape) != math.prod(like):
             raise CheckpointError(
-                f"{where}: tensor '{name}' has shape {list(shape)}, expected {list(wanted)}"
-                + (f" like '{param}'" if key != "step" else "")
+                f"{where}: tensor '{name}' has shape {list(shape)}, which does not fit "
+                f"'{param}' {list(like)}"
             )
 
 

@@ -20,7 +20,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from m3d.errors import InputError
+from m3d.errors import InputError, M3dError
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import Manifest, PriorRef, StageRecord
 from m3d.formats.optim import pack_optimizer
@@ -135,10 +135,24 @@ def _step(run: SDSRun, prior, render: Render, guidance, generator, warmup: float
     images = out.images.permute(0, 3, 1, 2)
     scored = sds(prior, images, prompts, guidance, generator, negative, run.iteration)
     loss = scored.loss + out.regularizer
+    if not scored.finite or not bool(torch.isfinite(loss.detach())):
+        raise _diverged(run, "the SDS gradient" if not scored.finite else "the loss")
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()
+    grads = [p.grad for group in run.optimizer.param_groups for p in group["params"]]
+    if not all(bool(torch.isfinite(g).all()) for g in grads if g is not None):
+        raise _diverged(run, "the gradient")
     run.optimizer.step()
     return {"sds_grad2": float(scored.gradient.square().mean()), **out.metrics}
+
+
+def _diverged(run: SDSRun, what: str) -> M3dError:
+    """The error that stops a run whose step went NaN or infinite, before the step is taken: the
+    run is not saved in that state."""
+    return M3dError(
+        f"{run.stage}: {what} is not finite at iteration {run.iteration + 1}; lower "
+        "--guidance-scale or the learning rate, or resume from an earlier save"
+    )
 
 
 def check_prior(prior: Prior, space: str, stage: str, named: str | None) -> None:

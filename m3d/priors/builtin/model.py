@@ -9,13 +9,15 @@ paper's). Weights come from the training recipes (the repository's `training` pa
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 from jaxtyping import Float, Int
 from torch import Tensor, nn
 
+from m3d.formats.configs import Between
 from m3d.priors.builtin.text import TextEncoder, tokenize
-from m3d.priors.builtin.unet import UNet, UNetConfig
+from m3d.priors.builtin.unet import UNet, UNetConfig, Width
 from m3d.priors.builtin.vae import VAE, VAEConfig
 from m3d.priors.protocol import PromptEmbedding
 from m3d.priors.schedule import NoiseSchedule
@@ -26,17 +28,17 @@ class BuiltinConfig:
     """Everything needed to rebuild a builtin prior before loading its weights (flat, so that
     it travels in a checkpoint's lineage like any stage config)."""
 
-    image_size: int = 32
+    image_size: Annotated[int, Between(8, 1024)] = 32
     """Image size the prior denoises (pixels)."""
-    widths: tuple[int, int, int] = (32, 64, 128)
+    widths: tuple[Width, Width, Width] = (32, 64, 128)
     """Channels of the U-Net's three levels."""
-    text_width: int = 64
+    text_width: Annotated[int, Between(1, 4096)] = 64
     """Width of the text encoder and of the cross-attention keys."""
-    text_layers: int = 2
+    text_layers: Annotated[int, Between(1, 64)] = 2
     """Transformer layers of the text encoder."""
-    heads: int = 4
+    heads: Annotated[int, Between(1, 64)] = 4
     """Attention heads."""
-    steps: int = 1000
+    steps: Annotated[int, Between(2, 100_000)] = 1000
     """Diffusion timesteps of the (linear) noise schedule."""
 
     def unet(self) -> UNetConfig:
@@ -92,23 +94,23 @@ class LatentConfig:
     """A builtin latent prior: its VAE, and a denoiser of the VAE's latents (flat, like
     BuiltinConfig)."""
 
-    image_size: int = 128
+    image_size: Annotated[int, Between(8, 1024)] = 128
     """Image size the prior scores (pixels); latents are a quarter of it."""
-    widths: tuple[int, int, int] = (32, 64, 128)
+    widths: tuple[Width, Width, Width] = (32, 64, 128)
     """Channels of the U-Net's three levels."""
-    text_width: int = 64
+    text_width: Annotated[int, Between(1, 4096)] = 64
     """Width of the text encoder and of the cross-attention keys."""
-    text_layers: int = 2
+    text_layers: Annotated[int, Between(1, 64)] = 2
     """Transformer layers of the text encoder."""
-    heads: int = 4
+    heads: Annotated[int, Between(1, 64)] = 4
     """Attention heads."""
-    steps: int = 1000
+    steps: Annotated[int, Between(2, 100_000)] = 1000
     """Diffusion timesteps of the (linear) noise schedule."""
-    vae_width: int = VAEConfig.width
+    vae_width: Annotated[int, Between(1, 2048)] = VAEConfig.width
     """Channels of the VAE's convolutions."""
-    vae_blocks: int = VAEConfig.blocks
+    vae_blocks: Annotated[int, Between(0, 64)] = VAEConfig.blocks
     """Residual blocks of the VAE's encoder and decoder."""
-    latent_channels: int = VAEConfig.latent_channels
+    latent_channels: Annotated[int, Between(1, 256)] = VAEConfig.latent_channels
     """Channels of the latent image."""
     latent_mean: tuple[float, ...] = ()
     """Per-channel mean of the VAE's latents on training renders (empty: not yet measured)."""
@@ -201,10 +203,13 @@ def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
             "give a file written by the builtin training recipes "
             "(`python -m training pixel|latent` in the m3d repository)"
         )
+    recorded = record.config.get("prior")
+    if not isinstance(recorded, dict):
+        raise CheckpointError(f"{source}: damaged: its {stage} record has no 'prior' config")
     if stage == LATENT_RECIPE:
-        prior = BuiltinLatentPrior(config_from_dict(LatentConfig, record.config["prior"], source))
+        prior = BuiltinLatentPrior(config_from_dict(LatentConfig, recorded, source))
     else:
-        prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, record.config["prior"], source))
+        prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, recorded, source))
     for name, module in prior.modules().items():
         averaged = any(k.startswith(f"ema.{name}.") for k in checkpoint.tensors)
         load_weights(module, f"ema.{name}" if averaged else name, checkpoint.tensors, source)
@@ -217,7 +222,13 @@ def load_weights(module: nn.Module, name: str, tensors: Mapping[str, Tensor], so
     from m3d.errors import CheckpointError
 
     state = {k[len(name) + 1 :]: v.float() for k, v in tensors.items() if k.startswith(f"{name}.")}
-    missing, unexpected = module.load_state_dict(state, strict=False)
+    try:
+        missing, unexpected = module.load_state_dict(state, strict=False)
+    except RuntimeError as error:  # a weight of another shape than its config builds
+        detail = str(error).strip().splitlines()[-1].strip()
+        raise CheckpointError(
+            f"{source}: {name} weights do not match its config ({detail})"
+        ) from None
     if missing or unexpected:
         raise CheckpointError(
             f"{source}: {name} weights do not match its config ({(missing or unexpected)[0]})"

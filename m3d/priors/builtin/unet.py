@@ -8,21 +8,26 @@ so that one SDS step (the guided pair of a view) stays within the coarse stage's
 
 import math
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 import torch.nn.functional as F
 from jaxtyping import Float, Int
 from torch import Tensor, nn
 
+from m3d.formats.configs import Between
+
+Width = Annotated[int, Between(1, 2048)]  # channels of one U-Net level
+
 
 @dataclass(frozen=True)
 class UNetConfig:
     """Shape of the denoiser; stored in a prior file so the weights can be rebuilt."""
 
-    channels: int = 3  # image (pixel prior) or latent channels
-    widths: tuple[int, int, int] = (32, 64, 128)
-    text_width: int = 64
-    heads: int = 4
+    channels: Annotated[int, Between(1, 256)] = 3  # image (pixel prior) or latent channels
+    widths: tuple[Width, Width, Width] = (32, 64, 128)
+    text_width: Annotated[int, Between(1, 4096)] = 64
+    heads: Annotated[int, Between(1, 64)] = 4
 
 
 class UNet(nn.Module):

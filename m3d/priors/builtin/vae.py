@@ -9,22 +9,25 @@ unit-variance inputs, as SD's 0.18215 does.
 """
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import torch
 import torch.nn.functional as F
 from jaxtyping import Float
 from torch import Tensor, nn
 
+from m3d.formats.configs import Between
+
 
 @dataclass(frozen=True)
 class VAEConfig:
     """Shape of the autoencoder (stored in a prior file to rebuild it)."""
 
-    width: int = 96
+    width: Annotated[int, Between(1, 2048)] = 96
     """Channels of the convolutions, all at a quarter of the image resolution."""
-    blocks: int = 2
+    blocks: Annotated[int, Between(0, 64)] = 2
     """Residual blocks in the encoder and in the decoder."""
-    latent_channels: int = 8
+    latent_channels: Annotated[int, Between(1, 256)] = 8
     """Channels of the latent image."""
     latent_scale: float = 1.0
     """Factor applied to the encoder's mean so that latents have unit variance."""
