@@ -304,3 +304,21 @@ def test_huge_builtin_prior_configs_are_refused(changes, message):
     ckpt = Checkpoint(replace(ckpt.manifest, lineage=(record,)), ckpt.tensors)
     with pytest.raises(CheckpointError, match=message):
         load_builtin_prior(ckpt, "p.prior")
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["coarse", "a red cube", "--seed", str(2**64)], "--seed"),
+        (["refine", "--seed", str(-(2**63) - 1)], "--seed"),
+        (["cameras", "--seed", str(2**63)], "--seed"),
+        (["prior", "sample", "a red cube", "-o", "x.png", "--seed", str(2**70)], "--seed"),
+        (["eval", "--prompt", "a red cube", "--seed", str(2**63)], "--seed"),
+        (["coarse", "a red cube", "--batch", "100000"], "4096"),
+    ],
+)
+def test_numbers_out_of_range_are_usage_errors(args, message, m3d, tmp_path):
+    result = m3d(*args, input=FIELD, cwd=tmp_path)
+    lines = result.stderr.decode().splitlines()
+    assert result.returncode == 2 and len(lines) == 1 and message in lines[0], lines
+    assert "internal error" not in lines[0]

@@ -33,7 +33,13 @@ from m3d.stages.config import PRESETS
     show_default=True,
     help="How many cameras.",
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
+@click.option(
+    "--seed",
+    type=click.IntRange(-(2**63), 2**63 - 1),
+    default=0,
+    show_default=True,
+    help="Random seed.",
+)
 @click.option("--orbit", is_flag=True, help="The fixed preview orbit instead of random cameras.")
 @click.option(
     "--resolution",

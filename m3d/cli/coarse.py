@@ -18,7 +18,13 @@ OPTIONS = ("iters", "batch", "resolution", "guidance_scale")
               "diffusers:PATH.")  # fmt: skip
 @preset_option
 @config_options(CoarseConfig, OPTIONS)
-@click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
+@click.option(
+    "--seed",
+    type=click.IntRange(-(2**63), 2**63 - 1),
+    default=0,
+    show_default=True,
+    help="Random seed.",
+)
 @click.option("--negative-prompt", default="", help="What the views should not look like.")
 @run_options("coarse.png")
 @output_options

@@ -20,7 +20,13 @@ from m3d.cli.prior_option import prior_option
     show_default=True,
     help="Samples.",
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
+@click.option(
+    "--seed",
+    type=click.IntRange(-(2**63), 2**63 - 1),
+    default=0,
+    show_default=True,
+    help="Random seed.",
+)
 @click.option(
     "--steps", type=click.IntRange(2, 1000), default=50, show_default=True, help="DDIM steps."
 )

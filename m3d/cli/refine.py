@@ -21,7 +21,12 @@ OPTIONS = ("iters", "batch", "resolution", "guidance_scale")
               "diffusers:PATH.")  # fmt: skip
 @preset_option
 @config_options(RefineConfig, OPTIONS)
-@click.option("--seed", type=int, default=None, help="Random seed [default: the input's].")
+@click.option(
+    "--seed",
+    type=click.IntRange(-(2**63), 2**63 - 1),
+    default=None,
+    help="Random seed [default: the input's].",
+)
 @config_options(ExtractConfig, EXTRACT_OPTIONS, {"threshold": "auto|X"})
 @run_options("refine.png")
 @output_options
