@@ -6,6 +6,12 @@ runtime failure of a correct request. Messages say what is wrong, where, and wha
 """
 
 
+def quoted(text: str, limit: int = 80) -> str:
+    """`text` quoted for a one-line message (as `repr` does), cut after `limit` characters with
+    an ellipsis: a 100,000-character prompt does not make a 200 KB error line."""
+    return repr(text) if len(text) <= limit else repr(text[:limit]) + "…"
+
+
 class M3dError(Exception):
     """A runtime failure, reported as one line; exit code 1."""
 

@@ -322,3 +322,15 @@ def test_numbers_out_of_range_are_usage_errors(args, message, m3d, tmp_path):
     lines = result.stderr.decode().splitlines()
     assert result.returncode == 2 and len(lines) == 1 and message in lines[0], lines
     assert "internal error" not in lines[0]
+
+
+def test_a_huge_prompt_gives_a_short_error_line(m3d, tmp_path):
+    from m3d.errors import quoted
+
+    assert quoted("a red cube") == "'a red cube'"
+    assert quoted("x" * 100) == repr("x" * 80) + "…"
+    prompt = "a red dragon " * 8000
+    result = m3d("coarse", prompt, cwd=tmp_path)
+    lines = result.stderr.decode().splitlines()
+    assert result.returncode == 2 and len(lines) == 1, lines
+    assert "not in the builtin" in lines[0] and len(lines[0]) < 1000

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from m3d.errors import InputError
+from m3d.errors import InputError, quoted
 from m3d.fields.state import build_field, field_tensors, load_field, parameters
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef
@@ -54,7 +54,7 @@ def run(
         state = resume_run(resume, source, device, cfg)
         if prompt and prompt != state.prompt:
             raise InputError(
-                f"--resume {source}: the run is for {state.prompt!r}, not {prompt!r}; "
+                f"--resume {source}: the run is for {quoted(state.prompt)}, not {quoted(prompt)}; "
                 "leave PROMPT out to continue it"
             )
     else:

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import torch
 
-from m3d.errors import InputError
+from m3d.errors import InputError, quoted
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef
 from m3d.formats.optim import unpack_optimizer
@@ -62,7 +62,7 @@ def run(
         state = resume_run(resume, source, device, cfg)
         if prompt and prompt != state.prompt:
             raise InputError(
-                f"--resume {source}: the run is for {state.prompt!r}, not {prompt!r}; "
+                f"--resume {source}: the run is for {quoted(state.prompt)}, not {quoted(prompt)}; "
                 "leave --prompt out to continue it"
             )
     else:

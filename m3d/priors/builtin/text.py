@@ -10,7 +10,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor, nn
 
-from m3d.errors import InputError
+from m3d.errors import InputError, quoted
 from m3d.world.appearance import COLORS, PATTERNS
 from m3d.world.captions import VIEWS
 from m3d.world.objects import OBJECTS
@@ -27,6 +27,11 @@ def vocabulary() -> tuple[str, ...]:
     return (PAD, *dict.fromkeys(words))
 
 
+def _words(words: list[str], limit: int = 5) -> str:
+    shown = ", ".join(quoted(w, 20) for w in words[:limit])
+    return shown + (f" and {len(words) - limit} more" if len(words) > limit else "")
+
+
 def tokenize(prompts: list[str]) -> Int[Tensor, "B L"]:
     """Token ids, padded with 0 to MAX_TOKENS; the empty prompt (unconditional) is all padding."""
     index = {w: i for i, w in enumerate(vocabulary())}
@@ -36,12 +41,12 @@ def tokenize(prompts: list[str]) -> Int[Tensor, "B L"]:
         unknown = [w for w in words if w not in index]
         if unknown:
             raise InputError(
-                f"prompt {prompt!r}: {', '.join(repr(w) for w in unknown)} not in the builtin "
+                f"prompt {quoted(prompt)}: {_words(unknown)} not in the builtin "
                 f"priors' vocabulary ({' '.join(vocabulary()[1:])}); use --prior diffusers:PATH "
                 "for free text"
             )
         if len(words) > MAX_TOKENS:
-            raise InputError(f"prompt {prompt!r}: more than {MAX_TOKENS} words")
+            raise InputError(f"prompt {quoted(prompt)}: more than {MAX_TOKENS} words")
         rows.append([index[w] for w in words] + [0] * (MAX_TOKENS - len(words)))
     return torch.tensor(rows, dtype=torch.long)
 
