@@ -35,7 +35,7 @@ def generator_for(seed: int, k: int):
     """The generator of iteration k of a run seeded `seed`."""
     import torch
 
-    return torch.Generator().manual_seed(seed * 1_000_003 + k)
+    return torch.Generator().manual_seed((seed * 1_000_003 + k) % 2**64)
 
 
 def iterate(
