@@ -6,6 +6,7 @@ import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.io import Output, output_options
+from m3d.cli.options import seed_option
 from m3d.stages.config import PRESETS
 
 
@@ -33,13 +34,7 @@ from m3d.stages.config import PRESETS
     show_default=True,
     help="How many cameras.",
 )
-@click.option(
-    "--seed",
-    type=click.IntRange(-(2**63), 2**63 - 1),
-    default=0,
-    show_default=True,
-    help="Random seed.",
-)
+@seed_option()
 @click.option("--orbit", is_flag=True, help="The fixed preview orbit instead of random cameras.")
 @click.option(
     "--resolution",

@@ -4,7 +4,7 @@ import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.io import output_options
-from m3d.cli.options import config_options, given, preset_option
+from m3d.cli.options import config_options, given, preset_option, seed_option
 from m3d.cli.runs import run_options
 from m3d.stages.config import CoarseConfig
 
@@ -18,13 +18,7 @@ OPTIONS = ("iters", "batch", "resolution", "guidance_scale")
               "diffusers:PATH.")  # fmt: skip
 @preset_option
 @config_options(CoarseConfig, OPTIONS)
-@click.option(
-    "--seed",
-    type=click.IntRange(-(2**63), 2**63 - 1),
-    default=0,
-    show_default=True,
-    help="Random seed.",
-)
+@seed_option()
 @click.option("--negative-prompt", default="", help="What the views should not look like.")
 @run_options("coarse.png")
 @output_options

@@ -7,6 +7,7 @@ import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.io import STDIO, input_argument, read_checkpoint
+from m3d.cli.options import seed_option
 
 
 @click.command(
@@ -30,13 +31,7 @@ from m3d.cli.io import STDIO, input_argument, read_checkpoint
     show_default=True,
     help="Surface samples for Chamfer, colour and pattern scores.",
 )
-@click.option(
-    "--seed",
-    type=click.IntRange(-(2**63), 2**63 - 1),
-    default=0,
-    show_default=True,
-    help="Seed of the surface samples.",
-)
+@seed_option(help="Seed of the surface samples.")
 @verbosity_options
 def eval_command(
     input_path: str | None, prompt: str, resolution: int, samples: int, seed: int

@@ -49,6 +49,24 @@ def preset_option(f: Callable) -> Callable:
     return device_option(f)
 
 
+class Seed(click.ParamType):
+    """An integer that fits in 64 bits, as a checkpoint records it."""
+
+    name = "integer"
+
+    def convert(self, value, param, ctx) -> int:
+        number = click.INT.convert(value, param, ctx)
+        if not -(2**63) <= number < 2**63:
+            self.fail(f"{value} is not a 64-bit integer (-2**63 to 2**63 - 1).", param, ctx)
+        return number
+
+
+def seed_option(default: int | None = 0, help: str = "Random seed."):
+    """--seed N: any 64-bit integer."""
+    show = {"show_default": True} if default is not None else {}
+    return click.option("--seed", type=Seed(), default=default, help=help, **show)
+
+
 def _option(cls: type, name: str, metavar: str | None):
     hint = typing.get_type_hints(cls, include_extras=True)[name]
     base, rules = _unwrap(hint)

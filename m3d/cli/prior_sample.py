@@ -4,6 +4,7 @@ import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.io import Output, output_options
+from m3d.cli.options import seed_option
 from m3d.cli.prior_option import prior_option
 
 
@@ -20,13 +21,7 @@ from m3d.cli.prior_option import prior_option
     show_default=True,
     help="Samples.",
 )
-@click.option(
-    "--seed",
-    type=click.IntRange(-(2**63), 2**63 - 1),
-    default=0,
-    show_default=True,
-    help="Random seed.",
-)
+@seed_option()
 @click.option(
     "--steps", type=click.IntRange(2, 1000), default=50, show_default=True, help="DDIM steps."
 )

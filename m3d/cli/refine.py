@@ -5,7 +5,7 @@ import click
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.extract import EXTRACT_OPTIONS
 from m3d.cli.io import input_argument, output_options
-from m3d.cli.options import config_options, given, preset_option
+from m3d.cli.options import config_options, given, preset_option, seed_option
 from m3d.cli.runs import run_options
 from m3d.stages.config import ExtractConfig, RefineConfig
 
@@ -21,12 +21,7 @@ OPTIONS = ("iters", "batch", "resolution", "guidance_scale")
               "diffusers:PATH.")  # fmt: skip
 @preset_option
 @config_options(RefineConfig, OPTIONS)
-@click.option(
-    "--seed",
-    type=click.IntRange(-(2**63), 2**63 - 1),
-    default=None,
-    help="Random seed [default: the input's].",
-)
+@seed_option(default=None, help="Random seed [default: the input's].")
 @config_options(ExtractConfig, EXTRACT_OPTIONS, {"threshold": "auto|X"})
 @run_options("refine.png")
 @output_options
