@@ -1,6 +1,7 @@
 """The ONNX Runtime backend: `m3d prior export-onnx` and `--prior onnx:DIR`."""
 
 import json
+import re
 
 import pytest
 import torch
@@ -118,3 +119,99 @@ def test_write_folder_is_all_or_nothing(tmp_path):
         write_folder(tmp_path / "failed", {"denoiser.onnx": b"net", "onnx.json": None},
                      overwrite=False)  # fmt: skip
     assert sorted(p.name for p in tmp_path.iterdir()) == ["onnx"], "no partial folder left"
+
+
+def _copy_folder(exported, target):
+    target.mkdir()
+    for name in ("denoiser.onnx", "prior.m3d", "onnx.json"):
+        (target / name).write_bytes((exported / "pixel" / name).read_bytes())
+    return target
+
+
+@pytest.mark.parametrize("damage", ["garbage", "truncated", "empty"])
+def test_a_damaged_denoiser_is_an_input_error_naming_it(m3d, exported, tmp_path, damage):
+    folder = _copy_folder(exported, tmp_path / "damaged")
+    model = (folder / "denoiser.onnx").read_bytes()
+    cut = {"garbage": b"\x08\xff" * 64, "truncated": model[: len(model) // 2], "empty": b""}
+    (folder / "denoiser.onnx").write_bytes(cut[damage])
+    message = f"{folder / 'denoiser.onnx'}: not a valid ONNX model ("
+    with pytest.raises(InputError, match="write the folder again with `m3d prior export-onnx`"):
+        load_prior(f"onnx:{folder}", "pixel")
+    out = m3d("coarse", "a red cube", "--prior", f"onnx:{folder}", "--iters", "1", "--batch",
+              "1", "--resolution", "16", "-o", str(tmp_path / "c.m3d"))  # fmt: skip
+    lines = out.stderr.decode().splitlines()
+    assert out.returncode == 2 and len(lines) == 1 and message in lines[0], lines
+    assert "internal error" not in lines[0] and not (tmp_path / "c.m3d").exists()
+
+
+def _model_with_external_data(initializer: str | None, constant: str | None = None) -> bytes:
+    """y = x + w (+ a constant in an If's branch), with `w` / the constant stored as external
+    data at the given locations (None: inline)."""
+    import numpy as np
+    from onnx import TensorProto, helper, numpy_helper
+    from onnx.external_data_helper import set_external_data
+
+    def tensor(name, location):
+        made = numpy_helper.from_array(np.ones(4, np.float32), name)
+        if location is not None:
+            set_external_data(made, location, offset=0, length=16)
+            made.ClearField("raw_data")
+        return made
+
+    value = helper.make_tensor_value_info
+    branch = helper.make_graph(
+        [helper.make_node("Constant", [], ["c"], value=tensor("c", constant))],
+        "branch", [], [value("c", TensorProto.FLOAT, [4])],
+    )  # fmt: skip
+    graph = helper.make_graph(
+        [
+            helper.make_node("Add", ["x", "w"], ["s"]),
+            helper.make_node("Constant", [], ["flag"], value=helper.make_tensor(
+                "flag", TensorProto.BOOL, [], [True])),
+            helper.make_node("If", ["flag"], ["y"], then_branch=branch, else_branch=branch),
+        ],
+        "external", [value("x", TensorProto.FLOAT, [4])], [value("y", TensorProto.FLOAT, [4])],
+        initializer=[tensor("w", initializer)],
+    )  # fmt: skip
+    return helper.make_model(graph).SerializeToString()
+
+
+@pytest.mark.parametrize(
+    ("initializer", "constant", "location"),
+    [
+        ("../outside.bin", None, "'../outside.bin'"),
+        ("/etc/outside.bin", None, "'/etc/outside.bin'"),
+        ("inside.bin", "sub/../../outside.bin", "'sub/../../outside.bin'"),
+        ("link.bin", None, "'link.bin'"),
+    ],
+)
+def test_external_data_outside_the_folder_is_refused_before_loading(
+    exported, tmp_path, monkeypatch, initializer, constant, location
+):
+    import onnxruntime
+
+    from m3d.formats.onnx_folder import check_denoiser
+
+    folder = _copy_folder(exported, tmp_path / "external")
+    (folder / "denoiser.onnx").write_bytes(_model_with_external_data(initializer, constant))
+    (folder / "inside.bin").write_bytes(bytes(16))
+    (tmp_path / "outside.bin").write_bytes(bytes(16))
+    (folder / "link.bin").symlink_to(tmp_path / "outside.bin")
+
+    def opened(*args, **kwargs):
+        raise AssertionError("onnxruntime opened the model")
+
+    monkeypatch.setattr(onnxruntime, "InferenceSession", opened)
+    message = re.escape(f"{folder / 'denoiser.onnx'}: tensor '") + "[wc]"
+    message += re.escape(f"' refers to external data {location} outside its folder")
+    with pytest.raises(InputError, match=message):
+        load_prior(f"onnx:{folder}", "pixel")
+    with pytest.raises(InputError, match="outside its folder; write the folder again"):
+        check_denoiser(folder / "denoiser.onnx")
+
+
+def test_external_data_inside_the_folder_passes_the_check(tmp_path):
+    from m3d.formats.onnx_folder import check_denoiser
+
+    (tmp_path / "denoiser.onnx").write_bytes(_model_with_external_data("inside.bin", "w.bin"))
+    check_denoiser(tmp_path / "denoiser.onnx")  # nothing outside: ONNX Runtime may open it

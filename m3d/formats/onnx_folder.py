@@ -7,6 +7,11 @@ An ONNX prior folder (`m3d prior export-onnx -o DIR`, `--prior onnx:DIR`) holds:
                     absent for a diffusers pipeline, which onnx.json's source names instead
     onnx.json       {"format": "m3d-onnx-prior", "version": 1, "source": ..., "space": ...}
 
+Before ONNX Runtime opens denoiser.onnx, `check_denoiser` parses it (without its external data)
+and refuses a file that is no ONNX model, or whose tensors name external data outside the folder
+(an absolute path, `..`, or a symlink that leads out), so that a folder from a stranger cannot
+make m3d read other files.
+
 The folder is written as a set: every file goes into a temporary folder beside the target, then
 the whole folder is renamed into place (or, with `overwrite`, each complete file is moved into
 the existing folder), so a failed export leaves no partial folder behind.
@@ -15,6 +20,7 @@ the existing folder), so a failed export leaves no partial folder behind.
 import errno
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Mapping
@@ -75,6 +81,84 @@ def read_manifest(path: Path) -> dict:
     if found != (FORMAT, VERSION):
         raise InputError(f"{path}: not a version-{VERSION} {FORMAT} manifest; export it again")
     return manifest
+
+
+def check_denoiser(path: str | Path) -> None:
+    """Refuse (InputError) the denoiser.onnx at `path` unless it parses as an ONNX model whose
+    tensors keep any external data inside its folder; nothing but `path` itself is read."""
+    import onnx
+    from google.protobuf.message import DecodeError
+
+    path = Path(path)
+    try:
+        model = onnx.load(str(path), load_external_data=False)
+    except (DecodeError, ValueError, RuntimeError) as error:
+        raise invalid_model(path, error) from None
+    root = path.parent.resolve()
+    for name, location in _external_data(model):
+        if location is None or _leaves(root, location):
+            where = f"external data {location!r}" if location else "external data with no location"
+            raise InputError(
+                f"{path}: tensor {name!r} refers to {where} outside its folder; "
+                "write the folder again with `m3d prior export-onnx`"
+            )
+
+
+def invalid_model(path: Path, error: BaseException) -> InputError:
+    """The one-line error for a denoiser.onnx that ONNX or ONNX Runtime cannot load."""
+    lines = str(error).strip().splitlines() or [type(error).__name__]
+    detail = lines[0].strip()
+    detail = detail if len(detail) <= 160 else detail[:160] + "…"
+    return InputError(
+        f"{path}: not a valid ONNX model ({detail}); "
+        "write the folder again with `m3d prior export-onnx`"
+    )
+
+
+def _leaves(root: Path, location: str) -> bool:
+    """Whether the external data file `location` of a model in `root` lies outside `root`."""
+    parts = re.split(r"[\\/]", location)
+    if location.startswith(("/", "\\")) or ":" in parts[0] or ".." in parts:
+        return True
+    return not (root / location).resolve().is_relative_to(root)
+
+
+def _external_data(model) -> list[tuple[str, str | None]]:
+    """(name, location) of every tensor of `model` stored as external data: initializers, and
+    the tensors of node attributes, in subgraphs and functions too."""
+    from onnx import TensorProto
+
+    found = []
+    for tensor in _tensors(model):
+        entries = {entry.key: entry.value for entry in tensor.external_data}
+        if tensor.data_location == TensorProto.EXTERNAL or entries:
+            found.append((tensor.name, entries.get("location") or None))
+    return found
+
+
+def _tensors(model):
+    """Every TensorProto of `model`'s graph, its subgraphs and its functions."""
+    graphs, nodes = [model.graph], [node for f in model.functions for node in f.node]
+    while graphs or nodes:
+        if graphs:
+            graph = graphs.pop()
+            yield from graph.initializer
+            for sparse in graph.sparse_initializer:
+                yield from (sparse.values, sparse.indices)
+            nodes.extend(graph.node)
+            continue
+        for attribute in nodes.pop().attribute:
+            if attribute.HasField("t"):
+                yield attribute.t
+            yield from attribute.tensors
+            sparses = [*attribute.sparse_tensors]
+            if attribute.HasField("sparse_tensor"):
+                sparses.append(attribute.sparse_tensor)
+            for sparse in sparses:
+                yield from (sparse.values, sparse.indices)
+            if attribute.HasField("g"):
+                graphs.append(attribute.g)
+            graphs.extend(attribute.graphs)
 
 
 def manifest_bytes(source: str, space: str) -> bytes:

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from m3d.errors import InputError
-from m3d.formats.onnx_folder import manifest_bytes, read_onnx_folder
+from m3d.formats.onnx_folder import check_denoiser, invalid_model, manifest_bytes, read_onnx_folder
 
 
 def onnx_files(value: str | None) -> dict[str, bytes]:
@@ -63,11 +63,16 @@ def export_onnx(prior, prior_bytes: bytes | None, source: str) -> dict[str, byte
 
 
 class OnnxDenoiser(nn.Module):
-    """The denoiser as an ONNX Runtime session, behind the U-Net's call signature (no grad)."""
+    """The denoiser as an ONNX Runtime session, behind the U-Net's call signature (no grad).
+
+    A file that is no ONNX model, or whose external data lies outside its folder, is an
+    InputError naming it, raised before ONNX Runtime reads anything else."""
 
     def __init__(self, path: Path, device: str = "cpu", threads: int | None = None) -> None:
         super().__init__()
         import onnxruntime
+
+        check_denoiser(path)
 
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads = threads or torch.get_num_threads()
@@ -79,7 +84,10 @@ class OnnxDenoiser(nn.Module):
             "CUDAExecutionProvider" in onnxruntime.get_available_providers()
         ):
             providers.insert(0, "CUDAExecutionProvider")
-        self.session = onnxruntime.InferenceSession(str(path), options, providers=providers)
+        try:
+            self.session = onnxruntime.InferenceSession(str(path), options, providers=providers)
+        except _load_errors() as error:
+            raise invalid_model(Path(path), error) from None
         self.providers = self.session.get_providers()
 
     def forward(self, noisy: Tensor, t: Tensor, text: Tensor) -> Tensor:
@@ -107,6 +115,15 @@ def load_onnx_prior(folder: str, device: str = "cpu"):
         prior = load_builtin_prior(checkpoint, str(found.prior_file)).to(device)
     prior.denoiser = OnnxDenoiser(found.denoiser, device)
     return prior, checkpoint
+
+
+def _load_errors() -> tuple[type[Exception], ...]:
+    """What ONNX Runtime raises for a model file it cannot load (not for a failing device)."""
+    from onnxruntime.capi import onnxruntime_pybind11_state as state
+
+    names = ("Fail", "InvalidArgument", "InvalidGraph", "InvalidProtobuf", "NoModel")
+    names += ("NoSuchFile", "NotImplemented")
+    return tuple(getattr(state, name) for name in names if hasattr(state, name))
 
 
 def _denoised_shape(prior) -> tuple[int, int]:
