@@ -55,3 +55,50 @@ def test_builtin_pixel_prior_follows_the_protocol_and_drives_sds():
     out.loss.backward()
     assert out.finite and torch.isfinite(theta.grad).all() and theta.grad.abs().sum() > 0
     assert all(p.grad is None for p in prior.denoiser.parameters())
+
+
+def _prior_file(path, latent: bool, changes: dict):
+    """A tiny builtin prior written as a prior file whose recorded config has `changes`."""
+    from builders import tiny_latent_prior, tiny_pixel_prior
+
+    from m3d.formats.checkpoint import Checkpoint, checkpoint_to_bytes
+    from m3d.formats.configs import config_to_dict
+    from m3d.formats.manifest import Manifest, StageRecord
+    from m3d.priors.builtin.model import LATENT_RECIPE, PIXEL_RECIPE
+
+    prior = tiny_latent_prior() if latent else tiny_pixel_prior()
+    config = config_to_dict(prior.config) | changes
+    record = StageRecord(LATENT_RECIPE if latent else PIXEL_RECIPE, {"prior": config})
+    tensors = {
+        f"{name}.{key}": value.contiguous()
+        for name, module in prior.modules().items()
+        for key, value in module.state_dict().items()
+    }
+    path.write_bytes(checkpoint_to_bytes(Checkpoint(Manifest("prior", lineage=(record,)), tensors)))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("latent", "changes", "message"),
+    [
+        (False, {}, None),
+        (True, {}, None),
+        (False, {"heads": 3}, "heads 3 does not divide text_width 32"),
+        (False, {"text_width": 33}, "heads 2 does not divide text_width 33"),
+        (False, {"widths": [16, 30, 64]}, "widths[1] 30 is not a multiple of 8"),
+        (False, {"heads": 16, "widths": [16, 40, 64]}, "heads 16 does not divide widths[1] 40"),
+        (False, {"image_size": 18}, "image_size 18 is not a multiple of 4"),
+        (True, {"image_size": 40}, "image_size 40 is not a multiple of 16"),
+        (True, {"vae_width": 12}, "vae_width 12 is not a multiple of 8"),
+        (True, {"latent_mean": [0.0, 1.0]}, "latent_mean has 2 values for latent_channels 4"),
+    ],
+)
+def test_prior_configs_whose_sizes_do_not_fit_are_refused(m3d, tmp_path, latent, changes, message):
+    path = _prior_file(tmp_path / "x.prior", latent, changes)
+    out = m3d("prior", "info", "--prior", str(path))
+    lines = out.stderr.decode().splitlines()
+    if message is None:
+        assert out.returncode == 0, lines
+        return
+    assert out.returncode == 2 and len(lines) == 1, lines
+    assert f"{path}: " in lines[0] and message in lines[0] and "internal error" not in lines[0]

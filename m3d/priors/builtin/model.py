@@ -16,7 +16,8 @@ from jaxtyping import Float, Int
 from torch import Tensor, nn
 
 from m3d.formats.configs import Between
-from m3d.priors.builtin.text import TextEncoder, tokenize
+from m3d.priors.builtin import vae
+from m3d.priors.builtin.text import TextEncoder, text_problems, tokenize
 from m3d.priors.builtin.unet import UNet, UNetConfig, Width
 from m3d.priors.builtin.vae import VAE, VAEConfig
 from m3d.priors.protocol import PromptEmbedding
@@ -45,6 +46,13 @@ class BuiltinConfig:
         return UNetConfig(
             channels=3, widths=self.widths, text_width=self.text_width, heads=self.heads
         )
+
+    def problems(self) -> list[str]:
+        """What in this config the prior cannot be built or run with (empty when nothing)."""
+        found = text_problems(self.text_width, self.heads) + self.unet().problems()
+        if self.image_size % 4:  # the U-Net halves the image twice and doubles it back
+            found.append(f"image_size {self.image_size} is not a multiple of 4")
+        return found
 
 
 class BuiltinPixelPrior:
@@ -128,6 +136,21 @@ class LatentConfig:
             heads=self.heads,
         )
 
+    def problems(self) -> list[str]:
+        """What in this config the prior cannot be built or run with (empty when nothing)."""
+        found = text_problems(self.text_width, self.heads) + self.unet().problems()
+        if self.image_size % 16:  # 4x smaller latents, which the U-Net halves twice
+            found.append(f"image_size {self.image_size} is not a multiple of 16")
+        if self.vae_width % vae.GROUPS:
+            found.append(f"vae_width {self.vae_width} is not a multiple of {vae.GROUPS}")
+        for name in ("latent_mean", "latent_std"):
+            if len(getattr(self, name)) not in (0, self.latent_channels):
+                found.append(
+                    f"{name} has {len(getattr(self, name))} values for "
+                    f"latent_channels {self.latent_channels}"
+                )
+        return found
+
 
 class BuiltinLatentPrior(BuiltinPixelPrior):
     """A latent-space prior over the builtin world's captions, at 128²."""
@@ -206,10 +229,14 @@ def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
     recorded = record.config.get("prior")
     if not isinstance(recorded, dict):
         raise CheckpointError(f"{source}: damaged: its {stage} record has no 'prior' config")
-    if stage == LATENT_RECIPE:
-        prior = BuiltinLatentPrior(config_from_dict(LatentConfig, recorded, source))
-    else:
-        prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, recorded, source))
+    latent = stage == LATENT_RECIPE
+    config = config_from_dict(LatentConfig if latent else BuiltinConfig, recorded, source)
+    if problems := config.problems():  # torch would fail building or running its modules
+        raise CheckpointError(
+            f"{source}: {'; '.join(problems)}; its prior config builds no model "
+            "(give a file written by the builtin training recipes)"
+        )
+    prior = BuiltinLatentPrior(config) if latent else BuiltinPixelPrior(config)
     for name, module in prior.modules().items():
         averaged = any(k.startswith(f"ema.{name}.") for k in checkpoint.tensors)
         load_weights(module, f"ema.{name}" if averaged else name, checkpoint.tensors, source)

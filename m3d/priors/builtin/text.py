@@ -51,6 +51,12 @@ def tokenize(prompts: list[str]) -> Int[Tensor, "B L"]:
     return torch.tensor(rows, dtype=torch.long)
 
 
+def text_problems(width: int, heads: int) -> list[str]:
+    """What the text encoder cannot be built with (empty when nothing): its attention heads
+    must divide its width, named as a prior's config names them."""
+    return [f"heads {heads} does not divide text_width {width}"] if width % heads else []
+
+
 class TextEncoder(nn.Module):
     """Token and position embeddings through a small transformer: (B, L, width) and a mask."""
 

@@ -18,6 +18,7 @@ from torch import Tensor, nn
 from m3d.formats.configs import Between
 
 Width = Annotated[int, Between(1, 2048)]  # channels of one U-Net level
+GROUPS = 8  # groups of every group normalization: each level's width is a multiple of it
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,20 @@ class UNetConfig:
     widths: tuple[Width, Width, Width] = (32, 64, 128)
     text_width: Annotated[int, Between(1, 4096)] = 64
     heads: Annotated[int, Between(1, 64)] = 4
+
+    def problems(self) -> list[str]:
+        """What in this config the U-Net cannot be built with (empty when nothing): widths its
+        group normalizations do not divide, heads that do not divide an attended width."""
+        found = [
+            f"widths[{i}] {w} is not a multiple of {GROUPS} (group normalization)"
+            for i, w in enumerate(self.widths)
+            if w % GROUPS
+        ]
+        return found + [
+            f"heads {self.heads} does not divide widths[{i}] {self.widths[i]} (cross-attention)"
+            for i in (1, 2)
+            if self.widths[i] % self.heads
+        ]
 
 
 class UNet(nn.Module):
@@ -49,7 +64,7 @@ class UNet(nn.Module):
         self.up2 = Block(w3 + w2, w2, embed)
         self.up1 = Block(w2 + w1, w1, embed)
         self.out = nn.Sequential(
-            nn.GroupNorm(8, w1), nn.SiLU(), nn.Conv2d(w1, config.channels, 3, padding=1)
+            nn.GroupNorm(GROUPS, w1), nn.SiLU(), nn.Conv2d(w1, config.channels, 3, padding=1)
         )
         nn.init.zeros_(self.out[-1].weight), nn.init.zeros_(self.out[-1].bias)
 
@@ -71,9 +86,11 @@ class Block(nn.Module):
 
     def __init__(self, inputs: int, outputs: int, embed: int) -> None:
         super().__init__()
-        self.norm1, self.conv1 = nn.GroupNorm(8, inputs), nn.Conv2d(inputs, outputs, 3, padding=1)
+        self.norm1 = nn.GroupNorm(GROUPS, inputs)
+        self.conv1 = nn.Conv2d(inputs, outputs, 3, padding=1)
         self.film = nn.Linear(embed, 2 * outputs)
-        self.norm2, self.conv2 = nn.GroupNorm(8, outputs), nn.Conv2d(outputs, outputs, 3, padding=1)
+        self.norm2 = nn.GroupNorm(GROUPS, outputs)
+        self.conv2 = nn.Conv2d(outputs, outputs, 3, padding=1)
         self.skip = nn.Conv2d(inputs, outputs, 1) if inputs != outputs else nn.Identity()
 
     def forward(self, x: Tensor, emb: Tensor) -> Tensor:
@@ -88,7 +105,7 @@ class CrossAttention(nn.Module):
 
     def __init__(self, width: int, text_width: int, heads: int) -> None:
         super().__init__()
-        self.norm = nn.GroupNorm(8, width)
+        self.norm = nn.GroupNorm(GROUPS, width)
         self.attention = nn.MultiheadAttention(
             width, heads, kdim=text_width, vdim=text_width, batch_first=True
         )

@@ -18,6 +18,8 @@ from torch import Tensor, nn
 
 from m3d.formats.configs import Between
 
+GROUPS = 8  # groups of every group normalization: `width` is a multiple of it
+
 
 @dataclass(frozen=True)
 class VAEConfig:
@@ -51,14 +53,14 @@ class VAE(nn.Module):
             nn.PixelUnshuffle(4),
             nn.Conv2d(48, w, 3, padding=1),
             *[Residual(w) for _ in range(config.blocks)],
-            nn.GroupNorm(8, w),
+            nn.GroupNorm(GROUPS, w),
             nn.SiLU(),
             nn.Conv2d(w, 2 * c, 3, padding=1),
         )
         self.decoder = nn.Sequential(
             nn.Conv2d(c, w, 3, padding=1),
             *[Residual(w) for _ in range(config.blocks)],
-            nn.GroupNorm(8, w),
+            nn.GroupNorm(GROUPS, w),
             nn.SiLU(),
             nn.Conv2d(w, 48, 3, padding=1),
             nn.PixelShuffle(4),
@@ -80,10 +82,10 @@ class Residual(nn.Module):
     def __init__(self, width: int) -> None:
         super().__init__()
         self.body = nn.Sequential(
-            nn.GroupNorm(8, width),
+            nn.GroupNorm(GROUPS, width),
             nn.SiLU(),
             nn.Conv2d(width, width, 3, padding=1),
-            nn.GroupNorm(8, width),
+            nn.GroupNorm(GROUPS, width),
             nn.SiLU(),
             nn.Conv2d(width, width, 3, padding=1),
         )
