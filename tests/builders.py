@@ -41,6 +41,14 @@ def tiny_tensors(kind: str, seed: int = 0) -> dict[str, torch.Tensor]:
     raise ValueError(kind)
 
 
+def _tiny_coarse_config() -> dict:
+    from dataclasses import replace
+
+    from m3d.stages.config import PRESETS, config_to_dict
+
+    return config_to_dict(replace(PRESETS["cpu"].coarse, iters=2, guidance_scale=2.0))
+
+
 def tiny_checkpoint(kind: str = "field", seed: int = 0) -> Checkpoint:
     manifest = Manifest(
         kind=kind,
@@ -51,7 +59,7 @@ def tiny_checkpoint(kind: str = "field", seed: int = 0) -> Checkpoint:
         lineage=(
             StageRecord(
                 stage="coarse",
-                config={"iters": 2, "t_range": [0.02, 0.98]},
+                config=_tiny_coarse_config(),
                 iterations=2,
                 seconds=0.5,
             ),

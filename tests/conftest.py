@@ -1,7 +1,17 @@
+import logging
 import sys
 
 import pytest
 from helpers import M3D, TOOL, invoke, run
+
+
+@pytest.fixture(autouse=True)
+def m3d_logger():
+    """Each test starts with the m3d logger as the library leaves it (commands configure it)."""
+    logger = logging.getLogger("m3d")
+    saved = (logger.handlers[:], logger.level, logger.propagate)
+    yield
+    logger.handlers[:], logger.level, logger.propagate = saved
 
 
 @pytest.fixture

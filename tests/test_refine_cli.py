@@ -112,7 +112,7 @@ def test_an_interrupted_refine_keeps_its_work_and_resumes(tmp_path, prior_files)
     [
         (["FIELD", "--prompt", "a red dragon"], "'dragon' not in the builtin priors' vocabulary"),
         (["FIELD", "--prior", "PIXEL"], "refine needs a latent prior"),
-        (["FIELD", "--threshold", "high"], "--threshold 'high': give 'auto' or a number"),
+        (["FIELD", "--threshold", "high"], "'--threshold': 'high': give 'auto' or a number"),
         (["FIELD", "--threshold", "1000"], "that level gives an empty or all-full mesh"),
         (["DMTET", "--grid", "8"], "--grid and --threshold apply to a field checkpoint"),
         (["FIELD", "--save-every", "5"], "--save-every writes the checkpoint to OUTPUT"),

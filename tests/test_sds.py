@@ -17,6 +17,7 @@ class TinyPrior:
         torch.manual_seed(seed)
         self.space, self.image_size, self.broken = space, size, broken
         self.schedule = NoiseSchedule.scaled_linear(100)
+        self.guidance_scale, self.sample_guidance_scale = 7.5, 3.0
         self.vocabulary = {
             w: i for i, w in enumerate(["", "a", "red", "blue", "cube", "front", "side", "view,"])
         }

@@ -275,9 +275,6 @@ def test_huge_recorded_sizes_are_refused_before_allocation(command, m3d, tmp_pat
     data = _with_coarse_config(sphere_field_checkpoint(), hash_log2_size=40)
     began = time.monotonic()
     result = m3d(*command, input=data, cwd=tmp_path)
-    if command == ["info"]:  # info shows the manifest; the config is checked where it is used
-        assert result.returncode == 0
-        return
     lines = result.stderr.decode().splitlines()
     assert result.returncode == 2 and len(lines) == 1, lines
     assert "'hash_log2_size' must be at most 24, got 40" in lines[0]

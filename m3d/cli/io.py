@@ -69,11 +69,16 @@ def read_input(path: str | None) -> tuple[bytes, str]:
 def read_checkpoint(path: str | None, kinds: tuple[str, ...] | None = None, needed_by: str = ""):
     """Read and validate a checkpoint from `path` or stdin (see formats.checkpoint)."""
     from m3d.formats.checkpoint import checkpoint_from_bytes, read_checkpoint_file
+    from m3d.stages.lineage import check_lineage
 
     if path not in STDIO:
-        return read_checkpoint_file(path, kinds=kinds, needed_by=needed_by)
+        checkpoint = read_checkpoint_file(path, kinds=kinds, needed_by=needed_by)
+        check_lineage(checkpoint.manifest, path)
+        return checkpoint
     data, source = read_input(path)
-    return checkpoint_from_bytes(data, source, kinds=kinds, needed_by=needed_by)
+    checkpoint = checkpoint_from_bytes(data, source, kinds=kinds, needed_by=needed_by)
+    check_lineage(checkpoint.manifest, source)
+    return checkpoint
 
 
 @dataclass(frozen=True)

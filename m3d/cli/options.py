@@ -49,6 +49,21 @@ def preset_option(f: Callable) -> Callable:
     return device_option(f)
 
 
+class Checked(click.ParamType):
+    """A text value that a config field's rule (`check(value) -> problem or None`) accepts."""
+
+    name = "text"
+
+    def __init__(self, rule) -> None:
+        self.rule = rule
+
+    def convert(self, value, param, ctx) -> str:
+        problem = self.rule.check(value)
+        if problem:
+            self.fail(f"{value!r}: give {problem}", param, ctx)
+        return value
+
+
 class Seed(click.ParamType):
     """An integer that fits in 64 bits, as a checkpoint records it."""
 
@@ -96,6 +111,8 @@ def _click_type(base: type, rules: tuple):
     from m3d.stages.config import Between, OneOf
 
     for rule in rules:
+        if not isinstance(rule, Between | OneOf):
+            return Checked(rule)
         if isinstance(rule, OneOf):
             return click.Choice(rule.choices)
         if isinstance(rule, Between):

@@ -21,8 +21,8 @@ def clean(
     import pymeshlab
 
     meshes = pymeshlab.MeshSet()
-    vertices, faces = np.array(vertices, dtype=np.float64), np.array(faces, dtype=np.int32)
-    meshes.add_mesh(pymeshlab.Mesh(vertices, faces))
+    vertices, faces = (x.numpy() if isinstance(x, Tensor) else x for x in (vertices, faces))
+    meshes.add_mesh(pymeshlab.Mesh(vertices.astype(np.float64), faces.astype(np.int32)))
     meshes.meshing_remove_duplicate_vertices()
     meshes.meshing_remove_duplicate_faces()
     meshes.meshing_remove_null_faces()
