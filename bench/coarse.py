@@ -1,36 +1,59 @@
 """The coarse stage end to end on the builtin world: wall time of `m3d coarse` and its scores.
 
-For each prompt (the five primitives in five colours) and seed: `m3d coarse PROMPT --seed S`
-with the `cpu` preset and the builtin pixel prior, timed as a whole process, then `m3d eval` of
-the field against the prompt's ground truth. The goals: mean IoU >= 0.6, colour error
-below 8.1 (half the CIEDE2000 distance of the closest two colour words, blue and purple), and
-at most 5 minutes per run on the 2-core CPU.
+For each prompt of a suite and seed: `m3d coarse PROMPT --seed S` with the `cpu` preset and the
+builtin pixel prior, timed as a whole process, then `m3d eval` of the field against the prompt's
+ground truth. Suites:
 
-    .venv/bin/python bench/coarse.py [--seeds 3] [--prompts 5] [--iters N] [--guidance-scale G]
-        [--only "a green cylinder"] [--keep DIR]
+- `plain` (the default): the five primitives in five colours. Goals: mean IoU >= 0.6, colour
+  error below 8.1 (half the CIEDE2000 distance of the closest two colour words, blue and purple),
+  at most 5 minutes per run on the 2-core CPU.
+- `all`: the five plain primitives, the six composites in their default colours and three
+  patterned primitives (stripes on a white body, dots, checks), 42 runs at 3 seeds. Goals: no run
+  below IoU 0.5; mean IoU >= 0.75 over the primitives (plain and patterned) and >= 0.6 over the
+  composites; a patterned prompt's IoU within 0.1 of its plain prompt's; the colour right in 90%
+  of runs; for the objects with a front, the front on the right side in 2 of 3 seeds; at most 3
+  minutes a run.
+
+`--jobs 2` runs two at a time, each with one thread (OMP_NUM_THREADS=1), so the per-run time is
+the time of a run that shares the machine.
+
+    .venv/bin/python bench/coarse.py [--suite plain|all] [--seeds 3] [--jobs 1] [--iters N]
+        [--guidance-scale G] [--only "a green cylinder"] [--keep DIR]
 """
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from common import emit  # noqa: E402
 
-PROMPTS = ["a red cube", "a blue sphere", "a green cylinder", "a yellow cone", "a purple torus"]
+PLAIN = ["a red cube", "a blue sphere", "a green cylinder", "a yellow cone", "a purple torus"]
+COMPOSITES = ["a mushroom", "a snowman", "a table", "a mug", "a house", "a tree"]
+PATTERNED = {  # patterned prompt: the plain prompt of the same shape
+    "a white cube with black stripes": "a red cube",
+    "a blue sphere with yellow dots": "a blue sphere",
+    "a green cylinder with white checks": "a green cylinder",
+}
+SUITES = {"plain": PLAIN, "all": PLAIN + COMPOSITES + list(PATTERNED)}
 M3D = str(Path(sys.executable).parent / "m3d")
 COLOR_WORDS_APART = 8.1
+FRONT_RIGHT = 0.5  # front_score above this: the feature on the right side, not mirrored
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
+    parser.add_argument("--suite", choices=sorted(SUITES), default="plain")
     parser.add_argument("--seeds", type=int, default=3)
-    parser.add_argument("--prompts", type=int, default=len(PROMPTS))
+    parser.add_argument("--prompts", type=int, default=None, help="The first N of the suite.")
+    parser.add_argument("--jobs", type=int, default=1, help="Runs at a time (one thread each).")
     parser.add_argument("--iters", type=int, default=None)
     parser.add_argument("--guidance-scale", type=float, default=None)
     parser.add_argument("--only", action="append", default=None, help="Just this prompt.")
@@ -38,33 +61,71 @@ def main() -> None:
     args = parser.parse_args()
     folder = Path(args.keep or tempfile.mkdtemp())
     folder.mkdir(parents=True, exist_ok=True)
-    runs = []
-    for prompt in args.only or PROMPTS[: args.prompts]:
-        for seed in range(args.seeds):
-            out = folder / f"{prompt.replace(' ', '-')}-{seed}.field.m3d"
-            command = [M3D, "coarse", prompt, "--seed", str(seed), "-q", "-o", str(out)]
-            command += ["--overwrite"] + (["--iters", str(args.iters)] if args.iters else [])
-            if args.guidance_scale is not None:
-                command += ["--guidance-scale", str(args.guidance_scale)]
-            began = time.perf_counter()
-            subprocess.run(command, check=True)
-            seconds = time.perf_counter() - began
-            scores = json.loads(
-                subprocess.run(
-                    [M3D, "eval", str(out), "--prompt", prompt], check=True, capture_output=True
-                ).stdout
-            )
-            run = {"prompt": prompt, "seed": seed, "seconds": seconds, **scores}
-            runs.append(run)
-            emit(bench="coarse_run", **{k: run[k] for k in ("prompt", "seed", "seconds")},
-                 iou=scores["iou"], color_error=scores["color_error"])  # fmt: skip
+    prompts = args.only or SUITES[args.suite][: args.prompts]
+    jobs = [(prompt, seed) for prompt in prompts for seed in range(args.seeds)]
+    with ThreadPoolExecutor(args.jobs) as pool:
+        runs = list(pool.map(lambda job: _run(*job, folder, args), jobs))
+    _summary(runs, args)
+
+
+def _run(prompt: str, seed: int, folder: Path, args) -> dict:
+    out = folder / f"{prompt.replace(' ', '-')}-{seed}.field.m3d"
+    command = [M3D, "coarse", prompt, "--seed", str(seed), "-q", "-o", str(out), "--overwrite"]
+    command += ["--iters", str(args.iters)] if args.iters else []
+    if args.guidance_scale is not None:
+        command += ["--guidance-scale", str(args.guidance_scale)]
+    env = os.environ | ({"OMP_NUM_THREADS": "1"} if args.jobs > 1 else {})
+    began = time.perf_counter()
+    subprocess.run(command, check=True, env=env)
+    seconds = time.perf_counter() - began
+    scores = json.loads(
+        subprocess.run(
+            [M3D, "eval", str(out), "--prompt", prompt], check=True, capture_output=True, env=env
+        ).stdout
+    )
+    run = {"prompt": prompt, "seed": seed, "seconds": seconds, **scores}
+    keys = ("iou", "color_error", "pattern_score", "front_score")
+    emit(bench="coarse_run", prompt=prompt, seed=seed, seconds=seconds,
+         **{k: scores.get(k) for k in keys})  # fmt: skip
+    return run
+
+
+def _mean(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return statistics.mean(values) if values else None
+
+
+def _summary(runs: list[dict], args) -> None:
+    def of(prompts) -> list[dict]:
+        return [r for r in runs if r["prompt"] in prompts]
+
+    primitives = of(PLAIN + list(PATTERNED))
+    by_prompt = {p: _mean(r["iou"] for r in of([p])) for p in {r["prompt"] for r in runs}}
+    colour = [r["color_error"] for r in runs if r["color_error"] is not None]
+    fronts = {
+        r["prompt"]: sum((x["front_score"] or 0) > FRONT_RIGHT for x in of([r["prompt"]]))
+        for r in runs
+        if r["front_score"] is not None
+    }
     emit(
         bench="coarse_summary",
+        suite=args.suite,
         guidance_scale=args.guidance_scale,
+        jobs=args.jobs,
         runs=len(runs),
-        mean_iou=statistics.mean(r["iou"] for r in runs),
-        mean_color_error=statistics.mean(r["color_error"] for r in runs),
-        color_ok=sum(r["color_error"] < COLOR_WORDS_APART for r in runs) / len(runs),
+        mean_iou=_mean(r["iou"] for r in runs),
+        min_iou=min(r["iou"] for r in runs),
+        runs_below_0_5=sum(r["iou"] < 0.5 for r in runs),
+        mean_iou_primitives=_mean(r["iou"] for r in primitives),
+        mean_iou_composites=_mean(r["iou"] for r in of(COMPOSITES)),
+        patterned_minus_plain_iou={
+            p: by_prompt[p] - by_prompt[q]
+            for p, q in PATTERNED.items()
+            if p in by_prompt and q in by_prompt
+        },
+        mean_color_error=_mean(colour),
+        color_ok=sum(c < COLOR_WORDS_APART for c in colour) / len(colour) if colour else None,
+        fronts_right=fronts,
         median_seconds=statistics.median(r["seconds"] for r in runs),
         max_seconds=max(r["seconds"] for r in runs),
     )
