@@ -191,3 +191,24 @@ def test_an_old_latent_config_is_converted_explicitly_and_a_current_one_is_not_t
     assert cfg == dataclasses.replace(LatentTrainConfig(), focal_range=FOCAL_BEFORE_CLOSEUPS)
     with pytest.raises(CheckpointError, match="no key 'focal_range'"):  # never filled silently
         config_from_dict(LatentTrainConfig, old, "old.prior")
+
+
+def test_a_damaged_autoencoder_file_is_refused_before_anything_is_built():
+    from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
+    from m3d.stages.config import config_to_dict
+    from training.run import from_checkpoint
+
+    saved = _vae_recipe().checkpoint()
+    record = saved.manifest.lineage[-1]
+
+    def damaged(**config):
+        lineage = (dataclasses.replace(record, config={**record.config, **config}),)
+        manifest = dataclasses.replace(saved.manifest, lineage=lineage)
+        data = checkpoint_to_bytes(dataclasses.replace(saved, manifest=manifest))
+        return checkpoint_from_bytes(data, "x.vae")
+
+    with pytest.raises(CheckpointError, match="x.vae: damaged: its train-vae record has no 'vae'"):
+        from_checkpoint(damaged(vae="none"), "x.vae")
+    odd = config_to_dict(dataclasses.replace(TINY_VAE, width=12))
+    with pytest.raises(CheckpointError, match="x.vae: vae_width 12 is not a multiple of 8"):
+        from_checkpoint(damaged(vae=odd), "x.vae")

@@ -186,3 +186,80 @@ def test_prior_commands_describe_and_sample_a_prior_file(tmp_path, m3d):
         and "not in the builtin priors' vocabulary" in unknown.stderr.decode()
     )
     assert not (tmp_path / "c.png").exists()
+
+
+def _train_command(*args):
+    from helpers import invoke
+
+    from training.cli import main
+
+    return invoke(["pixel", "--size", "16", *args], group=main)
+
+
+def test_resuming_a_finished_run_still_writes_the_output(tmp_path):
+    first, second = tmp_path / "first.prior", tmp_path / "second.prior"
+    done = _train_command("--steps", "2", "--save-every", "2", "-o", str(first))
+    assert done.returncode == 0, done.stderr
+    again = _train_command("--resume", str(first), "--save-every", "2", "-o", str(second))
+    assert again.returncode == 0, again.stderr
+    assert b"iteration" not in again.stderr, "nothing was left to train"
+    assert (
+        checkpoint_from_bytes(second.read_bytes(), str(second)).manifest.lineage[-1].iterations == 2
+    )
+
+
+def test_an_interruption_that_saved_nothing_says_nothing_was_saved(tmp_path, monkeypatch):
+    import training.run
+
+    def torn(run, progress=None, **kw):  # the loop's second Ctrl-C: stopped mid-step, no save
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(training.run, "train", torn)
+    out = tmp_path / "pixel.prior"
+    stopped = _train_command("--steps", "2", "-o", str(out))
+    assert stopped.returncode == 130 and not out.exists()
+    assert b"saved" not in stopped.stderr and b"--resume" not in stopped.stderr
+
+
+def test_the_training_seed_is_any_64_bit_integer(tmp_path):
+    refused = _train_command("--seed", str(2**64), "-o", str(tmp_path / "x.prior"))
+    assert refused.returncode == 2 and b"64-bit integer" in refused.stderr
+    assert not (tmp_path / "x.prior").exists()
+    size = _train_command("--size", "10", "-o", str(tmp_path / "x.prior"))
+    assert (
+        size.returncode == 2 and b"--size 10: image_size 10 is not a multiple of 4" in size.stderr
+    )
+
+
+def _with_record(checkpoint, **config):
+    """`checkpoint` with its last record's config keys replaced (None: removed)."""
+    import dataclasses
+
+    record = checkpoint.manifest.lineage[-1]
+    changed = {k: v for k, v in {**record.config, **config}.items() if v is not None}
+    manifest = dataclasses.replace(
+        checkpoint.manifest, lineage=(dataclasses.replace(record, config=changed),)
+    )
+    data = checkpoint_to_bytes(dataclasses.replace(checkpoint, manifest=manifest))
+    return checkpoint_from_bytes(data, "x.prior")
+
+
+def test_a_damaged_prior_file_is_refused_naming_the_file_and_what_it_lacks():
+    import dataclasses
+
+    import pytest
+
+    from m3d.errors import CheckpointError
+    from m3d.stages.config import config_to_dict
+    from training.run import from_checkpoint
+
+    run = train(_fresh(TrainConfig(steps=1, scenes=1, views=2)))
+    saved = run.checkpoint()
+    for key in ("train", "prior"):
+        with pytest.raises(CheckpointError, match=f"x.prior: damaged: .* no '{key}' config"):
+            from_checkpoint(_with_record(saved, **{key: None}), "x.prior")
+    bad = config_to_dict(dataclasses.replace(TINY, heads=3))
+    with pytest.raises(CheckpointError, match="x.prior: heads 3 does not divide text_width 32"):
+        from_checkpoint(_with_record(saved, prior=bad), "x.prior")
+    resumed = from_checkpoint(_with_record(saved, step=None), "x.prior")
+    assert resumed.iteration == 1, "the step reached is the record's iterations"

@@ -12,59 +12,10 @@ checkpoint every ``--save-every`` steps and on Ctrl-C or SIGTERM, and resumes fr
 
 import click
 
-from m3d.cli.common import CONTEXT_SETTINGS, kept_on_interrupt, verbosity, verbosity_options
-from m3d.cli.io import Output, read_checkpoint
+from m3d.cli.common import CONTEXT_SETTINGS, kept_on_interrupt, verbosity_options
+from m3d.cli.io import Output
+from m3d.cli.options import seed_option
 from m3d.errors import InputError
-
-
-def new_run(
-    kind: str,
-    size: int,
-    seed: int,
-    vae_path: str | None,
-    progress,
-    steps: int | None = None,
-    focal_range=None,
-    pool_cache=None,
-):
-    """A fresh run of the recipe of `kind` (a latent prior starts from the autoencoder file
-    `vae_path` and inherits its lineage)."""
-    import torch
-
-    from m3d.priors.builtin.model import VAE_RECIPE, BuiltinConfig, BuiltinPixelPrior, load_weights
-    from m3d.priors.builtin.vae import VAE, VAEConfig
-    from m3d.stages.config import config_from_dict
-    from training.recipes import (
-        LatentRecipe,
-        LatentTrainConfig,
-        PixelRecipe,
-        TrainConfig,
-        VAERecipe,
-        VAETrainConfig,
-        latent_prior_from_vae,
-    )
-    from training.run import start
-
-    total = {"steps": steps} if steps else {}
-    torch.manual_seed(seed)
-    if kind == "pixel":
-        prior = BuiltinPixelPrior(BuiltinConfig(image_size=size))
-        return start(PixelRecipe(prior, TrainConfig(seed=seed, **total)))
-    if kind == "vae":
-        cfg = VAETrainConfig(seed=seed, **total)
-        return start(VAERecipe(VAE(), cfg, progress, pool_cache))
-    if vae_path is None:
-        raise InputError("train latent needs the autoencoder: pass --vae FILE from `train vae`")
-    checkpoint = read_checkpoint(vae_path, ("prior",), needed_by="--vae")
-    (record,) = checkpoint.manifest.lineage[-1:] or (None,)
-    if record is None or record.stage != VAE_RECIPE:
-        raise InputError(f"{vae_path}: not an autoencoder written by `train vae`")
-    vae = VAE(config_from_dict(VAEConfig, record.config["vae"], vae_path))
-    load_weights(vae, "vae", checkpoint.tensors, vae_path)
-    prior = latent_prior_from_vae(vae)
-    cameras = {"focal_range": tuple(focal_range)} if focal_range else {}
-    cfg = LatentTrainConfig(seed=seed, **cameras, **total)
-    return start(LatentRecipe(prior, cfg, progress, pool_cache), (record,))
 
 
 @click.command(context_settings=CONTEXT_SETTINGS)
@@ -101,7 +52,7 @@ def new_run(
     "an earlier run rendered the same one (a resume then starts at once; the latent pool "
     "takes about 400 MB).",
 )
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of weights and data.")
+@seed_option(help="Seed of weights and data.")
 @verbosity_options
 def main(
     kind,
@@ -135,50 +86,29 @@ def main(
         raise InputError("--pool-cache: the pixel recipe renders its images at every step, no pool")
     from m3d.cli.progress import command_progress
     from m3d.formats.checkpoint import checkpoint_to_bytes
-    from m3d.priors.builtin.model import LATENT_RECIPE, PIXEL_RECIPE, VAE_RECIPE
-    from m3d.stages.loop import INTERRUPTIONS
-    from training.run import from_checkpoint, train
+    from training.begin import new_run, pool_reporter, resumed_run
+    from training.run import train
 
     Output.prepare(output_path, binary=True, overwrite=overwrite)  # refuse now, not at a save
     with command_progress(f"train {kind}") as progress:
-        pool_progress = _pool_reporter(kind)
+        pool_progress = pool_reporter(kind)
         if resume_path:
-            checkpoint = read_checkpoint(resume_path, ("prior",), needed_by="--resume")
-            run = from_checkpoint(
-                checkpoint,
-                resume_path,
-                pool_progress,
-                steps=steps,
-                focal_range=focal_range,
-                pool_cache=pool_cache,
-            )
-            if (
-                run.recipe.name
-                != {"pixel": PIXEL_RECIPE, "vae": VAE_RECIPE, "latent": LATENT_RECIPE}[kind]
-            ):
-                raise InputError(f"{resume_path}: written by {run.recipe.name}, not train {kind}")
+            changes = {"steps": steps, "focal_range": focal_range, "pool_cache": pool_cache}
+            run = resumed_run(kind, resume_path, pool_progress, **changes)
         else:
             run = new_run(kind, size, seed, vae_path, pool_progress, steps, focal_range, pool_cache)
+        saved = None  # the step OUTPUT holds, once written in this session
 
         def save(current) -> None:
+            nonlocal saved
             data = checkpoint_to_bytes(current.checkpoint())
             Output.prepare(output_path, binary=True, overwrite=True).write(data)
-
-        try:
-            train(run, progress, on_save=save, save_every=save_every)
-        except INTERRUPTIONS:  # the loop saved what was learned; resume from there
+            saved = current.iteration
             kept_on_interrupt(
-                f"saved {output_path} at step {run.iteration}; continue it with --resume "
+                f"saved {output_path} at step {saved}; continue it with --resume "
                 f"{output_path} --overwrite"
             )
-            raise
-        if run.iteration % save_every:  # the last steps since a save
+
+        train(run, progress, on_save=save, save_every=save_every)
+        if saved != run.iteration:  # the steps since the last save, or none taken at all
             save(run)
-
-
-def _pool_reporter(kind: str):
-    def report(done: int, total: int) -> None:
-        if verbosity() >= 0 and (done == total or done % max(1, total // 10) == 0):
-            click.echo(f"train {kind}: rendered {done}/{total} pool scenes", err=True)
-
-    return report

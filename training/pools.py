@@ -175,7 +175,7 @@ def _write_pool(file: Path, pool: Pool) -> None:
     """Write the pool atomically (a partial file never takes its name)."""
     from safetensors.torch import save
 
-    from m3d.cli.io import atomic_write
+    from m3d.formats.atomic import atomic_write
 
     file.parent.mkdir(parents=True, exist_ok=True)
     data = save({"images": pool.images.contiguous()}, {"prompts": json.dumps(list(pool.prompts))})

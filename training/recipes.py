@@ -8,7 +8,7 @@
 A recipe's `loss(generator)` draws every random number of a step from the generator the run's
 loop gives it (seeded by (seed, step)), and pools are rendered from the seed alone, so a run
 resumed from its checkpoint reaches exactly the weights of an uninterrupted run. training.run
-trains them, training.cli is the command line around these.
+trains them, training.begin starts a run, training.cli is the command line around these.
 """
 
 from collections.abc import Mapping
@@ -25,7 +25,7 @@ from m3d.priors.builtin.model import (
     BuiltinPixelPrior,
     LatentConfig,
 )
-from m3d.priors.builtin.vae import VAE, vae_loss
+from m3d.priors.builtin.vae import VAE, VAEConfig, vae_loss
 from m3d.priors.protocol import denoising_loss, noise_prediction_loss
 from m3d.render.camera_distribution import COARSE_CAMERAS
 from m3d.world.render import SHADINGS
@@ -256,16 +256,16 @@ def _latent_statistics(prior: BuiltinLatentPrior, pool, count: int = 512) -> dic
     }
 
 
+def latent_config_around(vae: VAEConfig) -> LatentConfig:
+    """The config of a fresh latent prior around an autoencoder of config `vae`."""
+    return LatentConfig(
+        vae_width=vae.width, vae_blocks=vae.blocks, latent_channels=vae.latent_channels
+    )
+
+
 def latent_prior_from_vae(vae: VAE) -> BuiltinLatentPrior:
     """A fresh latent prior around a trained autoencoder (whose weights it copies)."""
-    c = vae.config
-    prior = BuiltinLatentPrior(
-        LatentConfig(
-            vae_width=c.width,
-            vae_blocks=c.blocks,
-            latent_channels=c.latent_channels,
-        )
-    )
+    prior = BuiltinLatentPrior(latent_config_around(vae.config))
     prior.vae.load_state_dict(vae.state_dict())
     prior.vae.requires_grad_(False)
     return prior

@@ -22,8 +22,6 @@ from m3d.priors.builtin.model import (
     LATENT_RECIPE,
     PIXEL_RECIPE,
     VAE_RECIPE,
-    BuiltinConfig,
-    BuiltinPixelPrior,
     load_builtin_prior,
     load_weights,
 )
@@ -40,6 +38,7 @@ from training.recipes import (
     TrainConfig,
     VAERecipe,
     VAETrainConfig,
+    latent_config_around,
 )
 
 log = logging.getLogger("m3d.training")
@@ -138,7 +137,10 @@ def to_checkpoint(
     too), optimizer state, moving average (`ema.*`, where given) and configs."""
     record, optim_tensors = pack_optimizer(optimizer, named_parameters(recipe))
     config = {k: config_to_dict(v) for k, v in recipe.config().items()}
-    config |= {"train": config_to_dict(recipe.cfg), "step": step}
+    config |= {
+        "train": config_to_dict(recipe.cfg),
+        "step": step,
+    }  # earlier versions resume from "step"
     manifest = Manifest(
         kind="prior",
         seed=recipe.cfg.seed,
@@ -171,18 +173,17 @@ def from_checkpoint(
     stage = record.stage if record is not None else None
     if stage not in (PIXEL_RECIPE, VAE_RECIPE, LATENT_RECIPE):
         raise CheckpointError(f"{source}: not a file written by a builtin training recipe")
-    recorded = dict(record.config["train"])
+    recorded = dict(recorded_config(record, "train", source))
     if steps is not None:
         recorded["steps"] = steps
     if stage == PIXEL_RECIPE:
         cfg = config_from_dict(TrainConfig, recorded, source)
-        prior = BuiltinPixelPrior(config_from_dict(BuiltinConfig, record.config["prior"], source))
-        recipe = PixelRecipe(prior, cfg)
+        recipe = PixelRecipe(load_builtin_prior(checkpoint, source), cfg)
     elif stage == VAE_RECIPE:
         cfg = config_from_dict(VAETrainConfig, recorded, source)
-        vae = VAE(config_from_dict(VAEConfig, record.config["vae"], source))
-        load_weights(vae, "vae", checkpoint.tensors, source)
-        recipe = VAERecipe(vae, cfg, progress, pool_cache)
+        recipe = VAERecipe(
+            autoencoder(record, checkpoint.tensors, source), cfg, progress, pool_cache
+        )
     else:
         if "focal_range" not in recorded:
             recorded = from_before_closeups(recorded, source)
@@ -192,7 +193,7 @@ def from_checkpoint(
         prior = load_builtin_prior(checkpoint, source)
         prior.vae.requires_grad_(False)
         recipe = LatentRecipe(prior, cfg, progress, pool_cache)
-    for name, module in recipe.modules.items():
+    for name, module in recipe.modules.items():  # the last weights, not their moving average
         load_weights(module, name, checkpoint.tensors, source)
         module.requires_grad_(True).train()
     params = named_parameters(recipe)
@@ -203,9 +204,31 @@ def from_checkpoint(
         optimizer,
         moving_average(recipe, checkpoint.tensors),
         checkpoint.manifest.lineage[:-1],
-        int(record.config["step"]),
+        record.iterations,
         record.seconds,
     )
+
+
+def recorded_config(record: StageRecord, key: str, source: str) -> dict:
+    """The config `key` of a training recipe's record; a CheckpointError when it has none."""
+    value = record.config.get(key)
+    if not isinstance(value, dict):
+        raise CheckpointError(f"{source}: damaged: its {record.stage} record has no '{key}' config")
+    return value
+
+
+def autoencoder(record: StageRecord, tensors: dict[str, Tensor], source: str) -> VAE:
+    """The autoencoder a `train vae` record describes, with its weights from `tensors`; refused
+    (CheckpointError) when no latent prior could be built around it."""
+    config = config_from_dict(VAEConfig, recorded_config(record, "vae", source), source)
+    if problems := latent_config_around(config).problems():  # torch would fail building it
+        raise CheckpointError(
+            f"{source}: {'; '.join(problems)}; its vae config builds no autoencoder "
+            "(give a file written by `python -m training vae`)"
+        )
+    vae = VAE(config)
+    load_weights(vae, "vae", tensors, source)
+    return vae
 
 
 def from_before_closeups(recorded: dict, source: str) -> dict:
