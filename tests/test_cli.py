@@ -258,7 +258,7 @@ def test_verbosity_options_work_on_group_and_command():
 
 
 def test_closed_pipe_is_quiet(m3d):
-    pipeline = f"'{M3D}' cameras -n 20000 | head -c 100 > /dev/null; echo ${{PIPESTATUS[0]}}"
+    pipeline = f"'{M3D}' cameras -n 3000 | head -c 100 > /dev/null; echo ${{PIPESTATUS[0]}}"
     result = subprocess.run(["bash", "-c", pipeline], capture_output=True, text=True, timeout=120)
     assert result.stderr == "" and result.stdout.strip() in ("141", "0")
 

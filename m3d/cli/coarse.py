@@ -18,8 +18,8 @@ OPTIONS = ("iters", "batch", "resolution", "guidance_scale")
               "diffusers:PATH.")  # fmt: skip
 @preset_option
 @config_options(CoarseConfig, OPTIONS)
-@seed_option()
-@click.option("--negative-prompt", default="", help="What the views should not look like.")
+@seed_option(default=None, help="Random seed [default: 0].")
+@click.option("--negative-prompt", default=None, help="What the views should not look like.")
 @run_options("coarse.png")
 @output_options
 @verbosity_options
@@ -40,28 +40,26 @@ def coarse(prompt, prior_value, preset, seed, negative_prompt, preview_dir, save
     from m3d.cli.common import resolve_device
     from m3d.cli.io import Output, read_checkpoint
     from m3d.cli.progress import command_progress
-    from m3d.cli.runs import check_run_outputs, saver, stage_prior, write_result
+    from m3d.cli.runs import RunOutput, check_run_outputs, run_config, stage_prior, write_result
 
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
     preview = check_run_outputs(output, save_every, preview_dir, "coarse.png")
     from m3d.priors.load import resume_prior
     from m3d.stages import coarse as stage
-    from m3d.stages.config import default_preset, override, preset_config
 
-    device, resume = resolve_device(), None
-    if resume_path:
-        resume = read_checkpoint(resume_path, ("field",), needed_by="--resume")
-        cfg = override(stage.recorded_config(resume, resume_path), given(values, OPTIONS))
+    device = resolve_device()
+    resume = resume_path and read_checkpoint(resume_path, ("field",), needed_by="--resume")
+    cfg = run_config(stage, resume or None, resume_path, preset, device, given(values, OPTIONS),
+                     seed=seed, negative_prompt=negative_prompt)  # fmt: skip
+    if resume:
         prior_value = resume_prior(resume.manifest.prior, prior_value, "pixel")
-    else:
-        cfg = preset_config(preset or default_preset(device.type), "coarse")
-        cfg = override(cfg, given(values, OPTIONS))
     prior, ref = stage_prior(prior_value, "pixel", device)
+    output = RunOutput(output, save_every)
     with command_progress("coarse") as progress:
         result = stage.run(
-            prompt, cfg, prior, progress=progress, resume=resume,
-            on_save=saver(output, save_every), save_every=save_every or 0, seed=seed,
-            negative_prompt=negative_prompt, prior_ref=ref, prior_name=prior_value,
+            prompt, cfg, prior, progress=progress, resume=resume or None,
+            on_save=output.on_save, save_every=output.save_every, seed=seed or 0,
+            negative_prompt=negative_prompt or "", prior_ref=ref, prior_name=prior_value,
             device=str(device), source=resume_path or "<stdin>",
         )  # fmt: skip
-    write_result(result, output, save_every, preview, size=96)
+    write_result(result, output, preview, size=96)

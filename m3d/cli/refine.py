@@ -45,7 +45,7 @@ def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, previ
     from m3d.cli.common import resolve_device
     from m3d.cli.io import Output, read_checkpoint
     from m3d.cli.progress import command_progress
-    from m3d.cli.runs import check_run_outputs, saver, stage_prior, write_result
+    from m3d.cli.runs import RunOutput, check_run_outputs, run_config, stage_prior, write_result
     from m3d.errors import InputError
 
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
@@ -56,25 +56,26 @@ def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, previ
     from m3d.stages import refine as stage
     from m3d.stages.config import default_preset, override, preset_config
 
-    device, checkpoint, resume, extract = resolve_device(), None, None, None
-    preset = preset or default_preset(device.type)
-    if resume_path:
-        resume = read_checkpoint(resume_path, ("dmtet",), needed_by="--resume")
-        cfg = override(stage.recorded_config(resume, resume_path), given(values, OPTIONS))
+    device, checkpoint, extract = resolve_device(), None, None
+    resume = resume_path and read_checkpoint(resume_path, ("dmtet",), needed_by="--resume")
+    grid_options = given(values, EXTRACT_OPTIONS)
+    cfg = run_config(stage, resume or None, resume_path, preset, device, given(values, OPTIONS),
+                     seed=seed, negative_prompt=negative_prompt, **grid_options)  # fmt: skip
+    if resume:
         prior_value = resume_prior(resume.manifest.prior, prior_value, "latent")
     else:
         checkpoint = read_checkpoint(input_path, ("field", "dmtet"), needed_by="refine")
-        cfg = override(preset_config(preset, "refine"), given(values, OPTIONS))
-        grid_options = {k: v for k, v in given(values, EXTRACT_OPTIONS).items() if v is not None}
+        grid_options = {k: v for k, v in grid_options.items() if v is not None}
         if checkpoint.manifest.kind == "field" or grid_options:  # a dmtet input refuses them
+            preset = preset or default_preset(device.type)
             extract = override(preset_config(preset, "extract"), grid_options)
     prior, ref = stage_prior(prior_value, "latent", device)
-    source = resume_path or input_path or "<stdin>"
+    output, source = RunOutput(output, save_every), resume_path or input_path or "<stdin>"
     with command_progress("refine") as progress:
         result = stage.run(
-            checkpoint, cfg, prior, progress=progress, resume=resume,
-            on_save=saver(output, save_every), save_every=save_every or 0, extract=extract,
+            checkpoint, cfg, prior, progress=progress, resume=resume or None,
+            on_save=output.on_save, save_every=output.save_every, extract=extract,
             prompt=prompt, negative_prompt=negative_prompt, seed=seed, prior_ref=ref,
             prior_name=prior_value, device=str(device), source=source,
         )  # fmt: skip
-    write_result(result, output, save_every, preview, size=128)
+    write_result(result, output, preview, size=128)

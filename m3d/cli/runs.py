@@ -55,37 +55,58 @@ def check_run_outputs(
     return Output.prepare(target, binary=True, overwrite=output.overwrite)
 
 
-def saver(output, save_every: int | None):
-    """The stage's `on_save`: write the resumable checkpoint to `output` (None without
-    --save-every), and say so if the command is then interrupted."""
-    if not save_every:
-        return None
-    from dataclasses import replace
+class RunOutput:
+    """Where a run's checkpoint goes: every --save-every iterations and on Ctrl-C (a resumable
+    checkpoint), and at the end, over the run's own saves."""
 
-    from m3d.cli.common import kept_on_interrupt
-    from m3d.formats.checkpoint import checkpoint_to_bytes
+    def __init__(self, output: Output, save_every: int | None) -> None:
+        self.output, self.save_every = output, save_every or 0
 
-    def save(checkpoint) -> None:
-        nonlocal output
-        output.write(checkpoint_to_bytes(checkpoint))
-        output = replace(output, overwrite=True)  # the run's own file from now on
-        iteration = checkpoint.manifest.lineage[-1].iterations
+    @property
+    def on_save(self):
+        """The stage's `on_save`; None without --save-every."""
+        return self.save if self.save_every else None
+
+    def save(self, checkpoint) -> None:
+        from dataclasses import replace
+
+        from m3d.cli.common import kept_on_interrupt
+
+        self.write(checkpoint)
+        self.output = replace(self.output, overwrite=True)  # the run's own file from now on
+        name, iteration = self.output.name, checkpoint.manifest.lineage[-1].iterations
         kept_on_interrupt(
-            f"saved {output.name} at iteration {iteration}; continue it with --resume {output.name}"
+            f"saved {name} at iteration {iteration}; continue it with --resume {name}"
         )
 
-    return save
+    def write(self, checkpoint) -> None:
+        from m3d.formats.checkpoint import checkpoint_to_bytes
+
+        self.output.write(checkpoint_to_bytes(checkpoint))
 
 
-def write_result(checkpoint, output, save_every, preview: Output | None, size: int):
-    """The checkpoint (over the run's own saves, if any), then the preview if asked: a preview
-    that cannot be drawn or written loses nothing of the run."""
-    from dataclasses import replace
+def run_config(stage, resume, source: str | None, preset, device, values: dict, **not_resumed):
+    """The config of a new run (the preset's, with the options given) or of the run saved in
+    `resume` (its own, with --iters); options a resumed run cannot take are refused."""
+    from m3d.errors import InputError
+    from m3d.stages.config import default_preset, override, preset_config
 
-    from m3d.formats.checkpoint import checkpoint_to_bytes
+    if resume is None:
+        name = stage.__name__.rsplit(".", 1)[-1]
+        return override(preset_config(preset or default_preset(device.type), name), values)
+    given = sorted(k for k, v in {"preset": preset, **not_resumed}.items() if v is not None)
+    if given:
+        options = ", ".join("--" + k.replace("_", "-") for k in given)
+        raise InputError(
+            f"--resume {source}: a resumed run keeps its settings; leave out {options}"
+        )
+    return override(stage.recorded_config(resume, source), values)
 
-    output = replace(output, overwrite=True) if save_every else output
-    output.write(checkpoint_to_bytes(checkpoint))
+
+def write_result(checkpoint, output: RunOutput, preview: Output | None, size: int):
+    """The checkpoint, then the preview if asked: a preview that cannot be drawn or written
+    loses nothing of the run."""
+    output.write(checkpoint)
     if preview is not None:
         from m3d.formats.images import encode_image
         from m3d.render.turntable import preview_image

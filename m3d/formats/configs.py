@@ -36,6 +36,20 @@ class Between:
 
 
 @dataclass(frozen=True)
+class Ordered:
+    """A (low, high) pair with low <= high, both within [lowest, highest]."""
+
+    lowest: int | float
+    highest: int | float
+
+    def check(self, value: tuple) -> str | None:
+        low, high = value
+        if low > high or low < self.lowest or high > self.highest:
+            return f"an ordered pair within [{self.lowest:g}, {self.highest:g}]"
+        return None
+
+
+@dataclass(frozen=True)
 class OneOf:
     """The values a string field takes."""
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from m3d.errors import InputError, quoted
+from m3d.errors import InputError
 from m3d.fields.state import build_field, field_tensors, load_field, parameters
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef
@@ -52,15 +52,11 @@ def run(
     sds_loop.check_prior(prior, "pixel", "coarse", prior_name)
     if resume is not None:
         state = resume_run(resume, source, device, cfg)
-        if prompt and prompt != state.prompt:
-            raise InputError(
-                f"--resume {source}: the run is for {quoted(state.prompt)}, not {quoted(prompt)}; "
-                "leave PROMPT out to continue it"
-            )
+        sds_loop.check_resumed_prompt(state, prompt, source, "PROMPT")
     else:
         missing = "give a PROMPT, or --resume CKPT to continue a run"
         prompt = sds_loop.check_prompt(prompt, prior, negative_prompt, missing)
-        cfg = check(cfg)
+        cfg = check(cfg or CoarseConfig())
         state = start_run(prompt, cfg, seed, prior_ref, device, negative_prompt)
     save = None if on_save is None else lambda r: on_save(r.checkpoint(with_optimizer=True))
     optimize(state, prior, progress, on_save=save, save_every=save_every)
@@ -92,7 +88,7 @@ def start_run(
     device: str = "cpu",
     negative_prompt: str = "",
 ) -> CoarseRun:
-    """A new run (its config's guidance already resolved)."""
+    """A new run (a config without a guidance scale takes the prior's when it optimizes)."""
     torch.manual_seed(seed)
     geometry, background, occupancy = build_field(cfg)
     geometry.to(device), background.to(device)
@@ -112,9 +108,10 @@ def start_run(
 def recorded_config(checkpoint: Checkpoint, source: str) -> CoarseConfig:
     """The config of the run a resumable field checkpoint was saved from."""
     manifest = checkpoint.manifest
-    if manifest.optimizer is None or not manifest.lineage:
+    last = manifest.lineage[-1] if manifest.lineage else None
+    if manifest.optimizer is None or last is None or last.stage != "coarse":
         raise InputError(f"{source}: not resumable (written without optimizer state)")
-    return config_from_dict(CoarseConfig, manifest.lineage[-1].config, source)
+    return config_from_dict(CoarseConfig, last.config, source)
 
 
 def resume_run(

@@ -22,6 +22,7 @@ from m3d.formats.configs import (  # noqa: F401 (the stages' configs are read an
     AutoOrNumber,
     Between,
     OneOf,
+    Ordered,
     check,
     coerce,
     config_from_dict,
@@ -85,7 +86,7 @@ class CoarseConfig(CameraDistribution):
     guidance_scale: Guidance = None
     """Classifier-free guidance scale [default: the prior's own: builtin pixel 2, Stable
     Diffusion 100, DeepFloyd IF 20]."""
-    t_range: Range = (0.02, 0.98)
+    t_range: Annotated[Range, Ordered(0, 1)] = (0.02, 0.98)
     """SDS timestep range, as fractions of the diffusion schedule."""
     weighting: Weighting = "uniform"
     """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
@@ -124,13 +125,13 @@ class RefineConfig(CameraDistribution):
     guidance_scale: Guidance = None
     """Classifier-free guidance scale [default: the prior's own: builtin latent 5, Stable
     Diffusion 100]."""
-    t_range: Range = (0.02, 0.5)
+    t_range: Annotated[Range, Ordered(0, 1)] = (0.02, 0.5)
     """SDS timestep range, as fractions of the diffusion schedule."""
     weighting: Weighting = "sigma2"
     """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
     normal_consistency_weight: Positive = 10000.0
     """Weight of the angular difference between adjacent faces."""
-    focal_range: Range = (1.2, 1.8)
+    focal_range: Annotated[Range, Ordered(0.01, 100)] = (1.2, 1.8)
     """Focal length range, as a multiple of the image width (close-ups)."""
     textureless_prob: Annotated[float, Between(0.0, 1.0)] = 0.5
     """Share of views shaded textureless (white albedo); the rest are soft-lit."""
@@ -148,7 +149,7 @@ class EditConfig:
     """Rendered image size in pixels (square; not given by the paper)."""
     guidance_scale: float = 100.0
     """Classifier-free guidance scale."""
-    t_range: Range = (0.02, 0.5)
+    t_range: Annotated[Range, Ordered(0, 1)] = (0.02, 0.5)
     """SDS timestep range, as fractions of the diffusion schedule."""
 
 

@@ -52,7 +52,7 @@ def iterate(
     progress reports for its iteration."""
     began = time.monotonic() - run.seconds
     stop = total if stop is None else stop
-    held = HeldInterruptions()
+    held, saved_at = HeldInterruptions(), None
     try:
         with held:
             while run.iteration < stop:
@@ -63,9 +63,10 @@ def iterate(
                     progress(ProgressEvent(k + 1, total, metrics))
                 if on_save is not None and save_every and run.iteration % save_every == 0:
                     on_save(run)
+                    saved_at = run.iteration
                 held.let_through()
     except INTERRUPTIONS:
-        if on_save is not None and save_every and not held.torn:
+        if on_save is not None and save_every and not held.torn and saved_at != run.iteration:
             on_save(run)  # the work so far, whole iterations only; --resume continues it
         raise
     return run

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import torch
 
-from m3d.errors import InputError, quoted
+from m3d.errors import InputError, M3dError
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef
 from m3d.formats.optim import unpack_optimizer
@@ -60,18 +60,14 @@ def run(
         if checkpoint is not None:
             raise InputError("give INPUT or --resume CKPT, not both")
         state = resume_run(resume, source, device, cfg)
-        if prompt and prompt != state.prompt:
-            raise InputError(
-                f"--resume {source}: the run is for {quoted(state.prompt)}, not {quoted(prompt)}; "
-                "leave --prompt out to continue it"
-            )
+        sds_loop.check_resumed_prompt(state, prompt, source, "--prompt")
     else:
         checkpoint = _dmtet_of(checkpoint, extract, source)
         manifest = checkpoint.manifest
         negative = manifest.negative_prompt if negative_prompt is None else negative_prompt
         missing = f"{source}: the checkpoint has no prompt; pass --prompt"
         prompt = sds_loop.check_prompt(prompt or manifest.prompt, prior, negative, missing)
-        cfg = check(cfg)
+        cfg = check(cfg or RefineConfig())
         seed = (manifest.seed or 0) if seed is None else seed
         state = start_run(checkpoint, source, cfg, seed, prior_ref, device, prompt, negative)
     save = None if on_save is None else lambda r: on_save(r.checkpoint(with_optimizer=True))
@@ -193,8 +189,8 @@ def optimize(
     def render(cameras, modes, mix, generator) -> Rendered:
         surface = model.dmtet.surface()
         if len(surface.faces) == 0:
-            raise RuntimeError(
-                f"refine: the mesh vanished at iteration {run.iteration}; lower "
+            raise M3dError(
+                f"refine: the mesh vanished at iteration {run.iteration + 1}; lower "
                 "--guidance-scale or the learning rate, or resume from an earlier save"
             )
         topology = edge_topology(surface.faces)

@@ -173,6 +173,17 @@ def check_prompt(prompt: str | None, prior: Prior, negative: str, missing: str) 
     return prompt
 
 
+def check_resumed_prompt(run: SDSRun, prompt: str | None, source: str, option: str) -> None:
+    """A prompt given with --resume must be the run's own."""
+    from m3d.errors import quoted
+
+    if prompt and prompt != run.prompt:
+        raise InputError(
+            f"--resume {source}: the run is for {quoted(run.prompt)}, not {quoted(prompt)}; "
+            f"leave {option} out to continue it"
+        )
+
+
 def with_guidance(cfg, prior: Prior):
     """`cfg` with its guidance resolved: its own if set, else the prior's (recorded as used)."""
     from dataclasses import replace
