@@ -19,6 +19,7 @@ from m3d.cli import io as cli_io
 from m3d.cli.common import Terminated, resolve_device, run, verbosity, verbosity_options
 from m3d.cli.main import cli
 from m3d.errors import InputError
+from m3d.formats.atomic import umask
 from m3d.formats.checkpoint import checkpoint_from_bytes
 
 COMMANDS = sorted(cli.commands)
@@ -75,7 +76,7 @@ def test_checkpoint_round_trips_through_a_file_and_stdin(tmp_path, tool, m3d, m3
     assert by_path["manifest"] == by_stdin["manifest"] and by_path["tensors"] == by_stdin["tensors"]
     assert by_path["bytes"] == path.stat().st_size
     stat = path.stat()
-    assert stat.st_mode & 0o777 == 0o666 & ~_umask(), "outputs get normal permissions"
+    assert stat.st_mode & 0o777 == 0o666 & ~umask(), "outputs get normal permissions"
 
 
 def test_info_lists_all_tensors_on_request(tmp_path, tool, m3d):
@@ -280,12 +281,6 @@ def test_cuda_request_without_cuda_exits_2(m3d):
         result.returncode == 2
         and "--device cuda: no CUDA device is available" in result.stderr.decode()
     )
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def test_cameras_command_writes_json_lines(tmp_path, m3d):

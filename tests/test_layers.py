@@ -75,6 +75,7 @@ def test_nothing_outside_the_commands_imports_them():
         ("render", ("cli", "batch", "stages")),
         ("fields", ("cli", "batch", "stages")),
         ("world", ("cli", "batch", "stages")),
+        ("priors", ("cli", "batch", "stages")),
     ],
 )
 def test_layers_import_only_below_them(layer, forbidden):

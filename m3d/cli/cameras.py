@@ -57,7 +57,7 @@ def cameras(
     """Print the cameras and point lights a stage would render, one JSON object per line.
 
     Each line has the camera's azimuth, elevation (degrees), distance, focal multiplier, view
-    label (front, side, back, overhead: the prompt suffix it gets), centre, light position, and
+    label (front, side, back, overhead: the prompt suffix it gets), position, light position, and
     its camera-to-world and model-view-projection matrices. Sampling is deterministic for a
     seed. Conventions: +Z up, the front faces +X; see docs/conventions.md.
 

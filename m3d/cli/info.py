@@ -34,12 +34,10 @@ def info(input_path: str | None, all_tensors: bool) -> None:
     """
     from m3d.formats.checkpoint import read_manifest
     from m3d.formats.manifest import manifest_to_dict
-    from m3d.formats.schema import check_tensors
     from m3d.stages.lineage import check_lineage
 
     data, source = read_input(input_path)
-    manifest, entries = read_manifest(data, source)
-    check_tensors(manifest.kind, entries, source)
+    manifest, entries = read_manifest(data, source)  # checks the tensors too
     check_lineage(manifest, source)
     listed = [
         {"name": name, "dtype": dtype, "shape": list(shape)}

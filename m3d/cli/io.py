@@ -71,12 +71,12 @@ def read_checkpoint(path: str | None, kinds: tuple[str, ...] | None = None, need
     from m3d.formats.checkpoint import checkpoint_from_bytes, read_checkpoint_file
     from m3d.stages.lineage import check_lineage
 
-    if path not in STDIO:
+    if path in STDIO:
+        data, source = read_input(path)
+        checkpoint = checkpoint_from_bytes(data, source, kinds=kinds, needed_by=needed_by)
+    else:
+        source = path
         checkpoint = read_checkpoint_file(path, kinds=kinds, needed_by=needed_by)
-        check_lineage(checkpoint.manifest, path)
-        return checkpoint
-    data, source = read_input(path)
-    checkpoint = checkpoint_from_bytes(data, source, kinds=kinds, needed_by=needed_by)
     check_lineage(checkpoint.manifest, source)
     return checkpoint
 

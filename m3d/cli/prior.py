@@ -15,8 +15,9 @@ def prior() -> None:
     """Describe a prior or sample images from it.
 
     PRIOR is builtin:pixel (the coarse stage's default, 32²), builtin:latent (the refine
-    stage's, 128²), a prior file written by the training (`python -m training`), or onnx:DIR,
-    a folder written by `m3d prior export-onnx` (the denoiser runs in ONNX Runtime).
+    stage's, 128²), a prior file written by the training (`python -m training`), onnx:DIR, a folder
+    written by `m3d prior export-onnx` (the denoiser runs in ONNX Runtime), or diffusers:PATH, a
+    local Stable Diffusion or DeepFloyd IF pipeline folder.
 
     \b
     Examples:

@@ -28,9 +28,10 @@ def export_onnx(prior_path, output_path, overwrite) -> None:
       m3d prior export-onnx --prior builtin:latent -o latent-onnx
       m3d coarse "a red cube" --prior onnx:pixel-onnx | m3d refine --prior onnx:latent-onnx
     """
-    from m3d.formats.onnx_folder import FILES, check_target, write_folder
+    from m3d.formats.onnx_folder import check_target, write_folder
     from m3d.priors.onnx_prior import onnx_files
 
     check_target(output_path, overwrite=overwrite)  # before the export's work
-    write_folder(output_path, onnx_files(prior_path), overwrite=overwrite)
-    click.echo(f"export-onnx: wrote {output_path}/ ({', '.join(FILES)})", err=True)
+    files = onnx_files(prior_path)
+    write_folder(output_path, files, overwrite=overwrite)
+    click.echo(f"export-onnx: wrote {output_path}/ ({', '.join(files)})", err=True)

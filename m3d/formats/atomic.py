@@ -139,7 +139,7 @@ def _set_mode(temporary: str, replaced: Path | None) -> None:
     except OSError:
         old = None
     if old is None:
-        os.chmod(temporary, 0o666 & ~_umask())
+        os.chmod(temporary, 0o666 & ~umask())
         return
     with contextlib.suppress(OSError):  # not ours to give away: the writer's, with the old mode
         os.chown(temporary, old.st_uid, old.st_gid)
@@ -181,7 +181,8 @@ def _running(pid: int) -> bool:
     return True
 
 
-def _umask() -> int:
+def umask() -> int:
+    """The process's file-creation mask (read without changing it)."""
     mask = os.umask(0)
     os.umask(mask)
     return mask

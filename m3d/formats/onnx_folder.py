@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from m3d.errors import InputError
-from m3d.formats.atomic import atomic_write
+from m3d.formats.atomic import atomic_write, umask
 
 FORMAT, VERSION = "m3d-onnx-prior", 1
 FILES = ("denoiser.onnx", "prior.m3d", "onnx.json")
@@ -74,8 +74,8 @@ def read_onnx_folder(folder: str) -> OnnxFolder:
 def read_manifest(path: Path) -> dict:
     """onnx.json's contents, refused unless it is a version-1 m3d-onnx-prior manifest."""
     try:
-        manifest = json.loads(Path(path).read_text())
-    except json.JSONDecodeError as error:
+        manifest = json.loads(Path(path).read_bytes())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise InputError(f"{path}: not valid JSON ({error})") from None
     found = (manifest.get("format"), manifest.get("version")) if isinstance(manifest, dict) else ()
     if found != (FORMAT, VERSION):
@@ -193,7 +193,7 @@ def write_folder(target: str | Path, files: Mapping[str, bytes], *, overwrite: b
             for name in files:  # whole files only: each is moved in when complete
                 os.replace(staging / name, path / name)
         else:
-            os.chmod(staging, 0o777 & ~_umask())
+            os.chmod(staging, 0o777 & ~umask())
             _rename_new(staging, path, target)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
@@ -213,9 +213,3 @@ def _rename_new(staging: Path, path: Path, target: str | Path) -> None:
 
 def _exists(target: str | Path) -> InputError:
     return InputError(f"{target}: already exists; pass --overwrite to replace its files")
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask

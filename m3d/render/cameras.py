@@ -170,7 +170,7 @@ def orbit_cameras(
 
 def camera_records(cameras: Cameras, size: int) -> list[dict]:
     """One JSON-ready record per camera (`m3d cameras`): index, view label, resolution `size`,
-    angles (degrees), distance, focal multiplier, centre, light position, and the camera-to-world
+    angles (degrees), distance, focal multiplier, position, light position, and the camera-to-world
     and model-view-projection (for a `size`-square image) matrices as nested lists."""
     c2w, mvp = cameras.camera_to_world(), cameras.mvp(size, size)
     return [

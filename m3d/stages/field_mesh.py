@@ -97,12 +97,15 @@ def file_surface(path: str) -> Mesh:
 
 def scored_surface(checkpoint, source: str) -> Mesh:
     """What `m3d eval` scores of a field or dmtet checkpoint: its surface (`checkpoint_surface`),
-    decimated by `scored_mesh`."""
+    decimated by `scored_mesh`; its lineage's configs are checked first."""
+    from m3d.stages.lineage import check_lineage
+
     if checkpoint.kind not in ("field", "dmtet"):
         raise InputError(
             f"{source}: is a {checkpoint.kind} checkpoint; m3d eval scores field and dmtet "
             "checkpoints and mesh files"
         )
+    check_lineage(checkpoint.manifest, source)
     return scored_mesh(checkpoint_surface(checkpoint, source))
 
 

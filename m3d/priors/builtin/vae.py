@@ -17,8 +17,7 @@ from jaxtyping import Float
 from torch import Tensor, nn
 
 from m3d.formats.configs import Between
-
-GROUPS = 8  # groups of every group normalization: `width` is a multiple of it
+from m3d.priors.builtin.unet import GROUPS
 
 
 @dataclass(frozen=True)
