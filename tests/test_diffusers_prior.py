@@ -174,9 +174,15 @@ def test_loading_errors_say_what_is_wrong(pipelines, tmp_path, monkeypatch):
 
 
 def test_stage_refuses_a_prior_of_the_wrong_space_with_exit_2(m3d, pipelines, tmp_path):
-    out = m3d("coarse", "a red cube", "--prior", f"diffusers:{pipelines / 'sd'}", "--iters", "1",
-              "-o", str(tmp_path / "f.m3d"))  # fmt: skip
-    assert out.returncode == 2 and "coarse needs a pixel prior" in out.stderr.decode()
+    from builders import sphere_field_checkpoint
+
+    from m3d.formats.checkpoint import checkpoint_to_bytes
+
+    field = tmp_path / "f.m3d"
+    field.write_bytes(checkpoint_to_bytes(sphere_field_checkpoint()))
+    out = m3d("refine", str(field), "--prior", f"diffusers:{pipelines / 'if'}", "--iters", "1",
+              "-o", str(tmp_path / "m.m3d"))  # fmt: skip
+    assert out.returncode == 2 and "refine needs a latent prior" in out.stderr.decode()
 
 
 def test_v_prediction_is_turned_into_noise(pipelines, tmp_path):

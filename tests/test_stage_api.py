@@ -90,8 +90,6 @@ def test_stages_check_their_input_as_the_commands_do(pipeline):
     pixel, _ = load_prior(None, "pixel")
     latent, _ = load_prior(None, "latent")
     cfg = override(CPU.coarse, SMALL)
-    with pytest.raises(InputError, match="coarse needs a pixel prior, not a latent one"):
-        coarse.run("a red cube", cfg, latent)
     with pytest.raises(InputError, match="give a PROMPT"):
         coarse.run("   ", cfg, pixel)
     with pytest.raises(InputError, match="'batch' must be at least 1, got 0"):

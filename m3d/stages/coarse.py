@@ -3,9 +3,11 @@
 Each iteration draws `batch` cameras and point lights from the config's distributions, renders
 the field by volume rendering over occupancy-filtered samples, shades each view (albedo-only for
 the first `albedo_warmup` of the run, then textureless or soft-lit), scores the views with SDS
-from a pixel prior using DreamFusion's view-dependent prompts, adds the opacity regularizer, and
-takes one Adam step (the background at `background_lr_scale` times the rate), in the loop that
-coarse and refine share (m3d.stages.sds_loop). Every random draw of iteration k comes from a
+using DreamFusion's view-dependent prompts (from a pixel prior as in the paper, or from a latent
+one: the views are resized to the prior's image size and its encoder is differentiated), adds
+the opacity regularizer, and takes one Adam step (the background at `background_lr_scale` times
+the rate), in the loop that the stages share (m3d.stages.sds_loop); `field_render` is the render
+that the edit stage reuses. Every random draw of iteration k comes from a
 generator seeded by (seed, k), so a resumed run continues exactly where an uninterrupted one
 would be.
 
@@ -46,10 +48,10 @@ def run(
     source: str = "<resume>",
 ) -> Checkpoint:
     """The `field` checkpoint of a coarse run for `prompt`, or of the run saved in `resume`
-    (continued; `cfg`, if given, may only extend its `iters`). The guidance is `cfg`'s, else the
-    prior's own. `on_save` gets a resumable checkpoint every `save_every` iterations and on
+    (continued; `cfg`, if given, may only extend its `iters`). The prior works in pixels or in
+    latents (`prior_name` is not needed by either). The guidance is `cfg`'s, else the prior's
+    own. `on_save` gets a resumable checkpoint every `save_every` iterations and on
     Ctrl-C or SIGTERM; the result keeps the optimizer's state when the run saves as it goes."""
-    sds_loop.check_prior(prior, "pixel", "coarse", prior_name)
     if resume is not None:
         state = resume_run(resume, source, device, cfg)
         sds_loop.check_resumed_prompt(state, prompt, source, "PROMPT")
@@ -164,25 +166,9 @@ def optimize(
 
     def prepare(k: int, generator) -> None:
         if k % cfg.occupancy_update_every == 0 and k > 0:
-            run.occupancy.update(_density(run.geometry), generator)
+            update_occupancy(run, generator)
 
-    def render(cameras, modes, mix, generator) -> Rendered:
-        out = render_volume(
-            run.geometry,
-            run.background,
-            cameras,
-            cfg.resolution,
-            generator,
-            run.occupancy,
-            cfg.samples_per_ray,
-            cfg.bound_radius,
-            modes,
-            mix,
-        )
-        opacity = out.opacity.mean()
-        metrics = {"opacity": float(opacity.detach()), "samples": float(out.samples)}
-        return Rendered(out.images, cfg.opacity_weight * opacity, metrics)
-
+    render = field_render(run, cfg.resolution, cfg, cfg.opacity_weight)
     return sds_loop.optimize(
         run,
         prior,
@@ -194,6 +180,36 @@ def optimize(
         on_save=on_save,
         save_every=save_every,
     )
+
+
+def field_render(run: CoarseRun, resolution: int, volume: CoarseConfig, opacity_weight: float):
+    """The render of a field run (coarse, edit) for the shared loop: its field volume-rendered at
+    `resolution` with the occupancy grid, samples and bound of the coarse config `volume`, and the
+    opacity regularizer at `opacity_weight`."""
+
+    def render(cameras, modes, mix, generator) -> Rendered:
+        out = render_volume(
+            run.geometry,
+            run.background,
+            cameras,
+            resolution,
+            generator,
+            run.occupancy,
+            volume.samples_per_ray,
+            volume.bound_radius,
+            modes,
+            mix,
+        )
+        opacity = out.opacity.mean()
+        metrics = {"opacity": float(opacity.detach()), "samples": float(out.samples)}
+        return Rendered(out.images, opacity_weight * opacity, metrics)
+
+    return render
+
+
+def update_occupancy(run: CoarseRun, generator) -> None:
+    """One occupancy-grid update from the run's current density."""
+    run.occupancy.update(_density(run.geometry), generator)
 
 
 def _density(geometry):

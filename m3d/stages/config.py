@@ -41,7 +41,7 @@ Weighting = Annotated[str, OneOf(("uniform", "sigma2", "one-minus-alpha-bar"))]
 
 @dataclass(frozen=True)
 class CoarseConfig(CameraDistribution):
-    """The coarse stage: hash-grid neural field optimized with SDS from a pixel prior."""
+    """The coarse stage: hash-grid neural field optimized with SDS (pixel or latent prior)."""
 
     iters: Count = 5000
     """Optimization iterations."""
@@ -84,8 +84,8 @@ class CoarseConfig(CameraDistribution):
     samples_per_ray: Annotated[int, Between(1, 65536)] = 1024
     """Ray-marching steps per ray, before empty-space skipping."""
     guidance_scale: Guidance = None
-    """Classifier-free guidance scale [default: the prior's own: builtin pixel 2, Stable
-    Diffusion 100, DeepFloyd IF 20]."""
+    """Classifier-free guidance scale [default: the prior's own: builtin pixel 2, builtin latent
+    5, Stable Diffusion 100, DeepFloyd IF 20]."""
     t_range: Annotated[Range, Ordered(0, 1)] = (0.02, 0.98)
     """SDS timestep range, as fractions of the diffusion schedule."""
     weighting: Weighting = "uniform"
@@ -138,19 +138,41 @@ class RefineConfig(CameraDistribution):
 
 
 @dataclass(frozen=True)
-class EditConfig:
-    """Prompt-based editing: fine-tune a coarse field with a new prompt and the latent prior."""
+class EditConfig(CameraDistribution):
+    """Prompt-based editing: fine-tune a coarse field towards a new prompt with SDS (paper §6).
 
-    iters: int = 2000
+    The paper gives no settings for this step: its SDS settings are those of the refine stage's
+    latent prior (t in (0.02, 0.5), w(t) = sigma2), its optimizer and framing those of coarse.
+    The field's own settings (hash grid, occupancy grid, samples per ray, bound) are the ones of
+    its coarse record."""
+
+    iters: Count = 2000
     """Optimization iterations (not given by the paper)."""
-    batch: int = 32
+    batch: Annotated[int, Between(1, 4096)] = 32
     """Views rendered per iteration."""
-    resolution: int = 256
-    """Rendered image size in pixels (square; not given by the paper)."""
-    guidance_scale: float = 100.0
-    """Classifier-free guidance scale."""
+    resolution: Size = 256
+    """Rendered image size in pixels (square; not given by the paper; views are resized to the
+    prior's image size)."""
+    lr: Positive = 1e-2
+    """Adam learning rate (the coarse stage's)."""
+    background_lr_scale: Positive = 0.1
+    """Learning-rate multiplier of the environment-map background."""
+    guidance_scale: Guidance = None
+    """Classifier-free guidance scale [default: the prior's own: builtin latent 5, Stable
+    Diffusion 100]."""
     t_range: Annotated[Range, Ordered(0, 1)] = (0.02, 0.5)
-    """SDS timestep range, as fractions of the diffusion schedule."""
+    """SDS timestep range, as fractions of the diffusion schedule (the refine stage's)."""
+    weighting: Weighting = "sigma2"
+    """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar (the refine stage's)."""
+    opacity_weight: Positive = 1e-3
+    """Weight of the opacity (sparsity) regularizer (the coarse stage's)."""
+    textureless_prob: Annotated[float, Between(0.0, 1.0)] = 0.5
+    """Chance that a view is rendered textureless (else soft-shaded); no albedo-only warm-up."""
+    keep_geometry: bool = False
+    """Keep the density exactly and optimize the appearance only (the albedo rows of the
+    density/albedo MLP's output layer and the background)."""
+    base_prompt: str = ""
+    """The prompt of the field that was edited (the stage fills it in)."""
 
 
 @dataclass(frozen=True)
@@ -246,7 +268,7 @@ PRESETS: dict[str, Presets] = {
             lr=3e-3,
             texture_lr=2e-3,
         ),
-        EditConfig(iters=200, batch=2, resolution=128),
+        EditConfig(iters=200, batch=2, resolution=64),
         PersonalizeConfig(iters=400),
         ExportConfig(),
     ),

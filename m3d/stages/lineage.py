@@ -8,9 +8,14 @@ every command, `m3d info` included.
 
 from m3d.formats.configs import config_from_dict
 from m3d.formats.manifest import Manifest
-from m3d.stages.config import CoarseConfig, ExtractConfig, RefineConfig
+from m3d.stages.config import CoarseConfig, EditConfig, ExtractConfig, RefineConfig
 
-STAGE_CONFIGS = {"coarse": CoarseConfig, "extract": ExtractConfig, "refine": RefineConfig}
+STAGE_CONFIGS = {
+    "coarse": CoarseConfig,
+    "edit": EditConfig,
+    "extract": ExtractConfig,
+    "refine": RefineConfig,
+}
 
 
 def check_lineage(manifest: Manifest, source: str) -> Manifest:
