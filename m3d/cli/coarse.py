@@ -14,8 +14,8 @@ OPTIONS = ("iters", "batch", "resolution", "guidance_scale")
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Prompt to a coarse neural field.")
 @click.argument("prompt", required=False)
 @click.option("--prior", "prior_value", default=None, metavar="PRIOR",
-              help="builtin (default: the builtin pixel prior), a prior file, onnx:DIR or "
-              "diffusers:PATH.")  # fmt: skip
+              help="builtin (default: the builtin pixel prior), builtin:latent, a prior file, "
+              "onnx:DIR or diffusers:PATH (pixel or latent).")  # fmt: skip
 @preset_option
 @config_options(CoarseConfig, OPTIONS)
 @seed_option(default=None, help="Random seed [default: 0].")
@@ -52,7 +52,8 @@ def coarse(prompt, prior_value, preset, seed, negative_prompt, preview_dir, save
     cfg = run_config(stage, resume or None, resume_path, preset, device, given(values, OPTIONS),
                      seed=seed, negative_prompt=negative_prompt)  # fmt: skip
     if resume:
-        prior_value = resume_prior(resume.manifest.prior, prior_value, "pixel")
+        recorded = resume.manifest.prior
+        prior_value = resume_prior(recorded, prior_value, resumed_space(recorded, "pixel"))
     prior, ref = stage_prior(prior_value, "pixel", device)
     output = RunOutput(output, save_every)
     with command_progress("coarse") as progress:
@@ -63,3 +64,10 @@ def coarse(prompt, prior_value, preset, seed, negative_prompt, preview_dir, save
             device=str(device), source=resume_path or "<stdin>",
         )  # fmt: skip
     write_result(result, output, preview, size=96)
+
+
+def resumed_space(recorded, default: str) -> str:
+    """The space of the builtin prior a resumed run records, else `default` (coarse and edit
+    take a prior of either space)."""
+    ids = {"builtin:pixel": "pixel", "builtin:latent": "latent"}
+    return ids.get(recorded.id, default) if recorded is not None else default

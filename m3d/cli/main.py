@@ -13,6 +13,7 @@ from m3d.cli.common import (
     run,
     verbosity_options,
 )
+from m3d.cli.edit import edit
 from m3d.cli.eval import eval_command
 from m3d.cli.export import export
 from m3d.cli.extract import extract
@@ -39,6 +40,7 @@ def cli(ctx: click.Context) -> None:
     Examples:
       m3d coarse "a red cube" -o cube.field.m3d
       m3d coarse "a red cube" | m3d refine | m3d export -o cube.glb
+      m3d edit cube.field.m3d --prompt "a blue cube" | m3d refine | m3d export -o blue.glb
       m3d render cube.glb -o cube.gif
       m3d info cube.field.m3d
       m3d cameras --stage refine -n 4 --seed 1
@@ -50,6 +52,7 @@ def cli(ctx: click.Context) -> None:
 cli.add_command(coarse)
 cli.add_command(extract)
 cli.add_command(refine)
+cli.add_command(edit)
 cli.add_command(export)
 cli.add_command(render)
 cli.add_command(info)

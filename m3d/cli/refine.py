@@ -15,6 +15,8 @@ OPTIONS = ("iters", "batch", "resolution", "guidance_scale")
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Refine a mesh with a latent prior.")
 @input_argument
 @click.option("--prompt", default=None, help="What to refine towards [default: the input's].")
+@click.option("--as", "as_kind", type=click.Choice(["mesh", "field"]), default="mesh",
+              help="mesh [default], or field: fine-tune a field (m3d edit).")  # fmt: skip
 @click.option("--negative-prompt", default=None, help="What the views should not look like.")
 @click.option("--prior", "prior_value", default=None, metavar="PRIOR",
               help="builtin (default: the builtin latent prior), a prior file, onnx:DIR or "
@@ -26,14 +28,16 @@ OPTIONS = ("iters", "batch", "resolution", "guidance_scale")
 @run_options("refine.png")
 @output_options
 @verbosity_options
-def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, preview_dir,
+def refine(input_path, prompt, as_kind, negative_prompt, prior_value, preset, seed, preview_dir,
            save_every, resume_path, output_path, overwrite, **values) -> None:  # fmt: skip
     """Optimize the mesh of INPUT (stdin by default) so that its renders match the prompt.
 
     INPUT is a dmtet checkpoint from `m3d extract` (or an earlier refine), or a field checkpoint
     from `m3d coarse`, which is extracted first (--grid, --threshold). The mesh is rendered in
     close-ups at high resolution and scored by a latent prior; the SDF, the vertex offsets and
-    the volume texture are optimized. Writes a dmtet checkpoint to OUTPUT (stdout by default).
+    the volume texture are optimized. Writes a dmtet checkpoint to OUTPUT (stdout by default);
+    with --as field, a field INPUT is fine-tuned itself (the paper's fine NeRF: `m3d edit` with
+    the input's prompt) and a field checkpoint is written.
 
     \b
     Examples:
@@ -41,6 +45,7 @@ def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, previ
       m3d extract cube.field.m3d | m3d refine --prompt "a red cube with white stripes" -o s.m3d
       m3d refine cube.field.m3d -o cube.mesh.m3d --save-every 50 --preview previews/
       m3d refine --resume cube.mesh.m3d -o cube.mesh.m3d --overwrite
+      m3d refine cube.field.m3d --as field -o cube.fine.field.m3d
     """
     from m3d.cli.common import resolve_device
     from m3d.cli.io import Output, read_checkpoint
@@ -53,11 +58,14 @@ def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, previ
     if resume_path and input_path:
         raise InputError("give INPUT or --resume CKPT, not both")
     from m3d.priors.load import resume_prior
-    from m3d.stages import refine as stage
+    from m3d.stages import edit
+    from m3d.stages import refine as mesh
     from m3d.stages.config import default_preset, override, preset_config
 
+    stage, kinds = (edit, ("field",)) if as_kind == "field" else (mesh, ("dmtet",))
+
     device, checkpoint, extract = resolve_device(), None, None
-    resume = resume_path and read_checkpoint(resume_path, ("dmtet",), needed_by="--resume")
+    resume = resume_path and read_checkpoint(resume_path, kinds, needed_by="--resume")
     grid_options = given(values, EXTRACT_OPTIONS)
     cfg = run_config(stage, resume or None, resume_path, preset, device, given(values, OPTIONS),
                      seed=seed, negative_prompt=negative_prompt, **grid_options)  # fmt: skip
@@ -66,13 +74,13 @@ def refine(input_path, prompt, negative_prompt, prior_value, preset, seed, previ
     else:
         checkpoint = read_checkpoint(input_path, ("field", "dmtet"), needed_by="refine")
         grid_options = {k: v for k, v in grid_options.items() if v is not None}
-        if checkpoint.manifest.kind == "field" or grid_options:  # a dmtet input refuses them
+        if checkpoint.manifest.kind == "field" and stage is mesh or grid_options:
             preset = preset or default_preset(device.type)
             extract = override(preset_config(preset, "extract"), grid_options)
     prior, ref = stage_prior(prior_value, "latent", device)
     output, source = RunOutput(output, save_every), resume_path or input_path or "<stdin>"
     with command_progress("refine") as progress:
-        result = stage.run(
+        result = (edit.refine_field if stage is edit else mesh.run)(
             checkpoint, cfg, prior, progress=progress, resume=resume or None,
             on_save=output.on_save, save_every=output.save_every, extract=extract,
             prompt=prompt, negative_prompt=negative_prompt, seed=seed, prior_ref=ref,

@@ -1,0 +1,162 @@
+"""Fields optimized with a latent prior: `m3d coarse` on one, `m3d edit`, `refine --as field`."""
+
+import json
+import subprocess
+from dataclasses import replace
+
+import pytest
+import torch
+from builders import sphere_field_checkpoint, tiny_checkpoint, tiny_latent_prior
+from helpers import M3D
+from test_diffusers_prior import cache, pipelines  # noqa: F401 (fixtures)
+
+from m3d.fields.state import load_field
+from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
+from m3d.priors.load import load_prior
+from m3d.stages import coarse, edit
+from m3d.stages.config import PRESETS, CoarseConfig, config_from_dict
+
+SMALL = ["--iters", "1", "--batch", "1", "--resolution", "16", "-q"]
+CFG = replace(PRESETS["cpu"].edit, iters=3, batch=1, resolution=16)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Bit-for-bit equality needs one thread (as in tests/test_stage_api.py)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def field(tmp_path):
+    path = tmp_path / "f.m3d"
+    path.write_bytes(checkpoint_to_bytes(sphere_field_checkpoint()))
+    return path
+
+
+def _read(path):
+    return checkpoint_from_bytes(path.read_bytes(), str(path))
+
+
+def test_coarse_optimizes_a_field_with_the_builtin_latent_prior(m3d, tmp_path):
+    out = tmp_path / "f.m3d"
+    done = m3d("coarse", "a red cube", "--prior", "builtin:latent", "--preset", "cpu", "--iters",
+               "2", "--batch", "1", "--resolution", "16", "-o", str(out))  # fmt: skip
+    assert done.returncode == 0, done.stderr.decode()
+    result = _read(out)
+    record = result.manifest.lineage[-1]
+    assert result.manifest.prior.id == "builtin:latent" and record.config["guidance_scale"] == 5.0
+    fresh = coarse.start_run("a red cube", config_from_dict(CoarseConfig, record.config, "f"), 0,
+                             None).checkpoint(with_optimizer=False)  # fmt: skip
+    assert not torch.equal(fresh.tensors["geometry.encoding"], result.tensors["geometry.encoding"])
+
+
+def test_a_pipe_of_coarse_edit_refine_records_the_edit(tmp_path):
+    mesh = tmp_path / "m.m3d"
+    m3d = str(M3D)
+    line = (
+        f"set -o pipefail; {m3d} coarse 'a red cube' --preset cpu {' '.join(SMALL)} "
+        f"| {m3d} edit --prompt 'a blue cube' --preset cpu {' '.join(SMALL)} "
+        f"| {m3d} refine --preset cpu --grid 16 {' '.join(SMALL)} > {mesh}"
+    )
+    done = subprocess.run(["bash", "-c", line], capture_output=True, timeout=300)
+    assert done.returncode == 0, done.stderr.decode()
+    manifest = _read(mesh).manifest
+    assert manifest.kind == "dmtet" and manifest.prompt == "a blue cube"
+    assert [r.stage for r in manifest.lineage] == ["coarse", "edit", "extract", "refine"]
+    record = manifest.lineage[1]
+    assert record.config["base_prompt"] == "a red cube" and record.iterations == 1
+    assert record.config["guidance_scale"] == 5.0  # the builtin latent prior's own
+
+
+@pytest.mark.parametrize("keep", [False, True])
+def test_a_resumed_edit_equals_an_uninterrupted_one(keep):
+    prior, cfg = tiny_latent_prior(), replace(CFG, keep_geometry=keep, base_prompt="a red sphere")
+    field = sphere_field_checkpoint()
+    straight = edit.start_run(field, "f", cfg, 1, None, "cpu", "a blue cube", "")
+    edit.optimize(straight, prior)
+    first = edit.start_run(field, "f", cfg, 1, None, "cpu", "a blue cube", "")
+    edit.optimize(first, prior, stop=2)
+    data = checkpoint_to_bytes(first.checkpoint(with_optimizer=True))
+    resumed = edit.resume_run(checkpoint_from_bytes(data, "x.m3d"), "x.m3d")
+    assert resumed.iteration == 2 and resumed.cfg == straight.cfg
+    edit.optimize(resumed, prior)
+    for name, value in straight.checkpoint().tensors.items():
+        assert torch.equal(value, resumed.checkpoint().tensors[name]), name
+    assert [r.stage for r in resumed.checkpoint().manifest.lineage] == ["coarse", "edit"]
+
+
+def test_keep_geometry_leaves_the_density_bit_identical():
+    field = sphere_field_checkpoint()
+    with torch.no_grad():  # an albedo with an opinion, so that the albedo rows get gradients
+        field.tensors["geometry.density_albedo.out.weight"].normal_(0, 0.5)
+    result = edit.run(field, CFG, tiny_latent_prior(), prompt="a blue cube", keep_geometry=True)
+    assert result.manifest.lineage[-1].config["keep_geometry"] is True
+    before, after = field.tensors, result.tensors
+    for name in before:
+        if name.startswith(("geometry.encoding", "geometry.density_albedo.hidden", "geometry.nor")):
+            assert torch.equal(before[name], after[name]), name
+    for name in ("geometry.density_albedo.out.weight", "geometry.density_albedo.out.bias"):
+        assert torch.equal(before[name][0], after[name][0]), name
+        assert not torch.equal(before[name][1:], after[name][1:]), name
+    assert torch.equal(before["occupancy.density"], after["occupancy.density"])
+    volume = config_from_dict(CoarseConfig, field.manifest.lineage[0].config, "f")
+    points = torch.rand(256, 3, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    a, b = (load_field(volume, t, "f")[0] for t in (before, after))
+    with torch.no_grad():
+        assert torch.equal(a.density(points), b.density(points))
+        assert not torch.equal(a.albedo(points), b.albedo(points))
+
+
+def test_coarse_and_edit_run_on_a_stable_diffusion_pipeline(pipelines):  # noqa: F811
+    prior, _ = load_prior(f"diffusers:{pipelines / 'sd'}", "latent")
+    cfg = replace(PRESETS["cpu"].coarse, iters=1, batch=1, resolution=16, samples_per_ray=32,
+                  occupancy_resolution=16)  # fmt: skip
+    field = coarse.run("a red cube", cfg, prior)
+    assert field.manifest.lineage[-1].config["guidance_scale"] == 100.0
+    result = edit.run(field, replace(CFG, iters=1), prior, prompt="a blue cube")
+    assert result.manifest.kind == "field" and result.manifest.prompt == "a blue cube"
+    assert result.manifest.lineage[-1].config["guidance_scale"] == 100.0
+    changed = result.tensors["geometry.encoding"], field.tensors["geometry.encoding"]
+    assert not torch.equal(*changed)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["DMTET", "--prompt", "a blue cube"], "edit works on a field checkpoint; edit the field"),
+        (["FIELD", "--prompt", "a blue frobnicator"], "'frobnicator' not in the builtin priors"),
+        (["FIELD"], "give the new prompt: --prompt TEXT"),
+        (["FIELD", "--prompt", "a blue cube", "-o", "FIELD"], "exists"),
+    ],
+)
+def test_edit_refuses_bad_input_up_front(args, message, m3d, field, tmp_path):
+    dmtet = tmp_path / "m.m3d"
+    dmtet.write_bytes(checkpoint_to_bytes(tiny_checkpoint("dmtet")))
+    names = {"FIELD": str(field), "DMTET": str(dmtet)}
+    output = [] if "-o" in args else ["-o", str(tmp_path / "x.m3d")]
+    done = m3d("edit", *[names.get(a, a) for a in args], *SMALL, *output)
+    assert done.returncode == 2 and message in done.stderr.decode(), done.stderr.decode()
+    assert len(done.stderr.decode().strip().splitlines()) == 1
+    assert not (tmp_path / "x.m3d").exists()
+
+
+def test_refine_as_field_writes_a_field_with_an_edit_record(m3d, field, tmp_path):
+    out = tmp_path / "fine.m3d"
+    done = m3d("refine", str(field), "--as", "field", *SMALL, "-o", str(out))
+    assert done.returncode == 0, done.stderr.decode()
+    info = json.loads(m3d("info", str(out)).stdout)["manifest"]
+    assert info["kind"] == "field" and info["prompt"] == "a red sphere"
+    assert [r["stage"] for r in info["lineage"]] == ["coarse", "edit"]
+    assert info["lineage"][-1]["config"]["base_prompt"] == "a red sphere"
+    mesh = tmp_path / "m.m3d"
+    mesh.write_bytes(checkpoint_to_bytes(tiny_checkpoint("dmtet")))
+    refused = m3d("refine", str(mesh), "--as", "field", *SMALL, "-o", str(tmp_path / "x.m3d"))
+    assert refused.returncode == 2, refused.stderr.decode()
+    assert "refine --as field works on a field checkpoint" in refused.stderr.decode()
+    grid = m3d(
+        "refine", str(field), "--as", "field", "--grid", "16", *SMALL, "-o", str(tmp_path / "x.m3d")
+    )
+    assert grid.returncode == 2 and "--grid and --threshold" in grid.stderr.decode()
