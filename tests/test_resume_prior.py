@@ -103,11 +103,11 @@ def test_a_builtin_prior_with_other_weights_is_refused(coarse_run, tmp_path, loa
     assert loaded == []
 
 
-def test_a_builtin_prior_of_the_other_space_is_refused(coarse_run, tmp_path, loaded):
+def test_a_coarse_run_made_with_the_latent_prior_resumes_with_it(coarse_run, tmp_path, loaded):
     path = _recording(coarse_run, tmp_path, prior_ref("builtin:latent", "latent"))
     out = _resume(path)
-    assert out.returncode == 2 and "coarse needs a pixel prior" in out.stderr.decode()
-    assert loaded == []
+    assert out.returncode == 0, out.stderr.decode()
+    assert loaded == ["builtin:latent"]
 
 
 def test_resume_prior_decides_without_loading(tmp_path):
