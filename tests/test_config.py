@@ -164,7 +164,7 @@ def test_configs_page_shows_every_field_as_the_code_has_it():
         assert section.startswith(config_table(stage) + "\n"), stage
 
 
-@pytest.mark.parametrize("command", ["coarse", "extract", "refine", "export"])
+@pytest.mark.parametrize("command", ["coarse", "extract", "refine", "edit", "export"])
 def test_command_options_are_the_config_fields_with_their_help(command):
     from m3d.cli.main import cli
     from m3d.cli.options import option_help
