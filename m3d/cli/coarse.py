@@ -4,7 +4,7 @@ import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.io import output_options
-from m3d.cli.options import config_options, given, preset_option, seed_option
+from m3d.cli.options import config_options, given, preset_option, seed_option, stage_prior_options
 from m3d.cli.runs import run_options
 from m3d.stages.config import CoarseConfig
 
@@ -13,13 +13,10 @@ OPTIONS = ("iters", "batch", "resolution", "guidance_scale")
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Prompt to a coarse neural field.")
 @click.argument("prompt", required=False)
-@click.option("--prior", "prior_value", default=None, metavar="PRIOR",
-              help="builtin (default: the builtin pixel prior), builtin:latent, a prior file, "
-              "onnx:DIR or diffusers:PATH (pixel or latent).")  # fmt: skip
+@stage_prior_options("pixel", "latent")
 @preset_option
 @config_options(CoarseConfig, OPTIONS)
 @seed_option(default=None, help="Random seed [default: 0].")
-@click.option("--negative-prompt", default=None, help="What the views should not look like.")
 @run_options("coarse.png")
 @output_options
 @verbosity_options

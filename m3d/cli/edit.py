@@ -4,7 +4,7 @@ import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.io import input_argument, output_options
-from m3d.cli.options import config_options, given, preset_option, seed_option
+from m3d.cli.options import config_options, given, preset_option, seed_option, stage_prior_options
 from m3d.cli.runs import run_options
 from m3d.stages.config import EditConfig
 
@@ -14,10 +14,7 @@ OPTIONS = ("iters", "batch", "resolution", "guidance_scale", "keep_geometry")
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Edit a field with a new prompt.")
 @input_argument
 @click.option("--prompt", default=None, help="The new prompt (required for a new edit).")
-@click.option("--negative-prompt", default=None, help="What the views should not look like.")
-@click.option("--prior", "prior_value", default=None, metavar="PRIOR",
-              help="builtin (default: the builtin latent prior), builtin:pixel, a prior file, "
-              "onnx:DIR or diffusers:PATH.")  # fmt: skip
+@stage_prior_options("latent", "pixel")
 @preset_option
 @config_options(EditConfig, OPTIONS)
 @seed_option(default=None, help="Random seed [default: the input's].")

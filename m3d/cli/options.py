@@ -36,6 +36,26 @@ def option_help(cls: type, name: str) -> str:
     return f"{text} [default: {', '.join(f'{v} ({p})' for p, v in values.items())}]"
 
 
+def stage_prior_options(default: str, other: str | None = None):
+    """--prior PRIOR (nothing: the builtin `default` prior; `other`: the other builtin one the
+    stage also takes) and --negative-prompt, as every optimizing command has them."""
+    others = f"builtin:{other}, " if other else ""
+    help_text = (
+        f"builtin (default: the builtin {default} prior), {others}a prior file, onnx:DIR or "
+        "diffusers:PATH."
+    )
+
+    def decorate(f: Callable) -> Callable:
+        f = click.option(
+            "--negative-prompt", default=None, help="What the views should not look like."
+        )(f)
+        return click.option(
+            "--prior", "prior_value", default=None, metavar="PRIOR", help=help_text
+        )(f)
+
+    return decorate
+
+
 def preset_option(f: Callable) -> Callable:
     """--preset paper|cpu, and --device (a preset's default depends on it)."""
     from m3d.stages.config import PRESETS

@@ -5,7 +5,7 @@ import click
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.extract import EXTRACT_OPTIONS
 from m3d.cli.io import input_argument, output_options
-from m3d.cli.options import config_options, given, preset_option, seed_option
+from m3d.cli.options import config_options, given, preset_option, seed_option, stage_prior_options
 from m3d.cli.runs import run_options
 from m3d.stages.config import ExtractConfig, RefineConfig
 
@@ -17,10 +17,7 @@ OPTIONS = ("iters", "batch", "resolution", "guidance_scale")
 @click.option("--prompt", default=None, help="What to refine towards [default: the input's].")
 @click.option("--as", "as_kind", type=click.Choice(["mesh", "field"]), default="mesh",
               help="mesh [default], or field: fine-tune a field (m3d edit).")  # fmt: skip
-@click.option("--negative-prompt", default=None, help="What the views should not look like.")
-@click.option("--prior", "prior_value", default=None, metavar="PRIOR",
-              help="builtin (default: the builtin latent prior), a prior file, onnx:DIR or "
-              "diffusers:PATH.")  # fmt: skip
+@stage_prior_options("latent")
 @preset_option
 @config_options(RefineConfig, OPTIONS)
 @seed_option(default=None, help="Random seed [default: the input's].")

@@ -19,14 +19,13 @@ from dataclasses import dataclass
 
 import torch
 
-from m3d.errors import InputError
 from m3d.fields.state import build_field, field_tensors, load_field, parameters
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef
 from m3d.formats.optim import unpack_optimizer
 from m3d.render.volume import render_volume
 from m3d.stages import sds_loop
-from m3d.stages.config import CoarseConfig, check, config_from_dict
+from m3d.stages.config import CoarseConfig, check
 from m3d.stages.progress import Progress
 from m3d.stages.sds_loop import Rendered, SDSRun
 
@@ -109,11 +108,7 @@ def start_run(
 
 def recorded_config(checkpoint: Checkpoint, source: str) -> CoarseConfig:
     """The config of the run a resumable field checkpoint was saved from."""
-    manifest = checkpoint.manifest
-    last = manifest.lineage[-1] if manifest.lineage else None
-    if manifest.optimizer is None or last is None or last.stage != "coarse":
-        raise InputError(f"{source}: not resumable (written without optimizer state)")
-    return config_from_dict(CoarseConfig, last.config, source)
+    return sds_loop.recorded_config(checkpoint, source, "coarse", CoarseConfig)
 
 
 def resume_run(
@@ -163,19 +158,43 @@ def optimize(
 ) -> CoarseRun:
     """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations."""
     cfg = run.cfg
+    return optimize_field(
+        run, prior, progress, volume=cfg, resolution=cfg.resolution,
+        opacity_weight=cfg.opacity_weight, warmup=cfg.albedo_warmup * cfg.iters,
+        stop=stop, on_save=on_save, save_every=save_every,
+    )  # fmt: skip
+
+
+def optimize_field(
+    run: CoarseRun,
+    prior,
+    progress: Progress | None = None,
+    *,
+    volume: CoarseConfig,
+    resolution: int,
+    opacity_weight: float,
+    warmup: float = 0.0,
+    update_occupancy_grid: bool = True,
+    stop: int | None = None,
+    on_save: Callable[[CoarseRun], None] | None = None,
+    save_every: int = 0,
+) -> CoarseRun:
+    """The SDS loop over a field (coarse, and edit): rendered at `resolution` with the volume
+    settings of `volume`, its occupancy grid updated every `volume.occupancy_update_every`
+    iterations (unless told not to), albedo only for the first `warmup` iterations."""
 
     def prepare(k: int, generator) -> None:
-        if k % cfg.occupancy_update_every == 0 and k > 0:
+        if update_occupancy_grid and k % volume.occupancy_update_every == 0 and k > 0:
             update_occupancy(run, generator)
 
-    render = field_render(run, cfg.resolution, cfg, cfg.opacity_weight)
+    render = field_render(run, resolution, volume, opacity_weight)
     return sds_loop.optimize(
         run,
         prior,
         render,
         progress,
         prepare=prepare,
-        warmup=cfg.albedo_warmup * cfg.iters,
+        warmup=warmup,
         stop=stop,
         on_save=on_save,
         save_every=save_every,

@@ -33,8 +33,8 @@ from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef
 from m3d.formats.optim import unpack_optimizer
 from m3d.stages import sds_loop
-from m3d.stages.coarse import CoarseRun, field_render, update_occupancy
-from m3d.stages.config import CoarseConfig, EditConfig, check, config_from_dict
+from m3d.stages.coarse import CoarseRun, optimize_field
+from m3d.stages.config import CoarseConfig, EditConfig, check
 from m3d.stages.mesh_state import stage_config
 from m3d.stages.progress import Progress
 
@@ -167,11 +167,7 @@ def start_run(
 
 def recorded_config(checkpoint: Checkpoint, source: str) -> EditConfig:
     """The config of the edit a resumable field checkpoint was saved from."""
-    manifest = checkpoint.manifest
-    last = manifest.lineage[-1] if manifest.lineage else None
-    if manifest.optimizer is None or last is None or last.stage != "edit":
-        raise InputError(f"{source}: not a resumable edit (written without optimizer state)")
-    return config_from_dict(EditConfig, last.config, source)
+    return sds_loop.recorded_config(checkpoint, source, "edit", EditConfig)
 
 
 def resume_run(
@@ -246,21 +242,11 @@ def optimize(
     on_save: Callable[[EditRun], None] | None = None,
     save_every: int = 0,
 ) -> EditRun:
-    """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations."""
-    cfg, volume = run.cfg, run.volume
-
-    def prepare(k: int, generator) -> None:
-        if not cfg.keep_geometry and k % volume.occupancy_update_every == 0 and k > 0:
-            update_occupancy(run, generator)
-
-    render = field_render(run, cfg.resolution, volume, cfg.opacity_weight)
-    return sds_loop.optimize(
-        run,
-        prior,
-        render,
-        progress,
-        prepare=prepare,
-        stop=stop,
-        on_save=on_save,
-        save_every=save_every,
-    )
+    """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations; with
+    `keep_geometry` the occupancy grid stays as the input's (the density does not change)."""
+    cfg = run.cfg
+    return optimize_field(
+        run, prior, progress, volume=run.volume, resolution=cfg.resolution,
+        opacity_weight=cfg.opacity_weight, update_occupancy_grid=not cfg.keep_geometry,
+        stop=stop, on_save=on_save, save_every=save_every,
+    )  # fmt: skip

@@ -27,7 +27,7 @@ from m3d.geometry.mesh_ops import normal_consistency
 from m3d.render.raster import edge_topology
 from m3d.render.surface import render_surface
 from m3d.stages import sds_loop
-from m3d.stages.config import ExtractConfig, RefineConfig, check, config_from_dict
+from m3d.stages.config import ExtractConfig, RefineConfig, check
 from m3d.stages.mesh_state import MeshModel, load_mesh_model, mesh_tensors, parameters
 from m3d.stages.progress import Progress
 from m3d.stages.sds_loop import Rendered, SDSRun
@@ -135,11 +135,7 @@ def start_run(
 
 def recorded_config(checkpoint: Checkpoint, source: str) -> RefineConfig:
     """The config of the run a resumable refine checkpoint was saved from."""
-    manifest = checkpoint.manifest
-    last = manifest.lineage[-1] if manifest.lineage else None
-    if manifest.optimizer is None or last is None or last.stage != "refine":
-        raise InputError(f"{source}: not a resumable refine run (written without optimizer state)")
-    return config_from_dict(RefineConfig, last.config, source)
+    return sds_loop.recorded_config(checkpoint, source, "refine", RefineConfig)
 
 
 def resume_run(

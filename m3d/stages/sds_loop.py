@@ -193,6 +193,17 @@ def with_guidance(cfg, prior: Prior):
     return replace(cfg, guidance_scale=float(prior.guidance_scale))
 
 
+def recorded_config(checkpoint: Checkpoint, source: str, stage: str, cls: type):
+    """The `cls` config of the `stage` run a resumable checkpoint was saved from."""
+    from m3d.formats.configs import config_from_dict
+
+    manifest = checkpoint.manifest
+    last = manifest.lineage[-1] if manifest.lineage else None
+    if manifest.optimizer is None or last is None or last.stage != stage:
+        raise InputError(f"{source}: not a resumable {stage} run (written without optimizer state)")
+    return config_from_dict(cls, last.config, source)
+
+
 def resumed_config(recorded, cfg, source: str):
     """The config a resumed run continues with: the recorded one, whose `iters` `cfg` may
     extend; any other difference is refused, not applied."""
