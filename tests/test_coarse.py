@@ -119,3 +119,79 @@ def test_coarse_refuses_bad_input_up_front(args, message, m3d, tmp_path, tiny_pr
     assert result.returncode == 2 and message in result.stderr.decode(), result.stderr.decode()
     assert len(result.stderr.decode().strip().splitlines()) == 1
     assert not (tmp_path / "x.m3d").exists()
+
+
+def test_a_collapsed_field_starts_again_with_a_derived_seed_recorded_in_its_lineage(caplog):
+    from m3d.stages import coarse
+
+    prior = tiny_pixel_prior()
+    every_check_fails = replace(CFG, collapse_volume=(1e5, 1e6), restarts=2)
+    result = coarse.run("a red cube", every_check_fails, prior, seed=5)
+    lineage = result.manifest.lineage
+    assert [r.stage for r in lineage] == [coarse.COLLAPSED, coarse.COLLAPSED, "coarse"]
+    assert [r.config["seed"] for r in lineage[:2]] == [5, 5 + coarse.RESTART_SEED_STEP]
+    assert all(r.config["collapse"] == "emptied" and r.iterations == 1 for r in lineage[:2])
+    assert result.manifest.seed == 5 + 2 * coarse.RESTART_SEED_STEP
+    assert lineage[-1].iterations == CFG.iters
+    assert "starting again with seed 1000005 (restart 1 of 2)" in caplog.text
+    assert "no restarts left" in caplog.text  # the last attempt fails its checks and goes on
+    # The run that finished is exactly a fresh run of the derived seed.
+    direct = start_run("a red cube", every_check_fails, seed=5 + 2 * coarse.RESTART_SEED_STEP,
+                       prior_ref=None)  # fmt: skip
+    optimize(direct, prior)
+    for name, value in direct.checkpoint(with_optimizer=False).tensors.items():
+        assert torch.equal(value, result.tensors[name]), name
+
+
+def test_a_field_that_fills_its_bound_is_a_collapse_and_a_healthy_one_is_not():
+    from m3d.stages import coarse
+
+    run = start_run("a red cube", CFG, seed=0, prior_ref=None)
+    volume = coarse.occupied_volume(run.geometry, CFG)
+    assert 0.05 < volume < 1.0  # the initial density blob, radius under 0.5
+    assert coarse.collapse(run) is None
+    run.cfg = replace(CFG, collapse_volume=(0.0, volume / 2))
+    assert coarse.collapse(run) == ("fills its bound", volume)
+    run.cfg = replace(CFG, collapse_volume=(volume * 2, 10.0))
+    assert coarse.collapse(run) == ("emptied", volume)
+
+
+class _Box(torch.nn.Module):
+    """Density 100 inside an axis-aligned box of the given half-sides, 0 outside."""
+
+    def __init__(self, half):
+        super().__init__()
+        self.half, self.unused = torch.tensor(half), torch.nn.Parameter(torch.zeros(1))
+
+    def density(self, points):
+        return 100.0 * (points.abs() <= self.half).all(-1).float()
+
+
+def test_occupied_volume_measures_the_volume_of_a_known_shape():
+    from m3d.stages import coarse
+
+    for half, volume in [((0.5, 0.5, 0.5), 1.0), ((0.8, 0.4, 0.2), 0.512)]:
+        assert coarse.occupied_volume(_Box(half), CFG, resolution=96) == pytest.approx(volume, 0.15)
+
+
+def test_a_run_resumed_after_a_restart_ends_as_the_uninterrupted_one():
+    from m3d.stages import coarse
+
+    prior = tiny_pixel_prior()
+    cfg = replace(CFG, collapse_volume=(1e5, 1e6), restarts=1)
+    straight = coarse.run("a red cube", cfg, prior, seed=3)
+    saved = []  # as files hold them: the tensors at the time of the save
+    coarse.run(
+        "a red cube",
+        cfg,
+        prior,
+        seed=3,
+        save_every=1,
+        on_save=lambda c: saved.append(checkpoint_from_bytes(checkpoint_to_bytes(c), "x")),
+    )
+    after = next(c for c in saved if len(c.manifest.lineage) == 2)  # saved after the restart
+    assert after.manifest.lineage[-1].iterations == 1
+    resumed = coarse.run(None, None, prior, resume=after)
+    assert [r.stage for r in resumed.manifest.lineage] == [coarse.COLLAPSED, "coarse"]
+    for name, value in straight.tensors.items():
+        assert torch.equal(value, resumed.tensors[name]), name

@@ -263,3 +263,59 @@ def test_a_damaged_prior_file_is_refused_naming_the_file_and_what_it_lacks():
         from_checkpoint(_with_record(saved, prior=bad), "x.prior")
     resumed = from_checkpoint(_with_record(saved, step=None), "x.prior")
     assert resumed.iteration == 1, "the step reached is the record's iterations"
+
+
+def test_the_object_mix_draws_every_object_equally_often_and_primitives_half_plain():
+    from collections import Counter
+
+    from training.pools import _scene_indices
+
+    pool = _training_pool()
+    draws = {mix: [pool[i] for i in _scene_indices(pool, 4400, generator_for(1, 0), mix)]
+             for mix in ("captions", "objects")}  # fmt: skip
+    objects = Counter(d.object for d in draws["objects"])
+    assert set(objects) == set(OBJECTS)
+    assert all(abs(n / 4400 - 1 / len(OBJECTS)) < 0.02 for n in objects.values()), objects
+    cubes = [d for d in draws["objects"] if d.object == "cube"]
+    assert 0.4 < sum(d.pattern == "plain" for d in cubes) / len(cubes) < 0.6
+    composites = sum(d.object not in ("cube", "sphere", "cylinder", "cone", "torus")
+                     for d in draws["captions"])  # fmt: skip
+    assert composites / 4400 < 0.12, "by caption, composites are rare"
+    assert all(split(d) == "train" for d in draws["objects"])
+
+
+def test_a_fine_tune_starts_from_the_weights_and_lineage_of_its_init_file(tmp_path):
+    from m3d.formats.checkpoint import read_checkpoint_file
+    from m3d.priors.builtin.model import load_builtin_prior
+
+    first, tuned = tmp_path / "first.prior", tmp_path / "tuned.prior"
+    assert _train_command("--steps", "2", "-o", str(first)).returncode == 0
+    result = _train_command("--init", str(first), "--mix", "objects", "--steps", "1", "-o",
+                            str(tuned))  # fmt: skip
+    assert result.returncode == 0, result.stderr.decode()
+    start_file, end_file = read_checkpoint_file(first), read_checkpoint_file(tuned)
+    lineage = end_file.manifest.lineage
+    assert len(lineage) == 2 and lineage[0] == start_file.manifest.lineage[0]
+    assert lineage[1].config["train"]["mix"] == "objects" and lineage[1].iterations == 1
+    # One step away from the init weights: close to them, not a fresh initialisation.
+    before, after = load_builtin_prior(start_file, "a"), load_builtin_prior(end_file, "b")
+    for (name, p), q in zip(
+        before.denoiser.named_parameters(), after.denoiser.parameters(), strict=True
+    ):
+        assert (p - q).abs().max() < 1e-2 * max(1.0, p.abs().max().item()), name
+    resumed = _train_command("--resume", str(tuned), "--steps", "2", "-o", str(tuned),
+                             "--overwrite")  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr.decode()
+    assert read_checkpoint_file(tuned).manifest.lineage[:1] == lineage[:1]
+
+
+def test_init_and_mix_are_refused_where_they_do_not_apply(tmp_path):
+    from helpers import invoke
+
+    from training.cli import main
+
+    out = str(tmp_path / "x.prior")
+    vae = invoke(["vae", "--mix", "objects", "-o", out], group=main)
+    assert vae.returncode == 2 and "--mix: only the pixel recipe" in vae.stderr.decode()
+    both = _train_command("--resume", out, "--init", out, "-o", out)
+    assert both.returncode == 2 and "a resumed run keeps its own" in both.stderr.decode()

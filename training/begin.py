@@ -21,9 +21,12 @@ def new_run(
     steps: int | None = None,
     focal_range=None,
     pool_cache=None,
+    init_path: str | None = None,
+    mix: str | None = None,
 ):
     """A fresh run of the recipe of `kind` (a latent prior starts from the autoencoder file
-    `vae_path` and inherits its lineage)."""
+    `vae_path` and inherits its lineage; a pixel prior from the weights of the prior file
+    `init_path`, if given, inheriting its lineage: a fine-tune)."""
     import torch
 
     from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
@@ -42,10 +45,14 @@ def new_run(
     total = {"steps": steps} if steps else {}
     torch.manual_seed(seed)
     if kind == "pixel":
+        cfg = TrainConfig(seed=seed, **total, **({"mix": mix} if mix else {}))
+        if init_path is not None:
+            prior, lineage = initial_prior(init_path)
+            return start(PixelRecipe(prior, cfg), lineage)
         config = BuiltinConfig(image_size=size)
         if problems := config.problems():
             raise InputError(f"--size {size}: {'; '.join(problems)}")
-        return start(PixelRecipe(BuiltinPixelPrior(config), TrainConfig(seed=seed, **total)))
+        return start(PixelRecipe(BuiltinPixelPrior(config), cfg))
     if kind == "vae":
         cfg = VAETrainConfig(seed=seed, **total)
         return start(VAERecipe(VAE(), cfg, progress, pool_cache))
@@ -59,6 +66,20 @@ def new_run(
     cameras = {"focal_range": tuple(focal_range)} if focal_range else {}
     cfg = LatentTrainConfig(seed=seed, **cameras, **total)
     return start(LatentRecipe(prior, cfg, progress, pool_cache), (record,))
+
+
+def initial_prior(path: str):
+    """The pixel prior a fine-tune starts from (the weights of a trained or shipped prior file,
+    its moving average where it keeps one), and the lineage it inherits."""
+    from m3d.priors.builtin.model import load_builtin_prior
+
+    checkpoint = read_checkpoint(path, ("prior",), needed_by="--init")
+    prior = load_builtin_prior(checkpoint, path)  # a shipped file's weights are its average
+    if prior.space != "pixel":
+        raise InputError(f"--init {path}: a {prior.space} prior; give a pixel prior file")
+    for module in prior.modules().values():
+        module.requires_grad_(True).train()
+    return prior, checkpoint.manifest.lineage
 
 
 def resumed_run(kind: str, path: str, progress, **changes):

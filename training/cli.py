@@ -16,6 +16,7 @@ from m3d.cli.common import CONTEXT_SETTINGS, kept_on_interrupt, verbosity_option
 from m3d.cli.io import Output
 from m3d.cli.options import seed_option
 from m3d.errors import InputError
+from training.pools import MIXES
 
 
 @click.command(context_settings=CONTEXT_SETTINGS)
@@ -37,6 +38,20 @@ from m3d.errors import InputError
     help="Steps between saves.",
 )
 @click.option("--resume", "resume_path", default=None, help="Continue from this prior file.")
+@click.option(
+    "--init",
+    "init_path",
+    default=None,
+    help="Pixel: start a new run (a fine-tune) from the weights of this prior file, shipped or "
+    "trained, with a fresh optimizer.",
+)
+@click.option(
+    "--mix",
+    type=click.Choice(MIXES),
+    default=None,
+    help="Pixel: draw every training caption equally often (captions, the default) or every "
+    "object (objects: composites and plain primitives far more often).",
+)
 @click.option(
     "--focal-range",
     type=(click.FloatRange(0.1), click.FloatRange(0.1)),
@@ -63,6 +78,8 @@ def main(
     vae_path,
     save_every,
     resume_path,
+    init_path,
+    mix,
     focal_range,
     pool_cache,
     seed,
@@ -80,6 +97,12 @@ def main(
       python -m training latent --resume tuned.prior -o tuned.prior \\
           --overwrite --pool-cache ~/.cache/m3d/pools
     """
+    if (init_path or mix) and kind != "pixel":
+        raise InputError(f"--{'init' if init_path else 'mix'}: only the pixel recipe, not {kind}")
+    if resume_path and (init_path or mix):
+        raise InputError(
+            f"--{'init' if init_path else 'mix'}: a resumed run keeps its own; drop it or --resume"
+        )
     if focal_range and kind != "latent":
         raise InputError(f"--focal-range: only the latent recipe has cameras to set, not {kind}")
     if pool_cache and kind == "pixel":
@@ -96,7 +119,8 @@ def main(
             changes = {"steps": steps, "focal_range": focal_range, "pool_cache": pool_cache}
             run = resumed_run(kind, resume_path, pool_progress, **changes)
         else:
-            run = new_run(kind, size, seed, vae_path, pool_progress, steps, focal_range, pool_cache)
+            run = new_run(kind, size, seed, vae_path, pool_progress, steps, focal_range,
+                          pool_cache, init_path, mix)  # fmt: skip
         saved = None  # the step OUTPUT holds, once written in this session
 
         def save(current) -> None:

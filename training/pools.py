@@ -56,14 +56,25 @@ class Batch:
     prompts: list[str]  # with view suffixes; "" where the prompt is dropped
 
 
+MIXES = ("captions", "objects")
+"""How a step draws its scenes: every training caption equally likely (composites are then 8% of
+the draws, plain primitives 11%), or every object equally likely, a primitive plain half the
+time (composites 55%, plain primitives 23%)."""
+
+
 def training_batch(
-    generator: torch.Generator, size: int, scenes: int, views: int, drop: float = 0.1
+    generator: torch.Generator,
+    size: int,
+    scenes: int,
+    views: int,
+    drop: float = 0.1,
+    mix: str = "captions",
 ) -> Batch:
-    """`scenes` training scenes with `views` cameras each, rendered at `size`, all drawn from
-    `generator`."""
+    """`scenes` training scenes (drawn as `mix` says, one of MIXES) with `views` cameras each,
+    rendered at `size`, all drawn from `generator`."""
     pool = _training_pool()
     images, prompts = [], []
-    for index in torch.randint(0, len(pool), (scenes,), generator=generator).tolist():
+    for index in _scene_indices(pool, scenes, generator, mix):
         cameras = sample_cameras(views, COARSE_CAMERAS, generator)
         shading = PRIOR_SHADINGS[
             int(torch.randint(0, len(PRIOR_SHADINGS), (), generator=generator))
@@ -75,6 +86,31 @@ def training_batch(
     return Batch(
         torch.cat(images), ["" if d else p for p, d in zip(prompts, dropped.tolist(), strict=True)]
     )
+
+
+def _scene_indices(pool, scenes: int, generator: torch.Generator, mix: str) -> list[int]:
+    if mix == "captions":
+        return torch.randint(0, len(pool), (scenes,), generator=generator).tolist()
+    groups = _object_groups(pool)
+    indices = []
+    for _ in range(scenes):
+        group = groups[int(torch.randint(0, len(groups), (), generator=generator))]
+        indices.append(group[int(torch.randint(0, len(group), (), generator=generator))])
+    return indices
+
+
+@cache
+def _object_groups(pool: tuple[Description, ...]) -> tuple[tuple[int, ...], ...]:
+    """Indices into `pool`: one group per composite, two per primitive (plain, patterned); a
+    primitive's two groups together weigh as one object."""
+    groups: dict[tuple[str, bool], list[int]] = {}
+    for i, d in enumerate(pool):
+        groups.setdefault((d.object, d.pattern == "plain"), []).append(i)
+    weighted = []
+    for (obj, _), members in groups.items():
+        halves = sum(1 for key in groups if key[0] == obj)  # 2 for a primitive, 1 for a composite
+        weighted += [tuple(members)] * (2 // halves)
+    return tuple(weighted)
 
 
 @cache

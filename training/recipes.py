@@ -13,10 +13,12 @@ trains them, training.begin starts a run, training.cli is the command line aroun
 
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
+from typing import Annotated
 
 import torch
 from torch import Tensor, nn
 
+from m3d.formats.configs import OneOf
 from m3d.priors.builtin.model import (
     LATENT_RECIPE,
     PIXEL_RECIPE,
@@ -29,7 +31,7 @@ from m3d.priors.builtin.vae import VAE, VAEConfig, vae_loss
 from m3d.priors.protocol import denoising_loss, noise_prediction_loss
 from m3d.render.camera_distribution import COARSE_CAMERAS
 from m3d.world.render import SHADINGS
-from training.pools import PRIOR_SHADINGS, Pool, rendered_pool, training_batch
+from training.pools import MIXES, PRIOR_SHADINGS, Pool, rendered_pool, training_batch
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,8 @@ class TrainConfig:
     """Decay of the exponential moving average of the weights that the prior ships (0: none)."""
     seed: int = 0
     """Seed of the initial weights and of the data stream."""
+    mix: Annotated[str, OneOf(MIXES)] = "captions"
+    """How scenes are drawn (training.pools.MIXES): every caption or every object equally likely."""
 
 
 @dataclass(frozen=True)
@@ -132,7 +136,7 @@ class PixelRecipe:
 
     def loss(self, generator: torch.Generator) -> tuple[Tensor, dict]:
         cfg = self.cfg
-        batch = training_batch(generator, self.prior.image_size, cfg.scenes, cfg.views)
+        batch = training_batch(generator, self.prior.image_size, cfg.scenes, cfg.views, mix=cfg.mix)
         return denoising_loss(self.prior, batch.images, batch.prompts, generator), {}
 
 

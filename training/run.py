@@ -177,6 +177,7 @@ def from_checkpoint(
     if steps is not None:
         recorded["steps"] = steps
     if stage == PIXEL_RECIPE:
+        recorded.setdefault("mix", "captions")  # files from before the mix was a choice
         cfg = config_from_dict(TrainConfig, recorded, source)
         recipe = PixelRecipe(load_builtin_prior(checkpoint, source), cfg)
     elif stage == VAE_RECIPE:

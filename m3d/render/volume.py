@@ -5,7 +5,8 @@ diameter over `samples_per_ray`, jittered per ray); samples in empty occupancy c
 before the field is evaluated, so the field only sees the packed survivors. Compositing uses
 α_i = 1 − exp(−σ_i δ) and transmittance exp(−Σ_{j<i} σ_j δ) along each ray, computed over the
 packed samples with one cumulative sum; colour (shaded per sample), opacity, depth and normal
-are accumulated per ray, then the environment map fills what is left.
+are accumulated per ray, then the environment map fills what is left (or, for the views a
+`Backdrop` picks, a solid colour).
 """
 
 from dataclasses import dataclass
@@ -25,6 +26,24 @@ class VolumeRender:
     depth: Float[Tensor, "B H W"]
     normals: Float[Tensor, "B H W 3"]
     samples: int  # field evaluations (after occupancy filtering)
+
+
+@dataclass(frozen=True)
+class Backdrop:
+    """Solid colours that replace the environment map behind some views: the views where
+    `chosen` is true are composited over their row of `colors`."""
+
+    chosen: Float[Tensor, " B"]  # bool
+    colors: Float[Tensor, "B 3"]
+
+    @staticmethod
+    def draw(batch: int, chance: float, generator: torch.Generator) -> "Backdrop | None":
+        """Each of `batch` views over a uniformly random colour with probability `chance`;
+        None (nothing drawn) when `chance` is 0."""
+        if chance <= 0:
+            return None
+        chosen = torch.rand(batch, generator=generator) < chance
+        return Backdrop(chosen, torch.rand(batch, 3, generator=generator))
 
 
 def sphere_interval(origins: Tensor, directions: Tensor, radius: float) -> tuple[Tensor, Tensor]:
@@ -49,8 +68,10 @@ def render_volume(
     radius: float = 2.0,
     modes: tuple[str, ...] | None = None,
     mix: Tensor | None = None,
+    backdrop: Backdrop | None = None,
 ) -> VolumeRender:
-    """Render `cameras` at size x size; `modes`/`mix` as m3d.render.shading (default albedo)."""
+    """Render `cameras` at size x size; `modes`/`mix` as m3d.render.shading (default albedo),
+    over the environment map `background`, or over `backdrop`'s colours where it says."""
     device = next(geometry.parameters()).device
     batch = len(cameras)
     rays = cameras.rays(size, size)
@@ -99,6 +120,10 @@ def render_volume(
     depth = accumulate(weight * t.to(device))
     normals = accumulate(weight[:, None] * sample.normal)
     sky = background(directions.to(device))
+    if backdrop is not None:
+        per_view = sky.view(batch, size * size, 3)
+        solid = backdrop.colors.to(device)[:, None, :].expand_as(per_view)
+        sky = torch.where(backdrop.chosen.to(device)[:, None, None], solid, per_view).view(-1, 3)
     image = rgb + (1 - opacity[:, None]) * sky
     shape = (batch, size, size)
     return VolumeRender(

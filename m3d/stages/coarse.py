@@ -6,14 +6,16 @@ the first `albedo_warmup` of the run, then textureless or soft-lit), scores the 
 using DreamFusion's view-dependent prompts (from a pixel prior as in the paper, or from a latent
 one: the views are resized to the prior's image size and its encoder is differentiated), adds
 the opacity regularizer, and takes one Adam step (the background at `background_lr_scale` times
-the rate), in the loop that the stages share (m3d.stages.sds_loop); `field_render` is the render
-that the edit stage reuses. Every random draw of iteration k comes from a
-generator seeded by (seed, k), so a resumed run continues exactly where an uninterrupted one
-would be.
+the rate; a `random_background` share of the views is composited over random solid colours
+instead, as the prior's training images are), in the loop that the stages share
+(m3d.stages.sds_loop); `field_render` is the render that the edit stage reuses. Every random
+draw of iteration k comes from a generator seeded by (seed, k), so a resumed run continues
+exactly where an uninterrupted one would be.
 
 `run` is the stage: what `m3d coarse` calls, with the same defaults and checks.
 """
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -21,13 +23,15 @@ import torch
 
 from m3d.fields.state import build_field, field_tensors, load_field, parameters
 from m3d.formats.checkpoint import Checkpoint
-from m3d.formats.manifest import PriorRef
+from m3d.formats.manifest import PriorRef, StageRecord
 from m3d.formats.optim import unpack_optimizer
-from m3d.render.volume import render_volume
+from m3d.render.volume import Backdrop, render_volume
 from m3d.stages import sds_loop
 from m3d.stages.config import CoarseConfig, check
 from m3d.stages.progress import Progress
 from m3d.stages.sds_loop import Rendered, SDSRun
+
+log = logging.getLogger("m3d")
 
 
 def run(
@@ -60,8 +64,93 @@ def run(
         cfg = check(cfg or CoarseConfig())
         state = start_run(prompt, cfg, seed, prior_ref, device, negative_prompt)
     save = None if on_save is None else lambda r: on_save(r.checkpoint(with_optimizer=True))
-    optimize(state, prior, progress, on_save=save, save_every=save_every)
+    state = optimize_guarded(state, prior, progress, on_save=save, save_every=save_every)
     return state.checkpoint(with_optimizer=bool(save_every))
+
+
+COLLAPSED = "coarse-collapsed"
+"""The lineage record of a coarse attempt given up because its field collapsed."""
+RESTART_SEED_STEP = 1_000_000
+"""A restart's seed: the collapsed attempt's seed plus this."""
+
+
+def optimize_guarded(
+    state: "CoarseRun",
+    prior,
+    progress: Progress | None = None,
+    *,
+    on_save: Callable[["CoarseRun"], None] | None = None,
+    save_every: int = 0,
+) -> "CoarseRun":
+    """`optimize` to the end, checking the field's volume at the config's `collapse_checks`;
+    a field that has emptied or fills its bound starts again with a derived seed (at most
+    `restarts` times), and the attempt given up is recorded in the lineage. Returns the run
+    that finished."""
+    while True:
+        cfg = state.cfg
+        checks = sorted({round(f * cfg.iters) for f in cfg.collapse_checks})
+        for at in [c for c in checks if c > state.iteration] + [None]:
+            optimize(state, prior, progress, stop=at, on_save=on_save, save_every=save_every)
+            if at is None:
+                return state
+            verdict = collapse(state)
+            if verdict is None:
+                continue
+            used = sum(r.stage == COLLAPSED for r in state.earlier)
+            if used >= cfg.restarts:
+                log.warning("coarse: the field %s at iteration %d; no restarts left (--restarts)",
+                            verdict[0], state.iteration)  # fmt: skip
+                continue
+            state = restarted(state, verdict, used + 1)
+            break
+
+
+def collapse(state: "CoarseRun") -> tuple[str, float] | None:
+    """('emptied' or 'fills its bound', volume) when the field's occupied volume is outside the
+    config's `collapse_volume`; None when it is not."""
+    low, high = state.cfg.collapse_volume
+    volume = occupied_volume(state.geometry, state.cfg)
+    if volume < low:
+        return "emptied", volume
+    if volume > high:
+        return "fills its bound", volume
+    return None
+
+
+def occupied_volume(geometry, cfg: CoarseConfig, resolution: int = 48) -> float:
+    """Volume (world units cubed) of the bounding sphere where the density is above the
+    automatic surface level, on a `resolution`-cubed grid."""
+    from m3d.geometry.isosurface import auto_threshold
+
+    device = next(geometry.parameters()).device
+    r = cfg.bound_radius
+    axis = torch.linspace(-r, r, resolution, device=device)
+    points = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    with torch.no_grad():
+        dense = geometry.density(points) > auto_threshold(cfg.samples_per_ray)
+    inside = points.norm(dim=-1) < r
+    return float((dense & inside).sum()) * (2 * r / (resolution - 1)) ** 3
+
+
+def restarted(state: "CoarseRun", verdict: tuple[str, float], attempt: int) -> "CoarseRun":
+    """A fresh run in place of a collapsed one: the next derived seed, the same config, and a
+    lineage that records the attempt given up."""
+    what, volume = verdict
+    seed = state.seed + RESTART_SEED_STEP
+    log.warning(
+        "coarse: the field %s at iteration %d (volume %.3g); starting again with seed %d "
+        "(restart %d of %d)", what, state.iteration, volume, seed, attempt, state.cfg.restarts,
+    )  # fmt: skip
+    record = StageRecord(
+        COLLAPSED,
+        {"seed": state.seed, "collapse": what, "volume": volume},
+        state.iteration,
+        state.seconds,
+    )
+    device = str(next(state.geometry.parameters()).device)
+    fresh = start_run(state.prompt, state.cfg, seed, state.prior_ref, device, state.negative_prompt)
+    fresh.earlier = (*state.earlier, record)
+    return fresh
 
 
 @dataclass(kw_only=True)
@@ -133,6 +222,7 @@ def resume_run(
         background=background,
         occupancy=occupancy,
         optimizer=optimizer,
+        earlier=manifest.lineage[:-1],  # the attempts given up, if any
         iteration=record.iterations,
         seconds=record.seconds,
     )
@@ -161,6 +251,7 @@ def optimize(
     return optimize_field(
         run, prior, progress, volume=cfg, resolution=cfg.resolution,
         opacity_weight=cfg.opacity_weight, warmup=cfg.albedo_warmup * cfg.iters,
+        random_background=cfg.random_background,
         stop=stop, on_save=on_save, save_every=save_every,
     )  # fmt: skip
 
@@ -174,6 +265,7 @@ def optimize_field(
     resolution: int,
     opacity_weight: float,
     warmup: float = 0.0,
+    random_background: float = 0.0,
     update_occupancy_grid: bool = True,
     stop: int | None = None,
     on_save: Callable[[CoarseRun], None] | None = None,
@@ -181,13 +273,14 @@ def optimize_field(
 ) -> CoarseRun:
     """The SDS loop over a field (coarse, and edit): rendered at `resolution` with the volume
     settings of `volume`, its occupancy grid updated every `volume.occupancy_update_every`
-    iterations (unless told not to), albedo only for the first `warmup` iterations."""
+    iterations (unless told not to), albedo only for the first `warmup` iterations, each view
+    over a random solid colour with probability `random_background`."""
 
     def prepare(k: int, generator) -> None:
         if update_occupancy_grid and k % volume.occupancy_update_every == 0 and k > 0:
             update_occupancy(run, generator)
 
-    render = field_render(run, resolution, volume, opacity_weight)
+    render = field_render(run, resolution, volume, opacity_weight, random_background)
     return sds_loop.optimize(
         run,
         prior,
@@ -201,12 +294,20 @@ def optimize_field(
     )
 
 
-def field_render(run: CoarseRun, resolution: int, volume: CoarseConfig, opacity_weight: float):
+def field_render(
+    run: CoarseRun,
+    resolution: int,
+    volume: CoarseConfig,
+    opacity_weight: float,
+    random_background: float = 0.0,
+):
     """The render of a field run (coarse, edit) for the shared loop: its field volume-rendered at
-    `resolution` with the occupancy grid, samples and bound of the coarse config `volume`, and the
-    opacity regularizer at `opacity_weight`."""
+    `resolution` with the occupancy grid, samples and bound of the coarse config `volume`, each
+    view over a random solid colour with probability `random_background` (else the environment
+    map), and the opacity regularizer at `opacity_weight`."""
 
     def render(cameras, modes, mix, generator) -> Rendered:
+        backdrop = Backdrop.draw(len(cameras), random_background, generator)
         out = render_volume(
             run.geometry,
             run.background,
@@ -218,6 +319,7 @@ def field_render(run: CoarseRun, resolution: int, volume: CoarseConfig, opacity_
             volume.bound_radius,
             modes,
             mix,
+            backdrop,
         )
         opacity = out.opacity.mean()
         metrics = {"opacity": float(opacity.detach()), "samples": float(out.samples)}

@@ -53,6 +53,9 @@ class CoarseConfig(CameraDistribution):
     """Adam learning rate."""
     background_lr_scale: Positive = 0.1
     """Learning-rate multiplier of the environment-map background."""
+    random_background: Annotated[float, Between(0.0, 1.0)] = 0.0
+    """Chance that a view is rendered over a random solid colour instead of the environment
+    map (the map cannot then paint the object in place of the field)."""
     hash_levels: Annotated[int, Between(1, 32)] = 16
     """Hash-grid levels."""
     hash_log2_size: Annotated[int, Between(4, 24)] = 19
@@ -96,6 +99,13 @@ class CoarseConfig(CameraDistribution):
     """Fraction of the iterations rendered albedo-only before shading starts."""
     textureless_prob: Annotated[float, Between(0.0, 1.0)] = 0.5
     """After the warm-up, chance that a view is rendered textureless (else soft-shaded)."""
+    collapse_volume: Annotated[Range, Ordered(0, 1e6)] = (0.01, 3.5)
+    """Occupied volume (world units cubed; the builtin world's objects hold 0.09 to 0.9) outside
+    which a field has collapsed: empty below the first, filling its bound above the second."""
+    collapse_checks: Annotated[Range, Ordered(0, 1)] = (0.25, 0.5)
+    """Fractions of the iterations at which the field's volume is checked for a collapse."""
+    restarts: Annotated[int, Between(0, 10)] = 2
+    """Times a collapsed field starts again, each with a seed derived from the last."""
 
 
 @dataclass(frozen=True)
