@@ -18,7 +18,8 @@ ground truth. Suites:
 the time of a run that shares the machine.
 
     .venv/bin/python bench/coarse.py [--suite plain|all] [--seeds 3] [--jobs 1] [--iters N]
-        [--guidance-scale G] [--only "a green cylinder"] [--keep DIR]
+        [--guidance-scale G] [--restarts N] [--prior FILE] [--only "a green cylinder"]
+        [--keep DIR]
 """
 
 import argparse
@@ -56,6 +57,8 @@ def main() -> None:
     parser.add_argument("--jobs", type=int, default=1, help="Runs at a time (one thread each).")
     parser.add_argument("--iters", type=int, default=None)
     parser.add_argument("--guidance-scale", type=float, default=None)
+    parser.add_argument("--restarts", type=int, default=None, help="Collapse restarts allowed.")
+    parser.add_argument("--prior", default=None, help="The prior file [default: builtin].")
     parser.add_argument("--only", action="append", default=None, help="Just this prompt.")
     parser.add_argument("--keep", default=None, help="Folder to keep the fields and previews in.")
     args = parser.parse_args()
@@ -74,6 +77,8 @@ def _run(prompt: str, seed: int, folder: Path, args) -> dict:
     command += ["--iters", str(args.iters)] if args.iters else []
     if args.guidance_scale is not None:
         command += ["--guidance-scale", str(args.guidance_scale)]
+    command += ["--restarts", str(args.restarts)] if args.restarts is not None else []
+    command += ["--prior", args.prior] if args.prior else []
     env = os.environ | ({"OMP_NUM_THREADS": "1"} if args.jobs > 1 else {})
     began = time.perf_counter()
     subprocess.run(command, check=True, env=env)
@@ -83,9 +88,13 @@ def _run(prompt: str, seed: int, folder: Path, args) -> dict:
             [M3D, "eval", str(out), "--prompt", prompt], check=True, capture_output=True, env=env
         ).stdout
     )
-    run = {"prompt": prompt, "seed": seed, "seconds": seconds, **scores}
+    info = json.loads(
+        subprocess.run([M3D, "info", str(out)], check=True, capture_output=True).stdout
+    )
+    restarts = sum(r["stage"] == "coarse-collapsed" for r in info["manifest"]["lineage"])
+    run = {"prompt": prompt, "seed": seed, "seconds": seconds, "restarts": restarts, **scores}
     keys = ("iou", "color_error", "pattern_score", "front_score")
-    emit(bench="coarse_run", prompt=prompt, seed=seed, seconds=seconds,
+    emit(bench="coarse_run", prompt=prompt, seed=seed, seconds=seconds, restarts=restarts,
          **{k: scores.get(k) for k in keys})  # fmt: skip
     return run
 
@@ -111,6 +120,8 @@ def _summary(runs: list[dict], args) -> None:
         bench="coarse_summary",
         suite=args.suite,
         guidance_scale=args.guidance_scale,
+        prior=args.prior or "builtin",
+        restarts=sum(r["restarts"] for r in runs),
         jobs=args.jobs,
         runs=len(runs),
         mean_iou=_mean(r["iou"] for r in runs),

@@ -255,6 +255,11 @@ PRESETS: dict[str, Presets] = {
             # to it (measured on "a red cube": IoU 0.51 with this, 0.36 with the paper's mix).
             albedo_warmup=0.0,
             textureless_prob=0.3,
+            # Half the views over random solid colours: with the environment map alone, fields
+            # emptied while the map drew the object ("a snowman" seed 0: IoU 0.02 -> 0.30; "a
+            # purple torus" seed 1: 0.05 -> 0.54; "a red cube" seed 1: 0.41 -> 0.69; all views
+            # so: 0.32, 0.48, 0.77; docs/performance.md).
+            random_background=0.5,
         ),
         # Measured (docs/performance.md): a 300-iteration refine on a grid of 48 takes 1.5 to 3.5
         # minutes on the 2-core CPU; 128² is the builtin latent prior's resolution.
