@@ -96,3 +96,36 @@ def test_the_coarse_field_starts_as_a_blob_at_the_origin_and_learns():
     out.images.mean().backward()
     assert geometry.encoding.table.grad.abs().sum() > 0
     assert geometry.density_albedo.hidden.weight.grad.abs().sum() > 0
+
+
+def test_a_backdrop_replaces_the_environment_map_behind_the_views_it_picks():
+    from m3d.render.volume import Backdrop
+
+    class Grey(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.level = nn.Parameter(torch.tensor(0.5))
+
+        def forward(self, directions):
+            return self.level.expand(directions.shape[0], 3)
+
+    zero = torch.zeros(2)
+    cameras = Cameras(zero, zero, torch.full((2,), 2.0), torch.ones(2), torch.zeros(2, 3))
+    ball, sky = Ball(sigma=50.0), Grey()
+    colors = torch.tensor([[0.1, 0.9, 0.3], [0.7, 0.7, 0.7]])
+    backdrop = Backdrop(torch.tensor([True, False]), colors)
+    out = render_volume(ball, sky, cameras, 9, torch.Generator().manual_seed(0),
+                        samples_per_ray=512, backdrop=backdrop)  # fmt: skip
+    assert torch.allclose(out.images[0, 0, 0], colors[0]), "the picked view: its solid colour"
+    assert torch.allclose(out.images[1, 0, 0], torch.full((3,), 0.5)), "the other: the map"
+    plain = render_volume(ball, sky, cameras, 9, torch.Generator().manual_seed(0),
+                          samples_per_ray=512)  # fmt: skip
+    assert torch.equal(out.images[1], plain.images[1]) and torch.equal(out.opacity, plain.opacity)
+    # Behind the ball (opaque at the centre) the backdrop barely shows; the map learns only
+    # from the views it is seen in.
+    assert torch.allclose(out.images[0, 4, 4], torch.tensor([0.8, 0.2, 0.1]), atol=1e-3)
+    out.images[0].sum().backward()
+    assert sky.level.grad is None or sky.level.grad == 0
+    assert Backdrop.draw(4, 0.0, torch.Generator()) is None
+    drawn = Backdrop.draw(4000, 0.5, torch.Generator().manual_seed(1))
+    assert 0.45 < drawn.chosen.float().mean() < 0.55 and drawn.colors.shape == (4000, 3)

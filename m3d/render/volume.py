@@ -12,7 +12,7 @@ are accumulated per ray, then the environment map fills what is left (or, for th
 from dataclasses import dataclass
 
 import torch
-from jaxtyping import Float
+from jaxtyping import Bool, Float
 from torch import Tensor
 
 from m3d.render.cameras import Cameras
@@ -33,7 +33,7 @@ class Backdrop:
     """Solid colours that replace the environment map behind some views: the views where
     `chosen` is true are composited over their row of `colors`."""
 
-    chosen: Float[Tensor, " B"]  # bool
+    chosen: Bool[Tensor, " B"]
     colors: Float[Tensor, "B 3"]
 
     @staticmethod
