@@ -239,7 +239,7 @@ PRESETS: dict[str, Presets] = {
         ExportConfig(),
     ),
     "cpu": Presets(
-        # cpu: measured by bench/coarse.py (docs/performance.md: mean IoU 0.65 in about 3 minutes).
+        # cpu: measured by bench/coarse.py (docs/performance.md: mean IoU 0.62 over the world).
         CoarseConfig(
             iters=400,
             batch=4,
@@ -258,7 +258,7 @@ PRESETS: dict[str, Presets] = {
             # Half the views over random solid colours: with the environment map alone, fields
             # emptied while the map drew the object ("a snowman" seed 0: IoU 0.02 -> 0.30; "a
             # purple torus" seed 1: 0.05 -> 0.54; "a red cube" seed 1: 0.41 -> 0.69; all views
-            # so: 0.32, 0.48, 0.77; docs/performance.md).
+            # so: 0.32, 0.48, 0.77; docs/performance.md, "Coarse stage over the whole world").
             random_background=0.5,
         ),
         # Measured (docs/performance.md): a 300-iteration refine on a grid of 48 takes 1.5 to 3.5
