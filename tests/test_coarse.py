@@ -143,6 +143,15 @@ def test_a_collapsed_field_starts_again_with_a_derived_seed_recorded_in_its_line
         assert torch.equal(value, result.tensors[name]), name
 
 
+def test_a_restart_seed_stays_a_64_bit_seed():
+    from m3d.stages import coarse
+
+    cfg = replace(CFG, iters=2, collapse_volume=(1e5, 1e6), restarts=1)
+    result = coarse.run("a red cube", cfg, tiny_pixel_prior(), seed=2**63 - 1)
+    assert result.manifest.seed == -(2**63) + coarse.RESTART_SEED_STEP - 1
+    checkpoint_from_bytes(checkpoint_to_bytes(result), "x.m3d")  # a seed the format takes
+
+
 def test_a_field_that_fills_its_bound_is_a_collapse_and_a_healthy_one_is_not():
     from m3d.stages import coarse
 

@@ -71,7 +71,7 @@ def run(
 COLLAPSED = "coarse-collapsed"
 """The lineage record of a coarse attempt given up because its field collapsed."""
 RESTART_SEED_STEP = 1_000_000
-"""A restart's seed: the collapsed attempt's seed plus this."""
+"""A restart's seed: the collapsed attempt's seed plus this (wrapped into 64-bit signed seeds)."""
 
 
 def optimize_guarded(
@@ -136,7 +136,7 @@ def restarted(state: "CoarseRun", verdict: tuple[str, float], attempt: int) -> "
     """A fresh run in place of a collapsed one: the next derived seed, the same config, and a
     lineage that records the attempt given up."""
     what, volume = verdict
-    seed = state.seed + RESTART_SEED_STEP
+    seed = (state.seed + RESTART_SEED_STEP + 2**63) % 2**64 - 2**63
     log.warning(
         "coarse: the field %s at iteration %d (volume %.3g); starting again with seed %d "
         "(restart %d of %d)", what, state.iteration, volume, seed, attempt, state.cfg.restarts,
