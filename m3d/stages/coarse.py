@@ -205,7 +205,6 @@ def resume_run(
 ) -> CoarseRun:
     """The run a resumable field checkpoint was saved from (`cfg` may extend its iters)."""
     manifest = checkpoint.manifest
-    record = manifest.lineage[-1] if manifest.lineage else None
     cfg = sds_loop.resumed_config(recorded_config(checkpoint, source), cfg, source)
     geometry, background, occupancy = load_field(cfg, checkpoint.tensors, source)
     geometry.to(device), background.to(device)
@@ -213,18 +212,12 @@ def resume_run(
     params = parameters(geometry, background)
     unpack_optimizer(optimizer, params, manifest.optimizer, checkpoint.tensors, source)
     return CoarseRun(
-        prompt=manifest.prompt,
-        negative_prompt=manifest.negative_prompt,
         cfg=cfg,
-        seed=manifest.seed or 0,
-        prior_ref=manifest.prior,
         geometry=geometry,
         background=background,
         occupancy=occupancy,
         optimizer=optimizer,
-        earlier=manifest.lineage[:-1],  # the attempts given up, if any
-        iteration=record.iterations,
-        seconds=record.seconds,
+        **sds_loop.resumed_fields(manifest),  # earlier: the attempts given up, if any
     )
 
 

@@ -176,20 +176,7 @@ def resume_run(
     """The edit a resumable field checkpoint was saved from (`cfg` may extend its iters)."""
     manifest = checkpoint.manifest
     cfg = sds_loop.resumed_config(recorded_config(checkpoint, source), cfg, source)
-    last = manifest.lineage[-1]
-    state = _edit_run(
-        checkpoint,
-        source,
-        device,
-        cfg,
-        prompt=manifest.prompt,
-        negative_prompt=manifest.negative_prompt,
-        seed=manifest.seed or 0,
-        prior_ref=manifest.prior,
-        earlier=manifest.lineage[:-1],
-        iteration=last.iterations,
-        seconds=last.seconds,
-    )
+    state = _edit_run(checkpoint, source, device, cfg, **sds_loop.resumed_fields(manifest))
     params = state.parameters()
     unpack_optimizer(state.optimizer, params, manifest.optimizer, checkpoint.tensors, source)
     return state

@@ -144,22 +144,10 @@ def resume_run(
     """The run a resumable refine checkpoint was saved from (`cfg` may extend its iters)."""
     manifest = checkpoint.manifest
     cfg = sds_loop.resumed_config(recorded_config(checkpoint, source), cfg, source)
-    last = manifest.lineage[-1]
     model = load_mesh_model(manifest, checkpoint.tensors, source).to(device)
     optimizer = _optimizer(cfg, model)
     unpack_optimizer(optimizer, parameters(model), manifest.optimizer, checkpoint.tensors, source)
-    return RefineRun(
-        prompt=manifest.prompt,
-        negative_prompt=manifest.negative_prompt,
-        cfg=cfg,
-        seed=manifest.seed or 0,
-        prior_ref=manifest.prior,
-        model=model,
-        optimizer=optimizer,
-        earlier=manifest.lineage[:-1],
-        iteration=last.iterations,
-        seconds=last.seconds,
-    )
+    return RefineRun(cfg=cfg, model=model, optimizer=optimizer, **sds_loop.resumed_fields(manifest))
 
 
 def _optimizer(cfg: RefineConfig, model: MeshModel) -> torch.optim.Optimizer:

@@ -204,6 +204,21 @@ def recorded_config(checkpoint: Checkpoint, source: str, stage: str, cls: type):
     return config_from_dict(cls, last.config, source)
 
 
+def resumed_fields(manifest: Manifest) -> dict[str, Any]:
+    """The `SDSRun` fields a resumed run takes from its checkpoint's manifest: prompt, negative
+    prompt, seed, prior, the lineage before its own record, and where that record stands."""
+    last = manifest.lineage[-1]
+    return {
+        "prompt": manifest.prompt,
+        "negative_prompt": manifest.negative_prompt,
+        "seed": manifest.seed or 0,
+        "prior_ref": manifest.prior,
+        "earlier": manifest.lineage[:-1],
+        "iteration": last.iterations,
+        "seconds": last.seconds,
+    }
+
+
 def resumed_config(recorded, cfg, source: str):
     """The config a resumed run continues with: the recorded one, whose `iters` `cfg` may
     extend; any other difference is refused, not applied."""
