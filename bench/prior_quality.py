@@ -4,7 +4,8 @@ Captions: primitives in one colour that training never showed (held out) and, fo
 as many training ones; every view label; `--samples` samples each. For a latent prior, also
 patterned captions of both splits: the share of samples showing the prompted pattern. And how
 much the denoiser uses its prompt (`prompt_use`: noise-prediction error with the right caption
-against another one, at t = 300).
+against another one, at t = 300) and, on the objects with a front, its view word (`view_use`:
+front and back views with their own view word against the opposite one).
 
     .venv/bin/python bench/prior_quality.py [builtin:pixel|builtin:latent|FILE] \
         [--captions 10] [--samples 2] [--guidance-scale G (default: the prior's own)]
@@ -25,7 +26,7 @@ from common import emit  # noqa: E402
 from m3d.priors.load import load_prior  # noqa: E402
 from m3d.priors.sample import sample_guidance  # noqa: E402
 from m3d.world.captions import all_descriptions  # noqa: E402
-from m3d.world.objects import PRIMITIVES  # noqa: E402
+from m3d.world.objects import OBJECTS, PRIMITIVES  # noqa: E402
 from training.pools import split  # noqa: E402
 from training.quality import (  # noqa: E402
     ground_truth_patterns,
@@ -33,6 +34,7 @@ from training.quality import (  # noqa: E402
     measure,
     measure_patterns,
     prompt_use,
+    view_use,
 )
 
 
@@ -55,6 +57,9 @@ def main() -> None:
         emit(bench="prior_loss", prior=args.prior, split=name, captions=32, loss=loss)
         used = prompt_use(prior, random.Random(3).sample(every, 8))
         emit(bench="prior_prompt_use", prior=args.prior, split=name, captions=8, **used)
+        fronted = [d for d in every if OBJECTS[d.object].front is not None]
+        used = view_use(prior, random.Random(4).sample(fronted, min(6, len(fronted))))
+        emit(bench="prior_view_use", prior=args.prior, split=name, captions=6, **used)
         plain = [d for d in primitives if split(d) == name and d.pattern == "plain"]
         chosen = random.Random(0).sample(plain, min(args.captions, len(plain)))
         result = measure(prior, chosen, args.samples, steps=args.steps, guidance_scale=g)

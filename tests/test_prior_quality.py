@@ -71,6 +71,27 @@ def test_prompt_use_is_zero_for_a_prior_that_ignores_its_prompt_and_high_for_the
     assert blind["gain"] == 0.0 and blind["error_right"] == blind["error_wrong"]
 
 
+def test_view_use_compares_front_and_back_views_and_is_zero_for_a_prior_blind_to_the_view():
+    from m3d.priors.load import load_prior
+    from training.quality import view_use
+
+    prior, _ = load_prior("builtin:pixel", "pixel")
+    encode, seen = prior.encode_prompts, []
+
+    def without_view(prompts, negatives):
+        seen.extend(prompts)
+        return encode([p.rsplit(",", 1)[0] for p in prompts], negatives)
+
+    prior.encode_prompts = without_view
+    blind = view_use(prior, [parse("a mug"), parse("a house")], views=16)
+    assert blind["views"] > 0 and blind["gain"] == 0.0
+    assert blind["error_right"] == blind["error_opposite"]
+    views = {p.rsplit(",", 1)[1] for p in seen}
+    assert views == {" front view", " back view"}
+    half = len(seen) // 2  # each view's own word, then the opposite one
+    assert all(a != b for a, b in zip(seen[:half], seen[half:], strict=True))
+
+
 def test_the_pattern_judge_finds_ground_truth_patterns_and_never_plain_or_two_tone_ones():
     patterned = [
         parse(p)

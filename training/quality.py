@@ -253,3 +253,38 @@ def prompt_use(
         error_wrong = (prior.predict_noise(noisy, t, wrong) - noise).square().mean().item()
     return {"timestep": timestep, "error_right": error_right, "error_wrong": error_wrong,
             "gain": 1 - error_right / error_wrong}  # fmt: skip
+
+
+OPPOSITE_VIEW = {"front": "back", "back": "front"}
+
+
+def view_use(prior, descriptions: list[Description], timestep: int = 300, views: int = 32,
+             seed: int = 0) -> dict:  # fmt: skip
+    """How much the denoiser's prediction depends on the view word, on objects with a front: the
+    prediction error of front and back views with their own view word against the opposite one
+    (front <-> back), at one noise level, with fixed cameras and noise. `gain` as in
+    `prompt_use`: 0 for a prior that ignores the view, which view-dependent prompts and
+    Perp-Neg then cannot turn towards a front."""
+    from m3d.priors.protocol import add_noise
+
+    generator = torch.Generator().manual_seed(seed)
+    images, prompts, opposite = [], [], []
+    renders = _fixed_renders(prior.image_size, descriptions, views, generator)
+    for description, (result, cameras) in zip(descriptions, renders, strict=True):
+        labels = cameras.view_labels()
+        keep = [i for i, label in enumerate(labels) if label in OPPOSITE_VIEW]
+        images.append(result.images.permute(0, 3, 1, 2)[keep])
+        text = caption(description)
+        prompts += [with_view(text, labels[i]) for i in keep]
+        opposite += [with_view(text, OPPOSITE_VIEW[labels[i]]) for i in keep]
+    with torch.no_grad():
+        x = prior.encode_images(torch.cat(images))
+        t = torch.full((len(x),), timestep)
+        noise = torch.randn(x.shape, generator=generator)
+        noisy = add_noise(prior.schedule, x, noise, t)
+        right = prior.encode_prompts(prompts, [""] * len(prompts)).cond
+        wrong = prior.encode_prompts(opposite, [""] * len(opposite)).cond
+        error_right = (prior.predict_noise(noisy, t, right) - noise).square().mean().item()
+        error_wrong = (prior.predict_noise(noisy, t, wrong) - noise).square().mean().item()
+    return {"timestep": timestep, "views": len(x), "error_right": error_right,
+            "error_opposite": error_wrong, "gain": 1 - error_right / error_wrong}  # fmt: skip
