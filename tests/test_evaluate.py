@@ -300,3 +300,42 @@ def test_hidden_samples_of_closed_parts_match_the_full_winding_number():
     full = winding_number(points, vertices, faces) < 0.5
     assert torch.equal(fast, full) and 0 < int((~fast).sum()) < 200, "some hidden, not all"
     assert _face_parts(vertices, faces[:-1]) is None, "an open part: the full sum is used"
+
+
+def _box(extents, center=(0.0, 0.0, 0.0)) -> Mesh:
+    box = trimesh.creation.box(extents=extents)
+    box.apply_translation(center)
+    return Mesh(torch.from_numpy(box.vertices), torch.from_numpy(box.faces))
+
+
+def test_mesh_iou_of_overlapping_boxes_and_of_a_box_larger_than_the_world():
+    from m3d.world.evaluate import mesh_iou
+
+    unit, shifted = _box((1.0, 1.0, 1.0)), _box((1.0, 1.0, 1.0), (0.5, 0.0, 0.0))
+    assert mesh_iou(unit, unit) == 1.0
+    assert mesh_iou(unit, shifted) == pytest.approx(1 / 3, abs=0.02)  # 0.5 shared of 1.5
+    # A field's surface may leave the world's [-1, 1]^3: the cube grows to hold both meshes.
+    big = _box((3.0, 3.0, 3.0))
+    assert mesh_iou(unit, big) == pytest.approx(1 / 27, abs=0.01)
+    assert mesh_iou(big, unit) == mesh_iou(unit, big)
+
+
+def test_eval_command_against_another_mesh(tmp_path, m3d):
+    a, b = tmp_path / "a.ply", tmp_path / "b.ply"
+    for path, mesh in ((a, _box((1.0, 1.0, 1.0))), (b, _box((1.0, 1.0, 1.0), (0.5, 0, 0)))):
+        trimesh.Trimesh(mesh.vertices.numpy(), mesh.faces.numpy(), process=False).export(path)
+    result = m3d("eval", str(a), "--against", str(b))
+    assert result.returncode == 0, result.stderr.decode()
+    report = json.loads(result.stdout)
+    assert report["iou_against"] == pytest.approx(1 / 3, abs=0.02) and "iou" not in report
+    both = json.loads(m3d("eval", str(a), "--against", str(a), "--prompt", "a red cube").stdout)
+    graded = evaluate(_box((1.0, 1.0, 1.0)), parse("a red cube")).iou
+    assert both["iou_against"] == 1.0 and both["iou"] == graded and both["against"] == str(a)
+    for args, message in (
+        ([], "give --prompt CAPTION (the ground truth), --against PATH, or both"),
+        (["--against", "-"], "--against: give the path of a mesh file or checkpoint"),
+        (["--against", str(tmp_path / "none.ply")], "no such file"),
+    ):
+        result = m3d("eval", str(a), *args)
+        assert result.returncode == 2 and message in result.stderr.decode(), args
+        assert len(result.stderr.decode().splitlines()) == 1

@@ -26,10 +26,10 @@ def read_mesh(path: str | Path) -> ExportMesh:
     file = Path(path)
     if file.suffix.lower() not in MESH_SUFFIXES:
         raise InputError(f"{path}: not a mesh file m3d reads (use {', '.join(MESH_SUFFIXES)})")
+    if not file.is_file():  # trimesh takes a missing path for the mesh's text
+        raise InputError(f"{path}: {'is a directory' if file.is_dir() else 'no such file'}")
     try:
         mesh = trimesh.load(file, force="mesh", process=False)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
     except Exception as error:  # trimesh raises many types for damaged files
         raise InputError(
             f"{path}: cannot read this mesh ({type(error).__name__}: {error})"

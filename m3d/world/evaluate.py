@@ -140,6 +140,17 @@ def _albedo(description: Description, points: Tensor, part: Tensor) -> tuple[Ten
     return colors, shown
 
 
+def mesh_iou(a: Mesh, b: Mesh, resolution: int = 64) -> float:
+    """Voxel IoU of two meshes in one frame (no turns: an edit keeps its input's frame), on a
+    cube about the origin that holds both (at least the world's [-1, 1]^3)."""
+    points = torch.cat([a.vertices.detach(), b.vertices.detach()]).double()
+    bound = max(1.0, 1.01 * float(points.abs().max())) if len(points) else 1.0
+    return _iou(
+        occupancy(a.vertices.detach(), a.faces, resolution, bound),
+        occupancy(b.vertices.detach(), b.faces, resolution, bound),
+    )
+
+
 def _iou(a: Tensor, b: Tensor) -> float:
     return ((a & b).sum() / (a | b).sum().clamp_min(1)).item()
 
