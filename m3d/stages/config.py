@@ -178,6 +178,10 @@ class EditConfig(CameraDistribution):
     """Weight of the opacity (sparsity) regularizer (the coarse stage's)."""
     textureless_prob: Annotated[float, Between(0.0, 1.0)] = 0.5
     """Chance that a view is rendered textureless (else soft-shaded); no albedo-only warm-up."""
+    focal_range: Annotated[Range, Ordered(0.01, 100)] = (1.2, 1.8)
+    """Focal length range, as a multiple of the image width: the fine stage's close-ups, the
+    framing latent priors are used at (at the coarse framing the builtin latent prior grew an
+    edited cube to twice its size: IoU 0.64 -> 0.22; docs/edit.md)."""
     keep_geometry: bool = False
     """Keep the density exactly and optimize the appearance only (the albedo rows of the
     density/albedo MLP's output layer and the background)."""
