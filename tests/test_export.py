@@ -83,6 +83,44 @@ def test_gltf_passes_the_khronos_validator_and_reloads_with_its_texture(
     assert np.allclose(up, mesh.vertices[:, 2], atol=1e-6)
 
 
+def _gltf_json(path: Path) -> dict:
+    import struct
+
+    data = path.read_bytes()
+    size, kind = struct.unpack_from("<I4s", data, 12)
+    assert kind == b"JSON"
+    return json.loads(data[20 : 20 + size])
+
+
+@pytest.mark.parametrize("colors", ["vertex", "none"])
+def test_gltf_without_a_texture_has_a_white_non_metallic_material_and_linear_colours(
+    sphere_dmtet, tmp_path, colors
+):
+    from m3d.formats.images import srgb_to_linear
+
+    cfg = ExportConfig(vertex_colors=True) if colors == "vertex" else ExportConfig(texture=False)
+    mesh = export(sphere_dmtet, "d.m3d", cfg)
+    path = _write(EXPORTERS[".glb"](mesh, "sphere"), tmp_path)
+    report = _validate(path)
+    assert report["issues"]["numErrors"] == 0 and report["issues"]["numWarnings"] == 0, report
+    tree = _gltf_json(path)
+    (primitive,) = tree["meshes"][0]["primitives"]
+    pbr = tree["materials"][primitive["material"]]["pbrMetallicRoughness"]
+    assert pbr == {
+        "baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0
+    }  # fmt: skip
+    if colors == "none":
+        assert "COLOR_0" not in primitive["attributes"] and read_mesh(path).vertex_colors is None
+        return
+    (loaded,) = trimesh.load(path, process=False).geometry.values()
+    stored = np.asarray(loaded.visual.vertex_attributes["color"])[:, :3] / 255.0
+    assert np.abs(stored - srgb_to_linear(mesh.vertex_colors)).max() <= 0.5 / 255 + 1e-6
+    red = torch.sigmoid(torch.tensor([2.0, -2.0, -2.0])).numpy()  # sRGB, as the field holds it
+    assert not np.allclose(stored, red, atol=0.05)  # linear values are darker
+    back = read_mesh(path).vertex_colors  # m3d eval reads sRGB back
+    assert np.abs(back - mesh.vertex_colors).max() < 0.02 and np.abs(back - red).max() < 0.02
+
+
 def test_obj_and_ply_reload(sphere_dmtet, tmp_path):
     mesh = export(sphere_dmtet, "d.m3d", ExportConfig(texture_size=128))
     obj = _write(EXPORTERS[".obj"](mesh, "sphere"), tmp_path)

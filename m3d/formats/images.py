@@ -55,6 +55,12 @@ def srgb_to_linear(values: np.ndarray) -> np.ndarray:
     return np.where(values <= 0.04045, values / 12.92, ((values + 0.055) / 1.055) ** 2.4)
 
 
+def linear_to_srgb(values: np.ndarray) -> np.ndarray:
+    """The inverse of `srgb_to_linear` on [0, 1]."""
+    values = np.clip(values, 0, 1)
+    return np.where(values <= 0.0031308, values * 12.92, 1.055 * values ** (1 / 2.4) - 0.055)
+
+
 def read_image(path: str | Path) -> np.ndarray:
     """(H, W, C) uint8 pixels of an image file."""
     import OpenImageIO as oiio

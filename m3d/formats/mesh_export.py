@@ -9,7 +9,9 @@ Frames: an `ExportMesh` is in m3d's world frame (+Z up, front +X, docs/conventio
 up with its front +Z, so glTF files get the cyclic permutation (x, y, z) -> (y, z, x), which keeps
 handedness; world units are written as metres. OBJ and PLY have no convention of their own and
 keep the world frame, as `m3d eval` reads them back. The material is PBR with the baked base colour,
-no metal and full roughness (the texture is albedo, lit by the renderer).
+no metal and full roughness (the texture is albedo, lit by the renderer); a glTF without a
+texture gets the same material with a white base colour, so that its COLOR_0 (linear, as glTF
+defines it; m3d's colours are sRGB) shows as it is.
 """
 
 from dataclasses import dataclass
@@ -19,7 +21,9 @@ from pathlib import Path
 import numpy as np
 
 from m3d.errors import InputError
-from m3d.formats.images import as_uint8, encode_image
+from m3d.formats.images import as_uint8, encode_image, srgb_to_linear
+
+METALLIC, ROUGHNESS = 0.0, 1.0  # every exported glTF material: an albedo, no metal
 
 
 @dataclass(frozen=True)
@@ -51,7 +55,7 @@ def export_glb(mesh: ExportMesh, stem: str) -> dict[str, bytes]:
         f"{stem}.glb": trimesh_glb(
             _scene(mesh),
             include_normals=mesh.normals is not None,
-            tree_postprocessor=_buffer_targets,
+            tree_postprocessor=_finish_tree,
         )
     }
 
@@ -145,7 +149,8 @@ def _trimesh(mesh: ExportMesh, gltf: bool = False):
 
     visual = None
     if mesh.vertex_colors is not None:
-        visual = ColorVisuals(vertex_colors=_rgba8(mesh.vertex_colors))
+        colors = srgb_to_linear(mesh.vertex_colors) if gltf else mesh.vertex_colors
+        visual = ColorVisuals(vertex_colors=_rgba8(colors))
     elif mesh.uv is not None:
         material = _pbr(mesh.texture) if gltf and mesh.texture is not None else None
         visual = TextureVisuals(uv=mesh.uv, material=material)
@@ -164,6 +169,28 @@ def _scene(mesh: ExportMesh):
     return trimesh.Scene(_trimesh(mesh, gltf=True))
 
 
+def _finish_tree(tree: dict) -> None:
+    """What trimesh leaves out of the glTF JSON: buffer targets, a material for every primitive
+    (one without a texture gets a non-metallic white one) and the generator."""
+    _buffer_targets(tree)
+    for gltf_mesh in tree.get("meshes", []):
+        for primitive in gltf_mesh["primitives"]:
+            if "material" not in primitive:
+                materials = tree.setdefault("materials", [])
+                materials.append(
+                    {
+                        "name": "m3d",
+                        "pbrMetallicRoughness": {
+                            "baseColorFactor": [1.0, 1.0, 1.0, 1.0],
+                            "metallicFactor": METALLIC,
+                            "roughnessFactor": ROUGHNESS,
+                        },
+                    }
+                )
+                primitive["material"] = len(materials) - 1
+    tree.setdefault("asset", {})["generator"] = "m3d"
+
+
 def _buffer_targets(tree: dict) -> None:
     """Mark vertex and index buffer views (the validator hints that engines want them)."""
     views = tree.get("bufferViews", [])
@@ -173,7 +200,6 @@ def _buffer_targets(tree: dict) -> None:
                 views[tree["accessors"][accessor]["bufferView"]]["target"] = 34962
             if "indices" in primitive:
                 views[tree["accessors"][primitive["indices"]]["bufferView"]]["target"] = 34963
-    tree.setdefault("asset", {})["generator"] = "m3d"
 
 
 def _pbr(texture: np.ndarray):
@@ -181,8 +207,8 @@ def _pbr(texture: np.ndarray):
     from trimesh.visual.material import PBRMaterial
 
     return PBRMaterial(
-        name="m3d", baseColorTexture=Image.fromarray(as_uint8(texture)), metallicFactor=0.0,
-        roughnessFactor=1.0, doubleSided=False,
+        name="m3d", baseColorTexture=Image.fromarray(as_uint8(texture)),
+        metallicFactor=METALLIC, roughnessFactor=ROUGHNESS, doubleSided=False,
     )  # fmt: skip
 
 

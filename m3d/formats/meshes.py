@@ -29,7 +29,9 @@ def read_mesh(path: str | Path) -> ExportMesh:
     if not file.is_file():  # trimesh takes a missing path for the mesh's text
         raise InputError(f"{path}: {'is a directory' if file.is_dir() else 'no such file'}")
     try:
-        mesh = trimesh.load(file, force="mesh", process=False)
+        loaded = trimesh.load(file, process=False)
+        colors = _color_attribute(loaded)
+        mesh = loaded.to_mesh() if isinstance(loaded, trimesh.Scene) else loaded
     except Exception as error:  # trimesh raises many types for damaged files
         raise InputError(
             f"{path}: cannot read this mesh ({type(error).__name__}: {error})"
@@ -45,8 +47,18 @@ def read_mesh(path: str | Path) -> ExportMesh:
         np.asarray(mesh.faces, dtype=np.int64),
         uv=uv,
         texture=texture,
-        vertex_colors=_vertex_colors(mesh),
+        vertex_colors=_vertex_colors(mesh, colors, linear=file.suffix.lower() in (".glb", ".gltf")),
     )
+
+
+def _color_attribute(loaded) -> np.ndarray | None:
+    """A one-mesh glTF's COLOR_0 beside a material: trimesh keeps it as a vertex attribute of
+    the scene's geometry, which joining the scene into one mesh drops."""
+    geometries = list(getattr(loaded, "geometry", {}).values())
+    if len(geometries) != 1:
+        return None
+    attributes = getattr(geometries[0].visual, "vertex_attributes", None) or {}
+    return np.asarray(attributes["color"]) if "color" in attributes else None
 
 
 def _texture(mesh) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -61,10 +73,27 @@ def _texture(mesh) -> tuple[np.ndarray | None, np.ndarray | None]:
     return np.asarray(visual.uv, dtype=np.float32)[:, :2], pixels
 
 
-def _vertex_colors(mesh) -> np.ndarray | None:
+def _vertex_colors(mesh, attribute: np.ndarray | None, linear: bool) -> np.ndarray | None:
+    """sRGB vertex colours in [0, 1]: a glTF's COLOR_0 (`linear`, as glTF defines it; the
+    `attribute` of `_color_attribute` when beside a material), else the visual's own colours
+    (a texture's, sampled)."""
+    from m3d.formats.images import linear_to_srgb
+
     visual = mesh.visual
-    if visual is None or visual.kind is None:
+    if attribute is not None and len(attribute) == len(mesh.vertices):
+        colors = _unit(attribute)
+    elif visual is None or visual.kind is None:
         return None
-    if visual.kind == "texture":
-        visual = visual.to_color()
-    return np.asarray(visual.vertex_colors, dtype=np.float32)[:, :3] / 255.0
+    elif visual.kind == "texture":
+        if getattr(visual, "uv", None) is None:  # a material alone: no colour per vertex
+            return None
+        return _unit(np.asarray(visual.to_color().vertex_colors)).astype(np.float32)
+    else:
+        colors = _unit(np.asarray(visual.vertex_colors))
+    return (linear_to_srgb(colors) if linear else colors).astype(np.float32)
+
+
+def _unit(colors: np.ndarray) -> np.ndarray:
+    """RGB in [0, 1] of 8-bit or float colours (an alpha channel dropped)."""
+    rgb = colors[:, :3]
+    return rgb / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float64)
