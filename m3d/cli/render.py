@@ -25,13 +25,14 @@ FORMATS = (".png", ".gif", ".mp4")
               help="Frames per second of .gif and .mp4.")  # fmt: skip
 @verbosity_options
 def render(input_path, output_path, views, size, elevation, fps, overwrite) -> None:
-    """Render INPUT (stdin by default) from evenly spaced azimuths, shaded and textureless.
+    """Render INPUT (stdin by default) from evenly spaced azimuths, textured and shaded.
 
     INPUT is a field checkpoint (volume-rendered), a dmtet checkpoint (its mesh, rasterized,
     coloured by its volume texture) or a mesh file (.glb, .gltf, .obj, .ply, .off, .stl;
-    coloured by its texture or vertex colours, else grey). A .png holds the shaded views in a
-    row above the textureless ones; each frame of a .gif or .mp4 shows both side by side. The
-    stages' --preview images are made by the same code.
+    coloured by its texture or vertex colours, else grey). A .png holds the textured, lit views
+    in a row above the same views shaded without texture (grey, for the shape); each frame of
+    a .gif or .mp4 shows both side by side. The stages' --preview images are made by the same
+    code.
 
     \b
     Examples:

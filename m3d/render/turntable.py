@@ -1,4 +1,4 @@
-"""Turntables: an object from evenly spaced azimuths, shaded and textureless.
+"""Turntables: an object from evenly spaced azimuths, textured and shaded without texture.
 
 `turntable` renders any `Viewable` (a field through the volume renderer, a mesh through the
 rasterizer) into two rows of frames, shaded (diffuse) and textureless. `grid_image` lays them out
