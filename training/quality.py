@@ -232,8 +232,6 @@ def prompt_use(
     with each render's own caption against the caption of the next description (rotated), at
     one noise level, with fixed cameras and noise. `gain` = 1 − right / wrong: 0 for a prior that
     ignores its prompt, near 1 for one that can hardly denoise without it."""
-    from m3d.priors.protocol import add_noise
-
     generator = torch.Generator().manual_seed(seed)
     images, prompts, others = [], [], []
     renders = _fixed_renders(prior.image_size, descriptions, views, generator)
@@ -242,17 +240,26 @@ def prompt_use(
         images.append(result.images.permute(0, 3, 1, 2))
         prompts += list(result.prompts)
         others += [with_view(other, view) for view in cameras.view_labels()]
+    right, wrong = _errors(prior, torch.cat(images), prompts, others, timestep, generator)
+    return {"timestep": timestep, "error_right": right, "error_wrong": wrong,
+            "gain": 1 - right / wrong}  # fmt: skip
+
+
+def _errors(prior, images, prompts, others, timestep: int, generator) -> tuple[float, float]:
+    """The noise-prediction error of `images` at `timestep` with `prompts`, then with `others`,
+    for the same noise."""
+    from m3d.priors.protocol import add_noise
+
     with torch.no_grad():
-        x = prior.encode_images(torch.cat(images))
+        x = prior.encode_images(images)
         t = torch.full((len(x),), timestep)
         noise = torch.randn(x.shape, generator=generator)
         noisy = add_noise(prior.schedule, x, noise, t)
-        right = prior.encode_prompts(prompts, [""] * len(prompts)).cond
-        wrong = prior.encode_prompts(others, [""] * len(others)).cond
-        error_right = (prior.predict_noise(noisy, t, right) - noise).square().mean().item()
-        error_wrong = (prior.predict_noise(noisy, t, wrong) - noise).square().mean().item()
-    return {"timestep": timestep, "error_right": error_right, "error_wrong": error_wrong,
-            "gain": 1 - error_right / error_wrong}  # fmt: skip
+        errors = []
+        for texts in (prompts, others):
+            embedding = prior.encode_prompts(texts, [""] * len(texts)).cond
+            errors.append((prior.predict_noise(noisy, t, embedding) - noise).square().mean().item())
+    return errors[0], errors[1]
 
 
 OPPOSITE_VIEW = {"front": "back", "back": "front"}
@@ -265,8 +272,6 @@ def view_use(prior, descriptions: list[Description], timestep: int = 300, views:
     (front <-> back), at one noise level, with fixed cameras and noise. `gain` as in
     `prompt_use`: 0 for a prior that ignores the view, which view-dependent prompts and
     Perp-Neg then cannot turn towards a front."""
-    from m3d.priors.protocol import add_noise
-
     generator = torch.Generator().manual_seed(seed)
     images, prompts, opposite = [], [], []
     renders = _fixed_renders(prior.image_size, descriptions, views, generator)
@@ -277,14 +282,6 @@ def view_use(prior, descriptions: list[Description], timestep: int = 300, views:
         text = caption(description)
         prompts += [with_view(text, labels[i]) for i in keep]
         opposite += [with_view(text, OPPOSITE_VIEW[labels[i]]) for i in keep]
-    with torch.no_grad():
-        x = prior.encode_images(torch.cat(images))
-        t = torch.full((len(x),), timestep)
-        noise = torch.randn(x.shape, generator=generator)
-        noisy = add_noise(prior.schedule, x, noise, t)
-        right = prior.encode_prompts(prompts, [""] * len(prompts)).cond
-        wrong = prior.encode_prompts(opposite, [""] * len(opposite)).cond
-        error_right = (prior.predict_noise(noisy, t, right) - noise).square().mean().item()
-        error_wrong = (prior.predict_noise(noisy, t, wrong) - noise).square().mean().item()
-    return {"timestep": timestep, "views": len(x), "error_right": error_right,
-            "error_opposite": error_wrong, "gain": 1 - error_right / error_wrong}  # fmt: skip
+    right, wrong = _errors(prior, torch.cat(images), prompts, opposite, timestep, generator)
+    return {"timestep": timestep, "views": len(prompts), "error_right": right,
+            "error_opposite": wrong, "gain": 1 - right / wrong}  # fmt: skip
