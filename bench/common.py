@@ -2,9 +2,13 @@
 
 import json
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
+
+M3D = str(Path(sys.executable).parent / "m3d")  # the command of this environment
 
 
 def median_seconds(fn: Callable[[], object], repeats: int = 5, warmup: int = 1) -> float:
@@ -21,3 +25,11 @@ def median_seconds(fn: Callable[[], object], repeats: int = 5, warmup: int = 1) 
 def emit(**record: object) -> None:
     print(json.dumps(record, sort_keys=True), flush=True)
     sys.stdout.flush()
+
+
+def m3d_eval(path: Path, prompt: str | None = None, against: Path | None = None) -> dict:
+    """`m3d eval` of `path` against a caption, another mesh (`--against`) or both, as a dict."""
+    args = [M3D, "eval", str(path)]
+    args += ["--prompt", prompt] if prompt else []
+    args += ["--against", str(against)] if against else []
+    return json.loads(subprocess.run(args, check=True, capture_output=True).stdout)

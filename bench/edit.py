@@ -27,7 +27,6 @@ base meshes) found there.
 """
 
 import argparse
-import json
 import os
 import statistics
 import subprocess
@@ -38,7 +37,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import emit  # noqa: E402
+from common import M3D, emit  # noqa: E402
+from common import m3d_eval as scores  # noqa: E402
 
 TEXTURE_EDITS = [
     ("a red cube", "a blue cube"),
@@ -59,7 +59,6 @@ FINE_NERF = [
     "a blue sphere with yellow dots",
     "a green cylinder with white checks",
 ]
-M3D = str(Path(sys.executable).parent / "m3d")
 COLOR_WORDS_APART = 8.1  # bench/coarse.py: half the CIEDE2000 distance of blue and purple
 KEPT = 0.8  # IoU with the base mesh a texture edit keeps
 IOU_SLACK = 0.05
@@ -73,13 +72,6 @@ def timed(*args: str) -> float:
     began = time.perf_counter()
     subprocess.run([M3D, "-q", *args], check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     return time.perf_counter() - began
-
-
-def scores(path: Path, prompt: str | None = None, against: Path | None = None) -> dict:
-    args = [M3D, "eval", str(path)]
-    args += ["--prompt", prompt] if prompt else []
-    args += ["--against", str(against)] if against else []
-    return json.loads(subprocess.run(args, check=True, capture_output=True).stdout)
 
 
 def field(folder: Path, prompt: str, seed: int = 0, *extra: str) -> tuple[Path, float | None]:

@@ -11,7 +11,6 @@ minutes per refine run on the 2-core CPU.
 """
 
 import argparse
-import json
 import statistics
 import subprocess
 import sys
@@ -20,7 +19,8 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import emit  # noqa: E402
+from common import M3D, emit  # noqa: E402
+from common import m3d_eval as scores  # noqa: E402
 
 PATTERNED = [
     "a red cube with white stripes",
@@ -28,14 +28,6 @@ PATTERNED = [
     "a green cylinder with white checks",
 ]
 PLAIN = ["a red cube", "a blue sphere", "a purple torus"]
-M3D = str(Path(sys.executable).parent / "m3d")
-
-
-def scores(path: Path, prompt: str) -> dict:
-    result = subprocess.run(
-        [M3D, "eval", str(path), "--prompt", prompt], check=True, capture_output=True
-    )
-    return json.loads(result.stdout)
 
 
 def main() -> None:
