@@ -70,7 +70,7 @@ def slug(prompt: str) -> str:
 
 def timed(*args: str) -> float:
     began = time.perf_counter()
-    subprocess.run([M3D, "-q", *args], check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    subprocess.run([M3D, "-q", *args], check=True)
     return time.perf_counter() - began
 
 
@@ -132,7 +132,9 @@ def edits(folder: Path, jobs: int, only: list[str] | None, edit_args: list[str])
     emit(
         bench="edit_summary",
         texture_edits=len(texture),
-        colour_right=sum((r["color_error"] or 1e9) < COLOR_WORDS_APART for r in texture),
+        colour_right=sum(
+            r["color_error"] is not None and r["color_error"] < COLOR_WORDS_APART for r in texture
+        ),
         min_iou_with_base_mesh=min((r["iou_with_base_mesh"] for r in texture), default=None),
         structure_kept=sum(r["iou_with_base_mesh"] >= KEPT for r in texture),
         iou_kept=sum(r["iou"] >= r["base_iou"] - IOU_SLACK for r in texture),
@@ -199,6 +201,8 @@ def main() -> None:
     parser.add_argument("--keep", default=None, help="Folder for the checkpoints and meshes.")
     parser.add_argument("edit_args", nargs="*", help="Extra `m3d edit` options (after --).")
     args = parser.parse_args()
+    if args.jobs > 1:  # each chain one thread, as bench/coarse.py runs its jobs
+        os.environ["OMP_NUM_THREADS"] = "1"
     folder = Path(args.keep or tempfile.mkdtemp())
     folder.mkdir(parents=True, exist_ok=True)
     if args.suite == "edits":

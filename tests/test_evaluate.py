@@ -318,6 +318,9 @@ def test_mesh_iou_of_overlapping_boxes_and_of_a_box_larger_than_the_world():
     big = _box((3.0, 3.0, 3.0))
     assert mesh_iou(unit, big) == pytest.approx(1 / 27, abs=0.01)
     assert mesh_iou(big, unit) == mesh_iou(unit, big)
+    # No turns: a shifted box against its half-turn about the up axis barely overlaps.
+    turned = _box((1.0, 1.0, 1.0), (-0.5, 0.0, 0.0))
+    assert mesh_iou(shifted, turned) == 0.0
 
 
 def test_eval_command_against_another_mesh(tmp_path, m3d):

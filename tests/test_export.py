@@ -121,6 +121,24 @@ def test_gltf_without_a_texture_has_a_white_non_metallic_material_and_linear_col
     assert np.abs(back - mesh.vertex_colors).max() < 0.02 and np.abs(back - red).max() < 0.02
 
 
+def test_a_textured_gltf_with_vertex_colours_too_is_read_by_its_texture(tmp_path):
+    from PIL import Image
+    from trimesh.visual import TextureVisuals
+    from trimesh.visual.material import PBRMaterial
+
+    box = trimesh.creation.box()
+    red = Image.new("RGB", (4, 4), (255, 0, 0))
+    visual = TextureVisuals(
+        uv=np.full((len(box.vertices), 2), 0.5), material=PBRMaterial(baseColorTexture=red)
+    )
+    visual.vertex_attributes["color"] = np.full((len(box.vertices), 4), 255, np.uint8)
+    path = tmp_path / "box.glb"
+    trimesh.Trimesh(box.vertices, box.faces, visual=visual, process=False).export(path)
+    assert "COLOR_0" in _gltf_json(path)["meshes"][0]["primitives"][0]["attributes"]
+    colors = read_mesh(path).vertex_colors
+    assert np.allclose(colors, [1.0, 0.0, 0.0], atol=1 / 255)
+
+
 def test_obj_and_ply_reload(sphere_dmtet, tmp_path):
     mesh = export(sphere_dmtet, "d.m3d", ExportConfig(texture_size=128))
     obj = _write(EXPORTERS[".obj"](mesh, "sphere"), tmp_path)

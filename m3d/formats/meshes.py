@@ -74,26 +74,27 @@ def _texture(mesh) -> tuple[np.ndarray | None, np.ndarray | None]:
 
 
 def _vertex_colors(mesh, attribute: np.ndarray | None, linear: bool) -> np.ndarray | None:
-    """sRGB vertex colours in [0, 1]: a glTF's COLOR_0 (`linear`, as glTF defines it; the
-    `attribute` of `_color_attribute` when beside a material), else the visual's own colours
-    (a texture's, sampled)."""
+    """sRGB vertex colours in [0, 1]: a texture's, sampled, when there is one; else a glTF's
+    COLOR_0 (`linear`, as glTF defines it; the `attribute` of `_color_attribute` when beside a
+    material), else the visual's own colours."""
     from m3d.formats.images import linear_to_srgb
 
     visual = mesh.visual
+    textured = visual is not None and visual.kind == "texture"
+    if textured and getattr(visual, "uv", None) is not None and _texture(mesh)[1] is not None:
+        return _unit(np.asarray(visual.to_color().vertex_colors)).astype(np.float32)
     if attribute is not None and len(attribute) == len(mesh.vertices):
         colors = _unit(attribute)
-    elif visual is None or visual.kind is None:
+    elif visual is None or visual.kind is None or textured:  # textured: a material alone
         return None
-    elif visual.kind == "texture":
-        if getattr(visual, "uv", None) is None:  # a material alone: no colour per vertex
-            return None
-        return _unit(np.asarray(visual.to_color().vertex_colors)).astype(np.float32)
     else:
         colors = _unit(np.asarray(visual.vertex_colors))
     return (linear_to_srgb(colors) if linear else colors).astype(np.float32)
 
 
 def _unit(colors: np.ndarray) -> np.ndarray:
-    """RGB in [0, 1] of 8-bit or float colours (an alpha channel dropped)."""
+    """RGB in [0, 1] of normalized integer or float colours (an alpha channel dropped)."""
     rgb = colors[:, :3]
-    return rgb / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float64)
+    if np.issubdtype(rgb.dtype, np.integer):
+        return rgb / float(np.iinfo(rgb.dtype).max)
+    return rgb.astype(np.float64)

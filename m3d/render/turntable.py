@@ -1,7 +1,8 @@
 """Turntables: an object from evenly spaced azimuths, textured and shaded without texture.
 
 `turntable` renders any `Viewable` (a field through the volume renderer, a mesh through the
-rasterizer) into two rows of frames, shaded (diffuse) and textureless. `grid_image` lays them out
+rasterizer) into two rows of frames, textured (diffuse-lit) and shaded without texture (grey).
+`grid_image` lays them out
 as one image (what `m3d render` writes as a PNG, and `preview_image` gives for the stages'
 `--preview DIR`), `animation_frames` side by side for a GIF or an MP4.
 """

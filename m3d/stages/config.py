@@ -152,7 +152,8 @@ class EditConfig(CameraDistribution):
     """Prompt-based editing: fine-tune a coarse field towards a new prompt with SDS (paper §6).
 
     The paper gives no settings for this step: its SDS settings are those of the refine stage's
-    latent prior (t in (0.02, 0.5), w(t) = sigma2), its optimizer and framing those of coarse.
+    latent prior (t in (0.02, 0.5), w(t) = sigma2), its framing the paper's fine-stage
+    close-ups, its optimizer that of coarse.
     The field's own settings (hash grid, occupancy grid, samples per ray, bound) are the ones of
     its coarse record."""
 
@@ -179,9 +180,9 @@ class EditConfig(CameraDistribution):
     textureless_prob: Annotated[float, Between(0.0, 1.0)] = 0.5
     """Chance that a view is rendered textureless (else soft-shaded); no albedo-only warm-up."""
     focal_range: Annotated[Range, Ordered(0.01, 100)] = (1.2, 1.8)
-    """Focal length range, as a multiple of the image width: the fine stage's close-ups, the
-    framing latent priors are used at (at the coarse framing the builtin latent prior grew an
-    edited cube to twice its size: IoU 0.64 -> 0.22; docs/edit.md)."""
+    """Focal length range, as a multiple of the image width: the paper's fine-stage close-ups
+    (at the coarse framing the builtin latent prior grew an edited cube to twice its size: IoU
+    0.64 -> 0.22; docs/edit.md)."""
     keep_geometry: bool = False
     """Keep the density exactly and optimize the appearance only (the albedo rows of the
     density/albedo MLP's output layer and the background)."""
