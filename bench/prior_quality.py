@@ -58,8 +58,11 @@ def main() -> None:
         used = prompt_use(prior, random.Random(3).sample(every, 8))
         emit(bench="prior_prompt_use", prior=args.prior, split=name, captions=8, **used)
         fronted = [d for d in every if OBJECTS[d.object].front is not None]
-        used = view_use(prior, random.Random(4).sample(fronted, min(6, len(fronted))))
-        emit(bench="prior_view_use", prior=args.prior, split=name, captions=6, **used)
+        fronts = random.Random(4).sample(fronted, min(6, len(fronted)))
+        if fronts:
+            used = view_use(prior, fronts)
+            emit(bench="prior_view_use", prior=args.prior, split=name, captions=len(fronts),
+                 **used)  # fmt: skip
         plain = [d for d in primitives if split(d) == name and d.pattern == "plain"]
         chosen = random.Random(0).sample(plain, min(args.captions, len(plain)))
         result = measure(prior, chosen, args.samples, steps=args.steps, guidance_scale=g)

@@ -62,7 +62,7 @@ def eval_command(
     with a front only); a score that cannot be computed is null. With --against OTHER (a
     mesh file or checkpoint, read as INPUT is), also iou_against: the voxel IoU of the two
     surfaces in one frame, with no turns (how much of its input an edit kept); --prompt may
-    then be left out. See docs/world.md.
+    then be left out, and the caption's keys are then absent. See docs/world.md.
 
     \b
     Examples:
