@@ -332,6 +332,11 @@ def test_eval_command_against_another_mesh(tmp_path, m3d):
     report = json.loads(result.stdout)
     assert report["iou_against"] == pytest.approx(1 / 3, abs=0.02) and "iou" not in report
     both = json.loads(m3d("eval", str(a), "--against", str(a), "--prompt", "a red cube").stdout)
+    # The same mesh as .glb (+Y up, converted back) against the .ply (the world frame): one surface.
+    shifted = _box((1.0, 1.0, 1.0), (0.5, 0, 0))
+    glb = tmp_path / "b.glb"
+    trimesh.Trimesh(shifted.vertices.numpy()[:, [1, 2, 0]], shifted.faces.numpy()).export(glb)
+    assert json.loads(m3d("eval", str(glb), "--against", str(b)).stdout)["iou_against"] == 1.0
     graded = evaluate(_box((1.0, 1.0, 1.0)), parse("a red cube")).iou
     assert both["iou_against"] == 1.0 and both["iou"] == graded and both["against"] == str(a)
     for args, message in (
