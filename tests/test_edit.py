@@ -160,3 +160,25 @@ def test_refine_as_field_writes_a_field_with_an_edit_record(m3d, field, tmp_path
         "refine", str(field), "--as", "field", "--grid", "16", *SMALL, "-o", str(tmp_path / "x.m3d")
     )
     assert grid.returncode == 2 and "--grid and --threshold" in grid.stderr.decode()
+
+
+def test_an_edit_scores_its_views_as_the_stage_of_its_priors_space_and_records_it():
+    from builders import tiny_pixel_prior
+
+    from m3d.stages.config import RefineConfig
+
+    named = ("t_range", "weighting", "focal_range")
+    field, cfg = sphere_field_checkpoint(), replace(CFG, iters=1)
+    latent = edit.run(field, cfg, tiny_latent_prior(), prompt="a blue cube")
+    pixel = edit.run(field, cfg, tiny_pixel_prior(), prompt="a blue cube")
+    recorded = {
+        space: config_from_dict(type(CFG), result.manifest.lineage[-1].config, "e")
+        for space, result in (("latent", latent), ("pixel", pixel))
+    }
+    for name in named:
+        assert getattr(recorded["latent"], name) == getattr(RefineConfig(), name), name
+        assert getattr(recorded["pixel"], name) == getattr(CoarseConfig(), name), name
+    assert recorded["latent"].focal_range != recorded["pixel"].focal_range
+    # What a config sets itself is kept, whatever the prior.
+    own = edit.run(field, replace(cfg, t_range=(0.1, 0.2)), tiny_pixel_prior(), prompt="a cube")
+    assert own.manifest.lineage[-1].config["t_range"] == [0.1, 0.2]

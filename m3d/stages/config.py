@@ -14,7 +14,7 @@ Presets: ``paper`` holds the paper's numbers (GPU, real diffusers priors); ``cpu
 method scaled for a 2-core CPU and the builtin priors (docs/configs.md, docs/performance.md).
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Annotated, Any
 
 from m3d.errors import InputError
@@ -151,9 +151,9 @@ class RefineConfig(CameraDistribution):
 class EditConfig(CameraDistribution):
     """Prompt-based editing: fine-tune a coarse field towards a new prompt with SDS (paper §6).
 
-    The paper gives no settings for this step: its SDS settings are those of the refine stage's
-    latent prior (t in (0.02, 0.5), w(t) = sigma2), its framing the paper's fine-stage
-    close-ups, its optimizer that of coarse.
+    The paper gives no settings for this step: its SDS settings and framing are those of the
+    stage that uses the prior's space (latent: refine's, t in (0.02, 0.5), w(t) = sigma2 and
+    the paper's close-ups; pixel: coarse's), its optimizer that of coarse.
     The field's own settings (hash grid, occupancy grid, samples per ray, bound) are the ones of
     its coarse record."""
 
@@ -171,23 +171,33 @@ class EditConfig(CameraDistribution):
     guidance_scale: Guidance = None
     """Classifier-free guidance scale [default: the prior's own: builtin latent 5, Stable
     Diffusion 100]."""
-    t_range: Annotated[Range, Ordered(0, 1)] = (0.02, 0.5)
-    """SDS timestep range, as fractions of the diffusion schedule (the refine stage's)."""
-    weighting: Weighting = "sigma2"
-    """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar (the refine stage's)."""
+    t_range: Annotated[Range, Ordered(0, 1)] | None = None
+    """SDS timestep range, as fractions of the diffusion schedule [default: as the stage that
+    uses the prior's space scores: latent the refine stage's, pixel the coarse stage's]."""
+    weighting: Weighting | None = None
+    """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar [default: as t_range]."""
     opacity_weight: Positive = 1e-3
     """Weight of the opacity (sparsity) regularizer (the coarse stage's)."""
     textureless_prob: Annotated[float, Between(0.0, 1.0)] = 0.5
     """Chance that a view is rendered textureless (else soft-shaded); no albedo-only warm-up."""
-    focal_range: Annotated[Range, Ordered(0.01, 100)] = (1.2, 1.8)
-    """Focal length range, as a multiple of the image width: the paper's fine-stage close-ups
-    (at the coarse framing the builtin latent prior grew an edited cube to twice its size: IoU
-    0.64 -> 0.22; docs/edit.md)."""
+    focal_range: Annotated[Range, Ordered(0.01, 100)] | None = None
+    """Focal length range, as a multiple of the image width [default: latent the paper's
+    fine-stage close-ups (at the coarse framing the builtin latent prior grew an edited cube to
+    twice its size: IoU 0.64 -> 0.22; docs/edit.md), pixel the coarse stage's]."""
     keep_geometry: bool = False
     """Keep the density exactly and optimize the appearance only (the albedo rows of the
     density/albedo MLP's output layer and the background)."""
     base_prompt: str = ""
     """The prompt of the field that was edited (the stage fills it in)."""
+
+
+def scored_as_its_prior(cfg: EditConfig, space: str) -> EditConfig:
+    """`cfg` with the SDS settings and framing it leaves open (None) filled in as the stage
+    that uses a prior of `space` has them: latent the refine stage's (the paper's), pixel the
+    coarse stage's."""
+    like = RefineConfig() if space == "latent" else CoarseConfig()
+    named = ("t_range", "weighting", "focal_range")
+    return replace(cfg, **{k: getattr(like, k) for k in named if getattr(cfg, k) is None})
 
 
 @dataclass(frozen=True)

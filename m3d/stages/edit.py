@@ -34,7 +34,7 @@ from m3d.formats.manifest import PriorRef
 from m3d.formats.optim import unpack_optimizer
 from m3d.stages import sds_loop
 from m3d.stages.coarse import CoarseRun, optimize_field
-from m3d.stages.config import CoarseConfig, EditConfig, check
+from m3d.stages.config import CoarseConfig, EditConfig, check, scored_as_its_prior
 from m3d.stages.mesh_state import stage_config
 from m3d.stages.progress import Progress
 
@@ -230,8 +230,9 @@ def optimize(
     save_every: int = 0,
 ) -> EditRun:
     """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations; with
-    `keep_geometry` the occupancy grid stays as the input's (the density does not change)."""
-    cfg = run.cfg
+    `keep_geometry` the occupancy grid stays as the input's (the density does not change). The
+    SDS settings and framing the config leaves open are the prior's space's (and recorded)."""
+    run.cfg = cfg = scored_as_its_prior(run.cfg, prior.space)
     return optimize_field(
         run, prior, progress, volume=run.volume, resolution=cfg.resolution,
         opacity_weight=cfg.opacity_weight, update_occupancy_grid=not cfg.keep_geometry,
