@@ -74,17 +74,17 @@ def timed(*args: str) -> float:
     return time.perf_counter() - began
 
 
-def field(folder: Path, prompt: str, seed: int = 0, *extra: str) -> tuple[Path, float | None]:
-    """The coarse field of `prompt` (bench/coarse.py's name), made unless it is there."""
-    path = folder / f"{slug(prompt)}-{seed}{'-latent' if extra else ''}.field.m3d"
-    if path.exists():
-        return path, None
-    return path, timed("coarse", prompt, "--seed", str(seed), "-o", str(path), *extra)
+def field(folder: Path, prompt: str) -> Path:
+    """The seed-0 coarse field of `prompt` (bench/coarse.py's name), made unless it is there."""
+    path = folder / f"{slug(prompt)}-0.field.m3d"
+    if not path.exists():
+        timed("coarse", prompt, "--seed", "0", "-o", str(path))
+    return path
 
 
 def base_mesh(folder: Path, prompt: str) -> Path:
     """The base field refined and exported, made unless it is there (shared between edits)."""
-    source, _ = field(folder, prompt)
+    source = field(folder, prompt)
     glb = folder / f"{slug(prompt)}-0.glb"
     if not glb.exists():
         mesh = folder / f"{slug(prompt)}-0.mesh.m3d"
@@ -94,7 +94,7 @@ def base_mesh(folder: Path, prompt: str) -> Path:
 
 
 def edit_chain(folder: Path, base: str, new: str, edit_args: list[str]) -> dict:
-    source, _ = field(folder, base)
+    source = field(folder, base)
     base_glb = base_mesh(folder, base)
     name = f"{slug(base)}-to-{slug(new)}"
     edited, mesh, glb = (folder / f"{name}{s}" for s in (".field.m3d", ".mesh.m3d", ".glb"))
@@ -165,7 +165,7 @@ def latent_coarse(folder: Path, jobs: int, seeds: int) -> None:
 
 def fine_nerf(folder: Path, jobs: int, only: list[str] | None) -> None:
     def one(prompt: str) -> dict:
-        source, _ = field(folder, prompt)
+        source = field(folder, prompt)
         nerf, mesh = folder / f"{slug(prompt)}-0.nerf.m3d", folder / f"{slug(prompt)}-0.mesh.m3d"
         run = {"prompt": prompt, "coarse": _keys(scores(source, prompt))}
         run["nerf_seconds"] = timed("refine", str(source), "--as", "field", "-o", str(nerf),

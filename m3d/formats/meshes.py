@@ -39,7 +39,8 @@ def read_mesh(path: str | Path) -> ExportMesh:
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise InputError(f"{path}: holds no triangles")
     vertices = np.asarray(mesh.vertices, dtype=np.float32)
-    if file.suffix.lower() in (".glb", ".gltf"):
+    gltf = file.suffix.lower() in (".glb", ".gltf")
+    if gltf:  # +Y up back to the world's +Z up
         vertices = vertices[:, [2, 0, 1]]
     uv, texture = _texture(mesh)
     return ExportMesh(
@@ -47,7 +48,7 @@ def read_mesh(path: str | Path) -> ExportMesh:
         np.asarray(mesh.faces, dtype=np.int64),
         uv=uv,
         texture=texture,
-        vertex_colors=_vertex_colors(mesh, colors, linear=file.suffix.lower() in (".glb", ".gltf")),
+        vertex_colors=_vertex_colors(mesh, colors, gltf, textured=texture is not None),
     )
 
 
@@ -73,19 +74,18 @@ def _texture(mesh) -> tuple[np.ndarray | None, np.ndarray | None]:
     return np.asarray(visual.uv, dtype=np.float32)[:, :2], pixels
 
 
-def _vertex_colors(mesh, attribute: np.ndarray | None, linear: bool) -> np.ndarray | None:
-    """sRGB vertex colours in [0, 1]: a texture's, sampled, when there is one; else a glTF's
-    COLOR_0 (`linear`, as glTF defines it; the `attribute` of `_color_attribute` when beside a
-    material), else the visual's own colours."""
+def _vertex_colors(mesh, attribute: np.ndarray | None, linear: bool, textured: bool):
+    """sRGB vertex colours in [0, 1] (or None): a texture's, sampled, when `textured`; else a
+    glTF's COLOR_0 (`linear`, as glTF defines it; the `attribute` of `_color_attribute` when
+    beside a material), else the visual's own colours."""
     from m3d.formats.images import linear_to_srgb
 
     visual = mesh.visual
-    textured = visual is not None and visual.kind == "texture"
-    if textured and getattr(visual, "uv", None) is not None and _texture(mesh)[1] is not None:
+    if textured:
         return _unit(np.asarray(visual.to_color().vertex_colors)).astype(np.float32)
     if attribute is not None and len(attribute) == len(mesh.vertices):
         colors = _unit(attribute)
-    elif visual is None or visual.kind is None or textured:  # textured: a material alone
+    elif visual is None or visual.kind in (None, "texture"):  # "texture": a material alone
         return None
     else:
         colors = _unit(np.asarray(visual.vertex_colors))

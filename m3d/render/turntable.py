@@ -2,9 +2,9 @@
 
 `turntable` renders any `Viewable` (a field through the volume renderer, a mesh through the
 rasterizer) into two rows of frames, textured (diffuse-lit) and shaded without texture (grey).
-`grid_image` lays them out
-as one image (what `m3d render` writes as a PNG, and `preview_image` gives for the stages'
-`--preview DIR`), `animation_frames` side by side for a GIF or an MP4.
+`grid_image` lays them out as one image (what `m3d render` writes as a PNG, and
+`preview_image` gives for the stages' `--preview DIR`), `animation_frames` side by side for a
+GIF or an MP4.
 """
 
 from collections.abc import Callable
