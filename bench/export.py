@@ -1,6 +1,6 @@
-"""Export speed: a 50k-face textured mesh (1024² texture) from a dmtet and from a field checkpoint.
+"""Export: the speed of a 50k-face textured mesh, and what the defaults make of real meshes.
 
-The target: exporting a 50k-face mesh with a 1024² texture takes at most 30 s on the
+Speed. The target: exporting a 50k-face mesh with a 1024² texture takes at most 30 s on the
 2-core CPU. The sources are built here, so the benchmark runs on a fresh clone: a coarse field
 whose density is a sphere of radius ~0.5 made bumpy by a random density head and whose colour
 varies (random hash-grid features), and its dmtet (extracted at `--grid`, about 60k faces at 64).
@@ -9,10 +9,18 @@ process, median of `--repeats`), and each step is timed inside one run. The base
 run is xatlas with its default options on the same 50k-face mesh, against the options of
 m3d.geometry.uv (the unwrap is the step that dominates).
 
+Assets (`--assets DIR`). Every `*.mesh.m3d` in DIR (the meshes that `bench/refine.py --keep DIR`
+leaves) is exported by the real command with the defaults (`--faces auto`), and the .glb is read
+back: faces, vertices, UV charts and the share of the texture they cover, file size and wall
+time. The goals: a few thousand faces for a plain primitive, a handful of charts, at least 60%
+of the texture covered.
+
     .venv/bin/python bench/export.py [--grid 64] [--repeats 3]
+    .venv/bin/python bench/export.py --assets DIR
 """
 
 import argparse
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -104,11 +112,41 @@ def unwrap_baseline(checkpoint, source: str) -> dict:
     }
 
 
+def assets(folder: Path) -> None:
+    from m3d.formats.meshes import read_mesh
+    from m3d.geometry.uv import chart_count, coverage
+
+    rows = []
+    with tempfile.TemporaryDirectory() as out:
+        for path in sorted(folder.glob("*.mesh.m3d")):
+            glb = Path(out) / "a.glb"
+            seconds, _ = command_seconds(["export", str(path), "-o", str(glb)], 1)
+            mesh = read_mesh(glb)
+            row = {
+                "mesh": path.name, "faces": len(mesh.faces), "vertices": len(mesh.vertices),
+                "charts": chart_count(mesh.faces),
+                "coverage": round(coverage(mesh.uv, mesh.faces), 3),
+                "bytes": glb.stat().st_size, "wall_s": round(seconds, 1),
+            }  # fmt: skip
+            emit(bench="export_asset", **row)
+            rows.append(row)
+    if rows:
+        emit(bench="export_assets_summary", meshes=len(rows),
+             **{f"median_{k}": statistics.median(r[k] for r in rows)
+                for k in ("faces", "charts", "coverage", "bytes", "wall_s")},
+             min_coverage=min(r["coverage"] for r in rows),
+             covering_60_percent=sum(r["coverage"] >= 0.6 for r in rows))  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--grid", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--assets", type=Path, default=None, help="Folder of *.mesh.m3d files.")
     args = parser.parse_args()
+    if args.assets is not None:
+        assets(args.assets)
+        return
     from m3d.stages import extract
     from m3d.stages.config import ExtractConfig
 

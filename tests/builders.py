@@ -1,6 +1,7 @@
 """Small valid checkpoints of every kind, DMTet grids and tiny priors, shared by the tests and the
-test helper script."""
+test helper script; a figure mesh that tells its up and front apart."""
 
+import numpy as np
 import torch
 
 from m3d.formats.checkpoint import Checkpoint
@@ -145,3 +146,32 @@ def tiny_latent_prior():
     for module in prior.modules().values():
         module.eval().requires_grad_(False)
     return prior
+
+
+FIGURE_CENTRE = (0.1, 0.2, 0.3)
+
+
+def figure_albedo(points: torch.Tensor) -> torch.Tensor:
+    """The figure's colours: red in front of its centre (world +X), blue behind."""
+    front = (points[:, :1] > FIGURE_CENTRE[0]).float()
+    return torch.cat([front, 0.1 + 0 * front, 1 - front], 1)
+
+
+def figure_mesh(texture_size: int = 64):
+    """A textured `ExportMesh` in the world frame that tells up from down and front from back: a
+    box 0.4 deep (x), 0.6 wide (y) and 1.0 tall (z) centred at FIGURE_CENTRE, with a 0.2 nose
+    sticking out of its front (+X); red in front, blue behind (`figure_albedo`)."""
+    import trimesh
+
+    from m3d.stages.config import ExportConfig
+    from m3d.stages.export import textured
+
+    body = trimesh.creation.box((0.4, 0.6, 1.0))
+    nose = trimesh.creation.box((0.2, 0.2, 0.2))
+    nose.apply_translation((0.3, 0.0, 0.2))
+    both = trimesh.util.concatenate([body, nose])
+    both.apply_translation(FIGURE_CENTRE)
+    return textured(
+        np.asarray(both.vertices), np.asarray(both.faces), figure_albedo,
+        ExportConfig(texture_size=texture_size),
+    )  # fmt: skip

@@ -186,9 +186,11 @@ def test_eval_command_reads_a_mesh_file_and_prints_json(tmp_path, m3d):
     colors = np.concatenate(
         [truth.vertex_colors.numpy() * 255, np.full((len(truth.vertices), 1), 255)], 1
     )
-    path = tmp_path / "house.ply"
+    from m3d.formats.mesh_frames import rotation
+
+    path = tmp_path / "house.ply"  # PLY is +Z up with the front towards -Y
     trimesh.Trimesh(
-        truth.vertices.numpy(),
+        truth.vertices.numpy() @ rotation(".ply").T,
         truth.faces.numpy(),
         vertex_colors=colors.astype(np.uint8),
         process=False,
@@ -203,7 +205,8 @@ def test_eval_command_reads_a_mesh_file_and_prints_json(tmp_path, m3d):
         and report["color_error"] < 2
     )
     glb = tmp_path / "house.glb"  # glTF is +Y up: world (x, y, z) is stored as (y, z, x)
-    yup = truth.vertices.numpy()[:, [1, 2, 0]]
+    yup = truth.vertices.numpy() @ rotation(".glb").T
+    assert np.array_equal(yup, truth.vertices.numpy()[:, [1, 2, 0]])
     trimesh.Trimesh(yup, truth.faces.numpy(), process=False).export(glb)
     report = json.loads(m3d("eval", str(glb), "--prompt", "a house", "--samples", "3000").stdout)
     assert report["iou"] == 1.0 and report["color_error"] is None
@@ -324,15 +327,18 @@ def test_mesh_iou_of_overlapping_boxes_and_of_a_box_larger_than_the_world():
 
 
 def test_eval_command_against_another_mesh(tmp_path, m3d):
+    from m3d.formats.mesh_frames import rotation
+
     a, b = tmp_path / "a.ply", tmp_path / "b.ply"
     for path, mesh in ((a, _box((1.0, 1.0, 1.0))), (b, _box((1.0, 1.0, 1.0), (0.5, 0, 0)))):
-        trimesh.Trimesh(mesh.vertices.numpy(), mesh.faces.numpy(), process=False).export(path)
+        vertices = mesh.vertices.numpy() @ rotation(".ply").T
+        trimesh.Trimesh(vertices, mesh.faces.numpy(), process=False).export(path)
     result = m3d("eval", str(a), "--against", str(b))
     assert result.returncode == 0, result.stderr.decode()
     report = json.loads(result.stdout)
     assert report["iou_against"] == pytest.approx(1 / 3, abs=0.02) and "iou" not in report
     both = json.loads(m3d("eval", str(a), "--against", str(a), "--prompt", "a red cube").stdout)
-    # The same mesh as .glb (+Y up, converted back) against the .ply (the world frame): one surface.
+    # The same mesh as .glb (+Y up) against the .ply (+Z up), both turned back: one surface.
     shifted = _box((1.0, 1.0, 1.0), (0.5, 0, 0))
     glb = tmp_path / "b.glb"
     trimesh.Trimesh(shifted.vertices.numpy()[:, [1, 2, 0]], shifted.faces.numpy()).export(glb)

@@ -12,7 +12,7 @@ import trimesh
 from builders import sphere_field_checkpoint
 
 from m3d.formats.checkpoint import checkpoint_to_bytes
-from m3d.formats.mesh_export import EXPORTERS, to_gltf_frame
+from m3d.formats.mesh_export import EXPORTERS
 from m3d.formats.meshes import read_mesh
 from m3d.render.bake import fill_empty
 from m3d.render.surface import texture_lookup
@@ -78,9 +78,8 @@ def test_gltf_passes_the_khronos_validator_and_reloads_with_its_texture(
     assert len(loaded.vertices) == len(mesh.vertices) and len(loaded.faces) == len(mesh.faces)
     texture = loaded.visual.material.baseColorTexture
     assert texture.size == (256, 256)
-    assert np.allclose(loaded.vertices, to_gltf_frame(mesh.vertices), atol=1e-6)
-    up = loaded.vertices[:, 1]  # glTF +Y is the world's +Z
-    assert np.allclose(up, mesh.vertices[:, 2], atol=1e-6)
+    up = loaded.vertices[:, 1]  # glTF +Y is the world's +Z, grounded at 0
+    assert np.allclose(up, mesh.vertices[:, 2] - mesh.vertices[:, 2].min(), atol=1e-6)
 
 
 def _gltf_json(path: Path) -> dict:
@@ -189,7 +188,7 @@ def test_faces_are_honoured_within_five_percent_and_the_surface_stays_closed(sph
 
 
 def test_exported_dmtet_mesh_is_watertight_and_outward(sphere_dmtet, tmp_path):
-    mesh = export(sphere_dmtet, "d.m3d", ExportConfig(texture_size=64, faces=3000))
+    mesh = export(sphere_dmtet, "d.m3d", ExportConfig(texture_size=64, faces="3000"))
     loaded = trimesh.load(_write(EXPORTERS[".glb"](mesh, "s"), tmp_path), force="mesh")
     loaded.merge_vertices(merge_tex=True, merge_norm=True)
     assert loaded.is_watertight and loaded.volume > 0

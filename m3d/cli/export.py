@@ -7,7 +7,10 @@ from m3d.cli.io import file_output_options, input_argument
 from m3d.cli.options import config_options, given, preset_option
 from m3d.stages.config import ExportConfig
 
-OPTIONS = ("texture_size", "faces", "texture", "vertex_colors", "texture_format", "resolution")
+OPTIONS = (
+    "texture_size", "faces", "max_error", "texture", "vertex_colors", "texture_format",
+    "resolution", "origin", "embed",
+)  # fmt: skip
 
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Write a textured mesh file.")
@@ -16,26 +19,34 @@ OPTIONS = ("texture_size", "faces", "texture", "vertex_colors", "texture_format"
     "The mesh file; its extension picks the format (.glb, .gltf, .obj, .ply).",
     overwrite="Replace the output files if they exist.",
 )
-@config_options(ExportConfig, OPTIONS)
+@config_options(ExportConfig, OPTIONS, metavars={"faces": "auto|N"})
+@click.option(
+    "--name",
+    default=None,
+    help="Name of the node, mesh and material in the file [default: the prompt, as a-red-cube].",
+)
 @preset_option
 @verbosity_options
-def export(input_path, output_path, preset, overwrite, **values) -> None:
+def export(input_path, output_path, preset, overwrite, name, **values) -> None:
     """Write the mesh of INPUT (stdin by default) as a file that opens in other software.
 
     INPUT is a dmtet checkpoint (`m3d refine`, `m3d extract`) or a field checkpoint (`m3d
     coarse`, whose density surface is extracted on a --resolution grid). The surface is
     cleaned (duplicates, specks, non-manifold edges, orientation), decimated to --faces,
-    unwrapped into UV charts and its colour field baked into a base-colour texture, with the
-    space between charts filled so no background bleeds in. glTF files are +Y up in metres
-    (one world unit is a metre) with a PBR material; .obj comes with OUT.mtl and OUT.png beside
-    it; .ply carries vertex colours.
+    cleaned (duplicates, specks, non-manifold edges, orientation), decimated to the fewest
+    faces within --max-error of its shape (or to --faces N), unwrapped into UV charts and its
+    colour field baked into a base-colour texture, with the space between charts filled so no
+    background bleeds in. The object stands on the ground at the origin (--origin bottom), in
+    metres (one world unit is a metre). .glb and .gltf (with OUT.bin and OUT.png beside it) are
+    +Y up with a PBR material, as is .obj (with OUT.mtl and OUT.png); .ply is +Z up with vertex
+    colours. Node, mesh and material are named after the prompt (--name).
 
     \b
     Examples:
       m3d coarse "a red cube" | m3d refine | m3d export -o cube.glb
       m3d export cube.mesh.m3d -o cube.obj --texture-size 2048 --faces 20000
       m3d export cube.field.m3d -o cube.ply --resolution 192
-      m3d export cube.mesh.m3d -o cube.gltf --vertex-colors --overwrite
+      m3d export cube.mesh.m3d -o cube.gltf --embed --name hero-cube --overwrite
     """
     import time
     from pathlib import Path
@@ -62,15 +73,26 @@ def export(input_path, output_path, preset, overwrite, **values) -> None:
         _status(f"export: {stage.STEPS[event.step - 1]} done ({time.monotonic() - began:.1f} s)")
 
     files, mesh = stage.run(
-        checkpoint, cfg, target=output_path, progress=progress, source=input_path or "<stdin>"
-    )
+        checkpoint, cfg, target=output_path, progress=progress, source=input_path or "<stdin>",
+        name=name,
+    )  # fmt: skip
     order = list(files)[1:] + list(files)[:1]  # the main file last: once it exists, all do
-    atomic_write_set({outputs[name].path: files[name] for name in order}, overwrite=overwrite)
-    texture = (
-        "" if mesh.texture is None else f", {mesh.texture.shape[1]}x{mesh.texture.shape[0]} texture"
+    atomic_write_set({outputs[file].path: files[file] for file in order}, overwrite=overwrite)
+    _status(f"export: wrote {', '.join(files)} ({_summary(mesh)})")
+
+
+def _summary(mesh) -> str:
+    """Faces, vertices and, when textured, the texture and how its charts use it."""
+    text = f"{len(mesh.faces)} faces, {len(mesh.vertices)} vertices"
+    if mesh.texture is None:
+        return text
+    from m3d.geometry.uv import chart_count, coverage
+
+    height, width = mesh.texture.shape[:2]
+    return (
+        f"{text}, {width}x{height} texture, {chart_count(mesh.faces)} UV charts covering "
+        f"{coverage(mesh.uv, mesh.faces):.0%} of it"
     )
-    _status(f"export: wrote {', '.join(files)} ({len(mesh.faces)} faces, {len(mesh.vertices)} "
-            f"vertices{texture})")  # fmt: skip
 
 
 def _status(line: str) -> None:

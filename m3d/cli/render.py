@@ -23,27 +23,36 @@ FORMATS = (".png", ".gif", ".mp4")
               help="Camera elevation (degrees).")  # fmt: skip
 @click.option("--fps", type=click.FloatRange(1, 120), default=12.0, show_default=True,
               help="Frames per second of .gif and .mp4.")  # fmt: skip
+@click.option(
+    "--background",
+    type=click.Choice(("white", "environment")),
+    default="white",
+    show_default=True,
+    help="Behind the object: white, or a checkpoint's learned environment map.",
+)
 @verbosity_options
-def render(input_path, output_path, views, size, elevation, fps, overwrite) -> None:
+def render(input_path, output_path, views, size, elevation, fps, background, overwrite) -> None:
     """Render INPUT (stdin by default) from evenly spaced azimuths, textured and shaded.
 
     INPUT is a field checkpoint (volume-rendered), a dmtet checkpoint (its mesh, rasterized,
     coloured by its volume texture) or a mesh file (.glb, .gltf, .obj, .ply, .off, .stl;
-    coloured by its texture or vertex colours, else grey). A .png holds the textured, lit views
-    in a row above the same views shaded without texture (grey, for the shape); each frame of
-    a .gif or .mp4 shows both side by side. The stages' --preview images are made by the same
-    code.
+    coloured by its texture or vertex colours, else grey), on white whatever it is (or on a
+    checkpoint's environment map with --background environment). A .png holds the textured,
+    lit views in a row above the same views shaded without texture (grey, for the shape); each
+    frame of a .gif or .mp4 shows both side by side. The stages' --preview images are made by
+    the same code, on the environment map the stage trains with.
 
     \b
     Examples:
       m3d render cube.mesh.m3d -o cube.png
       m3d render cube.glb -o cube.gif --views 36 --size 192
-      m3d coarse "a red cube" | m3d render -o coarse.mp4 --elevation 30
+      m3d coarse "a red cube" | m3d render -o coarse.mp4 --elevation 30 --background environment
     """
     from pathlib import Path
 
     from m3d.cli.io import Output
     from m3d.errors import InputError
+    from m3d.formats.meshes import MESH_SUFFIXES
 
     suffix = Path(output_path).suffix.lower()
     if suffix not in FORMATS:
@@ -51,11 +60,17 @@ def render(input_path, output_path, views, size, elevation, fps, overwrite) -> N
             f"{output_path}: unknown turntable format {suffix or '(no extension)'!r}; "
             f"use one of {', '.join(FORMATS)}"
         )
+    mesh_file = input_path not in (None, "-") and Path(input_path).suffix.lower() in MESH_SUFFIXES
+    if mesh_file and background == "environment":
+        raise InputError(
+            f"{input_path}: --background environment: a mesh file has no environment map; "
+            "use a checkpoint or --background white"
+        )
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
     views = views or (8 if suffix == ".png" else 48)
     from m3d.render.turntable import animation_frames, grid_image, turntable
 
-    frames = turntable(_viewable(input_path), views, size, elevation)
+    frames = turntable(_viewable(input_path, mesh_file, background), views, size, elevation)
     if suffix == ".png":
         from m3d.formats.images import encode_image
 
@@ -67,18 +82,15 @@ def render(input_path, output_path, views, size, elevation, fps, overwrite) -> N
     output.write(encode(animation_frames(frames).numpy(), fps))
 
 
-def _viewable(path: str | None):
-    """What INPUT holds, ready to draw."""
-    from pathlib import Path
+def _viewable(path: str | None, mesh_file: bool, background: str):
+    """What INPUT holds, ready to draw over `background`."""
+    from m3d.render.turntable import mesh_file_viewable, white_background
 
-    from m3d.formats.meshes import MESH_SUFFIXES
-
-    if path not in (None, "-") and Path(path).suffix.lower() in MESH_SUFFIXES:
-        from m3d.render.turntable import mesh_file_viewable
-
+    if mesh_file:
         return mesh_file_viewable(path)
     from m3d.cli.io import read_checkpoint
     from m3d.stages.field_mesh import checkpoint_viewable
 
     checkpoint = read_checkpoint(path, ("field", "dmtet"), needed_by="render")
-    return checkpoint_viewable(checkpoint, path or "<stdin>")
+    behind = white_background if background == "white" else None
+    return checkpoint_viewable(checkpoint, path or "<stdin>", behind)

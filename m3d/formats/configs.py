@@ -71,6 +71,14 @@ class AutoOrNumber:
         return None if ok else "'auto' or a number, e.g. 1.5"
 
 
+class AutoOrCount:
+    """'auto', or a whole number of at least 0 written as a string."""
+
+    def check(self, value: str) -> str | None:
+        ok = value == "auto" or (value.isdigit() and value.isascii())
+        return None if ok else "'auto' or a whole number, e.g. 20000"
+
+
 def config_to_dict(cfg: Any) -> dict[str, Any]:
     """JSON-ready values (tuples become lists), as recorded in a checkpoint's lineage."""
     return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(cfg).items()}

@@ -1,8 +1,9 @@
 """Mesh files read through trimesh, into m3d's world frame.
 
-glTF files (.glb, .gltf) are +Y up with the front facing +Z; m3d's world is +Z up with the front
-facing +X, so their coordinates are permuted back: world (x, y, z) = glTF (z, x, y). Other
-formats (.obj, .ply, .off, .stl) are read as they are, in m3d's world frame.
+Each format is read in the axes m3d writes it in (m3d.formats.mesh_frames: glTF and OBJ +Y up
+with the front facing +Z; PLY, STL and OFF +Z up with the front facing -Y) and turned back to
+m3d's world (+Z up, front +X). A file that m3d exported records where the world's origin lies in
+it, and is moved back there too; any other file keeps its own origin.
 
 What is read is an `ExportMesh`, the type the exporters write: vertices (n, 3) float32, faces
 (m, 3) int64, vertex colours (n, 3) float32 in [0, 1] or None, and UVs (n, 2) float32 with their
@@ -15,6 +16,7 @@ import numpy as np
 
 from m3d.errors import InputError
 from m3d.formats.mesh_export import ExportMesh
+from m3d.formats.mesh_frames import Placement, placement_from, read_placement, to_world
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".off", ".stl")
 
@@ -38,18 +40,30 @@ def read_mesh(path: str | Path) -> ExportMesh:
         ) from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise InputError(f"{path}: holds no triangles")
-    vertices = np.asarray(mesh.vertices, dtype=np.float32)
-    gltf = file.suffix.lower() in (".glb", ".gltf")
-    if gltf:  # +Y up back to the world's +Z up
-        vertices = vertices[:, [2, 0, 1]]
+    suffix = file.suffix.lower()
+    gltf = suffix in (".glb", ".gltf")
+    vertices = to_world(np.asarray(mesh.vertices, np.float32), suffix, _placement(file, gltf))
     uv, texture = _texture(mesh)
     return ExportMesh(
-        np.ascontiguousarray(vertices),
+        vertices,
         np.asarray(mesh.faces, dtype=np.int64),
         uv=uv,
         texture=texture,
         vertex_colors=_vertex_colors(mesh, colors, gltf, textured=texture is not None),
     )
+
+
+def _placement(file: Path, gltf: bool) -> Placement | None:
+    """What an m3d export recorded of its placement (glTF: in `asset.extras`), or None."""
+    if not gltf:
+        return read_placement(file)
+    from m3d.formats.gltf import read_tree
+
+    try:
+        extras = read_tree(file.read_bytes()).get("asset", {}).get("extras")
+    except ValueError:  # trimesh has read the file; a placement is all that is missing
+        return None
+    return placement_from(extras) if isinstance(extras, dict) else None
 
 
 def _color_attribute(loaded) -> np.ndarray | None:

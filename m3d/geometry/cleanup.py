@@ -4,8 +4,10 @@ Marching tetrahedra and cubes give meshes with duplicated and degenerate pieces,
 stray surface and now and then a non-manifold edge. `clean` removes those with pymeshlab and
 makes the orientation consistent and outward; `decimate` reduces the face count with
 fast-simplification's quadric decimation and cleans again, since collapses can leave
-degenerate faces. Arrays are numpy: vertices (n, 3) float64, faces (m, 3) int64; `clean` also
-takes a `Mesh`'s CPU tensors.
+degenerate faces. `decimate_within` finds the fewest faces whose surface stays within a
+distance of the original, relative to its size (`surface_distance`: the symmetric Hausdorff
+distance, sampled with pymeshlab). Arrays are numpy: vertices (n, 3) float64, faces (m, 3)
+int64; `clean` also takes a `Mesh`'s CPU tensors.
 """
 
 import numpy as np
@@ -46,6 +48,44 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
     if len(faces) <= target:
         return vertices, faces
     return clean(*quadric_decimation(vertices, faces, target), min_component=0.0)
+
+
+def decimate_within(
+    vertices: np.ndarray, faces: np.ndarray, bound: float, floor: int = 200
+) -> tuple[np.ndarray, np.ndarray]:
+    """The decimation with the fewest faces (to within 10%, at least `floor`) whose surface lies
+    within `bound` times the bounding-box diagonal of the original; a bisection on the face
+    count, since the distance grows as faces go."""
+    limit = bound * float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+    best = (vertices, faces)
+    low, high = floor, len(faces)  # the answer lies in (low, high]
+    while high > 1.1 * low and high > floor:
+        target = int(np.sqrt(low * high))
+        candidate = decimate(vertices, faces, target)
+        if len(candidate[1]) and surface_distance(vertices, faces, *candidate) <= limit:
+            best, high = candidate, min(target, len(candidate[1]))
+        else:
+            low = target
+    return best
+
+
+def surface_distance(
+    vertices: np.ndarray, faces: np.ndarray, other_vertices: np.ndarray, other_faces: np.ndarray,
+    samples: int = 20000,
+) -> float:  # fmt: skip
+    """The larger of the two one-sided Hausdorff distances between two surfaces, measured at
+    `samples` points on the faces of each and at every vertex."""
+    import pymeshlab
+
+    meshes = pymeshlab.MeshSet()
+    for v, f in ((vertices, faces), (other_vertices, other_faces)):
+        meshes.add_mesh(pymeshlab.Mesh(v.astype(np.float64), f.astype(np.int32)))
+    return max(
+        meshes.get_hausdorff_distance(
+            sampledmesh=a, targetmesh=1 - a, samplevert=True, sampleface=True, samplenum=samples
+        )["max"]
+        for a in (0, 1)
+    )
 
 
 def quadric_decimation(

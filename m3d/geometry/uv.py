@@ -3,19 +3,26 @@
 xatlas splits vertices along chart seams, so the unwrapped mesh has more vertices than its
 source (each with one UV) and the same faces in the same order.
 
-xatlas's defaults are too slow for an interactive export: on a 50k-face isosurface of a coarse
-field they take about 48 s on this project's 2-core CPU, nearly all in the iterations that
-re-grow charts, and on a 50k-face sphere 17 s, most in growing unlimited charts. Without the
-re-growing iterations and with charts of at most 1/64 of the surface, the same meshes take 2.9 s
-and 1.7 s, for the same or a slightly smaller share of the texture used (77% and 71%;
-bench/export.py, docs/performance.md).
+Charts are grown on a smoothed copy of the mesh (Taubin smoothing, which keeps its size), with
+the same faces: an extracted surface carries the ripple of its marching grid, and xatlas, which
+grows a chart while its faces' normals agree, splits the raw surface into a few large charts
+and many tiny ones (a plain cylinder: 62 charts, 51 of them under 20 faces). Smoothed, the same
+cylinder gets 13. The UVs are those of the smoothed copy, whose faces differ from the mesh's by
+the ripple alone, so texels keep their size on the real surface.
+
+xatlas's chart growing costs about the square of the face count (0.3 to 0.6 s at 4k faces, 23 s
+at 50k on this project's 2-core CPU), so a mesh of more than `LARGE` faces (a --faces N above
+it) is charted for speed instead: charts of at most 1/64 of the surface, no re-growing
+iterations; more charts, in a few seconds (bench/export.py, docs/performance.md).
 """
 
 from dataclasses import dataclass
 
 import numpy as np
 
-CHARTS_PER_AREA = 64  # a chart covers at most 1/64 of the surface
+SMOOTHING_STEPS = 30  # Taubin smoothing of the copy the charts are grown on
+LARGE = 20000  # faces above which charts are capped for speed
+CHARTS_PER_AREA = 64  # the cap: a chart covers at most 1/64 of the surface
 
 
 @dataclass(frozen=True)
@@ -33,16 +40,18 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
     `padding` texels between charts."""
     import xatlas
 
-    area = float(np.linalg.norm(_cross(vertices, faces), axis=1).sum() / 2)
     charts = xatlas.ChartOptions()
-    charts.max_chart_area = area / CHARTS_PER_AREA
-    charts.max_iterations = 0
+    charts.roundness_weight = 0.5  # rounder charts than xatlas's 0.01: fewer ragged ones
+    if len(faces) > LARGE:
+        area = float(np.linalg.norm(_cross(vertices, faces), axis=1).sum() / 2)
+        charts.max_chart_area = area / CHARTS_PER_AREA
+        charts.max_iterations = 0
     packing = xatlas.PackOptions()
     packing.resolution = texture_size
     packing.padding = padding
     packing.bilinear = True
     atlas = xatlas.Atlas()
-    atlas.add_mesh(vertices.astype(np.float32), faces.astype(np.uint32))
+    atlas.add_mesh(smoothed(vertices, faces).astype(np.float32), faces.astype(np.uint32))
     atlas.generate(charts, packing)
     source, new_faces, uv = atlas[0]
     return Unwrapped(
@@ -56,3 +65,34 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
 def _cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     a, b, c = (vertices[faces[:, k]] for k in range(3))
     return np.cross(b - a, c - a)
+
+
+def smoothed(vertices: np.ndarray, faces: np.ndarray, steps: int = SMOOTHING_STEPS) -> np.ndarray:
+    """The vertices after `steps` of Taubin smoothing (pymeshlab), faces unchanged."""
+    import pymeshlab
+
+    meshes = pymeshlab.MeshSet()
+    meshes.add_mesh(pymeshlab.Mesh(vertices.astype(np.float64), faces.astype(np.int32)))
+    meshes.apply_coord_taubin_smoothing(stepsmoothnum=steps)
+    return meshes.current_mesh().vertex_matrix()
+
+
+def chart_count(faces: np.ndarray) -> int:
+    """The charts of an unwrapped mesh: its pieces connected through shared vertices (xatlas
+    gives every chart vertices of its own)."""
+    label = np.arange(int(faces.max()) + 1 if len(faces) else 0)
+    while True:  # each vertex takes the smallest label of the faces around it, until stable
+        smallest = label[faces].min(1)
+        changed = label.copy()
+        np.minimum.at(changed, faces.reshape(-1), np.repeat(smallest, 3))
+        changed = changed[changed]
+        if np.array_equal(changed, label):
+            return len(np.unique(label[faces[:, 0]]))
+        label = changed
+
+
+def coverage(uv: np.ndarray, faces: np.ndarray) -> float:
+    """The share of the texture square that the UV triangles cover (charts do not overlap)."""
+    a, b, c = (uv[faces[:, k]].astype(np.float64) for k in range(3))
+    (ux, uy), (vx, vy) = (b - a).T, (c - a).T
+    return float(np.abs(ux * vy - uy * vx).sum() / 2)

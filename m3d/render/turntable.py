@@ -24,6 +24,11 @@ DISTANCE = 2.5  # the turntable cameras' distance; further for objects that woul
 FAR = 2.0  # a mesh file further than this from the origin (the coarse stage's bound) is rescaled
 
 
+def white_background(directions: Tensor) -> Tensor:
+    """The plain background of `m3d render`: white in every direction."""
+    return torch.ones_like(directions)
+
+
 @dataclass(frozen=True)
 class Viewable:
     """Something to look at: `draw(cameras, size, mode)` gives (len(cameras), size, size, 3);
@@ -104,9 +109,7 @@ def mesh_file_viewable(path: str | Path) -> Viewable:
         albedo = VertexAlbedo(torch.from_numpy(data.vertex_colors))
     else:
         albedo = VertexAlbedo(torch.full((len(vertices), 3), 0.7))
-    return mesh_viewable(
-        vertices, torch.from_numpy(data.faces), albedo, lambda d: torch.ones_like(d)
-    )
+    return mesh_viewable(vertices, torch.from_numpy(data.faces), albedo, white_background)
 
 
 @torch.no_grad()

@@ -19,6 +19,7 @@ from typing import Annotated, Any
 
 from m3d.errors import InputError
 from m3d.formats.configs import (  # noqa: F401 (the stages' configs are read and written so)
+    AutoOrCount,
     AutoOrNumber,
     Between,
     OneOf,
@@ -30,6 +31,7 @@ from m3d.formats.configs import (  # noqa: F401 (the stages' configs are read an
     field_docs,
     override,
 )
+from m3d.formats.mesh_frames import ORIGINS
 from m3d.render.camera_distribution import CameraDistribution, Range
 
 Count = Annotated[int, Between(1)]
@@ -218,8 +220,12 @@ class ExportConfig:
 
     texture_size: Annotated[int, Between(16, 8192)] = 1024
     """Side of the baked texture (texels)."""
-    faces: Annotated[int, Between(0)] = 50000
-    """Decimate to about this many faces (0: keep all)."""
+    faces: Annotated[str, AutoOrCount()] = "auto"
+    """Decimation: auto (the fewest faces within --max-error of the full surface), or about
+    this many faces (0: keep all)."""
+    max_error: Annotated[float, Between(0.0001, 0.1)] = 0.003
+    """--faces auto's bound: the largest distance between the decimated and the full surface,
+    as a share of the bounding-box diagonal."""
     texture: bool = True
     """Bake the colour into a texture (--no-texture: geometry only, no colours)."""
     vertex_colors: bool = False
@@ -230,6 +236,12 @@ class ExportConfig:
     """Grid cells per side for a field checkpoint's surface."""
     min_component: Annotated[float, Between(0.0, 1.0)] = 0.05
     """Drop loose pieces smaller than this share of the bounding-box diagonal."""
+    origin: Annotated[str, OneOf(ORIGINS)] = "bottom"
+    """Where the file's origin lies: bottom (the object stands on the ground, centred on the
+    vertical axis) or center (of its bounding box)."""
+    embed: bool = False
+    """.gltf: one file, its buffer and texture embedded as data URIs, instead of .bin and .png
+    files beside it."""
 
 
 @dataclass(frozen=True)

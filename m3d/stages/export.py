@@ -3,11 +3,13 @@
 1. surface: a dmtet checkpoint's marching-tetrahedra mesh, or a field's density isosurface on a
    grid of `resolution` cells at the extract stage's automatic level;
 2. cleanup with pymeshlab (m3d.geometry.cleanup);
-3. decimation with fast-simplification to `faces`, if asked;
+3. decimation with fast-simplification: to the fewest faces within `max_error` of the surface
+   (`faces` auto), or to about `faces`;
 4. UV unwrapping with xatlas (m3d.geometry.uv);
 5. albedo baking: each texel's 3D point is looked up in the texture field, and the texels
    between charts are filled from their neighbours (m3d.render.bake).
-The result is an `ExportMesh` that m3d.formats.mesh_export writes as .glb, .gltf, .obj or .ply.
+The result is an `ExportMesh` that m3d.formats.mesh_export writes as .glb, .gltf, .obj or .ply,
+named after the prompt unless given a name, with the placement `origin` asks for.
 
 `run` is the stage: what `m3d export` calls; it returns the files to write, by name.
 """
@@ -19,7 +21,7 @@ import numpy as np
 import torch
 
 from m3d.errors import InputError
-from m3d.formats.mesh_export import ExportMesh, exporter_for
+from m3d.formats.mesh_export import Asset, ExportMesh, exporter_for, slug
 from m3d.geometry.mesh import Mesh
 from m3d.stages.config import ExportConfig, check
 from m3d.stages.progress import Progress, ProgressEvent
@@ -34,13 +36,17 @@ def run(
     target: str,
     progress: Progress | None = None,
     source: str = "<stdin>",
+    name: str | None = None,
 ) -> tuple[dict[str, bytes], ExportMesh]:
     """The files (name: bytes, the main file first) of the mesh file `target` (its extension
-    picks the format) for a field or dmtet checkpoint, and the mesh they hold."""
+    picks the format) for a field or dmtet checkpoint, and the mesh they hold. `name` names the
+    scene objects (default: a slug of the prompt)."""
     exporter = exporter_for(target)
     cfg = resolved(cfg, target)
     mesh = export(checkpoint, source, cfg, progress)
-    return exporter(mesh, Path(target).stem), mesh
+    prompt = checkpoint.manifest.prompt
+    asset = Asset(name or slug(prompt), prompt, cfg.origin, cfg.embed)
+    return exporter(mesh, Path(target).stem, asset), mesh
 
 
 def resolved(cfg: ExportConfig, target: str) -> ExportConfig:
@@ -51,6 +57,8 @@ def resolved(cfg: ExportConfig, target: str) -> ExportConfig:
         raise InputError("--no-texture and --vertex-colors: choose one")
     if cfg.texture_format == "exr" and suffix != ".obj":
         raise InputError(f"--texture-format exr: {suffix} files take PNG textures; use .obj")
+    if cfg.embed and suffix != ".gltf":
+        raise InputError(f"--embed: {suffix} files are not .gltf; a .glb is one file already")
     if suffix == ".ply" and cfg.texture:
         cfg = replace(cfg, vertex_colors=True)  # PLY has no texture maps
     return cfg
@@ -58,11 +66,16 @@ def resolved(cfg: ExportConfig, target: str) -> ExportConfig:
 
 def file_names(cfg: ExportConfig, target: str) -> list[str]:
     """The names of the files `run` gives for `target`: OUT.obj has OUT.mtl and its texture
-    beside it, unless it has no texture."""
+    beside it, unless it has no texture; OUT.gltf has OUT.bin, and OUT.png when textured,
+    unless --embed."""
     cfg, path = resolved(cfg, target), Path(target)
-    if path.suffix.lower() != ".obj" or not cfg.texture or cfg.vertex_colors:
-        return [path.name]
-    return [path.name, f"{path.stem}.mtl", f"{path.stem}.{cfg.texture_format}"]
+    textured = cfg.texture and not cfg.vertex_colors
+    suffix = path.suffix.lower()
+    if suffix == ".obj" and textured:
+        return [path.name, f"{path.stem}.mtl", f"{path.stem}.{cfg.texture_format}"]
+    if suffix == ".gltf" and not cfg.embed:
+        return [path.name, f"{path.stem}.bin", *([f"{path.stem}.png"] if textured else [])]
+    return [path.name]
 
 
 def export(checkpoint, source: str, cfg: ExportConfig, progress: Progress | None = None):
@@ -74,14 +87,16 @@ def export(checkpoint, source: str, cfg: ExportConfig, progress: Progress | None
 
     surface = source_surface(checkpoint, source, cfg.resolution)
     report("surface")
-    from m3d.geometry.cleanup import clean, decimate
+    from m3d.geometry.cleanup import clean, decimate, decimate_within
 
     vertices, faces = clean(surface.vertices, surface.faces, cfg.min_component)
     if len(faces) == 0:
         raise InputError(f"{source}: nothing is left of the surface after removing specks")
     report("cleanup")
-    if cfg.faces:
-        vertices, faces = decimate(vertices, faces, cfg.faces)
+    if cfg.faces == "auto":
+        vertices, faces = decimate_within(vertices, faces, cfg.max_error)
+    elif int(cfg.faces):
+        vertices, faces = decimate(vertices, faces, int(cfg.faces))
     report("decimation")
     return textured(vertices, faces, surface.albedo, cfg, report)
 

@@ -56,18 +56,20 @@ def dmtet_surface(checkpoint, source: str):
     return model, surface
 
 
-def checkpoint_viewable(checkpoint, source: str) -> Viewable:
+def checkpoint_viewable(checkpoint, source: str, background=None) -> Viewable:
     """A field checkpoint (volume-rendered) or a dmtet checkpoint (its mesh, rasterized,
-    coloured by its volume texture), ready to draw."""
+    coloured by its volume texture), ready to draw over `background` (directions to colours;
+    None: the checkpoint's environment map)."""
     if checkpoint.manifest.kind == "dmtet":
         from m3d.render.turntable import mesh_viewable
 
         model, surface = dmtet_surface(checkpoint, source)
-        return mesh_viewable(surface.vertices, surface.faces, model.material, model.background)
+        behind = model.background if background is None else background
+        return mesh_viewable(surface.vertices, surface.faces, model.material, behind)
     from m3d.render.turntable import field_viewable
 
-    cfg, geometry, background = field_modules(checkpoint, source)
-    return field_viewable(geometry, background, cfg)
+    cfg, geometry, environment = field_modules(checkpoint, source)
+    return field_viewable(geometry, environment if background is None else background, cfg)
 
 
 def file_surface(path: str) -> Mesh:

@@ -1,0 +1,265 @@
+"""What exported files say as other software reads them: axes, front, ground contact, names,
+records, index width, UV charts, and glTF's three packagings (all passing the Khronos validator).
+
+Files are reloaded with plain trimesh (no m3d reader) where the question is what other software
+sees, and with m3d's reader where it is what `m3d eval` and `m3d render` see.
+"""
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from builders import figure_albedo, figure_mesh, sphere_field_checkpoint
+
+from m3d.formats.checkpoint import checkpoint_to_bytes
+from m3d.formats.gltf import read_tree
+from m3d.formats.mesh_export import EXPORTERS, Asset, ExportMesh, slug
+from m3d.formats.meshes import read_mesh
+from m3d.stages.config import ExportConfig, ExtractConfig
+from m3d.stages.export import export
+
+VALIDATOR = Path(__file__).parent / "gltf" / "validate.js"
+
+
+def _validate(path: Path) -> None:
+    out = subprocess.run(["node", str(VALIDATOR), str(path)], capture_output=True, timeout=120)
+    assert out.returncode == 0, out.stderr.decode()
+    issues = json.loads(out.stdout)["issues"]
+    assert issues["numErrors"] == issues["numWarnings"] == issues["numHints"] == 0, issues
+
+
+def _write(files: dict[str, bytes], folder: Path) -> Path:
+    for name, data in files.items():
+        (folder / name).write_bytes(data)
+    return folder / next(iter(files))
+
+
+@pytest.fixture(scope="module")
+def figure():
+    return figure_mesh()
+
+
+# The file axes that each format should show: (up axis, front direction).
+Y_UP = (1, (0, 0, 1))
+AXES = {".glb": Y_UP, ".gltf": Y_UP, ".obj": Y_UP, ".ply": (2, (0, -1, 0))}
+
+
+@pytest.mark.parametrize("suffix", list(AXES))
+@pytest.mark.parametrize("origin", ["bottom", "center"])
+def test_every_format_stands_upright_faces_front_and_sits_where_asked(
+    figure, tmp_path, suffix, origin
+):
+    path = _write(EXPORTERS[suffix](figure, "fig", Asset(origin=origin)), tmp_path)
+    loaded = trimesh.load(path, force="mesh", process=False)
+    low, high = loaded.bounds
+    up, front = AXES[suffix]
+    assert high[up] - low[up] == pytest.approx(1.0, abs=1e-5), "the tall side is up"
+    horizontal = [a for a in range(3) if a != up]
+    assert np.allclose((low + high)[horizontal] / 2, 0, atol=1e-6), "centred horizontally"
+    ground = low[up] if origin == "bottom" else (low[up] + high[up]) / 2
+    assert ground == pytest.approx(0, abs=1e-6)
+    along = np.asarray(loaded.vertices) @ np.asarray(front, float)  # towards the front
+    tip = loaded.vertices[along > along.max() - 1e-4]  # the nose: 0.2 tall
+    tail = loaded.vertices[along < along.min() + 1e-4]  # the body's back: 1.0 tall
+    assert np.ptp(tip[:, up]) == pytest.approx(0.2, abs=1e-5)
+    assert np.ptp(tail[:, up]) == pytest.approx(1.0, abs=1e-5)
+    back_in_world = read_mesh(path)  # m3d reads it back in the world frame, where it was
+    assert np.allclose(np.sort(back_in_world.vertices, 0), np.sort(figure.vertices, 0), atol=1e-5)
+
+
+@pytest.mark.parametrize("suffix", [".glb", ".obj"])
+def test_the_front_is_red_in_glb_and_obj_alike(figure, tmp_path, suffix):
+    """The texture follows the vertices: the front (+Z in the file) samples red."""
+    path = _write(EXPORTERS[suffix](figure, "fig"), tmp_path)
+    loaded = read_mesh(path)
+    colors = loaded.vertex_colors  # the texture, sampled at the vertices
+    front = loaded.vertices[:, 0] > 0.35  # the nose, in the world frame
+    assert front.any() and (colors[front, 0] > 0.8).all() and (colors[front, 2] < 0.2).all()
+
+
+def test_gltf_names_records_and_material(figure, tmp_path):
+    asset = Asset(name=slug("A red cube, 2 m!"), prompt="A red cube, 2 m!")
+    tree = read_tree(_write(EXPORTERS[".glb"](figure, "x", asset), tmp_path).read_bytes())
+    assert asset.name == "a-red-cube-2-m"
+    names = [tree[k][0]["name"] for k in ("scenes", "nodes", "meshes", "materials", "images")]
+    assert names == [asset.name] * 5
+    from m3d import __version__
+
+    extras = tree["asset"]["extras"]
+    assert extras["prompt"] == "A red cube, 2 m!" and extras["m3d_version"] == __version__
+    assert extras["origin"] == "bottom" and len(extras["world_origin"]) == 3
+    pbr = tree["materials"][0]["pbrMetallicRoughness"]
+    assert pbr["metallicFactor"] == 0.0 and pbr["roughnessFactor"] == 1.0
+    obj = _write(EXPORTERS[".obj"](figure, "x", asset), tmp_path).read_text().splitlines()
+    assert f"o {asset.name}" in obj and f"usemtl {asset.name}" in obj
+    assert json.loads(obj[0].removeprefix("# m3d "))["prompt"] == "A red cube, 2 m!"
+    assert f"newmtl {asset.name}" in (tmp_path / "x.mtl").read_text()
+
+
+def test_slug_of_an_empty_or_symbolic_prompt_falls_back():
+    assert slug("") == "m3d" and slug("!!!") == "m3d" and slug("Ünïcode  cat") == "unicode-cat"
+
+
+@pytest.mark.parametrize("subdivisions", [2, 7])
+def test_indices_are_16_bit_when_they_fit(tmp_path, subdivisions):
+    sphere = trimesh.creation.icosphere(subdivisions)
+    mesh = ExportMesh(np.asarray(sphere.vertices, np.float32), np.asarray(sphere.faces))
+    path = _write(EXPORTERS[".glb"](mesh, "s"), tmp_path)
+    tree = read_tree(path.read_bytes())
+    indices = tree["accessors"][tree["meshes"][0]["primitives"][0]["indices"]]
+    small = len(sphere.vertices) <= 65535
+    assert small == (subdivisions == 2)
+    assert indices["componentType"] == (5123 if small else 5125)
+    _validate(path)
+    assert np.array_equal(trimesh.load(path, force="mesh", process=False).faces, sphere.faces)
+
+
+@pytest.mark.parametrize(
+    ("colours", "embed", "files"),
+    [
+        ("texture", False, ["s.bin", "s.gltf", "s.png"]),
+        ("texture", True, ["s.gltf"]),
+        ("vertex", False, ["s.bin", "s.gltf"]),
+        ("none", True, ["s.gltf"]),
+    ],
+)
+def test_gltf_packagings_validate_and_read_back_alike(figure, tmp_path, colours, embed, files):
+    if colours == "vertex":
+        mesh = _vertex_coloured(figure)
+    elif colours == "none":
+        mesh = ExportMesh(figure.vertices, figure.faces, normals=figure.normals)
+    else:
+        mesh = figure
+    (tmp_path / "gltf").mkdir()
+    path = _write(EXPORTERS[".gltf"](mesh, "s", Asset(embed=embed)), tmp_path / "gltf")
+    assert sorted(p.name for p in (tmp_path / "gltf").iterdir()) == files
+    _validate(path)
+    reference = _write(EXPORTERS[".glb"](mesh, "r"), tmp_path)
+    _validate(reference)
+    a, b = read_mesh(path), read_mesh(reference)
+    assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+    for key in ("uv", "texture", "vertex_colors"):
+        x, y = getattr(a, key), getattr(b, key)
+        assert (x is None) == (y is None) and (x is None or np.array_equal(x, y)), key
+
+
+def _vertex_coloured(figure: ExportMesh) -> ExportMesh:
+    colors = figure_albedo(torch.from_numpy(figure.vertices)).numpy()
+    return ExportMesh(figure.vertices, figure.faces, vertex_colors=colors, normals=figure.normals)
+
+
+def test_vertex_colours_are_linear_in_gltf_and_srgb_in_ply(figure, tmp_path):
+    from m3d.formats.images import srgb_to_linear
+
+    mesh = _vertex_coloured(figure)
+    mesh = ExportMesh(mesh.vertices, mesh.faces, vertex_colors=np.full_like(mesh.vertices, 0.5))
+    (glb,) = trimesh.load(_write(EXPORTERS[".glb"](mesh, "s"), tmp_path)).geometry.values()
+    stored = np.asarray(glb.visual.vertex_attributes["color"])[:, :3] / 255
+    assert np.allclose(stored, srgb_to_linear(np.array([0.5])), atol=0.5 / 255)  # 0.214
+    ply = trimesh.load(_write(EXPORTERS[".ply"](mesh, "s"), tmp_path), process=False)
+    assert np.allclose(ply.visual.vertex_colors[:, :3] / 255, 0.5, atol=0.5 / 255)
+    for path in (tmp_path / "s.glb", tmp_path / "s.ply"):
+        assert np.allclose(read_mesh(path).vertex_colors, 0.5, atol=1 / 255)
+
+
+def test_a_file_m3d_did_not_write_keeps_its_origin(tmp_path):
+    box = trimesh.creation.box((1, 2, 3))
+    box.apply_translation((5, 0, 0))
+    box.export(tmp_path / "b.ply")
+    box.export(tmp_path / "b.glb")
+    ply, glb = read_mesh(tmp_path / "b.ply"), read_mesh(tmp_path / "b.glb")
+    # PLY's +X (a quarter turn of the world about the vertical), as glTF's, is the world's +Y.
+    assert np.allclose(ply.vertices.mean(0), (0, 5, 0), atol=1e-6)
+    assert np.allclose(glb.vertices.mean(0), (0, 5, 0), atol=1e-6)
+    assert np.ptp(ply.vertices[:, 2]) == 3 and np.ptp(glb.vertices[:, 2]) == 2  # Z up, Y up
+
+
+@pytest.fixture(scope="module")
+def sphere_dmtet():
+    from m3d.stages import extract
+
+    return extract.run(
+        sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=32, threshold="2")
+    )
+
+
+def test_auto_faces_stay_within_the_bound_and_a_plain_shape_gets_few_charts(sphere_dmtet):
+    from m3d.geometry.cleanup import clean, surface_distance
+    from m3d.geometry.uv import chart_count, coverage
+    from m3d.stages.export import source_surface
+
+    surface = source_surface(sphere_dmtet, "d.m3d", 128)
+    full = clean(surface.vertices, surface.faces)
+    cfg = ExportConfig(texture_size=512)
+    mesh = export(sphere_dmtet, "d.m3d", cfg)
+    assert len(mesh.faces) < len(full[1]) / 3, (len(mesh.faces), len(full[1]))
+    diagonal = float(np.linalg.norm(full[0].max(0) - full[0].min(0)))
+    welded = trimesh.Trimesh(mesh.vertices, mesh.faces)  # merged by position
+    distance = surface_distance(*full, np.asarray(welded.vertices), np.asarray(welded.faces))
+    assert distance <= 1.2 * cfg.max_error * diagonal  # sampled: a little slack
+    assert chart_count(mesh.faces) <= 16 and coverage(mesh.uv, mesh.faces) >= 0.5
+
+
+def test_chart_count_and_coverage_of_a_known_layout():
+    uv = np.array([[0, 0], [0.5, 0], [0, 0.5], [1, 1], [0.5, 1], [1, 0.5]], np.float32)
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    from m3d.geometry.uv import chart_count, coverage
+
+    assert chart_count(faces) == 2 and coverage(uv, faces) == pytest.approx(0.25)
+    assert chart_count(np.array([[0, 1, 2], [2, 3, 4]])) == 1
+
+
+# --- the commands ------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def dmtet_file(sphere_dmtet, tmp_path_factory):
+    path = tmp_path_factory.mktemp("sphere") / "d.m3d"
+    path.write_bytes(checkpoint_to_bytes(sphere_dmtet))
+    return path
+
+
+def test_gltf_files_are_refused_and_written_as_a_set(m3d, dmtet_file, tmp_path):
+    (tmp_path / "s.bin").write_bytes(b"old")
+    out = m3d("export", str(dmtet_file), "-o", str(tmp_path / "s.gltf"), "--texture-size", "64")
+    assert out.returncode == 2 and "s.bin: already exists; pass --overwrite" in out.stderr.decode()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bin"]
+    out = m3d("export", str(dmtet_file), "-o", str(tmp_path / "s.gltf"), "--texture-size", "64",
+              "--overwrite", "--name", "ball")  # fmt: skip
+    assert out.returncode == 0, out.stderr.decode()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bin", "s.gltf", "s.png"]
+    log = out.stderr.decode()
+    assert "UV charts covering" in log and "% of it" in log, log
+    tree = json.loads((tmp_path / "s.gltf").read_text())
+    assert tree["nodes"][0]["name"] == "ball" and tree["images"][0]["uri"] == "s.png"
+    _validate(tmp_path / "s.gltf")
+
+
+def test_embed_is_for_gltf_only(m3d, dmtet_file, tmp_path):
+    out = m3d("export", str(dmtet_file), "-o", str(tmp_path / "s.glb"), "--embed")
+    assert out.returncode == 2 and "--embed" in out.stderr.decode()
+    assert not (tmp_path / "s.glb").exists()
+
+
+def test_render_draws_every_input_on_white(m3d, dmtet_file, tmp_path):
+    from m3d.formats.images import read_image
+
+    out = m3d("export", str(dmtet_file), "-o", str(tmp_path / "s.glb"), "--texture-size", "64")
+    assert out.returncode == 0, out.stderr.decode()
+    for name, source in (("mesh", tmp_path / "s.glb"), ("ckpt", dmtet_file)):
+        out = m3d("render", str(source), "-o", str(tmp_path / f"{name}.png"), "--views", "2",
+                  "--size", "32")  # fmt: skip
+        assert out.returncode == 0, out.stderr.decode()
+        corner = read_image(tmp_path / f"{name}.png")[1, 1]
+        assert (corner >= 250).all(), (name, corner)
+    out = m3d("render", str(dmtet_file), "-o", str(tmp_path / "env.png"), "--views", "2",
+              "--size", "32", "--background", "environment")  # fmt: skip
+    assert out.returncode == 0 and not (read_image(tmp_path / "env.png")[1, 1] >= 250).all()
+    out = m3d("render", str(tmp_path / "s.glb"), "-o", str(tmp_path / "x.png"),
+              "--background", "environment")  # fmt: skip
+    assert out.returncode == 2 and "a mesh file has no environment map" in out.stderr.decode()
+    assert not (tmp_path / "x.png").exists()
