@@ -158,9 +158,10 @@ def figure_albedo(points: torch.Tensor) -> torch.Tensor:
 
 
 def figure_mesh(texture_size: int = 64):
-    """A textured `ExportMesh` in the world frame that tells up from down and front from back: a
-    box 0.4 deep (x), 0.6 wide (y) and 1.0 tall (z) centred at FIGURE_CENTRE, with a 0.2 nose
-    sticking out of its front (+X); red in front, blue behind (`figure_albedo`)."""
+    """A textured `ExportMesh` in the world frame that tells up from down, front from back and
+    left from right: a box 0.4 deep (x), 0.6 wide (y) and 1.0 tall (z) centred at FIGURE_CENTRE,
+    with a nose 0.2 tall sticking out of its front (+X) and an ear 0.4 tall on its +Y side (the
+    right, seen from the front); red in front, blue behind (`figure_albedo`)."""
     import trimesh
 
     from m3d.stages.config import ExportConfig
@@ -169,7 +170,9 @@ def figure_mesh(texture_size: int = 64):
     body = trimesh.creation.box((0.4, 0.6, 1.0))
     nose = trimesh.creation.box((0.2, 0.2, 0.2))
     nose.apply_translation((0.3, 0.0, 0.2))
-    both = trimesh.util.concatenate([body, nose])
+    ear = trimesh.creation.box((0.1, 0.1, 0.4))
+    ear.apply_translation((0.0, 0.35, 0.0))
+    both = trimesh.util.concatenate([body, nose, ear])
     both.apply_translation(FIGURE_CENTRE)
     return textured(
         np.asarray(both.vertices), np.asarray(both.faces), figure_albedo,

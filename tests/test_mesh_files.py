@@ -43,9 +43,15 @@ def figure():
     return figure_mesh()
 
 
-# The file axes that each format should show: (up axis, front direction).
-Y_UP = (1, (0, 0, 1))
-AXES = {".glb": Y_UP, ".gltf": Y_UP, ".obj": Y_UP, ".ply": (2, (0, -1, 0))}
+# The file axes that each format should show: (up axis, front direction, right direction).
+Y_UP = (1, (0, 0, 1), (1, 0, 0))
+AXES = {".glb": Y_UP, ".gltf": Y_UP, ".obj": Y_UP, ".ply": (2, (0, -1, 0), (1, 0, 0))}
+
+
+def _height_of_side(vertices: np.ndarray, direction, up: int) -> float:
+    """How tall the outermost vertices towards `direction` are (the nose: 0.2, the ear: 0.4)."""
+    along = vertices @ np.asarray(direction, float)
+    return float(np.ptp(vertices[along > along.max() - 1e-4][:, up]))
 
 
 @pytest.mark.parametrize("suffix", list(AXES))
@@ -56,17 +62,18 @@ def test_every_format_stands_upright_faces_front_and_sits_where_asked(
     path = _write(EXPORTERS[suffix](figure, "fig", Asset(origin=origin)), tmp_path)
     loaded = trimesh.load(path, force="mesh", process=False)
     low, high = loaded.bounds
-    up, front = AXES[suffix]
+    up, front, right = AXES[suffix]
     assert high[up] - low[up] == pytest.approx(1.0, abs=1e-5), "the tall side is up"
     horizontal = [a for a in range(3) if a != up]
     assert np.allclose((low + high)[horizontal] / 2, 0, atol=1e-6), "centred horizontally"
     ground = low[up] if origin == "bottom" else (low[up] + high[up]) / 2
     assert ground == pytest.approx(0, abs=1e-6)
-    along = np.asarray(loaded.vertices) @ np.asarray(front, float)  # towards the front
-    tip = loaded.vertices[along > along.max() - 1e-4]  # the nose: 0.2 tall
-    tail = loaded.vertices[along < along.min() + 1e-4]  # the body's back: 1.0 tall
-    assert np.ptp(tip[:, up]) == pytest.approx(0.2, abs=1e-5)
-    assert np.ptp(tail[:, up]) == pytest.approx(1.0, abs=1e-5)
+    vertices = np.asarray(loaded.vertices)
+    assert _height_of_side(vertices, front, up) == pytest.approx(0.2, abs=1e-5), "nose in front"
+    assert _height_of_side(vertices, -np.asarray(front), up) == pytest.approx(1.0, abs=1e-5)
+    assert _height_of_side(vertices, right, up) == pytest.approx(0.4, abs=1e-5), "ear: no mirror"
+    welded = trimesh.Trimesh(vertices, loaded.faces)  # merged by position: closed
+    assert welded.volume > 0, "faces wind outwards"
     back_in_world = read_mesh(path)  # m3d reads it back in the world frame, where it was
     assert np.allclose(np.sort(back_in_world.vertices, 0), np.sort(figure.vertices, 0), atol=1e-5)
 
@@ -104,18 +111,18 @@ def test_slug_of_an_empty_or_symbolic_prompt_falls_back():
     assert slug("") == "m3d" and slug("!!!") == "m3d" and slug("Ünïcode  cat") == "unicode-cat"
 
 
-@pytest.mark.parametrize("subdivisions", [2, 7])
-def test_indices_are_16_bit_when_they_fit(tmp_path, subdivisions):
-    sphere = trimesh.creation.icosphere(subdivisions)
-    mesh = ExportMesh(np.asarray(sphere.vertices, np.float32), np.asarray(sphere.faces))
-    path = _write(EXPORTERS[".glb"](mesh, "s"), tmp_path)
+@pytest.mark.parametrize("count", [3, 65535, 65536])
+def test_indices_are_16_bit_when_they_fit(tmp_path, count):
+    """16 bits up to 65,535 vertices (65535 itself is the primitive-restart value)."""
+    g = np.random.default_rng(0)
+    vertices = g.normal(size=(count, 3)).astype(np.float32)
+    faces = np.stack([np.arange(count - 2), np.arange(1, count - 1), np.arange(2, count)], 1)
+    path = _write(EXPORTERS[".glb"](ExportMesh(vertices, faces), "s"), tmp_path)
     tree = read_tree(path.read_bytes())
     indices = tree["accessors"][tree["meshes"][0]["primitives"][0]["indices"]]
-    small = len(sphere.vertices) <= 65535
-    assert small == (subdivisions == 2)
-    assert indices["componentType"] == (5123 if small else 5125)
+    assert indices["componentType"] == (5123 if count <= 65535 else 5125)
     _validate(path)
-    assert np.array_equal(trimesh.load(path, force="mesh", process=False).faces, sphere.faces)
+    assert np.array_equal(trimesh.load(path, force="mesh", process=False).faces, faces)
 
 
 @pytest.mark.parametrize(
@@ -150,6 +157,15 @@ def test_gltf_packagings_validate_and_read_back_alike(figure, tmp_path, colours,
 def _vertex_coloured(figure: ExportMesh) -> ExportMesh:
     colors = figure_albedo(torch.from_numpy(figure.vertices)).numpy()
     return ExportMesh(figure.vertices, figure.faces, vertex_colors=colors, normals=figure.normals)
+
+
+def test_a_gltf_whose_name_needs_escaping_reads_back(figure, tmp_path):
+    path = _write(EXPORTERS[".gltf"](figure, "my cube #1"), tmp_path)
+    tree = json.loads(path.read_text())
+    assert tree["buffers"][0]["uri"] == "my%20cube%20%231.bin"  # a URI, as glTF wants
+    _validate(path)
+    loaded = read_mesh(path)
+    assert loaded.texture is not None and len(loaded.faces) == len(figure.faces)
 
 
 def test_vertex_colours_are_linear_in_gltf_and_srgb_in_ply(figure, tmp_path):
@@ -239,10 +255,20 @@ def test_gltf_files_are_refused_and_written_as_a_set(m3d, dmtet_file, tmp_path):
     _validate(tmp_path / "s.gltf")
 
 
-def test_embed_is_for_gltf_only(m3d, dmtet_file, tmp_path):
-    out = m3d("export", str(dmtet_file), "-o", str(tmp_path / "s.glb"), "--embed")
-    assert out.returncode == 2 and "--embed" in out.stderr.decode()
-    assert not (tmp_path / "s.glb").exists()
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["-o", "{tmp}/s.glb", "--embed"], "--embed is for .gltf files, not .glb"),
+        (["-o", "{tmp}/s.obj", "--name", "a\nf 1 2 3"], "give a name of printable characters"),
+        (["-o", "{tmp}/s.glb", "--faces", "many"], "'auto' or a whole number"),
+        (["-o", "{tmp}/s.glb", "--origin", "top"], "'top' is not one of 'bottom', 'center'"),
+    ],
+)
+def test_export_refuses_bad_asset_options(m3d, dmtet_file, tmp_path, args, message):
+    out = m3d("export", str(dmtet_file), *[a.format(tmp=tmp_path) for a in args])
+    assert out.returncode == 2 and message in out.stderr.decode(), out.stderr.decode()
+    assert len(out.stderr.decode().strip().splitlines()) == 1
+    assert not list(tmp_path.iterdir())
 
 
 def test_render_draws_every_input_on_white(m3d, dmtet_file, tmp_path):

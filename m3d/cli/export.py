@@ -32,7 +32,6 @@ def export(input_path, output_path, preset, overwrite, name, **values) -> None:
 
     INPUT is a dmtet checkpoint (`m3d refine`, `m3d extract`) or a field checkpoint (`m3d
     coarse`, whose density surface is extracted on a --resolution grid). The surface is
-    cleaned (duplicates, specks, non-manifold edges, orientation), decimated to --faces,
     cleaned (duplicates, specks, non-manifold edges, orientation), decimated to the fewest
     faces within --max-error of its shape (or to --faces N), unwrapped into UV charts and its
     colour field baked into a base-colour texture, with the space between charts filled so no
@@ -59,6 +58,7 @@ def export(input_path, output_path, preset, overwrite, name, **values) -> None:
     from m3d.stages.config import default_preset, override, preset_config
 
     exporter_for(output_path)  # an unknown format fails before anything else
+    stage.check_name(name)
     preset = preset or default_preset(resolve_device().type)
     cfg = override(preset_config(preset, "export"), given(values, OPTIONS))
     target = Path(output_path)

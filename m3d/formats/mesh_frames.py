@@ -67,6 +67,10 @@ def placed(
 
     from m3d import __version__
 
+    if len(points) == 0:
+        from m3d.errors import InputError
+
+        raise InputError("the mesh holds no vertices; nothing to write")
     axes = points @ rotation(suffix).T
     low, high = axes.min(0), axes.max(0)
     shift = -(low + high) / 2

@@ -31,7 +31,7 @@ def read_mesh(path: str | Path) -> ExportMesh:
     if not file.is_file():  # trimesh takes a missing path for the mesh's text
         raise InputError(f"{path}: {'is a directory' if file.is_dir() else 'no such file'}")
     try:
-        loaded = trimesh.load(file, process=False)
+        loaded = trimesh.load(file, process=False, resolver=_resolver(file.parent))
         colors = _color_attribute(loaded)
         mesh = loaded.to_mesh() if isinstance(loaded, trimesh.Scene) else loaded
     except Exception as error:  # trimesh raises many types for damaged files
@@ -51,6 +51,20 @@ def read_mesh(path: str | Path) -> ExportMesh:
         texture=texture,
         vertex_colors=_vertex_colors(mesh, colors, gltf, textured=texture is not None),
     )
+
+
+def _resolver(folder: Path):
+    """trimesh's resolver of a .gltf's side files, with their URIs percent-decoded, as glTF
+    writes them (`my%20cube.bin`)."""
+    from urllib.parse import unquote
+
+    from trimesh.resolvers import FilePathResolver
+
+    class Decoded(FilePathResolver):
+        def get(self, name: str) -> bytes:
+            return super().get(unquote(name))
+
+    return Decoded(str(folder))
 
 
 def _placement(file: Path, gltf: bool) -> Placement | None:

@@ -43,6 +43,7 @@ def run(
     scene objects (default: a slug of the prompt)."""
     exporter = exporter_for(target)
     cfg = resolved(cfg, target)
+    check_name(name)
     mesh = export(checkpoint, source, cfg, progress)
     prompt = checkpoint.manifest.prompt
     asset = Asset(name or slug(prompt), prompt, cfg.origin, cfg.embed)
@@ -58,10 +59,17 @@ def resolved(cfg: ExportConfig, target: str) -> ExportConfig:
     if cfg.texture_format == "exr" and suffix != ".obj":
         raise InputError(f"--texture-format exr: {suffix} files take PNG textures; use .obj")
     if cfg.embed and suffix != ".gltf":
-        raise InputError(f"--embed: {suffix} files are not .gltf; a .glb is one file already")
+        hint = "a .glb is one file already" if suffix == ".glb" else "use .gltf"
+        raise InputError(f"--embed is for .gltf files, not {suffix}; {hint}")
     if suffix == ".ply" and cfg.texture:
         cfg = replace(cfg, vertex_colors=True)  # PLY has no texture maps
     return cfg
+
+
+def check_name(name: str | None) -> None:
+    """A name for the file's scene objects: printable, on one line (OBJ and MTL are lines)."""
+    if name is not None and (not name.strip() or not name.isprintable()):
+        raise InputError(f"--name {name!r}: give a name of printable characters on one line")
 
 
 def file_names(cfg: ExportConfig, target: str) -> list[str]:

@@ -4,7 +4,8 @@
 
 For each file, one JSON line: the bounds of the imported objects in Blender's world (+Z up, its
 front view looking along +Y), the horizontal direction the figure's nose points to (of the four
-horizontal directions, the one whose outermost vertices span the least height), and how the material
+horizontal directions, the one whose outermost vertices span 0.2 in height) and of its ear (0.4
+tall, on its right as seen from the front), and how the material
 gets its base colour (an image texture, a colour attribute, or a plain value) and its metallic
 value. tests/viewers/check.py writes the files and reads these lines.
 """
@@ -65,9 +66,9 @@ def describe(path: str) -> dict:
         tip = [p.z for p in points if abs(p[axis] - end) < 1e-4]
         return max(tip) - min(tip)
 
-    sides = [(axis, sign) for axis in (0, 1) for sign in (1, -1)]
-    axis, sign = min(sides, key=lambda side: height_at(*side))
-    nose = ("+" if sign > 0 else "-") + "XY"[axis]
+    heights = {("+" if s > 0 else "-") + "XY"[a]: height_at(a, s) for a in (0, 1) for s in (1, -1)}
+    nose = min(heights, key=lambda side: abs(heights[side] - 0.2))
+    ear = min(heights, key=lambda side: abs(heights[side] - 0.4))
     obj = objects[0]
     material = obj.active_material
     has_colours = bool(getattr(obj.data, "color_attributes", None)) and len(
@@ -80,6 +81,7 @@ def describe(path: str) -> dict:
         "low": [round(v, 4) for v in low],
         "high": [round(v, 4) for v in high],
         "nose": nose,
+        "ear": ear,
         "color_attributes": bool(has_colours),
         **base_colour(material),
     }

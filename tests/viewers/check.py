@@ -2,19 +2,21 @@
 
     .venv/bin/python tests/viewers/check.py [--keep DIR]
 
-Writes a figure that tells its up and front apart (tests/builders.py `figure_mesh`: a tall box
-with a nose at its front, red in front and blue behind) in every format m3d exports: .glb, .gltf
+Writes a figure that tells up, front and right apart (tests/builders.py `figure_mesh`: a tall
+box with a nose at its front and an ear on its right, red in front and blue behind) in every
+format m3d exports: .glb, .gltf
 (with .bin and .png), .obj (with .mtl and .png), a vertex-coloured .glb and .ply. Then:
 
 - Blender (`blender` on PATH; Debian's package), headless, its default importers
   (tests/viewers/blender_import.py): each file must stand on z = 0, 1.0 tall, its nose towards
-  -Y (what Blender's front view looks at), with a non-metallic material whose base colour comes
-  from the texture or the colour attribute (PLY: a colour attribute and no material);
+  -Y (what Blender's front view looks at) and its ear towards +X (no mirror), with a
+  non-metallic material whose base colour comes from the texture or the colour attribute (PLY:
+  a colour attribute and no material);
 - three.js in headless Chromium (`chromium` on PATH; `npm ci` in tests/viewers), its glTF, OBJ
   (with MTL) and PLY loaders (tests/viewers/view.html; the PLY turned from +Z up to +Y up, as
-  docs/export.md tells three.js users to): each must stand on y = 0, its nose
-  towards +Z (three.js's front), with its colour map or vertex colours, the middle pixel red
-  seen from the front and blue from the back.
+  docs/export.md tells three.js users to): each must stand on y = 0, its nose towards +Z
+  (three.js's front) and its ear towards +X, with its colour map or vertex colours, the middle
+  pixel red seen from the front and blue from the back.
 
 Prints one line per file and viewer and exits 1 if any check fails. tests/test_viewers.py runs
 it (marked slow, skipped where a viewer is missing).
@@ -68,8 +70,8 @@ def blender_problems(report: dict) -> list[str]:
         problems.append(
             f"not standing 1.0 tall on z = 0: z {report['low'][2]}..{report['high'][2]}"
         )
-    if report["nose"] != "-Y":
-        problems.append(f"faces {report['nose']}, not -Y")
+    if report["nose"] != "-Y" or report["ear"] != "+X":
+        problems.append(f"faces {report['nose']} with its right {report['ear']}, not -Y and +X")
     if report["file"].endswith(".ply"):
         if not report["color_attributes"]:
             problems.append("no colour attribute")
@@ -88,8 +90,8 @@ def three_problems(report: dict) -> list[str]:
         problems.append(
             f"not standing 1.0 tall on y = 0: y {report['low'][1]}..{report['high'][1]}"
         )
-    if report["nose"] != "+Z":
-        problems.append(f"faces {report['nose']}, not +Z")
+    if report["nose"] != "+Z" or report["ear"] != "+X":
+        problems.append(f"faces {report['nose']} with its right {report['ear']}, not +Z and +X")
     if not (report["map"] or report["vertexColors"]):
         problems.append("neither a colour map nor vertex colours")
     if report["metalness"] not in (0, None):
