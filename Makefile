@@ -17,6 +17,13 @@ $(VALIDATOR): tests/gltf/package.json tests/gltf/package-lock.json
 	cd tests/gltf && npm ci --no-audit --no-fund --loglevel=error
 	touch $(VALIDATOR)
 
+# three.js and puppeteer-core for the checks in a real browser (tests/viewers; Chromium itself
+# comes from the system: .ci/run installs Debian's).
+VIEWERS := tests/viewers/node_modules/three/package.json
+$(VIEWERS): tests/viewers/package.json tests/viewers/package-lock.json
+	cd tests/viewers && npm ci --no-audit --no-fund --loglevel=error
+	touch $(VIEWERS)
+
 # Re-installs only when pyproject.toml changes; safe to run again and again.
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "m3d needs Python >= 3.11; set PYTHON=python3.11")'
@@ -25,10 +32,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The default suite (CI runs this); slow tests are left to `make test-all`.
-test: $(STAMP) $(VALIDATOR)
+test: $(STAMP) $(VALIDATOR) $(VIEWERS)
 	$(BIN)/python -m pytest -m "not slow"
 
-test-all: $(STAMP) $(VALIDATOR)
+test-all: $(STAMP) $(VALIDATOR) $(VIEWERS)
 	$(BIN)/python -m pytest
 
 # The main job on the builtin priors, as a pipe: `m3d coarse` (pixel prior) into `m3d refine`
@@ -66,4 +73,4 @@ bench: $(STAMP)
 	$(BIN)/python bench/marching_tets.py
 
 clean:
-	rm -rf $(VENV) demo .pytest_cache .ruff_cache tests/gltf/node_modules
+	rm -rf $(VENV) demo .pytest_cache .ruff_cache tests/gltf/node_modules tests/viewers/node_modules

@@ -3,6 +3,7 @@
 import click
 
 from m3d import __version__
+from m3d.cli.batch import batch
 from m3d.cli.cameras import cameras
 from m3d.cli.coarse import coarse
 from m3d.cli.common import (
@@ -59,6 +60,7 @@ cli.add_command(info)
 cli.add_command(cameras)
 cli.add_command(eval_command)
 cli.add_command(prior)
+cli.add_command(batch)
 
 
 def main() -> None:

@@ -1,0 +1,325 @@
+"""The job file of `m3d batch`: what each job makes, checked as a whole before any work.
+
+Three forms, by extension:
+
+- `.jsonl`: one JSON object a line; `.toml`: `[[job]]` tables; both with the keys of `KEYS`;
+- anything else: one prompt a line (blank lines and `#` comments skipped), every job with the
+  defaults.
+
+A job with `vars` is a sweep: its prompt is a template (`"a {colour} cube"`) expanded over the
+product of the variables' values; `seed` may be a list, which sweeps it too. With `base`, a
+sweep shares one base: a job of the base prompt runs the coarse stage once, and every variant
+edits its field (`m3d edit`) instead of starting from nothing. `from` names another job whose
+field this one edits.
+
+A job's id is its name's slug and a hash of everything that decides its result (prompt, seed,
+preset, stage options, formats, the priors' identities and weights' hashes, the base job's id
+and m3d's version), so that a re-run finds the jobs it has already done.
+"""
+
+import hashlib
+import itertools
+import json
+import string
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+from m3d.errors import InputError
+
+STAGE_KEYS = ("coarse", "edit", "refine", "export")
+KEYS = {
+    "name": "a name for the job, unique in the file (default: from the prompt)",
+    "prompt": "what to make (a template with {variables} in a sweep)",
+    "negative_prompt": "what the views should not look like",
+    "seed": "random seed (a list: a seed sweep)",
+    "preset": "cpu or paper (default: m3d's for the device)",
+    "prior": "prior of the coarse stage and of edits (default: the builtin one)",
+    "refine_prior": "prior of the refine stage (default: the builtin latent prior)",
+    "coarse": "options of m3d coarse, by name ({'iters': 200})",
+    "edit": "options of m3d edit",
+    "refine": "options of m3d refine, or false to export the coarse field",
+    "export": "options of m3d export",
+    "formats": "mesh files to export (default: ['glb'])",
+    "vars": "a sweep: variable name -> list of values, used in the prompt as {name}",
+    "base": "a sweep's shared base prompt: coarse once, then an edit for each variant",
+    "from": "the name of the job whose field this one edits",
+}
+FORMATS = ("glb", "gltf", "obj", "ply")
+
+
+@dataclass(frozen=True)
+class Job:
+    """One asset to make: the settings of its stages, and where it came from in the file."""
+
+    name: str
+    prompt: str
+    where: str  # FILE:LINE, for messages
+    negative_prompt: str = ""
+    seed: int = 0
+    preset: str | None = None
+    prior: str | None = None
+    refine_prior: str | None = None
+    coarse: dict = field(default_factory=dict)
+    edit: dict = field(default_factory=dict)
+    refine: dict | None = field(default_factory=dict)  # None: no refine stage
+    export: dict = field(default_factory=dict)
+    formats: tuple[str, ...] = ("glb",)
+    source: str | None = None  # the name of the job whose field this one edits
+    sweep: str | None = None  # the sweep it belongs to
+    values: dict = field(default_factory=dict)  # its variables' values in the sweep
+    id: str = ""
+
+    def record(self) -> dict:
+        """JSON-ready, as results.jsonl and a job's job.json hold it."""
+        return {**asdict(self), "formats": list(self.formats)}
+
+
+def read_jobs(path: Path, options: dict[str, set[str]] | None = None) -> list[Job]:
+    """Every job of a job file, sweeps expanded, checked, with ids; bases before their edits.
+    `options`: the option names each stage's command takes (unknown ones are refused)."""
+    if not path.is_file():
+        raise InputError(f"{path}: {'is a directory' if path.is_dir() else 'no such job file'}")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text file; give prompt lines, .jsonl or .toml") from None
+    entries = _entries(path, text)
+    if not entries:
+        raise InputError(f"{path}: no jobs (one prompt a line, or .jsonl / .toml)")
+    jobs: list[Job] = []
+    for where, entry in entries:
+        jobs += _expand(where, entry, options or {})
+    _check_names(jobs)
+    jobs = _with_ids(_ordered(jobs))
+    check_prompts(jobs)
+    return jobs
+
+
+def _entries(path: Path, text: str) -> list[tuple[str, dict]]:
+    """(FILE:LINE, raw job) of each job in the file."""
+    suffix = path.suffix.lower()
+    if suffix == ".jsonl":
+        entries = []
+        for number, line in enumerate(text.splitlines(), 1):
+            if not line.strip() or line.lstrip().startswith("#"):
+                continue
+            try:
+                entry = json.loads(line)
+            except json.JSONDecodeError as error:
+                raise InputError(f"{path}:{number}: not JSON ({error.msg})") from None
+            if not isinstance(entry, dict):
+                raise InputError(f"{path}:{number}: a job is a JSON object {{...}}")
+            entries.append((f"{path}:{number}", entry))
+        return entries
+    if suffix == ".toml":
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as error:
+            raise InputError(f"{path}: not TOML ({error})") from None
+        unknown = sorted(set(data) - {"job"})
+        if unknown or not isinstance(data.get("job", []), list):
+            raise InputError(f"{path}: a TOML job file holds [[job]] tables; found {unknown[0]!r}")
+        lines = [n for n, line in enumerate(text.splitlines(), 1) if line.strip() == "[[job]]"]
+        tables = data.get("job", [])
+        return [(f"{path}:{line}", entry) for line, entry in zip(lines, tables, strict=True)]
+    return [
+        (f"{path}:{number}", {"prompt": line.strip()})
+        for number, line in enumerate(text.splitlines(), 1)
+        if line.strip() and not line.lstrip().startswith("#")
+    ]
+
+
+def _expand(where: str, entry: dict, options: dict[str, set[str]]) -> list[Job]:
+    """The jobs of one entry: itself, or a sweep's variants (and its base)."""
+    unknown = sorted(set(entry) - set(KEYS))
+    if unknown:
+        raise InputError(f"{where}: unknown key {unknown[0]!r}; the keys are {', '.join(KEYS)}")
+    prompt = _text(where, entry, "prompt", required=True)
+    variables = dict(entry.get("vars") or {})
+    if not isinstance(variables, dict):
+        raise InputError(f'{where}: vars is a table of lists, e.g. {{"colour": ["red"]}}')
+    seeds = entry.get("seed", 0)
+    if isinstance(seeds, list):
+        variables["seed"] = seeds
+    for name, values in variables.items():
+        if not isinstance(values, list) or not values:
+            raise InputError(f"{where}: vars.{name}: give a non-empty list of values")
+    used = {f for _, f, _, _ in string.Formatter().parse(prompt) if f}
+    missing = sorted(used - set(variables))
+    if missing:
+        raise InputError(f"{where}: the prompt uses {{{missing[0]}}}, which vars does not give")
+    settings = _settings(where, entry, options)
+    name = _text(where, entry, "name") or _default_name(prompt, variables)
+    if not variables:
+        if "base" in entry:
+            raise InputError(f"{where}: base is for a sweep; give vars, or use from")
+        return [Job(name, prompt, where, source=entry.get("from"), **settings)]
+    jobs, base = [], None
+    if "base" in entry:
+        base = f"{name}-base"
+        base_settings = {**settings, "seed": settings["seed"] if "seed" not in variables else 0}
+        jobs.append(Job(base, _text(where, entry, "base"), where, sweep=name, **base_settings))
+    names = list(variables)
+    for combination in itertools.product(*(variables[n] for n in names)):
+        values = dict(zip(names, combination, strict=True))
+        job_settings = dict(settings)
+        if "seed" in values:
+            job_settings["seed"] = _seed(where, values["seed"])
+        text = prompt.format(**{k: v for k, v in values.items()})
+        suffix = "-".join(str(v) for v in combination)
+        jobs.append(Job(
+            f"{name}-{suffix}", text, where, source=base or entry.get("from"), sweep=name,
+            values=values, **job_settings,
+        ))  # fmt: skip
+    return jobs
+
+
+def _settings(where: str, entry: dict, options: dict[str, set[str]]) -> dict:
+    """The keyword arguments of `Job` that an entry sets (besides name, prompt and sources)."""
+    settings: dict = {
+        "seed": 0 if isinstance(entry.get("seed"), list) else _seed(where, entry.get("seed", 0))
+    }
+    for key in ("negative_prompt", "preset", "prior", "refine_prior"):
+        if key in entry:
+            settings[key] = _text(where, entry, key)
+    if settings.get("preset") not in (None, "cpu", "paper"):
+        raise InputError(f"{where}: preset {settings['preset']!r}: use cpu or paper")
+    for stage in STAGE_KEYS:
+        value = entry.get(stage, {})
+        if stage == "refine" and value is False:
+            settings["refine"] = None
+            continue
+        if not isinstance(value, dict):
+            raise InputError(f"{where}: {stage}: give a table of {stage} options")
+        for key, option in value.items():
+            known = options.get(stage)
+            if known is not None and key not in known:
+                raise InputError(
+                    f"{where}: {stage}.{key}: m3d {stage} has no option --{key.replace('_', '-')}"
+                )
+            if not isinstance(option, str | int | float | bool):
+                raise InputError(f"{where}: {stage}.{key}: give a number, a string or a boolean")
+        settings[stage] = dict(value)
+    formats = entry.get("formats", ["glb"])
+    if isinstance(formats, str):
+        formats = [formats]
+    bad = [f for f in formats if f not in FORMATS] if isinstance(formats, list) else [formats]
+    if bad or not formats:
+        raise InputError(
+            f"{where}: formats: {bad[0] if bad else '[]'!r}; use some of {', '.join(FORMATS)}"
+        )
+    settings["formats"] = tuple(dict.fromkeys(formats))
+    return settings
+
+
+def _text(where: str, entry: dict, key: str, required: bool = False) -> str | None:
+    value = entry.get(key)
+    if value is None and not required:
+        return None
+    if not isinstance(value, str) or not value.strip():
+        raise InputError(f"{where}: {key}: give a non-empty string")
+    return value.strip()
+
+
+def _seed(where: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not -(2**63) <= value < 2**63:
+        raise InputError(f"{where}: seed {value!r}: give a 64-bit integer")
+    return value
+
+
+def _default_name(prompt: str, variables: dict) -> str:
+    from m3d.formats.mesh_export import slug
+
+    plain = string.Formatter().parse(prompt)
+    return slug(" ".join(text + (name or "") for text, name, _, _ in plain))
+
+
+def _check_names(jobs: list[Job]) -> None:
+    """Names unique (a repeated job named apart by its seed), and every `from` known."""
+    seen: dict[str, Job] = {}
+    for job in jobs:
+        if job.name in seen:
+            first = seen[job.name]
+            raise InputError(
+                f"{job.where}: a second job named {job.name!r} (the first: {first.where}); "
+                "give each a name or a different seed"
+            )
+        seen[job.name] = job
+    for job in jobs:
+        if job.source is not None and job.source not in seen:
+            raise InputError(f"{job.where}: from {job.source!r}: no job of that name")
+
+
+def _ordered(jobs: list[Job]) -> list[Job]:
+    """Every job after the job it edits; a cycle is refused."""
+    by_name = {job.name: job for job in jobs}
+    done: dict[str, Job] = {}
+    for job in jobs:
+        chain, current = [], job
+        while current.name not in done:
+            if current.name in chain:
+                raise InputError(f"{current.where}: from {current.source!r}: a cycle of edits "
+                                 f"({' -> '.join([*chain, current.name])})")  # fmt: skip
+            chain.append(current.name)
+            if current.source is None:
+                break
+            current = by_name[current.source]
+        for name in reversed(chain):
+            done.setdefault(name, by_name[name])
+    return list(done.values())
+
+
+def _with_ids(jobs: list[Job]) -> list[Job]:
+    """Each job with its id, bases first (an edit's id covers its base's)."""
+    from dataclasses import replace
+
+    from m3d import __version__
+    from m3d.formats.mesh_export import slug
+
+    ids: dict[str, str] = {}
+    done = []
+    for job in jobs:
+        content = {
+            "prompt": job.prompt, "negative_prompt": job.negative_prompt, "seed": job.seed,
+            "preset": job.preset, "coarse": job.coarse, "edit": job.edit, "refine": job.refine,
+            "export": job.export, "formats": list(job.formats),
+            "prior": _prior_identity(job.prior, "edit" if job.source else "coarse", job.where),
+            "refine_prior": _prior_identity(job.refine_prior, "refine", job.where)
+            if job.refine is not None else None,
+            "base": ids.get(job.source) if job.source else None, "m3d": __version__,
+        }  # fmt: skip
+        digest = hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
+        ids[job.name] = f"{slug(job.name)[:48]}-{digest[:10]}"
+        done.append(replace(job, id=ids[job.name]))
+    return done
+
+
+def _prior_identity(value: str | None, stage: str, where: str) -> list:
+    """The prior's id and the hash of its weights (a missing file or folder is refused)."""
+    from m3d.priors.load import parse_prior, prior_ref
+
+    space = {"coarse": "pixel", "edit": "latent", "refine": "latent"}[stage]
+    try:
+        spec = parse_prior(value, space)
+    except InputError as error:
+        raise InputError(f"{where}: {error}") from None
+    if spec.backend != "builtin" and not Path(spec.target).exists():
+        raise InputError(f"{where}: prior {value!r}: no such file or folder")
+    ref = prior_ref(value, space)
+    return [ref.id, ref.sha256]
+
+
+def check_prompts(jobs: list[Job]) -> None:
+    """Every prompt a builtin prior will read is a builtin-world caption."""
+    from m3d.priors.load import parse_prior
+    from m3d.world.captions import parse
+
+    for job in jobs:
+        priors = [job.prior] + ([job.refine_prior] if job.refine is not None else [])
+        for value in priors:
+            if parse_prior(value, "pixel").backend == "builtin":
+                try:
+                    parse(job.prompt)
+                except InputError as error:
+                    raise InputError(f"{job.where}: {error}") from None

@@ -1,0 +1,271 @@
+"""`m3d batch`: the job file and its checks, real batches through the command line (failures,
+re-runs, interruptions, a sweep on a shared base), a real local Ray cluster, and the report in
+a real headless browser."""
+
+import json
+import shutil
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+from helpers import M3D
+
+from m3d.batch.jobs import read_jobs
+from m3d.errors import InputError
+
+TINY = {
+    "coarse": {"iters": 2, "batch": 1, "resolution": 8},
+    "edit": {"iters": 2, "batch": 1, "resolution": 8},
+    "refine": False,
+    "export": {"texture_size": 32, "resolution": 16},
+}
+PAGE_CHECK = Path(__file__).parent / "viewers" / "page_check.mjs"
+
+
+def run(args: list[str], timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run(args, stdin=subprocess.DEVNULL, capture_output=True, timeout=timeout)
+
+
+def _jsonl(path: Path, *jobs: dict) -> Path:
+    path.write_text("".join(json.dumps(job) + "\n" for job in jobs))
+    return path
+
+
+# --- the job file ------------------------------------------------------------------------------
+
+
+def test_prompt_lines_skip_blanks_and_comments(tmp_path):
+    path = tmp_path / "prompts.txt"
+    path.write_text("# my assets\na red cube\n\n  a blue sphere  \n# done\n")
+    jobs = read_jobs(path)
+    assert [(j.prompt, j.where) for j in jobs] == [
+        ("a red cube", f"{path}:2"), ("a blue sphere", f"{path}:4")
+    ]  # fmt: skip
+    assert [j.name for j in jobs] == ["a-red-cube", "a-blue-sphere"]
+    assert len({j.id for j in jobs}) == 2 and all(j.id.startswith(j.name) for j in jobs)
+
+
+def test_a_sweep_expands_to_the_product_and_shares_its_base(tmp_path):
+    path = tmp_path / "sweep.toml"
+    path.write_text(
+        '[[job]]\nprompt = "a red cube"\n\n'
+        '[[job]]\nname = "s"\nprompt = "a {colour} {shape}"\nbase = "a white sphere"\n'
+        'vars = { colour = ["blue", "green"], shape = ["cube", "torus"] }\nseed = 3\n'
+    )
+    jobs = read_jobs(path)
+    names = [j.name for j in jobs]
+    assert names == ["a-red-cube", "s-base", "s-blue-cube", "s-blue-torus", "s-green-cube",
+                     "s-green-torus"]  # fmt: skip
+    variants = jobs[2:]
+    assert {j.prompt for j in variants} == {"a blue cube", "a blue torus", "a green cube",
+                                            "a green torus"}  # fmt: skip
+    assert all(j.source == "s-base" and j.sweep == "s" and j.seed == 3 for j in variants)
+    assert jobs[1].prompt == "a white sphere" and jobs[1].where == f"{path}:4"
+    assert variants[0].values == {"colour": "blue", "shape": "cube"}
+
+
+def test_a_seed_list_is_a_seed_sweep_and_ids_follow_the_content(tmp_path):
+    jobs = read_jobs(_jsonl(tmp_path / "j.jsonl", {"prompt": "a red cube", "seed": [0, 1, 2]}))
+    assert [j.seed for j in jobs] == [0, 1, 2] and len({j.id for j in jobs}) == 3
+    again = read_jobs(_jsonl(tmp_path / "k.jsonl", {"prompt": "a red cube", "seed": [0, 1, 2]}))
+    assert [j.id for j in again] == [j.id for j in jobs], "the same content, the same ids"
+    other = read_jobs(_jsonl(tmp_path / "l.jsonl", {"prompt": "a red cube", "seed": [0],
+                                                    "coarse": {"iters": 5}}))  # fmt: skip
+    assert other[0].id != jobs[0].id
+
+
+def test_an_edit_comes_after_the_job_it_edits(tmp_path):
+    path = _jsonl(
+        tmp_path / "j.jsonl",
+        {"name": "blue", "prompt": "a blue cube", "from": "red"},
+        {"name": "red", "prompt": "a red cube"},
+    )
+    jobs = read_jobs(path)
+    assert [j.name for j in jobs] == ["red", "blue"] and jobs[1].source == "red"
+
+
+@pytest.mark.parametrize(
+    ("lines", "line", "message"),
+    [
+        (['{"prompt": "a red cube", "colour": 1}'], 1, "unknown key 'colour'"),
+        (['{"prompt": "a red cube"}', "{oops"], 2, "not JSON"),
+        (['{"prompt": "a red cube", "from": "nobody"}'], 1, "from 'nobody': no job of that name"),
+        (['{"name": "a", "prompt": "a red cube", "from": "b"}',
+          '{"name": "b", "prompt": "a blue cube", "from": "a"}'], 1, "a cycle of edits"),
+        (['{"prompt": "a red dragon"}'], 1, "not in the builtin world's vocabulary"),
+        (['{"prompt": "a {colour} cube"}'], 1, "uses {colour}, which vars does not give"),
+        (['{"prompt": "a red cube"}', '{"prompt": "a red cube"}'], 2, "a second job named"),
+        (['{"prompt": "a red cube", "formats": ["fbx"]}'], 1, "formats: 'fbx'"),
+        (['{"prompt": "a red cube", "coarse": {"itres": 3}}'], 1, "has no option --itres"),
+        (['{"prompt": "a red cube", "prior": "missing.prior"}'], 1, "no such file or folder"),
+        (['{"prompt": "a red cube", "seed": "zero"}'], 1, "give a 64-bit integer"),
+        (['{"prompt": "a red cube", "preset": "fast"}'], 1, "use cpu or paper"),
+    ],
+)  # fmt: skip
+def test_every_problem_is_one_error_naming_the_file_and_line(tmp_path, lines, line, message):
+    from m3d.cli.batch import _stage_options
+
+    path = tmp_path / "jobs.jsonl"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError) as error:
+        read_jobs(path, _stage_options())
+    assert str(error.value).startswith(f"{path}:") and message in str(error.value)
+    assert f"{path}:{line}:" in str(error.value), str(error.value)
+
+
+def test_a_bad_job_file_exits_2_before_any_work(m3d, tmp_path):
+    path = _jsonl(tmp_path / "j.jsonl", {"prompt": "a red cube"}, {"prompt": "a red dragon"})
+    out = m3d("batch", str(path), "-o", str(tmp_path / "out"))
+    assert out.returncode == 2 and f"{path}:2:" in out.stderr.decode()
+    assert len(out.stderr.decode().strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+    missing = m3d("batch", str(tmp_path / "none.txt"), "-o", str(tmp_path / "out"))
+    assert missing.returncode == 2 and "no such job file" in missing.stderr.decode()
+
+
+# --- real batches ------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def batch_run(tmp_path_factory):
+    """A real batch of 6 tiny jobs through the command line, 2 at a time: three plain ones (one
+    failing on purpose) and a sweep of two colour edits on a shared base; four can start at
+    once."""
+    folder = tmp_path_factory.mktemp("batch")
+    jobs = _jsonl(
+        folder / "jobs.jsonl",
+        {"prompt": "a red cube", **TINY},
+        {"prompt": "a white torus", **TINY, "formats": ["obj"]},
+        {"name": "broken", "prompt": "a blue sphere", **TINY, "refine": {"threshold": "999"}},
+        {"name": "cubes", "prompt": "a {colour} cube", "base": "a red cube",
+         "vars": {"colour": ["blue", "green"]}, **TINY, "formats": ["glb", "ply"]},
+    )  # fmt: skip
+    out = folder / "out"
+    result = run([str(M3D), "batch", str(jobs), "-o", str(out), "--jobs", "2"], timeout=600)
+    return jobs, out, result
+
+
+def _results(out: Path) -> dict[str, dict]:
+    lines = (out / "results.jsonl").read_text().splitlines()
+    return {r["name"]: r for r in map(json.loads, lines)}
+
+
+def test_a_batch_makes_every_job_and_records_the_failure(batch_run):
+    jobs, out, result = batch_run
+    stderr = result.stderr.decode()
+    assert result.returncode == 1, stderr  # one job failed
+    assert "batch: 5 done, 1 failed, 0 not run, of 6" in stderr
+    results = _results(out)
+    assert set(results) == {"a-red-cube", "a-white-torus", "broken", "cubes-base", "cubes-blue",
+                            "cubes-green"}  # fmt: skip
+    assert results["a-white-torus"]["files"] == ["a-white-torus.obj"]
+    broken = results["broken"]
+    assert broken["status"] == "failed" and "--threshold 999" in broken["error"]
+    assert "\n" not in broken["error"]
+    cube = results["a-red-cube"]
+    folder = out / cube["id"]
+    assert cube["status"] == "done" and cube["files"] == ["a-red-cube.glb"]
+    assert {"field.m3d", "a-red-cube.glb", "turntable.png", "log.txt", "job.json"} <= {
+        p.name for p in folder.iterdir()
+    }
+    assert cube["scores"]["iou"] is not None and set(cube["seconds"]) >= {"coarse", "render"}
+    from m3d.formats.meshes import read_mesh
+
+    assert len(read_mesh(folder / "a-red-cube.glb").faces) > 0
+
+
+def test_a_sweep_runs_its_base_once_and_edits_it(batch_run):
+    _, out, _ = batch_run
+    results = _results(out)
+    logs = "".join((out / r["id"] / "log.txt").read_text() for r in results.values())
+    commands = [line.split()[2] for line in logs.splitlines() if line.startswith("$ m3d")]
+    assert commands.count("coarse") == 4  # the cube, the torus, the broken sphere, the base
+    assert commands.count("edit") == 2
+    base = out / results["cubes-base"]["id"] / "field.m3d"
+    for colour in ("blue", "green"):
+        variant = results[f"cubes-{colour}"]
+        assert variant["prompt"] == f"a {colour} cube" and variant["source"] == "cubes-base"
+        assert f"$ m3d edit {base} --prompt a {colour} cube" in logs
+        assert variant["files"] == [f"cubes-{colour}.glb", f"cubes-{colour}.ply"]
+        assert variant["scores"]["iou_against"] is not None  # against the base's mesh
+
+
+def test_a_rerun_skips_the_jobs_done(batch_run):
+    jobs, out, _ = batch_run
+    stamps = {p: p.stat().st_mtime_ns for p in out.glob("*/field.m3d")}
+    again = run([str(M3D), "batch", str(jobs), "-o", str(out), "--jobs", "2"], timeout=600)
+    stderr = again.stderr.decode()
+    assert again.returncode == 1 and stderr.count(" skipped ") == 5, stderr
+    assert "started broken" in stderr  # a failed job is tried again
+    assert all(p.stat().st_mtime_ns == t for p, t in stamps.items() if "broken" not in str(p))
+
+
+def test_the_report_opens_in_a_real_browser(batch_run, tmp_path):
+    _, out, _ = batch_run
+    page = (out / "index.html").read_text()
+    assert "m3d batch: 5 of 6 jobs done" in page and "Sweep cubes" in page
+    assert page.index("cubes-base") < page.index("cubes-blue.glb"), "the base first"
+    assert "http" not in page.replace("https://", "").split("<body>")[0], "no CDN"
+    if not shutil.which("chromium") or not (PAGE_CHECK.parent / "node_modules").is_dir():
+        pytest.skip("needs Debian's chromium and `npm ci` in tests/viewers (make test does it)")
+    shot = tmp_path / "report.png"
+    check = subprocess.run(["node", str(PAGE_CHECK), str(out / "index.html"), str(shot)],
+                           capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert check.returncode == 0, check.stderr
+    report = json.loads(check.stdout)
+    assert report["errors"] == [] and report["broken"] == [] and report["images"] == 5, report
+    from m3d.formats.images import read_image
+
+    assert read_image(shot).shape[1] == 1280
+
+
+def test_batch_report_rebuilds_the_page(m3d, batch_run):
+    _, out, _ = batch_run
+    (out / "index.html").unlink()
+    result = m3d("batch", "report", str(out))
+    assert result.returncode == 0 and (out / "index.html").is_file()
+    assert "6 jobs" in result.stderr.decode()
+
+
+def test_an_interrupted_batch_resumes_where_it_saved(tmp_path):
+    job = {**TINY, "prompt": "a red cube", "preset": "cpu",
+           "coarse": {"iters": 80, "batch": 1, "resolution": 8}}  # fmt: skip
+    jobs, out = _jsonl(tmp_path / "j.jsonl", job), tmp_path / "out"
+    process = subprocess.Popen([str(M3D), "batch", str(jobs), "-o", str(out)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    (job_id,) = [j.id for j in read_jobs(jobs)]
+    field = out / job_id / "field.m3d"
+    deadline = time.monotonic() + 120
+    while not field.exists() and time.monotonic() < deadline:  # the first save (iteration 50)
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130, stderr.decode()
+    assert "run again to resume the rest" in stderr.decode()
+    assert field.is_file() and not (out / job_id / "job.json").exists(), "not taken for done"
+    again = run([str(M3D), "batch", str(jobs), "-o", str(out)], timeout=600)
+    assert again.returncode == 0, again.stderr.decode()
+    log = (out / job_id / "log.txt").read_text()
+    assert f"$ m3d coarse --resume {field}" in log
+    from m3d.formats.checkpoint import read_checkpoint_file
+
+    assert read_checkpoint_file(field).manifest.lineage[-1].iterations == 80
+    assert _results(out)["a-red-cube"]["status"] == "done"
+
+
+def test_a_local_ray_cluster_runs_jobs_and_returns_their_files(tmp_path):
+    pytest.importorskip("ray")
+    jobs = _jsonl(tmp_path / "j.jsonl", {"prompt": "a red cube", **TINY},
+                  {"prompt": "a blue cube", **TINY})  # fmt: skip
+    out = tmp_path / "out"
+    result = run([str(M3D), "batch", str(jobs), "-o", str(out), "--ray", "--cpus", "1"],
+                 timeout=600)  # fmt: skip
+    assert result.returncode == 0, result.stderr.decode()
+    results = _results(out)
+    for name in ("a-red-cube", "a-blue-cube"):
+        folder = out / results[name]["id"]
+        assert results[name]["status"] == "done"
+        assert (folder / f"{name}.glb").is_file() and (folder / "turntable.png").is_file()
+        assert json.loads((folder / "job.json").read_text())["status"] == "done"
