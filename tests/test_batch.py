@@ -95,7 +95,14 @@ def test_an_edit_comes_after_the_job_it_edits(tmp_path):
         (['{"name": "a", "prompt": "a red cube", "from": "b"}',
           '{"name": "b", "prompt": "a blue cube", "from": "a"}'], 1, "a cycle of edits"),
         (['{"prompt": "a red dragon"}'], 1, "not in the builtin world's vocabulary"),
-        (['{"prompt": "a {colour} cube"}'], 1, "uses {colour}, which vars does not give"),
+        (['{"prompt": "a {colour} cube"}'], 1, "the prompt has braces but the job no vars"),
+        (['{"prompt": "a {shape} cube", "vars": {"colour": ["red"]}}'], 1, "uses {shape}, which"),
+        (['{"prompt": "a {c} cube", "vars": "red"}'], 1, "vars is a table of lists"),
+        (['{"prompt": "a red cube", "from": ["x"]}'], 1, "from: give a non-empty string"),
+        (['{"prompt": "a red cube", "coarse": {"iters": true}}'], 1, "give a value, not true"),
+        (['{"prompt": "a red cube", "edit": {"keep_geometry": 1}}'], 1, "give true or false"),
+        (['{"name": "Red Cube", "prompt": "a red cube"}',
+          '{"name": "red-cube", "prompt": "a red cube"}'], 2, "the same job as"),
         (['{"prompt": "a red cube"}', '{"prompt": "a red cube"}'], 2, "a second job named"),
         (['{"prompt": "a red cube", "formats": ["fbx"]}'], 1, "formats: 'fbx'"),
         (['{"prompt": "a red cube", "coarse": {"itres": 3}}'], 1, "has no option --itres"),
@@ -113,6 +120,15 @@ def test_every_problem_is_one_error_naming_the_file_and_line(tmp_path, lines, li
         read_jobs(path, _stage_options())
     assert str(error.value).startswith(f"{path}:") and message in str(error.value)
     assert f"{path}:{line}:" in str(error.value), str(error.value)
+
+
+def test_toml_jobs_are_named_by_their_header_lines(tmp_path):
+    path = tmp_path / "j.toml"
+    path.write_text('[[ job ]]\nprompt = "a red cube"\n\n[[job]]  # two\nprompt = "a blue cube"\n')
+    assert [j.where for j in read_jobs(path)] == [f"{path}:1", f"{path}:4"]
+    path.write_text('[job]\nprompt = "a red cube"\n')
+    with pytest.raises(InputError, match="holds \\[\\[job\\]\\] tables"):
+        read_jobs(path)
 
 
 def test_a_bad_job_file_exits_2_before_any_work(m3d, tmp_path):
@@ -167,7 +183,7 @@ def test_a_batch_makes_every_job_and_records_the_failure(batch_run):
     cube = results["a-red-cube"]
     folder = out / cube["id"]
     assert cube["status"] == "done" and cube["files"] == ["a-red-cube.glb"]
-    assert {"field.m3d", "a-red-cube.glb", "turntable.png", "log.txt", "job.json"} <= {
+    assert {"field.m3d", "a-red-cube.glb", "a-red-cube.turntable.png", "log.txt", "job.json"} <= {
         p.name for p in folder.iterdir()
     }
     assert cube["scores"]["iou"] is not None and set(cube["seconds"]) >= {"coarse", "render"}
@@ -267,5 +283,5 @@ def test_a_local_ray_cluster_runs_jobs_and_returns_their_files(tmp_path):
     for name in ("a-red-cube", "a-blue-cube"):
         folder = out / results[name]["id"]
         assert results[name]["status"] == "done"
-        assert (folder / f"{name}.glb").is_file() and (folder / "turntable.png").is_file()
+        assert (folder / f"{name}.glb").is_file() and (folder / f"{name}.turntable.png").is_file()
         assert json.loads((folder / "job.json").read_text())["status"] == "done"

@@ -16,6 +16,7 @@ and asks the running commands to save.
 import json
 import os
 import shutil
+import signal
 import tempfile
 import time
 from collections.abc import Callable
@@ -69,9 +70,7 @@ class Batch:
                 continue  # its base has not finished yet
             self.waiting.remove(job)
             if base is not None and base["status"] != "done":
-                record = _failed(job, f"its base job {job.source!r} failed")
-                _write_folder(self.folder(job), {"job.json": json.dumps(record).encode()})
-                self.finish(job, record)
+                self.failed(job, f"its base job {job.source!r} failed")
             else:
                 ready.append(job)
         return ready
@@ -80,8 +79,14 @@ class Batch:
         self.records[job.name] = record
         self.event(record["status"], job, record)
 
-    def stop(self) -> None:
-        self.processes.stop()
+    def stop(self, at_once: bool = False) -> None:
+        self.processes.stop(at_once)
+
+    def failed(self, job: Job, error: str) -> None:
+        """Record (in its folder too) a job that ended without a record of its own."""
+        record = _failed(job, error)
+        _write_folder(self.folder(job), {"job.json": json.dumps(record).encode()})
+        self.finish(job, record)
 
 
 def run_local(batch: Batch, jobs: int) -> None:
@@ -104,15 +109,23 @@ def run_local(batch: Batch, jobs: int) -> None:
                 try:
                     batch.finish(job, future.result())
                 except Interrupted:
-                    batch.event("interrupted", job, None)
+                    if batch.processes.stopping:
+                        batch.event("interrupted", job, None)
+                    else:  # a command stopped by a signal from elsewhere
+                        batch.failed(job, "a command of the job was interrupted")
+                except Exception as error:  # noqa: BLE001 (one job's trouble; the rest go on)
+                    batch.failed(job, f"{type(error).__name__}: {error}")
 
 
 def run_ray(batch: Batch, address: str | None, cpus: float, gpus: float, shared: bool) -> None:
     """Run the batch's jobs as Ray tasks (see the module's docstring)."""
     import ray
 
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     ray.init(address=address, include_dashboard=False, log_to_driver=False,
              configure_logging=False)  # fmt: skip
+    for s, handler in handlers.items():  # ray.init puts its own in place
+        signal.signal(s, handler)
     try:
         task = ray.remote(num_cpus=cpus, num_gpus=gpus)(_ray_job)
         threads = max(1, int(cpus))
@@ -136,14 +149,13 @@ def run_ray(batch: Batch, address: str | None, cpus: float, gpus: float, shared:
                 job = running.pop(ref)
                 try:
                     record, files = ray.get(ref)
-                except (ray.exceptions.TaskCancelledError, ray.exceptions.WorkerCrashedError):
-                    batch.event("interrupted", job, None)
-                    continue
-                except ray.exceptions.RayTaskError as error:
-                    if isinstance(error.cause, Interrupted):
+                except (ray.exceptions.RayError, Interrupted) as error:
+                    cause = getattr(error, "cause", error)
+                    if batch.processes.stopping:
                         batch.event("interrupted", job, None)
-                        continue
-                    record, files = _failed(job, f"the Ray task failed: {error.cause}"), {}
+                    else:
+                        batch.failed(job, f"the Ray task failed: {type(cause).__name__}: {cause}")
+                    continue
                 if files:
                     _write_folder(batch.folder(job), files)
                 batch.finish(job, record)

@@ -20,6 +20,7 @@ and m3d's version), so that a re-run finds the jobs it has already done.
 import hashlib
 import itertools
 import json
+import re
 import string
 import tomllib
 from dataclasses import asdict, dataclass, field
@@ -75,9 +76,10 @@ class Job:
         return {**asdict(self), "formats": list(self.formats)}
 
 
-def read_jobs(path: Path, options: dict[str, set[str]] | None = None) -> list[Job]:
+def read_jobs(path: Path, options: dict[str, dict[str, bool]] | None = None) -> list[Job]:
     """Every job of a job file, sweeps expanded, checked, with ids; bases before their edits.
-    `options`: the option names each stage's command takes (unknown ones are refused)."""
+    `options`: the options each stage's command takes, by name: whether it is an on/off flag
+    (unknown ones are refused)."""
     if not path.is_file():
         raise InputError(f"{path}: {'is a directory' if path.is_dir() else 'no such job file'}")
     try:
@@ -118,10 +120,14 @@ def _entries(path: Path, text: str) -> list[tuple[str, dict]]:
         except tomllib.TOMLDecodeError as error:
             raise InputError(f"{path}: not TOML ({error})") from None
         unknown = sorted(set(data) - {"job"})
-        if unknown or not isinstance(data.get("job", []), list):
-            raise InputError(f"{path}: a TOML job file holds [[job]] tables; found {unknown[0]!r}")
-        lines = [n for n, line in enumerate(text.splitlines(), 1) if line.strip() == "[[job]]"]
         tables = data.get("job", [])
+        if unknown or not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
+            found = f"found {unknown[0]!r}" if unknown else "found job as something else"
+            raise InputError(f"{path}: a TOML job file holds [[job]] tables; {found}")
+        header = re.compile(r"^\s*\[\[\s*job\s*\]\]")
+        lines = [n for n, line in enumerate(text.splitlines(), 1) if header.match(line)]
+        if len(lines) != len(tables):  # inline tables, or headers inside strings: no lines
+            return [(f"{path} (job {i})", entry) for i, entry in enumerate(tables, 1)]
         return [(f"{path}:{line}", entry) for line, entry in zip(lines, tables, strict=True)]
     return [
         (f"{path}:{number}", {"prompt": line.strip()})
@@ -130,27 +136,45 @@ def _entries(path: Path, text: str) -> list[tuple[str, dict]]:
     ]
 
 
-def _expand(where: str, entry: dict, options: dict[str, set[str]]) -> list[Job]:
+def _expand(where: str, entry: dict, options: dict[str, dict[str, bool]]) -> list[Job]:
     """The jobs of one entry: itself, or a sweep's variants (and its base)."""
     unknown = sorted(set(entry) - set(KEYS))
     if unknown:
         raise InputError(f"{where}: unknown key {unknown[0]!r}; the keys are {', '.join(KEYS)}")
     prompt = _text(where, entry, "prompt", required=True)
-    variables = dict(entry.get("vars") or {})
-    if not isinstance(variables, dict):
+    raw = entry.get("vars") or {}
+    if not isinstance(raw, dict):
         raise InputError(f'{where}: vars is a table of lists, e.g. {{"colour": ["red"]}}')
+    variables = dict(raw)
     seeds = entry.get("seed", 0)
     if isinstance(seeds, list):
+        if "seed" in variables:
+            raise InputError(f"{where}: seed is a list and a variable too; give one of them")
         variables["seed"] = seeds
     for name, values in variables.items():
         if not isinstance(values, list) or not values:
             raise InputError(f"{where}: vars.{name}: give a non-empty list of values")
-    used = {f for _, f, _, _ in string.Formatter().parse(prompt) if f}
-    missing = sorted(used - set(variables))
-    if missing:
-        raise InputError(f"{where}: the prompt uses {{{missing[0]}}}, which vars does not give")
+        if not all(isinstance(v, str | int | float) and not isinstance(v, bool) for v in values):
+            raise InputError(f"{where}: vars.{name}: give strings or numbers")
+    for key in ("from", "base"):
+        if key in entry:
+            _text(where, entry, key)
+    if "from" in entry and "base" in entry:
+        raise InputError(f"{where}: from and base: a sweep edits its base; give one of them")
+    if variables:
+        try:
+            used = {f for _, f, _, _ in string.Formatter().parse(prompt) if f is not None}
+        except ValueError as error:
+            raise InputError(f"{where}: the prompt template: {error}") from None
+        if any(not f.isidentifier() for f in used):
+            raise InputError(f"{where}: the prompt template: name each variable, as {{colour}}")
+        missing = sorted(used - set(variables))
+        if missing:
+            raise InputError(f"{where}: the prompt uses {{{missing[0]}}}, which vars does not give")
+    elif "{" in prompt or "}" in prompt:
+        raise InputError(f"{where}: the prompt has braces but the job no vars; give vars")
     settings = _settings(where, entry, options)
-    name = _text(where, entry, "name") or _default_name(prompt, variables)
+    name = _text(where, entry, "name") or _default_name(prompt, variables, settings["seed"])
     if not variables:
         if "base" in entry:
             raise InputError(f"{where}: base is for a sweep; give vars, or use from")
@@ -166,7 +190,7 @@ def _expand(where: str, entry: dict, options: dict[str, set[str]]) -> list[Job]:
         job_settings = dict(settings)
         if "seed" in values:
             job_settings["seed"] = _seed(where, values["seed"])
-        text = prompt.format(**{k: v for k, v in values.items()})
+        text = prompt.format(**values)
         suffix = "-".join(str(v) for v in combination)
         jobs.append(Job(
             f"{name}-{suffix}", text, where, source=base or entry.get("from"), sweep=name,
@@ -175,7 +199,7 @@ def _expand(where: str, entry: dict, options: dict[str, set[str]]) -> list[Job]:
     return jobs
 
 
-def _settings(where: str, entry: dict, options: dict[str, set[str]]) -> dict:
+def _settings(where: str, entry: dict, options: dict[str, dict[str, bool]]) -> dict:
     """The keyword arguments of `Job` that an entry sets (besides name, prompt and sources)."""
     settings: dict = {
         "seed": 0 if isinstance(entry.get("seed"), list) else _seed(where, entry.get("seed", 0))
@@ -200,6 +224,9 @@ def _settings(where: str, entry: dict, options: dict[str, set[str]]) -> dict:
                 )
             if not isinstance(option, str | int | float | bool):
                 raise InputError(f"{where}: {stage}.{key}: give a number, a string or a boolean")
+            if known is not None and known[key] != isinstance(option, bool):
+                wanted = "true or false" if known[key] else "a value, not true or false"
+                raise InputError(f"{where}: {stage}.{key}: give {wanted}")
         settings[stage] = dict(value)
     formats = entry.get("formats", ["glb"])
     if isinstance(formats, str):
@@ -228,11 +255,12 @@ def _seed(where: str, value) -> int:
     return value
 
 
-def _default_name(prompt: str, variables: dict) -> str:
+def _default_name(prompt: str, variables: dict, seed: int) -> str:
+    """The prompt's slug (a template's without its braces), and the seed when not 0."""
     from m3d.formats.mesh_export import slug
 
-    plain = string.Formatter().parse(prompt)
-    return slug(" ".join(text + (name or "") for text, name, _, _ in plain))
+    text = prompt.replace("{", " ").replace("}", " ") if variables else prompt
+    return slug(text) + (f"-seed-{seed}" if seed and "seed" not in variables else "")
 
 
 def _check_names(jobs: list[Job]) -> None:
@@ -243,7 +271,7 @@ def _check_names(jobs: list[Job]) -> None:
             first = seen[job.name]
             raise InputError(
                 f"{job.where}: a second job named {job.name!r} (the first: {first.where}); "
-                "give each a name or a different seed"
+                "give each its own name"
             )
         seen[job.name] = job
     for job in jobs:
@@ -291,6 +319,10 @@ def _with_ids(jobs: list[Job]) -> list[Job]:
         }  # fmt: skip
         digest = hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
         ids[job.name] = f"{slug(job.name)[:48]}-{digest[:10]}"
+        twin = next((j for j in done if j.id == ids[job.name]), None)
+        if twin is not None:
+            raise InputError(f"{job.where}: the same job as {twin.where} ({twin.name!r}); "
+                             "change one, or leave one out")  # fmt: skip
         done.append(replace(job, id=ids[job.name]))
     return done
 
@@ -307,7 +339,13 @@ def _prior_identity(value: str | None, stage: str, where: str) -> list:
     if spec.backend != "builtin" and not Path(spec.target).exists():
         raise InputError(f"{where}: prior {value!r}: no such file or folder")
     ref = prior_ref(value, space)
-    return [ref.id, ref.sha256]
+    digest = ref.sha256
+    folder = Path(spec.target)
+    if digest is None and folder.is_dir():  # a pipeline folder: its files' names and sizes
+        listing = sorted((str(p.relative_to(folder)), p.stat().st_size)
+                         for p in folder.rglob("*") if p.is_file())  # fmt: skip
+        digest = hashlib.sha256(json.dumps(listing).encode()).hexdigest()
+    return [ref.id, digest]
 
 
 def check_prompts(jobs: list[Job]) -> None:

@@ -3,7 +3,7 @@
     field.m3d      m3d coarse PROMPT (or m3d edit BASE/field.m3d --prompt PROMPT)
     mesh.m3d       m3d refine field.m3d (unless the job skips refine)
     NAME.FORMAT    m3d export, for each format
-    turntable.png  m3d render of the first exported file
+    NAME.turntable.png  m3d render of the first exported file
     scores         m3d eval, when the prompt is a builtin-world caption (and, for an edit, the
                    voxel IoU with its base's mesh: `iou_against`)
     log.txt        every command's stderr
@@ -56,12 +56,14 @@ class Processes:
         with open(log, "ab") as err:
             err.write(f"$ m3d {' '.join(command[3:])}\n".encode())
             err.flush()
-            process = subprocess.Popen(
-                command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=err, env=env,
-                start_new_session=True,  # a terminal's Ctrl-C reaches the batch, which relays it
-            )  # fmt: skip
-            with self._lock:
+            with self._lock:  # started and listed at once, so a stop cannot slip between
+                process = subprocess.Popen(
+                    command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=err,
+                    env=env, start_new_session=True,  # Ctrl-C reaches the batch, which relays it
+                )  # fmt: skip
                 self._running.add(process)
+                if self.stopping:
+                    os.killpg(process.pid, signal.SIGINT)
             try:
                 out, _ = process.communicate()
             except BaseException:  # the job itself stopped (a cancelled Ray task): save too
@@ -77,13 +79,14 @@ class Processes:
             raise JobFailed(_last_error(log) or f"m3d {command[3]} exited {process.returncode}")
         return out
 
-    def stop(self) -> None:
-        """Ask every running command to save and stop (Ctrl-C), and start no more."""
+    def stop(self, at_once: bool = False) -> None:
+        """Ask every running command to save and stop (Ctrl-C), and start no more; `at_once`:
+        stop them without saving (SIGTERM: the stage stops within its step)."""
         self.stopping = True
         with self._lock:
             for process in self._running:
                 if process.poll() is None:
-                    os.killpg(process.pid, signal.SIGINT)
+                    os.killpg(process.pid, signal.SIGTERM if at_once else signal.SIGINT)
 
 
 def run_job(job: Job, folder: Path, base: Path | None, processes: Processes, threads: int) -> dict:
@@ -133,10 +136,11 @@ def run_job(job: Job, folder: Path, base: Path | None, processes: Processes, thr
                                     *_options(job.export), *_preset(job)])  # fmt: skip
             files.append(target.name)
         first = folder / files[0]
-        stage("render", ["render", str(first), "-o", str(folder / "turntable.png"),
+        turntable = f"{_stem(job)}.turntable.png"  # beside, not over, an OBJ's NAME.png
+        stage("render", ["render", str(first), "-o", str(folder / turntable),
                          "--overwrite", *TURNTABLE])  # fmt: skip
         record["scores"] = _scores(job, first, base, stage, folder / "scores.json")
-        record.update(status="done", files=files, turntable="turntable.png")
+        record.update(status="done", files=files, turntable=turntable)
     except JobFailed as error:
         record.update(status="failed", error=str(error))
     record["seconds"] = dict(finished)

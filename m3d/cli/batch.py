@@ -6,7 +6,8 @@ from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 
 # Options a job's stage table may not set: the batch sets them for every job.
 RESERVED = {
-    "input_path", "output_path", "overwrite", "resume", "save_every", "preview", "prior_value",
+    "input_path", "output_path", "overwrite", "resume_path", "save_every", "preview_dir",
+    "prior_value",
     "negative_prompt", "seed", "preset", "prompt", "verbose", "quiet", "device", "name",
     "against", "as_kind",
 }  # fmt: skip
@@ -84,6 +85,9 @@ def run_batch(jobs_file, outdir, parallel, ray_address, cpus, gpus, shared, forc
 
     if ray_address is None and (shared or gpus or cpus != 1.0):
         raise InputError("--cpus, --gpus and --shared are for --ray")
+    if ray_address is not None and parallel != 1:
+        raise InputError("--jobs is for this machine; with --ray, the cluster's CPUs and each "
+                         "job's --cpus decide how many run at once")  # fmt: skip
     jobs = read_jobs(Path(jobs_file), _stage_options())
     out = Path(outdir)
     if out.exists() and not out.is_dir():
@@ -95,9 +99,10 @@ def run_batch(jobs_file, outdir, parallel, ray_address, cpus, gpus, shared, forc
 
     def stop(signum, frame) -> None:
         if not stopped:
-            log.line("batch: stopping: no new jobs; the running ones save and stop")
+            log.line("batch: stopping: no new jobs; the running ones save and stop "
+                     "(again: stop them at once)")  # fmt: skip
         stopped.append(signum)
-        work.stop()
+        work.stop(at_once=len(stopped) > 1)
 
     previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -143,13 +148,14 @@ def report(outdir) -> None:
     click.echo(f"batch: {len(records(Path(outdir)))} jobs in {page} and {results}", err=True)
 
 
-def _stage_options() -> dict[str, set[str]]:
-    """The option names a job's table may give each stage: those of its command."""
+def _stage_options() -> dict[str, dict[str, bool]]:
+    """The options a job's table may give each stage, those of its command: by name, whether
+    it is an on/off flag."""
     from m3d.cli.main import cli
 
     return {
         stage: {
-            p.name for p in cli.commands[stage].params
+            p.name: bool(p.is_flag or p.secondary_opts) for p in cli.commands[stage].params
             if isinstance(p, click.Option) and p.name not in RESERVED
         }
         for stage in ("coarse", "edit", "refine", "export")
