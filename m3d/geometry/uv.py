@@ -8,7 +8,8 @@ the same faces: an extracted surface carries the ripple of its marching grid, an
 grows a chart while its faces' normals agree, splits the raw surface into a few large charts
 and many tiny ones (a plain cylinder: 62 charts, 51 of them under 20 faces). Smoothed, the same
 cylinder gets 13. The UVs are those of the smoothed copy, whose faces differ from the mesh's by
-the ripple alone, so texels keep their size on the real surface.
+the ripple alone, so texels keep their size on the real surface. The charts are packed twice
+and the tighter layout kept (`unwrap`).
 
 xatlas's chart growing costs about the square of the face count (0.3 to 0.6 s at 4k faces, 23 s
 at 50k on this project's 2-core CPU), so a mesh of more than `LARGE` faces (a --faces N above
@@ -37,29 +38,40 @@ class Unwrapped:
 
 def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: int = 2):
     """Charts and their packing for a square texture of `texture_size` texels, with
-    `padding` texels between charts."""
+    `padding` texels between charts. Up to `LARGE` faces the charts are packed twice, by
+    xatlas's packer at the texture's size and by its brute-force packer on a grid of half the
+    size (as fast, and often tighter), and the layout that covers more is kept."""
     import xatlas
 
     charts = xatlas.ChartOptions()
     charts.roundness_weight = 0.5  # rounder charts than xatlas's 0.01: fewer ragged ones
-    if len(faces) > LARGE:
+    large = len(faces) > LARGE
+    if large:
         area = float(np.linalg.norm(_cross(vertices, faces), axis=1).sum() / 2)
         charts.max_chart_area = area / CHARTS_PER_AREA
         charts.max_iterations = 0
-    packing = xatlas.PackOptions()
-    packing.resolution = texture_size
-    packing.padding = padding
-    packing.bilinear = True
-    atlas = xatlas.Atlas()
-    atlas.add_mesh(smoothed(vertices, faces).astype(np.float32), faces.astype(np.uint32))
-    atlas.generate(charts, packing)
-    source, new_faces, uv = atlas[0]
-    return Unwrapped(
-        source.astype(np.int64),
-        new_faces.astype(np.int64),
-        uv.astype(np.float32),
-        float(atlas.utilization),
-    )
+    grown = smoothed(vertices, faces).astype(np.float32)
+    packings = [(texture_size, padding, False)]
+    if not large:
+        packings.append((texture_size // 2, max(1, padding // 2), True))
+    best = None
+    for resolution, gap, brute in packings:
+        packing = xatlas.PackOptions()
+        packing.resolution, packing.padding, packing.bilinear = resolution, gap, True
+        packing.bruteForce = brute
+        atlas = xatlas.Atlas()
+        atlas.add_mesh(grown, faces.astype(np.uint32))
+        atlas.generate(charts, packing)
+        source, new_faces, uv = atlas[0]
+        layout = Unwrapped(
+            source.astype(np.int64),
+            new_faces.astype(np.int64),
+            uv.astype(np.float32),
+            float(atlas.utilization),
+        )
+        if best is None or coverage(layout.uv, layout.faces) > coverage(best.uv, best.faces):
+            best = layout
+    return best
 
 
 def _cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
