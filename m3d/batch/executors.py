@@ -18,7 +18,6 @@ import os
 import shutil
 import signal
 import tempfile
-import time
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from pathlib import Path
@@ -33,10 +32,10 @@ class Batch:
     """The state of a batch run: records by job name, and what may start next."""
 
     def __init__(self, jobs: list[Job], outdir: Path, force: bool, event: Event) -> None:
-        self.jobs, self.outdir, self.event = jobs, outdir, event
+        self.outdir, self.event = outdir, event
         self.records: dict[str, dict] = {}
         self.processes = Processes()
-        by_name = {job.name: job for job in jobs}
+        self.by_name = {job.name: job for job in jobs}
         self.waiting = []
         for job in jobs:
             folder = self.folder(job)
@@ -48,7 +47,6 @@ class Batch:
                 event("skipped", job, record)
             else:
                 self.waiting.append(job)
-        self.by_name = by_name
 
     def folder(self, job: Job) -> Path:
         return self.outdir / job.id
@@ -159,8 +157,6 @@ def run_ray(batch: Batch, address: str | None, cpus: float, gpus: float, shared:
                 if files:
                     _write_folder(batch.folder(job), files)
                 batch.finish(job, record)
-            if batch.processes.stopping and not running:
-                return
     finally:
         ray.shutdown()
 
@@ -205,4 +201,4 @@ def _finished(folder: Path) -> dict | None:
 
 def _failed(job: Job, error: str) -> dict:
     return {**job.record(), "status": "failed", "error": error, "seconds": {}, "files": [],
-            "total_s": 0.0, "wall_s": 0.0, "finished": time.time()}  # fmt: skip
+            "total_s": 0.0, "wall_s": 0.0}  # fmt: skip

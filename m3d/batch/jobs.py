@@ -156,10 +156,8 @@ def _expand(where: str, entry: dict, options: dict[str, dict[str, bool]]) -> lis
             raise InputError(f"{where}: vars.{name}: give a non-empty list of values")
         if not all(isinstance(v, str | int | float) and not isinstance(v, bool) for v in values):
             raise InputError(f"{where}: vars.{name}: give strings or numbers")
-    for key in ("from", "base"):
-        if key in entry:
-            _text(where, entry, key)
-    if "from" in entry and "base" in entry:
+    source = _text(where, entry, "from")
+    if source is not None and "base" in entry:
         raise InputError(f"{where}: from and base: a sweep edits its base; give one of them")
     if variables:
         try:
@@ -178,11 +176,11 @@ def _expand(where: str, entry: dict, options: dict[str, dict[str, bool]]) -> lis
     if not variables:
         if "base" in entry:
             raise InputError(f"{where}: base is for a sweep; give vars, or use from")
-        return [Job(name, prompt, where, source=entry.get("from"), **settings)]
+        return [Job(name, prompt, where, source=source, **settings)]
     jobs, base = [], None
-    if "base" in entry:
+    if "base" in entry:  # with the entry's seed, or 0 when the seed is swept
         base = f"{name}-base"
-        base_settings = {**settings, "seed": settings["seed"] if "seed" not in variables else 0}
+        base_settings = {**settings, "seed": 0} if "seed" in variables else settings
         jobs.append(Job(base, _text(where, entry, "base"), where, sweep=name, **base_settings))
     names = list(variables)
     for combination in itertools.product(*(variables[n] for n in names)):
@@ -193,7 +191,7 @@ def _expand(where: str, entry: dict, options: dict[str, dict[str, bool]]) -> lis
         text = prompt.format(**values)
         suffix = "-".join(str(v) for v in combination)
         jobs.append(Job(
-            f"{name}-{suffix}", text, where, source=base or entry.get("from"), sweep=name,
+            f"{name}-{suffix}", text, where, source=base or source, sweep=name,
             values=values, **job_settings,
         ))  # fmt: skip
     return jobs

@@ -49,8 +49,8 @@ class Processes:
         self._running: set[subprocess.Popen] = set()
         self.stopping = False
 
-    def run(self, command: list[str], log: Path, env: dict, stdout=None) -> bytes:
-        """Run one m3d command (its stderr appended to `log`); its stdout if asked."""
+    def run(self, command: list[str], log: Path, env: dict) -> bytes:
+        """Run one m3d command (its stderr appended to `log`) and give its stdout."""
         if self.stopping:
             raise Interrupted()
         with open(log, "ab") as err:
@@ -99,7 +99,7 @@ def run_job(job: Job, folder: Path, base: Path | None, processes: Processes, thr
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
     log = folder / "log.txt"
     m3d = [sys.executable, "-m", "m3d"]
-    record = {**job.record(), "status": "running", "error": None, "seconds": finished, "files": []}
+    record = {**job.record(), "status": "running", "error": None, "files": []}
 
     def stage(name: str, command: list[str], keep: Path | None = None) -> None:
         """Run a stage unless it finished before (`keep`: where its stdout goes)."""

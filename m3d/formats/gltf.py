@@ -13,6 +13,7 @@ name their target, as the Khronos validator asks.
 """
 
 import base64
+import copy
 import json
 import struct
 from dataclasses import dataclass
@@ -154,7 +155,7 @@ def glb(tree: dict, data: bytes) -> bytes:
 def gltf_files(tree: dict, data: bytes, stem: str, embed: bool) -> dict[str, bytes]:
     """The .gltf form: `stem`.gltf with `stem`.bin and `stem`.png beside it, or (`embed`) the
     JSON alone with the buffer as a data URI."""
-    tree = json.loads(json.dumps(tree))  # a copy to change
+    tree = copy.deepcopy(tree)  # a copy to change
     if embed:
         encoded = base64.b64encode(data).decode()
         tree["buffers"][0]["uri"] = f"data:application/octet-stream;base64,{encoded}"

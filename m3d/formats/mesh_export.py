@@ -92,12 +92,15 @@ def export_obj(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str,
         header=None,
     )
     # trimesh names a material of its own; the material here is ours, named after the asset.
-    lines = [line for line in text.splitlines() if not line.startswith(("mtllib", "usemtl", "#"))]
-    lines = [text_record(placement, "#"), f"o {asset.name}", *lines]
+    body = [line for line in text.splitlines() if not line.startswith(("mtllib", "usemtl", "#"))]
+    textured = mesh.texture is not None
+    lines = [
+        text_record(placement, ".obj"), *([f"mtllib {stem}.mtl"] if textured else []),
+        f"o {asset.name}", *([f"usemtl {asset.name}"] if textured else []), *body,
+    ]  # fmt: skip
     files = {f"{stem}.obj": b""}
-    if mesh.texture is not None:
+    if textured:
         image = f"{stem}.{mesh.texture_format}"
-        lines = [lines[0], f"mtllib {stem}.mtl", lines[1], f"usemtl {asset.name}", *lines[2:]]
         files[f"{stem}.mtl"] = (
             f"newmtl {asset.name}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\nmap_Kd {image}\n"
         ).encode()
@@ -112,10 +115,9 @@ def export_ply(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str,
     from dataclasses import replace
 
     tri, placement = _trimesh(replace(mesh, uv=None, texture=None), ".ply", asset)
-    data = tri.export(file_type="ply", encoding="binary")
-    head, rest = data.split(b"\n", 2)[:2], data.split(b"\n", 2)[2]
-    comment = text_record(placement, "comment").encode()
-    return {f"{stem}.ply": b"\n".join([*head, comment, rest])}
+    magic, encoding, rest = tri.export(file_type="ply", encoding="binary").split(b"\n", 2)
+    comment = text_record(placement, ".ply").encode()  # after the format line, as PLY wants
+    return {f"{stem}.ply": b"\n".join([magic, encoding, comment, rest])}
 
 
 EXPORTERS = {".glb": export_glb, ".gltf": export_gltf, ".obj": export_obj, ".ply": export_ply}

@@ -31,6 +31,7 @@ ORIGINS = ("bottom", "center")
 Y_UP = (".glb", ".gltf", ".obj")
 _Y_UP_ROWS = ((0, 1, 0), (0, 0, 1), (1, 0, 0))  # file = rows @ world
 _Z_UP_ROWS = ((0, 1, 0), (-1, 0, 0), (0, 0, 1))
+RECORD_LINES = {".obj": "# m3d ", ".ply": "comment m3d "}  # how OBJ and PLY hold the record
 
 
 def rotation(suffix: str) -> np.ndarray:
@@ -100,12 +101,12 @@ def to_world(points: np.ndarray, suffix: str, placement: Placement | None) -> np
 def placement_from(record) -> Placement | None:
     """The `Placement` of a recorded dict, or None when it is not one (a file m3d did not
     write, or one edited since)."""
-    import numpy as np
+    import math
 
     try:
         origin, world_origin = record["origin"], record["world_origin"]
         values = tuple(float(v) for v in world_origin)
-        if origin not in ORIGINS or len(values) != 3 or not np.isfinite(values).all():
+        if origin not in ORIGINS or len(values) != 3 or not all(map(math.isfinite, values)):
             return None
         return Placement(
             origin, values, str(record.get("prompt", "")), str(record.get("m3d_version", ""))
@@ -114,16 +115,16 @@ def placement_from(record) -> Placement | None:
         return None
 
 
-def text_record(placement: Placement, prefix: str) -> str:
-    """The one-line record of an OBJ ('# m3d') or PLY ('comment m3d') file."""
-    return f"{prefix} m3d {json.dumps(placement.record(), ensure_ascii=True)}"
+def text_record(placement: Placement, suffix: str) -> str:
+    """The one-line record of an OBJ ('# m3d {...}') or PLY ('comment m3d {...}') file."""
+    return RECORD_LINES[suffix] + json.dumps(placement.record(), ensure_ascii=True)
 
 
 def read_placement(path: Path) -> Placement | None:
     """The record of an OBJ or PLY file m3d wrote (in its first lines), or None."""
-    prefix = {".obj": b"# m3d ", ".ply": b"comment m3d "}.get(path.suffix.lower())
-    if prefix is None:
+    if path.suffix.lower() not in RECORD_LINES:
         return None
+    prefix = RECORD_LINES[path.suffix.lower()].encode()
     with open(path, "rb") as file:
         for _ in range(64):
             line = file.readline()

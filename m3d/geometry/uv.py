@@ -54,7 +54,7 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
     packings = [(texture_size, padding, False)]
     if not large:
         packings.append((texture_size // 2, max(1, padding // 2), True))
-    best = None
+    layouts = []
     for resolution, gap, brute in packings:
         packing = xatlas.PackOptions()
         packing.resolution, packing.padding, packing.bilinear = resolution, gap, True
@@ -63,15 +63,13 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
         atlas.add_mesh(grown, faces.astype(np.uint32))
         atlas.generate(charts, packing)
         source, new_faces, uv = atlas[0]
-        layout = Unwrapped(
+        layouts.append(Unwrapped(
             source.astype(np.int64),
             new_faces.astype(np.int64),
             uv.astype(np.float32),
             float(atlas.utilization),
-        )
-        if best is None or coverage(layout.uv, layout.faces) > coverage(best.uv, best.faces):
-            best = layout
-    return best
+        ))  # fmt: skip
+    return max(layouts, key=lambda layout: coverage(layout.uv, layout.faces))
 
 
 def _cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -64,14 +64,21 @@ def reports(command: list[str]) -> list[dict]:
     return lines
 
 
-def blender_problems(report: dict) -> list[str]:
+def pose_problems(report: dict, up: int, front: str) -> list[str]:
+    """Whether the figure stands 1.0 tall on the ground along axis `up`, facing `front` with
+    its ear on +X (the viewer's right)."""
     problems = []
-    if abs(report["low"][2]) > 1e-3 or abs(report["high"][2] - 1.0) > 1e-3:
-        problems.append(
-            f"not standing 1.0 tall on z = 0: z {report['low'][2]}..{report['high'][2]}"
-        )
-    if report["nose"] != "-Y" or report["ear"] != "+X":
-        problems.append(f"faces {report['nose']} with its right {report['ear']}, not -Y and +X")
+    low, high, axis = report["low"][up], report["high"][up], "xyz"[up]
+    if abs(low) > 1e-3 or abs(high - 1.0) > 1e-3:
+        problems.append(f"not standing 1.0 tall on {axis} = 0: {axis} {low}..{high}")
+    if report["nose"] != front or report["ear"] != "+X":
+        problems.append(f"faces {report['nose']} with its right {report['ear']}, "
+                        f"not {front} and +X")  # fmt: skip
+    return problems
+
+
+def blender_problems(report: dict) -> list[str]:
+    problems = pose_problems(report, 2, "-Y")
     if report["file"].endswith(".ply"):
         if not report["color_attributes"]:
             problems.append("no colour attribute")
@@ -85,13 +92,7 @@ def blender_problems(report: dict) -> list[str]:
 def three_problems(report: dict) -> list[str]:
     if "error" in report:
         return [report["error"][:200]]
-    problems = []
-    if abs(report["low"][1]) > 1e-3 or abs(report["high"][1] - 1.0) > 1e-3:
-        problems.append(
-            f"not standing 1.0 tall on y = 0: y {report['low'][1]}..{report['high'][1]}"
-        )
-    if report["nose"] != "+Z" or report["ear"] != "+X":
-        problems.append(f"faces {report['nose']} with its right {report['ear']}, not +Z and +X")
+    problems = pose_problems(report, 1, "+Z")
     if not (report["map"] or report["vertexColors"]):
         problems.append("neither a colour map nor vertex colours")
     if report["metalness"] not in (0, None):
