@@ -1,6 +1,8 @@
 """Small valid checkpoints of every kind, DMTet grids and tiny priors, shared by the tests and the
 test helper script; a figure mesh that tells its up and front apart."""
 
+import json
+
 import numpy as np
 import torch
 
@@ -178,3 +180,74 @@ def figure_mesh(texture_size: int = 64):
         np.asarray(both.vertices), np.asarray(both.faces), figure_albedo,
         ExportConfig(texture_size=texture_size),
     )  # fmt: skip
+
+
+LETTERS = "abcdefghijklmnopqrstuvwxyz"
+
+
+def _tokenizer(folder):
+    """A CLIP tokenizer whose vocabulary (written here) spells every word letter by letter."""
+    from transformers import CLIPTokenizer
+
+    tokens = ["<|startoftext|>", "<|endoftext|>", "!", ","] + list(LETTERS)
+    tokens += [f"{c}</w>" for c in LETTERS + ",!"]
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "vocab.json").write_text(json.dumps({t: i for i, t in enumerate(tokens)}))
+    (folder / "merges.txt").write_text("#version: 0.2\n")
+    return CLIPTokenizer(
+        str(folder / "vocab.json"), str(folder / "merges.txt"), model_max_length=24,
+        pad_token="!",
+    )  # fmt: skip
+
+
+def _text_encoder(vocabulary: int):
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    config = CLIPTextConfig(vocab_size=vocabulary, hidden_size=16, intermediate_size=32,
+                            num_hidden_layers=1, num_attention_heads=2, max_position_embeddings=24,
+                            bos_token_id=0, eos_token_id=1, pad_token_id=2)  # fmt: skip
+    return CLIPTextModel(config)
+
+
+def _unet(channels_in: int, channels_out: int, size: int):
+    from diffusers import UNet2DConditionModel
+
+    return UNet2DConditionModel(
+        sample_size=size, in_channels=channels_in, out_channels=channels_out,
+        block_out_channels=(8, 16), layers_per_block=1, norm_num_groups=4,
+        down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"),
+        up_block_types=("CrossAttnUpBlock2D", "UpBlock2D"),
+        cross_attention_dim=16, attention_head_dim=2,
+    )  # fmt: skip
+
+
+def tiny_pipelines(root):
+    """A tiny Stable Diffusion pipeline (latents 4 x 8 x 8 of 16² images) and a tiny IF-like
+    stage I pipeline (16² pixels, learned-variance output), saved with save_pretrained under
+    `root` (as sd/ and if/)."""
+    from diffusers import AutoencoderKL, DDPMScheduler, IFPipeline, StableDiffusionPipeline
+
+    root.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(0)
+    tokenizer = _tokenizer(root / "vocab")
+    vae = AutoencoderKL(
+        in_channels=3, out_channels=3, latent_channels=4, block_out_channels=(8, 16),
+        down_block_types=("DownEncoderBlock2D",) * 2, up_block_types=("UpDecoderBlock2D",) * 2,
+        norm_num_groups=4, sample_size=16,
+    )  # fmt: skip
+    scheduler = DDPMScheduler(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012,
+                              clip_sample=False, steps_offset=1)  # fmt: skip
+    sd = StableDiffusionPipeline(
+        vae=vae, text_encoder=_text_encoder(len(tokenizer)), tokenizer=tokenizer,
+        unet=_unet(4, 4, 8), scheduler=scheduler, safety_checker=None, feature_extractor=None,
+        requires_safety_checker=False,
+    )  # fmt: skip
+    sd.save_pretrained(root / "sd")
+    deepfloyd = IFPipeline(
+        tokenizer=tokenizer, text_encoder=_text_encoder(len(tokenizer)), unet=_unet(3, 6, 16),
+        scheduler=DDPMScheduler(beta_schedule="squaredcos_cap_v2", steps_offset=1),
+        safety_checker=None, feature_extractor=None, watermarker=None,
+        requires_safety_checker=False,
+    )  # fmt: skip
+    deepfloyd.save_pretrained(root / "if")
+    return root

@@ -184,7 +184,7 @@ BAD_INPUTS = {
     ),
     "prior-without-weights": (
         raw_checkpoint("prior", {"text_encoder.w": torch.zeros(1)}),
-        "missing tensor(s) 'denoiser.* or vae.*'",
+        "missing tensor(s) 'denoiser.* or vae.* or pixel.* or latent.* or lora.*'",
     ),
 }
 

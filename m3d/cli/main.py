@@ -19,6 +19,7 @@ from m3d.cli.eval import eval_command
 from m3d.cli.export import export
 from m3d.cli.extract import extract
 from m3d.cli.info import info
+from m3d.cli.personalize import personalize
 from m3d.cli.prior import prior
 from m3d.cli.refine import refine
 from m3d.cli.render import render
@@ -54,6 +55,7 @@ cli.add_command(coarse)
 cli.add_command(extract)
 cli.add_command(refine)
 cli.add_command(edit)
+cli.add_command(personalize)
 cli.add_command(export)
 cli.add_command(render)
 cli.add_command(info)

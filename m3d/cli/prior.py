@@ -41,7 +41,15 @@ def info(prior_path: str | None) -> None:
     """
     from m3d.priors.load import describe, load_prior, parse_prior
 
-    prior_model, checkpoint = load_prior(prior_path, "pixel")
+    space = "pixel"
+    if prior_path and parse_prior(prior_path, space).backend == "file":
+        from m3d.formats.checkpoint import read_checkpoint_file
+        from m3d.priors.personal import is_personal, parts_of
+
+        held = read_checkpoint_file(prior_path, ("prior",), needed_by="--prior")
+        if is_personal(held):  # a personalized file may hold a latent part alone
+            space = next(iter(parts_of(held, prior_path)))
+    prior_model, checkpoint = load_prior(prior_path, space)
     report = describe(prior_model, checkpoint, parse_prior(prior_path, "pixel").describe())
     click.echo(json.dumps(report, indent=2, sort_keys=True))
 

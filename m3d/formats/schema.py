@@ -76,9 +76,15 @@ SCHEMAS: dict[str, KindSchema] = {
             "text_encoder.": FLOATS,
             "vae.": FLOATS,
             "ema.": FLOATS,  # a training run's moving average of its weights
+            # m3d personalize: a builtin prior per space, or LoRA adapters and an identifier
+            "pixel.": FLOATS,
+            "latent.": FLOATS,
+            "lora.": FLOATS,
+            "token.": FLOATS,
             **_OPTIMIZER,
         },
-        any_family=("denoiser.", "vae."),  # a prior, or the autoencoder a latent prior builds on
+        # a prior, the autoencoder a latent prior builds on, or a personalized prior
+        any_family=("denoiser.", "vae.", "pixel.", "latent.", "lora."),
     ),
 }
 

@@ -2,7 +2,8 @@
 
     (nothing)        the builtin prior of the stage's space (pixel for coarse, latent for refine)
     builtin          the same, spelled out; builtin:pixel and builtin:latent pick one
-    PATH             a prior file (`prior` checkpoint) from the builtin recipes or personalize
+    PATH             a prior file (`prior` checkpoint) from the builtin recipes, or from
+                     personalize (its part of the stage's space: m3d.priors.personal)
     diffusers:PATH   a diffusers pipeline folder or offline Hugging Face cache entry
                      (m3d.priors.diffusers_prior: Stable Diffusion, DeepFloyd IF stage I)
     onnx:DIR         a prior whose denoiser runs in ONNX Runtime (`m3d prior export-onnx`)
@@ -130,6 +131,7 @@ def load_prior(value: str | None, space: str, device: str = "cpu"):
     """The prior `--prior value` names, on `device`; errors are InputError/CheckpointError."""
     from m3d.formats.checkpoint import read_checkpoint_file
     from m3d.priors.builtin.model import load_builtin_prior
+    from m3d.priors.personal import is_personal, load_personal
 
     spec = parse_prior(value, space)
     if spec.backend == "onnx":
@@ -151,6 +153,8 @@ def load_prior(value: str | None, space: str, device: str = "cpu"):
     else:
         path, source = spec.target, spec.target
     checkpoint = read_checkpoint_file(path, ("prior",), needed_by="--prior")
+    if is_personal(checkpoint):  # m3d personalize: one file, a part for each space
+        return load_personal(checkpoint, source, space, device), checkpoint
     prior = load_builtin_prior(checkpoint, source)
     return prior.to(device), checkpoint
 
@@ -159,10 +163,14 @@ def describe(prior, checkpoint, source: str) -> dict:
     """What `m3d prior info` reports of a loaded prior: kind, space, resolution, parameter
     count, and for a prior file its training steps and vocabulary (None: free text)."""
     from m3d.priors.builtin.text import vocabulary
+    from m3d.priors.personal import describe_personal, is_personal
 
+    if checkpoint is not None and is_personal(checkpoint):
+        return describe_personal(checkpoint, source, lambda part: describe(part, None, source))
     backend = parse_prior(source, prior.space).backend
     record = checkpoint.manifest.lineage[-1] if checkpoint is not None else None
     parameters = sum(p.numel() for m in prior.modules().values() for p in m.parameters())
+    tokens = getattr(getattr(prior, "config", None), "tokens", ())
     return {
         "prior": source,
         "kind": {"file": "builtin"}.get(backend, backend),
@@ -170,5 +178,5 @@ def describe(prior, checkpoint, source: str) -> dict:
         "resolution": prior.image_size,
         "parameters": parameters,
         "trained_steps": record.iterations if record else None,
-        "vocabulary": list(vocabulary()[1:]) if record else None,
+        "vocabulary": [*vocabulary()[1:], *tokens] if record or tokens else None,
     }

@@ -204,14 +204,31 @@ def scored_as_its_prior(cfg: EditConfig, space: str) -> EditConfig:
 
 @dataclass(frozen=True)
 class PersonalizeConfig:
-    """DreamBooth fine-tuning of a prior on a few images of one subject."""
+    """DreamBooth fine-tuning of the priors on a few images of one subject (Magic3D §6,
+    "personalized text-to-3D")."""
 
-    iters: int = 1500
-    """Fine-tuning iterations (paper: 1500 for the pixel prior, 800 for the latent prior)."""
-    lr: float = 1e-5
-    """Adam learning rate (paper: 1e-5 pixel prior, 1e-6 latent prior)."""
-    batch: int = 1
-    """Images per iteration."""
+    pixel_iters: Annotated[int, Between(0, 1_000_000)] = 1500
+    """Fine-tuning iterations of the pixel (coarse) prior (paper: 1500)."""
+    pixel_lr: Annotated[float, Between(0.0, 1.0)] = 1e-5
+    """Adam learning rate of the pixel prior's denoiser (paper: 1e-5)."""
+    latent_iters: Annotated[int, Between(0, 1_000_000)] = 800
+    """Fine-tuning iterations of the latent (refine) prior (paper: 800)."""
+    latent_lr: Annotated[float, Between(0.0, 1.0)] = 1e-6
+    """Adam learning rate of the latent prior's denoiser (paper: 1e-6)."""
+    token_lr: Annotated[float, Between(0.0, 1.0)] = 5e-3
+    """Adam learning rate of the identifier's embedding (a new row of the builtin text
+    encoder's vocabulary, or of Stable Diffusion's), textual inversion's rate; the rest of the
+    text encoder stays frozen."""
+    batch: Annotated[int, Between(1, 64)] = 1
+    """Subject images per iteration, and as many class images (paper: 1)."""
+    class_images: Annotated[int, Between(0, 10_000)] = 100
+    """Images the prior samples of "a WORD" for the prior-preservation loss (cached; 0: none)."""
+    prior_weight: Annotated[float, Between(0.0, 100.0)] = 1.0
+    """Weight of the prior-preservation loss (DreamBooth's lambda)."""
+    lora_rank: Annotated[int, Between(1, 1024)] = 4
+    """Rank of the LoRA adapters on a Stable Diffusion U-Net (--prior diffusers:PATH)."""
+    lora_lr: Annotated[float, Between(0.0, 1.0)] = 1e-4
+    """Adam learning rate of the LoRA adapters (diffusers' DreamBooth LoRA example)."""
 
 
 @dataclass(frozen=True)
@@ -311,7 +328,11 @@ PRESETS: dict[str, Presets] = {
             texture_lr=2e-3,
         ),
         EditConfig(iters=200, batch=2, resolution=64),
-        PersonalizeConfig(iters=400),
+        # Measured (docs/personalize.md): both builtin priors in about 2 minutes on the 2-core
+        # CPU. The latent prior at 1e-5, not the paper's 1e-6 (a rate for Stable Diffusion's
+        # 860M parameters): at 1e-6 its 300 steps left "a [v] cube" the colour of its base
+        # prior, and refine turned a teal field olive (colour error 15.8 -> 27.3).
+        PersonalizeConfig(pixel_iters=400, latent_iters=300, latent_lr=1e-5, class_images=48),
         ExportConfig(),
     ),
 }

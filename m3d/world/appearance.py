@@ -26,6 +26,21 @@ COLORS: dict[str, tuple[float, float, float]] = {
     "brown": (0.50, 0.30, 0.12),
 }  # sRGB, in [0, 1]
 PATTERNS = ("plain", "stripes", "dots", "checks")
+
+
+def rgb(color: str) -> tuple[float, float, float]:
+    """The sRGB value of a world colour word, or of a colour written `#rrggbb` (a scene outside
+    the world's palette, such as a subject to personalize a prior on)."""
+    if color in COLORS:
+        return COLORS[color]
+    if len(color) == 7 and color[0] == "#":
+        try:
+            return tuple(int(color[i : i + 2], 16) / 255 for i in (1, 3, 5))  # type: ignore[return-value]
+        except ValueError:
+            pass
+    raise ValueError(f"unknown colour {color!r}: a world colour word or #rrggbb")
+
+
 PERIOD = 0.06  # world units
 DOT_RADIUS = 0.3  # of the period
 COVERAGE = {"plain": 0.0, "stripes": 0.5, "checks": 0.5, "dots": 4 / 3 * math.pi * DOT_RADIUS**3}

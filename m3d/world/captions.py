@@ -50,15 +50,15 @@ def caption(d: Description) -> str:
     """The one caption of a description."""
     spec = OBJECTS[d.object]
     if d.object in PRIMITIVES:
-        text = f"{_article(d.color_of('body'))} {d.color_of('body')} {d.object}"
+        text = f"{article(d.color_of('body'))} {d.color_of('body')} {d.object}"
         if d.pattern != "plain":
             text += f" with {d.pattern_color} {d.pattern}"
         return text
     changed = [(p, c) for p, c in d.colors if c != spec.colors[p]]
-    text = f"{_article(d.object)} {d.object}"
+    text = f"{article(d.object)} {d.object}"
     if changed:
         ((part, color),) = changed
-        text += f" with {_article(color)} {color} {part}"
+        text += f" with {article(color)} {color} {part}"
     return text
 
 
@@ -146,5 +146,6 @@ def vocabulary_line() -> str:
     return f"objects: {objects}; colours: {', '.join(COLORS)}; patterns: {', '.join(PATTERNS[1:])}"
 
 
-def _article(word: str) -> str:
+def article(word: str) -> str:
+    """'an' before a vowel, else 'a'."""
     return "an" if word[0] in "aeiou" else "a"

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor
 
 from m3d.geometry.mesh import Mesh
-from m3d.world.appearance import COLORS, PERIOD, pattern_mask
+from m3d.world.appearance import PERIOD, pattern_mask, rgb
 from m3d.world.captions import Description
 from m3d.world.color import delta_e
 from m3d.world.objects import OBJECTS, object_mesh
@@ -91,8 +91,8 @@ def evaluate(
     pattern = None
     if description.pattern != "plain" and pred_colors is not None:
         on_body = part == 0
-        base = torch.tensor(COLORS[description.color_of(spec.main)]).expand(int(on_body.sum()), 3)
-        ink = torch.tensor(COLORS[description.pattern_color]).expand_as(base)
+        base = torch.tensor(rgb(description.color_of(spec.main))).expand(int(on_body.sum()), 3)
+        ink = torch.tensor(rgb(description.pattern_color)).expand_as(base)
         said = delta_e(pred_colors[on_body], ink) < delta_e(pred_colors[on_body], base)
         turns = angles if description.pattern != "stripes" else [0.0]  # bands: turn-invariant
         pattern = max(
@@ -131,12 +131,10 @@ def _body_occupancy(mesh, feature: str, resolution: int) -> Tensor:
 def _albedo(description: Description, points: Tensor, part: Tensor) -> tuple[Tensor, Tensor]:
     """Ground-truth colours at points on the given parts, and where the pattern shows."""
     spec = OBJECTS[description.object]
-    colors = torch.tensor([COLORS[description.color_of(p)] for p in spec.part_names])[part]
+    colors = torch.tensor([rgb(description.color_of(p)) for p in spec.part_names])[part]
     shown = pattern_mask(description.pattern, points) & (part == 0)
     if description.pattern != "plain":
-        colors = torch.where(
-            shown[:, None], torch.tensor(COLORS[description.pattern_color]), colors
-        )
+        colors = torch.where(shown[:, None], torch.tensor(rgb(description.pattern_color)), colors)
     return colors, shown
 
 

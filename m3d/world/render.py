@@ -18,7 +18,7 @@ from torch import Tensor
 from m3d.render.cameras import Cameras
 from m3d.render.raster import antialias, edge_topology, interpolate, rasterize
 from m3d.render.shading import SHADINGS, shade
-from m3d.world.appearance import COLORS, COVERAGE, PERIOD, pattern_mask, pattern_visibility
+from m3d.world.appearance import COVERAGE, PERIOD, pattern_mask, pattern_visibility, rgb
 from m3d.world.captions import Description, caption, with_view
 from m3d.world.objects import object_mesh
 
@@ -75,7 +75,7 @@ def render(
     flat = [t.reshape(-1, 3) for t in (albedo, normals, points)]
     color = shade(*flat, view, cameras.light_position, modes, mix).view(albedo.shape)
     mask = rast.mask.float()[..., None]
-    background = _backgrounds(batch, size, generator)
+    background = backgrounds(batch, size, generator)
     image = mask * color + (1 - mask) * background
     both = antialias(torch.cat([image, mask], -1), rast, clip, faces, _topology(description.object))
     small = F.avg_pool2d(both.permute(0, 3, 1, 2), SUPERSAMPLE).permute(0, 2, 3, 1)
@@ -86,12 +86,12 @@ def render(
 
 def _albedo(description, mesh, triangle_id, points, pixels_per_period) -> Tensor:
     """Part colours, and the pattern on the main part, filtered to what the resolution shows."""
-    part_colors = torch.tensor([COLORS[description.color_of(p)] for p in mesh.parts])
+    part_colors = torch.tensor([rgb(description.color_of(p)) for p in mesh.parts])
     part = torch.from_numpy(mesh.face_part)[triangle_id.clamp_min(0)]
     albedo = part_colors[part]
     if description.pattern == "plain":
         return albedo
-    base, ink = part_colors[0], torch.tensor(COLORS[description.pattern_color])
+    base, ink = part_colors[0], torch.tensor(rgb(description.pattern_color))
     shown = pattern_mask(description.pattern, points.reshape(-1, 3)).view(part.shape)
     sharp = torch.where(shown[..., None], ink, base)
     coverage = COVERAGE[description.pattern]
@@ -107,8 +107,10 @@ def _face_normals(vertices: Tensor, faces: Tensor) -> Tensor:
     return n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
 
 
-def _backgrounds(batch: int, size: int, generator: torch.Generator) -> Tensor:
-    """Solid colours or vertical gradients between two random colours."""
+def backgrounds(batch: int, size: int, generator: torch.Generator) -> Tensor:
+    """Solid colours or vertical gradients between two random colours, (B, size, 1, 3) to
+    broadcast over columns: the backgrounds the builtin priors learned (and personalize puts a
+    cut-out subject on)."""
     top, bottom = torch.rand(batch, 2, 3, generator=generator).unbind(1)
     gradient = torch.rand(batch, generator=generator) < 0.5
     bottom = torch.where(gradient[:, None], bottom, top)

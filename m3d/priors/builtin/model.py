@@ -41,6 +41,8 @@ class BuiltinConfig:
     """Attention heads."""
     steps: Annotated[int, Between(2, 100_000)] = 1000
     """Diffusion timesteps of the (linear) noise schedule."""
+    tokens: tuple[str, ...] = ()
+    """Identifiers added to the vocabulary by `m3d personalize` (rows after the world's)."""
 
     def unet(self) -> UNetConfig:
         return UNetConfig(
@@ -49,7 +51,7 @@ class BuiltinConfig:
 
     def problems(self) -> list[str]:
         """What in this config the prior cannot be built or run with (empty when nothing)."""
-        found = text_problems(self.text_width, self.heads) + self.unet().problems()
+        found = text_problems(self.text_width, self.heads, self.tokens) + self.unet().problems()
         if self.image_size % 4:  # the U-Net halves the image twice and doubles it back
             found.append(f"image_size {self.image_size} is not a multiple of 4")
         return found
@@ -72,11 +74,13 @@ class BuiltinPixelPrior:
         self.config = config
         self.image_size = config.image_size
         self.schedule = NoiseSchedule.linear(config.steps)
-        self.text_encoder = TextEncoder(config.text_width, config.text_layers, config.heads)
+        self.text_encoder = TextEncoder(
+            config.text_width, config.text_layers, config.heads, config.tokens
+        )
         self.denoiser = UNet(config.unet())
 
     def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> PromptEmbedding:
-        ids = tokenize(list(prompts) + list(negative))
+        ids = tokenize(list(prompts) + list(negative), self.config.tokens)
         embedded = self.text_encoder(ids)
         return PromptEmbedding(cond=embedded[: len(prompts)], uncond=embedded[len(prompts) :])
 
@@ -124,6 +128,8 @@ class LatentConfig:
     """Per-channel mean of the VAE's latents on training renders (empty: not yet measured)."""
     latent_std: tuple[float, ...] = ()
     """Per-channel standard deviation of the VAE's latents on training renders."""
+    tokens: tuple[str, ...] = ()
+    """Identifiers added to the vocabulary by `m3d personalize` (rows after the world's)."""
 
     def vae(self) -> VAEConfig:
         return VAEConfig(self.vae_width, self.vae_blocks, self.latent_channels)
@@ -138,7 +144,7 @@ class LatentConfig:
 
     def problems(self) -> list[str]:
         """What in this config the prior cannot be built or run with (empty when nothing)."""
-        found = text_problems(self.text_width, self.heads) + self.unet().problems()
+        found = text_problems(self.text_width, self.heads, self.tokens) + self.unet().problems()
         if self.image_size % 16:  # 4x smaller latents, which the U-Net halves twice
             found.append(f"image_size {self.image_size} is not a multiple of 16")
         if self.vae_width % vae.GROUPS:
@@ -173,7 +179,9 @@ class BuiltinLatentPrior(BuiltinPixelPrior):
         self.config = config
         self.image_size = config.image_size
         self.schedule = NoiseSchedule.linear(config.steps)
-        self.text_encoder = TextEncoder(config.text_width, config.text_layers, config.heads)
+        self.text_encoder = TextEncoder(
+            config.text_width, config.text_layers, config.heads, config.tokens
+        )
         self.denoiser = UNet(config.unet())
         self.vae = VAE(config.vae())
         side = config.image_size // 4
@@ -230,6 +238,7 @@ def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
     if not isinstance(recorded, dict):
         raise CheckpointError(f"{source}: damaged: its {stage} record has no 'prior' config")
     latent = stage == LATENT_RECIPE
+    recorded = {"tokens": [], **recorded}  # files from before personalize added identifiers
     config = config_from_dict(LatentConfig if latent else BuiltinConfig, recorded, source)
     if problems := config.problems():  # torch would fail building or running its modules
         raise CheckpointError(

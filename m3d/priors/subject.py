@@ -1,0 +1,127 @@
+"""The images of a subject to personalize a prior on (`m3d personalize`): read, checked,
+centre-cropped to a square and resized to a prior's size.
+
+PNG, JPEG, TIFF and EXR are read through OpenImageIO (EXR holds linear values, which are turned
+into sRGB as the other formats hold). A file name may say from where the subject is seen
+(`mug-front.png`: front, side, back or overhead), as the stages' view-dependent prompts do. An
+image with an alpha channel is a cut-out: each time it
+is used it is composited over a random background of the kind the builtin priors learned (solid
+colours and vertical gradients); an image without one (a subject on a plain background) is used
+as it is.
+"""
+
+import hashlib
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from jaxtyping import Float
+from torch import Tensor
+
+from m3d.errors import InputError
+
+MIN_SIDE = 8  # pixels: a smaller image shows no subject
+SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".exr")
+
+
+@dataclass(frozen=True)
+class SubjectImage:
+    """One image of the subject: sRGB colour (3, H, W) in [0, 1], and alpha (1, H, W) or None."""
+
+    name: str
+    sha256: str
+    rgb: Float[Tensor, "3 H W"]
+    alpha: Float[Tensor, "1 H W"] | None
+
+    @property
+    def view(self) -> str | None:
+        """The view its file name names as a word (`mug-front.png`, `side_2.jpg`), or None."""
+        from m3d.world.captions import VIEWS
+
+        words = re.split(r"[^a-z]+", Path(self.name).stem.lower())
+        named = [view for view in VIEWS if view in words]
+        return named[0] if len(named) == 1 else None
+
+    def record(self) -> dict:
+        """What a personalized prior records of the image it was trained on."""
+        height, width = self.rgb.shape[1:]
+        return {"name": self.name, "sha256": self.sha256, "size": [width, height]}
+
+
+def read_subject(paths: list[str]) -> list[SubjectImage]:
+    """The subject's images; a missing, unreadable or too small image is an InputError."""
+    if not paths:
+        raise InputError(
+            "no images given: pass 4 to 6 pictures of the subject, e.g. "
+            "m3d personalize photos/*.png --token '[V]' --class-word mug -o mug.prior"
+        )
+    return [read_one(path) for path in paths]
+
+
+def read_one(path: str) -> SubjectImage:
+    import OpenImageIO as oiio
+
+    file = Path(path)
+    if not file.is_file():
+        raise InputError(f"{path}: no such image file; give PNG, JPEG, TIFF or EXR pictures")
+    data = file.read_bytes()
+    image = oiio.ImageInput.open(str(file))
+    if image is None:
+        oiio.geterror()  # clear it: OpenImageIO keeps the last error per thread
+        raise InputError(f"{path}: not an image OpenImageIO can read; give PNG, JPEG, TIFF or EXR")
+    try:
+        spec = image.spec()
+        if min(spec.width, spec.height) < MIN_SIDE:
+            raise InputError(
+                f"{path}: {spec.width}x{spec.height} pixels shows no subject; give pictures of "
+                f"at least {MIN_SIDE}x{MIN_SIDE} (a few hundred pixels is typical)"
+            )
+        pixels = image.read_image(format=oiio.FLOAT)
+        alpha_channel, linear = spec.alpha_channel, image.format_name() == "openexr"
+    finally:
+        image.close()
+    if pixels is None:
+        raise InputError(f"{path}: damaged image (its pixels cannot be read)")
+    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, -1)
+    if not np.isfinite(pixels).all():
+        raise InputError(f"{path}: the image holds NaN or infinite values")
+    alpha = None
+    if alpha_channel >= 0:
+        alpha = np.clip(pixels[..., alpha_channel], 0, 1)
+        pixels = np.delete(pixels, alpha_channel, axis=-1)
+    color = pixels[..., :3] if pixels.shape[-1] >= 3 else np.repeat(pixels[..., :1], 3, -1)
+    if linear:
+        from m3d.formats.images import linear_to_srgb
+
+        color = linear_to_srgb(color)
+    rgb = torch.from_numpy(np.ascontiguousarray(np.clip(color, 0, 1))).permute(2, 0, 1).float()
+    mask = None if alpha is None else torch.from_numpy(np.ascontiguousarray(alpha))[None].float()
+    return SubjectImage(file.name, hashlib.sha256(data).hexdigest(), rgb, mask)
+
+
+def fitted(image: SubjectImage, size: int) -> tuple[Tensor, Tensor | None]:
+    """Colour (3, size, size) and alpha (or None), centre-cropped to a square and resized
+    (averaging when shrinking)."""
+    height, width = image.rgb.shape[1:]
+    side = min(height, width)
+    top, left = (height - side) // 2, (width - side) // 2
+    both = image.rgb if image.alpha is None else torch.cat([image.rgb, image.alpha])
+    square = both[:, top : top + side, left : left + side][None]
+    resized = F.interpolate(square, size=(size, size), mode="bilinear", antialias=True)
+    resized = resized[0].clamp(0, 1)
+    return (resized[:3], None) if image.alpha is None else (resized[:3], resized[3:])
+
+
+def composited(
+    rgb: Float[Tensor, "3 H W"], alpha: Tensor | None, generator: torch.Generator
+) -> Float[Tensor, "3 H W"]:
+    """A cut-out over a random background (drawn from `generator`); an opaque image as it is."""
+    if alpha is None:
+        return rgb
+    from m3d.world.render import backgrounds
+
+    background = backgrounds(1, rgb.shape[-1], generator)[0].permute(2, 0, 1)
+    return alpha * rgb + (1 - alpha) * background

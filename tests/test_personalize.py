@@ -1,0 +1,295 @@
+"""`m3d personalize`: DreamBooth on the builtin priors (both, one file) and LoRA on Stable
+Diffusion, with the file reloaded, resumed and refused as a user would meet it."""
+
+import hashlib
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from builders import tiny_latent_prior, tiny_pipelines, tiny_pixel_prior
+
+from m3d.formats.checkpoint import read_checkpoint_file
+from m3d.formats.images import write_image
+from m3d.priors.load import load_prior
+from m3d.priors.sample import sample
+
+FEW = ["--pixel-iters", "3", "--latent-iters", "2", "--class-images", "2"]
+FEWER = ["--pixel-iters", "1", "--latent-iters", "1", "--class-images", "0"]
+
+
+@pytest.fixture(autouse=True)
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("M3D_CACHE", str(tmp_path / "cache"))
+    return tmp_path / "cache"
+
+
+@pytest.fixture
+def cli(m3d):
+    """m3d's command line in this process: (exit code, stdout, stderr)."""
+
+    def call(*args):
+        result = m3d(*args)
+        return result.returncode, result.stdout, result.stderr
+
+    return call
+
+
+@pytest.fixture
+def views(tmp_path):
+    """Four RGBA renders of a teal cube (a colour the world has no word for)."""
+    from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+    from m3d.world.captions import Description
+    from m3d.world.render import render
+
+    generator = torch.Generator().manual_seed(0)
+    shot = render(
+        Description("cube", (("body", "#008080"),)),
+        sample_cameras(4, COARSE_CAMERAS, generator),
+        48,
+        generator,
+        "diffuse",
+    )
+    paths = []
+    for i in range(4):
+        rgba = torch.cat([shot.images[i], shot.masks[i][..., None]], -1).numpy()
+        paths.append(tmp_path / f"view{i}.png")
+        write_image(paths[-1], np.ascontiguousarray(rgba))
+    return [str(p) for p in paths]
+
+
+def test_both_builtin_priors_are_personalized_into_one_file(cli, views, tmp_path):
+    out = tmp_path / "teal.prior"
+    code, _, err = cli("personalize", *views, "--token", "[V]", "--class-word", "cube",
+                       "-o", str(out), *FEW)  # fmt: skip
+    assert code == 0, err
+    assert b"personalize pixel" in err and b"personalize latent" in err  # progress of each
+    checkpoint = read_checkpoint_file(out, ("prior",))
+    record = checkpoint.manifest.lineage[-1]
+    assert record.stage == "personalize" and record.config["token"] == "[v]"
+    assert [i["sha256"] for i in record.config["images"]] == [
+        hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in views
+    ]
+    assert checkpoint.manifest.optimizer is None  # a finished file
+    for space in ("pixel", "latent"):
+        personal, _ = load_prior(str(out), space)
+        base, _ = load_prior(f"builtin:{space}", space)
+        assert personal.space == space and personal.config.tokens == ("[v]",)
+        rows = personal.text_encoder.tokens.weight
+        # every word of the world keeps its embedding; the identifier's row is new
+        assert torch.equal(rows[:-1], base.text_encoder.tokens.weight)
+        embedded = personal.encode_prompts(["a [V] cube, front view"], [""]).cond
+        assert torch.isfinite(embedded).all()
+        # the class prompt still encodes as it did (the text encoder is unchanged for it)
+        class_prompt = ["a cube, front view"]
+        assert torch.allclose(
+            personal.encode_prompts(class_prompt, [""]).cond,
+            base.encode_prompts(class_prompt, [""]).cond,
+        )
+        changed = any(
+            not torch.equal(a, b)
+            for a, b in zip(personal.denoiser.parameters(), base.denoiser.parameters(), strict=True)
+        )
+        assert changed, f"the {space} denoiser was fine-tuned"
+        with torch.no_grad():
+            one = sample(personal, ["a [v] cube, side view"], torch.Generator().manual_seed(3), 4)
+            two = sample(personal, ["a [v] cube, side view"], torch.Generator().manual_seed(3), 4)
+        assert torch.equal(one, two), "sampling is deterministic per seed"
+    with pytest.raises(Exception, match=r"'dragon'.*\[v\]"):  # other unknown words still fail
+        personal.encode_prompts(["a [v] dragon"], [""])
+    code, info, _ = cli("prior", "info", "--prior", str(out))
+    described = json.loads(info)
+    assert code == 0 and described["kind"] == "personalized"
+    assert described["class_word"] == "cube" and described["prompt"] == "a [v] cube"
+    assert set(described["parts"]) == {"pixel", "latent"}
+    assert described["parts"]["latent"]["vocabulary"][-1] == "[v]"
+    assert described["parts"]["pixel"]["iterations"] == 3
+
+
+def test_the_stages_take_their_part_of_a_personalized_file(cli, views, tmp_path):
+    out = tmp_path / "teal.prior"
+    cli("personalize", *views, "--token", "[V]", "--class-word", "cube", "-o", str(out), *FEWER)
+    field, mesh = tmp_path / "f.m3d", tmp_path / "m.m3d"
+    code, _, err = cli("coarse", "a [V] cube", "--prior", str(out), "--iters", "2",
+                       "-o", str(field))  # fmt: skip
+    assert code == 0, err
+    code, _, err = cli("refine", str(field), "--prior", str(out), "--iters", "1", "-o", str(mesh))
+    assert code == 0, err
+    code, _, err = cli("edit", str(field), "--prompt", "a [V] cube", "--prior", str(out),
+                       "--iters", "1", "-o", str(tmp_path / "e.m3d"))  # fmt: skip
+    assert code == 0, err
+    code, _, err = cli("coarse", "a [V] cube", "--iters", "1", "-o", str(tmp_path / "x.m3d"))
+    assert code == 2 and b"'[v]' not in the builtin priors' vocabulary" in err
+
+
+def _tiny_bases():
+    def ref(prior):
+        return {
+            "id": "tiny",
+            "sha256": str(sum(p.sum().item() for p in prior.denoiser.parameters())),
+        }
+
+    pixel, latent = tiny_pixel_prior(), tiny_latent_prior()
+    return {"pixel": (pixel, ref(pixel)), "latent": (latent, ref(latent))}
+
+
+def _images():
+    from m3d.priors.subject import SubjectImage
+
+    generator = torch.Generator().manual_seed(1)
+    return [
+        SubjectImage(
+            f"{i}.png",
+            str(i),
+            torch.rand(3, 20, 24, generator=generator),
+            torch.rand(1, 20, 24, generator=generator),
+        )  # fmt: skip
+        for i in range(3)
+    ]
+
+
+def test_an_interrupted_run_resumes_to_the_same_weights():
+    from m3d.stages import personalize as stage
+    from m3d.stages.config import PersonalizeConfig
+    from m3d.stages.progress import ProgressEvent
+
+    cfg = PersonalizeConfig(pixel_iters=4, latent_iters=3, class_images=2, batch=2)
+    request = {"token": "[v]", "class_word": "cube", "seed": 5}
+    whole = stage.run(_images(), cfg, _tiny_bases(), **request)
+    saved = []
+
+    def stop_in_latent(label):
+        def progress(event: ProgressEvent) -> None:
+            if label == "latent" and event.step == 2:
+                raise KeyboardInterrupt
+
+        return progress
+
+    with pytest.raises(KeyboardInterrupt):
+        stage.run(_images(), cfg, _tiny_bases(), **request, progress_for=stop_in_latent,
+                  on_save=saved.append, save_every=10)  # fmt: skip
+    (partial,) = saved
+    assert partial.manifest.optimizer is not None
+    assert partial.manifest.lineage[-1].config["parts"]["latent"]["iterations"] == 2
+    resumed = stage.run(_images(), cfg, _tiny_bases(), **request, resume=partial, source="p")
+    assert set(resumed.tensors) == set(whole.tensors)
+    for name, value in whole.tensors.items():
+        assert torch.equal(resumed.tensors[name], value), name
+    other = _images()[:2]
+    with pytest.raises(Exception, match="other images"):
+        stage.run(other, cfg, _tiny_bases(), **request, resume=partial, source="p")
+
+
+def test_a_ctrl_c_keeps_a_resumable_file_and_resume_finishes_it(m3d_process, views, tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    from helpers import M3D
+
+    out = tmp_path / "r.prior"
+    args = [str(M3D), "personalize", *views, "--token", "[V]", "--class-word", "cube",
+            "-o", str(out), "--pixel-iters", "100000", "--latent-iters", "1",
+            "--class-images", "0", "--save-every", "5"]  # fmt: skip
+    process = subprocess.Popen(args, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while not out.exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 130, err
+    assert b"--resume" in err
+    saved = read_checkpoint_file(out, ("prior",))
+    assert saved.manifest.optimizer is not None
+    assert not list(tmp_path.glob("*.partial*")) and not list(tmp_path.glob(".*tmp*"))
+    done = saved.manifest.lineage[-1].config["parts"]["pixel"]["iterations"]
+    finished = subprocess.run(
+        [*args[:-6], "--pixel-iters", str(done + 2), "--latent-iters", "1", "--resume", str(out),
+         "--overwrite"], capture_output=True, timeout=120)  # fmt: skip
+    assert finished.returncode == 0, finished.stderr
+    record = read_checkpoint_file(out, ("prior",)).manifest.lineage[-1].config["parts"]
+    assert record["pixel"]["iterations"] == done + 2 and record["latent"]["iterations"] == 1
+
+
+@pytest.mark.parametrize(
+    ("make", "args", "message"),
+    [
+        (None, [], b"no images given"),
+        ("text", [], b"not an image OpenImageIO can read"),
+        ("pixel", [], b"1x1 pixels shows no subject"),
+        ("good", ["--token", "cube"], b"--token 'cube': 'cube' is already in the vocabulary"),
+        ("good", ["--class-word", "dragon"], b"--class-word 'dragon'"),
+        ("good", ["--class-word", "red mug"], b"give one word"),
+        ("good", ["--token", "a,b"], b"not one lower-case word"),
+    ],
+)
+def test_bad_requests_are_refused_in_one_line_before_training(cli, tmp_path, make, args, message):
+    images = []
+    if make == "text":
+        (tmp_path / "x.png").write_text("not a picture")
+        images = [str(tmp_path / "x.png")]
+    elif make in ("pixel", "good"):
+        size = 1 if make == "pixel" else 16
+        write_image(tmp_path / "x.png", np.full((size, size, 3), 0.5, np.float32))
+        images = [str(tmp_path / "x.png")]
+    request = {"--token": "[V]", "--class-word": "mug"}
+    request.update(dict(zip(args[::2], args[1::2], strict=True)))
+    flat = [part for pair in request.items() for part in pair]
+    code, _, err = cli("personalize", *images, *flat, "-o", str(tmp_path / "o.prior"))
+    assert code == 2, err
+    assert message in err and err.count(b"\n") == 1
+    assert b"personalize pixel" not in err  # nothing was trained
+    assert not (tmp_path / "o.prior").exists()
+
+
+@pytest.fixture(scope="module")
+def pipelines(tmp_path_factory):
+    return tiny_pipelines(tmp_path_factory.mktemp("pipelines"))
+
+
+def test_stable_diffusion_gets_lora_adapters_in_a_small_file(cli, views, pipelines, tmp_path):
+    folder = tmp_path / "sd"
+    shutil.copytree(pipelines / "sd", folder)
+    out = tmp_path / "sd.prior"
+    code, _, err = cli("personalize", *views, "--token", "[V]", "--class-word", "cube",
+                       "--prior", f"diffusers:{folder}", "-o", str(out), "--latent-iters", "4",
+                       "--class-images", "2", "--lora-lr", "1e-2")  # fmt: skip
+    assert code == 0, err
+    checkpoint = read_checkpoint_file(out, ("prior",))
+    names = set(checkpoint.tensors)
+    assert "token.embedding" in names and any(n.startswith("lora.") for n in names)
+    assert all(n.startswith(("lora.", "token.")) for n in names), "only the adapters are kept"
+    weights = sum(f.stat().st_size for f in folder.rglob("*.safetensors"))
+    assert out.stat().st_size < weights / 2
+    part = checkpoint.manifest.lineage[-1].config["parts"]["latent"]
+    assert part["kind"] == "lora" and part["base"]["path"] == str(folder.resolve())
+    personal, _ = load_prior(str(out), "latent")
+    base, _ = load_prior(f"diffusers:{folder}", "latent")
+    assert "[v]" in personal.tokenizer.get_vocab()
+    x = torch.randn(1, 4, 8, 8, generator=torch.Generator().manual_seed(0))
+    t = torch.tensor([500])
+    text = base.encode_prompts(["a cube"], [""]).cond
+    with torch.no_grad():
+        adapted = personal.predict_noise(x, t, text)
+        plain = base.predict_noise(x, t, text)
+        again = load_prior(str(out), "latent")[0].predict_noise(x, t, text)
+    assert not torch.allclose(adapted, plain), "the adapters are applied"
+    assert torch.allclose(adapted, again), "and reload the same"
+    embedded = personal.encode_prompts(["a [v] cube"], [""]).cond
+    assert not torch.allclose(embedded, base.encode_prompts(["a [v] cube"], [""]).cond)
+    index = json.loads((folder / "model_index.json").read_text())
+    (folder / "model_index.json").write_text(json.dumps({**index, "note": "changed"}))
+    code, _, err = cli("prior", "info", "--prior", str(out))
+    assert code == 2 and b"not the one it was trained on" in err
+
+
+def test_a_pipeline_that_is_not_stable_diffusion_is_refused(cli, views, pipelines, tmp_path):
+    out = str(tmp_path / "o")
+    code, _, err = cli("personalize", *views, "--token", "[V]", "--class-word", "cube",
+                       "--prior", f"diffusers:{pipelines / 'if'}", "-o", out)  # fmt: skip
+    assert code == 2 and b"not a Stable Diffusion pipeline" in err
+    code, _, err = cli("personalize", *views, "--token", "a", "--class-word", "cube",
+                       "--prior", f"diffusers:{pipelines / 'sd'}", "-o", out)  # fmt: skip
+    assert code == 2 and b"already in the tokenizer's vocabulary" in err
