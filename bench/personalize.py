@@ -1,7 +1,8 @@
 """Personalized text-to-3D on the builtin world: `m3d personalize`, then the pipeline with `[V]`.
 
 Two subjects no caption of the world can name, each rendered as 6 RGBA PNG views with the
-world's renderer (diffuse shading, the coarse stage's cameras, 256²):
+world's renderer (diffuse shading, 256², framed as photographs are: the whole subject in view,
+from around and above):
 
 - a mug with a red body and a blue handle (class word "mug");
 - a teal cube, sRGB (0, 128, 128), outside the world's ten colours (class word "cube").
@@ -41,17 +42,35 @@ SUBJECTS = {
 THRESHOLD = 8.1  # half the CIEDE2000 distance of the closest two colour words
 
 
+def _photos():
+    """Cameras as a user photographs a subject: all of it in the frame, from around and above
+    (the coarse stage's widest focal lengths at its farthest distances)."""
+    from dataclasses import replace
+
+    from m3d.render.camera_distribution import COARSE_CAMERAS
+
+    return replace(
+        COARSE_CAMERAS,
+        elevation_range=(0.0, 45.0),
+        distance_range=(1.8, 2.0),
+        focal_range=(0.7, 0.8),
+    )
+
+
+PHOTOS = _photos()
+
+
 def write_views(description, folder: Path, views: int = 6, size: int = 256) -> list[Path]:
     """The subject's RGBA views as PNG files."""
     import numpy as np
     import torch
 
     from m3d.formats.images import write_image
-    from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+    from m3d.render.cameras import sample_cameras
     from m3d.world.render import render
 
     generator = torch.Generator().manual_seed(7)
-    cameras = sample_cameras(views, COARSE_CAMERAS, generator)
+    cameras = sample_cameras(views, PHOTOS, generator)
     shot = render(description, cameras, size, generator, "diffuse")
     folder.mkdir(parents=True, exist_ok=True)
     paths = []

@@ -11,6 +11,7 @@ import pytest
 import torch
 from builders import tiny_latent_prior, tiny_pipelines, tiny_pixel_prior
 
+from m3d.errors import InputError
 from m3d.formats.checkpoint import read_checkpoint_file
 from m3d.formats.images import write_image
 from m3d.priors.load import load_prior
@@ -122,6 +123,11 @@ def test_the_stages_take_their_part_of_a_personalized_file(cli, views, tmp_path)
     assert code == 0, err
     code, _, err = cli("coarse", "a [V] cube", "--iters", "1", "-o", str(tmp_path / "x.m3d"))
     assert code == 2 and b"'[v]' not in the builtin priors' vocabulary" in err
+    code, _, err = cli("prior", "export-onnx", "--prior", str(out), "-o", str(tmp_path / "onnx"))
+    assert code == 2 and b"cannot be exported to ONNX" in err
+    code, _, err = cli("personalize", *views, "--token", "[W]", "--class-word", "cube",
+                       "--prior", str(out), "-o", str(tmp_path / "again.prior"))  # fmt: skip
+    assert code == 2 and b"already personalized" in err
 
 
 def _tiny_bases():
@@ -182,6 +188,7 @@ def test_an_interrupted_run_resumes_to_the_same_weights():
         stage.run(other, cfg, _tiny_bases(), **request, resume=partial, source="p")
 
 
+@pytest.mark.slow
 def test_a_ctrl_c_keeps_a_resumable_file_and_resume_finishes_it(m3d_process, views, tmp_path):
     import signal
     import subprocess
@@ -205,6 +212,9 @@ def test_a_ctrl_c_keeps_a_resumable_file_and_resume_finishes_it(m3d_process, vie
     assert saved.manifest.optimizer is not None
     assert not list(tmp_path.glob("*.partial*")) and not list(tmp_path.glob(".*tmp*"))
     done = saved.manifest.lineage[-1].config["parts"]["pixel"]["iterations"]
+    changed = subprocess.run([*args[:-2], "--batch", "2", "--resume", str(out), "--overwrite"],
+                             capture_output=True, timeout=120)  # fmt: skip
+    assert changed.returncode == 2 and b"leave out --batch" in changed.stderr
     finished = subprocess.run(
         [*args[:-6], "--pixel-iters", str(done + 2), "--latent-iters", "1", "--resume", str(out),
          "--overwrite"], capture_output=True, timeout=120)  # fmt: skip
@@ -281,8 +291,11 @@ def test_stable_diffusion_gets_lora_adapters_in_a_small_file(cli, views, pipelin
     assert not torch.allclose(embedded, base.encode_prompts(["a [v] cube"], [""]).cond)
     index = json.loads((folder / "model_index.json").read_text())
     (folder / "model_index.json").write_text(json.dumps({**index, "note": "changed"}))
-    code, _, err = cli("prior", "info", "--prior", str(out))
-    assert code == 2 and b"not the one it was trained on" in err
+    code, info, _ = cli("prior", "info", "--prior", str(out))
+    described = json.loads(info)["parts"]["latent"]
+    assert code == 0 and described["kind"] == "lora" and described["token"] == "[v]"
+    with pytest.raises(InputError, match="not the one it was trained on"):
+        load_prior(str(out), "latent")
 
 
 def test_a_pipeline_that_is_not_stable_diffusion_is_refused(cli, views, pipelines, tmp_path):
@@ -293,3 +306,31 @@ def test_a_pipeline_that_is_not_stable_diffusion_is_refused(cli, views, pipeline
     code, _, err = cli("personalize", *views, "--token", "a", "--class-word", "cube",
                        "--prior", f"diffusers:{pipelines / 'sd'}", "-o", out)  # fmt: skip
     assert code == 2 and b"already in the tokenizer's vocabulary" in err
+
+
+@pytest.mark.parametrize(
+    ("name", "view"),
+    [("mug-front.png", "front"), ("side_2.jpg", "side"), ("IMG_0001.png", None),
+     ("front-back.png", None), ("overhead view.tif", "overhead")],
+)  # fmt: skip
+def test_a_file_name_may_name_the_view(name, view):
+    from m3d.priors.subject import SubjectImage
+
+    assert SubjectImage(name, "", torch.zeros(3, 8, 8), None).view == view
+
+
+def test_exr_and_grey_pictures_are_read_as_srgb_colour(tmp_path):
+    from m3d.formats.images import srgb_to_linear
+    from m3d.priors.subject import fitted, read_subject
+
+    colour = np.random.default_rng(0).uniform(0.1, 0.9, (12, 20, 3)).astype(np.float32)
+    write_image(tmp_path / "a.exr", srgb_to_linear(colour).astype(np.float32))
+    write_image(tmp_path / "g.png", colour[..., :1])
+    exr, grey = read_subject([str(tmp_path / "a.exr"), str(tmp_path / "g.png")])
+    assert exr.alpha is None and exr.rgb.shape == (3, 12, 20)
+    assert np.allclose(exr.rgb.permute(1, 2, 0).numpy(), colour, atol=2e-3)  # half floats
+    assert torch.equal(grey.rgb[0], grey.rgb[2])
+    square, alpha = fitted(exr, 6)  # the centre 12 x 12, averaged down
+    assert square.shape == (3, 6, 6) and alpha is None
+    centre = exr.rgb[:, :, 4:16].mean((1, 2))
+    assert torch.allclose(square.mean((1, 2)), centre, atol=0.02)

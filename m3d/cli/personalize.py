@@ -19,6 +19,7 @@ OPTIONS = (
     "lora_rank",
     "lora_lr",
 )
+RESUMABLE = ("pixel_iters", "latent_iters")  # what a resumed run may change
 
 
 @click.command(
@@ -98,9 +99,13 @@ def personalize(image_paths, token, class_word, prior_value, preset, seed, save_
     device = resolve_device()
     resume = resume_path and read_checkpoint(resume_path, ("prior",), needed_by="--resume")
     if resume:
-        if preset is not None:
+        kept = {k: v for k, v in given(values, OPTIONS).items() if k not in RESUMABLE}
+        if preset is not None or seed != 0 or kept:
+            named = (["--preset"] if preset is not None else []) + (["--seed"] if seed else [])
+            named += ["--" + k.replace("_", "-") for k in sorted(kept)]
             raise InputError(
-                f"--resume {resume_path}: a resumed run keeps its settings; leave out --preset"
+                f"--resume {resume_path}: a resumed run keeps its settings; leave out "
+                f"{', '.join(named)} (--pixel-iters and --latent-iters may change)"
             )
         cfg = override(stage.recorded_config(resume, resume_path), given(values, OPTIONS))
         seed = resume.manifest.seed or 0
@@ -149,15 +154,19 @@ def _builtin_bases(prior_value: str | None, device) -> dict:
     spaces = ("pixel", "latent") if prior_value in (None, "", "builtin") else None
     if spaces is None and spec.backend == "builtin":
         spaces = (spec.target,)
-    bases = {}
-    for space in spaces or ("pixel",):
-        value = f"builtin:{space}" if spaces else prior_value
-        prior, checkpoint = load_prior(value, space, str(device))
-        if checkpoint is not None and checkpoint.manifest.lineage[-1].stage == "personalize":
+    if spec.backend == "file":
+        from m3d.formats.checkpoint import read_checkpoint_file
+        from m3d.priors.personal import is_personal
+
+        if is_personal(read_checkpoint_file(spec.target, ("prior",), needed_by="--prior")):
             raise InputError(
                 f"--prior {prior_value}: already personalized; personalize the prior it was made "
                 "from (builtin by default)"
             )
+    bases = {}
+    for space in spaces or ("pixel",):
+        value = f"builtin:{space}" if spaces else prior_value
+        prior, _ = load_prior(value, space, str(device))
         ref = prior_ref(value, prior.space)
         bases[prior.space] = (prior, {"id": ref.id, "sha256": ref.sha256})
     return bases

@@ -41,15 +41,16 @@ def info(prior_path: str | None) -> None:
     """
     from m3d.priors.load import describe, load_prior, parse_prior
 
-    space = "pixel"
-    if prior_path and parse_prior(prior_path, space).backend == "file":
+    if prior_path and parse_prior(prior_path, "pixel").backend == "file":
         from m3d.formats.checkpoint import read_checkpoint_file
-        from m3d.priors.personal import is_personal, parts_of
+        from m3d.priors.personal import describe_personal, is_personal
 
         held = read_checkpoint_file(prior_path, ("prior",), needed_by="--prior")
-        if is_personal(held):  # a personalized file may hold a latent part alone
-            space = next(iter(parts_of(held, prior_path)))
-    prior_model, checkpoint = load_prior(prior_path, space)
+        if is_personal(held):  # each part described (a LoRA part from its record alone)
+            report = describe_personal(held, prior_path, lambda p: describe(p, None, prior_path))
+            click.echo(json.dumps(report, indent=2, sort_keys=True))
+            return
+    prior_model, checkpoint = load_prior(prior_path, "pixel")
     report = describe(prior_model, checkpoint, parse_prior(prior_path, "pixel").describe())
     click.echo(json.dumps(report, indent=2, sort_keys=True))
 

@@ -32,6 +32,24 @@ def export_onnx(prior_path, output_path, overwrite) -> None:
     from m3d.priors.onnx_prior import onnx_files
 
     check_target(output_path, overwrite=overwrite)  # before the export's work
+    _refuse_personalized(prior_path)
     files = onnx_files(prior_path)
     write_folder(output_path, files, overwrite=overwrite)
     click.echo(f"export-onnx: wrote {output_path}/ ({', '.join(files)})", err=True)
+
+
+def _refuse_personalized(prior_path: str | None) -> None:
+    """A personalized file has a part per space, which one ONNX folder cannot hold."""
+    from m3d.priors.load import parse_prior
+
+    if not prior_path or parse_prior(prior_path, "pixel").backend != "file":
+        return
+    from m3d.errors import InputError
+    from m3d.formats.checkpoint import read_checkpoint_file
+    from m3d.priors.personal import is_personal
+
+    if is_personal(read_checkpoint_file(prior_path, ("prior",), needed_by="--prior")):
+        raise InputError(
+            f"--prior {prior_path}: a personalized prior cannot be exported to ONNX; use the "
+            "file itself as --prior"
+        )

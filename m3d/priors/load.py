@@ -163,10 +163,7 @@ def describe(prior, checkpoint, source: str) -> dict:
     """What `m3d prior info` reports of a loaded prior: kind, space, resolution, parameter
     count, and for a prior file its training steps and vocabulary (None: free text)."""
     from m3d.priors.builtin.text import vocabulary
-    from m3d.priors.personal import describe_personal, is_personal
 
-    if checkpoint is not None and is_personal(checkpoint):
-        return describe_personal(checkpoint, source, lambda part: describe(part, None, source))
     backend = parse_prior(source, prior.space).backend
     record = checkpoint.manifest.lineage[-1] if checkpoint is not None else None
     parameters = sum(p.numel() for m in prior.modules().values() for p in m.parameters())

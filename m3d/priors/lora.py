@@ -37,15 +37,16 @@ def base_reference(folder: Path) -> dict:
 
 def stable_diffusion(value: str, device: str):
     """The Stable Diffusion prior `diffusers:value` names; any other pipeline is an InputError."""
+    from m3d.priors.diffusers_folder import pipeline_space, resolve_folder
     from m3d.priors.diffusers_prior import load_diffusers_prior
 
-    prior = load_diffusers_prior(value, device)
-    if prior.space != "latent":
+    space, _ = pipeline_space(resolve_folder(value.partition("#")[0]), value)
+    if space != "latent":  # refused before its (large) text encoder is loaded
         raise InputError(
             f"--prior diffusers:{value}: not a Stable Diffusion pipeline; personalize trains "
             "LoRA adapters of Stable Diffusion 1.x/2.x (or use the builtin priors)"
         )
-    return prior
+    return load_diffusers_prior(value, device)
 
 
 def add_identifier(prior, token: str) -> int:

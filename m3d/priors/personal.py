@@ -113,12 +113,12 @@ def describe_personal(checkpoint, source: str, describe_part) -> dict:
     config, parts = record.config, parts_of(checkpoint, source)
     described = {}
     for space, part in parts.items():
-        prior = load_personal(checkpoint, source, space)
-        described[space] = {
-            **describe_part(prior),
-            "base": part.get("base"),
-            "iterations": part.get("iterations"),
-        }
+        if part.get("kind") == "lora":  # described from its record: the pipeline is not loaded
+            kept = ("token", "rank", "targets")
+            facts = {"kind": "lora", "space": space, **{k: part.get(k) for k in kept}}
+        else:
+            facts = describe_part(load_personal(checkpoint, source, space))
+        described[space] = {**facts, "base": part.get("base"), "iterations": part.get("iterations")}
     return {
         "prior": source,
         "kind": "personalized",

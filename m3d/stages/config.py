@@ -225,6 +225,9 @@ class PersonalizeConfig:
     """Images the prior samples of "a WORD" for the prior-preservation loss (cached; 0: none)."""
     prior_weight: Annotated[float, Between(0.0, 100.0)] = 1.0
     """Weight of the prior-preservation loss (DreamBooth's lambda)."""
+    empty_prompts: Annotated[float, Between(0.0, 1.0)] = 0.0
+    """Share of training prompts left empty, so that the unconditional prediction, which
+    guidance and SDS subtract, keeps being trained (the builtin priors learned with 0.1)."""
     lora_rank: Annotated[int, Between(1, 1024)] = 4
     """Rank of the LoRA adapters on a Stable Diffusion U-Net (--prior diffusers:PATH)."""
     lora_lr: Annotated[float, Between(0.0, 1.0)] = 1e-4

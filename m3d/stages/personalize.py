@@ -181,7 +181,7 @@ class Personalization:
         tensors, parts = {}, {}
         for space, part in self.parts.items():
             tensors |= part.tensors()
-            parts[space] = part.record()
+            parts[space] = {**part.record(), "running": part is running}
         record, optim = None, {}
         if running is not None:
             record, optim = pack_optimizer(running.optimizer, running.parameters())
@@ -257,9 +257,16 @@ def run(
             part = kind.saved(resume, record, space, base, ref, source, seed)
         state.parts[space] = part.to(device)
         if not done:
-            held = resume if record is not None else None
+            running = record is not None and record.get("running", False)
+            held = resume if running else None
             _train(state, part, images, classes, held, progress_for, on_save, save_every, source)
     return state.checkpoint()
+
+
+def _emptied(prompts: list[str], share: float, generator: torch.Generator) -> list[str]:
+    """The prompts, each left empty with probability `share` (drawn from `generator`)."""
+    dropped = torch.rand(len(prompts), generator=generator) < share
+    return ["" if d else p for p, d in zip(prompts, dropped.tolist(), strict=True)]
 
 
 def _seen_from(prompt: str, view: str | None, generator: torch.Generator) -> str:
@@ -306,11 +313,13 @@ def _train(
         chosen = torch.randint(0, len(subject), (cfg.batch,), generator=generator).tolist()
         batch = torch.stack([composited(*subject[i], generator) for i in chosen])
         texts = [_seen_from(prompt, views[i], generator) for i in chosen]
+        texts = _emptied(texts, cfg.empty_prompts, generator)
         loss = noise_prediction_loss(scored, encoded(batch), texts, generator)
         metrics = {"loss": loss.item()}
         if len(classes) and cfg.prior_weight:
             picked = torch.randint(0, len(classes), (cfg.batch,), generator=generator)
             texts = [class_texts[i] for i in picked.tolist()]
+            texts = _emptied(texts, cfg.empty_prompts, generator)
             pixels = classes[picked].float() / 255
             preserved = noise_prediction_loss(scored, encoded(pixels), texts, generator)
             loss = loss + cfg.prior_weight * preserved
@@ -419,6 +428,7 @@ def saved_records(
     parts = record.config.get("parts")
     if not isinstance(parts, dict):
         raise InputError(f"{source}: damaged: its personalize record has no 'parts'")
+    order = list(bases)
     for space, saved in parts.items():
         if space not in bases:
             raise InputError(
@@ -429,5 +439,12 @@ def saved_records(
             raise InputError(
                 f"--resume {source}: its {space} part was made from another base prior; "
                 "continue it with the prior it was made from"
+            )
+    for space, saved in parts.items():
+        later = [other for other in parts if order.index(other) > order.index(space)]
+        if later and saved.get("iterations", 0) < iterations(state.cfg, space):
+            raise InputError(
+                f"--resume {source}: its {space} part is finished and the {later[0]} part has "
+                f"begun, so it cannot be trained further; leave --{space}-iters as it was"
             )
     return parts

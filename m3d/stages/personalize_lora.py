@@ -119,7 +119,9 @@ class LoraParts:
 
     def new(self, space: str, base, ref: dict, token: str, seed: int) -> LoraRun:
         token_id = lora.add_identifier(base, token)
-        lora.add_adapters(base, self.rank)
+        with torch.random.fork_rng(devices=[]):  # peft draws the adapters' initial weights
+            torch.manual_seed(seed)
+            lora.add_adapters(base, self.rank)
         _adapters_in_float32(base)
         row = base.text_encoder.get_input_embeddings().weight[token_id].detach().float().clone()
         vector = torch.nn.Parameter(row)
@@ -128,7 +130,7 @@ class LoraParts:
     def saved(self, checkpoint, record: dict, space, base, ref, source: str, seed: int):
         from peft.utils import set_peft_model_state_dict
 
-        run = self.new(space, base, ref, record["token"], seed)
+        run = LoraParts(int(record["rank"])).new(space, base, ref, record["token"], seed)
         state = {k[5:]: v for k, v in checkpoint.tensors.items() if k.startswith("lora.")}
         set_peft_model_state_dict(base.denoiser.unet, state)
         _adapters_in_float32(base)

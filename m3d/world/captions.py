@@ -56,9 +56,8 @@ def caption(d: Description) -> str:
         return text
     changed = [(p, c) for p, c in d.colors if c != spec.colors[p]]
     text = f"{article(d.object)} {d.object}"
-    if changed:
-        ((part, color),) = changed
-        text += f" with {article(color)} {color} {part}"
+    if changed:  # the world's captions recolour one part; a scene beyond them may more
+        text += " with " + " and ".join(f"{article(c)} {c} {p}" for p, c in changed)
     return text
 
 
