@@ -188,7 +188,6 @@ def test_an_interrupted_run_resumes_to_the_same_weights():
         stage.run(other, cfg, _tiny_bases(), **request, resume=partial, source="p")
 
 
-@pytest.mark.slow
 def test_a_ctrl_c_keeps_a_resumable_file_and_resume_finishes_it(m3d_process, views, tmp_path):
     import signal
     import subprocess

@@ -16,6 +16,7 @@ OPTIONS = (
     "batch",
     "class_images",
     "prior_weight",
+    "empty_prompts",
     "lora_rank",
     "lora_lr",
 )
@@ -99,7 +100,8 @@ def personalize(image_paths, token, class_word, prior_value, preset, seed, save_
     device = resolve_device()
     resume = resume_path and read_checkpoint(resume_path, ("prior",), needed_by="--resume")
     if resume:
-        kept = {k: v for k, v in given(values, OPTIONS).items() if k not in RESUMABLE}
+        kept = {k: v for k, v in given(values, OPTIONS).items() if v is not None}
+        kept = {k: v for k, v in kept.items() if k not in RESUMABLE}
         if preset is not None or seed != 0 or kept:
             named = (["--preset"] if preset is not None else []) + (["--seed"] if seed else [])
             named += ["--" + k.replace("_", "-") for k in sorted(kept)]

@@ -331,10 +331,10 @@ PRESETS: dict[str, Presets] = {
             texture_lr=2e-3,
         ),
         EditConfig(iters=200, batch=2, resolution=64),
-        # Measured (docs/personalize.md): both builtin priors in about 2 minutes on the 2-core
-        # CPU. The latent prior at 1e-5, not the paper's 1e-6 (a rate for Stable Diffusion's
-        # 860M parameters): at 1e-6 its 300 steps left "a [v] cube" the colour of its base
-        # prior, and refine turned a teal field olive (colour error 15.8 -> 27.3).
+        # Measured (docs/personalize.md): both builtin priors in 100 s on the 2-core CPU. The
+        # latent prior at 1e-5, not the paper's 1e-6 (a rate for Stable Diffusion's 860M
+        # parameters): at 1e-6 its 300 steps did not learn a teal cube's colour, and refine
+        # turned the teal field olive (colour error 15.8 -> 27.3).
         PersonalizeConfig(pixel_iters=400, latent_iters=300, latent_lr=1e-5, class_images=48),
         ExportConfig(),
     ),
