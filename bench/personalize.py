@@ -112,9 +112,9 @@ def drift(prior_file: Path, word: str, subject, samples: int = 16) -> dict:
 
     from m3d.priors.load import load_prior
     from m3d.priors.sample import sample
-    from m3d.stages.personalize import CLASS_VIEWS, class_prompts
+    from m3d.stages.personalize import class_prompts
     from m3d.world.appearance import rgb
-    from m3d.world.captions import describe
+    from m3d.world.captions import VIEWS, describe
     from m3d.world.color import delta_e
     from m3d.world.objects import OBJECTS, PRIMITIVES
     from training.quality import judge, object_mask
@@ -129,7 +129,7 @@ def drift(prior_file: Path, word: str, subject, samples: int = 16) -> dict:
             images = sample(prior, prompts, torch.Generator().manual_seed(11)).permute(0, 2, 3, 1)
             good = 0
             for i, image in enumerate(images):
-                quality = judge(image, describe(word), CLASS_VIEWS[i % 4])
+                quality = judge(image, describe(word), VIEWS[i % len(VIEWS)])
                 if word in PRIMITIVES:
                     mask = object_mask(image)
                     color = image[mask].median(0).values if mask.any() else image.mean((0, 1))

@@ -41,7 +41,7 @@ RESUMABLE = ("pixel_iters", "latent_iters")  # what a resumed run may change
 )
 @preset_option
 @config_options(PersonalizeConfig, OPTIONS)
-@seed_option(help="Random seed.")
+@seed_option(default=None, help="Random seed [default: 0].")
 @click.option(
     "--save-every",
     type=click.IntRange(1),
@@ -81,11 +81,10 @@ def personalize(image_paths, token, class_word, prior_value, preset, seed, save_
     """
     from m3d.cli.common import resolve_device
     from m3d.cli.io import Output, read_checkpoint
-    from m3d.cli.runs import RunOutput
+    from m3d.cli.runs import RunOutput, run_config
     from m3d.errors import InputError
     from m3d.priors.subject import read_subject
     from m3d.stages import personalize as stage
-    from m3d.stages.config import default_preset, override, preset_config
 
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
     if save_every and output.path is None:
@@ -99,45 +98,23 @@ def personalize(image_paths, token, class_word, prior_value, preset, seed, save_
     images = read_subject(list(image_paths))
     device = resolve_device()
     resume = resume_path and read_checkpoint(resume_path, ("prior",), needed_by="--resume")
-    if resume:
-        kept = {k: v for k, v in given(values, OPTIONS).items() if v is not None}
-        kept = {k: v for k, v in kept.items() if k not in RESUMABLE}
-        if preset is not None or seed != 0 or kept:
-            named = (["--preset"] if preset is not None else []) + (["--seed"] if seed else [])
-            named += ["--" + k.replace("_", "-") for k in sorted(kept)]
-            raise InputError(
-                f"--resume {resume_path}: a resumed run keeps its settings; leave out "
-                f"{', '.join(named)} (--pixel-iters and --latent-iters may change)"
-            )
-        cfg = override(stage.recorded_config(resume, resume_path), given(values, OPTIONS))
-        seed = resume.manifest.seed or 0
-    else:
-        name = default_preset(device.type) if preset is None else preset
-        cfg = override(preset_config(name, "personalize"), given(values, OPTIONS))
+    chosen = given(values, OPTIONS)
+    fixed = {k: chosen.pop(k) for k in list(chosen) if resume and k not in RESUMABLE}
+    cfg = run_config(stage, resume or None, resume_path, preset, device, chosen, seed=seed, **fixed)
+    seed = (resume.manifest.seed or 0) if resume else (seed or 0)
     if prior_value is not None and prior_value.startswith("diffusers:"):
-        _lora(
-            images,
-            cfg,
-            prior_value,
-            token,
-            class_word,
-            seed,
-            output,
-            save_every,
-            resume or None,
-            resume_path,
-            device,
-        )
-        return
-    bases = _builtin_bases(prior_value, device)
-    encode = next(iter(bases.values()))[0].encode_prompts
-    word = stage.check_request(token, class_word, lambda p: encode(p, [""] * len(p)))
+        bases, word, kind = _lora_request(prior_value, token, class_word, cfg, device)
+    else:
+        bases, kind = _builtin_bases(prior_value, device), stage.BUILTIN
+        encode = next(iter(bases.values()))[0].encode_prompts
+        word = stage.check_request(token, class_word, lambda p: encode(p, [""] * len(p)))
     out, phases = RunOutput(output, save_every), Phases()
     with phases:
         result = stage.run(
             images, cfg, bases, token=word, class_word=class_word.lower(),
             progress_for=phases.reporter, resume=resume or None, on_save=out.on_save,
             save_every=out.save_every, seed=seed, source=resume_path or "", device=str(device),
+            kind=kind,
         )  # fmt: skip
     out.write(result)
 
@@ -199,13 +176,12 @@ class Phases:
         self.close()
 
 
-def _lora(images, cfg, value, token, class_word, seed, output, save_every, resume, source, device):
-    """Personalize a Stable Diffusion pipeline: LoRA adapters and the identifier."""
-    from m3d.cli.runs import RunOutput
+def _lora_request(value: str, token: str, class_word: str, cfg, device):
+    """The Stable Diffusion prior to personalize with LoRA adapters, the identifier (checked
+    against its tokenizer) and the parts' maker."""
     from m3d.errors import InputError
     from m3d.priors import lora
     from m3d.priors.builtin.text import words_of
-    from m3d.stages import personalize as stage
     from m3d.stages.personalize_lora import LoraParts
 
     prior = lora.stable_diffusion(value.split(":", 1)[1], str(device))
@@ -219,12 +195,4 @@ def _lora(images, cfg, value, token, class_word, seed, output, save_every, resum
             "choose a word of its own, e.g. --token '[V]'"
         )
     bases = {"latent": (prior, lora.base_reference(prior.folder))}
-    out, phases = RunOutput(output, save_every), Phases()
-    with phases:
-        result = stage.run(
-            images, cfg, bases, token=word, class_word=class_word.lower(),
-            progress_for=phases.reporter, resume=resume, on_save=out.on_save,
-            save_every=out.save_every, seed=seed, source=source or "", device=str(device),
-            kind=LoraParts(cfg.lora_rank),
-        )  # fmt: skip
-    out.write(result)
+    return bases, word, LoraParts(cfg.lora_rank)

@@ -58,27 +58,15 @@ def load_personal(checkpoint, source: str, space: str, device: str = "cpu"):
 
 def builtin_part(checkpoint, part: dict, space: str, source: str):
     """A builtin prior rebuilt from a personalized file's part, weights loaded, frozen."""
-    from m3d.formats.configs import config_from_dict
-    from m3d.priors.builtin.model import (
-        BuiltinConfig,
-        BuiltinLatentPrior,
-        BuiltinPixelPrior,
-        LatentConfig,
-        load_weights,
-    )
+    from m3d.priors.builtin.model import builtin_prior
 
-    latent = space == "latent"
     recorded = part.get("prior")
     if not isinstance(recorded, dict):
         raise CheckpointError(f"{source}: damaged: its {space} part has no 'prior' config")
-    config = config_from_dict(LatentConfig if latent else BuiltinConfig, recorded, source)
-    if problems := config.problems():
-        raise CheckpointError(f"{source}: {'; '.join(problems)}; its {space} part builds no model")
-    prior = BuiltinLatentPrior(config) if latent else BuiltinPixelPrior(config)
-    for name, module in prior.modules().items():
-        load_weights(module, f"{space}.{name}", checkpoint.tensors, source)
-        module.eval().requires_grad_(False)
-    return prior
+    return builtin_prior(
+        recorded, space == "latent", checkpoint.tensors, lambda name: f"{space}.{name}", source,
+        f"(its {space} part)",
+    )  # fmt: skip
 
 
 def with_identifier(base, token: str):

@@ -37,10 +37,9 @@ from m3d.priors.subject import SubjectImage, composited, fitted
 from m3d.stages.config import PersonalizeConfig, check
 from m3d.stages.loop import iterate
 from m3d.stages.progress import Progress
-from m3d.world.captions import article
+from m3d.world.captions import VIEWS, article, with_view
 
 SPACES = ("pixel", "latent")
-CLASS_VIEWS = ("front", "side", "back", "overhead")
 CLASS_SAMPLE_STEPS = 50
 
 
@@ -51,7 +50,8 @@ def instance_prompt(token: str, class_word: str) -> str:
 
 def class_prompts(class_word: str, count: int) -> list[str]:
     """The prompts of the class images: 'a WORD' from each view in turn."""
-    return [f"{article(class_word)} {class_word}, {CLASS_VIEWS[i % 4]} view" for i in range(count)]
+    text = f"{article(class_word)} {class_word}"
+    return [with_view(text, VIEWS[i % len(VIEWS)]) for i in range(count)]
 
 
 def check_request(token: str, class_word: str, encode: Callable[[list[str]], object]) -> str:
@@ -239,7 +239,7 @@ def run(
     `bases` maps a space to its prior and what identifies it (the file records it);
     `progress_for(label)` gives the progress callback of each phase (class images, then each
     part's fine-tuning); the base priors are on `device`. `kind` makes the parts (BUILTIN: a
-    fine-tuned copy of each builtin prior; m3d.stages.personalize_lora.LORA: adapters of
+    fine-tuned copy of each builtin prior; m3d.stages.personalize_lora.LoraParts: adapters of
     Stable Diffusion)."""
     kind = kind or BUILTIN
     check(cfg)
@@ -273,8 +273,8 @@ def _seen_from(prompt: str, view: str | None, generator: torch.Generator) -> str
     """The prompt of a subject image with the view suffix the stages' prompts carry: the view
     its file name names, else one drawn at random (a picture of unknown view stands for all)."""
     if view is None:
-        view = CLASS_VIEWS[int(torch.randint(0, len(CLASS_VIEWS), (), generator=generator))]
-    return f"{prompt}, {view} view"
+        view = VIEWS[int(torch.randint(0, len(VIEWS), (), generator=generator))]
+    return with_view(prompt, view)
 
 
 def _phase(progress_for, label: str) -> Progress | None:

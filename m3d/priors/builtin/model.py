@@ -223,7 +223,6 @@ def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
     """The prior stored in a `prior` checkpoint written by a training recipe (pixel or latent),
     with the moving average of its weights where the file has one."""
     from m3d.errors import CheckpointError
-    from m3d.formats.configs import config_from_dict
 
     record = checkpoint.manifest.lineage[-1] if checkpoint.manifest.lineage else None
     stage = record.stage if record is not None else None
@@ -237,19 +236,34 @@ def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
     recorded = record.config.get("prior")
     if not isinstance(recorded, dict):
         raise CheckpointError(f"{source}: damaged: its {stage} record has no 'prior' config")
-    latent = stage == LATENT_RECIPE
     recorded = {"tokens": [], **recorded}  # files from before personalize added identifiers
+
+    def stored(name: str) -> str:  # the moving average of its weights where the file has one
+        averaged = any(k.startswith(f"ema.{name}.") for k in checkpoint.tensors)
+        return f"ema.{name}" if averaged else name
+
+    return builtin_prior(
+        recorded, stage == LATENT_RECIPE, checkpoint.tensors, stored, source,
+        "(give a file written by the builtin training recipes)",
+    )  # fmt: skip
+
+
+def builtin_prior(recorded, latent: bool, tensors, stored, source: str, hint: str):
+    """A builtin prior built from its recorded config, its modules' weights loaded from the
+    tensors under `stored(name)`, frozen (a fine-tuner turns on what it trains). A config
+    that builds no model or weights that do not fit it are a CheckpointError."""
+    from m3d.errors import CheckpointError
+    from m3d.formats.configs import config_from_dict
+
     config = config_from_dict(LatentConfig if latent else BuiltinConfig, recorded, source)
     if problems := config.problems():  # torch would fail building or running its modules
         raise CheckpointError(
-            f"{source}: {'; '.join(problems)}; its prior config builds no model "
-            "(give a file written by the builtin training recipes)"
+            f"{source}: {'; '.join(problems)}; its prior config builds no model {hint}"
         )
     prior = BuiltinLatentPrior(config) if latent else BuiltinPixelPrior(config)
     for name, module in prior.modules().items():
-        averaged = any(k.startswith(f"ema.{name}.") for k in checkpoint.tensors)
-        load_weights(module, f"ema.{name}" if averaged else name, checkpoint.tensors, source)
-        module.eval().requires_grad_(False)  # a fine-tuner turns on what it trains
+        load_weights(module, stored(name), tensors, source)
+        module.eval().requires_grad_(False)
     return prior
 
 
