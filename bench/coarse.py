@@ -34,7 +34,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import emit  # noqa: E402
+from common import COLOR_WORDS_APART, M3D, emit  # noqa: E402
 
 PLAIN = ["a red cube", "a blue sphere", "a green cylinder", "a yellow cone", "a purple torus"]
 # "a mushroom" itself is a held-out caption of the builtin priors (training.pools.split): the pixel
@@ -47,8 +47,6 @@ PATTERNED = {  # patterned prompt: the plain prompt of the same shape
     "a green cylinder with white checks": "a green cylinder",
 }
 SUITES = {"plain": PLAIN, "all": PLAIN + COMPOSITES + list(PATTERNED)}
-M3D = str(Path(sys.executable).parent / "m3d")
-COLOR_WORDS_APART = 8.1
 FRONT_RIGHT = 0.5  # front_score above this: the feature on the right side, not mirrored
 
 

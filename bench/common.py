@@ -9,6 +9,9 @@ from collections.abc import Callable
 from pathlib import Path
 
 M3D = str(Path(sys.executable).parent / "m3d")  # the command of this environment
+COLOR_WORDS_APART = 8.1
+"""Half the CIEDE2000 distance of the closest two colour words (blue and purple): a colour error
+below it names the right colour."""
 
 
 def median_seconds(fn: Callable[[], object], repeats: int = 5, warmup: int = 1) -> float:

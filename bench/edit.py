@@ -37,7 +37,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import M3D, emit  # noqa: E402
+from common import COLOR_WORDS_APART, M3D, emit  # noqa: E402
 from common import m3d_eval as scores  # noqa: E402
 
 TEXTURE_EDITS = [
@@ -59,7 +59,6 @@ FINE_NERF = [
     "a blue sphere with yellow dots",
     "a green cylinder with white checks",
 ]
-COLOR_WORDS_APART = 8.1  # bench/coarse.py: half the CIEDE2000 distance of blue and purple
 KEPT = 0.8  # IoU with the base mesh a texture edit keeps
 IOU_SLACK = 0.05
 

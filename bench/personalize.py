@@ -33,13 +33,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 sys.path.insert(0, str(Path(__file__).parent.parent))
-from common import M3D, emit  # noqa: E402
+from common import COLOR_WORDS_APART, M3D, emit  # noqa: E402
 
 SUBJECTS = {
     "mug": (("body", "red"), ("handle", "blue")),
     "cube": (("body", "#008080"),),
 }
-THRESHOLD = 8.1  # half the CIEDE2000 distance of the closest two colour words
 
 
 def _photos():
@@ -133,7 +132,7 @@ def drift(prior_file: Path, word: str, subject, samples: int = 16) -> dict:
                 if word in PRIMITIVES:
                     mask = object_mask(image)
                     color = image[mask].median(0).values if mask.any() else image.mean((0, 1))
-                    kept = delta_e(color[None], main_color[None]).item() > THRESHOLD
+                    kept = delta_e(color[None], main_color[None]).item() > COLOR_WORDS_APART
                 else:
                     kept = quality.color_right
                 good += int(quality.silhouette_iou >= 0.5 and kept)
@@ -181,7 +180,7 @@ def main() -> None:
                 "plain": round(plain_seconds),
             },
             drift=drift(prior, word, subject),
-            threshold=THRESHOLD,
+            threshold=COLOR_WORDS_APART,
         )
 
 

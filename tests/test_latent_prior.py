@@ -212,3 +212,37 @@ def test_a_damaged_autoencoder_file_is_refused_before_anything_is_built():
     odd = config_to_dict(dataclasses.replace(TINY_VAE, width=12))
     with pytest.raises(CheckpointError, match="x.vae: vae_width 12 is not a multiple of 8"):
         from_checkpoint(damaged(vae=odd), "x.vae")
+
+
+def test_a_latent_fine_tune_starts_from_the_file_with_its_autoencoder_frozen(tmp_path):
+    from helpers import invoke
+
+    from m3d.formats.checkpoint import checkpoint_to_bytes
+    from training.begin import initial_prior
+    from training.cli import main
+
+    run = _latent_recipe()
+    train(run, stop=2)
+    path = tmp_path / "latent.prior"
+    path.write_bytes(checkpoint_to_bytes(run.checkpoint()))
+    prior, lineage = initial_prior(str(path), "latent")
+    assert lineage == run.checkpoint().manifest.lineage
+    assert not any(p.requires_grad for p in prior.vae.parameters()) and not prior.vae.training
+    assert all(p.requires_grad for p in prior.denoiser.parameters())
+    for key, p in prior.denoiser.named_parameters():  # the file's moving average
+        assert torch.allclose(p, run.ema[f"denoiser.{key}"]), key
+    tuned = start(LatentRecipe(prior, LatentTrainConfig(steps=1, batch=4, scenes=2, views=2)))
+    vae = {k: v.clone() for k, v in prior.vae.state_dict().items()}
+    train(tuned)
+    assert all(torch.equal(v, prior.vae.state_dict()[k]) for k, v in vae.items())
+
+    wrong = invoke(["pixel", "--init", str(path), "-o", str(tmp_path / "p.prior")], group=main)
+    assert wrong.returncode == 2
+    assert "a latent prior; give a pixel prior file" in wrong.stderr.decode()
+    vae_init = invoke(["vae", "--init", str(path), "-o", str(tmp_path / "v.prior")], group=main)
+    assert (
+        vae_init.returncode == 2 and "--init: only the pixel and latent" in vae_init.stderr.decode()
+    )
+    both = invoke(["latent", "--init", str(path), "--vae", str(path), "-o", str(tmp_path / "l")],
+                  group=main)  # fmt: skip
+    assert both.returncode == 2 and "a fine-tune keeps the autoencoder" in both.stderr.decode()

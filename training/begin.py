@@ -25,7 +25,7 @@ def new_run(
     mix: str | None = None,
 ):
     """A fresh run of the recipe of `kind` (a latent prior starts from the autoencoder file
-    `vae_path` and inherits its lineage; a pixel prior from the weights of the prior file
+    `vae_path` and inherits its lineage; either prior from the weights of the prior file
     `init_path`, if given, inheriting its lineage: a fine-tune)."""
     import torch
 
@@ -47,7 +47,7 @@ def new_run(
     if kind == "pixel":
         cfg = TrainConfig(seed=seed, **total, **({"mix": mix} if mix else {}))
         if init_path is not None:
-            prior, lineage = initial_prior(init_path)
+            prior, lineage = initial_prior(init_path, "pixel")
             return start(PixelRecipe(prior, cfg), lineage)
         config = BuiltinConfig(image_size=size)
         if problems := config.problems():
@@ -56,6 +56,13 @@ def new_run(
     if kind == "vae":
         cfg = VAETrainConfig(seed=seed, **total)
         return start(VAERecipe(VAE(), cfg, progress, pool_cache))
+    cameras = {"focal_range": tuple(focal_range)} if focal_range else {}
+    cfg = LatentTrainConfig(seed=seed, **cameras, **total)
+    if init_path is not None:
+        if vae_path is not None:
+            raise InputError("--vae: a fine-tune keeps the autoencoder of its --init file")
+        prior, lineage = initial_prior(init_path, "latent")
+        return start(LatentRecipe(prior, cfg, progress, pool_cache), lineage)
     if vae_path is None:
         raise InputError("train latent needs the autoencoder: pass --vae FILE from `train vae`")
     checkpoint = read_checkpoint(vae_path, ("prior",), needed_by="--vae")
@@ -63,22 +70,21 @@ def new_run(
     if record is None or record.stage != VAE_RECIPE:
         raise InputError(f"{vae_path}: not an autoencoder written by `train vae`")
     prior = latent_prior_from_vae(autoencoder(record, checkpoint.tensors, vae_path))
-    cameras = {"focal_range": tuple(focal_range)} if focal_range else {}
-    cfg = LatentTrainConfig(seed=seed, **cameras, **total)
     return start(LatentRecipe(prior, cfg, progress, pool_cache), (record,))
 
 
-def initial_prior(path: str):
-    """The pixel prior a fine-tune starts from (the weights of a trained or shipped prior file,
-    its moving average where it keeps one), and the lineage it inherits."""
+def initial_prior(path: str, space: str):
+    """The prior of `space` a fine-tune starts from (the weights of a trained or shipped prior
+    file, its moving average where it keeps one; a latent prior's autoencoder stays frozen), and
+    the lineage it inherits."""
     from m3d.priors.builtin.model import load_builtin_prior
 
     checkpoint = read_checkpoint(path, ("prior",), needed_by="--init")
     prior = load_builtin_prior(checkpoint, path)  # a shipped file's weights are its average
-    if prior.space != "pixel":
-        raise InputError(f"--init {path}: a {prior.space} prior; give a pixel prior file")
-    for module in prior.modules().values():
-        module.requires_grad_(True).train()
+    if prior.space != space:
+        raise InputError(f"--init {path}: a {prior.space} prior; give a {space} prior file")
+    for name, module in prior.modules().items():
+        module.requires_grad_(name != "vae").train(name != "vae")
     return prior, checkpoint.manifest.lineage
 
 

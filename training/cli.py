@@ -42,7 +42,7 @@ from training.pools import MIXES
     "--init",
     "init_path",
     default=None,
-    help="Pixel: start a new run (a fine-tune) from the weights of this prior file, shipped or "
+    help="Start a new run (a fine-tune) from the weights of this prior file, shipped or "
     "trained, with a fresh optimizer.",
 )
 @click.option(
@@ -97,8 +97,10 @@ def main(
       python -m training latent --resume tuned.prior -o tuned.prior \\
           --overwrite --pool-cache ~/.cache/m3d/pools
     """
-    if (init_path or mix) and kind != "pixel":
-        raise InputError(f"--{'init' if init_path else 'mix'}: only the pixel recipe, not {kind}")
+    if init_path and kind == "vae":
+        raise InputError("--init: only the pixel and latent recipes, not vae")
+    if mix and kind != "pixel":
+        raise InputError(f"--mix: only the pixel recipe, not {kind}")
     if resume_path and (init_path or mix):
         raise InputError(
             f"--{'init' if init_path else 'mix'}: a resumed run keeps its own; drop it or --resume"
