@@ -48,7 +48,6 @@ def test_the_texture_and_the_geometry_learn_at_their_own_rates():
         moved = {k for k in ("sdf", "deformation", "material.encoding") if not torch.equal(
             before[k], after[k])}  # fmt: skip
         assert moved == ({"sdf", "deformation"} if lr else {"material.encoding"}), (lr, moved)
-    assert PRESETS["cpu"].refine.texture_lr < PRESETS["cpu"].refine.lr  # measured, see config
 
 
 def test_a_resumed_refine_equals_an_uninterrupted_one():

@@ -75,9 +75,12 @@ def test_extract_then_refine_with_a_new_prompt_and_a_preview(tmp_path, m3d, prio
     preview.mkdir()
     out = tmp_path / "r.m3d"
     result = m3d("refine", str(dmtet), "--prompt", "a red sphere with white dots", "--prior",
-                 prior_files[1], *FAST, "--preview", str(preview), "-o", str(out))  # fmt: skip
+                 prior_files[1], *FAST, "--score", "ism", "--preview", str(preview), "-o",
+                 str(out))  # fmt: skip
     assert result.returncode == 0, result.stderr.decode()
-    assert json.loads(m3d("info", str(out)).stdout)["manifest"]["prompt"].endswith("white dots")
+    manifest = json.loads(m3d("info", str(out)).stdout)["manifest"]
+    assert manifest["prompt"].endswith("white dots")
+    assert manifest["lineage"][-1]["config"]["score"] == "ism"
     assert (preview / "refine.png").stat().st_size > 1000
 
 
@@ -117,6 +120,7 @@ def test_an_interrupted_refine_keeps_its_work_and_resumes(tmp_path, prior_files)
         (["DMTET", "--grid", "8"], "--grid and --threshold apply to a field checkpoint"),
         (["FIELD", "--save-every", "5"], "--save-every writes the checkpoint to OUTPUT"),
         (["PIXEL"], "is a prior checkpoint"),
+        (["FIELD", "--as", "field", "--score", "ism"], "--score: scores a mesh refine"),
     ],
 )
 def test_refine_refuses_bad_input_in_one_line(args, message, m3d, tmp_path, prior_files):

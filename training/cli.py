@@ -94,6 +94,8 @@ def main(
       python -m training pixel -o pixel.prior --resume pixel.prior --overwrite
       python -m training latent --resume old.prior --focal-range 0.7 1.8 \\
           --steps 18000 -o tuned.prior
+      python -m training latent --init m3d/priors/builtin/weights/latent.safetensors \\
+          --focal-range 0.7 4.0 --steps 4000 -o closeups.prior
       python -m training latent --resume tuned.prior -o tuned.prior \\
           --overwrite --pool-cache ~/.cache/m3d/pools
     """

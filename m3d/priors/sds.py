@@ -29,6 +29,9 @@ class SDSConfig:
     timesteps: TimestepRange = TimestepRange()
     weighting: str = "uniform"
     grad_clip: float | None = None  # clamp each element of w (eps_hat - eps) to +-grad_clip
+    score: str = "sds"  # or "ism" (m3d.priors.ism: noise from the view's own DDIM inversion)
+    interval: int = 0  # ism: timesteps from the inverted x_s to the scored x_t
+    inversion_steps: int = 1  # ism: DDIM steps from the view up to x_s
 
 
 @dataclass(frozen=True)
@@ -52,39 +55,50 @@ def sds(
     iteration: int = 0,
 ) -> SDSOutput:
     """The SDS loss of rendered views (images in [0, 1]), one prompt per view."""
-    batch = images.shape[0]
-    if len(prompts) != batch:
-        raise ValueError(f"sds: {len(prompts)} prompts for {batch} views")
     # 1. Into the prior's space, with gradients (latent priors differentiate their encoder).
+    x = in_prior_space(prior, images, prompts, "sds")
+    batch = x.shape[0]
+    # 2. Timesteps, then noise, from the generator (on the CPU: equal seeds, equal draws anywhere).
+    t = config.timesteps.sample(batch, prior.schedule.steps, iteration, generator).to(x.device)
+    noise = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(x.device)
+    # 3. The guided prediction on the noisy views against the noise: w(t) (eps_hat - eps).
+    embedding = prior.encode_prompts(list(prompts), list(negative or [""] * batch))
+    with torch.no_grad():
+        noisy = add_noise(prior.schedule, x.detach(), noise, t)
+        gradient, finite = guided_residual(prior, config, noisy, t, embedding, noise)
+    # 4. A surrogate whose gradient with respect to x is exactly gradient / B.
+    loss = (gradient * x).sum() / batch
+    return SDSOutput(loss=loss, t=t, noise=noise, gradient=gradient, finite=finite)
+
+
+def in_prior_space(prior: Prior, images: Tensor, prompts: Sequence[str], name: str) -> Tensor:
+    """Views (images in [0, 1]) resized to the prior's size and brought into its space, with
+    gradients; one prompt per view."""
+    if len(prompts) != images.shape[0]:
+        raise ValueError(f"{name}: {len(prompts)} prompts for {images.shape[0]} views")
     if images.shape[-1] != prior.image_size or images.shape[-2] != prior.image_size:
         images = F.interpolate(
             images, size=(prior.image_size,) * 2, mode="bilinear", align_corners=False
         )
-    x = prior.encode_images(images)
-    # 2. Timesteps, then noise, from the generator (on the CPU: equal seeds, equal draws anywhere).
-    t = config.timesteps.sample(batch, prior.schedule.steps, iteration, generator).to(x.device)
-    noise = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(x.device)
-    # 3. The guided prediction on the noisy views, as one batch of (unconditional, conditional).
-    embedding = prior.encode_prompts(list(prompts), list(negative or [""] * batch))
-    with torch.no_grad():
-        noisy = add_noise(prior.schedule, x.detach(), noise, t)
-        both = prior.predict_noise(
-            torch.cat([noisy, noisy]),
-            torch.cat([t, t]),
-            torch.cat([embedding.uncond, embedding.cond]),
-        )
-        uncond, cond = both.chunk(2)
-        guided = uncond + config.guidance_scale * (cond - uncond)
-        # 4. w(t) (eps_hat - eps), clipped, with a guard against NaN and Inf.
-        weight = (
-            prior.schedule.weight(t, config.weighting).to(x.dtype).view(-1, *([1] * (x.dim() - 1)))
-        )
-        gradient = weight * (guided - noise)
-        if config.grad_clip is not None:
-            gradient = gradient.clamp(-config.grad_clip, config.grad_clip)
-        finite = bool(torch.isfinite(gradient).all())
-        if not finite:
-            gradient = torch.zeros_like(gradient)
-    # 5. A surrogate whose gradient with respect to x is exactly gradient / B.
-    loss = (gradient * x).sum() / batch
-    return SDSOutput(loss=loss, t=t, noise=noise, gradient=gradient, finite=finite)
+    return prior.encode_images(images)
+
+
+def guided_residual(
+    prior: Prior, config: SDSConfig, noisy: Tensor, t: Tensor, embedding, target: Tensor
+) -> tuple[Tensor, bool]:
+    """w(t) (eps_hat - target) with eps_hat the classifier-free-guided prediction on `noisy`
+    (one batch of unconditional and conditional), clipped, and whether it was finite (if not,
+    it is zeroed)."""
+    both = prior.predict_noise(
+        torch.cat([noisy, noisy]),
+        torch.cat([t, t]),
+        torch.cat([embedding.uncond, embedding.cond]),
+    )
+    uncond, cond = both.chunk(2)
+    guided = uncond + config.guidance_scale * (cond - uncond)
+    weight = prior.schedule.weight(t, config.weighting).to(noisy.dtype)
+    gradient = weight.view(-1, *([1] * (noisy.dim() - 1))) * (guided - target)
+    if config.grad_clip is not None:
+        gradient = gradient.clamp(-config.grad_clip, config.grad_clip)
+    finite = bool(torch.isfinite(gradient).all())
+    return (gradient if finite else torch.zeros_like(gradient)), finite

@@ -39,6 +39,7 @@ Size = Annotated[int, Between(8, 4096)]
 Positive = Annotated[float, Between(0.0)]
 Guidance = Annotated[float, Between(0.0)] | None
 Weighting = Annotated[str, OneOf(("uniform", "sigma2", "one-minus-alpha-bar"))]
+Score = Annotated[str, OneOf(("sds", "ism"))]
 
 
 @dataclass(frozen=True)
@@ -141,6 +142,14 @@ class RefineConfig(CameraDistribution):
     """SDS timestep range, as fractions of the diffusion schedule."""
     weighting: Weighting = "sigma2"
     """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
+    score: Score = "sds"
+    """Score distillation: sds (fresh noise at every draw, the paper's) or ism (interval score
+    matching: the noise comes from the view's own DDIM inversion, so the same surface is pulled
+    towards the same detail from draw to draw)."""
+    interval: Annotated[int, Between(0, 999)] = 50
+    """ism: timesteps between the inverted latent and the scored one."""
+    inversion_steps: Annotated[int, Between(1, 100)] = 3
+    """ism: DDIM inversion steps from the view up to the inverted latent."""
     normal_consistency_weight: Positive = 10000.0
     """Weight of the angular difference between adjacent faces."""
     focal_range: Annotated[Range, Ordered(0.01, 100)] = (1.2, 1.8)
@@ -316,19 +325,22 @@ PRESETS: dict[str, Presets] = {
         # plain colours off (a red cube's colour error 8.2 -> 14.4; 8.0 framed so; seed-0
         # fields of bench/refine.py, docs/performance.md). The shipped prior has also learned
         # close-ups (0.7 to 1.8); refine with it is measured at this framing.
-        # The texture at 2e-3, not 1e-2: at 1e-2 the builtin latent prior's pull darkened bright
-        # colours (docs/performance.md, "Refine on the builtin world"); the coarse colours are
-        # already close, and SDS keeps nudging them.
         # The geometry at 3e-3, not 1e-2: the builtin latent prior adds little shape at 128², and
         # at 1e-2 IoU fell by up to 0.012 over the plain benchmark runs (up to 0.008 at 3e-3,
         # about 0.002 of which is the extraction itself; colours unchanged).
+        # Interval score matching, the texture at 1e-2 and a fifth of the views textureless:
+        # with SDS the builtin latent prior's fresh-noise pulls average a pattern away (a
+        # striped field stays plain); with ISM the texture commits to the prompted colours in
+        # bands and dots (docs/performance.md, "Patterns").
         RefineConfig(
             iters=300,
             batch=2,
             resolution=128,
             focal_range=(0.7, 1.35),
             lr=3e-3,
-            texture_lr=2e-3,
+            texture_lr=1e-2,
+            textureless_prob=0.2,
+            score="ism",
         ),
         EditConfig(iters=200, batch=2, resolution=64),
         # Measured (docs/personalize.md): both builtin priors in 100 s on the 2-core CPU. The

@@ -24,6 +24,7 @@ from m3d.errors import InputError, M3dError
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import Manifest, PriorRef, StageRecord
 from m3d.formats.optim import pack_optimizer
+from m3d.priors.ism import interval_score
 from m3d.priors.protocol import Prior, view_prompts
 from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds
@@ -89,8 +90,10 @@ class SDSRun(ABC):
 
 
 def sds_config(cfg) -> SDSConfig:
-    """Score distillation as a stage config sets it (its guidance already resolved)."""
-    return SDSConfig(cfg.guidance_scale, TimestepRange(tuple(cfg.t_range)), cfg.weighting)
+    """Score distillation as a stage config sets it (its guidance already resolved); a stage
+    with a `score` field may choose interval score matching."""
+    ism = {k: getattr(cfg, k) for k in ("score", "interval", "inversion_steps") if hasattr(cfg, k)}
+    return SDSConfig(cfg.guidance_scale, TimestepRange(tuple(cfg.t_range)), cfg.weighting, **ism)
 
 
 def optimize(
@@ -133,7 +136,8 @@ def _step(run: SDSRun, prior, render: Render, guidance, generator, warmup: float
     prompts = view_prompts(run.prompt, cameras.view_labels())
     negative = [run.negative_prompt] * cfg.batch
     images = out.images.permute(0, 3, 1, 2)
-    scored = sds(prior, images, prompts, guidance, generator, negative, run.iteration)
+    score = interval_score if guidance.score == "ism" else sds
+    scored = score(prior, images, prompts, guidance, generator, negative, run.iteration)
     loss = scored.loss + out.regularizer
     if not scored.finite or not bool(torch.isfinite(loss.detach())):
         raise _diverged(run, "the SDS gradient" if not scored.finite else "the loss")
