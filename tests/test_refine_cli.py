@@ -120,7 +120,8 @@ def test_an_interrupted_refine_keeps_its_work_and_resumes(tmp_path, prior_files)
         (["DMTET", "--grid", "8"], "--grid and --threshold apply to a field checkpoint"),
         (["FIELD", "--save-every", "5"], "--save-every writes the checkpoint to OUTPUT"),
         (["PIXEL"], "is a prior checkpoint"),
-        (["FIELD", "--as", "field", "--score", "ism"], "--score: scores a mesh refine"),
+        (["FIELD", "--as", "field", "--score", "ism"], "--score: a mesh refine's setting"),
+        (["FIELD", "--as", "field", "--texture-lr", "1"], "--texture-lr: a mesh refine's"),
     ],
 )
 def test_refine_refuses_bad_input_in_one_line(args, message, m3d, tmp_path, prior_files):

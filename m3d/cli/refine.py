@@ -9,7 +9,15 @@ from m3d.cli.options import config_options, given, preset_option, seed_option, s
 from m3d.cli.runs import run_options
 from m3d.stages.config import ExtractConfig, RefineConfig
 
-OPTIONS = ("iters", "batch", "resolution", "guidance_scale", "score")
+OPTIONS = (
+    "iters",
+    "batch",
+    "resolution",
+    "guidance_scale",
+    "score",
+    "texture_lr",
+    "textureless_prob",
+)
 
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Refine a mesh with a latent prior.")
@@ -60,8 +68,10 @@ def refine(input_path, prompt, as_kind, negative_prompt, prior_value, preset, se
     from m3d.stages.config import default_preset, override, preset_config
 
     stage, kinds = (edit, ("field",)) if as_kind == "field" else (mesh, ("dmtet",))
-    if stage is edit and values.get("score") is not None:
-        raise InputError("--score: scores a mesh refine; --as field fine-tunes with SDS")
+    mesh_only = [k for k in ("score", "texture_lr") if values.get(k) is not None]
+    if stage is edit and mesh_only:
+        option = "--" + mesh_only[0].replace("_", "-")
+        raise InputError(f"{option}: a mesh refine's setting; --as field fine-tunes a field")
 
     device, checkpoint, extract = resolve_device(), None, None
     resume = resume_path and read_checkpoint(resume_path, kinds, needed_by="--resume")

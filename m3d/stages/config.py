@@ -328,19 +328,19 @@ PRESETS: dict[str, Presets] = {
         # The geometry at 3e-3, not 1e-2: the builtin latent prior adds little shape at 128², and
         # at 1e-2 IoU fell by up to 0.012 over the plain benchmark runs (up to 0.008 at 3e-3,
         # about 0.002 of which is the extraction itself; colours unchanged).
-        # Interval score matching, the texture at 1e-2 and a fifth of the views textureless:
-        # with SDS the builtin latent prior's fresh-noise pulls average a pattern away (a
-        # striped field stays plain); with ISM the texture commits to the prompted colours in
-        # bands and dots (docs/performance.md, "Patterns").
+        # The texture at 2e-3, not 1e-2: at 1e-2 the builtin latent prior's pull darkened bright
+        # colours (docs/performance.md, "Refine on the builtin world"); the coarse colours are
+        # already close, and SDS keeps nudging them.
+        # SDS, not ISM: with ISM (and the texture at 1e-2) patterned textures take both colours
+        # but not the world's pattern (pattern scores 0.50 to 0.52), and plain colours suffer
+        # (a green cylinder 4.6 -> 12.3; docs/performance.md, "Patterns").
         RefineConfig(
             iters=300,
             batch=2,
             resolution=128,
             focal_range=(0.7, 1.35),
             lr=3e-3,
-            texture_lr=1e-2,
-            textureless_prob=0.2,
-            score="ism",
+            texture_lr=2e-3,
         ),
         EditConfig(iters=200, batch=2, resolution=64),
         # Measured (docs/personalize.md): both builtin priors in 100 s on the 2-core CPU. The
