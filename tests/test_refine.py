@@ -2,6 +2,7 @@
 
 from dataclasses import replace
 
+import pytest
 import torch
 from builders import sphere_dmtet_checkpoint, tiny_latent_prior
 
@@ -64,3 +65,26 @@ def test_a_resumed_refine_equals_an_uninterrupted_one():
     optimize(resumed, prior, lambda e: None)
     for name, value in straight.checkpoint().tensors.items():
         assert torch.equal(value, resumed.checkpoint().tensors[name]), name
+
+
+def test_a_refine_recorded_before_the_score_settings_reads_as_the_sds_it_ran():
+    from m3d.errors import CheckpointError
+    from m3d.stages.refine import recorded_config, start_run
+
+    run = start_run(sphere_dmtet_checkpoint(), "d.m3d", replace(REFINE, score="ism"), 1, None)
+    saved = run.checkpoint(with_optimizer=True)
+    record = saved.manifest.lineage[-1]
+    old = {
+        k: v for k, v in record.config.items() if k not in ("score", "interval", "inversion_steps")
+    }
+    lineage = (*saved.manifest.lineage[:-1], replace(record, config=old))
+    older = checkpoint_from_bytes(
+        checkpoint_to_bytes(replace(saved, manifest=replace(saved.manifest, lineage=lineage))),
+        "old.m3d",
+    )
+    assert recorded_config(older, "old.m3d").score == "sds"
+    assert recorded_config(saved, "new.m3d").score == "ism"
+    unknown = replace(record, config={**old, "sharpness": 1})
+    broken = replace(saved, manifest=replace(saved.manifest, lineage=(*lineage[:-1], unknown)))
+    with pytest.raises(CheckpointError, match="unknown key 'sharpness'"):
+        recorded_config(broken, "x.m3d")

@@ -86,7 +86,9 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
 
 def config_from_dict(cls: type, data: Mapping[str, Any], where: str) -> Any:
     """Rebuild a config recorded by `config_to_dict`; refuse unknown, missing or mistyped keys
-    and values out of bounds."""
+    and values out of bounds. A key the config gained later (its class's `ADDED`: key -> what
+    a file recorded before it ran with) may be missing."""
+    data = {**getattr(cls, "ADDED", {}), **data}
     hints = _hints(cls)
     names = {f.name for f in fields(cls)}
     unknown, missing = sorted(set(data) - names), sorted(names - set(data))

@@ -15,7 +15,7 @@ method scaled for a 2-core CPU and the builtin priors (docs/configs.md, docs/per
 """
 
 from dataclasses import dataclass, replace
-from typing import Annotated, Any
+from typing import Annotated, Any, ClassVar
 
 from m3d.errors import InputError
 from m3d.formats.configs import (  # noqa: F401 (the stages' configs are read and written so)
@@ -124,6 +124,9 @@ class ExtractConfig:
 @dataclass(frozen=True)
 class RefineConfig(CameraDistribution):
     """The fine stage: DMTet mesh optimized with SDS from a latent prior."""
+
+    # Keys recorded since a later version, and what a refine recorded before them ran with.
+    ADDED: ClassVar[dict[str, Any]] = {"score": "sds", "interval": 50, "inversion_steps": 3}
 
     iters: Count = 3000
     """Optimization iterations."""
