@@ -6,9 +6,9 @@ import subprocess
 import pytest
 from helpers import M3D
 
-PROMPT = "a green cube with white checks"
-# Interval score matching with the texture free to move (docs/performance.md, "Patterns"): SDS
-# leaves the coarse field's plain texture (pattern score 0.5).
+PROMPT = "a black cylinder with white dots"
+# Interval score matching with the texture free to move (docs/performance.md, "Patterns": 0.559
+# for this prompt's seed 0); SDS leaves the field's plain texture (0.500 before and after).
 REFINE = "--score ism --texture-lr 1e-2 --textureless-prob 0.2"
 
 
@@ -32,5 +32,5 @@ def test_a_patterned_prompts_exported_mesh_shows_more_of_its_pattern_than_its_co
 
     coarse, exported = scores(field), scores(glb)
     assert coarse["pattern_score"] <= 0.6  # the 32² coarse stage cannot see the pattern
-    assert exported["pattern_score"] > coarse["pattern_score"]
+    assert exported["pattern_score"] > coarse["pattern_score"] + 0.02
     assert exported["iou"] >= coarse["iou"] - 0.05

@@ -23,6 +23,20 @@ def test_a_ddim_step_and_its_inverse_with_the_same_noise_estimate_return_the_lat
     assert torch.allclose(ddim_step(prior, x, eps, a, a), x, atol=1e-12)
 
 
+def test_a_ddim_step_moves_a_noised_latent_along_its_own_noise_to_the_other_level():
+    prior = TinyPrior("latent")
+    abar = prior.schedule.alphas_cumprod.double()
+    clean, eps = torch.randn(2, 4, 4, 4, dtype=torch.float64), torch.randn(2, 4, 4, 4).double()
+    a, b = torch.tensor([5, 70]), torch.tensor([60, 20])
+
+    def noised(t):
+        return (
+            abar[t].sqrt().view(-1, 1, 1, 1) * clean + (1 - abar[t]).sqrt().view(-1, 1, 1, 1) * eps
+        )
+
+    assert torch.allclose(ddim_step(prior, noised(a), eps, a, b), noised(b), atol=1e-9)
+
+
 def test_ism_backward_is_the_weighted_residual_against_the_inverted_noise():
     prior = TinyPrior("latent", size=8)
     theta = torch.randn(2, 3, 8, 8, dtype=torch.float64, requires_grad=True)

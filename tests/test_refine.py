@@ -84,6 +84,10 @@ def test_a_refine_recorded_before_the_score_settings_reads_as_the_sds_it_ran():
     )
     assert recorded_config(older, "old.m3d").score == "sds"
     assert recorded_config(saved, "new.m3d").score == "ism"
+    partial = replace(record, config={**old, "score": "ism"})  # a damaged record, not an old one
+    damaged = replace(saved, manifest=replace(saved.manifest, lineage=(*lineage[:-1], partial)))
+    with pytest.raises(CheckpointError, match="no key 'interval'"):
+        recorded_config(damaged, "x.m3d")
     unknown = replace(record, config={**old, "sharpness": 1})
     broken = replace(saved, manifest=replace(saved.manifest, lineage=(*lineage[:-1], unknown)))
     with pytest.raises(CheckpointError, match="unknown key 'sharpness'"):

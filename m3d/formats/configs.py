@@ -86,9 +86,13 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
 
 def config_from_dict(cls: type, data: Mapping[str, Any], where: str) -> Any:
     """Rebuild a config recorded by `config_to_dict`; refuse unknown, missing or mistyped keys
-    and values out of bounds. A key the config gained later (its class's `ADDED`: key -> what
-    a file recorded before it ran with) may be missing."""
-    data = {**getattr(cls, "ADDED", {}), **data}
+    and values out of bounds. The keys a config gained later (its class's `ADDED`: key -> what
+    a record written before them ran with, None for the field's default) may be missing, all
+    of them together: a record that has some of them is refused for the others."""
+    added = getattr(cls, "ADDED", {})
+    if added and not set(added) & set(data):
+        defaults = {f.name: f.default for f in fields(cls)}
+        data = {**{k: defaults[k] if v is None else v for k, v in added.items()}, **data}
     hints = _hints(cls)
     names = {f.name for f in fields(cls)}
     unknown, missing = sorted(set(data) - names), sorted(names - set(data))

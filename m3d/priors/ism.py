@@ -41,7 +41,10 @@ def interval_score(
     s = (t - config.interval).clamp_min(0)
     embedding = prior.encode_prompts(list(prompts), list(negative or [""] * batch))
     with torch.no_grad():
-        empty = prior.encode_prompts(list(prompts), [""] * batch).uncond
+        plain = not any(negative or [])  # then the unconditional branch is the empty prompt
+        empty = (
+            embedding.uncond if plain else prior.encode_prompts(list(prompts), [""] * batch).uncond
+        )
         x_s = invert(prior, x.detach(), s, config.inversion_steps, empty)
         eps_s = prior.predict_noise(x_s, s, empty)
         x_t = ddim_step(prior, x_s, eps_s, s, t)

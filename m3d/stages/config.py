@@ -125,8 +125,9 @@ class ExtractConfig:
 class RefineConfig(CameraDistribution):
     """The fine stage: DMTet mesh optimized with SDS from a latent prior."""
 
-    # Keys recorded since a later version, and what a refine recorded before them ran with.
-    ADDED: ClassVar[dict[str, Any]] = {"score": "sds", "interval": 50, "inversion_steps": 3}
+    # Keys recorded since a later version, and what a refine recorded before them ran with
+    # (None: the field's default, unused by SDS).
+    ADDED: ClassVar[dict[str, Any]] = {"score": "sds", "interval": None, "inversion_steps": None}
 
     iters: Count = 3000
     """Optimization iterations."""
@@ -320,8 +321,9 @@ PRESETS: dict[str, Presets] = {
             # so: 0.32, 0.48, 0.77; docs/performance.md, "Coarse stage over the whole world").
             random_background=0.5,
         ),
-        # Measured (docs/performance.md): a 300-iteration refine on a grid of 48 takes 1.5 to 3.5
-        # minutes on the 2-core CPU; 128² is the builtin latent prior's resolution.
+        # Measured (docs/performance.md): a 300-iteration refine on a grid of 48 takes 1 to 1.5
+        # minutes on the 2-core CPU (two runs at a time); 128² is the builtin latent prior's
+        # resolution.
         ExtractConfig(grid=48),
         # Framed as the coarse stage frames (focal 0.7 to 1.35), not in the paper's close-ups:
         # the builtin latent prior first learned that framing only, and on close-ups it drove
@@ -335,8 +337,9 @@ PRESETS: dict[str, Presets] = {
         # colours (docs/performance.md, "Refine on the builtin world"); the coarse colours are
         # already close, and SDS keeps nudging them.
         # SDS, not ISM: with ISM (and the texture at 1e-2) patterned textures take both colours
-        # but not the world's pattern (pattern scores 0.50 to 0.52), and plain colours suffer
-        # (a green cylinder 4.6 -> 12.3; docs/performance.md, "Patterns").
+        # but not the world's pattern (pattern scores 0.50 to 0.56), and plain colours suffer
+        # (above the colour-word threshold in 6 of 15 runs, SDS 3; a purple torus 6.2 -> 17.3;
+        # docs/performance.md, "Patterns" and "Refine on the builtin world").
         RefineConfig(
             iters=300,
             batch=2,

@@ -89,10 +89,16 @@ class SDSRun(ABC):
         return Checkpoint(manifest, tensors)
 
 
+SCORES = {"sds": sds, "ism": interval_score}
+"""The score distillation of each `score` a stage config may name."""
+
+
 def sds_config(cfg) -> SDSConfig:
     """Score distillation as a stage config sets it (its guidance already resolved); a stage
     with a `score` field may choose interval score matching."""
     ism = {k: getattr(cfg, k) for k in ("score", "interval", "inversion_steps") if hasattr(cfg, k)}
+    if ism.get("score", "sds") not in SCORES:
+        raise ValueError(f"unknown score {ism['score']!r}: choose one of {', '.join(SCORES)}")
     return SDSConfig(cfg.guidance_scale, TimestepRange(tuple(cfg.t_range)), cfg.weighting, **ism)
 
 
@@ -136,8 +142,8 @@ def _step(run: SDSRun, prior, render: Render, guidance, generator, warmup: float
     prompts = view_prompts(run.prompt, cameras.view_labels())
     negative = [run.negative_prompt] * cfg.batch
     images = out.images.permute(0, 3, 1, 2)
-    score = interval_score if guidance.score == "ism" else sds
-    scored = score(prior, images, prompts, guidance, generator, negative, run.iteration)
+    scored = SCORES[guidance.score](prior, images, prompts, guidance, generator, negative,
+                                    run.iteration)  # fmt: skip
     loss = scored.loss + out.regularizer
     if not scored.finite or not bool(torch.isfinite(loss.detach())):
         raise _diverged(run, "the SDS gradient" if not scored.finite else "the loss")
