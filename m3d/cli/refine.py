@@ -1,5 +1,7 @@
 """`m3d refine`: optimize a DMTet mesh with a latent prior (the second half of Magic3D)."""
 
+from dataclasses import fields
+
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
@@ -7,7 +9,7 @@ from m3d.cli.extract import EXTRACT_OPTIONS
 from m3d.cli.io import input_argument, output_options
 from m3d.cli.options import config_options, given, preset_option, seed_option, stage_prior_options
 from m3d.cli.runs import run_options
-from m3d.stages.config import ExtractConfig, RefineConfig
+from m3d.stages.config import EditConfig, ExtractConfig, RefineConfig
 
 OPTIONS = (
     "iters",
@@ -68,7 +70,8 @@ def refine(input_path, prompt, as_kind, negative_prompt, prior_value, preset, se
     from m3d.stages.config import default_preset, override, preset_config
 
     stage, kinds = (edit, ("field",)) if as_kind == "field" else (mesh, ("dmtet",))
-    mesh_only = [k for k in ("score", "texture_lr") if values.get(k) is not None]
+    field_options = {f.name for f in fields(EditConfig)}
+    mesh_only = [k for k in OPTIONS if values.get(k) is not None and k not in field_options]
     if stage is edit and mesh_only:
         option = "--" + mesh_only[0].replace("_", "-")
         raise InputError(f"{option}: a mesh refine's setting; --as field fine-tunes a field")
