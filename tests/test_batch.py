@@ -285,3 +285,47 @@ def test_a_local_ray_cluster_runs_jobs_and_returns_their_files(tmp_path):
         assert results[name]["status"] == "done"
         assert (folder / f"{name}.glb").is_file() and (folder / f"{name}.turntable.png").is_file()
         assert json.loads((folder / "job.json").read_text())["status"] == "done"
+
+
+@pytest.fixture
+def two_node_cluster():
+    """A real Ray cluster of two nodes on this machine (Ray's own cluster_utils: a head and a
+    worker node, each its own raylet with 1 CPU), shut down afterwards."""
+    pytest.importorskip("ray")
+    from ray.cluster_utils import Cluster
+
+    head = {"num_cpus": 1, "include_dashboard": False}
+    cluster = Cluster(initialize_head=True, head_node_args=head)
+    try:
+        cluster.add_node(num_cpus=1)
+        cluster.wait_for_nodes()
+        yield cluster
+    finally:
+        cluster.shutdown()
+
+
+def test_a_two_node_ray_cluster_spreads_the_jobs_and_ships_a_base_to_its_edit(
+    tmp_path, two_node_cluster
+):
+    jobs = _jsonl(
+        tmp_path / "j.jsonl",
+        {"prompt": "a red cube", **TINY},
+        {"prompt": "a white torus", **TINY},
+        {"name": "blue", "prompt": "a blue cube", "from": "a-red-cube", **TINY},
+    )  # fmt: skip
+    out = tmp_path / "out"
+    result = run([str(M3D), "batch", str(jobs), "-o", str(out), "--ray",
+                  two_node_cluster.address, "--cpus", "1"], timeout=600)  # fmt: skip
+    assert result.returncode == 0, result.stderr.decode()
+    results = _results(out)
+    nodes = {n.node_id for n in two_node_cluster.list_all_nodes()}
+    where = {name: r["where"]["ray_node"] for name, r in results.items()}
+    assert set(where.values()) <= nodes
+    # one CPU a node and a CPU a job: the two jobs that start together run on the two nodes
+    assert where["a-red-cube"] != where["a-white-torus"]
+    for name, record in results.items():
+        folder = out / record["id"]
+        assert record["status"] == "done"
+        assert json.loads((folder / "job.json").read_text())["where"] == record["where"]
+        assert (folder / f"{name}.glb").is_file() and (folder / "field.m3d").is_file()
+    assert "$ m3d edit " in (out / results["blue"]["id"] / "log.txt").read_text()

@@ -163,17 +163,22 @@ def run_ray(batch: Batch, address: str | None, cpus: float, gpus: float, shared:
 
 def _ray_job(job: Job, folder: str | None, base: str | None, base_files, threads: int):
     """A job on a Ray worker: in `folder` (shared storage), or in a temporary folder whose
-    files it returns (the base's files given as `base_files`)."""
+    files it returns (the base's files given as `base_files`). Its record names the Ray node
+    it ran on."""
+    import ray
+
     processes = Processes()
+    where = {"ray_node": ray.get_runtime_context().get_node_id()}
     if folder is not None:
-        return run_job(job, Path(folder), Path(base) if base else None, processes, threads), {}
+        base_folder = Path(base) if base else None
+        return run_job(job, Path(folder), base_folder, processes, threads, where), {}
     with tempfile.TemporaryDirectory() as scratch:
         base_folder = None
         if base_files is not None:
             base_folder = Path(scratch) / "base"
             _write_folder(base_folder, base_files)
         here = Path(scratch) / "job"
-        record = run_job(job, here, base_folder, processes, threads)
+        record = run_job(job, here, base_folder, processes, threads, where)
         return record, _read_folder(here)
 
 
