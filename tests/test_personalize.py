@@ -333,3 +333,60 @@ def test_exr_and_grey_pictures_are_read_as_srgb_colour(tmp_path):
     assert square.shape == (3, 6, 6) and alpha is None
     centre = exr.rgb[:, :, 4:16].mean((1, 2))
     assert torch.allclose(square.mean((1, 2)), centre, atol=0.02)
+
+
+def _cut_out(size: tuple[int, int], box: tuple[int, int, int, int], name: str = "a.png"):
+    """A cut-out of `size` (height, width) whose opaque part is `box` (x, y, width, height),
+    coloured by position so that crops can be checked pixel for pixel."""
+    from m3d.priors.subject import SubjectImage
+
+    height, width = size
+    rgb = torch.rand(3, height, width, generator=torch.Generator().manual_seed(0))
+    alpha = torch.zeros(1, height, width)
+    x, y, w, h = box
+    alpha[:, y : y + h, x : x + w] = 1.0
+    return SubjectImage(name, "", rgb, alpha)
+
+
+def test_cut_outs_are_framed_to_the_span_by_one_factor_and_opaque_images_are_not():
+    from m3d.priors.subject import SubjectImage, _subject_box, framed
+
+    small = _cut_out((200, 200), (30, 110, 40, 60))  # spans 0.3, off-centre
+    large = _cut_out((100, 160), (70, 20, 30, 40))  # spans 0.4 of its 100-pixel side
+    opaque = SubjectImage("o.png", "", torch.rand(3, 50, 50), None)
+    out = framed([small, large, opaque], 0.6)
+    assert out[2] is opaque and framed([small], 0.0)[0] is small
+    spans = []
+    for before, after in zip((small, large), out[:2], strict=True):
+        x, y, w, h = _subject_box(after)
+        side = after.rgb.shape[-1]
+        assert after.rgb.shape[1:] == after.alpha.shape[1:] == (side, side)
+        assert abs((x + w / 2) - side / 2) <= 1 and abs((y + h / 2) - side / 2) <= 1  # centred
+        assert (w, h) == _subject_box(before)[2:]  # cropped, not resampled
+        bx, by = _subject_box(before)[:2]
+        assert torch.equal(
+            after.rgb[:, y : y + h, x : x + w], before.rgb[:, by : by + h, bx : bx + w]
+        )
+        spans.append(max(w, h) / side)
+    # the median span (0.35) is taken to 0.6: each view grows by the same factor
+    assert spans[0] / spans[1] == pytest.approx(0.3 / 0.4, rel=0.02)
+    assert (spans[0] + spans[1]) / 2 == pytest.approx(0.6, rel=0.02)
+
+
+def test_a_subject_at_the_edge_is_framed_over_transparency():
+    from m3d.priors.subject import _subject_box, framed
+
+    edge = _cut_out((100, 100), (0, 0, 80, 90))  # spans 0.9: the square grows past the picture
+    (out,) = framed([edge], 0.6)
+    side = out.rgb.shape[-1]
+    assert side == 150 and _subject_box(out)[2:] == (80, 90)
+    assert float(out.alpha.sum()) == float(edge.alpha.sum())  # nothing but transparency added
+    assert float(out.alpha[:, :, :30].sum()) == 0.0 and float(out.rgb[:, :, :30].abs().sum()) == 0
+
+
+def test_a_prior_file_made_before_framing_reads_as_unframed():
+    from m3d.stages.config import PersonalizeConfig, config_from_dict, config_to_dict
+
+    record = config_to_dict(PersonalizeConfig())
+    del record["subject_span"]
+    assert config_from_dict(PersonalizeConfig, record, "old.prior").subject_span == 0.0

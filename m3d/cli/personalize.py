@@ -19,6 +19,7 @@ OPTIONS = (
     "empty_prompts",
     "lora_rank",
     "lora_lr",
+    "subject_span",
 )
 RESUMABLE = ("pixel_iters", "latent_iters")  # what a resumed run may change
 
@@ -60,8 +61,9 @@ def personalize(image_paths, token, class_word, prior_value, preset, seed, save_
     Magic3D personalizes text-to-3D), and write one prior file for every stage.
 
     IMAGES are 4 to 6 pictures of the subject (PNG, JPEG, TIFF or EXR): cut-outs with an alpha
-    channel are put over random backgrounds, a subject on a plain background is used as it is;
-    each is centre-cropped to a square. The priors learn them under "a TOKEN WORD" and keep
+    channel are framed so that the subject spans --subject-span of the frame and put over
+    random backgrounds, a subject on a plain background is used as it is; each is
+    centre-cropped to a square. The priors learn them under "a TOKEN WORD" and keep
     what "a WORD" meant with images they sample of it first (prior preservation, cached). With
     the builtin priors (the default) both are personalized, and the file serves `m3d coarse`,
     `m3d edit` and `m3d refine` alike (--prior FILE); with diffusers:PATH, LoRA adapters of

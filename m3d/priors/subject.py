@@ -1,5 +1,5 @@
 """The images of a subject to personalize a prior on (`m3d personalize`): read, checked,
-centre-cropped to a square and resized to a prior's size.
+framed, centre-cropped to a square and resized to a prior's size.
 
 PNG, JPEG, TIFF and EXR are read through OpenImageIO (EXR holds linear values, which are turned
 into sRGB as the other formats hold). A file name may say from where the subject is seen
@@ -7,12 +7,14 @@ into sRGB as the other formats hold). A file name may say from where the subject
 image with an alpha channel is a cut-out: each time it
 is used it is composited over a random background of the kind the builtin priors learned (solid
 colours and vertical gradients); an image without one (a subject on a plain background) is used
-as it is.
+as it is. Cut-outs are framed first (`framed`): the prior learns the subject's size in the frame
+as part of its appearance, and the stages' cameras frame an object closer than a photograph
+does.
 """
 
 import hashlib
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -100,6 +102,44 @@ def read_one(path: str) -> SubjectImage:
     rgb = torch.from_numpy(np.ascontiguousarray(np.clip(color, 0, 1))).permute(2, 0, 1).float()
     mask = None if alpha is None else torch.from_numpy(np.ascontiguousarray(alpha))[None].float()
     return SubjectImage(file.name, hashlib.sha256(data).hexdigest(), rgb, mask)
+
+
+def framed(images: list[SubjectImage], span: float) -> list[SubjectImage]:
+    """The images with each cut-out cropped to a square around its subject (alpha above 0.5),
+    scaled by one factor for all of them so that the subject spans `span` of the square's side
+    in the median cut-out (views keep their sizes relative to each other); where the square
+    leaves the picture it is transparent. Opaque images, and every image when `span` is 0, are
+    returned as they are."""
+    boxes = {i: _subject_box(image) for i, image in enumerate(images) if image.alpha is not None}
+    boxes = {i: box for i, box in boxes.items() if box is not None}
+    if not span or not boxes:
+        return list(images)
+    spans = [max(box[2], box[3]) / min(images[i].rgb.shape[1:]) for i, box in boxes.items()]
+    zoom = span / float(np.median(spans))
+    out = list(images)
+    for i, (x, y, width, height) in boxes.items():
+        image = images[i]
+        side = max(1, round(min(image.rgb.shape[1:]) / zoom))
+        left, top = round(x + width / 2 - side / 2), round(y + height / 2 - side / 2)
+        both = torch.cat([image.rgb, image.alpha])
+        square = torch.zeros(4, side, side)
+        rows = slice(max(top, 0), min(top + side, both.shape[1]))
+        cols = slice(max(left, 0), min(left + side, both.shape[2]))
+        square[:, rows.start - top : rows.stop - top, cols.start - left : cols.stop - left] = both[
+            :, rows, cols
+        ]
+        out[i] = replace(image, rgb=square[:3], alpha=square[3:])
+    return out
+
+
+def _subject_box(image: SubjectImage) -> tuple[int, int, int, int] | None:
+    """(x, y, width, height) in pixels of the cut-out's opaque part, None when there is none."""
+    solid = image.alpha[0] > 0.5
+    rows, cols = torch.nonzero(solid.any(1)), torch.nonzero(solid.any(0))
+    if len(rows) == 0:
+        return None
+    top, bottom, left, right = int(rows[0]), int(rows[-1]), int(cols[0]), int(cols[-1])
+    return left, top, right - left + 1, bottom - top + 1
 
 
 def fitted(image: SubjectImage, size: int) -> tuple[Tensor, Tensor | None]:

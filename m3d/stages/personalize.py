@@ -33,7 +33,7 @@ from m3d.formats.manifest import Manifest, StageRecord
 from m3d.formats.optim import pack_optimizer, unpack_optimizer
 from m3d.priors.personal import PERSONALIZE, builtin_part, part_tensors, with_identifier
 from m3d.priors.protocol import noise_prediction_loss
-from m3d.priors.subject import SubjectImage, composited, fitted
+from m3d.priors.subject import SubjectImage, composited, fitted, framed
 from m3d.stages.config import PersonalizeConfig, check
 from m3d.stages.loop import iterate
 from m3d.stages.progress import Progress
@@ -299,7 +299,7 @@ def _train(
     if resume is not None and resume.manifest.optimizer is not None:
         record = resume.manifest.optimizer
         unpack_optimizer(part.optimizer, part.parameters(), record, resume.tensors, source)
-    subject = [fitted(image, prior.image_size) for image in images]
+    subject = [fitted(image, prior.image_size) for image in framed(images, cfg.subject_span)]
     prompt = instance_prompt(state.token, state.class_word)
     views = [image.view for image in images]
     class_texts = class_prompts(state.class_word, len(classes))
