@@ -14,7 +14,9 @@ and the tighter layout kept (`unwrap`).
 xatlas's chart growing costs about the square of the face count (0.3 to 0.6 s at 4k faces, 23 s
 at 50k on this project's 2-core CPU), so a mesh of more than `LARGE` faces (a --faces N above
 it) is charted for speed instead: charts of at most 1/64 of the surface, no re-growing
-iterations; more charts, in a few seconds (bench/export.py, docs/performance.md).
+iterations; more charts, in a few seconds (bench/export.py, docs/performance.md). `LARGE` sits
+above the face counts that `--faces auto` gives the benchmark's bumpiest refined meshes (up to
+about 21k), which capped charts would cut into hundreds.
 """
 
 from dataclasses import dataclass
@@ -22,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 SMOOTHING_STEPS = 30  # Taubin smoothing of the copy the charts are grown on
-LARGE = 20000  # faces above which charts are capped for speed
+LARGE = 30000  # faces above which charts are capped for speed
 CHARTS_PER_AREA = 64  # the cap: a chart covers at most 1/64 of the surface
 
 

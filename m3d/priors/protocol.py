@@ -34,7 +34,8 @@ class Prior(Protocol):
     schedule: NoiseSchedule
     guidance_scale: float
     """The SDS guidance a stage uses with this prior unless it is given one (a stage config's
-    `guidance_scale`, `--guidance-scale`)."""
+    `guidance_scale`, `--guidance-scale`). A prior may also have `coarse_guidance_scale`, the
+    coarse stage's where it differs (its timesteps reach higher noise, t up to 0.98)."""
     sample_guidance_scale: float
     """The guidance `m3d prior sample` draws samples with unless it is given one."""
 

@@ -195,12 +195,17 @@ def check_resumed_prompt(run: SDSRun, prompt: str | None, source: str, option: s
 
 
 def with_guidance(cfg, prior: Prior):
-    """`cfg` with its guidance resolved: its own if set, else the prior's (recorded as used)."""
+    """`cfg` with its guidance resolved: its own if set, else the prior's (recorded as used):
+    for the coarse stage its `coarse_guidance_scale` where it has one, else its
+    `guidance_scale`."""
     from dataclasses import replace
+
+    from m3d.stages.config import CoarseConfig
 
     if cfg.guidance_scale is not None:
         return cfg
-    return replace(cfg, guidance_scale=float(prior.guidance_scale))
+    own = getattr(prior, "coarse_guidance_scale", None) if isinstance(cfg, CoarseConfig) else None
+    return replace(cfg, guidance_scale=float(prior.guidance_scale if own is None else own))
 
 
 def recorded_config(checkpoint: Checkpoint, source: str, stage: str, cls: type):
