@@ -12,6 +12,7 @@ from test_diffusers_prior import cache, pipelines  # noqa: F401 (fixtures)
 
 from m3d.fields.state import load_field
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
+from m3d.priors.builtin.model import BuiltinLatentPrior
 from m3d.priors.load import load_prior
 from m3d.stages import coarse, edit
 from m3d.stages.config import PRESETS, CoarseConfig, config_from_dict
@@ -47,7 +48,10 @@ def test_coarse_optimizes_a_field_with_the_builtin_latent_prior(m3d, tmp_path):
     assert done.returncode == 0, done.stderr.decode()
     result = _read(out)
     record = result.manifest.lineage[-1]
-    assert result.manifest.prior.id == "builtin:latent" and record.config["guidance_scale"] == 5.0
+    assert result.manifest.prior.id == "builtin:latent"
+    # the latent prior's coarse-stage guidance, not the one the fine stages use
+    guidance = BuiltinLatentPrior.coarse_guidance_scale
+    assert record.config["guidance_scale"] == guidance != BuiltinLatentPrior.guidance_scale
     fresh = coarse.start_run("a red cube", config_from_dict(CoarseConfig, record.config, "f"), 0,
                              None).checkpoint(with_optimizer=False)  # fmt: skip
     assert not torch.equal(fresh.tensors["geometry.encoding"], result.tensors["geometry.encoding"])

@@ -91,7 +91,7 @@ class CoarseConfig(CameraDistribution):
     """Ray-marching steps per ray, before empty-space skipping."""
     guidance_scale: Guidance = None
     """Classifier-free guidance scale [default: the prior's own: builtin pixel 2, builtin latent
-    5, Stable Diffusion 100, DeepFloyd IF 20]."""
+    3, Stable Diffusion 100, DeepFloyd IF 20]."""
     t_range: Annotated[Range, Ordered(0, 1)] = (0.02, 0.98)
     """SDS timestep range, as fractions of the diffusion schedule."""
     weighting: Weighting = "uniform"
