@@ -5,6 +5,7 @@ a real headless browser."""
 import json
 import shutil
 import signal
+import socket
 import subprocess
 import time
 from pathlib import Path
@@ -180,6 +181,7 @@ def test_a_batch_makes_every_job_and_records_the_failure(batch_run):
     broken = results["broken"]
     assert broken["status"] == "failed" and "--threshold 999" in broken["error"]
     assert "\n" not in broken["error"]
+    assert all(r["ran_on"] == {"host": socket.gethostname()} for r in results.values())
     cube = results["a-red-cube"]
     folder = out / cube["id"]
     assert cube["status"] == "done" and cube["files"] == ["a-red-cube.glb"]
@@ -304,7 +306,7 @@ def two_node_cluster():
         cluster.shutdown()
 
 
-def test_a_two_node_ray_cluster_spreads_the_jobs_and_ships_a_base_to_its_edit(
+def test_a_two_node_ray_cluster_spreads_the_jobs_and_returns_an_edit_of_a_base(
     tmp_path, two_node_cluster
 ):
     jobs = _jsonl(
@@ -319,13 +321,13 @@ def test_a_two_node_ray_cluster_spreads_the_jobs_and_ships_a_base_to_its_edit(
     assert result.returncode == 0, result.stderr.decode()
     results = _results(out)
     nodes = {n.node_id for n in two_node_cluster.list_all_nodes()}
-    where = {name: r["where"]["ray_node"] for name, r in results.items()}
+    where = {name: r["ran_on"]["ray_node"] for name, r in results.items()}
     assert set(where.values()) <= nodes
     # one CPU a node and a CPU a job: the two jobs that start together run on the two nodes
     assert where["a-red-cube"] != where["a-white-torus"]
     for name, record in results.items():
         folder = out / record["id"]
         assert record["status"] == "done"
-        assert json.loads((folder / "job.json").read_text())["where"] == record["where"]
+        assert json.loads((folder / "job.json").read_text())["ran_on"] == record["ran_on"]
         assert (folder / f"{name}.glb").is_file() and (folder / "field.m3d").is_file()
     assert "$ m3d edit " in (out / results["blue"]["id"] / "log.txt").read_text()

@@ -390,3 +390,32 @@ def test_a_prior_file_made_before_framing_reads_as_unframed():
     record = config_to_dict(PersonalizeConfig())
     del record["subject_span"]
     assert config_from_dict(PersonalizeConfig, record, "old.prior").subject_span == 0.0
+
+
+def test_no_subject_is_cut_when_one_view_shows_it_much_larger():
+    from m3d.priors.subject import _subject_box, framed
+
+    views = [_cut_out((100, 100), (40, 40, 20, 20)), _cut_out((100, 100), (30, 30, 25, 25)),
+             _cut_out((200, 200), (10, 10, 180, 180))]  # spans 0.2, 0.25 and 0.9  # fmt: skip
+    out = framed(views, 0.6)
+    for before, after in zip(views, out, strict=True):
+        assert float(after.alpha.sum()) == float(before.alpha.sum())  # every subject whole
+        assert max(_subject_box(after)[2:]) <= after.rgb.shape[-1]
+    # one factor: the largest subject fills its square, the others grow as much
+    assert max(_subject_box(out[2])[2:]) / out[2].rgb.shape[-1] == pytest.approx(1.0, abs=0.01)
+    assert _subject_box(out[0])[2] / out[0].rgb.shape[-1] == pytest.approx(0.2 / 0.9, rel=0.05)
+
+
+def test_an_alpha_that_cuts_nothing_is_opaque_and_one_that_keeps_nothing_is_refused(tmp_path):
+    from PIL import Image
+
+    from m3d.priors.subject import read_subject
+
+    rgba = np.full((30, 40, 4), 255, np.uint8)
+    Image.fromarray(rgba).save(tmp_path / "opaque.png")
+    (opaque,) = read_subject([str(tmp_path / "opaque.png")])
+    assert opaque.alpha is None
+    rgba[..., 3] = 0
+    Image.fromarray(rgba).save(tmp_path / "empty.png")
+    with pytest.raises(InputError, match="empty.png: the alpha channel is transparent everywhere"):
+        read_subject([str(tmp_path / "empty.png")])

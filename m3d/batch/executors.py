@@ -168,17 +168,17 @@ def _ray_job(job: Job, folder: str | None, base: str | None, base_files, threads
     import ray
 
     processes = Processes()
-    where = {"ray_node": ray.get_runtime_context().get_node_id()}
+    ran_on = {"ray_node": ray.get_runtime_context().get_node_id()}
     if folder is not None:
         base_folder = Path(base) if base else None
-        return run_job(job, Path(folder), base_folder, processes, threads, where), {}
+        return run_job(job, Path(folder), base_folder, processes, threads, ran_on), {}
     with tempfile.TemporaryDirectory() as scratch:
         base_folder = None
         if base_files is not None:
             base_folder = Path(scratch) / "base"
             _write_folder(base_folder, base_files)
         here = Path(scratch) / "job"
-        record = run_job(job, here, base_folder, processes, threads, where)
+        record = run_job(job, here, base_folder, processes, threads, ran_on)
         return record, _read_folder(here)
 
 
@@ -206,4 +206,4 @@ def _finished(folder: Path) -> dict | None:
 
 def _failed(job: Job, error: str) -> dict:
     return {**job.record(), "status": "failed", "error": error, "seconds": {}, "files": [],
-            "total_s": 0.0, "wall_s": 0.0}  # fmt: skip
+            "total_s": 0.0, "wall_s": 0.0, "ran_on": None}  # fmt: skip

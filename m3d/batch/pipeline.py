@@ -8,8 +8,8 @@
                    voxel IoU with its base's mesh: `iou_against`)
     log.txt        every command's stderr
     job.json       the record: status (done or failed), its one-line error, seconds by stage,
-                   scores, files and where it ran; written last and atomically, so a job is
-                   finished only when job.json says done
+                   scores, files and where it ran (`ran_on`); written last and atomically,
+                   so a job is finished only when job.json says done
 
 Optimizing stages save every `SAVE_EVERY` iterations and on Ctrl-C or SIGTERM; `stages.json`
 lists the stages that finished. A job run again skips those stages and resumes an unfinished
@@ -92,12 +92,12 @@ class Processes:
 
 def run_job(
     job: Job, folder: Path, base: Path | None, processes: Processes, threads: int,
-    where: dict | None = None,
+    ran_on: dict | None = None,
 ) -> dict:  # fmt: skip
     """Make the job's files in `folder` (`base`: the folder of the job it edits) and return its
     record, also written as folder/job.json; a failure is recorded too, an interruption not.
-    The record says where the job ran: this machine's host name, and whatever `where` adds (a
-    Ray worker's node id)."""
+    The record's `ran_on` says where the job ran: this machine's host name, and whatever
+    `ran_on` adds (a Ray worker's node id)."""
     folder.mkdir(parents=True, exist_ok=True)
     began = time.monotonic()
     stages_file = folder / "stages.json"
@@ -106,7 +106,7 @@ def run_job(
     log = folder / "log.txt"
     m3d = [sys.executable, "-m", "m3d"]
     record = {**job.record(), "status": "running", "error": None, "files": [],
-              "where": {"host": socket.gethostname(), **(where or {})}}  # fmt: skip
+              "ran_on": {"host": socket.gethostname(), **(ran_on or {})}}  # fmt: skip
 
     def stage(name: str, command: list[str], keep: Path | None = None) -> None:
         """Run a stage unless it finished before (`keep`: where its stdout goes)."""

@@ -66,7 +66,7 @@ def write_report(outdir: Path, jobs_order: list[str] | None = None) -> tuple[Pat
 
 def _result(record: dict) -> dict:
     keys = ("id", "name", "prompt", "seed", "status", "error", "sweep", "values", "source",
-            "scores", "seconds", "total_s", "files", "turntable", "where")  # fmt: skip
+            "scores", "seconds", "total_s", "files", "turntable", "ran_on")  # fmt: skip
     return {key: record.get(key) for key in keys}
 
 

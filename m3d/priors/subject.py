@@ -6,10 +6,10 @@ into sRGB as the other formats hold). A file name may say from where the subject
 (`mug-front.png`: front, side, back or overhead), as the stages' view-dependent prompts do. An
 image with an alpha channel is a cut-out: each time it
 is used it is composited over a random background of the kind the builtin priors learned (solid
-colours and vertical gradients); an image without one (a subject on a plain background) is used
-as it is. Cut-outs are framed first (`framed`): the prior learns the subject's size in the frame
-as part of its appearance, and the stages' cameras frame an object closer than a photograph
-does.
+colours and vertical gradients); an image without one (a subject on a plain background), or
+whose alpha cuts nothing out, is used as it is. Cut-outs are framed first (`framed`): the prior
+learns the subject's size in the frame as part of its appearance, and the stages' cameras frame
+an object closer than a photograph does.
 """
 
 import hashlib
@@ -94,6 +94,13 @@ def read_one(path: str) -> SubjectImage:
     if alpha_channel >= 0:
         alpha = np.clip(pixels[..., alpha_channel], 0, 1)
         pixels = np.delete(pixels, alpha_channel, axis=-1)
+        if not (alpha > 0.5).any():
+            raise InputError(
+                f"{path}: the alpha channel is transparent everywhere, so no subject is left; "
+                "give a cut-out whose subject is opaque, or a picture without alpha"
+            )
+        if (alpha >= 0.5).all():
+            alpha = None  # nothing cut out: an opaque picture
     color = pixels[..., :3] if pixels.shape[-1] >= 3 else np.repeat(pixels[..., :1], 3, -1)
     if linear:
         from m3d.formats.images import linear_to_srgb
@@ -107,22 +114,22 @@ def read_one(path: str) -> SubjectImage:
 def framed(images: list[SubjectImage], span: float) -> list[SubjectImage]:
     """The images with each cut-out cropped to a square around its subject (alpha above 0.5),
     scaled by one factor for all of them so that the subject spans `span` of the square's side
-    in the median cut-out (views keep their sizes relative to each other); where the square
-    leaves the picture it is transparent. Opaque images, and every image when `span` is 0, are
-    returned as they are."""
+    in the median cut-out (views keep their sizes relative to each other), or less where the
+    largest subject would not fit its square whole; where the square leaves the picture it is
+    transparent. Opaque images, and every image when `span` is 0, are returned as they are."""
     boxes = {i: _subject_box(image) for i, image in enumerate(images) if image.alpha is not None}
     boxes = {i: box for i, box in boxes.items() if box is not None}
     if not span or not boxes:
         return list(images)
     spans = [max(box[2], box[3]) / min(images[i].rgb.shape[1:]) for i, box in boxes.items()]
-    zoom = span / float(np.median(spans))
+    zoom = min(span / float(np.median(spans)), 1 / max(spans))
     out = list(images)
     for i, (x, y, width, height) in boxes.items():
         image = images[i]
         side = max(1, round(min(image.rgb.shape[1:]) / zoom))
         left, top = round(x + width / 2 - side / 2), round(y + height / 2 - side / 2)
         both = torch.cat([image.rgb, image.alpha])
-        square = torch.zeros(4, side, side)
+        square = both.new_zeros(4, side, side)
         rows = slice(max(top, 0), min(top + side, both.shape[1]))
         cols = slice(max(left, 0), min(left + side, both.shape[2]))
         square[:, rows.start - top : rows.stop - top, cols.start - left : cols.stop - left] = both[

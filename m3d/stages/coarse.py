@@ -239,8 +239,9 @@ def optimize(
     on_save: Callable[[CoarseRun], None] | None = None,
     save_every: int = 0,
 ) -> CoarseRun:
-    """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations."""
-    cfg = run.cfg
+    """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations. The
+    guidance, when the config leaves it open, is the prior's for the coarse stage."""
+    cfg = run.cfg = sds_loop.with_guidance(run.cfg, prior, "coarse_guidance_scale")
     return optimize_field(
         run, prior, progress, volume=cfg, resolution=cfg.resolution,
         opacity_weight=cfg.opacity_weight, warmup=cfg.albedo_warmup * cfg.iters,

@@ -194,18 +194,16 @@ def check_resumed_prompt(run: SDSRun, prompt: str | None, source: str, option: s
         )
 
 
-def with_guidance(cfg, prior: Prior):
+def with_guidance(cfg, prior: Prior, own: str = "guidance_scale"):
     """`cfg` with its guidance resolved: its own if set, else the prior's (recorded as used):
-    for the coarse stage its `coarse_guidance_scale` where it has one, else its
-    `guidance_scale`."""
+    its attribute `own` where it has one (the coarse stage asks for `coarse_guidance_scale`),
+    else its `guidance_scale`."""
     from dataclasses import replace
-
-    from m3d.stages.config import CoarseConfig
 
     if cfg.guidance_scale is not None:
         return cfg
-    own = getattr(prior, "coarse_guidance_scale", None) if isinstance(cfg, CoarseConfig) else None
-    return replace(cfg, guidance_scale=float(prior.guidance_scale if own is None else own))
+    scale = getattr(prior, own, None)
+    return replace(cfg, guidance_scale=float(prior.guidance_scale if scale is None else scale))
 
 
 def recorded_config(checkpoint: Checkpoint, source: str, stage: str, cls: type):

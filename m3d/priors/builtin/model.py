@@ -173,7 +173,7 @@ class BuiltinLatentPrior(BuiltinPixelPrior):
     """The coarse stage's (`m3d coarse --prior builtin:latent`: 32² renders resized to 128², t
     up to 0.98), measured on "a green cylinder" at seeds 0 to 2 (docs/performance.md, "Edit on
     the builtin world"): mean IoU 0.48 at 2, 0.82 at 3, 0.72 at 4, 0.59 at 5; at 5 the field
-    grows fuzzy and loose, at 2 it thins."""
+    grows fuzzy and loose, at 2 it thins. Edit and refine keep `guidance_scale`."""
     sample_guidance_scale = 5.0
     """Measured on 40 held-out patterned captions x 4 views x 2 samples (docs/builtin-priors.md):
     the judge finds the prompted pattern in 60% of samples at 3, 75% at 5 (73% of ground-truth
