@@ -220,6 +220,28 @@ def test_auto_faces_stay_within_the_bound_and_a_plain_shape_gets_few_charts(sphe
     assert chart_count(mesh.faces) <= 16 and coverage(mesh.uv, mesh.faces) >= 0.5
 
 
+def test_a_loose_layout_is_tried_again_with_other_charts_and_the_tightest_kept(
+    sphere_dmtet, monkeypatch
+):
+    import m3d.geometry.uv as uv
+    from m3d.geometry.cleanup import clean, decimate
+    from m3d.stages.export import source_surface
+
+    surface = source_surface(sphere_dmtet, "d.m3d", 64)
+    vertices, faces = decimate(*clean(surface.vertices, surface.faces), 1500)
+    monkeypatch.setattr(uv, "TARGET", 0.0)  # every layout is tight enough: no retry
+    first = uv.unwrap(vertices, faces, 256)
+    monkeypatch.setattr(uv, "TARGET", 1.0)  # none is: every retry is made
+    retried = uv.unwrap(vertices, faces, 256)
+    grown = uv.smoothed(vertices, faces).astype(np.float32)
+    half = (128, 1, True)
+    tried = [first] + [uv._layout(grown, faces, options, half) for options in uv.RETRIES]
+    best = max(uv.coverage(t.uv, t.faces) for t in tried)
+    assert uv.coverage(retried.uv, retried.faces) == pytest.approx(best)
+    assert retried.faces.shape == faces.shape and retried.uv.min() >= 0 and retried.uv.max() <= 1
+    assert np.array_equal(retried.source[retried.faces], faces)  # the same faces, cut at seams
+
+
 def test_chart_count_and_coverage_of_a_known_layout():
     uv = np.array([[0, 0], [0.5, 0], [0, 0.5], [1, 1], [0.5, 1], [1, 0.5]], np.float32)
     faces = np.array([[0, 1, 2], [3, 4, 5]])

@@ -9,7 +9,8 @@ grows a chart while its faces' normals agree, splits the raw surface into a few 
 and many tiny ones (a plain cylinder: 62 charts, 51 of them under 20 faces). Smoothed, the same
 cylinder gets 13. The UVs are those of the smoothed copy, whose faces differ from the mesh's by
 the ripple alone, so texels keep their size on the real surface. The charts are packed twice
-and the tighter layout kept (`unwrap`).
+and the tighter layout kept, and a loose one is tried again with other chart options
+(`unwrap`).
 
 xatlas's chart growing costs about the square of the face count (0.3 to 0.6 s at 4k faces, 23 s
 at 50k on this project's 2-core CPU), so a mesh of more than `LARGE` faces (a --faces N above
@@ -26,6 +27,11 @@ import numpy as np
 SMOOTHING_STEPS = 30  # Taubin smoothing of the copy the charts are grown on
 LARGE = 30000  # faces above which charts are capped for speed
 CHARTS_PER_AREA = 64  # the cap: a chart covers at most 1/64 of the surface
+TARGET = 0.6  # share of the texture a layout should cover; below it, other charts are tried
+RETRIES = (  # chart options tried in turn while a layout covers less than TARGET
+    {"straightness_weight": 12.0, "max_cost": 1.0},  # straighter chart boundaries
+    {"normal_deviation_weight": 4.0},  # flatter charts
+)
 
 
 @dataclass(frozen=True)
@@ -42,36 +48,45 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
     """Charts and their packing for a square texture of `texture_size` texels, with
     `padding` texels between charts. Up to `LARGE` faces the charts are packed twice, by
     xatlas's packer at the texture's size and by its brute-force packer on a grid of half the
-    size (as fast, and often tighter), and the layout that covers more is kept."""
+    size (as fast, and often tighter); while the layout covers less than `TARGET`, the charts
+    are grown again with each of `RETRIES` and packed by the brute-force packer. The layout
+    that covers most is kept."""
+    large = len(faces) > LARGE
+    grown = smoothed(vertices, faces).astype(np.float32)
+    area = float(np.linalg.norm(_cross(vertices, faces), axis=1).sum() / 2)
+    half = (texture_size // 2, max(1, padding // 2), True)
+    if large:
+        capped = {"max_chart_area": area / CHARTS_PER_AREA, "max_iterations": 0}
+        return _layout(grown, faces, capped, (texture_size, padding, False))
+    layouts = [_layout(grown, faces, {}, (texture_size, padding, False)),
+               _layout(grown, faces, {}, half)]  # fmt: skip
+    for options in RETRIES:
+        if max(coverage(layout.uv, layout.faces) for layout in layouts) >= TARGET:
+            break
+        layouts.append(_layout(grown, faces, options, half))
+    return max(layouts, key=lambda layout: coverage(layout.uv, layout.faces))
+
+
+def _layout(grown: np.ndarray, faces: np.ndarray, options: dict, packing: tuple) -> Unwrapped:
+    """One xatlas atlas of the mesh with these chart options (over rounder charts than
+    xatlas's defaults) and packing (resolution, padding, brute force)."""
     import xatlas
 
     charts = xatlas.ChartOptions()
     charts.roundness_weight = 0.5  # rounder charts than xatlas's 0.01: fewer ragged ones
-    large = len(faces) > LARGE
-    if large:
-        area = float(np.linalg.norm(_cross(vertices, faces), axis=1).sum() / 2)
-        charts.max_chart_area = area / CHARTS_PER_AREA
-        charts.max_iterations = 0
-    grown = smoothed(vertices, faces).astype(np.float32)
-    packings = [(texture_size, padding, False)]
-    if not large:
-        packings.append((texture_size // 2, max(1, padding // 2), True))
-    layouts = []
-    for resolution, gap, brute in packings:
-        packing = xatlas.PackOptions()
-        packing.resolution, packing.padding, packing.bilinear = resolution, gap, True
-        packing.bruteForce = brute
-        atlas = xatlas.Atlas()
-        atlas.add_mesh(grown, faces.astype(np.uint32))
-        atlas.generate(charts, packing)
-        source, new_faces, uv = atlas[0]
-        layouts.append(Unwrapped(
-            source.astype(np.int64),
-            new_faces.astype(np.int64),
-            uv.astype(np.float32),
-            float(atlas.utilization),
-        ))  # fmt: skip
-    return max(layouts, key=lambda layout: coverage(layout.uv, layout.faces))
+    for name, value in options.items():
+        setattr(charts, name, value)
+    pack = xatlas.PackOptions()
+    pack.resolution, pack.padding, pack.bruteForce = packing
+    pack.bilinear = True
+    atlas = xatlas.Atlas()
+    atlas.add_mesh(grown, faces.astype(np.uint32))
+    atlas.generate(charts, pack)
+    source, new_faces, uv = atlas[0]
+    return Unwrapped(
+        source.astype(np.int64), new_faces.astype(np.int64), uv.astype(np.float32),
+        float(atlas.utilization),
+    )  # fmt: skip
 
 
 def _cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
