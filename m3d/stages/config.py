@@ -246,9 +246,10 @@ class PersonalizeConfig:
     lora_lr: Annotated[float, Between(0.0, 1.0)] = 1e-4
     """Adam learning rate of the LoRA adapters (diffusers' DreamBooth LoRA example)."""
     subject_span: Annotated[float, Between(0.0, 1.0)] = 0.6
-    """Share of the frame the subject spans in the cut-outs (pictures with alpha), which are
-    cropped and scaled to it, all by one factor (0: as they are). The stages' cameras frame
-    an object at 0.5 to 0.8 of their views; a subject learned smaller is made smaller."""
+    """Share of the frame the subject spans in the median cut-out (pictures with alpha): all are
+    cropped and scaled by one factor, less where the largest subject would not fit whole (0:
+    as they are). The stages' cameras frame an object at 0.5 to 0.8 of their views; a subject
+    learned smaller is made smaller."""
 
     ADDED: ClassVar[dict[str, Any]] = {"subject_span": 0.0}
 
