@@ -51,15 +51,13 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
     size (as fast, and often tighter); while the layout covers less than `TARGET`, the charts
     are grown again with each of `RETRIES` and packed by the brute-force packer. The layout
     that covers most is kept."""
-    large = len(faces) > LARGE
     grown = smoothed(vertices, faces).astype(np.float32)
-    area = float(np.linalg.norm(_cross(vertices, faces), axis=1).sum() / 2)
-    half = (texture_size // 2, max(1, padding // 2), True)
-    if large:
+    full, half = (texture_size, padding, False), (texture_size // 2, max(1, padding // 2), True)
+    if len(faces) > LARGE:
+        area = float(np.linalg.norm(_cross(vertices, faces), axis=1).sum() / 2)
         capped = {"max_chart_area": area / CHARTS_PER_AREA, "max_iterations": 0}
-        return _layout(grown, faces, capped, (texture_size, padding, False))
-    layouts = [_layout(grown, faces, {}, (texture_size, padding, False)),
-               _layout(grown, faces, {}, half)]  # fmt: skip
+        return _layout(grown, faces, capped, full)
+    layouts = [_layout(grown, faces, {}, full), _layout(grown, faces, {}, half)]
     for options in RETRIES:
         if max(coverage(layout.uv, layout.faces) for layout in layouts) >= TARGET:
             break

@@ -22,7 +22,7 @@ from jaxtyping import Float, Int
 from torch import Tensor
 
 from m3d.priors.protocol import Prior
-from m3d.priors.sds import SDSConfig, SDSOutput, guided_residual, in_prior_space
+from m3d.priors.sds import SDSConfig, SDSOutput, guided_residual, scored_views
 
 
 def interval_score(
@@ -35,11 +35,9 @@ def interval_score(
     iteration: int = 0,
 ) -> SDSOutput:
     """The ISM loss of rendered views (images in [0, 1]), one prompt per view."""
-    x = in_prior_space(prior, images, prompts, "interval_score")
+    x, t, embedding = scored_views(prior, images, prompts, config, generator, negative, iteration)
     batch = x.shape[0]
-    t = config.timesteps.sample(batch, prior.schedule.steps, iteration, generator).to(x.device)
     s = (t - config.interval).clamp_min(0)
-    embedding = prior.encode_prompts(list(prompts), list(negative or [""] * batch))
     with torch.no_grad():
         plain = not any(negative or [])  # then the unconditional branch is the empty prompt
         empty = (

@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from jaxtyping import Float, Int
 from torch import Tensor
 
-from m3d.priors.protocol import Prior, add_noise
+from m3d.priors.protocol import Prior, PromptEmbedding, add_noise
 from m3d.priors.schedule import TimestepRange
 
 
@@ -55,14 +55,12 @@ def sds(
     iteration: int = 0,
 ) -> SDSOutput:
     """The SDS loss of rendered views (images in [0, 1]), one prompt per view."""
-    # 1. Into the prior's space, with gradients (latent priors differentiate their encoder).
-    x = in_prior_space(prior, images, prompts, "sds")
+    # 1. Into the prior's space, with gradients; timesteps; the prompts' embeddings.
+    x, t, embedding = scored_views(prior, images, prompts, config, generator, negative, iteration)
     batch = x.shape[0]
-    # 2. Timesteps, then noise, from the generator (on the CPU: equal seeds, equal draws anywhere).
-    t = config.timesteps.sample(batch, prior.schedule.steps, iteration, generator).to(x.device)
+    # 2. Noise, from the generator after the timesteps (on the CPU: equal seeds, equal draws).
     noise = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(x.device)
     # 3. The guided prediction on the noisy views against the noise: w(t) (eps_hat - eps).
-    embedding = prior.encode_prompts(list(prompts), list(negative or [""] * batch))
     with torch.no_grad():
         noisy = add_noise(prior.schedule, x.detach(), noise, t)
         gradient, finite = guided_residual(prior, config, noisy, t, embedding, noise)
@@ -71,16 +69,28 @@ def sds(
     return SDSOutput(loss=loss, t=t, noise=noise, gradient=gradient, finite=finite)
 
 
-def in_prior_space(prior: Prior, images: Tensor, prompts: Sequence[str], name: str) -> Tensor:
-    """Views (images in [0, 1]) resized to the prior's size and brought into its space, with
-    gradients; one prompt per view."""
+def scored_views(
+    prior: Prior,
+    images: Tensor,
+    prompts: Sequence[str],
+    config: SDSConfig,
+    generator: torch.Generator,
+    negative: Sequence[str] | None,
+    iteration: int,
+) -> tuple[Tensor, Tensor, PromptEmbedding]:
+    """What every scorer starts from: the views (images in [0, 1], one prompt each) resized to
+    the prior's size and brought into its space with gradients (latent priors differentiate
+    their encoder), a timestep for each from the generator, and the prompts' embeddings."""
     if len(prompts) != images.shape[0]:
-        raise ValueError(f"{name}: {len(prompts)} prompts for {images.shape[0]} views")
+        raise ValueError(f"score distillation: {len(prompts)} prompts for {images.shape[0]} views")
     if images.shape[-1] != prior.image_size or images.shape[-2] != prior.image_size:
         images = F.interpolate(
             images, size=(prior.image_size,) * 2, mode="bilinear", align_corners=False
         )
-    return prior.encode_images(images)
+    x = prior.encode_images(images)
+    batch = x.shape[0]
+    t = config.timesteps.sample(batch, prior.schedule.steps, iteration, generator).to(x.device)
+    return x, t, prior.encode_prompts(list(prompts), list(negative or [""] * batch))
 
 
 def guided_residual(
