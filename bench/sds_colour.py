@@ -1,0 +1,143 @@
+"""Where score distillation pulls each world colour: the fixed point of an albedo scale.
+
+For each colour word, ground-truth renders of a plain primitive (`--object`, a cube unless
+told) are soft-shaded as the stage shades them, with the albedo scaled by k (the render is
+linear in the albedo: a render with the colour and one in black give every k exactly). The
+stage's SDS gradient with respect to k, averaged over the same views, timesteps and noise at
+every k, says which way the stage would move the true colour: the k where it changes sign is
+where the colour settles. 1 is a prior that keeps the colour, below 1 one that darkens it (0.5:
+half as bright). A cheap stand-in for refining true fields, to compare priors and SDS settings.
+
+    .venv/bin/python bench/sds_colour.py [--prior builtin:latent] [--prior FILE ...] \
+        [--stage refine|edit] [--guidance-scale G] [--t-range LOW HIGH] [--object cube] \
+        [--colour yellow ...] [--jobs 2]
+
+One JSON line per prior and colour (`fixed_scale`, null when the gradient keeps one sign over
+the scales tried), then one per prior with the median and the worst |1 - fixed_scale|.
+"""
+
+import argparse
+import statistics
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from common import emit  # noqa: E402
+
+SCALES = (0.4, 0.6, 0.8, 1.0, 1.2)
+VIEWS, ROUNDS = 16, 12  # views per round; rounds (each its own cameras, timesteps and noise)
+
+
+def fixed_point(scales, gradients) -> float | None:
+    """The first scale where the gradient turns from negative (brighten) to positive, linearly
+    interpolated."""
+    pairs = list(zip(scales, gradients, strict=True))
+    for (k0, g0), (k1, g1) in zip(pairs, pairs[1:], strict=False):
+        if g0 <= 0 < g1:
+            return k0 + (k1 - k0) * -g0 / (g1 - g0)
+    return None
+
+
+def measure(
+    prior_name: str,
+    colour: str,
+    stage: str,
+    guidance: float | None,
+    t_range: tuple | None,
+    obj: str = "cube",
+) -> dict:
+    import torch
+
+    from m3d.priors.load import load_prior
+    from m3d.priors.protocol import view_prompts
+    from m3d.priors.sds import sds
+    from m3d.render.cameras import sample_cameras
+    from m3d.stages.config import PRESETS, scored_as_its_prior
+    from m3d.stages.sds_loop import sds_config, with_guidance
+    from m3d.world.captions import caption, describe
+    from m3d.world.render import render
+
+    torch.set_num_threads(1)
+    prior, _ = load_prior(prior_name, "latent")
+    cfg = getattr(PRESETS["cpu"], stage)
+    cfg = scored_as_its_prior(cfg, "latent") if stage == "edit" else cfg
+    cfg = replace(cfg, guidance_scale=guidance, **({"t_range": t_range} if t_range else {}))
+    cfg = with_guidance(cfg, prior)
+    scoring = sds_config(cfg)
+    truth = describe(obj, colour)
+    black = replace(truth, colors=tuple((p, "#000000") for p, _ in truth.colors))
+    prompt = caption(truth)
+    generator = torch.Generator().manual_seed(0)
+    sums = [0.0] * len(SCALES)
+    for r in range(ROUNDS):
+        cameras = sample_cameras(VIEWS, cfg, generator)
+        seed = int(torch.randint(0, 2**31, (), generator=generator))
+        lit, dark = (  # equal seeds: equal shading mixes and backgrounds
+            render(d, cameras, prior.image_size, torch.Generator().manual_seed(seed), "soft")
+            for d in (truth, black)
+        )
+        prompts = view_prompts(prompt, cameras.view_labels())
+        for i, k in enumerate(SCALES):
+            scale = torch.tensor(k, requires_grad=True)
+            images = dark.images + scale * (lit.images - dark.images)
+            noise = torch.Generator().manual_seed(1000 + r)  # the same t and noise at every k
+            sds(prior, images.permute(0, 3, 1, 2), prompts, scoring, noise).loss.backward()
+            sums[i] += float(scale.grad) / ROUNDS
+    return {
+        "prior": prior_name,
+        "colour": colour,
+        "object": obj,
+        "stage": stage,
+        "guidance": cfg.guidance_scale,
+        "t_range": list(cfg.t_range),
+        "gradients": dict(zip(map(str, SCALES), (round(g, 3) for g in sums), strict=True)),
+        "fixed_scale": fixed_point(SCALES, sums),
+    }
+
+
+def main() -> None:
+    from m3d.world.appearance import COLORS
+    from m3d.world.objects import PRIMITIVES
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--prior", action="append", help="default: builtin:latent")
+    parser.add_argument("--stage", choices=("refine", "edit"), default="refine")
+    parser.add_argument("--guidance-scale", type=float, help="default: the prior's own")
+    parser.add_argument("--t-range", type=float, nargs=2, help="default: the stage's")
+    parser.add_argument("--colour", action="append", help="default: every world colour")
+    parser.add_argument("--object", default="cube", choices=PRIMITIVES)
+    parser.add_argument("--jobs", type=int, default=2)
+    args = parser.parse_args()
+    priors = args.prior or ["builtin:latent"]
+    colours = args.colour or list(COLORS)
+    t_range = tuple(args.t_range) if args.t_range else None
+    tasks = [
+        (p, c, args.stage, args.guidance_scale, t_range, args.object)
+        for p in priors
+        for c in colours
+    ]
+    with ProcessPoolExecutor(args.jobs) as pool:
+        results = list(pool.map(measure, *zip(*tasks, strict=True)))
+    for r in results:
+        emit(bench="sds_colour", **r)
+    for p in priors:
+        off = [
+            abs(1 - r["fixed_scale"]) if r["fixed_scale"] is not None else 1.0
+            for r in results
+            if r["prior"] == p
+        ]
+        worst = max(zip(off, colours, strict=True))
+        emit(
+            bench="sds_colour_summary",
+            prior=p,
+            stage=args.stage,
+            median_off=round(statistics.median(off), 3),
+            worst_off=round(worst[0], 3),
+            worst_colour=worst[1],
+        )
+
+
+if __name__ == "__main__":
+    main()
