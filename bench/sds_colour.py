@@ -1,8 +1,10 @@
 """Where score distillation pulls each world colour: the fixed point of an albedo scale.
 
 For each colour word, ground-truth renders of a plain primitive (`--object`, a cube unless
-told) are soft-shaded as the stage shades them, with the albedo scaled by k (the render is
-linear in the albedo: a render with the colour and one in black give every k exactly). The
+told) are soft-shaded as the stage shades its lit views (over the world renders' random
+backgrounds), with the albedo scaled by k (the render is linear in the albedo: a render with
+the colour and one in black give every k exactly; unclamped, so at 1.2 bright colours pass 1,
+which an albedo cannot). The
 stage's SDS gradient with respect to k, averaged over the same views, timesteps and noise at
 every k, says which way the stage would move the true colour: the k where it changes sign is
 where the colour settles. 1 is a prior that keeps the colour, below 1 one that darkens it (0.5:
@@ -12,8 +14,9 @@ half as bright). A cheap stand-in for refining true fields, to compare priors an
         [--stage refine|edit] [--guidance-scale G] [--t-range LOW HIGH] [--object cube] \
         [--colour yellow ...] [--jobs 2]
 
-One JSON line per prior and colour (`fixed_scale`, null when the gradient keeps one sign over
-the scales tried), then one per prior with the median and the worst |1 - fixed_scale|.
+One JSON line per prior and colour (`fixed_scale`; null when the gradient does not turn from
+brightening to darkening between 0.4 and 1.2), then one per prior with the median and the worst
+|1 - fixed_scale| (a null counted as 1).
 """
 
 import argparse
@@ -75,7 +78,7 @@ def measure(
         cameras = sample_cameras(VIEWS, cfg, generator)
         seed = int(torch.randint(0, 2**31, (), generator=generator))
         lit, dark = (  # equal seeds: equal shading mixes and backgrounds
-            render(d, cameras, prior.image_size, torch.Generator().manual_seed(seed), "soft")
+            render(d, cameras, cfg.resolution, torch.Generator().manual_seed(seed), "soft")
             for d in (truth, black)
         )
         prompts = view_prompts(prompt, cameras.view_labels())
