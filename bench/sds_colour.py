@@ -4,15 +4,16 @@ For each colour word, ground-truth renders of a plain primitive (`--object`, a c
 told) are soft-shaded as the stage shades its lit views (over the world renders' random
 backgrounds), with the albedo scaled by k (the render is linear in the albedo: a render with
 the colour and one in black give every k exactly; unclamped, so at 1.2 bright colours pass 1,
-which an albedo cannot). The
-stage's SDS gradient with respect to k, averaged over the same views, timesteps and noise at
-every k, says which way the stage would move the true colour: the k where it changes sign is
-where the colour settles. 1 is a prior that keeps the colour, below 1 one that darkens it (0.5:
-half as bright). A cheap stand-in for refining true fields, to compare priors and SDS settings.
+which an albedo cannot). The stage's score-distillation gradient with respect to k (SDS, or
+interval score matching with `--score ism`), averaged over the same views, timesteps and noise
+at every k, says which way the stage would move the true colour: the k where it changes sign
+is where the colour settles. 1 is a prior that keeps the colour, below 1 one that darkens it
+(0.5: half as bright). A cheap stand-in for refining true fields, to compare priors and
+settings.
 
     .venv/bin/python bench/sds_colour.py [--prior builtin:latent] [--prior FILE ...] \
-        [--stage refine|edit] [--guidance-scale G] [--t-range LOW HIGH] [--object cube] \
-        [--colour yellow ...] [--jobs 2]
+        [--stage refine|edit] [--score sds|ism] [--guidance-scale G] [--t-range LOW HIGH] \
+        [--object cube] [--colour yellow ...] [--jobs 2]
 
 One JSON line per prior and colour (`fixed_scale`; null when the gradient does not turn from
 brightening to darkening between 0.4 and 1.2), then one per prior with the median and the worst
@@ -50,15 +51,15 @@ def measure(
     guidance: float | None,
     t_range: tuple | None,
     obj: str = "cube",
+    score: str = "sds",
 ) -> dict:
     import torch
 
     from m3d.priors.load import load_prior
     from m3d.priors.protocol import view_prompts
-    from m3d.priors.sds import sds
     from m3d.render.cameras import sample_cameras
     from m3d.stages.config import PRESETS, scored_as_its_prior
-    from m3d.stages.sds_loop import sds_config, with_guidance
+    from m3d.stages.sds_loop import SCORES, sds_config, with_guidance
     from m3d.world.captions import caption, describe
     from m3d.world.render import render
 
@@ -66,7 +67,9 @@ def measure(
     prior, _ = load_prior(prior_name, "latent")
     cfg = getattr(PRESETS["cpu"], stage)
     cfg = scored_as_its_prior(cfg, "latent") if stage == "edit" else cfg
-    cfg = replace(cfg, guidance_scale=guidance, **({"t_range": t_range} if t_range else {}))
+    chosen = {"t_range": t_range} if t_range else {}
+    chosen |= {"score": score} if stage == "refine" else {}  # edit scores with SDS only
+    cfg = replace(cfg, guidance_scale=guidance, **chosen)
     cfg = with_guidance(cfg, prior)
     scoring = sds_config(cfg)
     truth = describe(obj, colour)
@@ -86,13 +89,17 @@ def measure(
             scale = torch.tensor(k, requires_grad=True)
             images = dark.images + scale * (lit.images - dark.images)
             noise = torch.Generator().manual_seed(1000 + r)  # the same t and noise at every k
-            sds(prior, images.permute(0, 3, 1, 2), prompts, scoring, noise).loss.backward()
+            scored = SCORES[scoring.score](
+                prior, images.permute(0, 3, 1, 2), prompts, scoring, noise
+            )
+            scored.loss.backward()
             sums[i] += float(scale.grad) / ROUNDS
     return {
         "prior": prior_name,
         "colour": colour,
         "object": obj,
         "stage": stage,
+        "score": scoring.score,
         "guidance": cfg.guidance_scale,
         "t_range": list(cfg.t_range),
         "gradients": dict(zip(map(str, SCALES), (round(g, 3) for g in sums), strict=True)),
@@ -111,13 +118,14 @@ def main() -> None:
     parser.add_argument("--t-range", type=float, nargs=2, help="default: the stage's")
     parser.add_argument("--colour", action="append", help="default: every world colour")
     parser.add_argument("--object", default="cube", choices=PRIMITIVES)
+    parser.add_argument("--score", choices=("sds", "ism"), default="sds", help="refine only")
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
     priors = args.prior or ["builtin:latent"]
     colours = args.colour or list(COLORS)
     t_range = tuple(args.t_range) if args.t_range else None
     tasks = [
-        (p, c, args.stage, args.guidance_scale, t_range, args.object)
+        (p, c, args.stage, args.guidance_scale, t_range, args.object, args.score)
         for p in priors
         for c in colours
     ]
