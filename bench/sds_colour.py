@@ -25,6 +25,7 @@ import statistics
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
+from itertools import pairwise
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -37,8 +38,7 @@ VIEWS, ROUNDS = 16, 12  # views per round; rounds (each its own cameras, timeste
 def fixed_point(scales, gradients) -> float | None:
     """The first scale where the gradient turns from negative (brighten) to positive, linearly
     interpolated."""
-    pairs = list(zip(scales, gradients, strict=True))
-    for (k0, g0), (k1, g1) in zip(pairs, pairs[1:], strict=False):
+    for (k0, g0), (k1, g1) in pairwise(zip(scales, gradients, strict=True)):
         if g0 <= 0 < g1:
             return k0 + (k1 - k0) * -g0 / (g1 - g0)
     return None
@@ -50,8 +50,8 @@ def measure(
     stage: str,
     guidance: float | None,
     t_range: tuple | None,
-    obj: str = "cube",
-    score: str = "sds",
+    obj: str,
+    score: str,
 ) -> dict:
     import torch
 
@@ -68,7 +68,7 @@ def measure(
     cfg = getattr(PRESETS["cpu"], stage)
     cfg = scored_as_its_prior(cfg, "latent") if stage == "edit" else cfg
     chosen = {"t_range": t_range} if t_range else {}
-    chosen |= {"score": score} if stage == "refine" else {}  # edit scores with SDS only
+    chosen |= {"score": score} if stage == "refine" else {}  # edit has SDS only (main checks)
     cfg = replace(cfg, guidance_scale=guidance, **chosen)
     cfg = with_guidance(cfg, prior)
     scoring = sds_config(cfg)
@@ -121,6 +121,8 @@ def main() -> None:
     parser.add_argument("--score", choices=("sds", "ism"), default="sds", help="refine only")
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
+    if args.score != "sds" and args.stage != "refine":
+        parser.error(f"--score {args.score}: only the refine stage chooses its score")
     priors = args.prior or ["builtin:latent"]
     colours = args.colour or list(COLORS)
     t_range = tuple(args.t_range) if args.t_range else None
@@ -144,6 +146,7 @@ def main() -> None:
             bench="sds_colour_summary",
             prior=p,
             stage=args.stage,
+            score=args.score,
             median_off=round(statistics.median(off), 3),
             worst_off=round(worst[0], 3),
             worst_colour=worst[1],
