@@ -9,11 +9,15 @@ interval score matching with `--score ism`), averaged over the same views, times
 at every k, says which way the stage would move the true colour: the k where it changes sign
 is where the colour settles. 1 is a prior that keeps the colour, below 1 one that darkens it
 (0.5: half as bright). A cheap stand-in for refining true fields, to compare priors and
-settings.
+settings. Refine and edit add the pixel prior that comes with the latent one (the builtin pixel
+prior, a personalized file's pixel part) at the stage's `pixel_weight` (`--pixel-weight 0`: the
+latent prior alone); `--stage coarse` scores with a pixel prior alone, at the coarse stage's
+resolution and settings.
 
     .venv/bin/python bench/sds_colour.py [--prior builtin:latent] [--prior FILE ...] \
-        [--stage refine|edit] [--score sds|ism] [--guidance-scale G] [--t-range LOW HIGH] \
-        [--object cube] [--colour yellow ...] [--jobs 2]
+        [--stage refine|edit|coarse] [--score sds|ism] [--pixel-weight W] \
+        [--pixel-guidance-scale G] [--guidance-scale G] [--t-range LOW HIGH] [--object cube] \
+        [--colour yellow ...] [--jobs 2]
 
 One JSON line per prior and colour (`fixed_scale`; null when the gradient does not turn from
 brightening to darkening between 0.4 and 1.2), then one per prior with the median and the worst
@@ -52,26 +56,36 @@ def measure(
     t_range: tuple | None,
     obj: str,
     score: str,
+    pixel_weight: float | None,
+    pixel_guidance: float | None,
 ) -> dict:
     import torch
 
-    from m3d.priors.load import load_prior
+    from m3d.priors.load import load_prior, pixel_companion
     from m3d.priors.protocol import view_prompts
+    from m3d.priors.sds import sds
     from m3d.render.cameras import sample_cameras
     from m3d.stages.config import PRESETS, scored_as_its_prior
-    from m3d.stages.sds_loop import SCORES, sds_config, with_guidance
+    from m3d.stages.sds_loop import SCORES, pixel_scoring, sds_config, with_guidance
     from m3d.world.captions import caption, describe
     from m3d.world.render import render
 
     torch.set_num_threads(1)
-    prior, _ = load_prior(prior_name, "latent")
+    space = "pixel" if stage == "coarse" else "latent"
+    prior, _ = load_prior(prior_name, space)
     cfg = getattr(PRESETS["cpu"], stage)
     cfg = scored_as_its_prior(cfg, "latent") if stage == "edit" else cfg
     chosen = {"t_range": t_range} if t_range else {}
     chosen |= {"score": score} if stage == "refine" else {}  # edit has SDS only (main checks)
+    chosen |= {"pixel_weight": pixel_weight} if pixel_weight is not None else {}
     cfg = replace(cfg, guidance_scale=guidance, **chosen)
-    cfg = with_guidance(cfg, prior)
-    scoring = sds_config(cfg)
+    own = "coarse_guidance_scale" if stage == "coarse" else "guidance_scale"
+    cfg = with_guidance(cfg, prior, own)
+    scoring, weight, pixel = sds_config(cfg), getattr(cfg, "pixel_weight", 0.0), None
+    if weight and (companion := pixel_companion(prior_name)):
+        pixel, _ = load_prior(companion, "pixel")
+        beside = pixel_scoring(pixel, pixel_guidance)
+    weight = weight if pixel is not None else 0.0
     truth = describe(obj, colour)
     black = replace(truth, colors=tuple((p, "#000000") for p, _ in truth.colors))
     prompt = caption(truth)
@@ -89,10 +103,11 @@ def measure(
             scale = torch.tensor(k, requires_grad=True)
             images = dark.images + scale * (lit.images - dark.images)
             noise = torch.Generator().manual_seed(1000 + r)  # the same t and noise at every k
-            scored = SCORES[scoring.score](
-                prior, images.permute(0, 3, 1, 2), prompts, scoring, noise
-            )
-            scored.loss.backward()
+            views = images.permute(0, 3, 1, 2)
+            loss = SCORES[scoring.score](prior, views, prompts, scoring, noise).loss
+            if pixel is not None:  # as the stage adds it: after the latent score's draws
+                loss = loss + weight * sds(pixel, views, prompts, beside, noise).loss
+            loss.backward()
             sums[i] += float(scale.grad) / ROUNDS
     return {
         "prior": prior_name,
@@ -100,6 +115,8 @@ def measure(
         "object": obj,
         "stage": stage,
         "score": scoring.score,
+        "pixel_weight": weight,
+        "pixel_guidance": beside.guidance_scale if pixel is not None else None,
         "guidance": cfg.guidance_scale,
         "t_range": list(cfg.t_range),
         "gradients": dict(zip(map(str, SCALES), (round(g, 3) for g in sums), strict=True)),
@@ -113,7 +130,9 @@ def main() -> None:
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--prior", action="append", help="default: builtin:latent")
-    parser.add_argument("--stage", choices=("refine", "edit"), default="refine")
+    parser.add_argument("--stage", choices=("refine", "edit", "coarse"), default="refine")
+    parser.add_argument("--pixel-weight", type=float, help="default: the stage's")
+    parser.add_argument("--pixel-guidance-scale", type=float, help="default: the pixel prior's")
     parser.add_argument("--guidance-scale", type=float, help="default: the prior's own")
     parser.add_argument("--t-range", type=float, nargs=2, help="default: the stage's")
     parser.add_argument("--colour", action="append", help="default: every world colour")
@@ -123,11 +142,23 @@ def main() -> None:
     args = parser.parse_args()
     if args.score != "sds" and args.stage != "refine":
         parser.error(f"--score {args.score}: only the refine stage chooses its score")
-    priors = args.prior or ["builtin:latent"]
+    if args.stage == "coarse" and args.pixel_weight is not None:
+        parser.error("--pixel-weight: the coarse stage scores with its pixel prior alone")
+    priors = args.prior or ["builtin:pixel" if args.stage == "coarse" else "builtin:latent"]
     colours = args.colour or list(COLORS)
     t_range = tuple(args.t_range) if args.t_range else None
     tasks = [
-        (p, c, args.stage, args.guidance_scale, t_range, args.object, args.score)
+        (
+            p,
+            c,
+            args.stage,
+            args.guidance_scale,
+            t_range,
+            args.object,
+            args.score,
+            args.pixel_weight,
+            args.pixel_guidance_scale,
+        )  # fmt: skip
         for p in priors
         for c in colours
     ]

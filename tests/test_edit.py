@@ -15,7 +15,7 @@ from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.priors.builtin.model import BuiltinLatentPrior
 from m3d.priors.load import load_prior
 from m3d.stages import coarse, edit
-from m3d.stages.config import PRESETS, CoarseConfig, config_from_dict
+from m3d.stages.config import PRESETS, CoarseConfig, EditConfig, config_from_dict
 
 SMALL = ["--iters", "1", "--batch", "1", "--resolution", "16", "-q"]
 CFG = replace(PRESETS["cpu"].edit, iters=3, batch=1, resolution=16)
@@ -186,3 +186,35 @@ def test_an_edit_scores_its_views_as_the_stage_of_its_priors_space_and_records_i
     # What a config sets itself is kept, whatever the prior.
     own = edit.run(field, replace(cfg, t_range=(0.1, 0.2)), tiny_pixel_prior(), prompt="a cube")
     assert own.manifest.lineage[-1].config["t_range"] == [0.1, 0.2]
+
+
+def test_a_latent_edit_adds_the_pixel_prior_at_refines_weight_and_a_pixel_edit_none():
+    from builders import tiny_pixel_prior
+
+    from m3d.stages.config import RefineConfig
+
+    field, cfg = sphere_field_checkpoint(), replace(CFG, iters=1)
+    pixel = tiny_pixel_prior()
+    runs = {
+        "beside": edit.run(field, cfg, tiny_latent_prior(), prompt="a cube", pixel_prior=pixel),
+        "alone": edit.run(field, cfg, tiny_latent_prior(), prompt="a cube"),
+        "pixel": edit.run(field, cfg, pixel, prompt="a cube", pixel_prior=tiny_pixel_prior()),
+    }
+    weights = {k: r.manifest.lineage[-1].config["pixel_weight"] for k, r in runs.items()}
+    assert weights == {"beside": RefineConfig().pixel_weight, "alone": 0.0, "pixel": 0.0}
+    moved = runs["beside"].tensors["geometry.density_albedo.out.weight"]
+    assert not torch.equal(moved, runs["alone"].tensors["geometry.density_albedo.out.weight"])
+
+
+def test_edit_with_the_builtin_priors_records_the_builtin_pixel_prior_beside(m3d, field, tmp_path):
+    out = tmp_path / "e.m3d"
+    done = m3d("edit", str(field), "--prompt", "a blue cube", *SMALL, "-o", str(out))
+    assert done.returncode == 0, done.stderr.decode()
+    config = _read(out).manifest.lineage[-1].config
+    assert config["pixel_weight"] == PRESETS["cpu"].refine.pixel_weight > 0
+    pixel = m3d("edit", str(field), "--prompt", "a blue cube", "--prior", "builtin:pixel",
+                "--pixel-prior", "builtin:pixel", *SMALL, "-o", str(tmp_path / "p"))  # fmt: skip
+    assert pixel.returncode == 2, pixel.stderr.decode()
+    assert "--prior builtin:pixel is a pixel prior; it scores alone" in pixel.stderr.decode()
+    recorded = {k: v for k, v in config.items() if not k.startswith("pixel_")}
+    assert config_from_dict(EditConfig, recorded, "old").pixel_weight == 0.0  # before: none

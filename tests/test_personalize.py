@@ -110,6 +110,10 @@ def test_both_builtin_priors_are_personalized_into_one_file(cli, views, tmp_path
 
 
 def test_the_stages_take_their_part_of_a_personalized_file(cli, views, tmp_path):
+    from m3d.formats.checkpoint import checkpoint_from_bytes
+    from m3d.priors.load import pixel_companion
+    from m3d.stages.config import RefineConfig
+
     out = tmp_path / "teal.prior"
     cli("personalize", *views, "--token", "[V]", "--class-word", "cube", "-o", str(out), *FEWER)
     field, mesh = tmp_path / "f.m3d", tmp_path / "m.m3d"
@@ -118,6 +122,10 @@ def test_the_stages_take_their_part_of_a_personalized_file(cli, views, tmp_path)
     assert code == 0, err
     code, _, err = cli("refine", str(field), "--prior", str(out), "--iters", "1", "-o", str(mesh))
     assert code == 0, err
+    # The file's pixel part scores refine's views too, beside its latent part.
+    assert pixel_companion(str(out)) == str(out)
+    record = checkpoint_from_bytes(mesh.read_bytes(), str(mesh)).manifest.lineage[-1]
+    assert record.config["pixel_weight"] == RefineConfig().pixel_weight > 0
     code, _, err = cli("edit", str(field), "--prompt", "a [V] cube", "--prior", str(out),
                        "--iters", "1", "-o", str(tmp_path / "e.m3d"))  # fmt: skip
     assert code == 0, err

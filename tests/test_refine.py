@@ -92,3 +92,98 @@ def test_a_refine_recorded_before_the_score_settings_reads_as_the_sds_it_ran():
     broken = replace(saved, manifest=replace(saved.manifest, lineage=(*lineage[:-1], unknown)))
     with pytest.raises(CheckpointError, match="unknown key 'sharpness'"):
         recorded_config(broken, "x.m3d")
+
+
+def _first_step_gradients(pixel_prior, weight: float) -> dict[str, torch.Tensor]:
+    """The gradients of refine's first step on the sphere, the pixel prior at `weight`."""
+    from m3d.stages.refine import optimize, start_run
+
+    prior, dmtet = tiny_latent_prior(), sphere_dmtet_checkpoint()
+    cfg = replace(REFINE, pixel_weight=weight, iters=1)
+    run = start_run(dmtet, "d.m3d", cfg, 1, None, prompt="a blue sphere")
+    seen = {}
+
+    def observe(optimizer, args, kwargs):
+        seen.update({n: p.grad.clone() for n, p in run.parameters().items() if p.grad is not None})
+
+    run.optimizer.register_step_pre_hook(observe)
+    optimize(run, prior, lambda e: None, pixel_prior=pixel_prior if weight else None)
+    return seen
+
+
+def test_a_pixel_prior_adds_its_sds_at_its_weight():
+    from builders import tiny_pixel_prior
+
+    pixel = tiny_pixel_prior()
+    alone, once, twice = (_first_step_gradients(pixel, w) for w in (0.0, 3.0, 6.0))
+    assert set(alone) == set(once) == set(twice)
+    moved = 0
+    for name in alone:  # linear in the weight: the same pixel-prior gradient added once, twice
+        added, scale = once[name] - alone[name], float(twice[name].abs().max())
+        torch.testing.assert_close(twice[name] - once[name], added, rtol=0, atol=1e-5 * scale)
+        moved += bool(added.abs().max() > 0)
+    assert moved >= 2, "the pixel prior's score reaches the surface and the texture"
+
+
+def test_without_a_pixel_prior_the_run_records_no_pixel_weight_and_a_resume_needs_one():
+    from builders import tiny_pixel_prior
+
+    from m3d.errors import InputError
+    from m3d.stages.refine import run as refine
+
+    prior, dmtet, cfg = tiny_latent_prior(), sphere_dmtet_checkpoint(), replace(REFINE, iters=1)
+    plain = refine(dmtet, cfg, prior, prompt="a blue sphere")
+    assert plain.manifest.lineage[-1].config["pixel_weight"] == 0.0
+    saved = refine(dmtet, cfg, prior, prompt="a blue sphere", pixel_prior=tiny_pixel_prior(),
+                   pixel_prior_name="tiny.prior", save_every=1)  # fmt: skip
+    assert saved.manifest.lineage[-1].config["pixel_prior"] == "tiny.prior"
+    assert saved.manifest.lineage[-1].config["pixel_weight"] == REFINE.pixel_weight > 0
+    from m3d.priors.builtin.model import BuiltinPixelPrior
+
+    beside = BuiltinPixelPrior.beside_guidance_scale  # the pixel prior's own guidance beside
+    assert saved.manifest.lineage[-1].config["pixel_guidance_scale"] == beside
+    assert plain.manifest.lineage[-1].config["pixel_guidance_scale"] is None
+    again = checkpoint_from_bytes(checkpoint_to_bytes(saved), "r.m3d")
+    with pytest.raises(InputError, match=r"--resume r.m3d: the run was scored beside the pixel "
+                       r"prior tiny.prior \(pixel_weight 40\); pass --pixel-prior"):  # fmt: skip
+        refine(None, replace(cfg, iters=2), prior, resume=again, source="r.m3d")
+    with pytest.raises(InputError, match="--pixel-prior: a latent prior; give a pixel prior"):
+        refine(dmtet, cfg, prior, prompt="a blue sphere", pixel_prior=tiny_latent_prior())
+    with pytest.raises(InputError, match="'dragon' not in"):  # the pixel prior encodes it too
+        refine(dmtet, cfg, prior, prompt="a blue dragon", pixel_prior=tiny_pixel_prior())
+
+
+def test_a_resumed_refine_beside_a_pixel_prior_equals_an_uninterrupted_one():
+    from builders import tiny_pixel_prior
+
+    from m3d.stages.refine import optimize, resume_run, start_run
+
+    prior, pixel, dmtet = tiny_latent_prior(), tiny_pixel_prior(), sphere_dmtet_checkpoint()
+    straight = start_run(dmtet, "d.m3d", REFINE, 2, PriorRef("test"))
+    optimize(straight, prior, lambda e: None, pixel_prior=pixel)
+    first = start_run(dmtet, "d.m3d", REFINE, 2, PriorRef("test"))
+    optimize(first, prior, lambda e: None, stop=2, pixel_prior=pixel)
+    data = checkpoint_to_bytes(first.checkpoint(with_optimizer=True))
+    resumed = resume_run(checkpoint_from_bytes(data, "x.m3d"), "x.m3d")
+    optimize(resumed, prior, lambda e: None, pixel_prior=pixel)
+    alone = start_run(dmtet, "d.m3d", REFINE, 2, PriorRef("test"))
+    optimize(alone, prior, lambda e: None)
+    tensors = straight.checkpoint().tensors
+    for name, value in tensors.items():
+        assert torch.equal(value, resumed.checkpoint().tensors[name]), name
+    assert not torch.equal(tensors["material.encoding"], alone.checkpoint().tensors[
+        "material.encoding"])  # fmt: skip
+
+
+def test_a_refine_recorded_before_the_pixel_prior_reads_as_without_one():
+    from m3d.stages.refine import recorded_config, start_run
+
+    run = start_run(sphere_dmtet_checkpoint(), "d.m3d", REFINE, 1, None)
+    saved = run.checkpoint(with_optimizer=True)
+    record = saved.manifest.lineage[-1]
+    newer = ("pixel_weight", "pixel_guidance_scale", "pixel_prior")
+    old = {k: v for k, v in record.config.items() if k not in newer}  # has the ISM keys
+    lineage = (*saved.manifest.lineage[:-1], replace(record, config=old))
+    older = replace(saved, manifest=replace(saved.manifest, lineage=lineage))
+    assert recorded_config(older, "old.m3d").pixel_weight == 0.0
+    assert recorded_config(saved, "new.m3d").pixel_weight == REFINE.pixel_weight

@@ -4,6 +4,7 @@ import json
 import signal
 import subprocess
 import time
+from dataclasses import replace
 
 import pytest
 import torch
@@ -122,6 +123,9 @@ def test_an_interrupted_refine_keeps_its_work_and_resumes(tmp_path, prior_files)
         (["PIXEL"], "is a prior checkpoint"),
         (["FIELD", "--as", "field", "--score", "ism"], "--score: a mesh refine's setting"),
         (["FIELD", "--as", "field", "--texture-lr", "1"], "--texture-lr: a mesh refine's"),
+        (["FIELD", "--pixel-weight", "5"], "--pixel-weight 5: no pixel prior comes with --prior"),
+        (["FIELD", "--pixel-prior", "LATENT"], "--pixel-prior LATENT: a latent prior"),
+        (["FIELD", "--pixel-prior", "nowhere.prior"], "nowhere.prior"),
     ],
 )
 def test_refine_refuses_bad_input_in_one_line(args, message, m3d, tmp_path, prior_files):
@@ -129,6 +133,8 @@ def test_refine_refuses_bad_input_in_one_line(args, message, m3d, tmp_path, prio
     field.write_bytes(checkpoint_to_bytes(sphere_field_checkpoint()))
     dmtet.write_bytes(checkpoint_to_bytes(sphere_dmtet_checkpoint()))
     names = {"FIELD": str(field), "DMTET": str(dmtet), "PIXEL": prior_files[0]}
+    names["LATENT"] = prior_files[1]
+    message = message.replace("LATENT", prior_files[1])
     args = [names.get(a, a) for a in args]
     if "--prior" not in args:
         args += ["--prior", prior_files[1]]
@@ -137,3 +143,52 @@ def test_refine_refuses_bad_input_in_one_line(args, message, m3d, tmp_path, prio
     assert result.returncode == 2 and message in result.stderr.decode(), result.stderr.decode()
     assert len(result.stderr.decode().strip().splitlines()) == 1
     assert not (tmp_path / "x.m3d").exists()
+
+
+def test_a_given_pixel_prior_scores_the_views_and_is_recorded(m3d, tmp_path, prior_files):
+    from m3d.priors.load import pixel_companion
+
+    pixel, latent = prior_files
+    field, out = tmp_path / "f.m3d", tmp_path / "m.m3d"
+    field.write_bytes(checkpoint_to_bytes(sphere_field_checkpoint()))
+    done = m3d("refine", str(field), "--prior", latent, "--pixel-prior", pixel,
+               "--pixel-weight", "7", *FAST, "--grid", "16", "-o", str(out))  # fmt: skip
+    assert done.returncode == 0, done.stderr.decode()
+    record = checkpoint_from_bytes(out.read_bytes(), str(out)).manifest.lineage[-1]
+    assert record.config["pixel_weight"] == 7.0
+    alone = tmp_path / "a.m3d"  # a recipe's latent prior file comes with no pixel prior
+    done = m3d("refine", str(field), "--prior", latent, *FAST, "--grid", "16", "-o", str(alone))
+    assert done.returncode == 0, done.stderr.decode()
+    assert checkpoint_from_bytes(alone.read_bytes(), "a").manifest.lineage[-1].config[
+        "pixel_weight"] == 0.0  # fmt: skip
+    assert pixel_companion(None) == pixel_companion("builtin") == "builtin:pixel"
+    assert pixel_companion("builtin:latent") == "builtin:pixel"
+    assert pixel_companion("builtin:pixel") is None and pixel_companion(latent) is None
+    assert pixel_companion("diffusers:/some/sd") is None
+
+
+def test_a_resume_reloads_the_builtin_pixel_prior_it_recorded_and_no_file(m3d, tmp_path):
+    field, out = tmp_path / "f.m3d", tmp_path / "m.m3d"
+    field.write_bytes(checkpoint_to_bytes(sphere_field_checkpoint()))
+    first = m3d("refine", str(field), "--iters", "1", "--batch", "1", "--resolution", "32",
+                "--grid", "16", "--save-every", "1", "-o", str(out))  # fmt: skip
+    assert first.returncode == 0, first.stderr.decode()
+    config = checkpoint_from_bytes(out.read_bytes(), str(out)).manifest.lineage[-1].config
+    assert (config["pixel_prior"], config["pixel_weight"]) == ("builtin:pixel", 40.0)
+    saved = checkpoint_from_bytes(out.read_bytes(), str(out))
+    again = m3d("refine", "--resume", str(out), "--iters", "2", "-o", str(out), "--overwrite")
+    assert again.returncode == 0, again.stderr.decode()
+    resumed = checkpoint_from_bytes(out.read_bytes(), str(out)).manifest.lineage[-1]
+    assert resumed.iterations == 2 and resumed.config["pixel_prior"] == "builtin:pixel"
+    # A run recorded beside a prior file is not continued with what its checkpoint names.
+    record = saved.manifest.lineage[-1]
+    named = replace(record, config={**record.config, "pixel_prior": "/elsewhere/x.prior"})
+    lineage = (*saved.manifest.lineage[:-1], named)
+    other = tmp_path / "o.m3d"
+    manifest = replace(saved.manifest, lineage=lineage)
+    other.write_bytes(checkpoint_to_bytes(replace(saved, manifest=manifest)))
+    refused = m3d("refine", "--resume", str(other), "--iters", "3", "-o", str(other),
+                  "--overwrite")  # fmt: skip
+    assert refused.returncode == 2, refused.stderr.decode()
+    assert "pixel prior '/elsewhere/x.prior'; m3d does not open" in refused.stderr.decode()
+    assert "pass --pixel-prior explicitly" in refused.stderr.decode()

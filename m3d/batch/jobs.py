@@ -301,7 +301,14 @@ def _with_ids(jobs: list[Job]) -> list[Job]:
     from dataclasses import replace
 
     from m3d import __version__
+    from m3d.formats.configs import config_to_dict
     from m3d.formats.mesh_export import slug
+    from m3d.stages.config import PRESETS
+
+    defaults = {  # a job that leaves a setting to its preset is redone when the preset changes
+        name: {stage: config_to_dict(cfg) for stage, cfg in vars(preset).items()}
+        for name, preset in PRESETS.items()
+    }
 
     ids: dict[str, str] = {}
     done = []
@@ -314,6 +321,7 @@ def _with_ids(jobs: list[Job]) -> list[Job]:
             "refine_prior": _prior_identity(job.refine_prior, "refine", job.where)
             if job.refine is not None else None,
             "base": ids.get(job.source) if job.source else None, "m3d": __version__,
+            "presets": defaults,
         }  # fmt: skip
         digest = hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
         ids[job.name] = f"{slug(job.name)[:48]}-{digest[:10]}"

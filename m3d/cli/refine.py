@@ -8,7 +8,7 @@ from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.extract import EXTRACT_OPTIONS
 from m3d.cli.io import input_argument, output_options
 from m3d.cli.options import config_options, given, preset_option, seed_option, stage_prior_options
-from m3d.cli.runs import run_options
+from m3d.cli.runs import pixel_prior_option, run_options
 from m3d.stages.config import EditConfig, ExtractConfig, RefineConfig
 
 OPTIONS = (
@@ -16,6 +16,7 @@ OPTIONS = (
     "batch",
     "resolution",
     "guidance_scale",
+    "pixel_weight",
     "score",
     "texture_lr",
     "textureless_prob",
@@ -28,6 +29,7 @@ OPTIONS = (
 @click.option("--as", "as_kind", type=click.Choice(["mesh", "field"]), default="mesh",
               help="mesh [default], or field: fine-tune a field (m3d edit).")  # fmt: skip
 @stage_prior_options("latent")
+@pixel_prior_option
 @preset_option
 @config_options(RefineConfig, OPTIONS)
 @seed_option(default=None, help="Random seed [default: the input's].")
@@ -35,16 +37,18 @@ OPTIONS = (
 @run_options("refine.png")
 @output_options
 @verbosity_options
-def refine(input_path, prompt, as_kind, negative_prompt, prior_value, preset, seed, preview_dir,
-           save_every, resume_path, output_path, overwrite, **values) -> None:  # fmt: skip
+def refine(input_path, prompt, as_kind, negative_prompt, prior_value, pixel_value, preset, seed,
+           preview_dir, save_every, resume_path, output_path, overwrite,
+           **values) -> None:  # fmt: skip
     """Optimize the mesh of INPUT (stdin by default) so that its renders match the prompt.
 
     INPUT is a dmtet checkpoint from `m3d extract` (or an earlier refine), or a field checkpoint
     from `m3d coarse`, which is extracted first (--grid, --threshold). The mesh is rendered in
-    close-ups at high resolution and scored by a latent prior; the SDF, the vertex offsets and
-    the volume texture are optimized. Writes a dmtet checkpoint to OUTPUT (stdout by default);
-    with --as field, a field INPUT is fine-tuned itself (the paper's fine NeRF: `m3d edit` with
-    the input's prompt) and a field checkpoint is written.
+    close-ups at high resolution and scored by a latent prior (and by the pixel prior that comes
+    with it, --pixel-prior); the SDF, the vertex offsets and the volume texture are optimized.
+    Writes a dmtet checkpoint to OUTPUT (stdout by default); with --as field, a field INPUT is
+    fine-tuned itself (the paper's fine NeRF: `m3d edit` with the input's prompt) and a field
+    checkpoint is written.
 
     \b
     Examples:
@@ -57,8 +61,16 @@ def refine(input_path, prompt, as_kind, negative_prompt, prior_value, preset, se
     from m3d.cli.common import resolve_device
     from m3d.cli.io import Output, read_checkpoint
     from m3d.cli.progress import command_progress
-    from m3d.cli.runs import RunOutput, check_run_outputs, run_config, stage_prior, write_result
+    from m3d.cli.runs import (
+        RunOutput,
+        check_run_outputs,
+        run_config,
+        stage_pixel_prior,
+        stage_prior,
+        write_result,
+    )
     from m3d.errors import InputError
+    from m3d.stages.sds_loop import check_prior
 
     output = Output.prepare(output_path, binary=True, overwrite=overwrite)
     preview = check_run_outputs(output, save_every, preview_dir, "refine.png")
@@ -90,12 +102,18 @@ def refine(input_path, prompt, as_kind, negative_prompt, prior_value, preset, se
             preset = preset or default_preset(device.type)
             extract = override(preset_config(preset, "extract"), grid_options)
     prior, ref = stage_prior(prior_value, "latent", device)
+    if stage is mesh:  # a pixel --prior is refused as refine's, before its pixel prior's
+        check_prior(prior, "latent", "refine", prior_value)
+    weight, resumed = values.get("pixel_weight"), bool(resume)
+    pixel, pixel_name = stage_pixel_prior(pixel_value, prior_value, prior, cfg, weight, device,
+                                          resumed)  # fmt: skip
     output, source = RunOutput(output, save_every), resume_path or input_path or "<stdin>"
     with command_progress("refine") as progress:
         result = (edit.refine_field if stage is edit else mesh.run)(
             checkpoint, cfg, prior, progress=progress, resume=resume or None,
             on_save=output.on_save, save_every=output.save_every, extract=extract,
             prompt=prompt, negative_prompt=negative_prompt, seed=seed, prior_ref=ref,
-            prior_name=prior_value, device=str(device), source=source,
+            prior_name=prior_value, pixel_prior=pixel, pixel_prior_name=pixel_name,
+            device=str(device), source=source,
         )  # fmt: skip
     write_result(result, output, preview, size=128)

@@ -116,6 +116,58 @@ def write_result(checkpoint, output: RunOutput, preview: Output | None, size: in
         preview.write(encode_image(pixels.numpy()))
 
 
+def pixel_prior_option(f):
+    """--pixel-prior PRIOR: the pixel prior that scores a latent-prior stage's views too."""
+    return click.option(
+        "--pixel-prior",
+        "pixel_value",
+        default=None,
+        metavar="PRIOR",
+        help="The pixel prior that scores the views beside the latent prior, at --pixel-weight "
+        "[default: the one that comes with --prior: builtin:pixel with the builtin latent "
+        "prior, a personalized file's pixel part; none with other priors].",
+    )(f)
+
+
+def stage_pixel_prior(value: str | None, prior_value: str | None, prior, cfg, weight, device,
+                      resumed: bool = False):  # fmt: skip
+    """The pixel prior a latent-prior stage adds, and its name (None, "": none): --pixel-prior's
+    `value`, else a resumed run's recorded one (a builtin one, or the file given as --prior: a
+    checkpoint never makes m3d open a file), else the one that comes with the stage's prior;
+    none for a pixel prior or a `pixel_weight` of 0. `weight` is the --pixel-weight given (None:
+    not given)."""
+    from m3d.errors import InputError
+    from m3d.priors.load import BUILTIN_IDS, load_prior, pixel_companion
+
+    if prior.space != "latent":
+        if value is not None or weight:
+            option = "--pixel-prior" if value is not None else f"--pixel-weight {weight:g}"
+            raise InputError(f"{option}: --prior {prior_value} is a pixel prior; it scores alone")
+        return None, ""
+    if cfg.pixel_weight == 0:
+        if value is not None:
+            raise InputError("--pixel-prior: the run's pixel_weight is 0; give --pixel-weight W")
+        return None, ""
+    if value is None and resumed:
+        recorded = cfg.pixel_prior
+        if recorded and recorded not in BUILTIN_IDS and recorded != prior_value:
+            raise InputError(
+                f"--resume: the run was scored beside the pixel prior {recorded!r}; m3d does not "
+                "open a prior because a checkpoint names it: pass --pixel-prior explicitly"
+            )
+        value = recorded or None
+    chosen = value or pixel_companion(prior_value)
+    if chosen is None:
+        if weight:
+            raise InputError(
+                f"--pixel-weight {weight:g}: no pixel prior comes with --prior {prior_value}; "
+                "pass --pixel-prior PRIOR, or leave --pixel-weight out"
+            )
+        return None, ""
+    pixel, _ = load_prior(chosen, "pixel", str(device))
+    return pixel, chosen
+
+
 def stage_prior(value: str | None, space: str, device):
     """The prior `--prior value` names, and what a checkpoint records of it."""
     from m3d.priors.load import load_prior, prior_ref

@@ -88,11 +88,13 @@ def config_from_dict(cls: type, data: Mapping[str, Any], where: str) -> Any:
     """Rebuild a config recorded by `config_to_dict`; refuse unknown, missing or mistyped keys
     and values out of bounds. The keys a config gained later (its class's `ADDED`: key -> what
     a record written before them ran with, None for the field's default) may be missing, all
-    of them together: a record that has some of them is refused for the others."""
+    of them together: a record that has some of them is refused for the others. `ADDED` may be
+    a tuple of such dicts, one for each version that added keys, each missing or present whole."""
     added = getattr(cls, "ADDED", {})
-    if added and not set(added) & set(data):
-        defaults = {f.name: f.default for f in fields(cls)}
-        data = {**{k: defaults[k] if v is None else v for k, v in added.items()}, **data}
+    defaults = {f.name: f.default for f in fields(cls)}
+    for keys in (added,) if isinstance(added, dict) else added:
+        if keys and not set(keys) & set(data):
+            data = {**{k: defaults[k] if v is None else v for k, v in keys.items()}, **data}
     hints = _hints(cls)
     names = {f.name for f in fields(cls)}
     unknown, missing = sorted(set(data) - names), sorted(names - set(data))

@@ -159,6 +159,23 @@ def load_prior(value: str | None, space: str, device: str = "cpu"):
     return prior.to(device), checkpoint
 
 
+def pixel_companion(value: str | None) -> str | None:
+    """The `--prior` value of the pixel prior that comes with the latent prior `value`: the
+    builtin pixel prior for the builtin latent one, a personalized file's own pixel part; None
+    for any other prior (a diffusers, ONNX or builtin-recipe latent prior, or a pixel prior)."""
+    from m3d.formats.checkpoint import read_checkpoint_file
+    from m3d.priors.personal import is_personal, parts_of
+
+    spec = parse_prior(value, "latent")
+    if spec.backend == "builtin":
+        return "builtin:pixel" if spec.target == "latent" else None
+    if spec.backend != "file" or not Path(spec.target).is_file():
+        return None
+    checkpoint = read_checkpoint_file(spec.target, ("prior",), needed_by="--prior")
+    pixel = is_personal(checkpoint) and "pixel" in parts_of(checkpoint, spec.target)
+    return spec.target if pixel else None
+
+
 def describe(prior, checkpoint, source: str) -> dict:
     """What `m3d prior info` reports of a loaded prior: kind, space, resolution, parameter
     count, and for a prior file its training steps and vocabulary (None: free text)."""

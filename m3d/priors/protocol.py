@@ -35,7 +35,9 @@ class Prior(Protocol):
     guidance_scale: float
     """The SDS guidance a stage uses with this prior unless it is given one (a stage config's
     `guidance_scale`, `--guidance-scale`). A prior may also have `coarse_guidance_scale`, the
-    coarse stage's where it differs (its timesteps reach higher noise, t up to 0.98)."""
+    coarse stage's where it differs (its timesteps reach higher noise, t up to 0.98), and a
+    pixel prior `beside_guidance_scale`, its guidance where it scores beside a latent prior
+    (refine's and edit's `pixel_guidance_scale`)."""
     sample_guidance_scale: float
     """The guidance `m3d prior sample` draws samples with unless it is given one."""
 

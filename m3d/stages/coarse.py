@@ -264,11 +264,13 @@ def optimize_field(
     stop: int | None = None,
     on_save: Callable[[CoarseRun], None] | None = None,
     save_every: int = 0,
+    pixel_prior=None,
 ) -> CoarseRun:
     """The SDS loop over a field (coarse, and edit): rendered at `resolution` with the volume
     settings of `volume`, its occupancy grid updated every `volume.occupancy_update_every`
     iterations (unless told not to), albedo only for the first `warmup` iterations, each view
-    over a random solid colour with probability `random_background`."""
+    over a random solid colour with probability `random_background`; `pixel_prior` as in
+    m3d.stages.sds_loop.optimize."""
 
     def prepare(k: int, generator) -> None:
         if update_occupancy_grid and k % volume.occupancy_update_every == 0 and k > 0:
@@ -285,6 +287,7 @@ def optimize_field(
         stop=stop,
         on_save=on_save,
         save_every=save_every,
+        pixel_prior=pixel_prior,
     )
 
 

@@ -125,9 +125,12 @@ class ExtractConfig:
 class RefineConfig(CameraDistribution):
     """The fine stage: DMTet mesh optimized with SDS from a latent prior."""
 
-    # Keys recorded since a later version, and what a refine recorded before them ran with
-    # (None: the field's default, unused by SDS).
-    ADDED: ClassVar[dict[str, Any]] = {"score": "sds", "interval": None, "inversion_steps": None}
+    # Keys recorded since later versions, and what a refine recorded before them ran with
+    # (None: the field's default, which that refine did not use).
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
+        {"score": "sds", "interval": None, "inversion_steps": None},
+        {"pixel_weight": 0.0, "pixel_guidance_scale": None, "pixel_prior": ""},
+    )
 
     iters: Count = 3000
     """Optimization iterations."""
@@ -146,6 +149,16 @@ class RefineConfig(CameraDistribution):
     """SDS timestep range, as fractions of the diffusion schedule."""
     weighting: Weighting = "sigma2"
     """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
+    pixel_weight: Annotated[float, Between(0.0, 1e6)] = 40.0
+    """Weight of a pixel prior's SDS beside the latent prior's (--pixel-prior: the views resized
+    to its size, scored with the coarse stage's timesteps and weighting), which holds colours a
+    weak latent prior drifts; 0 when no pixel prior comes with the latent one (docs/refine.md)."""
+    pixel_guidance_scale: Guidance = None
+    """Guidance of that pixel prior's SDS [default: the prior's own beside a latent prior:
+    builtin pixel 3]."""
+    pixel_prior: str | None = None
+    """The pixel prior that scored beside the latent one, as --pixel-prior names it (the stage
+    fills it in; empty: none)."""
     score: Score = "sds"
     """Score distillation: sds (fresh noise at every draw, the paper's) or ism (interval score
     matching: the noise comes from the view's own DDIM inversion, so the same surface is pulled
@@ -191,6 +204,16 @@ class EditConfig(CameraDistribution):
     uses the prior's space scores: latent the refine stage's, pixel the coarse stage's]."""
     weighting: Weighting | None = None
     """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar [default: as t_range]."""
+    pixel_weight: Annotated[float, Between(0.0, 1e6)] | None = None
+    """Weight of a pixel prior's SDS beside the latent prior's, as in refine [default: the
+    refine stage's with a latent prior; 0 with a pixel prior, or when no pixel prior comes
+    with the latent one]."""
+    pixel_guidance_scale: Guidance = None
+    """Guidance of that pixel prior's SDS [default: the prior's own beside a latent prior:
+    builtin pixel 3]."""
+    pixel_prior: str | None = None
+    """The pixel prior that scored beside the latent one, as --pixel-prior names it (the stage
+    fills it in; empty: none)."""
     opacity_weight: Positive = 1e-3
     """Weight of the opacity (sparsity) regularizer (the coarse stage's)."""
     textureless_prob: Annotated[float, Between(0.0, 1.0)] = 0.5
@@ -205,14 +228,24 @@ class EditConfig(CameraDistribution):
     base_prompt: str = ""
     """The prompt of the field that was edited (the stage fills it in)."""
 
+    # Keys recorded since a later version; an edit recorded before them had no pixel prior.
+    ADDED: ClassVar[dict[str, Any]] = {
+        "pixel_weight": 0.0,
+        "pixel_guidance_scale": None,
+        "pixel_prior": "",
+    }
+
 
 def scored_as_its_prior(cfg: EditConfig, space: str) -> EditConfig:
     """`cfg` with the SDS settings and framing it leaves open (None) filled in as the stage
     that uses a prior of `space` has them: latent the refine stage's (the paper's), pixel the
-    coarse stage's."""
+    coarse stage's (which scores with no second prior: pixel_weight 0)."""
     like = RefineConfig() if space == "latent" else CoarseConfig()
     named = ("t_range", "weighting", "focal_range")
-    return replace(cfg, **{k: getattr(like, k) for k in named if getattr(cfg, k) is None})
+    filled = {k: getattr(like, k) for k in named if getattr(cfg, k) is None}
+    if cfg.pixel_weight is None:  # the coarse stage scores with no pixel prior beside
+        filled["pixel_weight"] = like.pixel_weight if space == "latent" else 0.0
+    return replace(cfg, **filled)
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,8 @@ grid, occupancy grid, samples per ray and bound stay the input's), a fresh Adam 
 and each iteration of the loop that the stages share (m3d.stages.sds_loop) renders the field as
 the coarse stage renders it (m3d.stages.coarse.field_render) at the edit config's resolution,
 scores the views with SDS from the prior (a latent one by default: the views are resized to its
-image size and its encoder is differentiated) with the new prompt, adds the opacity regularizer
+image size and its encoder is differentiated; a pixel prior given beside a latent one adds its
+SDS) with the new prompt, adds the opacity regularizer
 and takes one step. There is no albedo-only warm-up: the field is already trained. Every random
 draw of iteration k comes from a generator seeded by (seed, k), so a resumed edit continues
 exactly where an uninterrupted one would be.
@@ -56,6 +57,8 @@ def run(
     seed: int | None = None,
     prior_ref: PriorRef | None = None,
     prior_name: str | None = None,
+    pixel_prior=None,
+    pixel_prior_name: str = "",
     device: str = "cpu",
     source: str = "<stdin>",
 ) -> Checkpoint:
@@ -63,12 +66,17 @@ def run(
     or of the edit saved in `resume` (continued; `cfg`, if given, may only extend its `iters`).
     The negative prompt and the seed default to the input's; the guidance is `cfg`'s, else the
     prior's own; `keep_geometry` (or cfg.keep_geometry) keeps the density exactly. Any prior
-    works (`prior_name` is not needed). `on_save` as in m3d.stages.coarse.run."""
+    works (`prior_name` is not needed); a latent one is joined by `pixel_prior` (if given) at
+    the config's `pixel_weight`. `on_save` as in m3d.stages.coarse.run."""
     if resume is not None:
         if checkpoint is not None:
             raise InputError("give INPUT or --resume CKPT, not both")
         state = resume_run(resume, source, device, cfg)
         sds_loop.check_resumed_prompt(state, prompt, source, "--prompt")
+        state.cfg = sds_loop.with_pixel_prior(
+            state.cfg, prior, pixel_prior, state.prompt, state.negative_prompt,
+            pixel_prior_name, resumed=source,
+        )  # fmt: skip
     else:
         manifest = field_input(checkpoint, source).manifest
         negative = manifest.negative_prompt if negative_prompt is None else negative_prompt
@@ -77,10 +85,11 @@ def run(
         cfg = cfg or EditConfig()
         keep = keep_geometry or cfg.keep_geometry
         cfg = check(replace(cfg, keep_geometry=keep, base_prompt=manifest.prompt or ""))
+        cfg = sds_loop.with_pixel_prior(cfg, prior, pixel_prior, prompt, negative, pixel_prior_name)
         seed = (manifest.seed or 0) if seed is None else seed
         state = start_run(checkpoint, source, cfg, seed, prior_ref, device, prompt, negative)
     save = None if on_save is None else lambda r: on_save(r.checkpoint(with_optimizer=True))
-    optimize(state, prior, progress, on_save=save, save_every=save_every)
+    optimize(state, prior, progress, on_save=save, save_every=save_every, pixel_prior=pixel_prior)
     return state.checkpoint(with_optimizer=bool(save_every))
 
 
@@ -228,13 +237,15 @@ def optimize(
     stop: int | None = None,
     on_save: Callable[[EditRun], None] | None = None,
     save_every: int = 0,
+    pixel_prior=None,
 ) -> EditRun:
     """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations; with
     `keep_geometry` the occupancy grid stays as the input's (the density does not change). The
-    SDS settings and framing the config leaves open are the prior's space's (and recorded)."""
+    SDS settings and framing the config leaves open are the prior's space's (and recorded);
+    `pixel_prior` scores the views too at the config's `pixel_weight`."""
     run.cfg = cfg = scored_as_its_prior(run.cfg, prior.space)
     return optimize_field(
         run, prior, progress, volume=run.volume, resolution=cfg.resolution,
         opacity_weight=cfg.opacity_weight, update_occupancy_grid=not cfg.keep_geometry,
-        stop=stop, on_save=on_save, save_every=save_every,
+        stop=stop, on_save=on_save, save_every=save_every, pixel_prior=pixel_prior,
     )  # fmt: skip

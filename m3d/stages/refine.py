@@ -4,7 +4,8 @@ latent prior (Magic3D §4.2).
 Each iteration extracts the mesh with differentiable marching tetrahedra, draws `batch` close-up
 cameras and point lights, rasterizes the mesh at high resolution with the texture queried at
 each pixel's 3D point over the coarse environment map (kept, not optimized), scores the views
-with SDS from a latent prior (gradients through its encoder), adds the normal-consistency
+with SDS from a latent prior (gradients through its encoder; a pixel prior given beside it adds
+its SDS on the views resized to its size), adds the normal-consistency
 regularizer, and takes one Adam step on the SDF, the deformation and the texture, in the loop
 that coarse and refine share (m3d.stages.sds_loop). Every random draw of iteration k comes from
 a generator seeded by (seed, k), so a resumed run continues exactly where an uninterrupted one
@@ -48,19 +49,26 @@ def run(
     seed: int | None = None,
     prior_ref: PriorRef | None = None,
     prior_name: str | None = None,
+    pixel_prior=None,
+    pixel_prior_name: str = "",
     device: str = "cpu",
     source: str = "<stdin>",
 ) -> Checkpoint:
     """The refined `dmtet` checkpoint of `checkpoint` (a dmtet checkpoint, or a field one,
     extracted first with `extract`), or of the run saved in `resume` (continued; `cfg`, if given,
     may only extend its `iters`). Prompt, negative prompt and seed default to the input's; the
-    guidance is `cfg`'s, else the prior's own. `on_save` as in m3d.stages.coarse.run."""
+    guidance is `cfg`'s, else the prior's own; `pixel_prior` (if given) scores the views too, at
+    the config's `pixel_weight`. `on_save` as in m3d.stages.coarse.run."""
     sds_loop.check_prior(prior, "latent", "refine", prior_name)
     if resume is not None:
         if checkpoint is not None:
             raise InputError("give INPUT or --resume CKPT, not both")
         state = resume_run(resume, source, device, cfg)
         sds_loop.check_resumed_prompt(state, prompt, source, "--prompt")
+        state.cfg = sds_loop.with_pixel_prior(
+            state.cfg, prior, pixel_prior, state.prompt, state.negative_prompt,
+            pixel_prior_name, resumed=source,
+        )  # fmt: skip
     else:
         checkpoint = _dmtet_of(checkpoint, extract, source)
         manifest = checkpoint.manifest
@@ -68,10 +76,11 @@ def run(
         missing = f"{source}: the checkpoint has no prompt; pass --prompt"
         prompt = sds_loop.check_prompt(prompt or manifest.prompt, prior, negative, missing)
         cfg = check(cfg or RefineConfig())
+        cfg = sds_loop.with_pixel_prior(cfg, prior, pixel_prior, prompt, negative, pixel_prior_name)
         seed = (manifest.seed or 0) if seed is None else seed
         state = start_run(checkpoint, source, cfg, seed, prior_ref, device, prompt, negative)
     save = None if on_save is None else lambda r: on_save(r.checkpoint(with_optimizer=True))
-    optimize(state, prior, progress, on_save=save, save_every=save_every)
+    optimize(state, prior, progress, on_save=save, save_every=save_every, pixel_prior=pixel_prior)
     return state.checkpoint(with_optimizer=bool(save_every))
 
 
@@ -166,8 +175,10 @@ def optimize(
     stop: int | None = None,
     on_save: Callable[[RefineRun], None] | None = None,
     save_every: int = 0,
+    pixel_prior=None,
 ) -> RefineRun:
-    """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations."""
+    """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations;
+    `pixel_prior` scores the views too at the config's `pixel_weight`."""
     cfg, model = run.cfg, run.model
 
     def render(cameras, modes, mix, generator) -> Rendered:
@@ -197,5 +208,6 @@ def optimize(
         return Rendered(out.images, cfg.normal_consistency_weight * smoothness, metrics)
 
     return sds_loop.optimize(
-        run, prior, render, progress, stop=stop, on_save=on_save, save_every=save_every
-    )
+        run, prior, render, progress, stop=stop, on_save=on_save, save_every=save_every,
+        pixel_prior=pixel_prior,
+    )  # fmt: skip

@@ -6,7 +6,9 @@ Iteration k, with the generator of (seed, k) (m3d.stages.loop):
 3. each view's shading: albedo-only for the first `warmup` iterations, then textureless with
    probability `textureless_prob`, else soft-lit with a random amount of shading;
 4. the stage's `render`: the views, its regularizer loss and its metrics;
-5. SDS on the views with DreamFusion's view-dependent prompts;
+5. SDS on the views with DreamFusion's view-dependent prompts; a latent-prior stage given a
+   pixel prior adds that prior's SDS, `pixel_weight` times, on the views resized to its size,
+   with the coarse stage's timesteps and weighting, at `pixel_guidance_scale`;
 6. one optimizer step on SDS plus the regularizer.
 A run is saved as a checkpoint of its stage's kind, with the optimizer's state when it is to be
 resumed; `SDSRun.checkpoint` writes what every stage shares (prompt, prior, seed, lineage).
@@ -113,23 +115,45 @@ def optimize(
     stop: int | None = None,
     on_save: Callable[[SDSRun], None] | None = None,
     save_every: int = 0,
+    pixel_prior: Prior | None = None,
 ) -> SDSRun:
     """Iterate `run` until `stop` (default its cfg.iters); see the module's steps. A config
-    without a guidance scale takes the prior's own, which the run then records."""
+    without a guidance scale takes the prior's own, which the run then records; `pixel_prior`
+    scores the views too when the config has a `pixel_weight` above 0."""
+    from dataclasses import replace
+
     run.cfg = with_guidance(run.cfg, prior)
     guidance = sds_config(run.cfg)
+    weight, pixel = getattr(run.cfg, "pixel_weight", 0.0) or 0.0, None
+    if pixel_prior is not None and weight:
+        run.cfg = with_guidance(run.cfg, pixel_prior, BESIDE, "pixel_guidance_scale")
+        pixel = (pixel_prior, pixel_scoring(pixel_prior, run.cfg.pixel_guidance_scale), weight)
+    elif hasattr(run.cfg, "pixel_weight"):  # recorded as run: no pixel prior
+        run.cfg = replace(run.cfg, pixel_weight=0.0, pixel_guidance_scale=None, pixel_prior="")
 
     def step(k: int, generator: torch.Generator) -> dict[str, float]:
         if prepare is not None:
             prepare(k, generator)
-        return _step(run, prior, render, guidance, generator, warmup)
+        return _step(run, prior, render, guidance, generator, warmup, pixel)
 
     return iterate(
         run, run.cfg.iters, step, progress, stop=stop, on_save=on_save, save_every=save_every
     )
 
 
-def _step(run: SDSRun, prior, render: Render, guidance, generator, warmup: float):
+BESIDE = "beside_guidance_scale"
+"""The attribute of a pixel prior's guidance where it scores beside a latent prior."""
+
+
+def pixel_scoring(prior: Prior, guidance: float | None = None) -> SDSConfig:
+    """How a pixel prior scores a latent-prior stage's views: with the coarse stage's timesteps
+    and weighting, at `guidance` (None: the prior's own beside a latent prior)."""
+    from m3d.stages.config import CoarseConfig
+
+    return sds_config(with_guidance(CoarseConfig(guidance_scale=guidance), prior, BESIDE))
+
+
+def _step(run: SDSRun, prior, render: Render, guidance, generator, warmup: float, pixel=None):
     cfg = run.cfg
     cameras = sample_cameras(cfg.batch, cfg, generator)
     if run.iteration < warmup:
@@ -144,16 +168,21 @@ def _step(run: SDSRun, prior, render: Render, guidance, generator, warmup: float
     images = out.images.permute(0, 3, 1, 2)
     scored = SCORES[guidance.score](prior, images, prompts, guidance, generator, negative,
                                     run.iteration)  # fmt: skip
-    loss = scored.loss + out.regularizer
-    if not scored.finite or not bool(torch.isfinite(loss.detach())):
-        raise _diverged(run, "the SDS gradient" if not scored.finite else "the loss")
+    loss, finite, metrics = scored.loss + out.regularizer, scored.finite, {}
+    if pixel is not None:
+        pixel_prior, scoring, weight = pixel
+        extra = sds(pixel_prior, images, prompts, scoring, generator, negative, run.iteration)
+        loss, finite = loss + weight * extra.loss, finite and extra.finite
+        metrics["pixel_sds_grad2"] = float(extra.gradient.square().mean())
+    if not finite or not bool(torch.isfinite(loss.detach())):
+        raise _diverged(run, "the SDS gradient" if not finite else "the loss")
     run.optimizer.zero_grad(set_to_none=True)
     loss.backward()
     grads = [p.grad for group in run.optimizer.param_groups for p in group["params"]]
     if not all(bool(torch.isfinite(g).all()) for g in grads if g is not None):
         raise _diverged(run, "the gradient")
     run.optimizer.step()
-    return {"sds_grad2": float(scored.gradient.square().mean()), **out.metrics}
+    return {"sds_grad2": float(scored.gradient.square().mean()), **metrics, **out.metrics}
 
 
 def _diverged(run: SDSRun, what: str) -> M3dError:
@@ -183,6 +212,30 @@ def check_prompt(prompt: str | None, prior: Prior, negative: str, missing: str) 
     return prompt
 
 
+def with_pixel_prior(cfg, prior: Prior, pixel_prior: Prior | None, prompt: str, negative: str,
+                     name: str = "", resumed: str | None = None):  # fmt: skip
+    """`cfg` as a stage of `prior` runs it beside `pixel_prior` (or None; `name`, as
+    --pixel-prior names it, is recorded), which must encode the prompt: its `pixel_weight` 0
+    when there is no pixel prior to add or the stage's prior is a pixel one. A run resumed from
+    `resumed` needs the pixel prior it had."""
+    from dataclasses import replace
+
+    if pixel_prior is not None and prior.space == "latent":
+        if pixel_prior.space != "pixel":
+            named = f"--pixel-prior {name}" if name else "--pixel-prior"
+            raise InputError(f"{named}: a latent prior; give a pixel prior")
+        pixel_prior.encode_prompts([prompt], [negative])
+        return cfg if resumed is not None else replace(cfg, pixel_prior=name)
+    weight = cfg.pixel_weight or 0.0
+    if resumed is not None and weight > 0:
+        raise InputError(
+            f"--resume {resumed}: the run was scored beside the pixel prior "
+            f"{cfg.pixel_prior or '(unnamed)'} (pixel_weight {weight:g}); pass --pixel-prior "
+            "PRIOR, the one it was made with"
+        )
+    return replace(cfg, pixel_weight=0.0, pixel_guidance_scale=None, pixel_prior="")
+
+
 def check_resumed_prompt(run: SDSRun, prompt: str | None, source: str, option: str) -> None:
     """A prompt given with --resume must be the run's own."""
     from m3d.errors import quoted
@@ -194,16 +247,16 @@ def check_resumed_prompt(run: SDSRun, prompt: str | None, source: str, option: s
         )
 
 
-def with_guidance(cfg, prior: Prior, own: str = "guidance_scale"):
-    """`cfg` with its guidance resolved: its own if set, else the prior's (recorded as used):
-    its attribute `own` where it has one (the coarse stage asks for `coarse_guidance_scale`),
-    else its `guidance_scale`."""
+def with_guidance(cfg, prior: Prior, own: str = "guidance_scale", field: str = "guidance_scale"):
+    """`cfg` with its guidance `field` resolved: its own if set, else the prior's (recorded as
+    used): its attribute `own` where it has one (the coarse stage asks for
+    `coarse_guidance_scale`), else its `guidance_scale`."""
     from dataclasses import replace
 
-    if cfg.guidance_scale is not None:
+    if getattr(cfg, field) is not None:
         return cfg
     scale = getattr(prior, own, None)
-    return replace(cfg, guidance_scale=float(prior.guidance_scale if scale is None else scale))
+    return replace(cfg, **{field: float(prior.guidance_scale if scale is None else scale)})
 
 
 def recorded_config(checkpoint: Checkpoint, source: str, stage: str, cls: type):

@@ -67,6 +67,13 @@ class BuiltinPixelPrior:
     still at 10, the albedo runs to the corners of the RGB cube (pure red, green, blue) and
     every colour error sits at its saturated value; at 1 colours are right but a torus loses
     its hole or vanishes; 2 keeps both."""
+    beside_guidance_scale = 3.0
+    """Its guidance where it scores beside a latent prior (refine and edit,
+    `pixel_guidance_scale`), chosen on whole refine runs beside the builtin latent prior at
+    `pixel_weight` 40 (docs/performance.md, "Refine on the builtin world": a yellow cone's
+    colour error 6.1 at 2, 3.5 at 3; a red cube edited to yellow 8.0 and 2.4). With it the sum
+    settles every colour within 8% of its brightness (bench/sds_colour.py); alone, at 3, it
+    brightens white and yellow past 1.1."""
     sample_guidance_scale = 3.0
     """The guidance `m3d prior sample` and the quality judge draw samples with (model card)."""
 
