@@ -17,6 +17,7 @@ OPTIONS = (
     "resolution",
     "guidance_scale",
     "pixel_weight",
+    "pixel_guidance_scale",
     "score",
     "texture_lr",
     "textureless_prob",
