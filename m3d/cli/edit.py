@@ -8,15 +8,9 @@ from m3d.cli.options import config_options, given, preset_option, seed_option, s
 from m3d.cli.runs import pixel_prior_option, run_options
 from m3d.stages.config import EditConfig
 
-OPTIONS = (
-    "iters",
-    "batch",
-    "resolution",
-    "guidance_scale",
-    "pixel_weight",
-    "pixel_guidance_scale",
-    "keep_geometry",
-)
+# The scoring options edit and refine share (refine --as field takes them as edit's).
+SCORED = ("iters", "batch", "resolution", "guidance_scale", "pixel_weight", "pixel_guidance_scale")
+OPTIONS = (*SCORED, "keep_geometry")
 
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Edit a field with a new prompt.")

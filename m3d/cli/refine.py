@@ -5,23 +5,14 @@ from dataclasses import fields
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
+from m3d.cli.edit import SCORED
 from m3d.cli.extract import EXTRACT_OPTIONS
 from m3d.cli.io import input_argument, output_options
 from m3d.cli.options import config_options, given, preset_option, seed_option, stage_prior_options
 from m3d.cli.runs import pixel_prior_option, run_options
 from m3d.stages.config import EditConfig, ExtractConfig, RefineConfig
 
-OPTIONS = (
-    "iters",
-    "batch",
-    "resolution",
-    "guidance_scale",
-    "pixel_weight",
-    "pixel_guidance_scale",
-    "score",
-    "texture_lr",
-    "textureless_prob",
-)
+OPTIONS = (*SCORED, "score", "texture_lr", "textureless_prob")
 
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Refine a mesh with a latent prior.")
