@@ -70,9 +70,11 @@ def test_coarse_from_python_is_the_command(pipeline):
 
 def test_refine_and_export_from_python_are_the_commands(pipeline):
     prior, _ = load_prior(None, "latent")
+    pixel, _ = load_prior("builtin:pixel", "pixel")  # the command's pixel prior beside it
     field = _read(pipeline / "f.m3d")
     cfg = override(CPU.refine, SMALL)
-    mesh = refine.run(field, cfg, prior, extract=CPU.extract, prior_ref=prior_ref(None, "latent"))
+    mesh = refine.run(field, cfg, prior, extract=CPU.extract, prior_ref=prior_ref(None, "latent"),
+                      pixel_prior=pixel, pixel_prior_name="builtin:pixel")  # fmt: skip
     _assert_same(mesh, _read(pipeline / "m.m3d"))
     files, _ = export.run(mesh, CPU.export, target="m.glb")
     assert list(files) == ["m.glb"] and files["m.glb"] == (pipeline / "m.glb").read_bytes()
