@@ -190,5 +190,5 @@ def test_a_resume_reloads_the_builtin_pixel_prior_it_recorded_and_no_file(m3d, t
     refused = m3d("refine", "--resume", str(other), "--iters", "3", "-o", str(other),
                   "--overwrite")  # fmt: skip
     assert refused.returncode == 2, refused.stderr.decode()
-    assert "pixel prior '/elsewhere/x.prior'; m3d does not open" in refused.stderr.decode()
+    assert "the prior '/elsewhere/x.prior'; m3d does not open" in refused.stderr.decode()
     assert "pass --pixel-prior explicitly" in refused.stderr.decode()

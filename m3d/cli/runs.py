@@ -137,7 +137,8 @@ def stage_pixel_prior(value: str | None, prior_value: str | None, prior, cfg, we
     none for a pixel prior or a `pixel_weight` of 0. `weight` is the --pixel-weight given (None:
     not given)."""
     from m3d.errors import InputError
-    from m3d.priors.load import BUILTIN_IDS, load_prior, pixel_companion
+    from m3d.formats.manifest import PriorRef
+    from m3d.priors.load import load_prior, pixel_companion, resume_prior
 
     if prior.space != "latent":
         if value is not None or weight:
@@ -148,14 +149,10 @@ def stage_pixel_prior(value: str | None, prior_value: str | None, prior, cfg, we
         if value is not None:
             raise InputError("--pixel-prior: the run's pixel_weight is 0; give --pixel-weight W")
         return None, ""
-    if value is None and resumed:
-        recorded = cfg.pixel_prior
-        if recorded and recorded not in BUILTIN_IDS and recorded != prior_value:
-            raise InputError(
-                f"--resume: the run was scored beside the pixel prior {recorded!r}; m3d does not "
-                "open a prior because a checkpoint names it: pass --pixel-prior explicitly"
-            )
-        value = recorded or None
+    if value is None and resumed and cfg.pixel_prior:
+        trusted = prior_value if cfg.pixel_prior == prior_value else None  # given as --prior
+        recorded = PriorRef(cfg.pixel_prior, None)
+        value = resume_prior(recorded, trusted, "pixel", "--pixel-prior")
     chosen = value or pixel_companion(prior_value)
     if chosen is None:
         if weight:

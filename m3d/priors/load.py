@@ -81,31 +81,34 @@ BUILTIN_IDS = ("builtin", "builtin:pixel", "builtin:latent")
 STAGES = {"pixel": "coarse", "latent": "refine"}
 
 
-def resume_prior(recorded: "PriorRef | None", given: str | None, space: str) -> str | None:
+def resume_prior(
+    recorded: "PriorRef | None", given: str | None, space: str, option: str = "--prior"
+) -> str | None:
     """The `--prior` value a `--resume` run loads, or None for the builtin prior of `space`.
 
-    `recorded` is the checkpoint's PriorRef (or None), `given` the command line's --prior. A
+    `recorded` is the checkpoint's PriorRef (or None), `given` the command line's `option`
+    (--prior; --pixel-prior for the pixel prior beside a latent one). A
     checkpoint never chooses what m3d opens: a given prior is loaded if its weights' hash is the
     recorded one (or none is recorded); without one, only a recorded builtin prior of `space`
     whose shipped weights are the recorded ones is reloaded. A recorded file, onnx: or diffusers:
     prior is refused with a message saying to pass --prior."""
     if given is not None:
         if recorded is not None and recorded.sha256 is not None:
-            _check_same_weights(recorded, given, space, f"--prior {given}")
+            _check_same_weights(recorded, given, space, f"{option} {given}")
         return given
     if recorded is None:
         return None
     if recorded.id not in BUILTIN_IDS:
         raise InputError(
             f"--resume: the run was made with the prior {recorded.id!r}; m3d does not open a "
-            "prior because a checkpoint names it: pass --prior explicitly to continue the run "
+            f"prior because a checkpoint names it: pass {option} explicitly to continue the run "
             "(the same prior, if you trust it)"
         )
     wanted = parse_prior(recorded.id, space).target
     if wanted != space:
         raise InputError(
             f"--resume: the run was made with {recorded.id}, but {STAGES[space]} needs a "
-            f"{space} prior; pass --prior explicitly to continue it"
+            f"{space} prior; pass {option} explicitly to continue it"
         )
     if recorded.sha256 is not None:
         _check_same_weights(recorded, recorded.id, space, f"this installation's {recorded.id}")

@@ -125,7 +125,7 @@ def optimize(
     run.cfg = with_guidance(run.cfg, prior)
     guidance = sds_config(run.cfg)
     weight, pixel = getattr(run.cfg, "pixel_weight", 0.0) or 0.0, None
-    if pixel_prior is not None and weight:
+    if pixel_prior is not None and weight and prior.space == "latent":
         run.cfg = with_guidance(run.cfg, pixel_prior, BESIDE, "pixel_guidance_scale")
         pixel = (pixel_prior, pixel_scoring(pixel_prior, run.cfg.pixel_guidance_scale), weight)
     elif hasattr(run.cfg, "pixel_weight"):  # recorded as run: no pixel prior
@@ -215,9 +215,8 @@ def check_prompt(prompt: str | None, prior: Prior, negative: str, missing: str) 
 def with_pixel_prior(cfg, prior: Prior, pixel_prior: Prior | None, prompt: str, negative: str,
                      name: str = "", resumed: str | None = None):  # fmt: skip
     """`cfg` as a stage of `prior` runs it beside `pixel_prior` (or None; `name`, as
-    --pixel-prior names it, is recorded), which must encode the prompt: its `pixel_weight` 0
-    when there is no pixel prior to add or the stage's prior is a pixel one. A run resumed from
-    `resumed` needs the pixel prior it had."""
+    --pixel-prior names it, is recorded), which must encode the prompt. A run resumed from
+    `resumed` needs the pixel prior it had; without one `optimize` records none."""
     from dataclasses import replace
 
     if pixel_prior is not None and prior.space == "latent":
@@ -233,7 +232,7 @@ def with_pixel_prior(cfg, prior: Prior, pixel_prior: Prior | None, prompt: str, 
             f"{cfg.pixel_prior or '(unnamed)'} (pixel_weight {weight:g}); pass --pixel-prior "
             "PRIOR, the one it was made with"
         )
-    return replace(cfg, pixel_weight=0.0, pixel_guidance_scale=None, pixel_prior="")
+    return cfg
 
 
 def check_resumed_prompt(run: SDSRun, prompt: str | None, source: str, option: str) -> None:
