@@ -87,7 +87,7 @@ def unwrap_baseline(checkpoint, source: str) -> dict:
     import xatlas
 
     from m3d.geometry.cleanup import clean, decimate
-    from m3d.geometry.uv import unwrap
+    from m3d.geometry.uv import coverage, unwrap
     from m3d.stages.export import source_surface
 
     surface = source_surface(checkpoint, source, 128)
@@ -105,9 +105,9 @@ def unwrap_baseline(checkpoint, source: str) -> dict:
     return {
         "faces": len(faces),
         "m3d_s": round(ours_s, 2),
-        "m3d_utilization": round(ours.utilization, 3),
+        "m3d_coverage": round(ours.utilization, 3),
         "xatlas_default_s": round(default_s, 2),
-        "xatlas_default_utilization": round(float(atlas.utilization), 3),
+        "xatlas_default_coverage": round(coverage(atlas[0][2], atlas[0][1]), 3),
         "speedup": round(default_s / ours_s, 1),
     }
 

@@ -220,7 +220,7 @@ def test_auto_faces_stay_within_the_bound_and_a_plain_shape_gets_few_charts(sphe
     assert chart_count(mesh.faces) <= 16 and coverage(mesh.uv, mesh.faces) >= 0.5
 
 
-def test_a_loose_layout_is_tried_again_with_other_charts_and_the_tightest_kept(
+def test_a_loose_layout_is_tried_again_by_shape_and_with_other_charts_the_tightest_kept(
     sphere_dmtet, monkeypatch
 ):
     import m3d.geometry.uv as uv
@@ -235,7 +235,13 @@ def test_a_loose_layout_is_tried_again_with_other_charts_and_the_tightest_kept(
     retried = uv.unwrap(vertices, faces, 256)
     grown = uv.smoothed(vertices, faces).astype(np.float32)
     half = (128, 1, True)
-    tried = [first] + [uv._layout(grown, faces, options, half) for options in uv.RETRIES]
+    tried = [uv._layout(grown, faces, {}, (256, 2, False)), uv._layout(grown, faces, {}, half)]
+    assert max(t.utilization for t in tried) == pytest.approx(first.utilization)
+    for layout in uv._repacked(grown, faces, tried, 128, 1)():  # straightened, packed by shape
+        assert layout.utilization > max(t.utilization for t in tried)  # each try beats the last
+        tried.append(layout)
+    assert len(tried) > 2  # the shape packing beat xatlas's on this sphere at least once
+    tried += [uv._layout(grown, faces, options, half) for options in uv.RETRIES]
     best = max(uv.coverage(t.uv, t.faces) for t in tried)
     assert uv.coverage(retried.uv, retried.faces) == pytest.approx(best)
     assert retried.faces.shape == faces.shape and retried.uv.min() >= 0 and retried.uv.max() <= 1

@@ -9,7 +9,8 @@ grows a chart while its faces' normals agree, splits the raw surface into a few 
 and many tiny ones (a plain cylinder: 62 charts, 51 of them under 20 faces). Smoothed, the same
 cylinder gets 13. The UVs are those of the smoothed copy, whose faces differ from the mesh's by
 the ripple alone, so texels keep their size on the real surface. The charts are packed twice
-and the tighter layout kept, and a loose one is tried again with other chart options
+and the tighter layout kept; a loose one is tried again with its charts straightened and packed
+by their shape (m3d.geometry.charts, m3d.geometry.packing), then with other chart options
 (`unwrap`).
 
 xatlas's chart growing costs about the square of the face count (0.3 to 0.6 s at 4k faces, 23 s
@@ -27,8 +28,14 @@ import numpy as np
 SMOOTHING_STEPS = 30  # Taubin smoothing of the copy the charts are grown on
 LARGE = 30000  # faces above which charts are capped for speed
 CHARTS_PER_AREA = 64  # the cap: a chart covers at most 1/64 of the surface
-TARGET = 0.6  # share of the texture a layout should cover; below it, other charts are tried
-RETRIES = (  # chart options tried in turn while a layout covers less than TARGET
+TARGET = 0.6  # share of the texture a layout should cover; below it, other layouts are tried
+PACKINGS = (  # shape packings of the straightened charts tried in turn: (order, waste)
+    ("area", 0.0),
+    ("extent", 0.5),
+    ("area", 0.5),
+    ("extent", 0.0),
+)
+RETRIES = (  # then chart options of xatlas tried in turn
     {"straightness_weight": 12.0, "max_cost": 1.0},  # straighter chart boundaries
     {"normal_deviation_weight": 4.0},  # flatter charts
 )
@@ -41,15 +48,16 @@ class Unwrapped:
     source: np.ndarray  # (n,) int64 indices into the input vertices
     faces: np.ndarray  # (m, 3) int64, same faces as the input's
     uv: np.ndarray  # (n, 2) float32 in [0, 1], (0, 0) the texture's bottom-left corner
-    utilization: float  # share of the texture square covered by charts
+    utilization: float  # share of the texture square the charts cover (`coverage`)
 
 
 def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: int = 2):
     """Charts and their packing for a square texture of `texture_size` texels, with
     `padding` texels between charts. Up to `LARGE` faces the charts are packed twice, by
     xatlas's packer at the texture's size and by its brute-force packer on a grid of half the
-    size (as fast, and often tighter); while the layout covers less than `TARGET`, the charts
-    are grown again with each of `RETRIES` and packed by the brute-force packer. The layout
+    size (as fast, and often tighter). While the best layout covers less than `TARGET`, its
+    charts are straightened, flattened again and packed by their shape in each of `PACKINGS`,
+    then grown again with each of `RETRIES` and packed by the brute-force packer. The layout
     that covers most is kept."""
     grown = smoothed(vertices, faces).astype(np.float32)
     full, half = (texture_size, padding, False), (texture_size // 2, max(1, padding // 2), True)
@@ -58,11 +66,36 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
         capped = {"max_chart_area": area / CHARTS_PER_AREA, "max_iterations": 0}
         return _layout(grown, faces, capped, full)
     layouts = [_layout(grown, faces, {}, full), _layout(grown, faces, {}, half)]
-    for options in RETRIES:
-        if max(coverage(layout.uv, layout.faces) for layout in layouts) >= TARGET:
+    tries = [_repacked(grown, faces, layouts, *half[:2])]
+    tries += [lambda options=options: [_layout(grown, faces, options, half)] for options in RETRIES]
+    for attempt in tries:
+        if max(layout.utilization for layout in layouts) >= TARGET:
             break
-        layouts.append(_layout(grown, faces, options, half))
-    return max(layouts, key=lambda layout: coverage(layout.uv, layout.faces))
+        for layout in attempt():
+            layouts.append(layout)
+            if layout.utilization >= TARGET:
+                break
+    return max(layouts, key=lambda layout: layout.utilization)
+
+
+def _repacked(grown: np.ndarray, faces: np.ndarray, layouts: list, grid: int, padding: int):
+    """A try that straightens the charts of the best layout so far, flattens each of them again
+    and yields their packings by shape on a `grid`, one for each of `PACKINGS`."""
+
+    def attempt():
+        from m3d.geometry.charts import chart_labels, flattened, straightened
+        from m3d.geometry.packing import pack
+
+        best = max(layouts, key=lambda layout: layout.utilization)
+        labels = straightened(faces, chart_labels(best.faces))
+        source, cut, uv = flattened(grown, faces, labels)
+        for order, waste in PACKINGS:
+            covered = max(layout.utilization for layout in layouts)
+            packed = pack(uv, cut, grid, padding, order, waste, at_least=covered)
+            if packed is not None:
+                yield Unwrapped(source, cut, packed, coverage(packed, cut))
+
+    return attempt
 
 
 def _layout(grown: np.ndarray, faces: np.ndarray, options: dict, packing: tuple) -> Unwrapped:
@@ -81,10 +114,8 @@ def _layout(grown: np.ndarray, faces: np.ndarray, options: dict, packing: tuple)
     atlas.add_mesh(grown, faces.astype(np.uint32))
     atlas.generate(charts, pack)
     source, new_faces, uv = atlas[0]
-    return Unwrapped(
-        source.astype(np.int64), new_faces.astype(np.int64), uv.astype(np.float32),
-        float(atlas.utilization),
-    )  # fmt: skip
+    new_faces, uv = new_faces.astype(np.int64), uv.astype(np.float32)
+    return Unwrapped(source.astype(np.int64), new_faces, uv, coverage(uv, new_faces))
 
 
 def _cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -105,15 +136,9 @@ def smoothed(vertices: np.ndarray, faces: np.ndarray, steps: int = SMOOTHING_STE
 def chart_count(faces: np.ndarray) -> int:
     """The charts of an unwrapped mesh: its pieces connected through shared vertices (xatlas
     gives every chart vertices of its own)."""
-    label = np.arange(int(faces.max()) + 1 if len(faces) else 0)
-    while True:  # each vertex takes the smallest label of the faces around it, until stable
-        smallest = label[faces].min(1)
-        changed = label.copy()
-        np.minimum.at(changed, faces.reshape(-1), np.repeat(smallest, 3))
-        changed = changed[changed]
-        if np.array_equal(changed, label):
-            return len(np.unique(label[faces[:, 0]]))
-        label = changed
+    from m3d.geometry.charts import chart_labels
+
+    return int(chart_labels(faces).max()) + 1 if len(faces) else 0
 
 
 def coverage(uv: np.ndarray, faces: np.ndarray) -> float:
