@@ -237,11 +237,9 @@ def test_a_loose_layout_is_tried_again_by_shape_and_with_other_charts_the_tighte
     half = (128, 1, True)
     tried = [uv._layout(grown, faces, {}, (256, 2, False)), uv._layout(grown, faces, {}, half)]
     assert max(t.utilization for t in tried) == pytest.approx(first.utilization)
-    for layout in uv._repacked(grown, faces, tried, 128, 1)():  # straightened, packed by shape
-        assert layout.utilization > max(t.utilization for t in tried)  # each try beats the last
-        tried.append(layout)
-    assert len(tried) > 2  # the shape packing beat xatlas's on this sphere at least once
-    tried += [uv._layout(grown, faces, options, half) for options in uv.RETRIES]
+    for layout in uv._tries(grown, faces, tried, 256, 2):  # by shape, then other charts
+        tried.append(layout)  # as unwrap does: each packing by shape must beat the best so far
+    assert len(tried) > 2 + len(uv.RETRIES)  # a packing by shape beat xatlas's at least once
     best = max(uv.coverage(t.uv, t.faces) for t in tried)
     assert uv.coverage(retried.uv, retried.faces) == pytest.approx(best)
     assert retried.faces.shape == faces.shape and retried.uv.min() >= 0 and retried.uv.max() <= 1

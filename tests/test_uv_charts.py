@@ -5,8 +5,15 @@ import pytest
 import trimesh
 from PIL import Image, ImageDraw
 
-from m3d.geometry.charts import chart_labels, face_neighbours, flattened, straightened
-from m3d.geometry.packing import pack
+from m3d.geometry.charts import (
+    _conformal,
+    boundary_edges,
+    chart_labels,
+    face_neighbours,
+    flattened,
+    straightened,
+)
+from m3d.geometry.packing import _outline, pack
 from m3d.geometry.uv import chart_count, coverage
 
 
@@ -61,12 +68,80 @@ def test_straightening_cuts_off_teeth_and_absorbs_a_chart_of_one_face():
     labels = (centres[:, 0] > 0.5).astype(np.int64)  # left half 0, right half 1, along a grid line
     neighbours = face_neighbours(faces)
     assert np.array_equal(straightened(faces, labels), labels)  # a straight boundary stays
-    teethed = labels.copy()
-    border = [f for f in np.nonzero(labels == 1)[0] if (labels[neighbours[f]] == 0).any()]
-    teethed[border[3]] = 0  # a face of the right half that the left half reaches into
+    inside = [f for f in range(len(faces)) if (neighbours[f] >= 0).all()]
+    border = [f for f in inside if (labels[neighbours[f]] != labels[f]).any()]
+    assert len(border) == 14  # the faces along the middle line, less the two at the square's edge
     island = int(np.argmin(np.linalg.norm(centres[:, :2] - [0.2, 0.2], axis=1)))
-    teethed[island] = 2  # a chart of one face inside the left half
-    assert np.array_equal(straightened(faces, teethed), labels)
+    for face in border:  # teeth across every pair of a face's edges, on either side
+        teethed = labels.copy()
+        teethed[face] = 1 - labels[face]  # a face that the other half reaches into
+        teethed[island] = 2  # a chart of one face inside the left half
+        assert np.array_equal(straightened(faces, teethed), labels), face
+
+
+def disk(n: int = 24):
+    """A flat disk of radius 1 cut from a grid of n x n cells, (vertices (k, 2), faces)."""
+    vertices, faces = grid_mesh(n)
+    vertices = vertices[:, :2] * 2 - 1
+    faces = faces[np.linalg.norm(vertices[faces].mean(1), axis=1) < 1]
+    used, faces = np.unique(faces, return_inverse=True)
+    return vertices[used], faces.reshape(-1, 3)
+
+
+def union_and_sum(uv, faces, size=1024):
+    """The texels the faces cover, and the sum of the faces' areas in texels: a chart laid over
+    itself sums to more than it covers."""
+    scale = (size - 1) / np.ptp(uv, 0).max()
+    corners = (uv - uv.min(0)) * scale
+    image = Image.new("1", (size, size), 0)
+    draw = ImageDraw.Draw(image)
+    for face in faces:
+        draw.polygon([tuple(p) for p in corners[face].tolist()], fill=1)
+    return int(np.array(image).sum()), float(np.abs(signed_areas(corners, faces)).sum())
+
+
+def test_a_conformal_map_that_lays_a_chart_over_itself_is_not_kept():
+    points, faces = disk(24)
+    radius, angle = np.linalg.norm(points, axis=1), np.arctan2(points[:, 1], points[:, 0])
+    # LSCM lays the saddle's lobes over one another (its faces sum to 1.3 times what they
+    # cover) without folding a face over: only its crossing boundary gives it away
+    saddle = np.c_[points, radius**2 * np.cos(4 * angle)]
+    flat = np.c_[points, np.zeros(len(points))]
+    assert _conformal(flat, faces) is not None and _conformal(saddle, faces) is None
+    source, cut, uv = flattened(saddle, faces, np.zeros(len(faces), np.int64))
+    assert np.array_equal(source[cut], faces)
+    for chart in range(chart_count(cut)):  # xatlas's charts of it: none over itself
+        own = cut[chart_labels(cut) == chart]
+        union, total = union_and_sum(uv, own, 512)
+        assert total <= 1.02 * union, (chart, union, total)
+
+
+def test_a_label_whose_parts_meet_at_a_vertex_is_two_charts():
+    points, faces = disk(8)
+    flat = np.c_[points, np.zeros(len(points))]
+    left = flat[faces].mean(1)[:, 0] < 0
+    top = flat[faces].mean(1)[:, 1] > 0
+    labels = (left == top).astype(np.int64)  # quadrants: opposite ones meet at the centre only
+    source, cut, uv = flattened(flat, faces, labels)
+    assert chart_count(cut) == 4 and np.array_equal(source[cut], faces)
+
+
+def test_outline_follows_every_border_edge_once():
+    points, faces = disk(12)
+    ring = faces[np.linalg.norm(points[faces].mean(1), axis=1) > 0.4]  # an annulus
+    loops = _outline(ring)
+    assert len(loops) == 2 and sum(map(len, loops)) == len(boundary_edges(ring))
+    bowtie = np.array([[0, 1, 2], [0, 3, 4]])  # two triangles that share a vertex
+    flipped = np.array([[0, 1, 2], [1, 2, 3]])  # the second face runs against the first
+    for faces_ in (bowtie, flipped):
+        loops = _outline(faces_)
+        edges = {frozenset(e) for e in boundary_edges(faces_).tolist()}
+        walked = [
+            frozenset((a, b))
+            for loop in loops
+            for a, b in zip(loop, np.roll(loop, -1), strict=True)
+        ]
+        assert sorted(map(sorted, walked)) == sorted(map(sorted, edges))
 
 
 def test_flattened_charts_keep_faces_and_area_and_are_not_folded():
@@ -106,7 +181,11 @@ def test_shape_packing_interlocks_wedges_without_overlap_and_keeps_their_shape()
     assert packed.min() >= 0 and packed.max() <= 1
     assert coverage(packed, faces) > 0.55
     ratios = signed_areas(packed.astype(np.float64), faces) / signed_areas(uv, faces)
-    assert np.allclose(ratios, ratios[0], rtol=1e-4)  # one scale for all (turns keep the area)
+    assert np.allclose(ratios, ratios[0], rtol=1e-4)  # one scale for all, none mirrored
+    sides = [np.linalg.norm(p[faces] - p[np.roll(faces, 1, axis=1)], axis=2) for p in (uv, packed)]
+    assert np.allclose(
+        sides[1] / sides[0], np.sqrt(ratios[0]), rtol=0.05
+    )  # turned (and stretched a little)
     masks = cells_of_each_chart(packed, faces, 256)
     assert np.sum(masks, axis=0).max() == 1  # no texel holds two charts
 

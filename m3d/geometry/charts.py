@@ -5,7 +5,8 @@ xatlas grows charts face by face, so on an extracted surface their boundaries ar
 that reach into the neighbouring chart make teeth along the chart's outline, which pack loosely
 (m3d.geometry.packing). `straightened` hands each such face to the chart it mostly borders, which
 also absorbs the tiny charts xatlas leaves between large ones; `flattened` then gives every chart
-its own least-squares conformal map (pymeshlab), scaled so that a unit of UV is a unit of surface.
+its own least-squares conformal map (pymeshlab), or xatlas's charts of it where that map folds a
+face over or lays the chart over itself, scaled so that UV area equals surface area.
 """
 
 import numpy as np
@@ -65,35 +66,41 @@ def straightened(faces: np.ndarray, labels: np.ndarray, rounds: int = STRAIGHTEN
 
 
 def flattened(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray):
-    """The mesh cut into the labelled charts (each connected piece of a label its own chart),
-    each chart flattened by LSCM, or by xatlas where LSCM folds it over. Returns `source` (n,)
-    int64, the input vertex each new vertex copies; `faces` (m, 3) int64, the same faces in the
-    same order; `uv` (n, 2) float64, in units of the surface, charts side by side."""
-    sources, uvs, new_faces, count, offset = [], [], np.zeros_like(faces), 0, 0.0
-    for label in np.unique(labels):
-        members = np.nonzero(labels == label)[0]
-        for piece in _pieces(faces[members]):
-            chosen = members[piece]
-            used, local = np.unique(faces[chosen], return_inverse=True)
-            local = local.reshape(-1, 3)
-            points = vertices[used].astype(np.float64)
-            uv = _conformal(points, local)
-            if uv is None:
-                used_in_piece, local, uv = _xatlas(points, local)
-                used = used[used_in_piece]
-            uv = uv - uv.min(0) + [offset, 0.0]  # side by side: charts must not touch
-            offset = float(uv[:, 0].max()) + 1.0
-            sources.append(used)
-            uvs.append(uv)
-            new_faces[chosen] = local + count
-            count += len(used)
+    """The mesh cut into the labelled charts (each piece of a label connected through edges its
+    own chart), each chart flattened by LSCM, or by xatlas where that map is not one to one.
+    Returns `source` (n,) int64, the input vertex each new vertex copies; `faces` (m, 3) int64,
+    the same faces in the same order, each chart with vertices of its own; `uv` (n, 2) float64,
+    UV area equal to surface area (charts where they fall: `pack` places them)."""
+    pieces = _edge_pieces(face_neighbours(faces), labels)
+    sources, uvs, new_faces, count = [], [], np.zeros(faces.shape, np.int64), 0
+    for piece in np.unique(pieces):
+        chosen = np.nonzero(pieces == piece)[0]
+        used, local = np.unique(faces[chosen], return_inverse=True)
+        local = local.reshape(-1, 3)
+        points = vertices[used].astype(np.float64)
+        uv = _conformal(points, local)
+        if uv is None:
+            used_in_piece, local, uv = _xatlas(points, local)
+            used = used[used_in_piece]
+        sources.append(used)
+        uvs.append(uv)
+        new_faces[chosen] = local + count
+        count += len(used)
     return np.concatenate(sources).astype(np.int64), new_faces, np.concatenate(uvs)
 
 
-def _pieces(faces: np.ndarray) -> list[np.ndarray]:
-    """Indices of the faces of each piece connected through shared vertices."""
-    labels = chart_labels(np.unique(faces, return_inverse=True)[1].reshape(-1, 3))
-    return [np.nonzero(labels == k)[0] for k in range(int(labels.max()) + 1)]
+def _edge_pieces(neighbours: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(m,) int64: for each face, the smallest face index of its piece, the faces of its label
+    that it reaches across edges (two parts that meet at a vertex only are two pieces)."""
+    piece = np.arange(len(labels))
+    across = np.maximum(neighbours, 0)
+    same = (neighbours >= 0) & (labels[across] == labels[:, None])
+    while True:
+        reached = np.minimum(piece, np.where(same, piece[across], piece[:, None]).min(1))
+        reached = reached[reached]
+        if np.array_equal(reached, piece):
+            return piece
+        piece = reached
 
 
 def _conformal(points: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
@@ -110,12 +117,35 @@ def _conformal(points: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
         return None
     if len(uv) != len(points) or not np.isfinite(uv).all():
         return None
-    signed = _signed_areas(uv, faces)
+    signed = signed_areas(uv, faces)
     if (signed > 0).sum() < len(signed) / 2:
         uv[:, 1], signed = -uv[:, 1], -signed  # mirrored: flip back to counter-clockwise
-    if (signed <= 0).any():
+    area = surface_area(points, faces)
+    if (signed <= 0).any() or area <= 0 or _crossing(uv, faces):
         return None
-    return uv * np.sqrt(surface_area(points, faces) / signed.sum())
+    return uv * np.sqrt(area / signed.sum())
+
+
+def _crossing(uv: np.ndarray, faces: np.ndarray) -> bool:
+    """Whether two of the chart's boundary edges cross: with no face folded over, a map whose
+    boundary does not cross itself lays no part of the chart over another."""
+    edges = boundary_edges(faces)
+    a, b = uv[edges[:, 0]], uv[edges[:, 1]]
+    for start in range(0, len(edges), 256):  # pairs in blocks, to bound memory
+        block = slice(start, start + 256)
+        p, q = a[block, None], b[block, None]
+        shared = (edges[block, None, :, None] == edges[None, :, None, :]).any((2, 3))
+        apart = (_side(p, q, a) * _side(p, q, b) < 0) & (_side(a, b, p) * _side(a, b, q) < 0)
+        if (apart & ~shared).any():
+            return True
+    return False
+
+
+def boundary_edges(faces: np.ndarray) -> np.ndarray:
+    """(k, 2) int64: the edges that belong to one face only, as that face orders them."""
+    edges = np.concatenate([faces[:, [k, (k + 1) % 3]] for k in range(3)])
+    _, group, count = np.unique(np.sort(edges, 1), axis=0, return_inverse=True, return_counts=True)
+    return edges[count[group.reshape(-1)] == 1].astype(np.int64)
 
 
 def _xatlas(points: np.ndarray, faces: np.ndarray):
@@ -128,17 +158,23 @@ def _xatlas(points: np.ndarray, faces: np.ndarray):
     source, new_faces, uv = atlas[0]
     uv = uv.astype(np.float64) * [atlas.width, atlas.height]
     new_faces = new_faces.astype(np.int64)
-    scale = np.sqrt(
-        surface_area(points[source], new_faces) / np.abs(_signed_areas(uv, new_faces)).sum()
-    )
-    return source.astype(np.int64), new_faces, uv * scale
+    flat = np.abs(signed_areas(uv, new_faces)).sum()
+    area = surface_area(points[source], new_faces)
+    return source.astype(np.int64), new_faces, uv * (np.sqrt(area / flat) if flat > 0 else 1.0)
 
 
-def _signed_areas(uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def signed_areas(uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(m,) the UV area of each face, positive where it runs counter-clockwise."""
     a, b, c = (uv[faces[:, k]] for k in range(3))
-    return ((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0]) / 2
+    return _side(a, b, c) / 2
 
 
 def surface_area(points: np.ndarray, faces: np.ndarray) -> float:
+    """The area of the faces in 3D."""
     a, b, c = (points[faces[:, k]] for k in range(3))
     return float(np.linalg.norm(np.cross(b - a, c - a), axis=1).sum() / 2)
+
+
+def _side(p, q, r):
+    """Twice the signed area of the triangle p, q, r: which side of the line p-q r is on."""
+    return (q - p)[..., 0] * (r - p)[..., 1] - (q - p)[..., 1] * (r - p)[..., 0]

@@ -29,12 +29,8 @@ SMOOTHING_STEPS = 30  # Taubin smoothing of the copy the charts are grown on
 LARGE = 30000  # faces above which charts are capped for speed
 CHARTS_PER_AREA = 64  # the cap: a chart covers at most 1/64 of the surface
 TARGET = 0.6  # share of the texture a layout should cover; below it, other layouts are tried
-PACKINGS = (  # shape packings of the straightened charts tried in turn: (order, waste)
-    ("area", 0.0),
-    ("extent", 0.5),
-    ("area", 0.5),
-    ("extent", 0.0),
-)
+PACKINGS = (("area", 0.0), ("extent", 0.5), ("area", 0.5), ("extent", 0.0))  # (order, waste)
+PACKING_GRID = 512  # the largest grid charts are packed by shape on (cost grows as its square)
 RETRIES = (  # then chart options of xatlas tried in turn
     {"straightness_weight": 12.0, "max_cost": 1.0},  # straighter chart boundaries
     {"normal_deviation_weight": 4.0},  # flatter charts
@@ -66,36 +62,34 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
         capped = {"max_chart_area": area / CHARTS_PER_AREA, "max_iterations": 0}
         return _layout(grown, faces, capped, full)
     layouts = [_layout(grown, faces, {}, full), _layout(grown, faces, {}, half)]
-    tries = [_repacked(grown, faces, layouts, *half[:2])]
-    tries += [lambda options=options: [_layout(grown, faces, options, half)] for options in RETRIES]
-    for attempt in tries:
-        if max(layout.utilization for layout in layouts) >= TARGET:
+    tries = _tries(grown, faces, layouts, texture_size, padding)
+    while max(layout.utilization for layout in layouts) < TARGET:
+        layout = next(tries, None)
+        if layout is None:
             break
-        for layout in attempt():
-            layouts.append(layout)
-            if layout.utilization >= TARGET:
-                break
+        layouts.append(layout)
     return max(layouts, key=lambda layout: layout.utilization)
 
 
-def _repacked(grown: np.ndarray, faces: np.ndarray, layouts: list, grid: int, padding: int):
-    """A try that straightens the charts of the best layout so far, flattens each of them again
-    and yields their packings by shape on a `grid`, one for each of `PACKINGS`."""
+def _tries(grown: np.ndarray, faces: np.ndarray, layouts: list, texture_size: int, padding: int):
+    """The layouts tried again, one at a time: the charts of the best layout so far
+    straightened, flattened again and packed by their shape in each of `PACKINGS` (on a grid of
+    half the texture's size, at most `PACKING_GRID`), then xatlas's with each of `RETRIES`."""
+    from m3d.geometry.charts import chart_labels, flattened, straightened
+    from m3d.geometry.packing import pack
 
-    def attempt():
-        from m3d.geometry.charts import chart_labels, flattened, straightened
-        from m3d.geometry.packing import pack
-
-        best = max(layouts, key=lambda layout: layout.utilization)
-        labels = straightened(faces, chart_labels(best.faces))
-        source, cut, uv = flattened(grown, faces, labels)
-        for order, waste in PACKINGS:
-            covered = max(layout.utilization for layout in layouts)
-            packed = pack(uv, cut, grid, padding, order, waste, at_least=covered)
-            if packed is not None:
-                yield Unwrapped(source, cut, packed, coverage(packed, cut))
-
-    return attempt
+    best = max(layouts, key=lambda layout: layout.utilization)
+    source, cut, uv = flattened(grown, faces, straightened(faces, chart_labels(best.faces)))
+    grid = min(texture_size // 2, PACKING_GRID)
+    cells = max(1, round(padding * grid / texture_size))
+    for order, waste in PACKINGS:
+        covered = max(layout.utilization for layout in layouts)  # only a tighter one is kept
+        packed = pack(uv, cut, grid, cells, order, waste, at_least=covered)
+        if packed is not None:
+            yield Unwrapped(source, cut, packed, coverage(packed, cut))
+    half = (texture_size // 2, max(1, padding // 2), True)
+    for options in RETRIES:
+        yield _layout(grown, faces, options, half)
 
 
 def _layout(grown: np.ndarray, faces: np.ndarray, options: dict, packing: tuple) -> Unwrapped:
