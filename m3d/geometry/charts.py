@@ -105,7 +105,7 @@ def _edge_pieces(neighbours: np.ndarray, labels: np.ndarray) -> np.ndarray:
 
 def _conformal(points: np.ndarray, faces: np.ndarray) -> np.ndarray | None:
     """LSCM of one chart with its faces counter-clockwise, scaled to the chart's area; None
-    when it fails or folds a face over."""
+    when it fails, folds a face over or lays the chart over itself."""
     import pymeshlab
 
     meshes = pymeshlab.MeshSet()

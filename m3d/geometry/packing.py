@@ -44,7 +44,7 @@ def pack(
     for _ in range(BISECTIONS):
         fill = (low + high) / 2
         scale = np.sqrt(fill * grid * grid / total)
-        placed = _drop(charts, ranking, scale, grid, padding, waste)
+        placed = _drop(charts, ranking, scale, grid, padding, waste, total)
         if placed is None:
             high = fill
         else:
@@ -109,11 +109,10 @@ def _outline(faces: np.ndarray) -> list[np.ndarray]:
     return loops
 
 
-def _drop(charts, ranking, scale, grid, padding, waste):
+def _drop(charts, ranking, scale, grid, padding, waste, total):
     """The turn, shift and cell of each chart dropped onto the skyline at this scale, or None
-    when one does not fit."""
+    when one does not fit (`total`: the charts' area)."""
     skyline = np.zeros(grid, np.int64)  # the height filled in each column
-    total = sum(chart.area for chart in charts)
     placed: list = [None] * len(charts)
     for index in ranking:
         chart = charts[index]
@@ -165,8 +164,9 @@ def _mask(loops: list[np.ndarray]):
     takes a point to its cell coordinates."""
     from PIL import Image, ImageDraw
 
-    low = np.concatenate(loops).min(0) - 1.0
-    width, height = (np.ceil(np.concatenate(loops).max(0) - low).astype(int) + 2).tolist()
+    points = np.concatenate(loops)
+    low = points.min(0) - 1.0
+    width, height = (np.ceil(points.max(0) - low).astype(int) + 2).tolist()
     image = Image.new("1", (width, height), 0)
     draw = ImageDraw.Draw(image)
     for loop in loops:

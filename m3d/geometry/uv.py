@@ -25,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from m3d.geometry.charts import chart_labels, signed_areas, surface_area
+
 SMOOTHING_STEPS = 30  # Taubin smoothing of the copy the charts are grown on
 LARGE = 30000  # faces above which charts are capped for speed
 CHARTS_PER_AREA = 64  # the cap: a chart covers at most 1/64 of the surface
@@ -58,8 +60,8 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
     grown = smoothed(vertices, faces).astype(np.float32)
     full, half = (texture_size, padding, False), (texture_size // 2, max(1, padding // 2), True)
     if len(faces) > LARGE:
-        area = float(np.linalg.norm(_cross(vertices, faces), axis=1).sum() / 2)
-        capped = {"max_chart_area": area / CHARTS_PER_AREA, "max_iterations": 0}
+        capped = {"max_chart_area": surface_area(vertices, faces) / CHARTS_PER_AREA}
+        capped["max_iterations"] = 0
         return _layout(grown, faces, capped, full)
     layouts = [_layout(grown, faces, {}, full), _layout(grown, faces, {}, half)]
     tries = _tries(grown, faces, layouts, texture_size, padding)
@@ -75,7 +77,7 @@ def _tries(grown: np.ndarray, faces: np.ndarray, layouts: list, texture_size: in
     """The layouts tried again, one at a time: the charts of the best layout so far
     straightened, flattened again and packed by their shape in each of `PACKINGS` (on a grid of
     half the texture's size, at most `PACKING_GRID`), then xatlas's with each of `RETRIES`."""
-    from m3d.geometry.charts import chart_labels, flattened, straightened
+    from m3d.geometry.charts import flattened, straightened
     from m3d.geometry.packing import pack
 
     best = max(layouts, key=lambda layout: layout.utilization)
@@ -83,7 +85,7 @@ def _tries(grown: np.ndarray, faces: np.ndarray, layouts: list, texture_size: in
     grid = min(texture_size // 2, PACKING_GRID)
     cells = max(1, round(padding * grid / texture_size))
     for order, waste in PACKINGS:
-        covered = max(layout.utilization for layout in layouts)  # only a tighter one is kept
+        covered = max(layout.utilization for layout in layouts)  # a looser one is not made
         packed = pack(uv, cut, grid, cells, order, waste, at_least=covered)
         if packed is not None:
             yield Unwrapped(source, cut, packed, coverage(packed, cut))
@@ -112,11 +114,6 @@ def _layout(grown: np.ndarray, faces: np.ndarray, options: dict, packing: tuple)
     return Unwrapped(source.astype(np.int64), new_faces, uv, coverage(uv, new_faces))
 
 
-def _cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    return np.cross(b - a, c - a)
-
-
 def smoothed(vertices: np.ndarray, faces: np.ndarray, steps: int = SMOOTHING_STEPS) -> np.ndarray:
     """The vertices after `steps` of Taubin smoothing (pymeshlab), faces unchanged."""
     import pymeshlab
@@ -130,13 +127,9 @@ def smoothed(vertices: np.ndarray, faces: np.ndarray, steps: int = SMOOTHING_STE
 def chart_count(faces: np.ndarray) -> int:
     """The charts of an unwrapped mesh: its pieces connected through shared vertices (xatlas
     gives every chart vertices of its own)."""
-    from m3d.geometry.charts import chart_labels
-
     return int(chart_labels(faces).max()) + 1 if len(faces) else 0
 
 
 def coverage(uv: np.ndarray, faces: np.ndarray) -> float:
     """The share of the texture square that the UV triangles cover (charts do not overlap)."""
-    a, b, c = (uv[faces[:, k]].astype(np.float64) for k in range(3))
-    (ux, uy), (vx, vy) = (b - a).T, (c - a).T
-    return float(np.abs(ux * vy - uy * vx).sum() / 2)
+    return float(np.abs(signed_areas(uv.astype(np.float64), faces)).sum())
