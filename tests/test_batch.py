@@ -306,6 +306,7 @@ def two_node_cluster():
         cluster.shutdown()
 
 
+@pytest.mark.slow  # a minute; the local cluster above runs in the default suite
 def test_a_two_node_ray_cluster_spreads_the_jobs_and_returns_an_edit_of_a_base(
     tmp_path, two_node_cluster
 ):

@@ -35,10 +35,14 @@ def sphere_dmtet():
 
 @pytest.fixture(scope="module")
 def sphere_mesh():
-    """A closed sphere mesh (numpy), about 5k faces."""
+    """A closed sphere mesh (numpy), 5,120 faces."""
+    return _icosphere(4)
+
+
+def _icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
     from m3d.geometry.cleanup import clean
 
-    sphere = trimesh.creation.icosphere(5, RADIUS)
+    sphere = trimesh.creation.icosphere(subdivisions, RADIUS)
     return clean(np.asarray(sphere.vertices), np.asarray(sphere.faces))
 
 
@@ -175,11 +179,12 @@ def test_baked_texture_agrees_with_the_texture_field_after_a_round_trip(sphere_m
 
 def test_faces_are_honoured_within_five_percent_and_the_surface_stays_closed(sphere_mesh):
     mesh = textured(*sphere_mesh, _smooth_albedo, ExportConfig(texture_size=64))
-    assert len(sphere_mesh[1]) > 10000
+    fine = _icosphere(5)
+    assert len(fine[1]) > 20000
     from m3d.geometry.cleanup import decimate
 
     for target in (1000, 4000):
-        vertices, faces = decimate(*sphere_mesh, target)
+        vertices, faces = decimate(*fine, target)
         assert abs(len(faces) - target) <= 0.05 * target, len(faces)
         assert trimesh.Trimesh(vertices, faces).is_watertight
     # The exported file is closed once its seam vertices (one per UV chart) are welded.

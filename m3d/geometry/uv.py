@@ -33,6 +33,7 @@ CHARTS_PER_AREA = 64  # the cap: a chart covers at most 1/64 of the surface
 TARGET = 0.6  # share of the texture a layout should cover; below it, other layouts are tried
 PACKINGS = (("area", 0.0), ("extent", 0.5), ("area", 0.5), ("extent", 0.0))  # (order, waste)
 PACKING_GRID = 512  # the largest grid charts are packed by shape on (cost grows as its square)
+RETRY_SIZE = 256  # smaller textures are not tried again: their padding takes what a packing wins
 RETRIES = (  # then chart options of xatlas tried in turn
     {"straightness_weight": 12.0, "max_cost": 1.0},  # straighter chart boundaries
     {"normal_deviation_weight": 4.0},  # flatter charts
@@ -53,10 +54,10 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
     """Charts and their packing for a square texture of `texture_size` texels, with
     `padding` texels between charts. Up to `LARGE` faces the charts are packed twice, by
     xatlas's packer at the texture's size and by its brute-force packer on a grid of half the
-    size (as fast, and often tighter). While the best layout covers less than `TARGET`, its
-    charts are straightened, flattened again and packed by their shape in each of `PACKINGS`,
-    then grown again with each of `RETRIES` and packed by the brute-force packer. The layout
-    that covers most is kept."""
+    size (as fast, and often tighter). While the best layout covers less than `TARGET` of a
+    texture of at least `RETRY_SIZE` texels a side, its charts are straightened, flattened
+    again and packed by their shape in each of `PACKINGS`, then grown again with each of
+    `RETRIES` and packed by the brute-force packer. The layout that covers most is kept."""
     grown = smoothed(vertices, faces).astype(np.float32)
     full, half = (texture_size, padding, False), (texture_size // 2, max(1, padding // 2), True)
     if len(faces) > LARGE:
@@ -65,7 +66,7 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
         return _layout(grown, faces, capped, full)
     layouts = [_layout(grown, faces, {}, full), _layout(grown, faces, {}, half)]
     tries = _tries(grown, faces, layouts, texture_size, padding)
-    while max(layout.utilization for layout in layouts) < TARGET:
+    while texture_size >= RETRY_SIZE and max(layout.utilization for layout in layouts) < TARGET:
         layout = next(tries, None)
         if layout is None:
             break

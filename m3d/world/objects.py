@@ -10,9 +10,12 @@ the wrong one.
 import math
 from dataclasses import dataclass, field
 from functools import cache
+from typing import TYPE_CHECKING
 
 import numpy as np
-import trimesh.creation
+
+if TYPE_CHECKING:
+    import trimesh
 
 
 @dataclass(frozen=True)
@@ -161,7 +164,9 @@ def object_mesh(name: str) -> ObjectMesh:
     )
 
 
-def _part_mesh(part: Part) -> trimesh.Trimesh:
+def _part_mesh(part: Part) -> "trimesh.Trimesh":
+    import trimesh.creation  # only where a world object is built: a prompt is parsed without it
+
     s = part.size
     if part.shape == "box":
         mesh = trimesh.creation.box(s)
@@ -186,6 +191,8 @@ def _part_mesh(part: Part) -> trimesh.Trimesh:
 
 
 def _rotation(degrees: tuple[float, float, float]) -> np.ndarray:
+    import trimesh.transformations
+
     x, y, z = (math.radians(d) for d in degrees)
     rx = trimesh.transformations.rotation_matrix(x, (1, 0, 0))
     ry = trimesh.transformations.rotation_matrix(y, (0, 1, 0))
