@@ -244,12 +244,16 @@ def test_a_loose_layout_is_tried_again_by_shape_and_with_other_charts_the_tighte
     assert uv.coverage(retried.uv, retried.faces) == pytest.approx(best)
     assert retried.faces.shape == faces.shape and retried.uv.min() >= 0 and retried.uv.max() <= 1
     assert np.array_equal(retried.source[retried.faces], faces)  # the same faces, cut at seams
-    small = uv.RETRY_SIZE // 2  # a small texture is never tried again, however loose
-    plain = [uv._layout(grown, faces, {}, (small, 2, False)),
-             uv._layout(grown, faces, {}, (small // 2, 1, True))]  # fmt: skip
-    kept = uv.unwrap(vertices, faces, small)
-    assert kept.utilization == pytest.approx(max(p.utilization for p in plain))
-    assert uv.chart_count(kept.faces) in {uv.chart_count(p.faces) for p in plain}
+
+    def retried_anyway(*args):  # lazy, as _tries is: it fails when a layout is asked of it
+        raise AssertionError("a texture under RETRY_SIZE was tried again")
+        yield
+
+    monkeypatch.setattr(uv, "_tries", retried_anyway)  # however loose, a small one is not
+    small = uv.unwrap(vertices, faces, uv.RETRY_SIZE // 2)
+    assert small.faces.shape == faces.shape
+    with pytest.raises(AssertionError, match="was tried again"):
+        uv.unwrap(vertices, faces, uv.RETRY_SIZE)
 
 
 def test_chart_count_and_coverage_of_a_known_layout():

@@ -9,9 +9,9 @@ grows a chart while its faces' normals agree, splits the raw surface into a few 
 and many tiny ones (a plain cylinder: 62 charts, 51 of them under 20 faces). Smoothed, the same
 cylinder gets 13. The UVs are those of the smoothed copy, whose faces differ from the mesh's by
 the ripple alone, so texels keep their size on the real surface. The charts are packed twice
-and the tighter layout kept; a loose one is tried again with its charts straightened and packed
-by their shape (m3d.geometry.charts, m3d.geometry.packing), then with other chart options
-(`unwrap`).
+and the tighter layout kept; a loose one in a texture of `RETRY_SIZE` or more is tried again
+with its charts straightened and packed by their shape (m3d.geometry.charts,
+m3d.geometry.packing), then with other chart options (`unwrap`).
 
 xatlas's chart growing costs about the square of the face count (0.3 to 0.6 s at 4k faces, 23 s
 at 50k on this project's 2-core CPU), so a mesh of more than `LARGE` faces (a --faces N above
