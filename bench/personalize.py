@@ -1,8 +1,9 @@
 """Personalized text-to-3D on the builtin world: `m3d personalize`, then the pipeline with `[V]`.
 
 Two subjects no caption of the world can name, each rendered as 6 RGBA PNG views with the
-world's renderer (diffuse shading, 256², framed as photographs are: the whole subject in view,
-from around and above):
+world's renderer (256², framed as photographs are: the whole subject in view, from around and
+above; each view shaded as the world's pictures are, one of the renderer's four shadings at
+random, or, with `--shading diffuse`, every view lit as a photograph is):
 
 - a mug with a red body and a blue handle (class word "mug");
 - a teal cube, sRGB (0, 128, 128), outside the world's ten colours (class word "cube").
@@ -21,7 +22,8 @@ Goals: IoU >= 0.6 and colour error < 8.1 (the colour-word threshold) for "a [V] 
 error > 8.1 for "a WORD"; >= 80% of the personalized samples of "a WORD" the class's default
 appearance; `m3d personalize` <= 10 minutes.
 
-    .venv/bin/python bench/personalize.py [--keep DIR] [--only mug|cube] [-- PERSONALIZE ARGS]
+    .venv/bin/python bench/personalize.py [--keep DIR] [--only mug|cube] [--shading diffuse] \
+        [-- PERSONALIZE ARGS]
 """
 
 import argparse
@@ -59,7 +61,9 @@ def _photos():
 PHOTOS = _photos()
 
 
-def write_views(description, folder: Path, views: int = 6, size: int = 256) -> list[Path]:
+def write_views(
+    description, folder: Path, shading: str, views: int = 6, size: int = 256
+) -> list[Path]:
     """The subject's RGBA views as PNG files."""
     import numpy as np
     import torch
@@ -70,7 +74,7 @@ def write_views(description, folder: Path, views: int = 6, size: int = 256) -> l
 
     generator = torch.Generator().manual_seed(7)
     cameras = sample_cameras(views, PHOTOS, generator)
-    shot = render(description, cameras, size, generator, "diffuse")
+    shot = render(description, cameras, size, generator, shading)
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
     for i, label in enumerate(cameras.view_labels()):
@@ -145,6 +149,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--keep", type=Path, default=None, help="Keep (and reuse) files here.")
     parser.add_argument("--only", choices=sorted(SUBJECTS), default=None)
+    parser.add_argument(
+        "--shading",
+        choices=("random", "diffuse"),
+        default="random",
+        help="The views' shading: as the world's pictures (random), or lit (diffuse).",
+    )
     parser.add_argument("extra", nargs="*", help="More `m3d personalize` arguments.")
     args = parser.parse_args()
     from m3d.world.captions import Description
@@ -154,8 +164,8 @@ def main() -> None:
         if args.only and word != args.only:
             continue
         subject = Description(word, colors)
-        folder = root / word
-        views = write_views(subject, folder / "views")
+        folder = root / args.shading / word
+        views = write_views(subject, folder / "views", args.shading)
         prior = folder / f"{word}.prior"
         seconds = None
         if not prior.exists():
@@ -172,6 +182,7 @@ def main() -> None:
         plain_seconds = pipeline(f"a {word}", None, plain)
         emit(
             subject=word,
+            shading=args.shading,
             personalize_seconds=seconds,
             personalized=scores(personal, subject),
             plain=scores(plain, subject),
