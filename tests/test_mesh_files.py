@@ -237,7 +237,7 @@ def test_a_loose_layout_is_tried_again_by_shape_and_with_other_charts_the_tighte
     half = (128, 1, True)
     tried = [uv._layout(grown, faces, {}, (256, 2, False)), uv._layout(grown, faces, {}, half)]
     assert max(t.utilization for t in tried) == pytest.approx(first.utilization)
-    for layout in uv._tries(grown, faces, tried, 256, 2):  # by shape, then other charts
+    for layout in uv._tries(grown, faces, tried, 256, 2, half):  # by shape, then other charts
         tried.append(layout)  # as unwrap does: each packing by shape must beat the best so far
     assert len(tried) > 2 + len(uv.RETRIES)  # a packing by shape beat xatlas's at least once
     best = max(uv.coverage(t.uv, t.faces) for t in tried)

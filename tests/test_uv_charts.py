@@ -53,8 +53,8 @@ def cells_of_each_chart(uv, faces, size):
 
 
 def test_face_neighbours_are_across_each_edge():
-    faces = np.array([[0, 1, 2], [2, 1, 3], [3, 1, 4]])
-    assert face_neighbours(faces).tolist() == [[-1, 1, -1], [0, 2, -1], [1, -1, -1]]
+    faces = np.array([[0, 1, 2], [2, 1, 3], [3, 1, 4]])  # edge k: opposite corner k
+    assert face_neighbours(faces).tolist() == [[1, -1, -1], [2, -1, 0], [-1, -1, 1]]
 
 
 def test_chart_labels_number_the_pieces_connected_through_vertices():

@@ -31,20 +31,13 @@ def chart_labels(faces: np.ndarray) -> np.ndarray:
 
 
 def face_neighbours(faces: np.ndarray) -> np.ndarray:
-    """(m, 3) int64: the face across each edge of each face (edge k runs from corner k to corner
-    k+1), -1 on a border or where more than two faces share the edge."""
-    edges = np.concatenate([faces[:, [k, (k + 1) % 3]] for k in range(3)])
-    owner = np.arange(len(edges)) % len(faces)
-    keys = np.sort(edges, 1)
-    _, group, count = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    group = group.reshape(-1)
-    order = np.argsort(group, kind="stable")
-    paired = count[group[order]] == 2
-    first = order[paired][0::2]  # the two half-edges of each shared edge sit side by side
-    second = order[paired][1::2]
-    across = np.full(len(edges), -1, np.int64)
-    across[first], across[second] = owner[second], owner[first]
-    return across.reshape(3, len(faces)).T
+    """(m, 3) int64: the face across each edge of each face, -1 on a border or where more than
+    two faces share the edge (m3d.render.raster.edge_topology, on numpy arrays)."""
+    import torch
+
+    from m3d.render.raster import edge_topology
+
+    return edge_topology(torch.from_numpy(np.ascontiguousarray(faces))).numpy()
 
 
 def straightened(faces: np.ndarray, labels: np.ndarray, rounds: int = STRAIGHTENING_ROUNDS):

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from m3d.geometry.charts import chart_labels, signed_areas, surface_area
+from m3d.geometry.charts import chart_labels, flattened, signed_areas, straightened, surface_area
+from m3d.geometry.packing import pack
 
 SMOOTHING_STEPS = 30  # Taubin smoothing of the copy the charts are grown on
 LARGE = 30000  # faces above which charts are capped for speed
@@ -65,7 +66,7 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
         capped["max_iterations"] = 0
         return _layout(grown, faces, capped, full)
     layouts = [_layout(grown, faces, {}, full), _layout(grown, faces, {}, half)]
-    tries = _tries(grown, faces, layouts, texture_size, padding)
+    tries = _tries(grown, faces, layouts, texture_size, padding, half)
     while texture_size >= RETRY_SIZE and max(layout.utilization for layout in layouts) < TARGET:
         layout = next(tries, None)
         if layout is None:
@@ -74,13 +75,13 @@ def unwrap(vertices: np.ndarray, faces: np.ndarray, texture_size: int, padding: 
     return max(layouts, key=lambda layout: layout.utilization)
 
 
-def _tries(grown: np.ndarray, faces: np.ndarray, layouts: list, texture_size: int, padding: int):
+def _tries(
+    grown: np.ndarray, faces: np.ndarray, layouts: list, texture_size: int, padding: int, half
+):
     """The layouts tried again, one at a time: the charts of the best layout so far
     straightened, flattened again and packed by their shape in each of `PACKINGS` (on a grid of
-    half the texture's size, at most `PACKING_GRID`), then xatlas's with each of `RETRIES`."""
-    from m3d.geometry.charts import flattened, straightened
-    from m3d.geometry.packing import pack
-
+    half the texture's size, at most `PACKING_GRID`), then xatlas's with each of `RETRIES`
+    packed as `half` (resolution, padding, brute force)."""
     best = max(layouts, key=lambda layout: layout.utilization)
     source, cut, uv = flattened(grown, faces, straightened(faces, chart_labels(best.faces)))
     grid = min(texture_size // 2, PACKING_GRID)
@@ -90,7 +91,6 @@ def _tries(grown: np.ndarray, faces: np.ndarray, layouts: list, texture_size: in
         packed = pack(uv, cut, grid, cells, order, waste, at_least=covered)
         if packed is not None:
             yield Unwrapped(source, cut, packed, coverage(packed, cut))
-    half = (texture_size // 2, max(1, padding // 2), True)
     for options in RETRIES:
         yield _layout(grown, faces, options, half)
 
@@ -104,12 +104,12 @@ def _layout(grown: np.ndarray, faces: np.ndarray, options: dict, packing: tuple)
     charts.roundness_weight = 0.5  # rounder charts than xatlas's 0.01: fewer ragged ones
     for name, value in options.items():
         setattr(charts, name, value)
-    pack = xatlas.PackOptions()
-    pack.resolution, pack.padding, pack.bruteForce = packing
-    pack.bilinear = True
+    placing = xatlas.PackOptions()
+    placing.resolution, placing.padding, placing.bruteForce = packing
+    placing.bilinear = True
     atlas = xatlas.Atlas()
     atlas.add_mesh(grown, faces.astype(np.uint32))
-    atlas.generate(charts, pack)
+    atlas.generate(charts, placing)
     source, new_faces, uv = atlas[0]
     new_faces, uv = new_faces.astype(np.int64), uv.astype(np.float32)
     return Unwrapped(source.astype(np.int64), new_faces, uv, coverage(uv, new_faces))
