@@ -51,20 +51,49 @@ def test_the_texture_and_the_geometry_learn_at_their_own_rates():
         assert moved == ({"sdf", "deformation"} if lr else {"material.encoding"}), (lr, moved)
 
 
-def test_a_resumed_refine_equals_an_uninterrupted_one():
+@pytest.mark.parametrize("random_background", [0.0, 1.0])
+def test_a_resumed_refine_equals_an_uninterrupted_one(random_background):
     from m3d.stages.refine import optimize, resume_run, start_run
 
     prior, dmtet = tiny_latent_prior(), sphere_dmtet_checkpoint()
-    straight = start_run(dmtet, "d.m3d", REFINE, 2, PriorRef("test"))
+    cfg = replace(REFINE, random_background=random_background, textureless_prob=0.0)
+    straight = start_run(dmtet, "d.m3d", cfg, 2, PriorRef("test"))
     optimize(straight, prior, lambda e: None)
-    first = start_run(dmtet, "d.m3d", REFINE, 2, PriorRef("test"))
+    first = start_run(dmtet, "d.m3d", cfg, 2, PriorRef("test"))
     optimize(first, prior, lambda e: None, stop=2)
     data = checkpoint_to_bytes(first.checkpoint(with_optimizer=True))
     resumed = resume_run(checkpoint_from_bytes(data, "x.m3d"), "x.m3d")
-    assert resumed.iteration == 2
+    assert resumed.iteration == 2 and resumed.cfg.random_background == random_background
     optimize(resumed, prior, lambda e: None)
     for name, value in straight.checkpoint().tensors.items():
         assert torch.equal(value, resumed.checkpoint().tensors[name]), name
+
+
+@pytest.mark.parametrize("random_background", [0.0, 1.0])
+def test_the_views_a_refine_picks_are_rendered_over_solid_colours(random_background, monkeypatch):
+    import m3d.stages.refine as refine
+
+    rendered, real = [], refine.render_surface
+
+    def spy(*args):
+        out = real(*args)
+        rendered.append((args[-1], out))
+        return out
+
+    monkeypatch.setattr(refine, "render_surface", spy)
+    cfg = replace(REFINE, random_background=random_background, iters=2, textureless_prob=0.0)
+    run = refine.start_run(sphere_dmtet_checkpoint(), "d.m3d", cfg, 0, None)
+    refine.optimize(run, tiny_latent_prior(), lambda e: None)
+    assert len(rendered) == 2
+    for backdrop, out in rendered:
+        if not random_background:
+            assert backdrop is None
+            continue
+        assert backdrop.chosen.all()
+        outside = out.masks == 0
+        for view in range(cfg.batch):
+            shown = out.images[view][outside[view]].detach()
+            assert torch.allclose(shown, backdrop.colors[view].expand_as(shown))
 
 
 def test_a_refine_recorded_before_the_score_settings_reads_as_the_sds_it_ran():
@@ -187,3 +216,15 @@ def test_a_refine_recorded_before_the_pixel_prior_reads_as_without_one():
     older = replace(saved, manifest=replace(saved.manifest, lineage=lineage))
     assert recorded_config(older, "old.m3d").pixel_weight == 0.0
     assert recorded_config(saved, "new.m3d").pixel_weight == REFINE.pixel_weight
+
+
+def test_a_refine_recorded_before_random_backgrounds_reads_as_over_the_map_alone():
+    from m3d.stages.refine import recorded_config, start_run
+
+    saved = start_run(sphere_dmtet_checkpoint(), "d.m3d", REFINE, 1, None).checkpoint()
+    record = saved.manifest.lineage[-1]
+    old = {k: v for k, v in record.config.items() if k != "random_background"}
+    lineage = (*saved.manifest.lineage[:-1], replace(record, config=old))
+    older = replace(saved, manifest=replace(saved.manifest, lineage=lineage))
+    assert recorded_config(older, "old.m3d").random_background == 0.0
+    assert recorded_config(saved, "new.m3d").random_background == REFINE.random_background > 0

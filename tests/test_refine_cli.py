@@ -123,6 +123,10 @@ def test_an_interrupted_refine_keeps_its_work_and_resumes(tmp_path, prior_files)
         (["PIXEL"], "is a prior checkpoint"),
         (["FIELD", "--as", "field", "--score", "ism"], "--score: a mesh refine's setting"),
         (["FIELD", "--as", "field", "--texture-lr", "1"], "--texture-lr: a mesh refine's"),
+        (
+            ["FIELD", "--as", "field", "--random-background", "0.5"],
+            "--random-background: a mesh refine's",
+        ),
         (["FIELD", "--pixel-weight", "5"], "--pixel-weight 5: no pixel prior comes with --prior"),
         (["FIELD", "--pixel-prior", "LATENT"], "--pixel-prior LATENT: a latent prior"),
         (["FIELD", "--pixel-prior", "nowhere.prior"], "nowhere.prior"),

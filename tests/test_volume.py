@@ -99,7 +99,7 @@ def test_the_coarse_field_starts_as_a_blob_at_the_origin_and_learns():
 
 
 def test_a_backdrop_replaces_the_environment_map_behind_the_views_it_picks():
-    from m3d.render.volume import Backdrop
+    from m3d.render.backdrop import Backdrop
 
     class Grey(nn.Module):
         def __init__(self):

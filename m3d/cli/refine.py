@@ -12,7 +12,7 @@ from m3d.cli.options import config_options, given, preset_option, seed_option, s
 from m3d.cli.runs import pixel_prior_option, run_options
 from m3d.stages.config import EditConfig, ExtractConfig, RefineConfig
 
-OPTIONS = (*SCORED, "score", "texture_lr", "textureless_prob")
+OPTIONS = (*SCORED, "score", "texture_lr", "textureless_prob", "random_background")
 
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Refine a mesh with a latent prior.")

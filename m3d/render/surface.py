@@ -2,9 +2,10 @@
 
 The mesh is rasterized (m3d.render.raster); at each covered pixel the texture is queried at the
 pixel's 3D point and shaded with the interpolated vertex normal and the view's point light
-(m3d.render.shading); elsewhere the environment map gives the colour of the pixel's ray. The
-composite is antialiased along silhouettes, which is how image losses move the mesh's outline;
-inside it, gradients reach the vertices through the interpolated points and normals.
+(m3d.render.shading); elsewhere the environment map gives the colour of the pixel's ray (or a
+solid colour, for the views a `Backdrop` picks). The composite is antialiased along
+silhouettes, which is how image losses move the mesh's outline; inside it, gradients reach the
+vertices through the interpolated points and normals.
 
 A mesh file's colours are not a volume texture: `VertexAlbedo` gives per-vertex values (colours,
 or UVs) that are interpolated at each pixel and then looked up (identity, or a texture image).
@@ -18,6 +19,7 @@ from jaxtyping import Float, Int
 from torch import Tensor
 
 from m3d.geometry.mesh_ops import vertex_normals
+from m3d.render.backdrop import Backdrop
 from m3d.render.cameras import Cameras
 from m3d.render.raster import antialias, edge_topology, interpolate, rasterize
 from m3d.render.shading import shade
@@ -63,8 +65,10 @@ def render_surface(
     modes: tuple[str, ...],
     mix: Float[Tensor, " B"],
     topology: Int[Tensor, "F 3"] | None = None,
+    backdrop: Backdrop | None = None,
 ) -> SurfaceRender:
-    """Images of the mesh from `cameras`, one shading mode (and soft mix) per view."""
+    """Images of the mesh from `cameras`, one shading mode (and soft mix) per view, over the
+    environment map `background` (or `backdrop`'s solid colours behind the views it picks)."""
     batch, size = len(cameras), resolution
     homogeneous = torch.cat([vertices, torch.ones_like(vertices[:, :1])], -1)
     clip = torch.einsum("bij,vj->bvi", cameras.mvp(size, size).to(vertices), homogeneous)
@@ -84,7 +88,9 @@ def render_surface(
         colors = albedo(points)
     color = shade(colors, normals, points, view, lights, modes, mix)
     directions = cameras.rays(size, size).directions.to(vertices)
-    image = background(directions.reshape(-1, 3)).index_put((torch.nonzero(covered)[:, 0],), color)
+    sky = background(directions.reshape(-1, 3))
+    sky = sky if backdrop is None else backdrop.fill(sky)
+    image = sky.index_put((torch.nonzero(covered)[:, 0],), color)
     image = image.view(batch, size, size, 3)
     mask = rast.mask.to(vertices.dtype)[..., None]
     topology = edge_topology(faces) if topology is None else topology

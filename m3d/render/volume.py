@@ -6,15 +6,16 @@ before the field is evaluated, so the field only sees the packed survivors. Comp
 α_i = 1 − exp(−σ_i δ) and transmittance exp(−Σ_{j<i} σ_j δ) along each ray, computed over the
 packed samples with one cumulative sum; colour (shaded per sample), opacity, depth and normal
 are accumulated per ray, then the environment map fills what is left (or, for the views a
-`Backdrop` picks, a solid colour).
+`Backdrop` picks, a solid colour: m3d.render.backdrop).
 """
 
 from dataclasses import dataclass
 
 import torch
-from jaxtyping import Bool, Float
+from jaxtyping import Float
 from torch import Tensor
 
+from m3d.render.backdrop import Backdrop
 from m3d.render.cameras import Cameras
 from m3d.render.shading import shade
 
@@ -26,24 +27,6 @@ class VolumeRender:
     depth: Float[Tensor, "B H W"]
     normals: Float[Tensor, "B H W 3"]
     samples: int  # field evaluations (after occupancy filtering)
-
-
-@dataclass(frozen=True)
-class Backdrop:
-    """Solid colours that replace the environment map behind some views: the views where
-    `chosen` is true are composited over their row of `colors`."""
-
-    chosen: Bool[Tensor, " B"]
-    colors: Float[Tensor, "B 3"]
-
-    @staticmethod
-    def draw(batch: int, chance: float, generator: torch.Generator) -> "Backdrop | None":
-        """Each of `batch` views over a uniformly random colour with probability `chance`;
-        None (nothing drawn) when `chance` is 0."""
-        if chance <= 0:
-            return None
-        chosen = torch.rand(batch, generator=generator) < chance
-        return Backdrop(chosen, torch.rand(batch, 3, generator=generator))
 
 
 def sphere_interval(origins: Tensor, directions: Tensor, radius: float) -> tuple[Tensor, Tensor]:
@@ -121,9 +104,7 @@ def render_volume(
     normals = accumulate(weight[:, None] * sample.normal)
     sky = background(directions.to(device))
     if backdrop is not None:
-        per_view = sky.view(batch, size * size, 3)
-        solid = backdrop.colors.to(device)[:, None, :].expand_as(per_view)
-        sky = torch.where(backdrop.chosen.to(device)[:, None, None], solid, per_view).view(-1, 3)
+        sky = backdrop.fill(sky)
     image = rgb + (1 - opacity[:, None]) * sky
     shape = (batch, size, size)
     return VolumeRender(

@@ -25,7 +25,8 @@ from m3d.fields.state import build_field, field_tensors, load_field, parameters
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef, StageRecord
 from m3d.formats.optim import unpack_optimizer
-from m3d.render.volume import Backdrop, render_volume
+from m3d.render.backdrop import Backdrop
+from m3d.render.volume import render_volume
 from m3d.stages import sds_loop
 from m3d.stages.config import CoarseConfig, check
 from m3d.stages.progress import Progress

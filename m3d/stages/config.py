@@ -130,6 +130,7 @@ class RefineConfig(CameraDistribution):
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
         {"score": "sds", "interval": None, "inversion_steps": None},
         {"pixel_weight": 0.0, "pixel_guidance_scale": None, "pixel_prior": ""},
+        {"random_background": 0.0},
     )
 
     iters: Count = 3000
@@ -173,6 +174,9 @@ class RefineConfig(CameraDistribution):
     """Focal length range, as a multiple of the image width (close-ups)."""
     textureless_prob: Annotated[float, Between(0.0, 1.0)] = 0.5
     """Share of views shaded textureless (white albedo); the rest are soft-lit."""
+    random_background: Annotated[float, Between(0.0, 1.0)] = 0.0
+    """Chance that a view is rendered over a random solid colour instead of the coarse
+    environment map (a prior that learned such backgrounds judges colours against them)."""
 
 
 @dataclass(frozen=True)
@@ -380,6 +384,9 @@ PRESETS: dict[str, Presets] = {
         # but not the world's pattern (pattern scores 0.50 to 0.56), and plain colours suffer
         # (above the colour-word threshold in 6 of 15 runs, SDS 3; a purple torus 6.2 -> 17.3;
         # docs/performance.md, "Patterns" and "Refine on the builtin world").
+        # Half the views over random solid colours, as the coarse stage's: the builtin priors
+        # learned their pictures over such backgrounds, and over the fixed environment map alone
+        # refine darkened greens and blues (docs/performance.md, "Refine on the builtin world").
         RefineConfig(
             iters=300,
             batch=2,
@@ -387,6 +394,7 @@ PRESETS: dict[str, Presets] = {
             focal_range=(0.7, 1.35),
             lr=3e-3,
             texture_lr=2e-3,
+            random_background=0.5,
         ),
         EditConfig(iters=200, batch=2, resolution=64),
         # Measured (docs/personalize.md): both builtin priors in 100 s on the 2-core CPU. The

@@ -3,7 +3,8 @@ latent prior (Magic3D §4.2).
 
 Each iteration extracts the mesh with differentiable marching tetrahedra, draws `batch` close-up
 cameras and point lights, rasterizes the mesh at high resolution with the texture queried at
-each pixel's 3D point over the coarse environment map (kept, not optimized), scores the views
+each pixel's 3D point over the coarse environment map (kept, not optimized; a
+`random_background` share of the views over random solid colours instead), scores the views
 with SDS from a latent prior (gradients through its encoder; a pixel prior given beside it adds
 its SDS on the views resized to its size), adds the normal-consistency
 regularizer, and takes one Adam step on the SDF, the deformation and the texture, in the loop
@@ -25,6 +26,7 @@ from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef
 from m3d.formats.optim import unpack_optimizer
 from m3d.geometry.mesh_ops import normal_consistency
+from m3d.render.backdrop import Backdrop
 from m3d.render.raster import edge_topology
 from m3d.render.surface import render_surface
 from m3d.stages import sds_loop
@@ -189,6 +191,7 @@ def optimize(
                 "--guidance-scale or the learning rate, or resume from an earlier save"
             )
         topology = edge_topology(surface.faces)
+        backdrop = Backdrop.draw(len(cameras), cfg.random_background, generator)
         out = render_surface(
             surface.vertices,
             surface.faces,
@@ -199,6 +202,7 @@ def optimize(
             modes,
             mix,
             topology,
+            backdrop,
         )
         smoothness = normal_consistency(surface.vertices, surface.faces, topology)
         metrics = {
