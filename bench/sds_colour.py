@@ -12,12 +12,14 @@ is where the colour settles. 1 is a prior that keeps the colour, below 1 one tha
 settings. Refine and edit add the pixel prior that comes with the latent one (the builtin pixel
 prior, a personalized file's pixel part) at the stage's `pixel_weight` (`--pixel-weight 0`: the
 latent prior alone); `--stage coarse` scores with a pixel prior alone, at the coarse stage's
-resolution and settings.
+resolution and settings. `--environment CKPT` puts the views over that checkpoint's environment
+map instead, as refine and edit render them, except a `--random-background` share of them, which
+keep the world's backgrounds (refine's `random_background`: the stage's unless told).
 
     .venv/bin/python bench/sds_colour.py [--prior builtin:latent] [--prior FILE ...] \
         [--stage refine|edit|coarse] [--score sds|ism] [--pixel-weight W] \
         [--pixel-guidance-scale G] [--guidance-scale G] [--t-range LOW HIGH] [--object cube] \
-        [--colour yellow ...] [--jobs 2]
+        [--environment CKPT [--random-background P]] [--colour yellow ...] [--jobs 2]
 
 One JSON line per prior and colour (`fixed_scale`; null when the gradient does not turn from
 brightening to darkening between 0.4 and 1.2), then one per prior with the median and the worst
@@ -58,6 +60,8 @@ def measure(
     score: str,
     pixel_weight: float | None,
     pixel_guidance: float | None,
+    environment: str | None = None,
+    random_background: float | None = None,
 ) -> dict:
     import torch
 
@@ -65,7 +69,7 @@ def measure(
     from m3d.priors.protocol import view_prompts
     from m3d.priors.sds import sds
     from m3d.render.cameras import sample_cameras
-    from m3d.stages.config import PRESETS, scored_as_its_prior
+    from m3d.stages.config import PRESETS, check, scored_as_its_prior
     from m3d.stages.sds_loop import SCORES, pixel_scoring, sds_config, with_guidance
     from m3d.world.captions import caption, describe
     from m3d.world.render import render
@@ -78,7 +82,9 @@ def measure(
     chosen = {"t_range": t_range} if t_range else {}
     chosen |= {"score": score} if stage == "refine" else {}  # edit has SDS only (main checks)
     chosen |= {"pixel_weight": pixel_weight} if pixel_weight is not None else {}
-    cfg = replace(cfg, guidance_scale=guidance, **chosen)
+    if random_background is not None:
+        chosen |= {"random_background": random_background}
+    cfg = check(replace(cfg, guidance_scale=guidance, **chosen))
     own = "coarse_guidance_scale" if stage == "coarse" else "guidance_scale"
     cfg = with_guidance(cfg, prior, own)
     scoring, weight, pixel = sds_config(cfg), getattr(cfg, "pixel_weight", 0.0), None
@@ -89,6 +95,8 @@ def measure(
     truth = describe(obj, colour)
     black = replace(truth, colors=tuple((p, "#000000") for p, _ in truth.colors))
     prompt = caption(truth)
+    behind = environment_map(environment) if environment else None
+    share = getattr(cfg, "random_background", 0.0) if behind is not None else None
     generator = torch.Generator().manual_seed(0)
     sums = [0.0] * len(SCALES)
     for r in range(ROUNDS):
@@ -99,9 +107,17 @@ def measure(
             for d in (truth, black)
         )
         prompts = view_prompts(prompt, cameras.view_labels())
+        backdrop = dark.images  # the black object shows its background alone
+        if behind is not None:  # the map behind the views the stage would not give a colour
+            size = cfg.resolution
+            with torch.no_grad():
+                sky = behind(cameras.rays(size, size).directions.reshape(-1, 3))
+            sky = (1 - lit.masks[..., None]) * sky.view(VIEWS, size, size, 3)
+            kept = torch.rand(VIEWS, generator=torch.Generator().manual_seed(2000 + r)) < share
+            backdrop = torch.where(kept[:, None, None, None], dark.images, sky)
         for i, k in enumerate(SCALES):
             scale = torch.tensor(k, requires_grad=True)
-            images = dark.images + scale * (lit.images - dark.images)
+            images = backdrop + scale * (lit.images - dark.images)
             noise = torch.Generator().manual_seed(1000 + r)  # the same t and noise at every k
             views = images.permute(0, 3, 1, 2)
             loss = SCORES[scoring.score](prior, views, prompts, scoring, noise).loss
@@ -119,9 +135,23 @@ def measure(
         "pixel_guidance": beside.guidance_scale if pixel is not None else None,
         "guidance": cfg.guidance_scale,
         "t_range": list(cfg.t_range),
+        "environment": environment,
+        "random_background": share,
         "gradients": dict(zip(map(str, SCALES), (round(g, 3) for g in sums), strict=True)),
         "fixed_scale": fixed_point(SCALES, sums),
     }
+
+
+def environment_map(path: str):
+    """The environment map of a field or dmtet checkpoint (directions to colours)."""
+    from m3d.formats.checkpoint import read_checkpoint_file
+    from m3d.stages.field_mesh import field_modules
+    from m3d.stages.mesh_state import load_mesh_model
+
+    checkpoint = read_checkpoint_file(path, ("field", "dmtet"))
+    if checkpoint.manifest.kind == "dmtet":
+        return load_mesh_model(checkpoint.manifest, checkpoint.tensors, path).background
+    return field_modules(checkpoint, path)[2]
 
 
 def main() -> None:
@@ -138,10 +168,16 @@ def main() -> None:
     parser.add_argument("--colour", action="append", help="default: every world colour")
     parser.add_argument("--object", default="cube", choices=PRIMITIVES)
     parser.add_argument("--score", choices=("sds", "ism"), default="sds", help="refine only")
+    parser.add_argument("--environment", help="a checkpoint: the views over its environment map")
+    parser.add_argument("--random-background", type=float, help="refine only; default: refine's")
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
     if args.score != "sds" and args.stage != "refine":
         parser.error(f"--score {args.score}: only the refine stage chooses its score")
+    if args.environment and args.stage == "coarse":
+        parser.error("--environment: refine and edit render over a map they do not learn")
+    if args.random_background is not None and (args.stage != "refine" or not args.environment):
+        parser.error("--random-background: a refine share of views off --environment's map")
     if args.stage == "coarse" and args.pixel_weight is not None:
         parser.error("--pixel-weight: the coarse stage scores with its pixel prior alone")
     priors = args.prior or ["builtin:pixel" if args.stage == "coarse" else "builtin:latent"]
@@ -158,6 +194,8 @@ def main() -> None:
             args.score,
             args.pixel_weight,
             args.pixel_guidance_scale,
+            args.environment,
+            args.random_background,
         )  # fmt: skip
         for p in priors
         for c in colours
