@@ -14,7 +14,7 @@ prior, a personalized file's pixel part) at the stage's `pixel_weight` (`--pixel
 latent prior alone); `--stage coarse` scores with a pixel prior alone, at the coarse stage's
 resolution and settings. `--environment CKPT` puts the views over that checkpoint's environment
 map instead, as refine and edit render them, except a `--random-background` share of them, which
-keep the world's backgrounds (refine's `random_background`: the stage's unless told).
+keep the world's backgrounds (refine's `random_background`; default: the `cpu` preset's, 0.5).
 
     .venv/bin/python bench/sds_colour.py [--prior builtin:latent] [--prior FILE ...] \
         [--stage refine|edit|coarse] [--score sds|ism] [--pixel-weight W] \
@@ -169,15 +169,21 @@ def main() -> None:
     parser.add_argument("--object", default="cube", choices=PRIMITIVES)
     parser.add_argument("--score", choices=("sds", "ism"), default="sds", help="refine only")
     parser.add_argument("--environment", help="a checkpoint: the views over its environment map")
-    parser.add_argument("--random-background", type=float, help="refine only; default: refine's")
+    parser.add_argument(
+        "--random-background",
+        type=float,
+        help="with --stage refine and --environment; default: the cpu preset's",
+    )
     parser.add_argument("--jobs", type=int, default=2)
     args = parser.parse_args()
     if args.score != "sds" and args.stage != "refine":
         parser.error(f"--score {args.score}: only the refine stage chooses its score")
     if args.environment and args.stage == "coarse":
-        parser.error("--environment: refine and edit render over a map they do not learn")
+        parser.error("--environment: the coarse stage learns its own map; refine and edit only")
     if args.random_background is not None and (args.stage != "refine" or not args.environment):
-        parser.error("--random-background: a refine share of views off --environment's map")
+        parser.error("--random-background: only with --stage refine and --environment")
+    if args.random_background is not None and not 0 <= args.random_background <= 1:
+        parser.error("--random-background: a share, from 0 to 1")
     if args.stage == "coarse" and args.pixel_weight is not None:
         parser.error("--pixel-weight: the coarse stage scores with its pixel prior alone")
     priors = args.prior or ["builtin:pixel" if args.stage == "coarse" else "builtin:latent"]
@@ -216,6 +222,8 @@ def main() -> None:
             prior=p,
             stage=args.stage,
             score=args.score,
+            object=args.object,
+            environment=args.environment,
             median_off=round(statistics.median(off), 3),
             worst_off=round(worst[0], 3),
             worst_colour=worst[1],

@@ -365,9 +365,9 @@ PRESETS: dict[str, Presets] = {
             # so: 0.32, 0.48, 0.77; docs/performance.md, "Coarse stage over the whole world").
             random_background=0.5,
         ),
-        # Measured (docs/performance.md): a 300-iteration refine on a grid of 48 takes 1 to 1.5
-        # minutes on the 2-core CPU (two runs at a time); 128² is the builtin latent prior's
-        # resolution.
+        # Measured (docs/performance.md): a 300-iteration refine on a grid of 48 takes 1 to 4
+        # minutes on the 2-core CPU (two runs at a time, as fast as the machine is that day);
+        # 128² is the builtin latent prior's resolution.
         ExtractConfig(grid=48),
         # Framed as the coarse stage frames (focal 0.7 to 1.35), not in the paper's close-ups:
         # the builtin latent prior first learned that framing only, and on close-ups it drove
@@ -386,7 +386,8 @@ PRESETS: dict[str, Presets] = {
         # docs/performance.md, "Patterns" and "Refine on the builtin world").
         # Half the views over random solid colours, as the coarse stage's: the builtin priors
         # learned their pictures over such backgrounds, and over the fixed environment map alone
-        # refine darkened greens and blues (docs/performance.md, "Refine on the builtin world").
+        # refine's colours ended further off, green and yellow most (docs/performance.md, "Refine
+        # on the builtin world").
         RefineConfig(
             iters=300,
             batch=2,
