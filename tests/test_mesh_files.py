@@ -325,3 +325,17 @@ def test_render_draws_every_input_on_white(m3d, dmtet_file, tmp_path):
               "--background", "environment")  # fmt: skip
     assert out.returncode == 2 and "a mesh file has no environment map" in out.stderr.decode()
     assert not (tmp_path / "x.png").exists()
+
+
+def test_the_decimation_distance_is_the_same_in_every_call():
+    """Measured the same way each time, so the first export of a process and its later ones
+    decimate alike (pymeshlab's own face sampling draws from a random state the process keeps)."""
+    from m3d.geometry.cleanup import quadric_decimation, surface_distance
+
+    sphere = trimesh.creation.icosphere(4)
+    vertices, faces = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    coarse = quadric_decimation(vertices, faces, 300)
+    distances = [surface_distance(vertices, faces, *coarse) for _ in range(3)]
+    assert distances[0] == distances[1] == distances[2] > 0
+    # A true Hausdorff distance: the coarse sphere's chords sag inside the unit sphere.
+    assert 0.005 < distances[0] < 0.1

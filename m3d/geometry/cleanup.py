@@ -6,8 +6,8 @@ makes the orientation consistent and outward; `decimate` reduces the face count 
 fast-simplification's quadric decimation and cleans again, since collapses can leave
 degenerate faces. `decimate_within` finds the fewest faces whose surface stays within a
 distance of the original, relative to its size (`surface_distance`: the symmetric Hausdorff
-distance, sampled with pymeshlab). Arrays are numpy: vertices (n, 3) float64, faces (m, 3)
-int64; `clean` also takes a `Mesh`'s CPU tensors.
+distance at seeded samples, measured with pymeshlab). Arrays are numpy: vertices (n, 3)
+float64, faces (m, 3) int64; `clean` also takes a `Mesh`'s CPU tensors.
 """
 
 import numpy as np
@@ -74,18 +74,39 @@ def surface_distance(
     samples: int = 20000,
 ) -> float:  # fmt: skip
     """The larger of the two one-sided Hausdorff distances between two surfaces, measured at
-    `samples` points on the faces of each and at every vertex."""
+    every vertex of each and at `samples` points on its faces. The points are drawn with a
+    fixed seed and handed to pymeshlab as vertices (all of which it then measures), since its
+    own face sampling draws from a random state that lives as long as the process: the same
+    meshes would otherwise measure differently in a process's first export and its later
+    ones."""
     import pymeshlab
 
+    surfaces = ((vertices, faces), (other_vertices, other_faces))
     meshes = pymeshlab.MeshSet()
-    for v, f in ((vertices, faces), (other_vertices, other_faces)):
+    for v, f in surfaces:
         meshes.add_mesh(pymeshlab.Mesh(v.astype(np.float64), f.astype(np.int32)))
+    for v, f in surfaces:
+        points = np.concatenate([v, _surface_points(v, f, samples)]).astype(np.float64)
+        meshes.add_mesh(pymeshlab.Mesh(points))
     return max(
         meshes.get_hausdorff_distance(
-            sampledmesh=a, targetmesh=1 - a, samplevert=True, sampleface=True, samplenum=samples
+            sampledmesh=2 + a, targetmesh=1 - a, samplevert=True, sampleface=False,
+            samplenum=len(meshes.mesh(2 + a).vertex_matrix()),
         )["max"]
         for a in (0, 1)
-    )
+    )  # fmt: skip
+
+
+def _surface_points(vertices: np.ndarray, faces: np.ndarray, count: int) -> np.ndarray:
+    """`count` points on the faces, area-weighted, from a fixed seed."""
+    generator = np.random.default_rng(0)
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    chosen = generator.choice(len(faces), count, p=area / area.sum())
+    u, v = generator.random((2, count))
+    flip = u + v > 1
+    u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
+    return a[chosen] + u[:, None] * (b - a)[chosen] + v[:, None] * (c - a)[chosen]
 
 
 def quadric_decimation(
