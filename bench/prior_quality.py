@@ -5,7 +5,9 @@ as many training ones; every view label; `--samples` samples each. For a latent 
 patterned captions of both splits: the share of samples showing the prompted pattern. And how
 much the denoiser uses its prompt (`prompt_use`: noise-prediction error with the right caption
 against another one, at t = 300) and, on the objects with a front, its view word (`view_use`:
-front and back views with their own view word against the opposite one).
+front and back views with their own view word against the opposite one) and, for a
+camera-aware prior, its camera (`camera_use`: each view's camera against it turned half-way
+round).
 
     .venv/bin/python bench/prior_quality.py [builtin:pixel|builtin:latent|FILE] \
         [--captions 10] [--samples 2] [--guidance-scale G (default: the prior's own)]
@@ -33,6 +35,7 @@ from training.quality import (  # noqa: E402
     mean_denoising_loss,
     measure,
     measure_patterns,
+    camera_use,
     prompt_use,
     view_use,
 )
@@ -63,6 +66,10 @@ def main() -> None:
             used = view_use(prior, fronts)
             emit(bench="prior_view_use", prior=args.prior, split=name, captions=len(fronts),
                  **used)  # fmt: skip
+            if prior.camera_aware:
+                used = camera_use(prior, fronts)
+                emit(bench="prior_camera_use", prior=args.prior, split=name,
+                     captions=len(fronts), **used)  # fmt: skip
         plain = [d for d in primitives if split(d) == name and d.pattern == "plain"]
         chosen = random.Random(0).sample(plain, min(args.captions, len(plain)))
         result = measure(prior, chosen, args.samples, steps=args.steps, guidance_scale=g)

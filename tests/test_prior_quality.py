@@ -66,7 +66,7 @@ def test_prompt_use_is_zero_for_a_prior_that_ignores_its_prompt_and_high_for_the
     assert used["error_right"] < used["error_wrong"] and used["gain"] > 0.2
 
     denoise = prior.predict_noise
-    prior.predict_noise = lambda noisy, t, embedding: denoise(noisy, t, embedding * 0)
+    prior.predict_noise = lambda noisy, t, embedding, camera=None: denoise(noisy, t, embedding * 0)
     blind = prompt_use(prior, chosen)
     assert blind["gain"] == 0.0 and blind["error_right"] == blind["error_wrong"]
 

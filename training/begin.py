@@ -1,6 +1,8 @@
 """Where a training run of `python -m training` begins: a fresh run of a recipe, or the run kept
 in a prior file that `--resume` names; and the report of a pool's rendering on stderr."""
 
+from dataclasses import dataclass
+
 import click
 
 from m3d.cli.common import verbosity
@@ -12,18 +14,29 @@ COMMANDS = {"pixel": PIXEL_RECIPE, "vae": VAE_RECIPE, "latent": LATENT_RECIPE}
 """The recipe (the stage its files record) each `python -m training KIND` runs."""
 
 
-def new_run(
-    kind: str,
-    size: int,
-    seed: int,
-    vae_path: str | None,
-    progress,
-    steps: int | None = None,
-    focal_range=None,
-    pool_cache=None,
-    init_path: str | None = None,
-    mix: str | None = None,
-):
+@dataclass(frozen=True)
+class Start:
+    """How a fresh run begins (the options of `python -m training KIND` without --resume)."""
+
+    size: int = 32
+    """Image size of a new pixel prior."""
+    seed: int = 0
+    vae_path: str | None = None
+    """The autoencoder file a new latent prior is built around."""
+    steps: int | None = None
+    """Steps in all (None: the recipe's)."""
+    focal_range: tuple[float, float] | None = None
+    """A latent recipe's pool cameras (None: the recipe's)."""
+    pool_cache: str | None = None
+    init_path: str | None = None
+    """A prior file whose weights the run starts from (a fine-tune)."""
+    mix: str | None = None
+    """The pixel recipe's scene mix (None: the recipe's)."""
+    camera: bool = False
+    """A camera-aware prior (with `init_path`: a camera branch at zero is added to it)."""
+
+
+def new_run(kind: str, start: Start, progress):
     """A fresh run of the recipe of `kind` (a latent prior starts from the autoencoder file
     `vae_path` and inherits its lineage; either prior from the weights of the prior file
     `init_path`, if given, inheriting its lineage: a fine-tune)."""
@@ -40,49 +53,55 @@ def new_run(
         VAETrainConfig,
         latent_prior_from_vae,
     )
-    from training.run import autoencoder, start
+    from training.run import autoencoder
+    from training.run import start as begin
 
-    total = {"steps": steps} if steps else {}
+    total = {"steps": start.steps} if start.steps else {}
+    seed, pool_cache = start.seed, start.pool_cache
     torch.manual_seed(seed)
     if kind == "pixel":
-        cfg = TrainConfig(seed=seed, **total, **({"mix": mix} if mix else {}))
-        if init_path is not None:
-            prior, lineage = initial_prior(init_path, "pixel")
-            return start(PixelRecipe(prior, cfg), lineage)
-        config = BuiltinConfig(image_size=size)
+        cfg = TrainConfig(seed=seed, **total, **({"mix": start.mix} if start.mix else {}))
+        if start.init_path is not None:
+            prior, lineage = initial_prior(start.init_path, "pixel", start.camera)
+            return begin(PixelRecipe(prior, cfg), lineage)
+        config = BuiltinConfig(image_size=start.size, camera=start.camera)
         if problems := config.problems():
-            raise InputError(f"--size {size}: {'; '.join(problems)}")
-        return start(PixelRecipe(BuiltinPixelPrior(config), cfg))
+            raise InputError(f"--size {start.size}: {'; '.join(problems)}")
+        return begin(PixelRecipe(BuiltinPixelPrior(config), cfg))
     if kind == "vae":
         cfg = VAETrainConfig(seed=seed, **total)
-        return start(VAERecipe(VAE(), cfg, progress, pool_cache))
-    cameras = {"focal_range": tuple(focal_range)} if focal_range else {}
+        return begin(VAERecipe(VAE(), cfg, progress, pool_cache))
+    cameras = {"focal_range": tuple(start.focal_range)} if start.focal_range else {}
     cfg = LatentTrainConfig(seed=seed, **cameras, **total)
-    if init_path is not None:
-        if vae_path is not None:
+    if start.init_path is not None:
+        if start.vae_path is not None:
             raise InputError("--vae: a fine-tune keeps the autoencoder of its --init file")
-        prior, lineage = initial_prior(init_path, "latent")
-        return start(LatentRecipe(prior, cfg, progress, pool_cache), lineage)
-    if vae_path is None:
+        prior, lineage = initial_prior(start.init_path, "latent", start.camera)
+        return begin(LatentRecipe(prior, cfg, progress, pool_cache), lineage)
+    if start.vae_path is None:
         raise InputError("train latent needs the autoencoder: pass --vae FILE from `train vae`")
-    checkpoint = read_checkpoint(vae_path, ("prior",), needed_by="--vae")
+    checkpoint = read_checkpoint(start.vae_path, ("prior",), needed_by="--vae")
     (record,) = checkpoint.manifest.lineage[-1:] or (None,)
     if record is None or record.stage != VAE_RECIPE:
-        raise InputError(f"{vae_path}: not an autoencoder written by `train vae`")
-    prior = latent_prior_from_vae(autoencoder(record, checkpoint.tensors, vae_path))
-    return start(LatentRecipe(prior, cfg, progress, pool_cache), (record,))
+        raise InputError(f"{start.vae_path}: not an autoencoder written by `train vae`")
+    vae = autoencoder(record, checkpoint.tensors, start.vae_path)
+    prior = latent_prior_from_vae(vae, start.camera)
+    return begin(LatentRecipe(prior, cfg, progress, pool_cache), (record,))
 
 
-def initial_prior(path: str, space: str):
+def initial_prior(path: str, space: str, camera: bool = False):
     """The prior of `space` a fine-tune starts from (the weights of a trained or shipped prior
     file, its moving average where it keeps one; a latent prior's autoencoder stays frozen), and
-    the lineage it inherits."""
-    from m3d.priors.builtin.model import load_builtin_prior
+    the lineage it inherits. With `camera`, a camera-aware prior: the file's, or the file's
+    weights with a camera branch that starts at zero (so that it predicts what they did)."""
+    from m3d.priors.builtin.model import load_builtin_prior, with_camera
 
     checkpoint = read_checkpoint(path, ("prior",), needed_by="--init")
     prior = load_builtin_prior(checkpoint, path)  # a shipped file's weights are its average
     if prior.space != space:
         raise InputError(f"--init {path}: a {prior.space} prior; give a {space} prior file")
+    if camera and not prior.camera_aware:
+        prior = with_camera(prior)
     for name, module in prior.modules().items():
         module.requires_grad_(name != "vae").train(name != "vae")
     return prior, checkpoint.manifest.lineage

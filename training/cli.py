@@ -53,6 +53,12 @@ from training.pools import MIXES
     "object (objects: composites and plain primitives far more often).",
 )
 @click.option(
+    "--camera",
+    is_flag=True,
+    help="A camera-aware prior: each view's camera conditions the denoiser beside its prompt "
+    "(with --init: a camera branch that starts at zero is added to the file's weights).",
+)
+@click.option(
     "--focal-range",
     type=(click.FloatRange(0.1), click.FloatRange(0.1)),
     default=None,
@@ -80,6 +86,7 @@ def main(
     resume_path,
     init_path,
     mix,
+    camera,
     focal_range,
     pool_cache,
     seed,
@@ -98,22 +105,25 @@ def main(
           --focal-range 0.7 4.0 --steps 4000 -o closeups.prior
       python -m training latent --resume tuned.prior -o tuned.prior \\
           --overwrite --pool-cache ~/.cache/m3d/pools
+      python -m training pixel --init m3d/priors/builtin/weights/pixel.safetensors \\
+          --camera --mix objects --steps 20000 -o camera.prior
     """
     if init_path and kind == "vae":
         raise InputError("--init: only the pixel and latent recipes, not vae")
     if mix and kind != "pixel":
         raise InputError(f"--mix: only the pixel recipe, not {kind}")
-    if resume_path and (init_path or mix):
-        raise InputError(
-            f"--{'init' if init_path else 'mix'}: a resumed run keeps its own; drop it or --resume"
-        )
+    if resume_path and (init_path or mix or camera):
+        named = "init" if init_path else "mix" if mix else "camera"
+        raise InputError(f"--{named}: a resumed run keeps its own; drop it or --resume")
+    if camera and kind == "vae":
+        raise InputError("--camera: only the pixel and latent priors read cameras, not vae")
     if focal_range and kind != "latent":
         raise InputError(f"--focal-range: only the latent recipe has cameras to set, not {kind}")
     if pool_cache and kind == "pixel":
         raise InputError("--pool-cache: the pixel recipe renders its images at every step, no pool")
     from m3d.cli.progress import command_progress
     from m3d.formats.checkpoint import checkpoint_to_bytes
-    from training.begin import new_run, pool_reporter, resumed_run
+    from training.begin import Start, new_run, pool_reporter, resumed_run
     from training.run import train
 
     Output.prepare(output_path, binary=True, overwrite=overwrite)  # refuse now, not at a save
@@ -123,8 +133,18 @@ def main(
             changes = {"steps": steps, "focal_range": focal_range, "pool_cache": pool_cache}
             run = resumed_run(kind, resume_path, pool_progress, **changes)
         else:
-            run = new_run(kind, size, seed, vae_path, pool_progress, steps, focal_range,
-                          pool_cache, init_path, mix)  # fmt: skip
+            start = Start(
+                size=size,
+                seed=seed,
+                vae_path=vae_path,
+                steps=steps,
+                focal_range=focal_range,
+                pool_cache=pool_cache,
+                init_path=init_path,
+                mix=mix,
+                camera=camera,
+            )
+            run = new_run(kind, start, pool_progress)
         saved = None  # the step OUTPUT holds, once written in this session
 
         def save(current) -> None:

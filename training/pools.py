@@ -54,6 +54,7 @@ def split(description: Description) -> str:
 class Batch:
     images: Float[Tensor, "B 3 H W"]  # in [0, 1]
     prompts: list[str]  # with view suffixes; "" where the prompt is dropped
+    cameras: Float[Tensor, "B 4"]  # each image's camera (Cameras.conditioning)
 
 
 MIXES = ("captions", "objects")
@@ -73,7 +74,7 @@ def training_batch(
     """`scenes` training scenes (drawn as `mix` says, one of MIXES) with `views` cameras each,
     rendered at `size`, all drawn from `generator`."""
     pool = _training_pool()
-    images, prompts = [], []
+    images, prompts, shots = [], [], []
     for index in _scene_indices(pool, scenes, generator, mix):
         cameras = sample_cameras(views, COARSE_CAMERAS, generator)
         shading = PRIOR_SHADINGS[
@@ -82,10 +83,10 @@ def training_batch(
         result = render(pool[index], cameras, size, generator, shading)
         images.append(result.images.permute(0, 3, 1, 2))
         prompts += list(result.prompts)
+        shots.append(cameras.conditioning())
     dropped = torch.rand(len(prompts), generator=generator) < drop  # for classifier-free guidance
-    return Batch(
-        torch.cat(images), ["" if d else p for p, d in zip(prompts, dropped.tolist(), strict=True)]
-    )
+    kept = ["" if d else p for p, d in zip(prompts, dropped.tolist(), strict=True)]
+    return Batch(torch.cat(images), kept, torch.cat(shots))
 
 
 def _scene_indices(pool, scenes: int, generator: torch.Generator, mix: str) -> list[int]:
@@ -124,6 +125,7 @@ class Pool:
 
     images: Tensor  # (N, 3, H, W) uint8
     prompts: tuple[str, ...]
+    cameras: Tensor  # (N, 4) float32: each render's camera (Cameras.conditioning)
 
     def batch(self, indices: Tensor) -> Float[Tensor, "B 3 H W"]:
         return self.images[indices].float() / 255
@@ -159,7 +161,7 @@ def rendered_pool(
             return kept
     generator = torch.Generator().manual_seed(seed * 1_000_003 + 2**40)
     pool = _training_pool()
-    images, prompts = [], []
+    images, prompts, shots = [], [], []
     for index in range(scenes):
         description = pool[int(torch.randint(0, len(pool), (), generator=generator))]
         shot = sample_cameras(views, cameras, generator)
@@ -167,9 +169,10 @@ def rendered_pool(
         result = render(description, shot, size, generator, shading)
         images.append((result.images.permute(0, 3, 1, 2) * 255).round().to(torch.uint8))
         prompts += list(result.prompts)
+        shots.append(shot.conditioning())
         if progress is not None:
             progress(index + 1, scenes)
-    rendered = Pool(torch.cat(images), tuple(prompts))
+    rendered = Pool(torch.cat(images), tuple(prompts), torch.cat(shots))
     if file is not None:
         _write_pool(file, rendered)
     return rendered
@@ -197,14 +200,20 @@ def _read_pool(file: Path, count: int) -> Pool | None:
     try:
         with safe_open(str(file), framework="pt") as handle:
             images = handle.get_tensor("images")
+            cameras = handle.get_tensor("cameras")
             prompts = tuple(json.loads((handle.metadata() or {})["prompts"]))
     except Exception as error:  # noqa: BLE001 - a damaged cache is rendered again
         log.warning("ignoring the damaged pool cache %s (%s)", file, error)
         return None
-    if images.dtype != torch.uint8 or len(images) != count or len(prompts) != count:
+    if (
+        images.dtype != torch.uint8
+        or len(images) != count
+        or len(prompts) != count
+        or cameras.shape != (count, 4)
+    ):
         log.warning("ignoring the pool cache %s: it does not hold %d images", file, count)
         return None
-    return Pool(images, prompts)
+    return Pool(images, prompts, cameras.float())
 
 
 def _write_pool(file: Path, pool: Pool) -> None:
@@ -214,5 +223,6 @@ def _write_pool(file: Path, pool: Pool) -> None:
     from m3d.formats.atomic import atomic_write
 
     file.parent.mkdir(parents=True, exist_ok=True)
-    data = save({"images": pool.images.contiguous()}, {"prompts": json.dumps(list(pool.prompts))})
+    tensors = {"images": pool.images.contiguous(), "cameras": pool.cameras.contiguous()}
+    data = save(tensors, {"prompts": json.dumps(list(pool.prompts))})
     atomic_write(file, data, overwrite=True)

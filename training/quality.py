@@ -206,9 +206,10 @@ def mean_denoising_loss(prior, descriptions: list[Description], views: int = 4, 
 
     generator = torch.Generator().manual_seed(seed)
     losses = []
-    for result, _ in _fixed_renders(prior.image_size, descriptions, views, generator):
-        images = result.images.permute(0, 3, 1, 2)
-        losses.append(float(denoising_loss(prior, images, list(result.prompts), generator)))
+    for result, cameras in _fixed_renders(prior.image_size, descriptions, views, generator):
+        images, prompts = result.images.permute(0, 3, 1, 2), list(result.prompts)
+        camera = cameras.conditioning()  # read by a camera-aware prior, as in the stages
+        losses.append(float(denoising_loss(prior, images, prompts, generator, camera)))
     return sum(losses) / len(losses)
 
 
@@ -245,9 +246,11 @@ def prompt_use(
             "gain": 1 - right / wrong}  # fmt: skip
 
 
-def _errors(prior, images, prompts, others, timestep: int, generator) -> tuple[float, float]:
-    """The noise-prediction error of `images` at `timestep` with `prompts`, then with `others`,
-    for the same noise."""
+def _errors(
+    prior, images, prompts, others, timestep: int, generator, cameras=None, turned=None
+) -> tuple[float, float]:
+    """The noise-prediction error of `images` at `timestep` with `prompts` (and `cameras`),
+    then with `others` (and `turned`, else the same cameras), for the same noise."""
     from m3d.priors.protocol import add_noise
 
     with torch.no_grad():
@@ -256,9 +259,10 @@ def _errors(prior, images, prompts, others, timestep: int, generator) -> tuple[f
         noise = torch.randn(x.shape, generator=generator)
         noisy = add_noise(prior.schedule, x, noise, t)
         errors = []
-        for texts in (prompts, others):
+        for texts, camera in ((prompts, cameras), (others, cameras if turned is None else turned)):
             embedding = prior.encode_prompts(texts, [""] * len(texts)).cond
-            errors.append((prior.predict_noise(noisy, t, embedding) - noise).square().mean().item())
+            predicted = prior.predict_noise(noisy, t, embedding, camera)
+            errors.append((predicted - noise).square().mean().item())
     return errors[0], errors[1]
 
 
@@ -285,3 +289,25 @@ def view_use(prior, descriptions: list[Description], timestep: int = 300, views:
     right, wrong = _errors(prior, torch.cat(images), prompts, opposite, timestep, generator)
     return {"timestep": timestep, "views": len(prompts), "error_right": right,
             "error_opposite": wrong, "gain": 1 - right / wrong}  # fmt: skip
+
+
+def camera_use(prior, descriptions: list[Description], timestep: int = 300, views: int = 32,
+               seed: int = 0) -> dict:  # fmt: skip
+    """How much a camera-aware denoiser's prediction depends on the view's camera, on objects
+    with a front: the prediction error of each view (its own prompt, view word included) with
+    its camera against the camera turned half-way round (azimuth + 180°), at one noise level.
+    `gain` as in `prompt_use`: 0 for a prior that reads no camera."""
+    generator = torch.Generator().manual_seed(seed)
+    images, prompts, cameras = [], [], []
+    for result, shot in _fixed_renders(prior.image_size, descriptions, views, generator):
+        images.append(result.images.permute(0, 3, 1, 2))
+        prompts += list(result.prompts)
+        cameras.append(shot.conditioning())
+    cameras = torch.cat(cameras)
+    turned = cameras.clone()
+    turned[:, 1] = (turned[:, 1] + 360.0) % 360.0 - 180.0  # azimuth + 180°, in [-180, 180)
+    right, wrong = _errors(
+        prior, torch.cat(images), prompts, prompts, timestep, generator, cameras, turned
+    )
+    return {"timestep": timestep, "views": len(prompts), "error_right": right,
+            "error_turned": wrong, "gain": 1 - right / wrong}  # fmt: skip

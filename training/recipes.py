@@ -13,12 +13,12 @@ trains them, training.begin starts a run, training.cli is the command line aroun
 
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
-from typing import Annotated
+from typing import Annotated, Any, ClassVar
 
 import torch
 from torch import Tensor, nn
 
-from m3d.formats.configs import OneOf
+from m3d.formats.configs import Between, OneOf
 from m3d.priors.builtin.model import (
     LATENT_RECIPE,
     PIXEL_RECIPE,
@@ -52,6 +52,12 @@ class TrainConfig:
     """Seed of the initial weights and of the data stream."""
     mix: Annotated[str, OneOf(MIXES)] = "captions"
     """How scenes are drawn (training.pools.MIXES): every caption or every object equally likely."""
+    camera_drop: Annotated[float, Between(0.0, 1.0)] = 0.1
+    """A camera-aware prior: share of views trained without their camera, so that it also
+    predicts where no camera is given (as the empty prompt does for guidance)."""
+
+    # Keys recorded since later versions, and what a run recorded before them trained with.
+    ADDED: ClassVar[dict[str, Any]] = {"camera_drop": 0.0}
 
 
 @dataclass(frozen=True)
@@ -101,8 +107,12 @@ class LatentTrainConfig:
     focal_range: tuple[float, float] = (0.7, 1.8)
     """Focal lengths of the pool's cameras: the coarse stage's (0.7 to 1.35) and the refine
     stage's close-ups (1.2 to 1.8), whose renders score distillation hands this prior."""
+    camera_drop: Annotated[float, Between(0.0, 1.0)] = 0.1
+    """A camera-aware prior: share of views trained without their camera."""
     seed: int = 0
     """Seed of the initial weights, the pool and the data stream."""
+
+    ADDED: ClassVar[dict[str, Any]] = {"camera_drop": 0.0}
 
 
 # The cameras of the latent recipe's pool before it recorded `focal_range` (the coarse stage's):
@@ -137,7 +147,8 @@ class PixelRecipe:
     def loss(self, generator: torch.Generator) -> tuple[Tensor, dict]:
         cfg = self.cfg
         batch = training_batch(generator, self.prior.image_size, cfg.scenes, cfg.views, mix=cfg.mix)
-        return denoising_loss(self.prior, batch.images, batch.prompts, generator), {}
+        camera = dropped_cameras(self.prior, batch.cameras, cfg.camera_drop, generator)
+        return denoising_loss(self.prior, batch.images, batch.prompts, generator, camera), {}
 
 
 class VAERecipe:
@@ -224,7 +235,7 @@ class LatentRecipe:
                     for i in torch.arange(len(pool.prompts)).split(64)
                 ]
             )
-        self.prompts = pool.prompts
+        self.prompts, self.cameras = pool.prompts, pool.cameras
 
     @property
     def ema_decay(self) -> float:
@@ -245,8 +256,19 @@ class LatentRecipe:
             "" if d else self.prompts[i] for i, d in zip(indices.tolist(), dropped, strict=True)
         ]
         latents = self.latents[indices]
-        loss = noise_prediction_loss(self.prior, latents, prompts, generator, self.cfg.min_snr)
+        camera = dropped_cameras(self.prior, self.cameras[indices], cfg.camera_drop, generator)
+        loss = noise_prediction_loss(self.prior, latents, prompts, generator, cfg.min_snr, camera)
         return loss, {}
+
+
+def dropped_cameras(prior, cameras: Tensor, drop: float, generator: torch.Generator):
+    """What a recipe gives its prior of a batch's cameras: None for a prior that reads none
+    (nothing drawn, so camera-free runs draw what they drew before), else the cameras with a
+    `drop` share of rows set to no camera (zeros)."""
+    if not prior.camera_aware:
+        return None
+    kept = torch.rand(len(cameras), generator=generator) >= drop
+    return cameras * kept[:, None].to(cameras.dtype)
 
 
 @torch.no_grad()
@@ -260,16 +282,19 @@ def _latent_statistics(prior: BuiltinLatentPrior, pool, count: int = 512) -> dic
     }
 
 
-def latent_config_around(vae: VAEConfig) -> LatentConfig:
+def latent_config_around(vae: VAEConfig, camera: bool = False) -> LatentConfig:
     """The config of a fresh latent prior around an autoencoder of config `vae`."""
     return LatentConfig(
-        vae_width=vae.width, vae_blocks=vae.blocks, latent_channels=vae.latent_channels
+        vae_width=vae.width,
+        vae_blocks=vae.blocks,
+        latent_channels=vae.latent_channels,
+        camera=camera,
     )
 
 
-def latent_prior_from_vae(vae: VAE) -> BuiltinLatentPrior:
+def latent_prior_from_vae(vae: VAE, camera: bool = False) -> BuiltinLatentPrior:
     """A fresh latent prior around a trained autoencoder (whose weights it copies)."""
-    prior = BuiltinLatentPrior(latent_config_around(vae.config))
+    prior = BuiltinLatentPrior(latent_config_around(vae.config, camera))
     prior.vae.load_state_dict(vae.state_dict())
     prior.vae.requires_grad_(False)
     return prior

@@ -57,6 +57,8 @@ def load_diffusers_prior(value: str, device: str = "cpu", allow_download: bool =
 class DiffusersPrior:
     """A diffusers pipeline's components behind the Prior protocol."""
 
+    camera_aware = False  # the pipelines know a view by its prompt's view words only
+
     def __init__(self, folder: Path, space: str, index: dict, device, options) -> None:
         import diffusers
         import transformers
@@ -124,7 +126,9 @@ class DiffusersPrior:
         decoded = self.vae.decode((latents / self.scaling).to(self.dtype)).sample.float()
         return ((decoded + 1) / 2).clamp(0, 1)
 
-    def predict_noise(self, noisy: Tensor, t: Tensor, embedding: Tensor) -> Tensor:
+    def predict_noise(
+        self, noisy: Tensor, t: Tensor, embedding: Tensor, camera: Tensor | None = None
+    ) -> Tensor:
         out = self.denoiser(noisy.to(self.dtype), t, embedding).float()
         if self.prediction == "v_prediction":
             abar = self.schedule.alphas_cumprod.to(noisy.device)[t].view(-1, 1, 1, 1)

@@ -33,8 +33,9 @@ def interval_score(
     generator: torch.Generator,
     negative: Sequence[str] | None = None,
     iteration: int = 0,
+    camera: Float[Tensor, "B 4"] | None = None,
 ) -> SDSOutput:
-    """The ISM loss of rendered views (images in [0, 1]), one prompt per view."""
+    """The ISM loss of rendered views (images in [0, 1]), one prompt (and camera) per view."""
     x, t, embedding = scored_views(prior, images, prompts, config, generator, negative, iteration)
     batch = x.shape[0]
     s = (t - config.interval).clamp_min(0)
@@ -43,10 +44,11 @@ def interval_score(
         empty = (
             embedding.uncond if plain else prior.encode_prompts(list(prompts), [""] * batch).uncond
         )
-        x_s = invert(prior, x.detach(), s, config.inversion_steps, empty)
-        eps_s = prior.predict_noise(x_s, s, empty)
+        camera = None if camera is None else camera.to(x.device)
+        x_s = invert(prior, x.detach(), s, config.inversion_steps, empty, camera)
+        eps_s = prior.predict_noise(x_s, s, empty, camera)
         x_t = ddim_step(prior, x_s, eps_s, s, t)
-        gradient, finite = guided_residual(prior, config, x_t, t, embedding, eps_s)
+        gradient, finite = guided_residual(prior, config, x_t, t, embedding, eps_s, camera)
     loss = (gradient * x).sum() / batch
     return SDSOutput(loss=loss, t=t, noise=eps_s, gradient=gradient, finite=finite)
 
@@ -62,11 +64,18 @@ def ddim_step(
     return abar_b.sqrt() * clean + (1 - abar_b).sqrt() * eps
 
 
-def invert(prior: Prior, x: Tensor, s: Int[Tensor, " B"], steps: int, empty: Tensor) -> Tensor:
+def invert(
+    prior: Prior,
+    x: Tensor,
+    s: Int[Tensor, " B"],
+    steps: int,
+    empty: Tensor,
+    camera: Tensor | None = None,
+) -> Tensor:
     """x brought from timestep 0 up to s (per view) by `steps` unconditional DDIM steps."""
     if steps < 1:
         raise ValueError(f"invert: steps must be at least 1, not {steps}")
     times = [(s.double() * k / steps).round().long() for k in range(steps + 1)]
     for a, b in zip(times[:-1], times[1:], strict=True):
-        x = ddim_step(prior, x, prior.predict_noise(x, a, empty), a, b)
+        x = ddim_step(prior, x, prior.predict_noise(x, a, empty, camera), a, b)
     return x

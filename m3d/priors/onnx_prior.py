@@ -45,21 +45,38 @@ def export_onnx(prior, prior_bytes: bytes | None, source: str) -> dict[str, byte
     embedding = prior.encode_prompts(["a red cube"], [""])
     text = torch.cat([embedding.cond, embedding.uncond]).detach().float()
     example = (torch.zeros(2, channels, size, size), torch.tensor([500, 500]), text)
+    names = ["noisy", "t", "text"]
+    axes = {
+        "noisy": {0: "batch", 2: "height", 3: "width"},
+        "t": {0: "batch"},
+        "text": {0: "batch", 1: "tokens"},
+        "eps": {0: "batch"},
+    }
+    if prior.camera_aware:  # the views' cameras are a fourth input (rows of zeros: none)
+        example, names, axes = (*example, COARSE_EXAMPLE), [*names, "camera"], axes | CAMERA_AXES
     onnx = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            denoiser.eval(), example, onnx,
-            input_names=["noisy", "t", "text"], output_names=["eps"],
-            dynamic_axes={"noisy": {0: "batch", 2: "height", 3: "width"}, "t": {0: "batch"},
-                          "text": {0: "batch", 1: "tokens"}, "eps": {0: "batch"}},
-            opset_version=17, dynamo=False,
-        )  # fmt: skip
+            denoiser.eval(),
+            example,
+            onnx,
+            input_names=names,
+            output_names=["eps"],
+            dynamic_axes=axes,
+            opset_version=17,
+            dynamo=False,
+        )
     files = {"denoiser.onnx": onnx.getvalue()}
     if prior_bytes is not None:
         files["prior.m3d"] = prior_bytes
     files["onnx.json"] = manifest_bytes(source, prior.space)
     return files
+
+
+COARSE_EXAMPLE = torch.tensor([[30.0, 0.0, 1.75, 1.0], [30.0, 90.0, 1.75, 1.0]])
+"""Two cameras the export traces a camera-aware denoiser with."""
+CAMERA_AXES = {"camera": {0: "batch"}}
 
 
 class OnnxDenoiser(nn.Module):
@@ -89,13 +106,17 @@ class OnnxDenoiser(nn.Module):
         except _load_errors() as error:
             raise invalid_model(Path(path), error) from None
         self.providers = self.session.get_providers()
+        self.camera_aware = "camera" in {i.name for i in self.session.get_inputs()}
 
-    def forward(self, noisy: Tensor, t: Tensor, text: Tensor) -> Tensor:
+    def forward(self, noisy: Tensor, t: Tensor, text: Tensor, camera: Tensor | None = None):
         inputs = {
             "noisy": _array(noisy, np.float32),
             "t": _array(t, np.int64),
             "text": _array(text, np.float32),
         }
+        if self.camera_aware:  # no camera: rows at distance 0
+            camera = torch.zeros(len(noisy), 4) if camera is None else camera
+            inputs["camera"] = _array(camera, np.float32)
         (eps,) = self.session.run(["eps"], inputs)
         return torch.from_numpy(eps).to(device=noisy.device, dtype=noisy.dtype)
 
@@ -113,7 +134,14 @@ def load_onnx_prior(folder: str, device: str = "cpu"):
     else:
         checkpoint = read_checkpoint(str(found.prior_file), ("prior",), needed_by="--prior onnx:")
         prior = load_builtin_prior(checkpoint, str(found.prior_file)).to(device)
-    prior.denoiser = OnnxDenoiser(found.denoiser, device)
+    denoiser = OnnxDenoiser(found.denoiser, device)
+    if denoiser.camera_aware != prior.camera_aware:
+        has = "has" if denoiser.camera_aware else "has no"
+        raise InputError(
+            f"{found.denoiser}: {has} camera input, unlike its prior; export the folder "
+            "again with `m3d prior export-onnx`"
+        )
+    prior.denoiser = denoiser
     return prior, checkpoint
 
 

@@ -4,6 +4,11 @@ A prior encodes prompts and images and predicts noise; SDS (m3d.priors.sds) and 
 (DreamBooth, `m3d personalize`) are written against this protocol only, so that they work on any
 prior. `modules()` names the torch modules a fine-tuner may train and a prior file stores (a
 `prior` checkpoint keeps their weights under ``<name>.``).
+
+Beyond the text, a stage gives every prediction the views' cameras (`Cameras.conditioning`:
+elevation, azimuth, distance and focal per view). A camera-aware prior (`camera_aware`) reads
+them; the others ignore them and know a view only by the words of its view-dependent prompt,
+which every stage also writes.
 """
 
 from collections.abc import Mapping, Sequence
@@ -40,6 +45,8 @@ class Prior(Protocol):
     (refine's and edit's `pixel_guidance_scale`)."""
     sample_guidance_scale: float
     """The guidance `m3d prior sample` draws samples with unless it is given one."""
+    camera_aware: bool
+    """Whether `predict_noise` reads its `camera` (else it is ignored)."""
 
     def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> PromptEmbedding:
         """Embeddings of each view's prompt and negative prompt; unknown words: InputError."""
@@ -50,9 +57,14 @@ class Prior(Protocol):
         ...
 
     def predict_noise(
-        self, noisy: Float[Tensor, "B C h w"], t: Int[Tensor, " B"], embedding: Tensor
+        self,
+        noisy: Float[Tensor, "B C h w"],
+        t: Int[Tensor, " B"],
+        embedding: Tensor,
+        camera: Float[Tensor, "B 4"] | None = None,
     ) -> Float[Tensor, "B C h w"]:
-        """The denoiser's noise prediction (SDS calls it without gradients)."""
+        """The denoiser's noise prediction (SDS calls it without gradients), given each view's
+        camera where known (None, or a row at distance 0: unknown)."""
         ...
 
     def modules(self) -> Mapping[str, torch.nn.Module]:
@@ -76,12 +88,14 @@ def denoising_loss(
     images: Float[Tensor, "B 3 H W"],
     prompts: Sequence[str],
     generator: torch.Generator,
+    camera: Float[Tensor, "B 4"] | None = None,
 ) -> Tensor:
     """The diffusion training objective (noise-prediction MSE), differentiable in the denoiser.
 
     What fine-tuning (DreamBooth) minimizes on the subject's images and on class images.
     """
-    return noise_prediction_loss(prior, prior.encode_images(images), prompts, generator)
+    x = prior.encode_images(images)
+    return noise_prediction_loss(prior, x, prompts, generator, camera=camera)
 
 
 def noise_prediction_loss(
@@ -90,6 +104,7 @@ def noise_prediction_loss(
     prompts: Sequence[str],
     generator: torch.Generator,
     min_snr: float = 0.0,
+    camera: Float[Tensor, "B 4"] | None = None,
 ) -> Tensor:
     """The same objective on inputs already in the denoiser's space (encoded latents).
 
@@ -99,7 +114,8 @@ def noise_prediction_loss(
     t = torch.randint(0, prior.schedule.steps, (x.shape[0],), generator=generator).to(x.device)
     noise = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(x.device)
     embedding = prior.encode_prompts(prompts, [""] * len(prompts)).cond
-    predicted = prior.predict_noise(add_noise(prior.schedule, x, noise, t), t, embedding)
+    noisy = add_noise(prior.schedule, x, noise, t)
+    predicted = prior.predict_noise(noisy, t, embedding, None if camera is None else camera.to(x))
     if not min_snr:
         return torch.nn.functional.mse_loss(predicted, noise)
     abar = prior.schedule.alphas_cumprod.to(x.device)[t]

@@ -24,9 +24,11 @@ def sample(
     steps: int = 50,
     guidance_scale: float | None = None,
     negative: Sequence[str] | None = None,
+    camera: Float[Tensor, "B 4"] | None = None,
 ) -> Float[Tensor, "B 3 H W"]:
-    """Images in [0, 1] for each prompt: deterministic DDIM (eta 0), classifier-free guidance
-    (None: the prior's own, `sample_guidance`).
+    """Images in [0, 1] for each prompt (seen from each row of `camera`, where given, by a
+    camera-aware prior): deterministic DDIM (eta 0), classifier-free guidance (None: the
+    prior's own, `sample_guidance`).
 
     A latent prior is sampled in its latent space (`latent_shape`) and decoded at the end
     (`decode_latents`). Predictions of x0 are clipped on the way: pixels to the image range,
@@ -39,7 +41,7 @@ def sample(
     times = torch.linspace(prior.schedule.steps - 1, 0, steps).round().long().tolist()
     x = torch.randn(batch, *shape, generator=generator, dtype=torch.float64)
     scale = sample_guidance(prior) if guidance_scale is None else guidance_scale
-    x = denoise(prior, x, embedding, times, scale)
+    x = denoise(prior, x, embedding, times, scale, camera)
     if latent:
         return prior.decode_latents(x.float())
     return ((x + 1) / 2).clamp(0, 1).float()
@@ -52,6 +54,7 @@ def denoise(
     embedding: PromptEmbedding,
     times: Sequence[int],
     guidance_scale: float,
+    camera: Float[Tensor, "B 4"] | None = None,
 ) -> Float[Tensor, "B C h w"]:
     """Deterministic DDIM from `x` (float64, at noise level times[0]) through `times` (falling)
     to a clean sample, with classifier-free guidance and `sample`'s clipping of x0."""
@@ -64,6 +67,7 @@ def denoise(
             torch.cat([x, x]).float(),
             torch.cat([step, step]),
             torch.cat([embedding.uncond, embedding.cond]),
+            None if camera is None else torch.cat([camera, camera]),
         ).double()
         uncond, cond = both.chunk(2)
         eps = uncond + guidance_scale * (cond - uncond)

@@ -53,8 +53,10 @@ def sds(
     generator: torch.Generator,
     negative: Sequence[str] | None = None,
     iteration: int = 0,
+    camera: Float[Tensor, "B 4"] | None = None,
 ) -> SDSOutput:
-    """The SDS loss of rendered views (images in [0, 1]), one prompt per view."""
+    """The SDS loss of rendered views (images in [0, 1]), one prompt (and, where known, one
+    camera: `Cameras.conditioning`) per view."""
     # 1. Into the prior's space, with gradients; timesteps; the prompts' embeddings.
     x, t, embedding = scored_views(prior, images, prompts, config, generator, negative, iteration)
     batch = x.shape[0]
@@ -63,7 +65,7 @@ def sds(
     # 3. The guided prediction on the noisy views against the noise: w(t) (eps_hat - eps).
     with torch.no_grad():
         noisy = add_noise(prior.schedule, x.detach(), noise, t)
-        gradient, finite = guided_residual(prior, config, noisy, t, embedding, noise)
+        gradient, finite = guided_residual(prior, config, noisy, t, embedding, noise, camera)
     # 4. A surrogate whose gradient with respect to x is exactly gradient / B.
     loss = (gradient * x).sum() / batch
     return SDSOutput(loss=loss, t=t, noise=noise, gradient=gradient, finite=finite)
@@ -94,15 +96,22 @@ def scored_views(
 
 
 def guided_residual(
-    prior: Prior, config: SDSConfig, noisy: Tensor, t: Tensor, embedding, target: Tensor
+    prior: Prior,
+    config: SDSConfig,
+    noisy: Tensor,
+    t: Tensor,
+    embedding,
+    target: Tensor,
+    camera: Tensor | None = None,
 ) -> tuple[Tensor, bool]:
     """w(t) (eps_hat - target) with eps_hat the classifier-free-guided prediction on `noisy`
-    (one batch of unconditional and conditional), clipped, and whether it was finite (if not,
-    it is zeroed)."""
+    (one batch of unconditional and conditional, both given the views' cameras), clipped, and
+    whether it was finite (if not, it is zeroed)."""
     both = prior.predict_noise(
         torch.cat([noisy, noisy]),
         torch.cat([t, t]),
         torch.cat([embedding.uncond, embedding.cond]),
+        None if camera is None else torch.cat([camera, camera]).to(noisy.device),
     )
     uncond, cond = both.chunk(2)
     guided = uncond + config.guidance_scale * (cond - uncond)

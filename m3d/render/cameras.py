@@ -64,6 +64,10 @@ class Cameras:
     def position(self) -> Float[Tensor, "B 3"]:
         return self.distance[:, None] * _direction(self.elevation, self.azimuth)
 
+    def conditioning(self) -> Float[Tensor, "B 4"]:
+        """(elevation, azimuth, distance, focal) per camera: what a camera-aware prior reads."""
+        return torch.stack([self.elevation, self.azimuth, self.distance, self.focal], dim=1)
+
     def view_labels(self) -> list[str]:
         """front, side, back or overhead for each camera, for view-dependent prompts."""
         return [

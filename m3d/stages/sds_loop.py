@@ -6,7 +6,8 @@ Iteration k, with the generator of (seed, k) (m3d.stages.loop):
 3. each view's shading: albedo-only for the first `warmup` iterations, then textureless with
    probability `textureless_prob`, else soft-lit with a random amount of shading;
 4. the stage's `render`: the views, its regularizer loss and its metrics;
-5. SDS on the views with DreamFusion's view-dependent prompts; a latent-prior stage given a
+5. SDS on the views with DreamFusion's view-dependent prompts and the views' cameras (which a
+   camera-aware prior reads and the others ignore); a latent-prior stage given a
    pixel prior adds that prior's SDS, `pixel_weight` times, on the views resized to its size,
    with the coarse stage's timesteps and weighting, at `pixel_guidance_scale`;
 6. one optimizer step on SDS plus the regularizer.
@@ -166,12 +167,15 @@ def _step(run: SDSRun, prior, render: Render, guidance, generator, warmup: float
     prompts = view_prompts(run.prompt, cameras.view_labels())
     negative = [run.negative_prompt] * cfg.batch
     images = out.images.permute(0, 3, 1, 2)
-    scored = SCORES[guidance.score](prior, images, prompts, guidance, generator, negative,
-                                    run.iteration)  # fmt: skip
+    views = cameras.conditioning()  # what a camera-aware prior reads beside the view words
+    score = SCORES[guidance.score]
+    scored = score(prior, images, prompts, guidance, generator, negative, run.iteration, views)
     loss, finite, metrics = scored.loss + out.regularizer, scored.finite, {}
     if pixel is not None:
         pixel_prior, scoring, weight = pixel
-        extra = sds(pixel_prior, images, prompts, scoring, generator, negative, run.iteration)
+        extra = sds(
+            pixel_prior, images, prompts, scoring, generator, negative, run.iteration, views
+        )
         loss, finite = loss + weight * extra.loss, finite and extra.finite
         metrics["pixel_sds_grad2"] = float(extra.gradient.square().mean())
     if not finite or not bool(torch.isfinite(loss.detach())):

@@ -9,7 +9,7 @@ paper's). Weights come from the training recipes (the repository's `training` pa
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, Any, ClassVar
 
 import torch
 from jaxtyping import Float, Int
@@ -43,10 +43,20 @@ class BuiltinConfig:
     """Diffusion timesteps of the (linear) noise schedule."""
     tokens: tuple[str, ...] = ()
     """Identifiers added to the vocabulary by `m3d personalize` (rows after the world's)."""
+    camera: bool = False
+    """Camera-aware: the denoiser also reads each view's camera (elevation, azimuth, distance,
+    focal), as multi-view priors do, so that a view's side of the object is its own."""
+
+    # Keys recorded since later versions, and what a prior recorded before them was.
+    ADDED: ClassVar[dict[str, Any]] = {"camera": False}
 
     def unet(self) -> UNetConfig:
         return UNetConfig(
-            channels=3, widths=self.widths, text_width=self.text_width, heads=self.heads
+            channels=3,
+            widths=self.widths,
+            text_width=self.text_width,
+            heads=self.heads,
+            camera=self.camera,
         )
 
     def problems(self) -> list[str]:
@@ -94,10 +104,18 @@ class BuiltinPixelPrior:
     def encode_images(self, images: Float[Tensor, "B 3 H W"]) -> Float[Tensor, "B 3 H W"]:
         return images * 2 - 1
 
+    @property
+    def camera_aware(self) -> bool:
+        return self.config.camera
+
     def predict_noise(
-        self, noisy: Float[Tensor, "B C h w"], t: Int[Tensor, " B"], embedding: Tensor
+        self,
+        noisy: Float[Tensor, "B C h w"],
+        t: Int[Tensor, " B"],
+        embedding: Tensor,
+        camera: Float[Tensor, "B 4"] | None = None,
     ) -> Float[Tensor, "B C h w"]:
-        return self.denoiser(noisy, t, embedding)
+        return self.denoiser(noisy, t, embedding, camera)
 
     def modules(self) -> Mapping[str, nn.Module]:
         return {"denoiser": self.denoiser, "text_encoder": self.text_encoder}
@@ -137,6 +155,12 @@ class LatentConfig:
     """Per-channel standard deviation of the VAE's latents on training renders."""
     tokens: tuple[str, ...] = ()
     """Identifiers added to the vocabulary by `m3d personalize` (rows after the world's)."""
+    camera: bool = False
+    """Camera-aware: the denoiser also reads each view's camera (elevation, azimuth, distance,
+    focal), as multi-view priors do, so that a view's side of the object is its own."""
+
+    # Keys recorded since later versions, and what a prior recorded before them was.
+    ADDED: ClassVar[dict[str, Any]] = {"camera": False}
 
     def vae(self) -> VAEConfig:
         return VAEConfig(self.vae_width, self.vae_blocks, self.latent_channels)
@@ -147,6 +171,7 @@ class LatentConfig:
             widths=self.widths,
             text_width=self.text_width,
             heads=self.heads,
+            camera=self.camera,
         )
 
     def problems(self) -> list[str]:
@@ -222,6 +247,21 @@ class BuiltinLatentPrior(BuiltinPixelPrior):
 
     def modules(self) -> Mapping[str, nn.Module]:
         return {"denoiser": self.denoiser, "text_encoder": self.text_encoder, "vae": self.vae}
+
+
+def with_camera(prior: BuiltinPixelPrior) -> BuiltinPixelPrior:
+    """A camera-aware copy of a builtin prior: its weights, and a camera branch whose last
+    layer is zero, so that it predicts exactly what `prior` does until the branch is trained."""
+    from dataclasses import replace
+
+    aware = type(prior)(replace(prior.config, camera=True))
+    for name, module in prior.modules().items():
+        missing, unexpected = aware.modules()[name].load_state_dict(
+            module.state_dict(), strict=False
+        )
+        if unexpected or any(not key.startswith("camera.") for key in missing):
+            raise ValueError(f"with_camera: {name} does not fit ({(unexpected or missing)[0]})")
+    return aware
 
 
 # What a training recipe records as the stage of the last lineage record of the file it writes:

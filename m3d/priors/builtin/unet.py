@@ -1,7 +1,8 @@
 """A small text-conditioned U-Net denoiser for the builtin priors (pixel and latent).
 
 Three resolution levels with residual blocks modulated (FiLM) by the timestep and the pooled
-prompt, and cross-attention to the prompt's tokens at the two lowest levels. Sized by measurement
+prompt (and, in a camera-aware denoiser, the view's camera), and cross-attention to the prompt's
+tokens at the two lowest levels. Sized by measurement
 so that one SDS step (the guided pair of a view) stays within the coarse stage's CPU budget
 (bench/priors.py, docs/performance.md).
 """
@@ -19,6 +20,7 @@ from m3d.formats.configs import Between
 
 Width = Annotated[int, Between(1, 2048)]  # channels of one U-Net level
 GROUPS = 8  # groups of every group normalization: each level's width is a multiple of it
+CAMERA_FEATURES = 6  # what the camera branch reads of a view's camera (`camera_features`)
 
 
 @dataclass(frozen=True)
@@ -29,6 +31,7 @@ class UNetConfig:
     widths: tuple[Width, Width, Width] = (32, 64, 128)
     text_width: Annotated[int, Between(1, 4096)] = 64
     heads: Annotated[int, Between(1, 64)] = 4
+    camera: bool = False  # a camera branch: the view's camera modulates the blocks too
 
     def problems(self) -> list[str]:
         """What in this config the U-Net cannot be built with (empty when nothing): widths its
@@ -46,7 +49,13 @@ class UNetConfig:
 
 
 class UNet(nn.Module):
-    """eps(x_t, t, text tokens)."""
+    """eps(x_t, t, text tokens[, camera]).
+
+    A camera-aware U-Net adds an embedding of each view's camera (elevation, azimuth, distance,
+    focal: m3d.render.cameras.Cameras.conditioning) to the timestep's. Its last layer starts at
+    zero, so a camera branch added to trained weights changes nothing until it is trained; a
+    row with distance 0 is no camera (its embedding is zero), which is also what a missing
+    `camera` means."""
 
     def __init__(self, config: UNetConfig) -> None:
         super().__init__()
@@ -55,6 +64,11 @@ class UNet(nn.Module):
         self.config = config
         self.time = nn.Sequential(nn.Linear(w1, embed), nn.SiLU(), nn.Linear(embed, embed))
         self.pooled = nn.Linear(config.text_width, embed)
+        if config.camera:
+            self.camera = nn.Sequential(
+                nn.Linear(CAMERA_FEATURES, embed), nn.SiLU(), nn.Linear(embed, embed)
+            )
+            nn.init.zeros_(self.camera[-1].weight), nn.init.zeros_(self.camera[-1].bias)
         self.stem = nn.Conv2d(config.channels, w1, 3, padding=1)
         self.down1, self.down2 = Block(w1, w1, embed), Block(w1, w2, embed)
         self.pool1, self.pool2 = nn.Conv2d(w1, w1, 3, 2, 1), nn.Conv2d(w2, w2, 3, 2, 1)
@@ -69,10 +83,18 @@ class UNet(nn.Module):
         nn.init.zeros_(self.out[-1].weight), nn.init.zeros_(self.out[-1].bias)
 
     def forward(
-        self, x: Float[Tensor, "B C H W"], t: Int[Tensor, " B"], text: Float[Tensor, "B L D"]
+        self,
+        x: Float[Tensor, "B C H W"],
+        t: Int[Tensor, " B"],
+        text: Float[Tensor, "B L D"],
+        camera: Float[Tensor, "B 4"] | None = None,
     ) -> Float[Tensor, "B C H W"]:
         emb = self.time(_timestep_features(t, self.config.widths[0]).to(x.dtype))
         emb = emb + self.pooled(text.mean(1))
+        if self.config.camera and camera is not None:
+            camera = camera.to(x.dtype)
+            present = (camera[:, 2:3] > 0).to(x.dtype)
+            emb = emb + self.camera(camera_features(camera)) * present
         h1 = self.down1(self.stem(x), emb)  # H
         h2 = self.attend2(self.down2(self.pool1(h1), emb), text)  # H/2
         h3 = self.attend3(self.middle(self.pool2(h2), emb), text)  # H/4
@@ -115,6 +137,24 @@ class CrossAttention(nn.Module):
         query = self.norm(x).flatten(2).transpose(1, 2)  # (B, HW, C)
         attended, _ = self.attention(query, text, text, need_weights=False)
         return x + attended.transpose(1, 2).reshape(b, c, h, w)
+
+
+def camera_features(camera: Float[Tensor, "B 4"]) -> Float[Tensor, "B 6"]:
+    """What the camera branch reads of (elevation, azimuth, distance, focal) rows (degrees,
+    world units, multiples of the image width): the angles' sines and cosines, and the distance
+    and focal about the middle of the stages' ranges."""
+    elevation, azimuth = camera[:, 0] * (math.pi / 180), camera[:, 1] * (math.pi / 180)
+    return torch.stack(
+        [
+            elevation.sin(),
+            elevation.cos(),
+            azimuth.sin(),
+            azimuth.cos(),
+            camera[:, 2] - 1.75,
+            camera[:, 3] - 1.0,
+        ],
+        dim=1,
+    )
 
 
 def _timestep_features(t: Tensor, width: int) -> Tensor:
