@@ -31,11 +31,11 @@ from m3d.world.captions import all_descriptions  # noqa: E402
 from m3d.world.objects import OBJECTS, PRIMITIVES  # noqa: E402
 from training.pools import split  # noqa: E402
 from training.quality import (  # noqa: E402
+    camera_use,
     ground_truth_patterns,
     mean_denoising_loss,
     measure,
     measure_patterns,
-    camera_use,
     prompt_use,
     view_use,
 )
@@ -68,8 +68,7 @@ def main() -> None:
                  **used)  # fmt: skip
             if prior.camera_aware:
                 used = camera_use(prior, fronts)
-                emit(bench="prior_camera_use", prior=args.prior, split=name,
-                     captions=len(fronts), **used)  # fmt: skip
+                emit(bench="prior_camera_use", prior=args.prior, split=name, **used)
         plain = [d for d in primitives if split(d) == name and d.pattern == "plain"]
         chosen = random.Random(0).sample(plain, min(args.captions, len(plain)))
         result = measure(prior, chosen, args.samples, steps=args.steps, guidance_scale=g)

@@ -132,6 +132,22 @@ def _silhouettes(name: str, view: str, size: int) -> Tensor:
     return masks > 0.5
 
 
+VIEW_CAMERAS = {
+    "front": (15.0, 0.0),
+    "side": (15.0, 90.0),
+    "back": (15.0, 180.0),
+    "overhead": (75.0, 0.0),
+}
+"""(elevation, azimuth) of the camera a camera-aware prior samples each view label from."""
+
+
+def view_camera(view: str, count: int) -> Tensor:
+    """`count` rows of the camera of a view label (distance and focal the middle of the coarse
+    stage's ranges), as Cameras.conditioning gives them."""
+    elevation, azimuth = VIEW_CAMERAS[view]
+    return torch.tensor([[elevation, azimuth, 1.75, 1.0]]).expand(count, 4)
+
+
 def samples_by_view(
     prior,
     descriptions: list[Description],
@@ -148,7 +164,10 @@ def samples_by_view(
     for description in descriptions:
         for view in VIEWS:
             prompts = [with_view(caption(description), view)] * samples
-            images = sample(prior, prompts, generator, steps=steps, guidance_scale=guidance_scale)
+            camera = view_camera(view, samples) if prior.camera_aware else None
+            images = sample(
+                prior, prompts, generator, steps=steps, guidance_scale=guidance_scale, camera=camera
+            )
             for image in images.permute(0, 2, 3, 1):
                 yield description, view, image
 
@@ -291,8 +310,9 @@ def view_use(prior, descriptions: list[Description], timestep: int = 300, views:
             "error_opposite": wrong, "gain": 1 - right / wrong}  # fmt: skip
 
 
-def camera_use(prior, descriptions: list[Description], timestep: int = 300, views: int = 32,
-               seed: int = 0) -> dict:  # fmt: skip
+def camera_use(
+    prior, descriptions: list[Description], timestep: int = 300, views: int = 32, seed: int = 0
+) -> dict:
     """How much a camera-aware denoiser's prediction depends on the view's camera, on objects
     with a front: the prediction error of each view (its own prompt, view word included) with
     its camera against the camera turned half-way round (azimuth + 180°), at one noise level.
@@ -309,5 +329,10 @@ def camera_use(prior, descriptions: list[Description], timestep: int = 300, view
     right, wrong = _errors(
         prior, torch.cat(images), prompts, prompts, timestep, generator, cameras, turned
     )
-    return {"timestep": timestep, "views": len(prompts), "error_right": right,
-            "error_turned": wrong, "gain": 1 - right / wrong}  # fmt: skip
+    return {
+        "timestep": timestep,
+        "views": len(prompts),
+        "error_right": right,
+        "error_turned": wrong,
+        "gain": 1 - right / wrong,
+    }

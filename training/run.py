@@ -83,8 +83,10 @@ def train(
     stop: int | None = None,
     on_save: Callable[[TrainingRun], None] | None = None,
     save_every: int = 0,
+    save_seconds: float = 0.0,
 ) -> TrainingRun:
-    """Take steps until `stop` (default: the recipe's `steps`), updating the moving average."""
+    """Take steps until `stop` (default: the recipe's `steps`), updating the moving average;
+    saved as m3d.stages.loop.iterate says."""
     recipe, optimizer = run.recipe, run.optimizer
     params = named_parameters(recipe)
 
@@ -100,7 +102,14 @@ def train(
         return {"loss": loss.item(), **metrics}
 
     return iterate(
-        run, recipe.cfg.steps, step, progress, stop=stop, on_save=on_save, save_every=save_every
+        run,
+        recipe.cfg.steps,
+        step,
+        progress,
+        stop=stop,
+        on_save=on_save,
+        save_every=save_every,
+        save_seconds=save_seconds,
     )
 
 

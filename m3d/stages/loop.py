@@ -3,8 +3,8 @@
 A run is anything with `iteration`, `seconds` and `seed`. Iteration k calls `step(k, generator)`
 with a generator seeded by (seed, k), so a resumed run draws exactly what an uninterrupted one
 would; progress is reported after each iteration, `on_save(run)` is called every `save_every`
-iterations and, when the run saves as it goes, once more on Ctrl-C or SIGTERM before the
-interruption is let through.
+iterations (or, with `save_seconds`, once that long has passed since the last save) and, when
+the run saves as it goes, once more on Ctrl-C or SIGTERM before the interruption is let through.
 
 An interruption is honoured only between iterations: Ctrl-C or SIGTERM during a step sets a
 flag, the step finishes, and the loop stops at the boundary, so a saved run is always one
@@ -47,12 +47,14 @@ def iterate(
     stop: int | None = None,
     on_save: Callable[[Resumable], None] | None = None,
     save_every: int = 0,
+    save_seconds: float = 0.0,
 ):
     """Run `step` until `stop` (default `total`); `step` returns the named scalars that
     progress reports for its iteration."""
     began = time.monotonic() - run.seconds
     stop = total if stop is None else stop
-    held, saved_at = HeldInterruptions(), None
+    held, saved_at, last_save = HeldInterruptions(), None, time.monotonic()
+    saves = on_save is not None and bool(save_every or save_seconds)
     try:
         with held:
             while run.iteration < stop:
@@ -61,12 +63,13 @@ def iterate(
                 run.iteration, run.seconds = k + 1, time.monotonic() - began
                 if progress is not None:
                     progress(ProgressEvent(k + 1, total, metrics))
-                if on_save is not None and save_every and run.iteration % save_every == 0:
+                due = save_every and run.iteration % save_every == 0
+                if saves and (due or time.monotonic() - last_save >= save_seconds > 0):
                     on_save(run)
-                    saved_at = run.iteration
+                    saved_at, last_save = run.iteration, time.monotonic()
                 held.let_through()
     except INTERRUPTIONS:
-        if on_save is not None and save_every and not held.torn and saved_at != run.iteration:
+        if saves and not held.torn and saved_at != run.iteration:
             on_save(run)  # the work so far, whole iterations only; --resume continues it
         raise
     return run

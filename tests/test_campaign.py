@@ -1,0 +1,165 @@
+"""The training campaign: detached runs that save, stop on SIGTERM, resume from the repository's
+resume point on a new machine, and report one line each."""
+
+import json
+import re
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from m3d.formats.checkpoint import checkpoint_to_bytes, read_checkpoint_file
+from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
+from training.campaign import load_plan
+from training.recipes import PixelRecipe, TrainConfig
+from training.resume_point import compact, expand
+from training.run import from_checkpoint, named_parameters, start, train
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = BuiltinConfig(image_size=16, widths=(16, 32, 64), text_width=32, text_layers=1, heads=2)
+
+
+def _campaign(plan: Path, state: Path, *args: str) -> subprocess.CompletedProcess:
+    env = os.environ | {"M3D_CAMPAIGN": str(state), "PYTHONPATH": str(ROOT)}
+    command = [sys.executable, "-m", "training.campaign", "--plan", str(plan), *args]
+    return subprocess.run(command, capture_output=True, env=env, cwd=ROOT, timeout=120)
+
+
+def _tiny_init(path: Path) -> None:
+    torch.manual_seed(0)
+    run = start(PixelRecipe(BuiltinPixelPrior(TINY), TrainConfig(steps=1, scenes=1, views=1)))
+    path.write_bytes(checkpoint_to_bytes(run.checkpoint()))
+
+
+def _plan(path: Path, init: Path, steps: int) -> None:
+    path.write_text(
+        f'[tiny]\nkind = "pixel"\ninit = "{init}"\ncamera = true\nsteps = {steps}\n'
+        "save_minutes = 10\naccept_every = 0\n"
+    )
+
+
+def _wait_stopped(plan, state, name="tiny", seconds=90) -> str:
+    for _ in range(seconds * 4):
+        line = _campaign(plan, state, "status", name).stdout.decode()
+        if "stopped" in line:
+            return line
+        time.sleep(0.25)
+    raise AssertionError(f"still running: {line}")
+
+
+def test_a_run_finishes_in_the_background_and_resumes_from_its_resume_point(tmp_path):
+    init, plan, state = tmp_path / "init.prior", tmp_path / "plan" / "campaign.toml", tmp_path / "s"
+    plan.parent.mkdir()
+    _tiny_init(init)
+    _plan(plan, init, steps=3)
+    started = _campaign(plan, state, "start", "tiny")
+    assert started.returncode == 0, started.stderr.decode()
+    line = _wait_stopped(plan, state)
+    assert line.startswith("tiny: stopped, step 3/3, loss ") and " it/s" in line
+    log = [json.loads(x) for x in (state / "tiny" / "log.jsonl").read_text().splitlines()]
+    assert log[0]["event"] == "began" and log[0]["origin"] == "new"
+    assert log[-1]["event"] == "finished" and log[-1]["step"] == 3
+
+    snap = _campaign(plan, state, "snapshot", "tiny")
+    assert snap.returncode == 0, snap.stderr.decode()
+    point = read_checkpoint_file(plan.parent / "resume" / "tiny.prior")
+    dtypes = {name.split(".")[0]: value.dtype for name, value in point.tensors.items()}
+    assert dtypes["denoiser"] == torch.float16 and dtypes["ema"] == torch.float16
+    assert {v.dtype for k, v in point.tensors.items() if k.endswith("exp_avg_sq")} == {
+        torch.bfloat16
+    }
+    # A new machine: no state, the plan asks for more steps, the resume point is in the clone.
+    (state / "tiny" / "run.prior").unlink()
+    _plan(plan, init, steps=5)
+    assert _campaign(plan, state, "start", "tiny").returncode == 0
+    assert _wait_stopped(plan, state).startswith("tiny: stopped, step 5/5")
+    log = [json.loads(x) for x in (state / "tiny" / "log.jsonl").read_text().splitlines()]
+    began = [e for e in log if e.get("event") == "began"][-1]
+    assert began["origin"].endswith("tiny.prior") and began["step"] == 3
+
+
+def test_stop_saves_the_step_a_running_run_reached(tmp_path):
+    init, plan, state = tmp_path / "init.prior", tmp_path / "campaign.toml", tmp_path / "s"
+    _tiny_init(init)
+    _plan(plan, init, steps=100_000)
+    assert _campaign(plan, state, "start", "tiny").returncode == 0
+    again = _campaign(plan, state, "start", "tiny")
+    assert again.returncode == 2 and "already running" in again.stderr.decode()
+    log = state / "tiny" / "log.jsonl"
+    for _ in range(240):  # the first steps
+        if log.is_file() and '"began"' in log.read_text():
+            break
+        time.sleep(0.25)
+    time.sleep(2)
+    stopped = _campaign(plan, state, "stop", "tiny")
+    assert stopped.returncode == 0, stopped.stderr.decode()
+    entries = [json.loads(x) for x in log.read_text().splitlines()]
+    last = entries[-1]
+    assert last["event"] == "stopped" and last["saved"] == last["step"] > 0
+    saved = read_checkpoint_file(state / "tiny" / "run.prior")
+    assert saved.manifest.lineage[-1].iterations == last["step"]
+
+
+def test_a_resume_point_resumes_close_to_the_run_it_rounds():
+    torch.manual_seed(0)
+    cfg = TrainConfig(steps=4, scenes=1, views=2, lr=1e-3)
+    run = train(start(PixelRecipe(BuiltinPixelPrior(TINY), cfg)), stop=2)
+    point = expand(compact(run.checkpoint()))
+    resumed = from_checkpoint(point, "point")
+    for (name, p), q in zip(
+        named_parameters(run.recipe).items(), named_parameters(resumed.recipe).values(), strict=True
+    ):
+        assert (p - q).abs().max() <= 1e-3 * max(1.0, p.abs().max().item()), name
+    state = run.optimizer.state_dict()["state"]
+    again = resumed.optimizer.state_dict()["state"]
+    for key in state:  # bfloat16 keeps squared gradients that float16 would flush to zero
+        exact, rounded = state[key]["exp_avg_sq"], again[key]["exp_avg_sq"]
+        assert torch.allclose(rounded, exact, rtol=1e-2, atol=0), key
+        assert bool((rounded[exact > 0] > 0).all()), key
+    train(resumed)
+    assert resumed.iteration == 4
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ('[a]\nkind = "pixel"\n', "needs kind (pixel, vae, latent) and steps"),
+        ('[a]\nkind = "pixel"\nsteps = 3\nsped = 2\n', "unknown key 'sped'"),
+        ("[a\n", "not a readable campaign file"),
+    ],
+)
+def test_a_campaign_file_it_cannot_run_is_refused_naming_what(tmp_path, text, message):
+    from m3d.errors import InputError
+
+    plan = tmp_path / "campaign.toml"
+    plan.write_text(text)
+    with pytest.raises(InputError, match=re.escape(message)):
+        load_plan(plan)
+
+
+def test_the_project_campaign_file_names_runs_that_begin():
+    plans = load_plan()
+    assert plans, "the campaign has runs"
+    for name, plan in plans.items():
+        assert plan.init is None or (ROOT / plan.init).is_file(), name
+
+
+@pytest.mark.slow
+def test_the_quick_checks_score_a_prior_and_read_its_camera_only_where_it_has_one():
+    import math
+
+    from m3d.priors.builtin.model import with_camera
+    from training.checks import quick_checks
+
+    torch.manual_seed(0)
+    plain = BuiltinPixelPrior(TINY)
+    scores = quick_checks(plain, captions=2)
+    assert set(scores) == {"loss", "prompt_use", "view_use", "color_right"}
+    assert all(math.isfinite(v) for v in scores.values()) and 0 <= scores["color_right"] <= 1
+    aware = quick_checks(with_camera(plain), captions=2)
+    assert aware["camera_use"] == 0.0, "a branch at zero reads no camera yet"
+    assert aware["loss"] == pytest.approx(scores["loss"], rel=1e-5)
