@@ -62,7 +62,10 @@ def measure(
     pixel_guidance: float | None,
     environment: str | None = None,
     random_background: float | None = None,
+    companion: str | None = None,
 ) -> dict:
+    """The fixed point of one colour (module docstring); `companion` is the pixel prior beside
+    a latent one (default: the one that comes with it, m3d.priors.load.pixel_companion)."""
     import torch
 
     from m3d.priors.load import load_prior, pixel_companion
@@ -88,7 +91,7 @@ def measure(
     own = "coarse_guidance_scale" if stage == "coarse" else "guidance_scale"
     cfg = with_guidance(cfg, prior, own)
     scoring, weight, pixel = sds_config(cfg), getattr(cfg, "pixel_weight", 0.0), None
-    if weight and (companion := pixel_companion(prior_name)):
+    if weight and (companion := companion or pixel_companion(prior_name)):
         pixel, _ = load_prior(companion, "pixel")
         beside = pixel_scoring(pixel, pixel_guidance)
     weight = weight if pixel is not None else 0.0
@@ -120,9 +123,10 @@ def measure(
             images = backdrop + scale * (lit.images - dark.images)
             noise = torch.Generator().manual_seed(1000 + r)  # the same t and noise at every k
             views = images.permute(0, 3, 1, 2)
-            loss = SCORES[scoring.score](prior, views, prompts, scoring, noise).loss
+            shot = cameras.conditioning()  # as the stages give them to camera-aware priors
+            loss = SCORES[scoring.score](prior, views, prompts, scoring, noise, None, 0, shot).loss
             if pixel is not None:  # as the stage adds it: after the latent score's draws
-                loss = loss + weight * sds(pixel, views, prompts, beside, noise).loss
+                loss = loss + weight * sds(pixel, views, prompts, beside, noise, None, 0, shot).loss
             loss.backward()
             sums[i] += float(scale.grad) / ROUNDS
     return {

@@ -11,7 +11,7 @@ from m3d.priors.builtin.model import (
     BuiltinConfig,
     BuiltinPixelPrior,
     load_builtin_prior,
-    with_camera,
+    with_branches,
 )
 from m3d.priors.sds import SDSConfig, sds
 from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
@@ -45,7 +45,7 @@ def test_a_camera_branch_added_to_trained_weights_changes_no_prediction():
     plain = BuiltinPixelPrior(TINY)
     with torch.no_grad():
         plain.denoiser.out[-1].weight.normal_(0, 0.05)
-    aware = with_camera(plain)
+    aware = with_branches(plain, camera=True)
     assert aware.camera_aware and not plain.camera_aware
     assert torch.equal(_predict(aware, FRONT_AND_BACK), _predict(plain, None))
 
@@ -151,7 +151,7 @@ def test_onnx_export_keeps_the_camera_input(tmp_path, aware):
     folder = tmp_path / "onnx"
     write_folder(folder, export_onnx(prior, data, "x.prior"), overwrite=False)
     loaded, _ = load_onnx_prior(str(folder))
-    assert loaded.denoiser.camera_aware == aware
+    assert ("camera" in loaded.denoiser.inputs) == aware
     assert torch.allclose(
         _predict(loaded, FRONT_AND_BACK), _predict(prior, FRONT_AND_BACK), atol=1e-4
     )

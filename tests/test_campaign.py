@@ -2,8 +2,8 @@
 resume point on a new machine, and report one line each."""
 
 import json
-import re
 import os
+import re
 import subprocess
 import sys
 import time
@@ -152,7 +152,7 @@ def test_the_project_campaign_file_names_runs_that_begin():
 def test_the_quick_checks_score_a_prior_and_read_its_camera_only_where_it_has_one():
     import math
 
-    from m3d.priors.builtin.model import with_camera
+    from m3d.priors.builtin.model import with_branches
     from training.checks import quick_checks
 
     torch.manual_seed(0)
@@ -160,6 +160,6 @@ def test_the_quick_checks_score_a_prior_and_read_its_camera_only_where_it_has_on
     scores = quick_checks(plain, captions=2)
     assert set(scores) == {"loss", "prompt_use", "view_use", "color_right"}
     assert all(math.isfinite(v) for v in scores.values()) and 0 <= scores["color_right"] <= 1
-    aware = quick_checks(with_camera(plain), captions=2)
+    aware = quick_checks(with_branches(plain, camera=True), captions=2)
     assert aware["camera_use"] == 0.0, "a branch at zero reads no camera yet"
     assert aware["loss"] == pytest.approx(scores["loss"], rel=1e-5)

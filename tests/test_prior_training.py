@@ -122,7 +122,7 @@ class _Oracle:
     """A prior that knows the answer: its noise prediction points exactly at one image."""
 
     space, image_size, guidance_scale, sample_guidance_scale = "pixel", 8, 3.0, 3.0
-    camera_aware = False
+    camera_aware = image_conditioned = False
 
     def __init__(self, target):
         from m3d.priors.schedule import NoiseSchedule
@@ -134,10 +134,13 @@ class _Oracle:
 
         return PromptEmbedding(torch.zeros(len(prompts), 1), torch.zeros(len(negative), 1))
 
+    def encode_references(self, images):
+        raise ValueError("no image conditioning")
+
     def encode_images(self, images):
         return images * 2 - 1
 
-    def predict_noise(self, noisy, t, embedding, camera=None):
+    def predict_noise(self, noisy, t, embedding, camera=None, reference=None):
         abar = self.schedule.alphas_cumprod[t].view(-1, 1, 1, 1)
         return (noisy - abar.sqrt() * self.target) / (1 - abar).sqrt()
 

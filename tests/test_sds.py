@@ -18,7 +18,7 @@ class TinyPrior:
         self.space, self.image_size, self.broken = space, size, broken
         self.schedule = NoiseSchedule.scaled_linear(100)
         self.guidance_scale, self.sample_guidance_scale = 7.5, 3.0
-        self.camera_aware = False
+        self.camera_aware = self.image_conditioned = False
         self.vocabulary = {
             w: i for i, w in enumerate(["", "a", "red", "blue", "cube", "front", "side", "view,"])
         }
@@ -46,11 +46,14 @@ class TinyPrior:
 
         return PromptEmbedding(cond=encode(prompts), uncond=encode(negative))
 
+    def encode_references(self, images):
+        raise ValueError("no image conditioning")
+
     def encode_images(self, images):
         x = images * 2 - 1
         return self.vae(x) if self.vae is not None else x
 
-    def predict_noise(self, noisy, t, embedding, camera=None):
+    def predict_noise(self, noisy, t, embedding, camera=None, reference=None):
         condition = embedding[:, :, None, None].expand(-1, -1, *noisy.shape[2:])
         out = self.denoiser(torch.cat([noisy, condition], 1)) * (1 + t[:, None, None, None] / 100)
         return out * float("nan") if self.broken else out

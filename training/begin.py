@@ -34,6 +34,8 @@ class Start:
     """The pixel recipe's scene mix (None: the recipe's)."""
     camera: bool = False
     """A camera-aware prior (with `init_path`: a camera branch at zero is added to it)."""
+    reference: bool = False
+    """An image-conditioned prior (with `init_path`: reference attention at zero is added)."""
 
 
 def new_run(kind: str, start: Start, progress):
@@ -62,9 +64,11 @@ def new_run(kind: str, start: Start, progress):
     if kind == "pixel":
         cfg = TrainConfig(seed=seed, **total, **({"mix": start.mix} if start.mix else {}))
         if start.init_path is not None:
-            prior, lineage = initial_prior(start.init_path, "pixel", start.camera)
+            prior, lineage = initial_prior(start.init_path, "pixel", start.camera, start.reference)
             return begin(PixelRecipe(prior, cfg), lineage)
-        config = BuiltinConfig(image_size=start.size, camera=start.camera)
+        config = BuiltinConfig(
+            image_size=start.size, camera=start.camera, reference=start.reference
+        )
         if problems := config.problems():
             raise InputError(f"--size {start.size}: {'; '.join(problems)}")
         return begin(PixelRecipe(BuiltinPixelPrior(config), cfg))
@@ -76,7 +80,7 @@ def new_run(kind: str, start: Start, progress):
     if start.init_path is not None:
         if start.vae_path is not None:
             raise InputError("--vae: a fine-tune keeps the autoencoder of its --init file")
-        prior, lineage = initial_prior(start.init_path, "latent", start.camera)
+        prior, lineage = initial_prior(start.init_path, "latent", start.camera, start.reference)
         return begin(LatentRecipe(prior, cfg, progress, pool_cache), lineage)
     if start.vae_path is None:
         raise InputError("train latent needs the autoencoder: pass --vae FILE from `train vae`")
@@ -85,23 +89,24 @@ def new_run(kind: str, start: Start, progress):
     if record is None or record.stage != VAE_RECIPE:
         raise InputError(f"{start.vae_path}: not an autoencoder written by `train vae`")
     vae = autoencoder(record, checkpoint.tensors, start.vae_path)
-    prior = latent_prior_from_vae(vae, start.camera)
+    prior = latent_prior_from_vae(vae, start.camera, start.reference)
     return begin(LatentRecipe(prior, cfg, progress, pool_cache), (record,))
 
 
-def initial_prior(path: str, space: str, camera: bool = False):
+def initial_prior(path: str, space: str, camera: bool = False, reference: bool = False):
     """The prior of `space` a fine-tune starts from (the weights of a trained or shipped prior
     file, its moving average where it keeps one; a latent prior's autoencoder stays frozen), and
-    the lineage it inherits. With `camera`, a camera-aware prior: the file's, or the file's
-    weights with a camera branch that starts at zero (so that it predicts what they did)."""
-    from m3d.priors.builtin.model import load_builtin_prior, with_camera
+    the lineage it inherits. With `camera` (`reference`), a camera-aware (image-conditioned)
+    prior: the file's, or the file's weights with the branch added at zero (so that it
+    predicts what they did)."""
+    from m3d.priors.builtin.model import load_builtin_prior, with_branches
 
     checkpoint = read_checkpoint(path, ("prior",), needed_by="--init")
     prior = load_builtin_prior(checkpoint, path)  # a shipped file's weights are its average
     if prior.space != space:
         raise InputError(f"--init {path}: a {prior.space} prior; give a {space} prior file")
-    if camera and not prior.camera_aware:
-        prior = with_camera(prior)
+    if (camera and not prior.camera_aware) or (reference and not prior.image_conditioned):
+        prior = with_branches(prior, camera, reference)
     for name, module in prior.modules().items():
         module.requires_grad_(name != "vae").train(name != "vae")
     return prior, checkpoint.manifest.lineage

@@ -53,6 +53,7 @@ class Plan:
     steps: int
     init: str | None = None
     camera: bool = False
+    reference: bool = False
     mix: str | None = None
     focal_range: tuple[float, float] | None = None
     save_minutes: float = 10.0

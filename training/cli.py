@@ -59,6 +59,12 @@ from training.pools import MIXES
     "(with --init: a camera branch that starts at zero is added to the file's weights).",
 )
 @click.option(
+    "--reference",
+    is_flag=True,
+    help="An image-conditioned prior: it learns to attend to a style or content image of each "
+    "view (with --init: reference attention that starts at zero is added to the file's weights).",
+)
+@click.option(
     "--focal-range",
     type=(click.FloatRange(0.1), click.FloatRange(0.1)),
     default=None,
@@ -87,6 +93,7 @@ def main(
     init_path,
     mix,
     camera,
+    reference,
     focal_range,
     pool_cache,
     seed,
@@ -112,11 +119,12 @@ def main(
         raise InputError("--init: only the pixel and latent recipes, not vae")
     if mix and kind != "pixel":
         raise InputError(f"--mix: only the pixel recipe, not {kind}")
-    if resume_path and (init_path or mix or camera):
-        named = "init" if init_path else "mix" if mix else "camera"
+    if resume_path and (init_path or mix or camera or reference):
+        named = "init" if init_path else "mix" if mix else "camera" if camera else "reference"
         raise InputError(f"--{named}: a resumed run keeps its own; drop it or --resume")
-    if camera and kind == "vae":
-        raise InputError("--camera: only the pixel and latent priors read cameras, not vae")
+    if (camera or reference) and kind == "vae":
+        named = "camera" if camera else "reference"
+        raise InputError(f"--{named}: only the pixel and latent priors are conditioned, not vae")
     if focal_range and kind != "latent":
         raise InputError(f"--focal-range: only the latent recipe has cameras to set, not {kind}")
     if pool_cache and kind == "pixel":
@@ -143,6 +151,7 @@ def main(
                 init_path=init_path,
                 mix=mix,
                 camera=camera,
+                reference=reference,
             )
             run = new_run(kind, start, pool_progress)
         saved = None  # the step OUTPUT holds, once written in this session

@@ -22,10 +22,10 @@ from torch import Tensor
 
 import m3d
 from m3d.render.camera_distribution import CameraDistribution
-from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+from m3d.render.cameras import COARSE_CAMERAS, Cameras, sample_cameras
 from m3d.world.appearance import COLORS
-from m3d.world.captions import Description, all_descriptions
-from m3d.world.objects import OBJECTS
+from m3d.world.captions import Description, all_descriptions, describe
+from m3d.world.objects import OBJECTS, PRIMITIVES
 from m3d.world.render import render
 
 log = logging.getLogger("m3d.training")  # through the command line's "m3d: " handler
@@ -55,6 +55,7 @@ class Batch:
     images: Float[Tensor, "B 3 H W"]  # in [0, 1]
     prompts: list[str]  # with view suffixes; "" where the prompt is dropped
     cameras: Float[Tensor, "B 4"]  # each image's camera (Cameras.conditioning)
+    references: Float[Tensor, "B 3 r r"] | None = None  # each image's reference (`reference`)
 
 
 MIXES = ("captions", "objects")
@@ -70,11 +71,13 @@ def training_batch(
     views: int,
     drop: float = 0.1,
     mix: str = "captions",
+    references: bool = False,
 ) -> Batch:
     """`scenes` training scenes (drawn as `mix` says, one of MIXES) with `views` cameras each,
-    rendered at `size`, all drawn from `generator`."""
+    rendered at `size`, all drawn from `generator`; with `references`, a reference image for
+    each view (`reference`)."""
     pool = _training_pool()
-    images, prompts, shots = [], [], []
+    images, prompts, shots, seen = [], [], [], []
     for index in _scene_indices(pool, scenes, generator, mix):
         cameras = sample_cameras(views, COARSE_CAMERAS, generator)
         shading = PRIOR_SHADINGS[
@@ -84,9 +87,73 @@ def training_batch(
         images.append(result.images.permute(0, 3, 1, 2))
         prompts += list(result.prompts)
         shots.append(cameras.conditioning())
+        if references:
+            seen.append(reference(pool[index], cameras, generator))
     dropped = torch.rand(len(prompts), generator=generator) < drop  # for classifier-free guidance
     kept = ["" if d else p for p, d in zip(prompts, dropped.tolist(), strict=True)]
-    return Batch(torch.cat(images), kept, torch.cat(shots))
+    return Batch(torch.cat(images), kept, torch.cat(shots), torch.cat(seen) if seen else None)
+
+
+REFERENCE_RESOLUTION = 32
+"""Side of the reference images a recipe renders (the reference encoder reads 32²)."""
+STYLE_SHARE = 0.5
+"""Share of scenes whose reference is a style image (else a content image)."""
+
+
+def reference(
+    description: Description, cameras: Cameras, generator: torch.Generator
+) -> Float[Tensor, "V 3 r r"]:
+    """A reference image for each of a scene's views, all drawn from `generator`: a style
+    image (another primitive, of the training split, in the scene's colour and pattern, from
+    any camera; one for all views) or a content image (the same scene from beside each view's
+    camera: azimuth within 30° and elevation within 10° of it, so that the view label stays
+    about the same)."""
+    views = len(cameras)
+    style = (
+        style_of(description, generator)
+        if torch.rand((), generator=generator) < STYLE_SHARE
+        else None
+    )
+    if style is not None:
+        shot = sample_cameras(1, COARSE_CAMERAS, generator)
+        image = render(style, shot, REFERENCE_RESOLUTION, generator, _shading(generator)).images
+        return image.permute(0, 3, 1, 2).expand(views, -1, -1, -1)
+    nearby = sample_cameras(views, COARSE_CAMERAS, generator)
+    turn = (torch.rand(views, generator=generator) * 2 - 1) * 30.0
+    lift = (torch.rand(views, generator=generator) * 2 - 1) * 10.0
+    nearby = Cameras(
+        (cameras.elevation + lift).clamp(-10.0, 90.0),
+        cameras.azimuth + turn,
+        nearby.distance,
+        nearby.focal,
+        nearby.light_position,
+    )
+    shading = _shading(generator)
+    return render(description, nearby, REFERENCE_RESOLUTION, generator, shading).images.permute(
+        0, 3, 1, 2
+    )
+
+
+def style_of(description: Description, generator: torch.Generator) -> Description | None:
+    """Another primitive in a scene's style (a primitive's colour and pattern, a composite's main
+    colour), drawn from the training split; None when the split holds none."""
+    spec = OBJECTS[description.object]
+    color = description.color_of(spec.main)
+    others = [p for p in PRIMITIVES if p != description.object]
+    pattern = (
+        (description.pattern, description.pattern_color)
+        if description.object in PRIMITIVES
+        else ("plain", None)
+    )
+    styles = [describe(p, color, *pattern) for p in others]
+    styles = [d for d in styles if split(d) == "train"]
+    if not styles:
+        return None
+    return styles[int(torch.randint(0, len(styles), (), generator=generator))]
+
+
+def _shading(generator: torch.Generator) -> str:
+    return PRIOR_SHADINGS[int(torch.randint(0, len(PRIOR_SHADINGS), (), generator=generator))]
 
 
 def _scene_indices(pool, scenes: int, generator: torch.Generator, mix: str) -> list[int]:
@@ -126,6 +193,7 @@ class Pool:
     images: Tensor  # (N, 3, H, W) uint8
     prompts: tuple[str, ...]
     cameras: Tensor  # (N, 4) float32: each render's camera (Cameras.conditioning)
+    references: Tensor | None = None  # (N, 3, r, r) uint8: each render's reference image
 
     def batch(self, indices: Tensor) -> Float[Tensor, "B 3 H W"]:
         return self.images[indices].float() / 255
@@ -140,49 +208,58 @@ def rendered_pool(
     progress=None,
     cameras: CameraDistribution = COARSE_CAMERAS,
     cache: Path | None = None,
+    references: bool = False,
 ) -> Pool:
     """`scenes` training scenes x `views` cameras, rendered once (deterministic for `seed`).
 
     The recipes whose images are too costly to render at every step (128² for the VAE and the
     latent prior) draw their batches from such a pool. With `cache` (a folder), the pool is
     read from there when an earlier run rendered it with the same arguments and the same world
-    and renderer code, and written there otherwise.
+    and renderer code, and written there otherwise. With `references`, each render also keeps
+    its reference image (`reference`, drawn after the scene's render).
     """
     file = None
     if cache is not None:
         file = (
             Path(cache)
-            / f"pool-{_pool_key(scenes, views, size, seed, shadings, cameras)}.safetensors"
+            / f"pool-{_pool_key(scenes, views, size, seed, shadings, cameras, references)}"
+            ".safetensors"
         )
-        kept = _read_pool(file, scenes * views)
+        kept = _read_pool(file, scenes * views, references)
         if kept is not None:
             if progress is not None:
                 progress(scenes, scenes)
             return kept
     generator = torch.Generator().manual_seed(seed * 1_000_003 + 2**40)
     pool = _training_pool()
-    images, prompts, shots = [], [], []
+    images, prompts, shots, seen = [], [], [], []
     for index in range(scenes):
         description = pool[int(torch.randint(0, len(pool), (), generator=generator))]
         shot = sample_cameras(views, cameras, generator)
         shading = shadings[int(torch.randint(0, len(shadings), (), generator=generator))]
         result = render(description, shot, size, generator, shading)
-        images.append((result.images.permute(0, 3, 1, 2) * 255).round().to(torch.uint8))
+        images.append(_bytes(result.images.permute(0, 3, 1, 2)))
         prompts += list(result.prompts)
         shots.append(shot.conditioning())
+        if references:
+            seen.append(_bytes(reference(description, shot, generator)))
         if progress is not None:
             progress(index + 1, scenes)
-    rendered = Pool(torch.cat(images), tuple(prompts), torch.cat(shots))
+    kept = torch.cat(seen) if seen else None
+    rendered = Pool(torch.cat(images), tuple(prompts), torch.cat(shots), kept)
     if file is not None:
         _write_pool(file, rendered)
     return rendered
 
 
-def _pool_key(scenes, views, size, seed, shadings, cameras: CameraDistribution) -> str:
+def _bytes(images: Tensor) -> Tensor:
+    return (images * 255).round().to(torch.uint8)
+
+
+def _pool_key(scenes, views, size, seed, shadings, cameras: CameraDistribution, references) -> str:
     """What a pool depends on: its arguments and the source of the world and the renderer."""
-    digest = hashlib.sha256(
-        json.dumps([scenes, views, size, seed, list(shadings), asdict(cameras)]).encode()
-    )
+    arguments = [scenes, views, size, seed, list(shadings), asdict(cameras)]
+    digest = hashlib.sha256(json.dumps(arguments + ([True] if references else [])).encode())
     package = Path(m3d.__file__).resolve().parent
     for folder in ("world", "render"):
         for source in sorted((package / folder).glob("*.py")):
@@ -191,7 +268,7 @@ def _pool_key(scenes, views, size, seed, shadings, cameras: CameraDistribution) 
     return digest.hexdigest()[:24]
 
 
-def _read_pool(file: Path, count: int) -> Pool | None:
+def _read_pool(file: Path, count: int, references: bool = False) -> Pool | None:
     """The pool kept in `file`, or None (missing, unreadable or not `count` images)."""
     from safetensors import safe_open
 
@@ -201,6 +278,7 @@ def _read_pool(file: Path, count: int) -> Pool | None:
         with safe_open(str(file), framework="pt") as handle:
             images = handle.get_tensor("images")
             cameras = handle.get_tensor("cameras")
+            seen = handle.get_tensor("references") if references else None
             prompts = tuple(json.loads((handle.metadata() or {})["prompts"]))
     except Exception as error:  # noqa: BLE001 - a damaged cache is rendered again
         log.warning("ignoring the damaged pool cache %s (%s)", file, error)
@@ -210,10 +288,11 @@ def _read_pool(file: Path, count: int) -> Pool | None:
         or len(images) != count
         or len(prompts) != count
         or cameras.shape != (count, 4)
+        or (seen is not None and (seen.dtype != torch.uint8 or len(seen) != count))
     ):
         log.warning("ignoring the pool cache %s: it does not hold %d images", file, count)
         return None
-    return Pool(images, prompts, cameras.float())
+    return Pool(images, prompts, cameras.float(), seen)
 
 
 def _write_pool(file: Path, pool: Pool) -> None:
@@ -224,5 +303,7 @@ def _write_pool(file: Path, pool: Pool) -> None:
 
     file.parent.mkdir(parents=True, exist_ok=True)
     tensors = {"images": pool.images.contiguous(), "cameras": pool.cameras.contiguous()}
+    if pool.references is not None:
+        tensors["references"] = pool.references.contiguous()
     data = save(tensors, {"prompts": json.dumps(list(pool.prompts))})
     atomic_write(file, data, overwrite=True)

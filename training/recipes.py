@@ -55,9 +55,12 @@ class TrainConfig:
     camera_drop: Annotated[float, Between(0.0, 1.0)] = 0.1
     """A camera-aware prior: share of views trained without their camera, so that it also
     predicts where no camera is given (as the empty prompt does for guidance)."""
+    reference_drop: Annotated[float, Between(0.0, 1.0)] = 0.5
+    """An image-conditioned prior: share of views trained without their reference image (the
+    text is dropped independently), so that guidance has each of its terms."""
 
     # Keys recorded since later versions, and what a run recorded before them trained with.
-    ADDED: ClassVar[dict[str, Any]] = {"camera_drop": 0.0}
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"camera_drop": 0.0}, {"reference_drop": 0.0})
 
 
 @dataclass(frozen=True)
@@ -109,10 +112,12 @@ class LatentTrainConfig:
     stage's close-ups (1.2 to 1.8), whose renders score distillation hands this prior."""
     camera_drop: Annotated[float, Between(0.0, 1.0)] = 0.1
     """A camera-aware prior: share of views trained without their camera."""
+    reference_drop: Annotated[float, Between(0.0, 1.0)] = 0.5
+    """An image-conditioned prior: share of views trained without their reference image."""
     seed: int = 0
     """Seed of the initial weights, the pool and the data stream."""
 
-    ADDED: ClassVar[dict[str, Any]] = {"camera_drop": 0.0}
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"camera_drop": 0.0}, {"reference_drop": 0.0})
 
 
 # The cameras of the latent recipe's pool before it recorded `focal_range` (the coarse stage's):
@@ -146,9 +151,19 @@ class PixelRecipe:
 
     def loss(self, generator: torch.Generator) -> tuple[Tensor, dict]:
         cfg = self.cfg
-        batch = training_batch(generator, self.prior.image_size, cfg.scenes, cfg.views, mix=cfg.mix)
-        camera = dropped_cameras(self.prior, batch.cameras, cfg.camera_drop, generator)
-        return denoising_loss(self.prior, batch.images, batch.prompts, generator, camera), {}
+        prior = self.prior
+        batch = training_batch(
+            generator,
+            prior.image_size,
+            cfg.scenes,
+            cfg.views,
+            mix=cfg.mix,
+            references=prior.image_conditioned,
+        )
+        camera = dropped_cameras(prior, batch.cameras, cfg.camera_drop, generator)
+        reference = dropped_references(prior, batch.references, cfg.reference_drop, generator)
+        loss = denoising_loss(prior, batch.images, batch.prompts, generator, camera, reference)
+        return loss, {}
 
 
 class VAERecipe:
@@ -214,7 +229,7 @@ class LatentRecipe:
         self, prior: BuiltinLatentPrior, cfg: LatentTrainConfig, progress=None, pool_cache=None
     ) -> None:
         self.prior, self.cfg = prior, cfg
-        self.modules = {"denoiser": prior.denoiser, "text_encoder": prior.text_encoder}
+        self.modules = {name: m for name, m in prior.modules().items() if name != "vae"}
         cameras = replace(COARSE_CAMERAS, focal_range=tuple(cfg.focal_range))
         pool = rendered_pool(
             cfg.scenes,
@@ -225,6 +240,7 @@ class LatentRecipe:
             progress,
             cameras,
             cache=pool_cache,
+            references=prior.image_conditioned,
         )
         if not prior.config.latent_std:  # a new prior: measure its latent statistics first
             prior.config = replace(prior.config, **_latent_statistics(prior, pool))
@@ -236,6 +252,7 @@ class LatentRecipe:
                 ]
             )
         self.prompts, self.cameras = pool.prompts, pool.cameras
+        self.references = pool.references  # uint8, when the prior reads them
 
     @property
     def ema_decay(self) -> float:
@@ -257,7 +274,11 @@ class LatentRecipe:
         ]
         latents = self.latents[indices]
         camera = dropped_cameras(self.prior, self.cameras[indices], cfg.camera_drop, generator)
-        loss = noise_prediction_loss(self.prior, latents, prompts, generator, cfg.min_snr, camera)
+        shown = None if self.references is None else self.references[indices].float() / 255
+        reference = dropped_references(self.prior, shown, cfg.reference_drop, generator)
+        loss = noise_prediction_loss(
+            self.prior, latents, prompts, generator, cfg.min_snr, camera, reference
+        )
         return loss, {}
 
 
@@ -271,6 +292,16 @@ def dropped_cameras(prior, cameras: Tensor, drop: float, generator: torch.Genera
     return cameras * kept[:, None].to(cameras.dtype)
 
 
+def dropped_references(prior, images: Tensor | None, drop: float, generator: torch.Generator):
+    """What a recipe gives its prior of a batch's reference images: None for a prior without
+    image conditioning (nothing drawn), else their tokens (differentiable in the encoder) with
+    a `drop` share of rows set to no reference (zeros)."""
+    if not prior.image_conditioned:
+        return None
+    kept = torch.rand(len(images), generator=generator) >= drop
+    return prior.encode_references(images) * kept[:, None, None].to(images.dtype)
+
+
 @torch.no_grad()
 def _latent_statistics(prior: BuiltinLatentPrior, pool, count: int = 512) -> dict:
     """Per-channel mean and standard deviation of the VAE's latent means of pool images."""
@@ -282,19 +313,24 @@ def _latent_statistics(prior: BuiltinLatentPrior, pool, count: int = 512) -> dic
     }
 
 
-def latent_config_around(vae: VAEConfig, camera: bool = False) -> LatentConfig:
+def latent_config_around(
+    vae: VAEConfig, camera: bool = False, reference: bool = False
+) -> LatentConfig:
     """The config of a fresh latent prior around an autoencoder of config `vae`."""
     return LatentConfig(
         vae_width=vae.width,
         vae_blocks=vae.blocks,
         latent_channels=vae.latent_channels,
         camera=camera,
+        reference=reference,
     )
 
 
-def latent_prior_from_vae(vae: VAE, camera: bool = False) -> BuiltinLatentPrior:
+def latent_prior_from_vae(
+    vae: VAE, camera: bool = False, reference: bool = False
+) -> BuiltinLatentPrior:
     """A fresh latent prior around a trained autoencoder (whose weights it copies)."""
-    prior = BuiltinLatentPrior(latent_config_around(vae.config, camera))
+    prior = BuiltinLatentPrior(latent_config_around(vae.config, camera, reference))
     prior.vae.load_state_dict(vae.state_dict())
     prior.vae.requires_grad_(False)
     return prior

@@ -70,6 +70,7 @@ def begin(plan, files) -> tuple[TrainingRun, str]:
         init_path=plan.init,
         mix=plan.mix,
         camera=plan.camera,
+        reference=plan.reference,
     )
     return new_run(plan.kind, start, pool_reporter(files)), "new"
 

@@ -74,6 +74,7 @@ SCHEMAS: dict[str, KindSchema] = {
         families={
             "denoiser.": FLOATS,
             "text_encoder.": FLOATS,
+            "reference_encoder.": FLOATS,  # an image-conditioned prior's
             "vae.": FLOATS,
             "ema.": FLOATS,  # a training run's moving average of its weights
             # m3d personalize: a builtin prior per space, or LoRA adapters and an identifier

@@ -58,6 +58,7 @@ class DiffusersPrior:
     """A diffusers pipeline's components behind the Prior protocol."""
 
     camera_aware = False  # the pipelines know a view by its prompt's view words only
+    image_conditioned = False
 
     def __init__(self, folder: Path, space: str, index: dict, device, options) -> None:
         import diffusers
@@ -126,8 +127,16 @@ class DiffusersPrior:
         decoded = self.vae.decode((latents / self.scaling).to(self.dtype)).sample.float()
         return ((decoded + 1) / 2).clamp(0, 1)
 
+    def encode_references(self, images: Tensor) -> Tensor:
+        raise ValueError("encode_references: this pipeline has no image conditioning")
+
     def predict_noise(
-        self, noisy: Tensor, t: Tensor, embedding: Tensor, camera: Tensor | None = None
+        self,
+        noisy: Tensor,
+        t: Tensor,
+        embedding: Tensor,
+        camera: Tensor | None = None,
+        reference: Tensor | None = None,
     ) -> Tensor:
         out = self.denoiser(noisy.to(self.dtype), t, embedding).float()
         if self.prediction == "v_prediction":

@@ -34,8 +34,10 @@ def interval_score(
     negative: Sequence[str] | None = None,
     iteration: int = 0,
     camera: Float[Tensor, "B 4"] | None = None,
+    reference: Tensor | None = None,
 ) -> SDSOutput:
-    """The ISM loss of rendered views (images in [0, 1]), one prompt (and camera) per view."""
+    """The ISM loss of rendered views (images in [0, 1]), one prompt (and camera, and
+    reference) per view; the inversion is unconditional, the reference guides the score only."""
     x, t, embedding = scored_views(prior, images, prompts, config, generator, negative, iteration)
     batch = x.shape[0]
     s = (t - config.interval).clamp_min(0)
@@ -48,7 +50,9 @@ def interval_score(
         x_s = invert(prior, x.detach(), s, config.inversion_steps, empty, camera)
         eps_s = prior.predict_noise(x_s, s, empty, camera)
         x_t = ddim_step(prior, x_s, eps_s, s, t)
-        gradient, finite = guided_residual(prior, config, x_t, t, embedding, eps_s, camera)
+        gradient, finite = guided_residual(
+            prior, config, x_t, t, embedding, eps_s, camera, reference
+        )
     loss = (gradient * x).sum() / batch
     return SDSOutput(loss=loss, t=t, noise=eps_s, gradient=gradient, finite=finite)
 

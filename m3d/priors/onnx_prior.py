@@ -18,6 +18,7 @@ from torch import Tensor, nn
 
 from m3d.errors import InputError
 from m3d.formats.onnx_folder import check_denoiser, invalid_model, manifest_bytes, read_onnx_folder
+from m3d.priors.builtin.reference import REFERENCE_SIZE
 
 
 def onnx_files(value: str | None) -> dict[str, bytes]:
@@ -52,8 +53,13 @@ def export_onnx(prior, prior_bytes: bytes | None, source: str) -> dict[str, byte
         "text": {0: "batch", 1: "tokens"},
         "eps": {0: "batch"},
     }
-    if prior.camera_aware:  # the views' cameras are a fourth input (rows of zeros: none)
+    if prior.camera_aware or prior.image_conditioned:  # later inputs: rows of zeros are none
         example, names, axes = (*example, COARSE_EXAMPLE), [*names, "camera"], axes | CAMERA_AXES
+    if prior.image_conditioned:
+        images = torch.rand(2, 3, REFERENCE_SIZE, REFERENCE_SIZE)
+        tokens = prior.encode_references(images).detach()
+        example, names = (*example, tokens), [*names, "reference"]
+        axes |= {"reference": {0: "batch"}}
     onnx = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -106,17 +112,28 @@ class OnnxDenoiser(nn.Module):
         except _load_errors() as error:
             raise invalid_model(Path(path), error) from None
         self.providers = self.session.get_providers()
-        self.camera_aware = "camera" in {i.name for i in self.session.get_inputs()}
+        self.inputs = {i.name: i for i in self.session.get_inputs()}
 
-    def forward(self, noisy: Tensor, t: Tensor, text: Tensor, camera: Tensor | None = None):
+    def forward(
+        self,
+        noisy: Tensor,
+        t: Tensor,
+        text: Tensor,
+        camera: Tensor | None = None,
+        reference: Tensor | None = None,
+    ) -> Tensor:
         inputs = {
             "noisy": _array(noisy, np.float32),
             "t": _array(t, np.int64),
             "text": _array(text, np.float32),
         }
-        if self.camera_aware:  # no camera: rows at distance 0
+        if "camera" in self.inputs:  # no camera: rows at distance 0
             camera = torch.zeros(len(noisy), 4) if camera is None else camera
             inputs["camera"] = _array(camera, np.float32)
+        if "reference" in self.inputs:  # no reference: rows of zeros
+            _, tokens, width = self.inputs["reference"].shape
+            reference = torch.zeros(len(noisy), tokens, width) if reference is None else reference
+            inputs["reference"] = _array(reference, np.float32)
         (eps,) = self.session.run(["eps"], inputs)
         return torch.from_numpy(eps).to(device=noisy.device, dtype=noisy.dtype)
 
@@ -135,12 +152,13 @@ def load_onnx_prior(folder: str, device: str = "cpu"):
         checkpoint = read_checkpoint(str(found.prior_file), ("prior",), needed_by="--prior onnx:")
         prior = load_builtin_prior(checkpoint, str(found.prior_file)).to(device)
     denoiser = OnnxDenoiser(found.denoiser, device)
-    if denoiser.camera_aware != prior.camera_aware:
-        has = "has" if denoiser.camera_aware else "has no"
-        raise InputError(
-            f"{found.denoiser}: {has} camera input, unlike its prior; export the folder "
-            "again with `m3d prior export-onnx`"
-        )
+    for name, needed in (("camera", prior.camera_aware), ("reference", prior.image_conditioned)):
+        if (name in denoiser.inputs) != needed and (name != "camera" or needed):
+            has = "has" if name in denoiser.inputs else "has no"
+            raise InputError(
+                f"{found.denoiser}: {has} {name} input, unlike its prior; export the folder "
+                "again with `m3d prior export-onnx`"
+            )
     prior.denoiser = denoiser
     return prior, checkpoint
 

@@ -47,6 +47,9 @@ class Prior(Protocol):
     """The guidance `m3d prior sample` draws samples with unless it is given one."""
     camera_aware: bool
     """Whether `predict_noise` reads its `camera` (else it is ignored)."""
+    image_conditioned: bool
+    """Whether the prior reads reference images: `encode_references`, and `predict_noise`'s
+    `reference` (the paper's image conditioning: a style or content image)."""
 
     def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> PromptEmbedding:
         """Embeddings of each view's prompt and negative prompt; unknown words: InputError."""
@@ -62,9 +65,17 @@ class Prior(Protocol):
         t: Int[Tensor, " B"],
         embedding: Tensor,
         camera: Float[Tensor, "B 4"] | None = None,
+        reference: Tensor | None = None,
     ) -> Float[Tensor, "B C h w"]:
         """The denoiser's noise prediction (SDS calls it without gradients), given each view's
-        camera where known (None, or a row at distance 0: unknown)."""
+        camera where known (None, or a row at distance 0: unknown) and, for an image-conditioned
+        prior, each view's reference (rows of `encode_references`; None, or a row of zeros:
+        none)."""
+        ...
+
+    def encode_references(self, images: Float[Tensor, "B 3 H W"]) -> Tensor:
+        """Reference images in [0, 1] as what `predict_noise` reads (image-conditioned priors;
+        the others raise ValueError)."""
         ...
 
     def modules(self) -> Mapping[str, torch.nn.Module]:
@@ -89,13 +100,14 @@ def denoising_loss(
     prompts: Sequence[str],
     generator: torch.Generator,
     camera: Float[Tensor, "B 4"] | None = None,
+    reference: Tensor | None = None,
 ) -> Tensor:
     """The diffusion training objective (noise-prediction MSE), differentiable in the denoiser.
 
     What fine-tuning (DreamBooth) minimizes on the subject's images and on class images.
     """
     x = prior.encode_images(images)
-    return noise_prediction_loss(prior, x, prompts, generator, camera=camera)
+    return noise_prediction_loss(prior, x, prompts, generator, camera=camera, reference=reference)
 
 
 def noise_prediction_loss(
@@ -105,6 +117,7 @@ def noise_prediction_loss(
     generator: torch.Generator,
     min_snr: float = 0.0,
     camera: Float[Tensor, "B 4"] | None = None,
+    reference: Tensor | None = None,
 ) -> Tensor:
     """The same objective on inputs already in the denoiser's space (encoded latents).
 
@@ -115,7 +128,11 @@ def noise_prediction_loss(
     noise = torch.randn(x.shape, generator=generator, dtype=x.dtype).to(x.device)
     embedding = prior.encode_prompts(prompts, [""] * len(prompts)).cond
     noisy = add_noise(prior.schedule, x, noise, t)
-    predicted = prior.predict_noise(noisy, t, embedding, None if camera is None else camera.to(x))
+    camera = None if camera is None else camera.to(x)
+    if reference is None:
+        predicted = prior.predict_noise(noisy, t, embedding, camera)
+    else:
+        predicted = prior.predict_noise(noisy, t, embedding, camera, reference.to(x))
     if not min_snr:
         return torch.nn.functional.mse_loss(predicted, noise)
     abar = prior.schedule.alphas_cumprod.to(x.device)[t]

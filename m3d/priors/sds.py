@@ -32,6 +32,11 @@ class SDSConfig:
     score: str = "sds"  # or "ism" (m3d.priors.ism: noise from the view's own DDIM inversion)
     interval: int = 0  # ism: timesteps from the inverted x_s to the scored x_t
     inversion_steps: int = 1  # ism: DDIM steps from the view up to x_s
+    style_weights: tuple[float, float] | None = None
+    """With a reference: the extended guidance's (w_text, w_joint), in the prior's own guidance
+    units (the paper's 50, 50 of 100 is half and half of `guidance_scale`)."""
+    style_below: float = 0.5
+    """The reference guides only below this fraction of the schedule (the paper's threshold)."""
 
 
 @dataclass(frozen=True)
@@ -54,9 +59,11 @@ def sds(
     negative: Sequence[str] | None = None,
     iteration: int = 0,
     camera: Float[Tensor, "B 4"] | None = None,
+    reference: Tensor | None = None,
 ) -> SDSOutput:
     """The SDS loss of rendered views (images in [0, 1]), one prompt (and, where known, one
-    camera: `Cameras.conditioning`) per view."""
+    camera: `Cameras.conditioning`, and one reference: rows of the prior's `encode_references`)
+    per view."""
     # 1. Into the prior's space, with gradients; timesteps; the prompts' embeddings.
     x, t, embedding = scored_views(prior, images, prompts, config, generator, negative, iteration)
     batch = x.shape[0]
@@ -65,7 +72,9 @@ def sds(
     # 3. The guided prediction on the noisy views against the noise: w(t) (eps_hat - eps).
     with torch.no_grad():
         noisy = add_noise(prior.schedule, x.detach(), noise, t)
-        gradient, finite = guided_residual(prior, config, noisy, t, embedding, noise, camera)
+        gradient, finite = guided_residual(
+            prior, config, noisy, t, embedding, noise, camera, reference
+        )
     # 4. A surrogate whose gradient with respect to x is exactly gradient / B.
     loss = (gradient * x).sum() / batch
     return SDSOutput(loss=loss, t=t, noise=noise, gradient=gradient, finite=finite)
@@ -103,18 +112,33 @@ def guided_residual(
     embedding,
     target: Tensor,
     camera: Tensor | None = None,
+    reference: Tensor | None = None,
 ) -> tuple[Tensor, bool]:
     """w(t) (eps_hat - target) with eps_hat the classifier-free-guided prediction on `noisy`
-    (one batch of unconditional and conditional, both given the views' cameras), clipped, and
-    whether it was finite (if not, it is zeroed)."""
-    both = prior.predict_noise(
-        torch.cat([noisy, noisy]),
-        torch.cat([t, t]),
-        torch.cat([embedding.uncond, embedding.cond]),
-        None if camera is None else torch.cat([camera, camera]).to(noisy.device),
-    )
-    uncond, cond = both.chunk(2)
-    guided = uncond + config.guidance_scale * (cond - uncond)
+    (one batch of unconditional and conditional, all given the views' cameras), clipped, and
+    whether it was finite (if not, it is zeroed).
+
+    With a `reference` and `config.style_weights` (w_text, w_joint), the paper's extended
+    guidance: eps_hat = eps(∅) + w_text [eps(text) − eps(∅)] + w_joint [eps(text, image) −
+    eps(∅)], the joint term's eps(text, image) taken only at timesteps below `style_below` of
+    the schedule (above it, eps(text): plain guidance at w_text + w_joint); one more batch of
+    the denoiser."""
+    joint = reference is not None and config.style_weights is not None
+    copies = 3 if joint else 2
+    camera = None if camera is None else torch.cat([camera] * copies).to(noisy.device)
+    texts = [embedding.uncond, embedding.cond] + ([embedding.cond] if joint else [])
+    inputs = (torch.cat([noisy] * copies), torch.cat([t] * copies), torch.cat(texts), camera)
+    if not joint:
+        uncond, cond = prior.predict_noise(*inputs).chunk(2)
+        guided = uncond + config.guidance_scale * (cond - uncond)
+    else:
+        none = torch.zeros_like(reference)
+        references = torch.cat([none, none, reference]).to(noisy.device)
+        uncond, cond, both = prior.predict_noise(*inputs, references).chunk(3)
+        below = (t < config.style_below * prior.schedule.steps).view(-1, *([1] * (noisy.dim() - 1)))
+        both = torch.where(below.to(noisy.device), both, cond)
+        w_text, w_joint = config.style_weights
+        guided = uncond + w_text * (cond - uncond) + w_joint * (both - uncond)
     weight = prior.schedule.weight(t, config.weighting).to(noisy.dtype)
     gradient = weight.view(-1, *([1] * (noisy.dim() - 1))) * (guided - target)
     if config.grad_clip is not None:

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 
 from m3d.formats.configs import Between
 from m3d.priors.builtin import vae
+from m3d.priors.builtin.reference import ReferenceEncoder
 from m3d.priors.builtin.text import TextEncoder, text_problems, tokenize
 from m3d.priors.builtin.unet import UNet, UNetConfig, Width
 from m3d.priors.builtin.vae import VAE, VAEConfig
@@ -46,9 +47,12 @@ class BuiltinConfig:
     camera: bool = False
     """Camera-aware: the denoiser also reads each view's camera (elevation, azimuth, distance,
     focal), as multi-view priors do, so that a view's side of the object is its own."""
+    reference: bool = False
+    """Image-conditioned: the denoiser also attends to a reference image's tokens (a style or
+    content image: m3d.priors.builtin.reference)."""
 
     # Keys recorded since later versions, and what a prior recorded before them was.
-    ADDED: ClassVar[dict[str, Any]] = {"camera": False}
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"camera": False}, {"reference": False})
 
     def unet(self) -> UNetConfig:
         return UNetConfig(
@@ -57,6 +61,7 @@ class BuiltinConfig:
             text_width=self.text_width,
             heads=self.heads,
             camera=self.camera,
+            reference=self.reference,
         )
 
     def problems(self) -> list[str]:
@@ -95,6 +100,7 @@ class BuiltinPixelPrior:
             config.text_width, config.text_layers, config.heads, config.tokens
         )
         self.denoiser = UNet(config.unet())
+        self.reference_encoder = ReferenceEncoder(config.text_width) if config.reference else None
 
     def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> PromptEmbedding:
         ids = tokenize(list(prompts) + list(negative), self.config.tokens)
@@ -108,17 +114,33 @@ class BuiltinPixelPrior:
     def camera_aware(self) -> bool:
         return self.config.camera
 
+    @property
+    def image_conditioned(self) -> bool:
+        return self.config.reference
+
+    def encode_references(self, images: Float[Tensor, "B 3 H W"]) -> Float[Tensor, "B T D"]:
+        """Tokens of reference images in [0, 1] (any size), which `predict_noise` attends to."""
+        if self.reference_encoder is None:
+            raise ValueError("encode_references: this prior has no image conditioning")
+        return self.reference_encoder(images * 2 - 1)
+
     def predict_noise(
         self,
         noisy: Float[Tensor, "B C h w"],
         t: Int[Tensor, " B"],
         embedding: Tensor,
         camera: Float[Tensor, "B 4"] | None = None,
+        reference: Float[Tensor, "B T D"] | None = None,
     ) -> Float[Tensor, "B C h w"]:
-        return self.denoiser(noisy, t, embedding, camera)
+        if reference is None:
+            return self.denoiser(noisy, t, embedding, camera)
+        return self.denoiser(noisy, t, embedding, camera, reference)
 
     def modules(self) -> Mapping[str, nn.Module]:
-        return {"denoiser": self.denoiser, "text_encoder": self.text_encoder}
+        named = {"denoiser": self.denoiser, "text_encoder": self.text_encoder}
+        if self.reference_encoder is not None:
+            named["reference_encoder"] = self.reference_encoder
+        return named
 
     def to(self, device: torch.device | str) -> "BuiltinPixelPrior":
         for module in self.modules().values():
@@ -158,9 +180,12 @@ class LatentConfig:
     camera: bool = False
     """Camera-aware: the denoiser also reads each view's camera (elevation, azimuth, distance,
     focal), as multi-view priors do, so that a view's side of the object is its own."""
+    reference: bool = False
+    """Image-conditioned: the denoiser also attends to a reference image's tokens (a style or
+    content image: m3d.priors.builtin.reference)."""
 
     # Keys recorded since later versions, and what a prior recorded before them was.
-    ADDED: ClassVar[dict[str, Any]] = {"camera": False}
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"camera": False}, {"reference": False})
 
     def vae(self) -> VAEConfig:
         return VAEConfig(self.vae_width, self.vae_blocks, self.latent_channels)
@@ -172,6 +197,7 @@ class LatentConfig:
             text_width=self.text_width,
             heads=self.heads,
             camera=self.camera,
+            reference=self.reference,
         )
 
     def problems(self) -> list[str]:
@@ -220,6 +246,7 @@ class BuiltinLatentPrior(BuiltinPixelPrior):
             config.text_width, config.text_layers, config.heads, config.tokens
         )
         self.denoiser = UNet(config.unet())
+        self.reference_encoder = ReferenceEncoder(config.text_width) if config.reference else None
         self.vae = VAE(config.vae())
         side = config.image_size // 4
         self.latent_shape = (config.latent_channels, side, side)
@@ -246,22 +273,34 @@ class BuiltinLatentPrior(BuiltinPixelPrior):
         )
 
     def modules(self) -> Mapping[str, nn.Module]:
-        return {"denoiser": self.denoiser, "text_encoder": self.text_encoder, "vae": self.vae}
+        return {**super().modules(), "vae": self.vae}
 
 
-def with_camera(prior: BuiltinPixelPrior) -> BuiltinPixelPrior:
-    """A camera-aware copy of a builtin prior: its weights, and a camera branch whose last
-    layer is zero, so that it predicts exactly what `prior` does until the branch is trained."""
+BRANCHES = ("camera.", "referenced.", "attend2_reference.", "attend3_reference.")
+"""The U-Net's parameters that `with_branches` may add (each starts where it changes nothing)."""
+
+
+def with_branches(
+    prior: BuiltinPixelPrior, camera: bool = False, reference: bool = False
+) -> BuiltinPixelPrior:
+    """A copy of a builtin prior with a camera branch and/or reference conditioning added (what
+    it has already, it keeps): its weights, and new layers whose outputs start at zero, so that
+    it predicts exactly what `prior` does until they are trained."""
     from dataclasses import replace
 
-    aware = type(prior)(replace(prior.config, camera=True))
+    config = replace(
+        prior.config,
+        camera=prior.config.camera or camera,
+        reference=prior.config.reference or reference,
+    )
+    grown = type(prior)(config)
     for name, module in prior.modules().items():
-        missing, unexpected = aware.modules()[name].load_state_dict(
+        missing, unexpected = grown.modules()[name].load_state_dict(
             module.state_dict(), strict=False
         )
-        if unexpected or any(not key.startswith("camera.") for key in missing):
-            raise ValueError(f"with_camera: {name} does not fit ({(unexpected or missing)[0]})")
-    return aware
+        if unexpected or any(not key.startswith(BRANCHES) for key in missing):
+            raise ValueError(f"with_branches: {name} does not fit ({(unexpected or missing)[0]})")
+    return grown
 
 
 # What a training recipe records as the stage of the last lineage record of the file it writes:

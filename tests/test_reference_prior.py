@@ -1,0 +1,174 @@
+"""Image-conditioned builtin priors: reference tokens, decoupled attention that starts at zero,
+the paper's extended guidance, and the recipes that teach style and content references."""
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior, with_branches
+from m3d.priors.schedule import TimestepRange
+from m3d.priors.sds import SDSConfig, guided_residual, sds
+from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+from m3d.world.captions import parse
+from training.pools import REFERENCE_RESOLUTION, reference, split, style_of, training_batch
+from training.recipes import PixelRecipe, TrainConfig
+from training.run import named_parameters, start, train
+
+TINY = BuiltinConfig(image_size=16, widths=(16, 32, 64), text_width=32, text_layers=1, heads=2)
+
+
+def _referenced(seed: int = 0) -> BuiltinPixelPrior:
+    """A tiny image-conditioned prior whose reference layers are not zero."""
+    torch.manual_seed(seed)
+    prior = BuiltinPixelPrior(replace(TINY, reference=True))
+    with torch.no_grad():
+        prior.denoiser.out[-1].weight.normal_(0, 0.05)
+        for layer in (prior.denoiser.attend2_reference, prior.denoiser.attend3_reference):
+            layer.attention.out_proj.weight.normal_(0, 0.5)
+    return prior
+
+
+def _tokens(prior, seed: int = 1):
+    images = torch.rand(2, 3, 32, 32, generator=torch.Generator().manual_seed(seed))
+    with torch.no_grad():
+        return prior.encode_references(images)
+
+
+def _predict(prior, reference):
+    g = torch.Generator().manual_seed(0)
+    noisy = torch.randn(2, 3, 16, 16, generator=g)
+    text = prior.encode_prompts(["a red cube"] * 2, ["", ""]).cond
+    with torch.no_grad():
+        return prior.predict_noise(noisy, torch.tensor([200, 700]), text, None, reference)
+
+
+def test_reference_attention_added_to_trained_weights_changes_no_prediction():
+    torch.manual_seed(0)
+    plain = BuiltinPixelPrior(TINY)
+    with torch.no_grad():
+        plain.denoiser.out[-1].weight.normal_(0, 0.05)
+    grown = with_branches(plain, reference=True)
+    assert grown.image_conditioned and not grown.camera_aware
+    assert set(grown.modules()) == {"denoiser", "text_encoder", "reference_encoder"}
+    assert torch.equal(_predict(grown, _tokens(grown)), _predict(plain, None))
+
+
+def test_references_steer_the_prediction_and_zero_rows_are_none():
+    prior = _referenced()
+    a, b = _tokens(prior, 1), _tokens(prior, 2)
+    assert a.shape == (2, 16, 32)
+    assert not torch.allclose(_predict(prior, a), _predict(prior, b))
+    none = _predict(prior, None)
+    assert torch.equal(_predict(prior, torch.zeros_like(a)), none)
+    mixed = torch.stack([a[0], torch.zeros_like(a[1])])  # the second row has no reference
+    assert torch.equal(_predict(prior, mixed)[1], none[1])
+
+
+def test_extended_guidance_is_the_papers_formula_below_the_threshold_only():
+    prior = _referenced()
+    g = torch.Generator().manual_seed(3)
+    noisy = torch.randn(2, 3, 16, 16, generator=g)
+    target = torch.randn(2, 3, 16, 16, generator=g)
+    t = torch.tensor([200, 800])  # below and above half of the 1000 steps
+    embedding = prior.encode_prompts(["a red cube"] * 2, ["", ""])
+    tokens = _tokens(prior)
+    cfg = SDSConfig(guidance_scale=5.0, weighting="uniform", style_weights=(2.0, 3.0))
+    got, finite = guided_residual(prior, cfg, noisy, t, embedding, target, None, tokens)
+    assert finite
+    with torch.no_grad():
+        uncond = prior.predict_noise(noisy, t, embedding.uncond)
+        text = prior.predict_noise(noisy, t, embedding.cond)
+        joint = prior.predict_noise(noisy, t, embedding.cond, None, tokens)
+    expected = uncond + 2.0 * (text - uncond) + 3.0 * (joint - uncond)
+    assert torch.allclose(got[0], (expected - target)[0], atol=1e-5)
+    plain = uncond + 5.0 * (text - uncond)  # above the threshold: text guidance at 2 + 3
+    assert torch.allclose(got[1], (plain - target)[1], atol=1e-5)
+    # Threshold 0 is no image guidance; w_joint 0 is plain text guidance at w_text.
+    off, _ = guided_residual(
+        prior, replace(cfg, style_below=0.0), noisy, t, embedding, target, None, tokens
+    )
+    assert torch.allclose(off, plain - target, atol=1e-5)
+    text_only, _ = guided_residual(
+        prior, replace(cfg, style_weights=(5.0, 0.0)), noisy, t, embedding, target, None, tokens
+    )
+    assert torch.allclose(text_only, plain - target, atol=1e-5)
+
+
+def test_sds_with_a_reference_scores_one_more_batch():
+    prior, calls = _referenced(), []
+    predict = prior.predict_noise
+
+    def spy(noisy, t, embedding, camera=None, reference=None):
+        calls.append((len(noisy), reference is not None))
+        return predict(noisy, t, embedding, camera, reference)
+
+    prior.predict_noise = spy
+    images = torch.rand(2, 3, 16, 16, generator=torch.Generator().manual_seed(1))
+    cfg = SDSConfig(guidance_scale=5.0, timesteps=TimestepRange((0.02, 0.98)))
+    prompts = ["a red cube, front view"] * 2
+    sds(prior, images, prompts, cfg, torch.Generator().manual_seed(2))
+    styled = replace(cfg, style_weights=(2.5, 2.5))
+    sds(prior, images, prompts, styled, torch.Generator().manual_seed(2), reference=_tokens(prior))
+    assert calls == [(4, False), (6, True)]
+
+
+def test_style_references_keep_the_colour_and_pattern_on_another_training_object():
+    g = torch.Generator().manual_seed(0)
+    for caption in ("a red cube with white stripes", "a blue sphere", "a mushroom"):
+        description = parse(caption)
+        for _ in range(5):
+            style = style_of(description, g)
+            assert style is not None and style.object != description.object
+            assert split(style) == "train"
+            main = {"mushroom": "cap"}.get(description.object, "body")
+            assert style.color_of("body") == description.color_of(main)
+            if description.object != "mushroom":
+                assert (style.pattern, style.pattern_color) == (
+                    description.pattern,
+                    description.pattern_color,
+                )
+
+
+def test_content_references_show_the_scene_from_beside_each_view():
+    g = torch.Generator().manual_seed(0)
+    cameras = sample_cameras(3, COARSE_CAMERAS, g)
+    seen = [reference(parse("a mug with a red body"), cameras, g) for _ in range(6)]
+    assert all(r.shape == (3, 3, REFERENCE_RESOLUTION, REFERENCE_RESOLUTION) for r in seen)
+    assert all(float(r.min()) >= 0 and float(r.max()) <= 1 for r in seen)
+    batch = training_batch(torch.Generator().manual_seed(1), 16, 2, 2, references=True)
+    assert batch.references.shape == (4, 3, REFERENCE_RESOLUTION, REFERENCE_RESOLUTION)
+    plain = training_batch(torch.Generator().manual_seed(1), 16, 2, 2)
+    assert plain.references is None
+    # A scene is drawn before its references: the first scene is the same either way.
+    assert torch.equal(plain.images[:2], batch.images[:2])
+
+
+def test_the_pixel_recipe_trains_the_reference_encoder_and_attention():
+    torch.manual_seed(0)
+    prior = BuiltinPixelPrior(replace(TINY, reference=True))
+    cfg = TrainConfig(steps=3, scenes=2, views=2, lr=1e-2, reference_drop=0.0)
+    run = start(PixelRecipe(prior, cfg))
+    before = {k: v.detach().clone() for k, v in named_parameters(run.recipe).items()}
+    train(run)
+    after = named_parameters(run.recipe)
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    assert any(k.startswith("reference_encoder.") for k in moved)
+    assert "denoiser.attend2_reference.attention.out_proj.weight" in moved
+
+
+@pytest.mark.parametrize("aware", [False, True])
+def test_onnx_export_keeps_the_reference_input(tmp_path, aware):
+    from m3d.formats.checkpoint import checkpoint_to_bytes
+    from m3d.formats.onnx_folder import write_folder
+    from m3d.priors.onnx_prior import export_onnx, load_onnx_prior
+
+    prior = _referenced() if aware else BuiltinPixelPrior(TINY)
+    data = checkpoint_to_bytes(start(PixelRecipe(prior, TrainConfig(steps=1))).checkpoint())
+    write_folder(tmp_path / "onnx", export_onnx(prior, data, "x.prior"), overwrite=False)
+    loaded, _ = load_onnx_prior(str(tmp_path / "onnx"))
+    assert ("reference" in loaded.denoiser.inputs) == aware
+    tokens = _tokens(prior) if aware else None
+    assert torch.allclose(_predict(loaded, tokens), _predict(prior, tokens), atol=1e-4)
+    if aware:
+        assert torch.allclose(_predict(loaded, None), _predict(prior, None), atol=1e-4)
