@@ -172,3 +172,36 @@ def test_onnx_export_keeps_the_reference_input(tmp_path, aware):
     assert torch.allclose(_predict(loaded, tokens), _predict(prior, tokens), atol=1e-4)
     if aware:
         assert torch.allclose(_predict(loaded, None), _predict(prior, None), atol=1e-4)
+
+
+def test_a_run_grown_by_a_branch_keeps_its_weights_average_and_optimizer_state():
+    from training.run import grown
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(steps=3, scenes=1, views=2, lr=1e-2, ema=0.5)
+    run = train(start(PixelRecipe(BuiltinPixelPrior(TINY), cfg)), stop=2)
+    before = run.recipe.prior
+    larger = grown(run, camera=True, reference=True)
+    assert larger.iteration == 2 and larger.recipe.prior.image_conditioned
+    old, new = named_parameters(run.recipe), named_parameters(larger.recipe)
+    for name, p in old.items():
+        assert torch.equal(new[name], p), name
+        assert torch.equal(larger.ema[name], run.ema[name]), name
+        state, kept = run.optimizer.state[p], larger.optimizer.state[new[name]]
+        assert torch.equal(kept["exp_avg_sq"], state["exp_avg_sq"]), name
+    added = set(new) - set(old)
+    assert any(n.startswith("reference_encoder.") for n in added)
+    assert any(n.startswith("denoiser.camera.") for n in added)
+    assert not any(new[n] in larger.optimizer.state for n in added)
+    with torch.no_grad():  # the new branches start where they change nothing
+        tokens = larger.recipe.prior.encode_references(torch.rand(2, 3, 32, 32))
+    camera = torch.tensor([[20.0, 30.0, 1.7, 1.0], [40.0, -90.0, 1.9, 1.2]])
+    g = torch.Generator().manual_seed(0)
+    noisy, t = torch.randn(2, 3, 16, 16, generator=g), torch.tensor([300, 600])
+    text = before.encode_prompts(["a red cube"] * 2, ["", ""]).cond
+    with torch.no_grad():
+        a = before.predict_noise(noisy, t, text)
+        b = larger.recipe.prior.predict_noise(noisy, t, text, camera, tokens)
+    assert torch.equal(a, b)
+    train(larger)
+    assert larger.iteration == 3

@@ -1,9 +1,9 @@
 """The builtin priors' training campaign: runs of tens of hours, in the background, on one core.
 
-    python -m training.campaign start pixel-camera     # start or resume it, detached
+    python -m training.campaign start pixel     # start or resume it, detached
     python -m training.campaign status                 # one line per run of the plan
-    python -m training.campaign stop pixel-camera      # SIGTERM: it saves, then stops
-    python -m training.campaign snapshot pixel-camera  # its resume point, into the repository
+    python -m training.campaign stop pixel      # SIGTERM: it saves, then stops
+    python -m training.campaign snapshot pixel  # its resume point, into the repository
 
 The runs are the tables of training/campaign.toml. A started run is a detached process at the
 lowest priority (nice 19), pinned to one core with one thread, so that other work on the machine
@@ -170,10 +170,10 @@ def main(plan: Path) -> None:
 
     \b
     Examples:
-      python -m training.campaign start pixel-camera
+      python -m training.campaign start pixel
       python -m training.campaign status
-      python -m training.campaign stop pixel-camera
-      python -m training.campaign snapshot pixel-camera && git add training/resume
+      python -m training.campaign stop pixel
+      python -m training.campaign snapshot pixel && git add training/resume
     """
 
 

@@ -24,6 +24,7 @@ from m3d.priors.builtin.model import (
     VAE_RECIPE,
     load_builtin_prior,
     load_weights,
+    with_branches,
 )
 from m3d.priors.builtin.vae import VAE, VAEConfig
 from m3d.stages.config import config_from_dict, config_to_dict
@@ -217,6 +218,29 @@ def from_checkpoint(
         record.iterations,
         record.seconds,
     )
+
+
+def grown(run: TrainingRun, camera: bool, reference: bool) -> TrainingRun:
+    """`run` continued by a prior with a camera branch and/or reference conditioning added (a
+    pixel recipe's; m3d.priors.builtin.model.with_branches): its weights and their moving
+    average carry over, Adam keeps the state of every parameter it had, and the new layers
+    start at zero, fresh in the optimizer and in the average."""
+    recipe = run.recipe
+    if not isinstance(recipe, PixelRecipe):
+        raise CheckpointError(f"{recipe.name}: only a pixel run grows branches as it goes")
+    prior = with_branches(recipe.prior, camera, reference)
+    for module in prior.modules().values():
+        module.requires_grad_(True).train()
+    larger = PixelRecipe(prior, recipe.cfg)
+    before, after = named_parameters(recipe), named_parameters(larger)
+    optimizer = torch.optim.Adam(after.values(), lr=recipe.cfg.lr)
+    for name, p in before.items():
+        if p in run.optimizer.state:
+            optimizer.state[after[name]] = {k: v.clone() for k, v in run.optimizer.state[p].items()}
+    ema = None
+    if run.ema is not None:
+        ema = {name: run.ema.get(name, p.detach()).clone() for name, p in after.items()}
+    return TrainingRun(larger, optimizer, ema, run.earlier, run.iteration, run.seconds)
 
 
 def recorded_config(record: StageRecord, key: str, source: str) -> dict:

@@ -18,7 +18,7 @@ from m3d.stages.progress import ProgressEvent
 from training.begin import Start, new_run
 from training.checks import quick_checks
 from training.resume_point import expand
-from training.run import TrainingRun, from_checkpoint, train
+from training.run import TrainingRun, from_checkpoint, grown, train
 
 LOG_EVERY = 50
 """Steps between progress lines in the log."""
@@ -29,6 +29,14 @@ def work(name: str, plan, files) -> None:
     torch.set_num_threads(1)
     run, origin = begin(plan, files)
     files.record(event="began", origin=origin, step=run.iteration, total=run.recipe.cfg.steps)
+    prior = run.recipe.prior if plan.kind != "vae" else None
+    if prior is not None and (
+        (plan.camera and not prior.camera_aware) or (plan.reference and not prior.image_conditioned)
+    ):
+        run = grown(run, plan.camera, plan.reference)  # the plan asks for a branch it lacks
+        files.record(
+            event="grown", step=run.iteration, camera=plan.camera, reference=plan.reference
+        )
     saved = {"step": None}
 
     def save(current: TrainingRun) -> None:
