@@ -9,7 +9,10 @@ score distillation settles each world colour (bench/sds_colour.py) in the coarse
 pixel prior) and in refine (the latent prior with the pixel prior beside it).
 
     .venv/bin/python bench/prior_acceptance.py [--pixel builtin:pixel|FILE] \
-        [--latent builtin:latent|FILE] [--jobs 2] [--skip-sds]
+        [--latent builtin:latent|FILE] [--jobs 2] [--skip-sds] [--smoke]
+
+`--smoke` judges one caption of each kind (a check that the suite runs, as training/gpu.sh's
+CPU run does; its figures mean nothing).
 
 One JSON line per measure (`acceptance`), then `acceptance_summary` with the figures the
 priors' goals are stated in (docs/builtin-priors.md).
@@ -49,21 +52,22 @@ def samples(args) -> dict:
         view_use,
     )
 
-    space, name = args
+    space, name, smoke = args
     torch.set_num_threads(1)
+    few = (lambda n: 1) if smoke else (lambda n: n)
     prior, _ = load_prior(name, space)
     heldout = [d for d in all_descriptions() if split(d) == "heldout"]
     plain = [d for d in heldout if d.object in PRIMITIVES and d.pattern == "plain"]
     fronted = [d for d in heldout if OBJECTS[d.object].front is not None]
-    fronts = random.Random(4).sample(fronted, min(6, len(fronted)))
+    fronts = random.Random(4).sample(fronted, few(min(6, len(fronted))))
     out = {
         "prior": name,
         "space": space,
-        "loss": mean_denoising_loss(prior, random.Random(2).sample(heldout, 32)),
+        "loss": mean_denoising_loss(prior, random.Random(2).sample(heldout, few(32))),
         "view_use": view_use(prior, fronts)["gain"],
         "camera_use": camera_use(prior, fronts)["gain"] if prior.camera_aware else None,
     }
-    count = 10 if space == "pixel" else 5
+    count = few(10 if space == "pixel" else 5)
     chosen = random.Random(0).sample(plain, min(count, len(plain)))
     judged = [judge(i, d, v) for d, v, i in samples_by_view(prior, chosen, 2)]
     out["samples_right"] = sum(q.color_right and q.silhouette_iou >= 0.5 for q in judged) / len(
@@ -72,14 +76,14 @@ def samples(args) -> dict:
     out["color_right"] = sum(q.color_right for q in judged) / len(judged)
     if space == "pixel":
         composites = [d for d in heldout if d.object not in PRIMITIVES]
-        chosen = random.Random(5).sample(composites, min(6, len(composites)))
+        chosen = random.Random(5).sample(composites, few(min(6, len(composites))))
         judged = [judge(i, d, v) for d, v, i in samples_by_view(prior, chosen, 1)]
         out["composites_right"] = sum(
             q.color_right and q.silhouette_iou >= 0.5 for q in judged
         ) / len(judged)
     else:
         patterned = [d for d in heldout if d.object in PRIMITIVES and d.pattern != "plain"]
-        chosen = random.Random(1).sample(patterned, min(20, len(patterned)))
+        chosen = random.Random(1).sample(patterned, few(min(20, len(patterned))))
         judged = [judge_pattern(i, d) for d, _, i in samples_by_view(prior, chosen, 1)]
         out["pattern_shown"] = sum(q.shown for q in judged) / len(judged)
         out["pattern_in_role"] = sum(q.shown and q.ink_share < ROLE_SHARE for q in judged) / len(
@@ -94,9 +98,11 @@ def main() -> None:
     parser.add_argument("--latent", default="builtin:latent")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--skip-sds", action="store_true", help="samples and losses only")
+    parser.add_argument("--smoke", action="store_true", help="one caption of each kind")
     args = parser.parse_args()
     with ProcessPoolExecutor(args.jobs) as pool:
-        judged = list(pool.map(samples, [("pixel", args.pixel), ("latent", args.latent)]))
+        tasks = [("pixel", args.pixel, args.smoke), ("latent", args.latent, args.smoke)]
+        judged = list(pool.map(samples, tasks))
         settled = []
         if not args.skip_sds:
             tasks = [(args.pixel, c, "coarse") for c in COLOURS]

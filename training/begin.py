@@ -38,10 +38,11 @@ class Start:
     """An image-conditioned prior (with `init_path`: reference attention at zero is added)."""
 
 
-def new_run(kind: str, start: Start, progress):
+def new_run(kind: str, start: Start, progress, pool_maker=None):
     """A fresh run of the recipe of `kind` (a latent prior starts from the autoencoder file
     `vae_path` and inherits its lineage; either prior from the weights of the prior file
-    `init_path`, if given, inheriting its lineage: a fine-tune)."""
+    `init_path`, if given, inheriting its lineage: a fine-tune); `pool_maker` renders a latent
+    recipe's pool (LatentRecipe)."""
     import torch
 
     from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
@@ -81,7 +82,7 @@ def new_run(kind: str, start: Start, progress):
         if start.vae_path is not None:
             raise InputError("--vae: a fine-tune keeps the autoencoder of its --init file")
         prior, lineage = initial_prior(start.init_path, "latent", start.camera, start.reference)
-        return begin(LatentRecipe(prior, cfg, progress, pool_cache), lineage)
+        return begin(LatentRecipe(prior, cfg, progress, pool_cache, pool_maker), lineage)
     if start.vae_path is None:
         raise InputError("train latent needs the autoencoder: pass --vae FILE from `train vae`")
     checkpoint = read_checkpoint(start.vae_path, ("prior",), needed_by="--vae")
@@ -90,7 +91,7 @@ def new_run(kind: str, start: Start, progress):
         raise InputError(f"{start.vae_path}: not an autoencoder written by `train vae`")
     vae = autoencoder(record, checkpoint.tensors, start.vae_path)
     prior = latent_prior_from_vae(vae, start.camera, start.reference)
-    return begin(LatentRecipe(prior, cfg, progress, pool_cache), (record,))
+    return begin(LatentRecipe(prior, cfg, progress, pool_cache, pool_maker), (record,))
 
 
 def initial_prior(path: str, space: str, camera: bool = False, reference: bool = False):

@@ -226,22 +226,18 @@ class LatentRecipe:
     prompts: tuple[str, ...]
 
     def __init__(
-        self, prior: BuiltinLatentPrior, cfg: LatentTrainConfig, progress=None, pool_cache=None
+        self,
+        prior: BuiltinLatentPrior,
+        cfg: LatentTrainConfig,
+        progress=None,
+        pool_cache=None,
+        pool_maker=None,
     ) -> None:
+        """`pool_maker(prior, cfg, progress, cache)` gives the renders to train on (default
+        `pool_of`: rendered here, or read from the `pool_cache` folder)."""
         self.prior, self.cfg = prior, cfg
         self.modules = {name: m for name, m in prior.modules().items() if name != "vae"}
-        cameras = replace(COARSE_CAMERAS, focal_range=tuple(cfg.focal_range))
-        pool = rendered_pool(
-            cfg.scenes,
-            cfg.views,
-            prior.image_size,
-            cfg.seed,
-            PRIOR_SHADINGS,
-            progress,
-            cameras,
-            cache=pool_cache,
-            references=prior.image_conditioned,
-        )
+        pool = (pool_maker or pool_of)(prior, cfg, progress, pool_cache)
         if not prior.config.latent_std:  # a new prior: measure its latent statistics first
             prior.config = replace(prior.config, **_latent_statistics(prior, pool))
         with torch.no_grad():
@@ -275,11 +271,28 @@ class LatentRecipe:
         latents = self.latents[indices]
         camera = dropped_cameras(self.prior, self.cameras[indices], cfg.camera_drop, generator)
         shown = None if self.references is None else self.references[indices].float() / 255
+        shown = None if shown is None else shown.to(latents.device)
         reference = dropped_references(self.prior, shown, cfg.reference_drop, generator)
         loss = noise_prediction_loss(
             self.prior, latents, prompts, generator, cfg.min_snr, camera, reference
         )
         return loss, {}
+
+
+def pool_of(prior: BuiltinLatentPrior, cfg: LatentTrainConfig, progress=None, cache=None) -> Pool:
+    """The pool of renders a latent recipe of `cfg` trains `prior` on (rendered, or read from
+    the `cache` folder)."""
+    return rendered_pool(
+        cfg.scenes,
+        cfg.views,
+        prior.image_size,
+        cfg.seed,
+        PRIOR_SHADINGS,
+        progress,
+        replace(COARSE_CAMERAS, focal_range=tuple(cfg.focal_range)),
+        cache=cache,
+        references=prior.image_conditioned,
+    )
 
 
 def dropped_cameras(prior, cameras: Tensor, drop: float, generator: torch.Generator):

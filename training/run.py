@@ -174,11 +174,12 @@ def from_checkpoint(
     steps: int | None = None,
     focal_range: tuple[float, float] | None = None,
     pool_cache=None,
+    pool_maker=None,
 ) -> TrainingRun:
     """The run a checkpoint keeps, its modules in training mode. `steps` replaces the recipe's
     total, `focal_range` a latent recipe's cameras from here on (fine-tuning on new views),
     `pool_cache` is the folder that keeps rendered pools between runs (`progress` reports the
-    rendering of a pool)."""
+    rendering of a pool), `pool_maker` renders a latent recipe's pool (LatentRecipe)."""
     record = checkpoint.manifest.lineage[-1] if checkpoint.manifest.lineage else None
     stage = record.stage if record is not None else None
     if stage not in (PIXEL_RECIPE, VAE_RECIPE, LATENT_RECIPE):
@@ -203,7 +204,7 @@ def from_checkpoint(
         cfg = config_from_dict(LatentTrainConfig, recorded, source)
         prior = load_builtin_prior(checkpoint, source)
         prior.vae.requires_grad_(False)
-        recipe = LatentRecipe(prior, cfg, progress, pool_cache)
+        recipe = LatentRecipe(prior, cfg, progress, pool_cache, pool_maker)
     for name, module in recipe.modules.items():  # the last weights, not their moving average
         load_weights(module, name, checkpoint.tensors, source)
         module.requires_grad_(True).train()

@@ -55,9 +55,9 @@ def work(name: str, plan, files) -> None:
     files.record(event="finished", step=run.iteration, checks=checks_of(run))
 
 
-def begin(plan, files) -> tuple[TrainingRun, str]:
+def begin(plan, files, pool_maker=None) -> tuple[TrainingRun, str]:
     """The run and where it came from: its state, the repository's resume point (whichever is
-    further; the state on a tie), or a fresh start."""
+    further; the state on a tie), or a fresh start (`pool_maker`: LatentRecipe's)."""
     found = []
     if files.state.is_file():
         found.append((read_checkpoint_file(files.state, ("prior",)), str(files.state)))
@@ -67,7 +67,12 @@ def begin(plan, files) -> tuple[TrainingRun, str]:
     if found:
         checkpoint, source = max(found, key=lambda item: _step(item[0]))  # first of a tie
         run = from_checkpoint(
-            checkpoint, source, pool_reporter(files), steps=plan.steps, pool_cache=pools
+            checkpoint,
+            source,
+            pool_reporter(files),
+            steps=plan.steps,
+            pool_cache=pools,
+            pool_maker=pool_maker,
         )
         return run, source
     start = Start(
@@ -80,7 +85,7 @@ def begin(plan, files) -> tuple[TrainingRun, str]:
         camera=plan.camera,
         reference=plan.reference,
     )
-    return new_run(plan.kind, start, pool_reporter(files)), "new"
+    return new_run(plan.kind, start, pool_reporter(files), pool_maker), "new"
 
 
 def _step(checkpoint: Checkpoint) -> int:

@@ -104,7 +104,7 @@ class BuiltinPixelPrior:
 
     def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> PromptEmbedding:
         ids = tokenize(list(prompts) + list(negative), self.config.tokens)
-        embedded = self.text_encoder(ids)
+        embedded = self.text_encoder(ids.to(self.text_encoder.tokens.weight.device))
         return PromptEmbedding(cond=embedded[: len(prompts)], uncond=embedded[len(prompts) :])
 
     def encode_images(self, images: Float[Tensor, "B 3 H W"]) -> Float[Tensor, "B 3 H W"]:
