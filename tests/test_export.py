@@ -145,7 +145,8 @@ def test_a_textured_gltf_with_vertex_colours_too_is_read_by_its_texture(tmp_path
 def test_obj_and_ply_reload(sphere_dmtet, tmp_path):
     mesh = export(sphere_dmtet, "d.m3d", ExportConfig(texture_size=128))
     obj = _write(EXPORTERS[".obj"](mesh, "sphere"), tmp_path)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["sphere.mtl", "sphere.obj", "sphere.png"]
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["sphere.mtl", "sphere.obj", "sphere_obj_albedo.png"]
     data = read_mesh(obj)
     assert data.texture is not None and data.texture.shape == (128, 128, 3)
     assert len(data.faces) == len(mesh.faces)
@@ -226,10 +227,10 @@ def test_exr_textures_hold_linear_values(sphere_mesh, tmp_path):
     cfg = ExportConfig(texture_size=32, texture_format="exr")
     mesh = textured(*sphere_mesh, lambda p: grey.expand(len(p), 3), cfg)
     _write(EXPORTERS[".obj"](mesh, "s"), tmp_path)
-    assert "map_Kd s.exr" in (tmp_path / "s.mtl").read_text()
+    assert "map_Kd s_obj_albedo.exr" in (tmp_path / "s.mtl").read_text()
     import OpenImageIO as oiio
 
-    pixels = oiio.ImageBuf(str(tmp_path / "s.exr")).get_pixels(oiio.FLOAT)
+    pixels = oiio.ImageBuf(str(tmp_path / "s_obj_albedo.exr")).get_pixels(oiio.FLOAT)
     assert np.allclose(pixels, ((0.5 + 0.055) / 1.055) ** 2.4, atol=1e-3)  # sRGB 0.5 -> 0.214
 
 
@@ -297,24 +298,53 @@ def test_obj_export_writes_material_and_texture_beside_it(m3d, sphere_files, tmp
     out = m3d("export", str(sphere_files / "d.m3d"), "-o", str(tmp_path / "s.obj"),
               "--texture-size", "64", "--faces", "2000")  # fmt: skip
     assert out.returncode == 0, out.stderr.decode()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.mtl", "s.obj", "s.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.mtl", "s.obj", "s_obj_albedo.png"]
     data = read_mesh(tmp_path / "s.obj")
     assert abs(len(data.faces) - 2000) <= 100 and data.texture is not None
+
+
+def test_every_format_of_one_asset_shares_a_folder_each_with_its_own_texture(
+    m3d, sphere_files, tmp_path
+):
+    """a.obj, a.gltf and a.usda into one folder: no side file collides, none is refused, and
+    each file reloads with its own texture (the same pixels: one asset)."""
+    pytest.importorskip("pxr", reason="USD export needs usd-core: pip install 'm3d[usd]'")
+    for suffix in (".obj", ".gltf", ".usda", ".glb"):
+        target = str(tmp_path / f"a{suffix}")
+        out = m3d("export", str(sphere_files / "d.m3d"), "-o", target, "--texture-size", "32")
+        assert out.returncode == 0, out.stderr.decode()
+    sides = ["a.bin", "a.mtl", "a_gltf_albedo.png", "a_obj_albedo.png", "a_usda_albedo.png"]
+    mains = ["a.glb", "a.gltf", "a.obj", "a.usda"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(mains + sides)
+    assert "map_Kd a_obj_albedo.png" in (tmp_path / "a.mtl").read_text()
+    assert json.loads((tmp_path / "a.gltf").read_text())["images"][0]["uri"] == "a_gltf_albedo.png"
+    assert "@./a_usda_albedo.png@" in (tmp_path / "a.usda").read_text()
+    from m3d.formats.images import read_image
+
+    textures = {s: read_mesh(tmp_path / f"a{s}").texture for s in (".obj", ".gltf", ".glb")}
+    textures[".usda"] = read_image(tmp_path / "a_usda_albedo.png")[..., :3] / 255.0
+    assert all(t is not None and t.shape == (32, 32, 3) for t in textures.values())
+    assert all(np.allclose(t, textures[".glb"], atol=1e-6) for t in textures.values())
+    (tmp_path / "a_obj_albedo.png").unlink()  # each reads its own: the others still have theirs
+    assert read_mesh(tmp_path / "a.gltf").texture is not None
 
 
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["-o", "{tmp}/s.fbx"], "unknown mesh format '.fbx'; use one of .glb, .gltf, .obj, .ply"),
+        (
+            ["-o", "{tmp}/s.fbx"],
+            "unknown mesh format '.fbx'; use one of .glb, .gltf, .obj, .ply, .usda",
+        ),
         (["-o", "{tmp}/s.glb", "--texture-format", "exr"], "take PNG textures; use .obj"),
         (["-o", "{tmp}/exists.glb"], "already exists; pass --overwrite"),
-        (["-o", "{tmp}/s.obj"], "s.png: already exists; pass --overwrite"),
+        (["-o", "{tmp}/s.obj"], "s_obj_albedo.png: already exists; pass --overwrite"),
         (["-o", "{tmp}/s.glb", "--no-texture", "--vertex-colors"], "choose one"),
     ],
 )
 def test_export_refuses_bad_requests_up_front(m3d, sphere_files, tmp_path, args, message):
     (tmp_path / "exists.glb").write_bytes(b"old")
-    (tmp_path / "s.png").write_bytes(b"old")
+    (tmp_path / "s_obj_albedo.png").write_bytes(b"old")
     argv = [a.format(tmp=tmp_path) for a in args]
     out = m3d("export", str(sphere_files / "d.m3d"), *argv)
     assert out.returncode == 2, out.stderr.decode()

@@ -128,7 +128,7 @@ def test_indices_are_16_bit_when_they_fit(tmp_path, count):
 @pytest.mark.parametrize(
     ("colours", "embed", "files"),
     [
-        ("texture", False, ["s.bin", "s.gltf", "s.png"]),
+        ("texture", False, ["s.bin", "s.gltf", "s_gltf_albedo.png"]),
         ("texture", True, ["s.gltf"]),
         ("vertex", False, ["s.bin", "s.gltf"]),
         ("none", True, ["s.gltf"]),
@@ -283,11 +283,11 @@ def test_gltf_files_are_refused_and_written_as_a_set(m3d, dmtet_file, tmp_path):
     out = m3d("export", str(dmtet_file), "-o", str(tmp_path / "s.gltf"), "--texture-size", "64",
               "--overwrite", "--name", "ball")  # fmt: skip
     assert out.returncode == 0, out.stderr.decode()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bin", "s.gltf", "s.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bin", "s.gltf", "s_gltf_albedo.png"]
     log = out.stderr.decode()
     assert "UV charts covering" in log and "% of it" in log, log
     tree = json.loads((tmp_path / "s.gltf").read_text())
-    assert tree["nodes"][0]["name"] == "ball" and tree["images"][0]["uri"] == "s.png"
+    assert tree["nodes"][0]["name"] == "ball" and tree["images"][0]["uri"] == "s_gltf_albedo.png"
     _validate(tmp_path / "s.gltf")
 
 

@@ -132,7 +132,11 @@ def test_an_existing_preview_is_refused_before_the_run(inputs, tmp_path, command
 
 @pytest.mark.parametrize(
     ("name", "written"),
-    [("UP.OBJ", ["UP.OBJ", "UP.mtl", "UP.png"]), ("UP.GLB", ["UP.GLB"]), ("UP.Ply", ["UP.Ply"])],
+    [
+        ("UP.OBJ", ["UP.OBJ", "UP.mtl", "UP_obj_albedo.png"]),
+        ("UP.GLB", ["UP.GLB"]),
+        ("UP.Ply", ["UP.Ply"]),
+    ],
 )
 def test_upper_case_suffixes_export(inputs, tmp_path, name, written):
     result = invoke(["export", str(inputs / "d.m3d"), "-o", str(tmp_path / name),

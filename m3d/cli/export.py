@@ -1,4 +1,5 @@
-"""`m3d export`: a field or dmtet checkpoint to a textured mesh file (.glb, .gltf, .obj, .ply)."""
+"""`m3d export`: a field or dmtet checkpoint to a textured mesh file (.glb, .gltf, .obj, .ply,
+.usda, .usdc, .usdz)."""
 
 import click
 
@@ -16,7 +17,7 @@ OPTIONS = (
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Write a textured mesh file.")
 @input_argument
 @file_output_options(
-    "The mesh file; its extension picks the format (.glb, .gltf, .obj, .ply).",
+    "The mesh file; its extension picks the format (.glb, .gltf, .obj, .ply, .usda, .usdc, .usdz).",
     overwrite="Replace the output files if they exist.",
 )
 @config_options(ExportConfig, OPTIONS, metavars={"faces": "auto|N"})
@@ -36,9 +37,11 @@ def export(input_path, output_path, preset, overwrite, name, **values) -> None:
     faces within --max-error of its shape (or to --faces N), unwrapped into UV charts and its
     colour field baked into a base-colour texture, with the space between charts filled so no
     background bleeds in. The object stands on the ground at the origin (--origin bottom), in
-    metres (one world unit is a metre). .glb and .gltf (with OUT.bin and OUT.png beside it) are
-    +Y up with a PBR material, as is .obj (with OUT.mtl and OUT.png); .ply is +Z up with vertex
-    colours. Node, mesh and material are named after the prompt (--name).
+    metres (one world unit is a metre). .glb and .gltf (with OUT.bin and OUT_gltf_albedo.png
+    beside it) are +Y up with a PBR material, as are .obj (with OUT.mtl and OUT_obj_albedo.png)
+    and USD (.usdz, one package; .usda and .usdc with OUT_usda_albedo.png, OUT_usdc_albedo.png;
+    needs pip install 'm3d[usd]'); .ply is +Z up with vertex colours. Node, mesh and material
+    are named after the prompt (--name).
 
     \b
     Examples:
@@ -46,6 +49,7 @@ def export(input_path, output_path, preset, overwrite, name, **values) -> None:
       m3d export cube.mesh.m3d -o cube.obj --texture-size 2048 --faces 20000
       m3d export cube.field.m3d -o cube.ply --resolution 192
       m3d export cube.mesh.m3d -o cube.gltf --embed --name hero-cube --overwrite
+      m3d export cube.mesh.m3d -o cube.usdz
     """
     import time
     from pathlib import Path

@@ -8,7 +8,7 @@ texture as PNG. Every buffer view starts on a 4-byte boundary and those of verti
 name their target, as the Khronos validator asks.
 
 - `.glb`: the JSON and the buffer in one binary file (`glb`);
-- `.gltf`: the JSON beside `STEM.bin` and `STEM.png` (`gltf_files`);
+- `.gltf`: the JSON beside `STEM.bin` and its texture (`gltf_files`);
 - `.gltf --embed`: the JSON alone, the buffer (texture included) as a base64 data URI.
 """
 
@@ -152,9 +152,11 @@ def glb(tree: dict, data: bytes) -> bytes:
     return struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
 
 
-def gltf_files(tree: dict, data: bytes, stem: str, embed: bool) -> dict[str, bytes]:
-    """The .gltf form: `stem`.gltf with `stem`.bin and `stem`.png beside it, or (`embed`) the
-    JSON alone with the buffer as a data URI."""
+def gltf_files(
+    tree: dict, data: bytes, stem: str, embed: bool, image_name: str
+) -> dict[str, bytes]:
+    """The .gltf form: `stem`.gltf with `stem`.bin and the texture `image_name` beside it, or
+    (`embed`) the JSON alone with the buffer as a data URI."""
     tree = copy.deepcopy(tree)  # a copy to change
     if embed:
         encoded = base64.b64encode(data).decode()
@@ -168,9 +170,9 @@ def gltf_files(tree: dict, data: bytes, stem: str, embed: bool) -> dict[str, byt
         image = data[view["byteOffset"] : view["byteOffset"] + view["byteLength"]]
         data = data[: view["byteOffset"]]  # the image's view is the last one
         data += b"\x00" * (-len(data) % 4)
-        tree["images"][0]["uri"] = quote(f"{stem}.png")
+        tree["images"][0]["uri"] = quote(image_name)
         tree["buffers"][0]["byteLength"] = len(data)
-        files[f"{stem}.png"] = image
+        files[image_name] = image
     tree["buffers"][0]["uri"] = quote(f"{stem}.bin")
     files[f"{stem}.bin"] = data
     files[f"{stem}.gltf"] = _json(tree)

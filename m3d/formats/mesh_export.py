@@ -1,10 +1,14 @@
-"""Mesh files that open everywhere: glTF (.glb, .gltf), Wavefront OBJ (+ .mtl and texture), PLY.
+"""Mesh files that open everywhere: glTF (.glb, .gltf), Wavefront OBJ (+ .mtl and texture), PLY,
+and USD (.usda, .usdc, .usdz) when usd-core is installed.
 
 `EXPORTERS` maps an output extension to a function `(mesh, stem, asset) -> {file name: bytes}`;
 the first file is the one named by the output path, the others (an OBJ's material and texture,
-a .gltf's buffer and texture) go beside it. glTF is laid out by m3d.formats.gltf; OBJ and PLY
-are assembled with trimesh; an OBJ's texture file is written with OpenImageIO, a glTF's is the
-same 8-bit pixels as PNG.
+a .gltf's buffer and texture, a .usda's or .usdc's texture) go beside it. Side files are named
+after the main file and its format (`texture_name`: a.obj's texture is a_obj_albedo.png, a
+.gltf's a_gltf_albedo.png), so that the formats of one asset share a folder without one
+overwriting another's. glTF is laid out by m3d.formats.gltf and USD by m3d.formats.usd; OBJ and
+PLY are assembled with trimesh; an OBJ's texture file is written with OpenImageIO, a glTF's
+and a USD's are the same 8-bit pixels as PNG.
 
 Each format gets its own axes and the asset's origin (m3d.formats.mesh_frames), recorded in the
 file with the prompt and m3d's version; node, mesh and material are named after the asset. The
@@ -66,6 +70,11 @@ def slug(text: str, fallback: str = "m3d") -> str:
     return "-".join(words)[:64].strip("-") or fallback
 
 
+def texture_name(stem: str, suffix: str, texture_format: str = "png") -> str:
+    """The file name of the texture beside `stem` + `suffix` (a.obj: a_obj_albedo.png)."""
+    return f"{stem}_{suffix.lstrip('.').lower()}_albedo.{texture_format}"
+
+
 def export_glb(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str, bytes]:
     from m3d.formats.gltf import glb
 
@@ -73,14 +82,16 @@ def export_glb(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str,
 
 
 def export_gltf(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str, bytes]:
-    """`stem`.gltf with `stem`.bin and `stem`.png beside it, or one file with `asset.embed`."""
+    """`stem`.gltf with `stem`.bin and its texture beside it, or one file with `asset.embed`."""
     from m3d.formats.gltf import gltf_files
 
-    return gltf_files(*_gltf_tree(mesh, asset), stem, asset.embed)
+    image = texture_name(stem, ".gltf")
+    return gltf_files(*_gltf_tree(mesh, asset), stem, asset.embed, image)
 
 
 def export_obj(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str, bytes]:
-    """`stem`.obj referencing `stem`.mtl, whose base colour map is `stem`.png (or .exr)."""
+    """`stem`.obj referencing `stem`.mtl, whose base colour map is `stem`_obj_albedo.png (or
+    .exr)."""
     from trimesh.exchange.obj import export_obj as trimesh_obj
 
     tri, placement = _trimesh(mesh, ".obj", asset)
@@ -100,7 +111,7 @@ def export_obj(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str,
     ]  # fmt: skip
     files = {f"{stem}.obj": b""}
     if textured:
-        image = f"{stem}.{mesh.texture_format}"
+        image = texture_name(stem, ".obj", mesh.texture_format)
         files[f"{stem}.mtl"] = (
             f"newmtl {asset.name}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nillum 1\nmap_Kd {image}\n"
         ).encode()
@@ -120,7 +131,31 @@ def export_ply(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str,
     return {f"{stem}.ply": b"\n".join([magic, encoding, comment, rest])}
 
 
-EXPORTERS = {".glb": export_glb, ".gltf": export_gltf, ".obj": export_obj, ".ply": export_ply}
+def export_usda(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str, bytes]:
+    """`stem`.usda (text) with its texture beside it."""
+    return _usd_files(mesh, stem, asset, "usda")
+
+
+def export_usdc(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str, bytes]:
+    """`stem`.usdc (USD's binary crate format) with its texture beside it."""
+    return _usd_files(mesh, stem, asset, "usdc")
+
+
+def export_usdz(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str, bytes]:
+    """`stem`.usdz: one package holding the layer and its texture."""
+    return _usd_files(mesh, stem, asset, "usdz")
+
+
+EXPORTERS = {
+    ".glb": export_glb,
+    ".gltf": export_gltf,
+    ".obj": export_obj,
+    ".ply": export_ply,
+    ".usda": export_usda,
+    ".usdc": export_usdc,
+    ".usdz": export_usdz,
+}
+USD = (".usda", ".usdc", ".usdz")  # the formats of the optional extra m3d[usd]
 
 
 def exporter_for(path: str | Path):
@@ -132,6 +167,10 @@ def exporter_for(path: str | Path):
             f"{path}: unknown mesh format {suffix.lower() or '(no extension)'!r}; "
             f"use one of {', '.join(EXPORTERS)}"
         )
+    if suffix.lower() in USD:  # fails here, before any work, when usd-core is missing
+        from m3d.formats.usd import require
+
+        require()
     exporter = EXPORTERS[suffix.lower()]
     return exporter if suffix == suffix.lower() else partial(_spelled, exporter, suffix)
 
@@ -164,24 +203,46 @@ def _trimesh(mesh: ExportMesh, suffix: str, asset: Asset):
 
 def _gltf_tree(mesh: ExportMesh, asset: Asset) -> tuple[dict, bytes]:
     from m3d import __version__
-    from m3d.formats.gltf import Material, Primitive, asset_tree
+    from m3d.formats.gltf import Material, asset_tree
 
-    if mesh.texture_format != "png":
-        raise InputError("glTF textures are PNG; --texture-format exr is for .obj")
-    vertices, placement = placed(mesh.vertices, ".glb", asset.origin, asset.prompt)
-    colors = None if mesh.vertex_colors is None else _rgba8(srgb_to_linear(mesh.vertex_colors))
-    primitive = Primitive(
-        vertices,
-        mesh.faces,
-        normals=None if mesh.normals is None else turned(mesh.normals, ".glb"),
-        uv=mesh.uv,
-        colors=colors,
-        texture_png=None if mesh.texture is None else encode_image(mesh.texture, "png"),
-    )
+    primitive, placement = _primitive(mesh, asset, ".glb")
     return asset_tree(
         primitive, Material(METALLIC, ROUGHNESS), asset.name, placement.record(),
         f"m3d {__version__}",
     )  # fmt: skip
+
+
+def _usd_files(mesh: ExportMesh, stem: str, asset: Asset, packaging: str) -> dict[str, bytes]:
+    from m3d import __version__
+    from m3d.formats.gltf import Material
+    from m3d.formats.usd import usd_files
+
+    primitive, placement = _primitive(mesh, asset, "." + packaging)
+    material, generator = Material(METALLIC, ROUGHNESS), f"m3d {__version__}"
+    texture = texture_name(stem, "." + packaging)
+    return usd_files(
+        primitive, material, asset.name, placement.record(), generator, stem, packaging, texture
+    )
+
+
+def _primitive(mesh: ExportMesh, asset: Asset, suffix: str):
+    """The mesh in the axes and placement of `suffix` (glTF's, which USD's files take too) as a
+    glTF primitive: linear RGBA8 vertex colours, the texture as PNG; and the placement."""
+    from m3d.formats.gltf import Primitive
+
+    if mesh.texture_format != "png":
+        raise InputError(f"{suffix} textures are PNG; --texture-format exr is for .obj")
+    vertices, placement = placed(mesh.vertices, suffix, asset.origin, asset.prompt)
+    colors = None if mesh.vertex_colors is None else _rgba8(srgb_to_linear(mesh.vertex_colors))
+    primitive = Primitive(
+        vertices,
+        mesh.faces,
+        normals=None if mesh.normals is None else turned(mesh.normals, suffix),
+        uv=mesh.uv,
+        colors=colors,
+        texture_png=None if mesh.texture is None else encode_image(mesh.texture, "png"),
+    )
+    return primitive, placement
 
 
 def _rgba8(colors: np.ndarray) -> np.ndarray:

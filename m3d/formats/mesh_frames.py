@@ -3,8 +3,9 @@
 m3d's world is +Z up with the front facing +X (docs/conventions.md). Files take the convention
 their readers assume:
 
-- glTF (.glb, .gltf), as its specification defines, and OBJ, as Blender's default OBJ importer
-  and three.js's OBJLoader assume: +Y up, front +Z. File = (y, z, x) of the world.
+- glTF (.glb, .gltf), as its specification defines, OBJ, as Blender's default OBJ importer
+  and three.js's OBJLoader assume, and USD (.usda, .usdc, .usdz), whose stage declares
+  upAxis Y as AR Quick Look wants: +Y up, front +Z. File = (y, z, x) of the world.
 - PLY (and, read back, STL and OFF), which have no common convention: +Z up, front -Y, as
   Blender's PLY importer assumes and where Blender puts a .glb's front (its front view looks
   along +Y). File = (y, -x, z) of the world, a quarter turn about the vertical.
@@ -28,7 +29,7 @@ if TYPE_CHECKING:  # numpy is imported where it is used: the command line's --he
     import numpy as np
 
 ORIGINS = ("bottom", "center")
-Y_UP = (".glb", ".gltf", ".obj")
+Y_UP = (".glb", ".gltf", ".obj", ".usda", ".usdc", ".usdz")
 _Y_UP_ROWS = ((0, 1, 0), (0, 0, 1), (1, 0, 0))  # file = rows @ world
 _Z_UP_ROWS = ((0, 1, 0), (-1, 0, 0), (0, 0, 1))
 RECORD_LINES = {".obj": "# m3d ", ".ply": "comment m3d "}  # how OBJ and PLY hold the record
@@ -42,7 +43,7 @@ def rotation(suffix: str) -> np.ndarray:
 
 
 def up_axis(suffix: str) -> int:
-    """The file axis that points up: 1 (Y) for glTF and OBJ, 2 (Z) for the others."""
+    """The file axis that points up: 1 (Y) for glTF, OBJ and USD, 2 (Z) for the others."""
     return 1 if suffix.lower() in Y_UP else 2
 
 

@@ -8,7 +8,8 @@
 4. UV unwrapping with xatlas (m3d.geometry.uv);
 5. albedo baking: each texel's 3D point is looked up in the texture field, and the texels
    between charts are filled from their neighbours (m3d.render.bake).
-The result is an `ExportMesh` that m3d.formats.mesh_export writes as .glb, .gltf, .obj or .ply,
+The result is an `ExportMesh` that m3d.formats.mesh_export writes as .glb, .gltf, .obj, .ply,
+.usda, .usdc or .usdz,
 named after the prompt unless given a name, with the placement `origin` asks for.
 
 `run` is the stage: what `m3d export` calls; it returns the files to write, by name.
@@ -21,7 +22,7 @@ import numpy as np
 import torch
 
 from m3d.errors import InputError
-from m3d.formats.mesh_export import Asset, ExportMesh, exporter_for, slug
+from m3d.formats.mesh_export import Asset, ExportMesh, exporter_for, slug, texture_name
 from m3d.geometry.mesh import Mesh
 from m3d.stages.config import ExportConfig, check
 from m3d.stages.progress import Progress, ProgressEvent
@@ -59,7 +60,7 @@ def resolved(cfg: ExportConfig, target: str) -> ExportConfig:
     if cfg.texture_format == "exr" and suffix != ".obj":
         raise InputError(f"--texture-format exr: {suffix} files take PNG textures; use .obj")
     if cfg.embed and suffix != ".gltf":
-        hint = "a .glb is one file already" if suffix == ".glb" else "use .gltf"
+        hint = f"a {suffix} is one file already" if suffix in (".glb", ".usdz") else "use .gltf"
         raise InputError(f"--embed is for .gltf files, not {suffix}; {hint}")
     if suffix == ".ply" and cfg.texture:
         cfg = replace(cfg, vertex_colors=True)  # PLY has no texture maps
@@ -74,15 +75,20 @@ def check_name(name: str | None) -> None:
 
 def file_names(cfg: ExportConfig, target: str) -> list[str]:
     """The names of the files `run` gives for `target`: OUT.obj has OUT.mtl and its texture
-    beside it, unless it has no texture; OUT.gltf has OUT.bin, and OUT.png when textured,
-    unless --embed."""
+    (`texture_name`: OUT_obj_albedo.png) beside it, unless it has no texture; OUT.gltf has
+    OUT.bin, and its texture when textured, unless --embed; OUT.usda and OUT.usdc have their
+    texture when textured."""
     cfg, path = resolved(cfg, target), Path(target)
-    textured = cfg.texture and not cfg.vertex_colors
     suffix = path.suffix.lower()
-    if suffix == ".obj" and textured:
-        return [path.name, f"{path.stem}.mtl", f"{path.stem}.{cfg.texture_format}"]
+    texture = [texture_name(path.stem, suffix, cfg.texture_format)]
+    if not cfg.texture or cfg.vertex_colors:
+        texture = []
+    if suffix == ".obj" and texture:
+        return [path.name, f"{path.stem}.mtl", *texture]
     if suffix == ".gltf" and not cfg.embed:
-        return [path.name, f"{path.stem}.bin", *([f"{path.stem}.png"] if textured else [])]
+        return [path.name, f"{path.stem}.bin", *texture]
+    if suffix in (".usda", ".usdc"):
+        return [path.name, *texture]
     return [path.name]
 
 

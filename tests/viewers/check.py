@@ -5,15 +5,16 @@
 Writes a figure that tells up, front and right apart (tests/builders.py `figure_mesh`: a tall
 box with a nose at its front and an ear on its right, red in front and blue behind) in every
 format m3d exports: .glb, .gltf
-(with .bin and .png), .obj (with .mtl and .png), a vertex-coloured .glb and .ply. Then:
+(with .bin and .png), .obj (with .mtl and .png), a vertex-coloured .glb and .ply, and .usdz
+(when usd-core is installed). Then:
 
 - Blender (`blender` on PATH; Debian's package), headless, its default importers
   (tests/viewers/blender_import.py): each file must stand on z = 0, 1.0 tall, its nose towards
   -Y (what Blender's front view looks at) and its ear towards +X (no mirror), with a
   non-metallic material whose base colour comes from the texture or the colour attribute (PLY:
-  a colour attribute and no material);
+  a colour attribute and no material); not the .usdz (Debian's Blender is built without USD);
 - three.js in headless Chromium (`chromium` on PATH; `npm ci` in tests/viewers), its glTF, OBJ
-  (with MTL) and PLY loaders (tests/viewers/view.html; the PLY turned from +Z up to +Y up, as
+  (with MTL), PLY and USD loaders (tests/viewers/view.html; the PLY turned from +Z up to +Y up, as
   docs/export.md tells three.js users to): each must stand on y = 0, its nose towards +Z
   (three.js's front) and its ear towards +X, with its colour map or vertex colours, the middle
   pixel red seen from the front and blue from the back.
@@ -36,6 +37,13 @@ sys.path.insert(0, str(HERE.parent))
 from builders import figure_albedo, figure_mesh  # noqa: E402
 
 FILES = ("fig.glb", "fig.gltf", "fig.obj", "colours.glb", "colours.ply")
+USD_FILES = ("fig.usdz",)  # three.js only
+
+
+def usd_installed() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("pxr") is not None
 
 
 def write_figures(folder: Path) -> list[str]:
@@ -48,12 +56,13 @@ def write_figures(folder: Path) -> list[str]:
     textured = figure_mesh()
     colours = figure_albedo(torch.from_numpy(textured.vertices)).numpy()
     coloured = replace(textured, uv=None, texture=None, vertex_colors=colours)
-    for name in FILES:
+    names = FILES + (USD_FILES if usd_installed() else ())
+    for name in names:
         mesh = coloured if name.startswith("colours") else textured
         stem, suffix = name.split(".")
         for file, data in EXPORTERS["." + suffix](mesh, stem, Asset(name="figure")).items():
             (folder / file).write_bytes(data)
-    return list(FILES)
+    return list(names)
 
 
 def reports(command: list[str]) -> list[dict]:
@@ -134,7 +143,8 @@ def main() -> int:
         if not available()[viewer]:
             print(f"{viewer}: not installed, skipped")
             continue
-        for report in run(folder, files):
+        shown = [f for f in files if viewer == "three.js" or f not in USD_FILES]
+        for report in run(folder, shown):
             problems = judge(report)
             failed |= bool(problems)
             verdict = "; ".join(problems) or "ok"

@@ -1,9 +1,10 @@
 // node tests/viewers/threejs_view.mjs DIR FILE...: serve tests/viewers and DIR on localhost, open
 // view.html for each FILE in headless Chromium (software WebGL) and print its report as one
-// JSON line. tests/viewers/check.py writes the files and reads these lines.
+// JSON line. tests/viewers/check.py writes the files and reads these lines. With SHOTS=DIR in the
+// environment, each page also shows a 512 x 512 view from the front right, saved as DIR/FILE.png.
 import { createServer } from "node:http";
 import { readFile } from "node:fs/promises";
-import { extname, join, normalize } from "node:path";
+import { basename, extname, join, normalize } from "node:path";
 import { fileURLToPath } from "node:url";
 import puppeteer from "puppeteer-core";
 
@@ -32,8 +33,11 @@ try {
   for (const file of files) {
     const page = await browser.newPage();
     page.on("pageerror", (error) => console.error(file, String(error)));
-    await page.goto(`http://127.0.0.1:${port}/view.html?file=${encodeURIComponent(file)}`);
+    const shot = process.env.SHOTS ? "&shot=512" : "";
+    await page.setViewport({ width: 512, height: 512 });
+    await page.goto(`http://127.0.0.1:${port}/view.html?file=${encodeURIComponent(file)}${shot}`);
     await page.waitForFunction("window.report !== undefined", { timeout: 60000 });
+    if (shot) await page.screenshot({ path: join(process.env.SHOTS, basename(file) + ".png") });
     console.log("M3D " + JSON.stringify(await page.evaluate("window.report")));
     await page.close();
   }
