@@ -251,3 +251,38 @@ def tiny_pipelines(root):
     )  # fmt: skip
     deepfloyd.save_pretrained(root / "if")
     return root
+
+
+def batch_folder(folder, entries: list[dict], turntable: bytes, failed=()):
+    """A batch's OUTDIR as `m3d batch` leaves it, without running its jobs: the jobs of a job
+    file of `entries` (read by m3d.batch.jobs), each in its folder with the record that
+    m3d.batch.pipeline writes: done, with `turntable` (PNG bytes) as its turntable, scores and
+    times that differ from job to job; or, named in `failed`, failed with a one-line error.
+    Returns OUTDIR (folder/out)."""
+    import json
+
+    from m3d.batch.jobs import read_jobs
+    from m3d.formats.mesh_export import slug
+
+    jobs_file = folder / "jobs.jsonl"
+    jobs_file.write_text("".join(json.dumps(entry) + "\n" for entry in entries))
+    out = folder / "out"
+    for i, job in enumerate(read_jobs(jobs_file)):
+        (out / job.id).mkdir(parents=True)
+        seconds = {"coarse": 20.0 + i, "refine": 30.0 + 2 * i}
+        total = sum(seconds.values())
+        times = {"seconds": seconds, "total_s": total, "wall_s": total + 1}
+        record = {**job.record(), "ran_on": {"host": "builder"}, **times}
+        if job.name in failed:
+            error = f"m3d refine: error: --threshold '<999>' leaves no surface of {job.name}"
+            record.update(status="failed", error=error, files=[])
+        else:
+            stem = slug(job.name)
+            (out / job.id / f"{stem}.turntable.png").write_bytes(turntable)
+            scores = {"iou": round(0.9 - 0.37 * i % 0.5, 3), "color_error": 2.0 + 1.5 * i}
+            if job.source is not None:
+                scores["iou_against"] = 0.8
+            files = {"files": [f"{stem}.glb"], "turntable": f"{stem}.turntable.png"}
+            record.update(status="done", error=None, scores=scores, **files)
+        (out / job.id / "job.json").write_text(json.dumps(record, indent=1))
+    return out

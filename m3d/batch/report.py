@@ -1,10 +1,15 @@
 """What a batch leaves to look at: `results.jsonl` for machines, `index.html` for people.
 
 `index.html` is one static page with its style and script inline (it works offline and from a
-file:// URL): a card per job with its turntable, prompt, seed, status, scores, time and links to
-its files; the jobs of a sweep in a grid of their own, the base first; buttons that sort the
-cards by IoU, colour error or time. Both are built from the job.json of every job folder, so
-`m3d batch report OUTDIR` rebuilds them from what is on disk.
+file:// URL, and asks for nothing but the jobs' own files): a card per job with its prompt,
+seed, status, scores, time, links to its files and, for a failed job, its error. A card's
+turntable (the `m3d render` grid of the job: shaded views above, the same views without
+texture below) shows one view at a time, shaded over textureless; dragging it, or the arrow
+keys on it, turns the object through the views. A sweep is a table with its first variable's
+values as rows and the others' as columns, its base beside it. The status filter hides the
+cards of other statuses; the sort buttons order the list of jobs outside sweeps by IoU, colour
+error or time. Both files are built from the job.json of every job folder, so `m3d batch
+report OUTDIR` rebuilds them from what is on disk.
 """
 
 import html
@@ -17,15 +22,64 @@ STYLE = """
 body { font: 14px system-ui, sans-serif; margin: 1.5em; background: #fafafa; color: #222; }
 h1 { font-size: 1.4em; } h2 { font-size: 1.1em; margin-top: 1.5em; }
 .grid { display: flex; flex-wrap: wrap; gap: 12px; }
-.card { background: #fff; border: 1px solid #ddd; border-radius: 6px; padding: 8px; width: 384px; }
+.card { background: #fff; border: 1px solid #ddd; border-radius: 6px; padding: 8px;
+  width: 384px; display: flex; gap: 10px; box-sizing: border-box; }
 .card.failed { border-color: #c33; background: #fff5f5; }
-.card img { width: 384px; height: 128px; object-fit: contain; background: #fff; display: block; }
-.prompt { font-weight: 600; margin: 6px 0 2px; } .meta { color: #555; font-size: 12px; }
+.info { min-width: 0; flex: 1; overflow-wrap: anywhere; }
+.turn { position: relative; overflow: hidden; width: 128px; height: 256px; flex: none;
+  background: #fff; cursor: grab; touch-action: none; user-select: none; }
+.turn:focus { outline: 2px solid #58a; } .turn.dragging { cursor: grabbing; }
+.turn img { position: absolute; top: 0; left: 0; height: 100%; pointer-events: none; }
+.none { width: 128px; flex: none; color: #888; font-size: 12px; }
+.prompt { font-weight: 600; margin: 0 0 2px; } .meta { color: #555; font-size: 12px; }
 .error { color: #a00; font-family: monospace; font-size: 12px; white-space: pre-wrap; }
 .base { outline: 2px solid #58a; } button { margin-right: 6px; }
+.sweep { display: flex; gap: 16px; align-items: flex-start; }
+.sweep table { border-collapse: collapse; } .sweep th { font-weight: 600; padding: 4px; }
+.sweep td { padding: 4px; vertical-align: top; } .missing { color: #888; }
+.hidden { display: none; }
 """
 
 SCRIPT = """
+function setFrame(turn, frame) {
+  const views = Number(turn.dataset.views) || 1;
+  frame = ((frame % views) + views) % views;
+  turn.dataset.frame = frame;
+  turn.setAttribute('aria-valuenow', frame);
+  turn.querySelector('img').style.left = -frame * turn.clientWidth + 'px';
+}
+function setUp(turn) {
+  const image = turn.querySelector('img');
+  const ready = () => {  // a turntable grid: views side by side, two rows
+    const views = Math.max(1, Math.round(2 * image.naturalWidth / image.naturalHeight));
+    turn.dataset.views = views;
+    turn.setAttribute('aria-valuemax', views - 1);
+    setFrame(turn, 0);
+  };
+  if (image.complete && image.naturalWidth) ready(); else image.addEventListener('load', ready);
+  let start = null;
+  turn.addEventListener('pointerdown', (e) => {
+    start = { x: e.clientX, frame: Number(turn.dataset.frame) || 0 };
+    turn.setPointerCapture(e.pointerId);
+    turn.classList.add('dragging');
+    turn.focus();
+    e.preventDefault();
+  });
+  turn.addEventListener('pointermove', (e) => {  // across the view: one whole turn
+    if (start === null) return;
+    const step = turn.clientWidth / (Number(turn.dataset.views) || 1);
+    setFrame(turn, start.frame + Math.round((e.clientX - start.x) / step));
+  });
+  const stop = () => { start = null; turn.classList.remove('dragging'); };
+  turn.addEventListener('pointerup', stop);
+  turn.addEventListener('pointercancel', stop);
+  turn.addEventListener('keydown', (e) => {
+    const by = { ArrowRight: 1, ArrowLeft: -1 }[e.key];
+    if (by === undefined) return;
+    setFrame(turn, (Number(turn.dataset.frame) || 0) + by);
+    e.preventDefault();
+  });
+}
 function sortBy(key, ascending) {
   for (const grid of document.querySelectorAll('.grid')) {
     const cards = [...grid.children];
@@ -35,6 +89,12 @@ function sortBy(key, ascending) {
     cards.forEach((c) => grid.appendChild(c));
   }
 }
+function showStatus(status) {
+  for (const card of document.querySelectorAll('.card')) {
+    card.classList.toggle('hidden', status !== '' && card.dataset.status !== status);
+  }
+}
+document.querySelectorAll('.turn').forEach(setUp);
 """
 
 
@@ -78,12 +138,16 @@ def page(found: list[dict]) -> str:
         groups.setdefault(record.get("sweep"), []).append(record)
     sections = []
     for sweep, members in groups.items():
-        members.sort(key=lambda r: r["name"] != f"{sweep}-base")  # the base first
-        title = "Jobs" if sweep is None else f"Sweep {html.escape(sweep)}"
-        cards = "\n".join(_card(r, base=sweep is not None and r["name"] == f"{sweep}-base")
-                          for r in members)  # fmt: skip
-        sections.append(f"<h2>{title}</h2>\n<div class=grid>\n{cards}\n</div>")
-    buttons = (
+        if sweep is None:
+            cards = "\n".join(_card(r) for r in members)
+            sections.append(f"<h2>Jobs</h2>\n<div class=grid>\n{cards}\n</div>")
+        else:
+            sections.append(f"<h2>Sweep {html.escape(sweep)}</h2>\n{_sweep(members)}")
+    statuses = sorted({r["status"] for r in found})
+    options = "".join(f"<option>{html.escape(s)}</option>" for s in statuses)
+    controls = (
+        f"<label>show <select id=status onchange='showStatus(this.value)'><option value=''>"
+        f"every status</option>{options}</select></label> sort the jobs: "
         "<button onclick=\"sortBy('iou', false)\">IoU, best first</button>"
         "<button onclick=\"sortBy('color', true)\">colour error, best first</button>"
         "<button onclick=\"sortBy('time', true)\">time, fastest first</button>"
@@ -91,26 +155,69 @@ def page(found: list[dict]) -> str:
     return (
         "<!doctype html>\n<html lang=en>\n<head><meta charset=utf-8>"
         f"<title>m3d batch: {done} of {len(found)} done</title>\n<style>{STYLE}</style>\n"
-        f"<script>{SCRIPT}</script></head>\n<body>\n<h1>m3d batch: {done} of {len(found)} "
-        f"jobs done</h1>\n<p>{buttons} <a href=results.jsonl>results.jsonl</a></p>\n"
+        f"</head>\n<body>\n<h1>m3d batch: {done} of {len(found)} jobs done</h1>\n"
+        f"<p>{controls} <a href=results.jsonl>results.jsonl</a></p>\n"
         + "\n".join(sections)
-        + "\n</body>\n</html>\n"
+        + f"\n<script>{SCRIPT}</script>\n</body>\n</html>\n"
     )
 
 
-def _card(record: dict, base: bool) -> str:
+def _sweep(members: list[dict]) -> str:
+    """A sweep's table: the first variable's values as rows, the others' as columns (one
+    variable: a single row), a cell for each variant; the base (the job without values) beside
+    it. A variant whose record is missing leaves its cell empty."""
+    bases = [r for r in members if not r.get("values")]
+    variants = [r for r in members if r.get("values")]
+    names = list(dict.fromkeys(name for r in variants for name in r["values"]))
+    across, down = (names, []) if len(names) == 1 else (names[1:], names[:1])
+
+    def key(record: dict, variables: list[str]) -> str:
+        return " · ".join(str(record["values"].get(v, "")) for v in variables)
+
+    rows = list(dict.fromkeys(key(r, down) for r in variants))
+    columns = list(dict.fromkeys(key(r, across) for r in variants))
+    cells = {(key(r, down), key(r, across)): r for r in variants}
+    corner = " · ".join(across) if not down else f"{down[0]} ↓ {' · '.join(across)} →"
+    head = "".join(f"<th scope=col>{html.escape(c)}</th>" for c in columns)
+    body = []
+    for row in rows:
+        tds = []
+        for column in columns:
+            record = cells.get((row, column))
+            tds.append(f"<td>{_card(record)}</td>" if record else "<td class=missing>no job</td>")
+        label = f"<th scope=row>{html.escape(row)}</th>" if down else "<th></th>"
+        body.append(f"<tr>{label}{''.join(tds)}</tr>")
+    table = (
+        f"<table class=sweep-grid data-rows={len(rows)} data-columns={len(columns)}>"
+        f"<thead><tr><th>{html.escape(corner)}</th>{head}</tr></thead>"
+        f"<tbody>{''.join(body)}</tbody></table>"
+    )
+    base = "".join(f"<div class=sweep-base>{_card(r, base=True)}</div>" for r in bases)
+    return f"<div class=sweep>{base}{table}</div>"
+
+
+def _card(record: dict, base: bool = False) -> str:
     scores = record.get("scores") or {}
     iou, color = scores.get("iou"), scores.get("color_error")
     against = scores.get("iou_against")
     job = html.escape(record["id"])
-    parts = [f"<div class='card{' failed' if record['status'] != 'done' else ''}"
-             f"{' base' if base else ''}' data-iou='{_number(iou)}' data-color='{_number(color)}' "
-             f"data-time='{_number(record.get('total_s'))}'>"]  # fmt: skip
+    status = record["status"]
+    classes = "card" + (" failed" if status != "done" else "") + (" base" if base else "")
+    total = _number(record.get("total_s"))
+    data = {"status": status, "iou": _number(iou), "color": _number(color), "time": total}
+    attributes = " ".join(f"data-{k}='{html.escape(v)}'" for k, v in data.items())
+    parts = [f"<div class='{classes}' {attributes}>"]
+    prompt = html.escape(record["prompt"])
     if record.get("turntable"):
-        parts.append(f"<img src='{job}/{html.escape(record['turntable'])}' "
-                     f"alt='turntable of {html.escape(record['prompt'])}'>")  # fmt: skip
-    parts.append(f"<div class=prompt>{html.escape(record['prompt'])}</div>")
-    meta = [f"seed {record['seed']}", record["status"], f"{record.get('total_s', 0):.0f} s"]
+        parts.append(
+            f"<div class=turn tabindex=0 role=slider aria-label='turn {prompt}' "
+            f"aria-valuemin=0 aria-valuenow=0 data-frame=0><img draggable=false "
+            f"src='{job}/{html.escape(record['turntable'])}' alt='turntable of {prompt}'></div>"
+        )
+    else:
+        parts.append("<div class=none>no turntable</div>")
+    parts.append(f"<div class=info><div class=prompt>{prompt}</div>")
+    meta = [f"seed {record['seed']}", status, f"{record.get('total_s') or 0:.0f} s"]
     if iou is not None:
         meta.append(f"IoU {iou:.3f}")
     if color is not None:
@@ -124,7 +231,7 @@ def _card(record: dict, base: bool) -> str:
         parts.append(f"<div class=error>{html.escape(record['error'])}</div>")
     links = [f"<a href='{job}/{html.escape(f)}'>{html.escape(f)}</a>" for f in record["files"]]
     links.append(f"<a href='{job}/log.txt'>log</a>")
-    parts.append(f"<div class=meta>{' '.join(links)}</div></div>")
+    parts.append(f"<div class=meta>{' '.join(links)}</div></div></div>")
     return "".join(parts)
 
 
