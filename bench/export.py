@@ -15,8 +15,16 @@ back: faces, vertices, UV charts and the share of the texture they cover, file s
 time. The goals: a few thousand faces for a plain primitive, a handful of charts, at least 60%
 of the texture covered.
 
+USD (`--usd MESH`). The checkpoint MESH (the demo cube: `m3d coarse "a red cube" --seed 0 |
+m3d refine`) is exported by the real command to .glb and .usdz, in turn, `--repeats` times
+(and once to .usdc and .usda): the median wall time of each process and the size of what it writes
+(the main file and its texture), both as ratios to the .glb's (the goals for .usdz: within
+1.5x the time, within 1.2x the size), and the errors, failed checks and warnings of
+UsdUtils.ComplianceChecker (with ARKit's rules for .usdz).
+
     .venv/bin/python bench/export.py [--grid 64] [--repeats 3]
     .venv/bin/python bench/export.py --assets DIR
+    .venv/bin/python bench/export.py --usd cube.mesh.m3d [--repeats 5]
 """
 
 import argparse
@@ -138,12 +146,66 @@ def assets(folder: Path) -> None:
              covering_60_percent=sum(r["coverage"] >= 0.6 for r in rows))  # fmt: skip
 
 
+def usd(mesh: Path, repeats: int) -> None:
+    suffixes = (".glb", ".usdz", ".usdc", ".usda")
+    times: dict[str, list[float]] = {s: [] for s in suffixes}
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder)
+        for run in range(repeats):  # the formats in turn, so that load on the machine hits all
+            for suffix in suffixes if run == 0 else suffixes[:2]:  # .usdc and .usda: once
+                seconds, _ = command_seconds(["export", str(mesh), "-o", f"{out}/a{suffix}"], 1)
+                times[suffix].append(seconds)
+        glb_s = statistics.median(times[".glb"])
+        glb_bytes = written_bytes(out, ".glb")
+        for suffix in suffixes:
+            median_s, size = statistics.median(times[suffix]), written_bytes(out, suffix)
+            row = {
+                "mesh": mesh.name,
+                "format": suffix,
+                "bytes": size,
+                "median_s": round(median_s, 2),
+            }
+            row["runs_s"] = [round(t, 2) for t in times[suffix]]
+            if suffix != ".glb":
+                row |= compliance(out / f"a{suffix}")
+                row["bytes_vs_glb"] = round(size / glb_bytes, 3)
+                row["time_vs_glb"] = round(median_s / glb_s, 3)
+            emit(bench="export_usd", **row)
+
+
+def written_bytes(folder: Path, suffix: str) -> int:
+    """The size of what `m3d export -o a{suffix}` wrote: the file and its texture beside it."""
+    files = [folder / f"a{suffix}", *folder.glob(f"a_{suffix[1:]}_albedo.*")]
+    return sum(p.stat().st_size for p in files)
+
+
+def compliance(path: Path) -> dict:
+    """What UsdUtils.ComplianceChecker reports (ARKit's rules too for .usdz), counted."""
+    import warnings
+
+    with warnings.catch_warnings():  # deprecated in favour of the validation framework
+        warnings.simplefilter("ignore", DeprecationWarning)
+        from pxr.UsdUtils.complianceChecker import ComplianceChecker
+
+        checker = ComplianceChecker(arkit=path.suffix == ".usdz")
+        checker.CheckCompliance(str(path))
+    return {
+        "compliance_errors": len(checker.GetErrors()),
+        "compliance_failed_checks": len(checker.GetFailedChecks()),
+        "compliance_warnings": len(checker.GetWarnings()),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--grid", type=int, default=64)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--assets", type=Path, default=None, help="Folder of *.mesh.m3d files.")
+    parser.add_argument("--usd", type=Path, default=None, help="A mesh checkpoint to export.")
     args = parser.parse_args()
+    if args.usd is not None:
+        usd(args.usd, args.repeats)
+        return
     if args.assets is not None:
         assets(args.assets)
         return
