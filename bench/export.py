@@ -19,8 +19,9 @@ USD (`--usd MESH`). The checkpoint MESH (the demo cube: `m3d coarse "a red cube"
 m3d refine`) is exported by the real command to .glb and .usdz, in turn, `--repeats` times
 (and once to .usdc and .usda): the median wall time of each process and the size of what it writes
 (the main file and its texture), both as ratios to the .glb's (the goals for .usdz: within
-1.5x the time, within 1.2x the size), and the errors, failed checks and warnings of
-UsdUtils.ComplianceChecker (with ARKit's rules for .usdz).
+1.5x the time, within 1.2x the size), the exporters' own time in one process (the file's
+bytes from the mesh the stage makes, median of 5), and the errors, failed checks and warnings
+of UsdUtils.ComplianceChecker (with ARKit's rules for .usdz).
 
     .venv/bin/python bench/export.py [--grid 64] [--repeats 3]
     .venv/bin/python bench/export.py --assets DIR
@@ -157,6 +158,7 @@ def usd(mesh: Path, repeats: int) -> None:
                 times[suffix].append(seconds)
         glb_s = statistics.median(times[".glb"])
         glb_bytes = written_bytes(out, ".glb")
+        writers = writer_seconds(mesh, suffixes)
         for suffix in suffixes:
             median_s, size = statistics.median(times[suffix]), written_bytes(out, suffix)
             row = {
@@ -166,11 +168,27 @@ def usd(mesh: Path, repeats: int) -> None:
                 "median_s": round(median_s, 2),
             }
             row["runs_s"] = [round(t, 2) for t in times[suffix]]
+            row["writer_s"] = round(writers[suffix], 3)
             if suffix != ".glb":
                 row |= compliance(out / f"a{suffix}")
                 row["bytes_vs_glb"] = round(size / glb_bytes, 3)
                 row["time_vs_glb"] = round(median_s / glb_s, 3)
+                row["writer_vs_glb"] = round(writers[suffix] / writers[".glb"], 2)
             emit(bench="export_usd", **row)
+
+
+def writer_seconds(mesh: Path, suffixes) -> dict[str, float]:
+    """The exporters' own time in one process (median of 5, after a first call that imports
+    usd-core), on the mesh the export stage makes of `mesh` with the defaults."""
+    from common import median_seconds
+
+    from m3d.formats.checkpoint import read_checkpoint_file
+    from m3d.formats.mesh_export import EXPORTERS, Asset
+    from m3d.stages.export import ExportConfig, export
+
+    surface = export(read_checkpoint_file(mesh), str(mesh), ExportConfig())
+    asset = Asset(name="a-red-cube", prompt="a red cube")
+    return {s: median_seconds(lambda s=s: EXPORTERS[s](surface, "a", asset)) for s in suffixes}
 
 
 def written_bytes(folder: Path, suffix: str) -> int:
