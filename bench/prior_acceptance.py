@@ -4,7 +4,8 @@ benchmark (about 10 minutes on the project's 2-core CPU).
 On held-out captions: the pixel prior's samples of plain primitives (colour right, silhouette)
 and of composites, its denoising loss, and how much it uses the view word and (camera-aware) the
 camera; the latent prior's patterned samples (the pattern shown, and in its roles: the base
-colour covering more of the body than the pattern's), its plain colours and loss; then where
+colour and the pattern's covering the body in the world's shares; and the same judge on the
+world's own renders, what a perfect prior reaches), its plain colours and loss; then where
 score distillation settles each world colour (bench/sds_colour.py) in the coarse stage (the
 pixel prior) and in refine (the latent prior with the pixel prior beside it).
 
@@ -32,7 +33,15 @@ from sds_colour import measure as settle  # noqa: E402
 
 COLOURS = ("red", "green", "blue", "yellow", "orange", "purple", "white", "pink", "brown")
 """The world's colours but black, whose albedo scale has no brightness to settle."""
-ROLE_SHARE = 0.5  # the pattern's share of the body's pixels below which base and ink are in role
+ROLE_SHARES = {"dots": (0.0, 0.35), "stripes": (0.2, 0.8), "checks": (0.2, 0.8)}
+"""The pattern colour's share of the main part's pixels where base and pattern are in their
+roles (ground-truth renders of held-out captions: dots 0.11, stripes 0.49, checks 0.52 on
+average); a swap shows as dots of the base colour on a body of the pattern's."""
+
+
+def in_role(quality, pattern: str) -> bool:
+    low, high = ROLE_SHARES[pattern]
+    return quality.shown and low <= quality.ink_share <= high
 
 
 def samples(args) -> dict:
@@ -44,6 +53,7 @@ def samples(args) -> dict:
     from m3d.world.objects import OBJECTS, PRIMITIVES
     from training.pools import split
     from training.quality import (
+        fixed_renders,
         camera_use,
         judge,
         judge_pattern,
@@ -54,6 +64,7 @@ def samples(args) -> dict:
 
     space, name, smoke = args
     torch.set_num_threads(1)
+    g = torch.Generator().manual_seed(0)
     few = (lambda n: 1) if smoke else (lambda n: n)
     prior, _ = load_prior(name, space)
     heldout = [d for d in all_descriptions() if split(d) == "heldout"]
@@ -84,10 +95,16 @@ def samples(args) -> dict:
     else:
         patterned = [d for d in heldout if d.object in PRIMITIVES and d.pattern != "plain"]
         chosen = random.Random(1).sample(patterned, few(min(20, len(patterned))))
-        judged = [judge_pattern(i, d) for d, _, i in samples_by_view(prior, chosen, 1)]
-        out["pattern_shown"] = sum(q.shown for q in judged) / len(judged)
-        out["pattern_in_role"] = sum(q.shown and q.ink_share < ROLE_SHARE for q in judged) / len(
-            judged
+        judged = [(judge_pattern(i, d), d) for d, _, i in samples_by_view(prior, chosen, 1)]
+        out["pattern_shown"] = sum(q.shown for q, _ in judged) / len(judged)
+        out["pattern_in_role"] = sum(in_role(q, d.pattern) for q, d in judged) / len(judged)
+        truth = [
+            (judge_pattern(image, chosen[k]), chosen[k])
+            for k, (result, _) in enumerate(fixed_renders(prior.image_size, chosen, 4, g))
+            for image in result.images
+        ]
+        out["ground_truth_pattern_in_role"] = sum(in_role(q, d.pattern) for q, d in truth) / len(
+            truth
         )
     return out
 
@@ -131,6 +148,7 @@ def main() -> None:
         "view_use": pixel["view_use"],
         "camera_use": pixel["camera_use"],
         "latent_pattern_in_role": latent["pattern_in_role"],
+        "ground_truth_pattern_in_role": latent["ground_truth_pattern_in_role"],
         "latent_camera_use": latent["camera_use"],
     }
     for stage in ("coarse", "refine"):

@@ -205,7 +205,7 @@ def ground_truth_patterns(
     prior's `measure_patterns` is read against."""
     generator = torch.Generator().manual_seed(seed)
     shown, plain_shown = [], []
-    for k, (result, cameras) in enumerate(_fixed_renders(size, descriptions, views, generator)):
+    for k, (result, cameras) in enumerate(fixed_renders(size, descriptions, views, generator)):
         plain = replace(descriptions[k], pattern="plain", pattern_color=None)
         twin = render(plain, cameras, size, generator, result.shadings[0]).images
         shown += [judge_pattern(image, descriptions[k]).shown for image in result.images]
@@ -225,14 +225,14 @@ def mean_denoising_loss(prior, descriptions: list[Description], views: int = 4, 
 
     generator = torch.Generator().manual_seed(seed)
     losses = []
-    for result, cameras in _fixed_renders(prior.image_size, descriptions, views, generator):
+    for result, cameras in fixed_renders(prior.image_size, descriptions, views, generator):
         images, prompts = result.images.permute(0, 3, 1, 2), list(result.prompts)
         camera = cameras.conditioning()  # read by a camera-aware prior, as in the stages
         losses.append(float(denoising_loss(prior, images, prompts, generator, camera)))
     return sum(losses) / len(losses)
 
 
-def _fixed_renders(size: int, descriptions: list[Description], views: int, generator):
+def fixed_renders(size: int, descriptions: list[Description], views: int, generator):
     """Each description from `views` coarse-stage cameras at `size`², lit with the priors'
     training shadings in turn; with its cameras. Lazy: draws interleave with the
     caller's."""
@@ -254,7 +254,7 @@ def prompt_use(
     ignores its prompt, near 1 for one that can hardly denoise without it."""
     generator = torch.Generator().manual_seed(seed)
     images, prompts, others = [], [], []
-    renders = _fixed_renders(prior.image_size, descriptions, views, generator)
+    renders = fixed_renders(prior.image_size, descriptions, views, generator)
     for k, (result, cameras) in enumerate(renders):
         other = caption(descriptions[(k + 1) % len(descriptions)])
         images.append(result.images.permute(0, 3, 1, 2))
@@ -297,7 +297,7 @@ def view_use(prior, descriptions: list[Description], timestep: int = 300, views:
     Perp-Neg then cannot turn towards a front."""
     generator = torch.Generator().manual_seed(seed)
     images, prompts, opposite = [], [], []
-    renders = _fixed_renders(prior.image_size, descriptions, views, generator)
+    renders = fixed_renders(prior.image_size, descriptions, views, generator)
     for description, (result, cameras) in zip(descriptions, renders, strict=True):
         labels = cameras.view_labels()
         keep = [i for i, label in enumerate(labels) if label in OPPOSITE_VIEW]
@@ -319,7 +319,7 @@ def camera_use(
     `gain` as in `prompt_use`: 0 for a prior that reads no camera."""
     generator = torch.Generator().manual_seed(seed)
     images, prompts, cameras = [], [], []
-    for result, shot in _fixed_renders(prior.image_size, descriptions, views, generator):
+    for result, shot in fixed_renders(prior.image_size, descriptions, views, generator):
         images.append(result.images.permute(0, 3, 1, 2))
         prompts += list(result.prompts)
         cameras.append(shot.conditioning())
