@@ -53,8 +53,8 @@ def samples(args) -> dict:
     from m3d.world.objects import OBJECTS, PRIMITIVES
     from training.pools import split
     from training.quality import (
-        fixed_renders,
         camera_use,
+        fixed_renders,
         judge,
         judge_pattern,
         mean_denoising_loss,
