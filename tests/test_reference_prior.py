@@ -205,3 +205,35 @@ def test_a_run_grown_by_a_branch_keeps_its_weights_average_and_optimizer_state()
     assert torch.equal(a, b)
     train(larger)
     assert larger.iteration == 3
+
+
+def test_each_view_is_scored_with_the_reference_of_its_nearest_labelled_direction():
+    from m3d.priors.references import References
+    from m3d.render.cameras import Cameras
+
+    prior = _referenced()
+    images = {
+        label: torch.full((1, 3, 32, 32), value)
+        for label, value in (("front", 0.1), ("side", 0.5), ("back", 0.9))
+    }
+    refs = References.encode(prior, images)
+    elevation = torch.tensor([10.0, 20.0, 0.0, 30.0, 5.0])
+    azimuth = torch.tensor([20.0, 80.0, -100.0, 170.0, -150.0])
+    cameras = Cameras(elevation, azimuth, torch.ones(5), torch.ones(5), torch.zeros(5, 3))
+    chosen = refs.for_views(cameras)
+    expected = ["front", "side", "side", "back", "back"]
+    for row, label in zip(chosen, expected, strict=True):
+        assert torch.equal(row, refs.tokens[refs.labels.index(label)])
+    style = References.encode(prior, {"style": torch.rand(1, 3, 32, 32)})
+    assert torch.equal(style.for_views(cameras), style.tokens.expand(5, -1, -1))
+
+
+def test_a_prior_without_image_conditioning_is_refused_naming_what_would_work():
+    from m3d.errors import InputError
+    from m3d.priors.references import References, scaled_weights
+
+    torch.manual_seed(0)
+    with pytest.raises(InputError, match="no image conditioning; use a builtin prior trained"):
+        References.encode(BuiltinPixelPrior(TINY), {"style": torch.rand(1, 3, 32, 32)})
+    assert scaled_weights((50.0, 50.0), 5.0) == (2.5, 2.5)
+    assert scaled_weights((40.0, 60.0), 100.0) == (40.0, 60.0)
