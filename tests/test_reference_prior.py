@@ -237,3 +237,26 @@ def test_a_prior_without_image_conditioning_is_refused_naming_what_would_work():
         References.encode(BuiltinPixelPrior(TINY), {"style": torch.rand(1, 3, 32, 32)})
     assert scaled_weights((50.0, 50.0), 5.0) == (2.5, 2.5)
     assert scaled_weights((40.0, 60.0), 100.0) == (40.0, 60.0)
+
+
+def test_added_branches_train_at_their_own_rate_and_such_a_run_resumes_exactly():
+    from helpers import assert_resume_is_exact
+
+    from training.run import grown, is_branch
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(steps=3, scenes=1, views=2, lr=1e-3)
+    run = grown(train(start(PixelRecipe(BuiltinPixelPrior(TINY), cfg)), stop=1), True, True, 10.0)
+    base, branches = run.optimizer.param_groups
+    assert base["lr"] == 1e-3 and branches["lr"] == pytest.approx(1e-2)
+    names = {id(p): n for n, p in named_parameters(run.recipe).items()}
+    assert all(is_branch(names[id(p)]) for p in branches["params"])
+    assert not any(is_branch(names[id(p)]) for p in base["params"])
+    assert run.recipe.cfg.branch_lr_scale == 10.0
+
+    def fresh():
+        torch.manual_seed(0)
+        prior = BuiltinPixelPrior(replace(TINY, camera=True, reference=True))
+        return start(PixelRecipe(prior, replace(cfg, steps=4, branch_lr_scale=10.0)))
+
+    assert_resume_is_exact(fresh)

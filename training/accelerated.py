@@ -98,8 +98,9 @@ def train_on(run, device, minutes, batch, lr_scale, workers, max_steps=None) -> 
 
     recipe = run.recipe
     _move(run, device)
-    for group in run.optimizer.param_groups:
-        group["lr"] = recipe.cfg.lr * lr_scale
+    rates = [group["lr"] for group in run.optimizer.param_groups]
+    for group, rate in zip(run.optimizer.param_groups, rates, strict=True):
+        group["lr"] = rate * lr_scale
     params = named_parameters(recipe)
     autocast = (
         torch.autocast("cuda", dtype=torch.bfloat16)
@@ -145,8 +146,8 @@ def train_on(run, device, minutes, batch, lr_scale, workers, max_steps=None) -> 
                 for key, average in run.ema.items():
                     average.lerp_(params[key].detach(), 1 - recipe.ema_decay)
         run.iteration, taken = run.iteration + 1, taken + 1
-    for group in run.optimizer.param_groups:
-        group["lr"] = recipe.cfg.lr
+    for group, rate in zip(run.optimizer.param_groups, rates, strict=True):
+        group["lr"] = rate  # the file records the recipe's own rates
     _move(run, torch.device("cpu"))
     return taken
 

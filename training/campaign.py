@@ -55,6 +55,7 @@ class Plan:
     camera: bool = False
     reference: bool = False
     mix: str | None = None
+    branch_lr_scale: float | None = None
     focal_range: tuple[float, float] | None = None
     save_minutes: float = 10.0
     accept_every: int = 2000

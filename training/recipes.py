@@ -58,9 +58,16 @@ class TrainConfig:
     reference_drop: Annotated[float, Between(0.0, 1.0)] = 0.5
     """An image-conditioned prior: share of views trained without their reference image (the
     text is dropped independently), so that guidance has each of its terms."""
+    branch_lr_scale: Annotated[float, Between(0.0, 1000.0)] = 1.0
+    """The learning rate of a prior's added branches (camera, reference) as a multiple of `lr`
+    (a fine-tune trains them from zero beside weights that are already trained)."""
 
     # Keys recorded since later versions, and what a run recorded before them trained with.
-    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"camera_drop": 0.0}, {"reference_drop": 0.0})
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
+        {"camera_drop": 0.0},
+        {"reference_drop": 0.0},
+        {"branch_lr_scale": 1.0},
+    )
 
 
 @dataclass(frozen=True)
@@ -114,10 +121,16 @@ class LatentTrainConfig:
     """A camera-aware prior: share of views trained without their camera."""
     reference_drop: Annotated[float, Between(0.0, 1.0)] = 0.5
     """An image-conditioned prior: share of views trained without their reference image."""
+    branch_lr_scale: Annotated[float, Between(0.0, 1000.0)] = 1.0
+    """The learning rate of a prior's added branches as a multiple of `lr`."""
     seed: int = 0
     """Seed of the initial weights, the pool and the data stream."""
 
-    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"camera_drop": 0.0}, {"reference_drop": 0.0})
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
+        {"camera_drop": 0.0},
+        {"reference_drop": 0.0},
+        {"branch_lr_scale": 1.0},
+    )
 
 
 # The cameras of the latent recipe's pool before it recorded `focal_range` (the coarse stage's):

@@ -9,7 +9,7 @@ that a resumed run ends with exactly the weights of an uninterrupted one.
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import Tensor
@@ -19,6 +19,7 @@ from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import Manifest, StageRecord
 from m3d.formats.optim import pack_optimizer, unpack_optimizer
 from m3d.priors.builtin.model import (
+    BRANCHES,
     LATENT_RECIPE,
     PIXEL_RECIPE,
     VAE_RECIPE,
@@ -72,9 +73,28 @@ class TrainingRun:
 
 def start(recipe: Recipe, earlier: tuple[StageRecord, ...] = ()) -> TrainingRun:
     """A fresh run of `recipe`: Adam at the recipe's rate, averaging from its initial weights."""
+    return TrainingRun(recipe, optimizer_for(recipe), moving_average(recipe), earlier)
+
+
+def optimizer_for(recipe: Recipe) -> torch.optim.Optimizer:
+    """Adam over the recipe's parameters at its rate; where its config scales the rate of a
+    prior's added branches (camera, reference: `branch_lr_scale`), those in a second group."""
     params = named_parameters(recipe)
-    optimizer = torch.optim.Adam(params.values(), lr=recipe.cfg.lr)
-    return TrainingRun(recipe, optimizer, moving_average(recipe), earlier)
+    scale = 1.0 if isinstance(recipe, VAERecipe) else recipe.cfg.branch_lr_scale
+    if scale == 1.0:
+        return torch.optim.Adam(params.values(), lr=recipe.cfg.lr)
+    branch = [p for name, p in params.items() if is_branch(name)]
+    base = [p for name, p in params.items() if not is_branch(name)]
+    groups = [{"params": base}] + (
+        [{"params": branch, "lr": recipe.cfg.lr * scale}] if branch else []
+    )
+    return torch.optim.Adam(groups, lr=recipe.cfg.lr)
+
+
+def is_branch(name: str) -> bool:
+    """Whether a trained parameter (checkpoint name) belongs to a branch added to a prior."""
+    module, _, rest = name.partition(".")
+    return module == "reference_encoder" or (module == "denoiser" and rest.startswith(BRANCHES))
 
 
 def train(
@@ -209,7 +229,7 @@ def from_checkpoint(
         load_weights(module, name, checkpoint.tensors, source)
         module.requires_grad_(True).train()
     params = named_parameters(recipe)
-    optimizer = torch.optim.Adam(params.values(), lr=cfg.lr)
+    optimizer = optimizer_for(recipe)
     unpack_optimizer(optimizer, params, checkpoint.manifest.optimizer, checkpoint.tensors, source)
     return TrainingRun(
         recipe,
@@ -221,20 +241,30 @@ def from_checkpoint(
     )
 
 
-def grown(run: TrainingRun, camera: bool, reference: bool) -> TrainingRun:
+def grown(
+    run: TrainingRun, camera: bool, reference: bool, branch_lr_scale: float | None = None
+) -> TrainingRun:
     """`run` continued by a prior with a camera branch and/or reference conditioning added (a
-    pixel recipe's; m3d.priors.builtin.model.with_branches): its weights and their moving
+    pixel recipe's; m3d.priors.builtin.model.with_branches), and with its branches' rate
+    scaled by `branch_lr_scale` where given (any prior recipe): its weights and their moving
     average carry over, Adam keeps the state of every parameter it had, and the new layers
     start at zero, fresh in the optimizer and in the average."""
     recipe = run.recipe
-    if not isinstance(recipe, PixelRecipe):
-        raise CheckpointError(f"{recipe.name}: only a pixel run grows branches as it goes")
-    prior = with_branches(recipe.prior, camera, reference)
-    for module in prior.modules().values():
-        module.requires_grad_(True).train()
-    larger = PixelRecipe(prior, recipe.cfg)
-    before, after = named_parameters(recipe), named_parameters(larger)
-    optimizer = torch.optim.Adam(after.values(), lr=recipe.cfg.lr)
+    cfg = recipe.cfg
+    if branch_lr_scale is not None:
+        cfg = replace(cfg, branch_lr_scale=branch_lr_scale)
+    prior = recipe.prior
+    if (camera and not prior.camera_aware) or (reference and not prior.image_conditioned):
+        if not isinstance(recipe, PixelRecipe):
+            raise CheckpointError(f"{recipe.name}: only a pixel run grows branches as it goes")
+        prior = with_branches(prior, camera, reference)
+        for module in prior.modules().values():
+            module.requires_grad_(True).train()
+        larger = PixelRecipe(prior, cfg)
+    else:  # the same modules, regrouped
+        larger, recipe.cfg = recipe, cfg
+    before, after = named_parameters(run.recipe), named_parameters(larger)
+    optimizer = optimizer_for(larger)
     for name, p in before.items():
         if p in run.optimizer.state:
             optimizer.state[after[name]] = {k: v.clone() for k, v in run.optimizer.state[p].items()}

@@ -55,6 +55,15 @@ def work(name: str, plan, files) -> None:
     files.record(event="finished", step=run.iteration, checks=checks_of(run))
 
 
+def _grows(plan, recipe) -> bool:
+    prior, scale = recipe.prior, plan.branch_lr_scale
+    return (
+        (plan.camera and not prior.camera_aware)
+        or (plan.reference and not prior.image_conditioned)
+        or (scale is not None and scale != recipe.cfg.branch_lr_scale)
+    )
+
+
 def begin(plan, files, pool_maker=None) -> tuple[TrainingRun, str]:
     """The run and where it came from: its state, the repository's resume point (whichever is
     further; the state on a tie), or a fresh start (`pool_maker`: LatentRecipe's)."""
@@ -84,6 +93,7 @@ def begin(plan, files, pool_maker=None) -> tuple[TrainingRun, str]:
         mix=plan.mix,
         camera=plan.camera,
         reference=plan.reference,
+        branch_lr_scale=plan.branch_lr_scale,
     )
     return new_run(plan.kind, start, pool_reporter(files), pool_maker), "new"
 
