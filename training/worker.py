@@ -29,13 +29,14 @@ def work(name: str, plan, files) -> None:
     torch.set_num_threads(1)
     run, origin = begin(plan, files)
     files.record(event="began", origin=origin, step=run.iteration, total=run.recipe.cfg.steps)
-    prior = run.recipe.prior if plan.kind != "vae" else None
-    if prior is not None and (
-        (plan.camera and not prior.camera_aware) or (plan.reference and not prior.image_conditioned)
-    ):
-        run = grown(run, plan.camera, plan.reference)  # the plan asks for a branch it lacks
+    if plan.kind != "vae" and _grows(plan, run.recipe):  # the plan asks for what it lacks
+        run = grown(run, plan.camera, plan.reference, plan.branch_lr_scale)
         files.record(
-            event="grown", step=run.iteration, camera=plan.camera, reference=plan.reference
+            event="grown",
+            step=run.iteration,
+            camera=plan.camera,
+            reference=plan.reference,
+            branch_lr_scale=run.recipe.cfg.branch_lr_scale,
         )
     saved = {"step": None}
 
