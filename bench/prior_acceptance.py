@@ -53,6 +53,7 @@ def samples(args) -> dict:
     from m3d.world.objects import OBJECTS, PRIMITIVES
     from training.pools import split
     from training.quality import (
+        camera_gain,
         camera_use,
         fixed_renders,
         judge,
@@ -77,6 +78,11 @@ def samples(args) -> dict:
         "loss": mean_denoising_loss(prior, random.Random(2).sample(heldout, few(32))),
         "view_use": view_use(prior, fronts)["gain"],
         "camera_use": camera_use(prior, fronts)["gain"] if prior.camera_aware else None,
+        "camera_gain": (
+            camera_gain(prior, random.Random(5).sample(heldout, few(16)))["gain"]
+            if prior.camera_aware
+            else None
+        ),
     }
     count = few(10 if space == "pixel" else 5)
     chosen = random.Random(0).sample(plain, min(count, len(plain)))
@@ -147,6 +153,7 @@ def main() -> None:
         "composites_right": pixel["composites_right"],
         "view_use": pixel["view_use"],
         "camera_use": pixel["camera_use"],
+        "camera_gain": pixel["camera_gain"],
         "latent_pattern_in_role": latent["pattern_in_role"],
         "ground_truth_pattern_in_role": latent["ground_truth_pattern_in_role"],
         "latent_camera_use": latent["camera_use"],

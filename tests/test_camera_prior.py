@@ -180,3 +180,24 @@ def test_camera_use_is_zero_without_a_camera_branch_and_turns_each_camera_half_w
     assert torch.equal(right[:, [0, 2, 3]], turned[:, [0, 2, 3]])
     difference = (turned[:, 1] - right[:, 1]) % 360.0
     assert torch.allclose(difference, torch.full_like(difference, 180.0))
+
+
+def test_camera_gain_compares_each_views_camera_with_another_views():
+    from m3d.world.captions import parse
+    from training.quality import camera_gain
+
+    described = [parse("a red cube"), parse("a mug")]
+    torch.manual_seed(0)
+    assert camera_gain(BuiltinPixelPrior(TINY), described, views=4)["gain"] == 0.0
+    prior, seen = _aware(), []
+    predict = prior.predict_noise
+
+    def spy(noisy, t, embedding, camera=None):
+        seen.append(camera)
+        return predict(noisy, t, embedding, camera)
+
+    prior.predict_noise = spy
+    assert camera_gain(prior, described, views=4)["gain"] != 0.0
+    right, shuffled = seen
+    assert not torch.equal(right, shuffled)
+    assert sorted(map(tuple, right.tolist())) == sorted(map(tuple, shuffled.tolist()))

@@ -2,7 +2,8 @@
 
 A smaller draw of the judges of bench/prior_quality.py, on fixed held-out captions, so that the
 numbers of one run's checks are comparable with each other: the denoising loss, how much the
-prediction uses the prompt and (on objects with a front) the view word and the camera, and
+prediction uses the prompt, the whole camera, and (on objects with a front) the view word and
+the camera's azimuth (front against back), and
 the share of samples with the right colour (pixel) or the prompted pattern (latent). The full
 acceptance suite is bench/prior_quality.py and bench/sds_colour.py (docs/builtin-priors.md).
 """
@@ -13,6 +14,7 @@ from m3d.world.captions import all_descriptions
 from m3d.world.objects import OBJECTS, PRIMITIVES
 from training.pools import split
 from training.quality import (
+    camera_gain,
     camera_use,
     mean_denoising_loss,
     measure,
@@ -34,6 +36,7 @@ def quick_checks(prior, captions: int = 6, samples: int = 1) -> dict[str, float]
     }
     if prior.camera_aware:
         scores["camera_use"] = camera_use(prior, fronts, views=16)["gain"]
+        scores["camera_gain"] = camera_gain(prior, random.Random(5).sample(heldout, 8))["gain"]
     primitives = [d for d in heldout if d.object in PRIMITIVES]
     if prior.space == "pixel":
         plain = [d for d in primitives if d.pattern == "plain"]

@@ -336,3 +336,30 @@ def camera_use(
         "error_turned": wrong,
         "gain": 1 - right / wrong,
     }
+
+
+def camera_gain(
+    prior, descriptions: list[Description], timestep: int = 300, views: int = 8, seed: int = 0
+) -> dict:
+    """How much a camera-aware denoiser's prediction uses the whole camera (its size in the
+    frame as much as its angles): the prediction error of each view with its own camera
+    against another view's (the batch's cameras shuffled), its own prompt both times. `gain` as
+    in `prompt_use`: 0 for a prior that reads no camera."""
+    generator = torch.Generator().manual_seed(seed)
+    images, prompts, cameras = [], [], []
+    for result, shot in fixed_renders(prior.image_size, descriptions, views, generator):
+        images.append(result.images.permute(0, 3, 1, 2))
+        prompts += list(result.prompts)
+        cameras.append(shot.conditioning())
+    cameras = torch.cat(cameras)
+    shuffled = cameras[torch.randperm(len(cameras), generator=generator)]
+    right, wrong = _errors(
+        prior, torch.cat(images), prompts, prompts, timestep, generator, cameras, shuffled
+    )
+    return {
+        "timestep": timestep,
+        "views": len(prompts),
+        "error_right": right,
+        "error_shuffled": wrong,
+        "gain": 1 - right / wrong,
+    }
