@@ -65,7 +65,9 @@ class DiffusersPrior:
 
         self.space, self.folder, self.device = space, folder, device
         self.dtype = torch.float16 if device.type == "cuda" else torch.float32
-        self.guidance_scale = GUIDANCE[space]
+        self.guidance_scale = self.coarse_guidance_scale = GUIDANCE[space]
+        if space == "pixel":  # beside a latent prior too (a PixelPrior)
+            self.beside_guidance_scale = GUIDANCE[space]
         self.sample_guidance_scale = 7.5  # the diffusers pipelines' own default
 
         def component(name: str, library):
@@ -147,6 +149,11 @@ class DiffusersPrior:
         return self
 
     # --- prompt embeddings, cached in memory and on disk -----------------------------------------
+
+    def forget_prompts(self) -> None:
+        """Drop the embeddings kept in memory (after its text encoder changed: a new word, or
+        a trained identifier)."""
+        self._memory.clear()
 
     def _embedding(self, prompt: str) -> Tensor:
         if prompt in self._memory:

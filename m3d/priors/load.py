@@ -11,20 +11,22 @@
 The builtin priors' weights ship inside the package (m3d/priors/builtin/weights, safetensors in
 float16, written by `python -m training.ship`) and load in a fraction of a second.
 
+A stage takes a `LoadedPrior` (`open_prior`): the prior with the `--prior` value that names it
+and what a checkpoint records of it.
+
 `--resume` loads the prior given on its command line, or the one its checkpoint records only when
 that is a builtin prior with the recorded weights (`resume_prior`): a checkpoint never makes m3d
 open a file or folder it names.
 """
 
+import hashlib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from m3d.errors import InputError
-
-if TYPE_CHECKING:
-    from m3d.formats.manifest import PriorRef
+from m3d.formats.manifest import PriorRef
+from m3d.priors.protocol import Prior
 
 SPACES = ("pixel", "latent")
 
@@ -63,12 +65,8 @@ def shipped_weights(space: str) -> Path:
     return Path(str(resources.files("m3d.priors.builtin") / "weights" / f"{space}.safetensors"))
 
 
-def prior_ref(value: str | None, space: str):
+def prior_ref(value: str | None, space: str) -> PriorRef:
     """What a checkpoint records of the prior it was made with: its id and weights' hash."""
-    import hashlib
-
-    from m3d.formats.manifest import PriorRef
-
     spec = parse_prior(value, space)
     path = shipped_weights(spec.target) if spec.backend == "builtin" else Path(spec.target)
     if spec.backend == "onnx":
@@ -82,7 +80,7 @@ STAGES = {"pixel": "coarse", "latent": "refine"}
 
 
 def resume_prior(
-    recorded: "PriorRef | None", given: str | None, space: str, option: str = "--prior"
+    recorded: PriorRef | None, given: str | None, space: str, option: str = "--prior"
 ) -> str | None:
     """The `--prior` value a `--resume` run loads, or None for the builtin prior of `space`.
 
@@ -115,7 +113,7 @@ def resume_prior(
     return recorded.id
 
 
-def _check_same_weights(recorded: "PriorRef", value: str, space: str, named: str) -> None:
+def _check_same_weights(recorded: PriorRef, value: str, space: str, named: str) -> None:
     """Refuse to continue a run with weights other than the recorded ones."""
     spec = parse_prior(value, space)
     if spec.backend == "file" and not Path(spec.target).is_file():
@@ -160,6 +158,27 @@ def load_prior(value: str | None, space: str, device: str = "cpu"):
         return load_personal(checkpoint, source, space, device), checkpoint
     prior = load_builtin_prior(checkpoint, source)
     return prior.to(device), checkpoint
+
+
+@dataclass(frozen=True)
+class LoadedPrior:
+    """A prior as a stage takes it: the model, the `--prior` value that named it (None: the
+    builtin prior of its space) and what a checkpoint records of it."""
+
+    model: Prior
+    value: str | None
+    ref: PriorRef
+
+    @property
+    def name(self) -> str:
+        """How messages name it, as `--prior` does."""
+        return self.value or "builtin"
+
+
+def open_prior(value: str | None, space: str, device: str = "cpu") -> LoadedPrior:
+    """The prior `--prior value` names (`space`: the stage's, for no value), on `device`."""
+    model, _ = load_prior(value, space, device)
+    return LoadedPrior(model, value, prior_ref(value, space))
 
 
 def pixel_companion(value: str | None) -> str | None:

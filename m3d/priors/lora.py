@@ -62,7 +62,7 @@ def add_identifier(prior, token: str) -> int:
     encoder.resize_token_embeddings(len(prior.tokenizer))
     with torch.no_grad():
         encoder.get_input_embeddings().weight[-1] = mean
-    prior._memory.clear()
+    prior.forget_prompts()
     return len(prior.tokenizer) - 1
 
 

@@ -9,6 +9,10 @@ Beyond the text, a stage gives every prediction the views' cameras (`Cameras.con
 elevation, azimuth, distance and focal per view). A camera-aware prior (`camera_aware`) reads
 them; the others ignore them and know a view only by the words of its view-dependent prompt,
 which every stage also writes.
+
+A prior works in one space: a `PixelPrior` denoises images, a `LatentPrior` the latents of its
+autoencoder (which it also decodes, for sampling). Everything a stage reads of a prior is
+declared here.
 """
 
 from collections.abc import Mapping, Sequence
@@ -38,11 +42,11 @@ class Prior(Protocol):
     image_size: int  # images are resized to image_size x image_size before encode_images
     schedule: NoiseSchedule
     guidance_scale: float
-    """The SDS guidance a stage uses with this prior unless it is given one (a stage config's
-    `guidance_scale`, `--guidance-scale`). A prior may also have `coarse_guidance_scale`, the
-    coarse stage's where it differs (its timesteps reach higher noise, t up to 0.98), and a
-    pixel prior `beside_guidance_scale`, its guidance where it scores beside a latent prior
-    (refine's and edit's `pixel_guidance_scale`)."""
+    """The SDS guidance the edit and refine stages use with this prior unless they are given
+    one (a stage config's `guidance_scale`, `--guidance-scale`)."""
+    coarse_guidance_scale: float
+    """The coarse stage's guidance (its timesteps reach higher noise, t up to 0.98), unless it
+    is given one; `guidance_scale` where the prior has no other."""
     sample_guidance_scale: float
     """The guidance `m3d prior sample` draws samples with unless it is given one."""
     camera_aware: bool
@@ -69,6 +73,30 @@ class Prior(Protocol):
 
     def modules(self) -> Mapping[str, torch.nn.Module]:
         """The trainable parts by name (for example denoiser, text_encoder, vae)."""
+        ...
+
+
+@runtime_checkable
+class PixelPrior(Prior, Protocol):
+    """A prior that denoises images (in [-1, 1], at `image_size`)."""
+
+    space: Literal["pixel"]
+    beside_guidance_scale: float
+    """Its SDS guidance where it scores beside a latent prior (refine's and edit's
+    `pixel_guidance_scale`), unless it is given one."""
+
+
+@runtime_checkable
+class LatentPrior(Prior, Protocol):
+    """A prior that denoises the latents of its autoencoder; `encode_images` differentiates
+    the encoder."""
+
+    space: Literal["latent"]
+    latent_shape: tuple[int, int, int]
+    """(channels, height, width) of the latents of an `image_size` image."""
+
+    def decode_latents(self, latents: Float[Tensor, "B C h w"]) -> Float[Tensor, "B 3 H W"]:
+        """Images in [0, 1] of latents (for sampling; not differentiated)."""
         ...
 
 

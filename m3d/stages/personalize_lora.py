@@ -60,7 +60,7 @@ class LoraRun:
             self.prior.denoiser.eval()
             with torch.no_grad():
                 embedding.weight[self.token_id] = self.vector.to(embedding.weight)
-            self.prior._memory.clear()
+            self.prior.forget_prompts()
 
         return end
 

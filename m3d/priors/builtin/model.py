@@ -67,27 +67,17 @@ class BuiltinConfig:
         return found
 
 
-class BuiltinPixelPrior:
-    """A pixel-space prior over the builtin world's captions."""
+class BuiltinPrior:
+    """What both builtin priors share: the world-vocabulary text encoder and a U-Net denoiser.
+    Their SDS guidance values were chosen on the builtin world (docs/builtin-priors.md,
+    "Using the priors in score distillation")."""
 
-    space = "pixel"
-    guidance_scale = 2.0
-    """The SDS guidance a stage uses with this prior unless told otherwise. Measured on the
-    builtin world (docs/performance.md, "Coarse stage end to end"): at the paper's 100, and
-    still at 10, the albedo runs to the corners of the RGB cube (pure red, green, blue) and
-    every colour error sits at its saturated value; at 1 colours are right but a torus loses
-    its hole or vanishes; 2 keeps both."""
-    beside_guidance_scale = 3.0
-    """Its guidance where it scores beside a latent prior (refine and edit,
-    `pixel_guidance_scale`), chosen on whole refine runs beside the builtin latent prior at
-    `pixel_weight` 40 (docs/performance.md, "Refine on the builtin world": a yellow cone's
-    colour error 6.1 at 2, 3.5 at 3; a red cube edited to yellow 8.0 and 2.4). With it the sum
-    settles every colour within 8% of its brightness (bench/sds_colour.py); alone, at 3, it
-    brightens white and yellow past 1.1."""
-    sample_guidance_scale = 3.0
-    """The guidance `m3d prior sample` and the quality judge draw samples with (model card)."""
+    space: str
+    guidance_scale: float
+    coarse_guidance_scale: float
+    sample_guidance_scale: float
 
-    def __init__(self, config: BuiltinConfig = BuiltinConfig()) -> None:
+    def __init__(self, config) -> None:
         self.config = config
         self.image_size = config.image_size
         self.schedule = NoiseSchedule.linear(config.steps)
@@ -120,10 +110,24 @@ class BuiltinPixelPrior:
     def modules(self) -> Mapping[str, nn.Module]:
         return {"denoiser": self.denoiser, "text_encoder": self.text_encoder}
 
-    def to(self, device: torch.device | str) -> "BuiltinPixelPrior":
+    def to(self, device: torch.device | str) -> "BuiltinPrior":
         for module in self.modules().values():
             module.to(device)
         return self
+
+
+class BuiltinPixelPrior(BuiltinPrior):
+    """A pixel-space prior over the builtin world's captions."""
+
+    space = "pixel"
+    guidance_scale = 2.0
+    coarse_guidance_scale = 2.0
+    beside_guidance_scale = 3.0
+    """Its guidance where it scores beside a latent prior (refine and edit)."""
+    sample_guidance_scale = 3.0
+
+    def __init__(self, config: BuiltinConfig = BuiltinConfig()) -> None:
+        super().__init__(config)
 
 
 @dataclass(frozen=True)
@@ -190,36 +194,16 @@ class LatentConfig:
         return found
 
 
-class BuiltinLatentPrior(BuiltinPixelPrior):
+class BuiltinLatentPrior(BuiltinPrior):
     """A latent-space prior over the builtin world's captions, at 128²."""
 
     space = "latent"
     guidance_scale = 5.0
-    """As the pixel prior's, measured in refine (`cpu` preset, fields from the coarse stage at
-    2; docs/performance.md, "Refine on the builtin world"): lower guidance lets the prior's
-    pull darken bright colours (a red cube held at one colour drifts 6.6 colour units from its
-    true red in 200 steps at 2, 2.9 at 5; 3 seeds of refine at full texture rate: red cubes
-    4.7 -> 8.6 at 2, 5.1 at 3.5, 3.9 at 5), higher guidance saturates them (pure red at 100,
-    blue spheres begin to at 5)."""
     coarse_guidance_scale = 3.0
-    """The coarse stage's (`m3d coarse --prior builtin:latent`: 32² renders resized to 128², t
-    up to 0.98), measured on "a green cylinder" at seeds 0 to 2 (docs/performance.md, "Edit on
-    the builtin world"): mean IoU 0.48 at 2, 0.82 at 3, 0.72 at 4, 0.59 at 5; at 5 the field
-    grows fuzzy and loose, at 2 it thins. Edit and refine keep `guidance_scale`."""
     sample_guidance_scale = 5.0
-    """Measured on 40 held-out patterned captions x 4 views x 2 samples (docs/builtin-priors.md):
-    the judge finds the prompted pattern in 60% of samples at 3, 75% at 5 (73% of ground-truth
-    renders of the same captions) and 79% at 7.5, where the held-out colour falls from 78% to
-    66%."""
 
     def __init__(self, config: LatentConfig = LatentConfig()) -> None:
-        self.config = config
-        self.image_size = config.image_size
-        self.schedule = NoiseSchedule.linear(config.steps)
-        self.text_encoder = TextEncoder(
-            config.text_width, config.text_layers, config.heads, config.tokens
-        )
-        self.denoiser = UNet(config.unet())
+        super().__init__(config)
         self.vae = VAE(config.vae())
         side = config.image_size // 4
         self.latent_shape = (config.latent_channels, side, side)
@@ -249,7 +233,7 @@ class BuiltinLatentPrior(BuiltinPixelPrior):
         return {"denoiser": self.denoiser, "text_encoder": self.text_encoder, "vae": self.vae}
 
 
-def with_camera(prior: BuiltinPixelPrior) -> BuiltinPixelPrior:
+def with_camera(prior: BuiltinPrior) -> BuiltinPrior:
     """A camera-aware copy of a builtin prior: its weights, and a camera branch whose last
     layer is zero, so that it predicts exactly what `prior` does until the branch is trained."""
     from dataclasses import replace
@@ -271,7 +255,7 @@ LATENT_RECIPE = "train-latent"
 VAE_RECIPE = "train-vae"  # an autoencoder alone: what a latent recipe starts from, not a prior
 
 
-def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
+def load_builtin_prior(checkpoint, source: str) -> BuiltinPrior:
     """The prior stored in a `prior` checkpoint written by a training recipe (pixel or latent),
     with the moving average of its weights where the file has one."""
     from m3d.errors import CheckpointError
