@@ -43,7 +43,7 @@ from m3d.render.surface import render_surface  # noqa: E402
 from m3d.stages import extract  # noqa: E402
 from m3d.stages import refine as stage  # noqa: E402
 from m3d.stages.config import PRESETS  # noqa: E402
-from m3d.stages.field_mesh import file_surface  # noqa: E402
+from m3d.stages.scores import file_surface  # noqa: E402
 from m3d.world import evaluate as world_eval  # noqa: E402
 from m3d.world.appearance import COLORS, PERIOD  # noqa: E402
 from m3d.world.captions import parse  # noqa: E402

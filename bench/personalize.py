@@ -98,7 +98,7 @@ def pipeline(prompt: str, prior: Path | None, out: Path) -> float:
 
 
 def scores(path: Path, description) -> dict:
-    from m3d.stages.field_mesh import file_surface
+    from m3d.stages.scores import file_surface
     from m3d.world.evaluate import evaluate
 
     graded = evaluate(file_surface(str(path)), description)
@@ -115,7 +115,7 @@ def drift(prior_file: Path, word: str, subject, samples: int = 16) -> dict:
 
     from m3d.priors.load import load_prior
     from m3d.priors.sample import sample
-    from m3d.stages.personalize import class_prompts
+    from m3d.stages.class_images import class_prompts
     from m3d.world.appearance import rgb
     from m3d.world.captions import VIEWS, describe
     from m3d.world.color import delta_e

@@ -85,12 +85,14 @@ def measure(
     if random_background is not None:
         chosen |= {"random_background": random_background}
     cfg = check(replace(cfg, guidance_scale=guidance, **chosen))
-    own = "coarse_guidance_scale" if stage == "coarse" else "guidance_scale"
-    cfg = with_guidance(cfg, prior, own)
+    own = prior.coarse_guidance_scale if stage == "coarse" else prior.guidance_scale
+    cfg = with_guidance(cfg, "guidance_scale", own)
     scoring, weight, pixel = sds_config(cfg), getattr(cfg, "pixel_weight", 0.0), None
     if weight and (companion := pixel_companion(prior_name)):
         pixel, _ = load_prior(companion, "pixel")
-        beside = pixel_scoring(pixel, pixel_guidance)
+        beside = pixel_scoring(
+            pixel.beside_guidance_scale if pixel_guidance is None else pixel_guidance
+        )
     weight = weight if pixel is not None else 0.0
     truth = describe(obj, colour)
     black = replace(truth, colors=tuple((p, "#000000") for p, _ in truth.colors))
@@ -145,7 +147,7 @@ def measure(
 def environment_map(path: str):
     """The environment map of a field or dmtet checkpoint (directions to colours)."""
     from m3d.formats.checkpoint import read_checkpoint_file
-    from m3d.stages.field_mesh import field_modules
+    from m3d.stages.surfaces import field_modules
     from m3d.stages.mesh_state import load_mesh_model
 
     checkpoint = read_checkpoint_file(path, ("field", "dmtet"))

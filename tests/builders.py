@@ -109,6 +109,13 @@ def sphere_dmtet_checkpoint(grid: int = 12) -> Checkpoint:
     )
 
 
+def loaded(model, name: str = "test"):
+    """`model` as a stage takes a prior: named `name`, recorded as PriorRef(name)."""
+    from m3d.priors.load import LoadedPrior
+
+    return LoadedPrior(model, name, PriorRef(name))
+
+
 def tiny_pixel_prior():
     """A small random builtin pixel prior (16x16 images), frozen, whose SDS gradients are not
     zero."""

@@ -84,8 +84,11 @@ def test_sds_hands_the_cameras_to_both_halves_of_guidance():
 
 
 def test_every_sds_stage_gives_its_prior_the_cameras_it_sampled():
+    from builders import loaded
+
     from m3d.stages import coarse
     from m3d.stages.config import PRESETS
+    from m3d.stages.request import Given
 
     cfg = replace(PRESETS["cpu"].coarse, iters=2, batch=2, resolution=16, samples_per_ray=32,
                   occupancy_resolution=16)  # fmt: skip
@@ -97,7 +100,7 @@ def test_every_sds_stage_gives_its_prior_the_cameras_it_sampled():
         return predict(noisy, t, embedding, camera)
 
     prior.predict_noise = spy
-    coarse.run("a red cube", cfg, prior)
+    coarse.run(coarse.resolve(Given("a red cube", config=cfg, prior=loaded(prior))))
     assert len(seen) == 2 and all(c is not None and c.shape == (4, 4) for c in seen)
     cameras = torch.cat(seen)
     low, high = cfg.distance_range

@@ -6,16 +6,25 @@ from dataclasses import replace
 
 import pytest
 import torch
-from builders import tiny_pixel_prior
+from builders import loaded, tiny_pixel_prior
 from helpers import M3D
 
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.formats.manifest import PriorRef
-from m3d.stages.coarse import optimize, resume_run, start_run
+from m3d.stages import coarse, runner
+from m3d.stages.coarse import optimize, start_run
 from m3d.stages.config import PRESETS
+from m3d.stages.request import Given
+from m3d.stages.runner import Saving
 
 CFG = replace(PRESETS["cpu"].coarse, iters=4, batch=1, resolution=16, samples_per_ray=64,
               occupancy_resolution=16, occupancy_update_every=2, albedo_warmup=0.25)  # fmt: skip
+
+
+def _run(prompt, cfg, prior, seed=0, saving=None):
+    """The coarse stage's run of `prompt` with a tiny prior, as the command makes it."""
+    request = coarse.resolve(Given(prompt, seed=seed, config=cfg, prior=loaded(prior)))
+    return coarse.run(request, saving=saving)
 
 
 def test_coarse_iterations_change_the_field_and_record_their_run():
@@ -39,7 +48,7 @@ def test_a_resumed_run_equals_an_uninterrupted_one():
     first = start_run("a red cube", CFG, seed=2, prior_ref=PriorRef("test"))
     optimize(first, prior, lambda e: None, stop=2)
     data = checkpoint_to_bytes(first.checkpoint(with_optimizer=True))
-    resumed = resume_run(checkpoint_from_bytes(data, "x.m3d"), "x.m3d")
+    resumed = runner.restored(coarse.STAGE, None, checkpoint_from_bytes(data, "x.m3d"), "x.m3d")
     assert resumed.iteration == 2
     optimize(resumed, prior, lambda e: None)
     for name, value in straight.checkpoint().tensors.items():
@@ -122,11 +131,9 @@ def test_coarse_refuses_bad_input_up_front(args, message, m3d, tmp_path, tiny_pr
 
 
 def test_a_collapsed_field_starts_again_with_a_derived_seed_recorded_in_its_lineage(caplog):
-    from m3d.stages import coarse
-
     prior = tiny_pixel_prior()
     every_check_fails = replace(CFG, collapse_volume=(1e5, 1e6), restarts=2)
-    result = coarse.run("a red cube", every_check_fails, prior, seed=5)
+    result = _run("a red cube", every_check_fails, prior, seed=5)
     lineage = result.manifest.lineage
     assert [r.stage for r in lineage] == [coarse.COLLAPSED, coarse.COLLAPSED, "coarse"]
     assert [r.config["seed"] for r in lineage[:2]] == [5, 5 + coarse.RESTART_SEED_STEP]
@@ -144,17 +151,13 @@ def test_a_collapsed_field_starts_again_with_a_derived_seed_recorded_in_its_line
 
 
 def test_a_restart_seed_stays_a_64_bit_seed():
-    from m3d.stages import coarse
-
     cfg = replace(CFG, iters=2, collapse_volume=(1e5, 1e6), restarts=1)
-    result = coarse.run("a red cube", cfg, tiny_pixel_prior(), seed=2**63 - 1)
+    result = _run("a red cube", cfg, tiny_pixel_prior(), seed=2**63 - 1)
     assert result.manifest.seed == -(2**63) + coarse.RESTART_SEED_STEP - 1
     checkpoint_from_bytes(checkpoint_to_bytes(result), "x.m3d")  # a seed the format takes
 
 
 def test_a_field_that_fills_its_bound_is_a_collapse_and_a_healthy_one_is_not():
-    from m3d.stages import coarse
-
     run = start_run("a red cube", CFG, seed=0, prior_ref=None)
     volume = coarse.occupied_volume(run.geometry, CFG)
     assert 0.05 < volume < 1.0  # the initial density blob, radius under 0.5
@@ -177,30 +180,20 @@ class _Box(torch.nn.Module):
 
 
 def test_occupied_volume_measures_the_volume_of_a_known_shape():
-    from m3d.stages import coarse
-
     for half, volume in [((0.5, 0.5, 0.5), 1.0), ((0.8, 0.4, 0.2), 0.512)]:
         assert coarse.occupied_volume(_Box(half), CFG, resolution=96) == pytest.approx(volume, 0.15)
 
 
 def test_a_run_resumed_after_a_restart_ends_as_the_uninterrupted_one():
-    from m3d.stages import coarse
-
     prior = tiny_pixel_prior()
     cfg = replace(CFG, collapse_volume=(1e5, 1e6), restarts=1)
-    straight = coarse.run("a red cube", cfg, prior, seed=3)
+    straight = _run("a red cube", cfg, prior, seed=3)
     saved = []  # as files hold them: the tensors at the time of the save
-    coarse.run(
-        "a red cube",
-        cfg,
-        prior,
-        seed=3,
-        save_every=1,
-        on_save=lambda c: saved.append(checkpoint_from_bytes(checkpoint_to_bytes(c), "x")),
-    )
+    keep = Saving(lambda c: saved.append(checkpoint_from_bytes(checkpoint_to_bytes(c), "x")), 1)
+    _run("a red cube", cfg, prior, seed=3, saving=keep)
     after = next(c for c in saved if len(c.manifest.lineage) == 2)  # saved after the restart
     assert after.manifest.lineage[-1].iterations == 1
-    resumed = coarse.run(None, None, prior, resume=after)
+    resumed = coarse.run(coarse.resolve(Given(prior=loaded(prior), resume=after)))
     assert [r.stage for r in resumed.manifest.lineage] == [coarse.COLLAPSED, "coarse"]
     for name, value in straight.tensors.items():
         assert torch.equal(value, resumed.tensors[name]), name

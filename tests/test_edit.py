@@ -6,16 +6,17 @@ from dataclasses import replace
 
 import pytest
 import torch
-from builders import sphere_field_checkpoint, tiny_checkpoint, tiny_latent_prior
+from builders import loaded, sphere_field_checkpoint, tiny_checkpoint, tiny_latent_prior
 from helpers import M3D
 from test_diffusers_prior import cache, pipelines  # noqa: F401 (fixtures)
 
 from m3d.fields.state import load_field
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.priors.builtin.model import BuiltinLatentPrior
-from m3d.priors.load import load_prior
-from m3d.stages import coarse, edit
+from m3d.priors.load import open_prior
+from m3d.stages import coarse, edit, runner
 from m3d.stages.config import PRESETS, CoarseConfig, EditConfig, config_from_dict
+from m3d.stages.request import Given
 
 SMALL = ["--iters", "1", "--batch", "1", "--resolution", "16", "-q"]
 CFG = replace(PRESETS["cpu"].edit, iters=3, batch=1, resolution=16)
@@ -39,6 +40,13 @@ def field(tmp_path):
 
 def _read(path):
     return checkpoint_from_bytes(path.read_bytes(), str(path))
+
+
+def _edit(field, cfg, prior, prompt, pixel_prior=None):
+    """An edit of `field` with tiny priors, resolved as the command resolves one."""
+    pixel = None if pixel_prior is None else loaded(pixel_prior, "tiny-pixel")
+    given = Given(prompt, config=cfg, prior=loaded(prior), pixel_prior=pixel, input=field)
+    return edit.run(edit.resolve(given))
 
 
 def test_coarse_optimizes_a_field_with_the_builtin_latent_prior(m3d, tmp_path):
@@ -84,7 +92,7 @@ def test_a_resumed_edit_equals_an_uninterrupted_one(keep):
     first = edit.start_run(field, "f", cfg, 1, None, "cpu", "a blue cube", "")
     edit.optimize(first, prior, stop=2)
     data = checkpoint_to_bytes(first.checkpoint(with_optimizer=True))
-    resumed = edit.resume_run(checkpoint_from_bytes(data, "x.m3d"), "x.m3d")
+    resumed = runner.restored(edit.STAGE, None, checkpoint_from_bytes(data, "x.m3d"), "x.m3d")
     assert resumed.iteration == 2 and resumed.cfg == straight.cfg
     edit.optimize(resumed, prior)
     for name, value in straight.checkpoint().tensors.items():
@@ -96,7 +104,7 @@ def test_keep_geometry_leaves_the_density_bit_identical():
     field = sphere_field_checkpoint()
     with torch.no_grad():  # an albedo with an opinion, so that the albedo rows get gradients
         field.tensors["geometry.density_albedo.out.weight"].normal_(0, 0.5)
-    result = edit.run(field, CFG, tiny_latent_prior(), prompt="a blue cube", keep_geometry=True)
+    result = _edit(field, replace(CFG, keep_geometry=True), tiny_latent_prior(), "a blue cube")
     assert result.manifest.lineage[-1].config["keep_geometry"] is True
     before, after = field.tensors, result.tensors
     for name in before:
@@ -115,12 +123,13 @@ def test_keep_geometry_leaves_the_density_bit_identical():
 
 
 def test_coarse_and_edit_run_on_a_stable_diffusion_pipeline(pipelines):  # noqa: F811
-    prior, _ = load_prior(f"diffusers:{pipelines / 'sd'}", "latent")
-    cfg = replace(PRESETS["cpu"].coarse, iters=1, batch=1, resolution=16, samples_per_ray=32,
-                  occupancy_resolution=16)  # fmt: skip
-    field = coarse.run("a red cube", cfg, prior)
+    prior = open_prior(f"diffusers:{pipelines / 'sd'}", "latent")
+    small = {"iters": 1, "batch": 1, "resolution": 16, "samples_per_ray": 32}
+    cfg = replace(PRESETS["cpu"].coarse, **small, occupancy_resolution=16)
+    field = coarse.run(coarse.resolve(Given("a red cube", config=cfg, prior=prior)))
     assert field.manifest.lineage[-1].config["guidance_scale"] == 100.0
-    result = edit.run(field, replace(CFG, iters=1), prior, prompt="a blue cube")
+    given = Given("a blue cube", config=replace(CFG, iters=1), prior=prior, input=field)
+    result = edit.run(edit.resolve(given))
     assert result.manifest.kind == "field" and result.manifest.prompt == "a blue cube"
     assert result.manifest.lineage[-1].config["guidance_scale"] == 100.0
     changed = result.tensors["geometry.encoding"], field.tensors["geometry.encoding"]
@@ -173,8 +182,8 @@ def test_an_edit_scores_its_views_as_the_stage_of_its_priors_space_and_records_i
 
     named = ("t_range", "weighting", "focal_range")
     field, cfg = sphere_field_checkpoint(), replace(CFG, iters=1)
-    latent = edit.run(field, cfg, tiny_latent_prior(), prompt="a blue cube")
-    pixel = edit.run(field, cfg, tiny_pixel_prior(), prompt="a blue cube")
+    latent = _edit(field, cfg, tiny_latent_prior(), "a blue cube")
+    pixel = _edit(field, cfg, tiny_pixel_prior(), "a blue cube")
     recorded = {
         space: config_from_dict(type(CFG), result.manifest.lineage[-1].config, "e")
         for space, result in (("latent", latent), ("pixel", pixel))
@@ -184,7 +193,7 @@ def test_an_edit_scores_its_views_as_the_stage_of_its_priors_space_and_records_i
         assert getattr(recorded["pixel"], name) == getattr(CoarseConfig(), name), name
     assert recorded["latent"].focal_range != recorded["pixel"].focal_range
     # What a config sets itself is kept, whatever the prior.
-    own = edit.run(field, replace(cfg, t_range=(0.1, 0.2)), tiny_pixel_prior(), prompt="a cube")
+    own = _edit(field, replace(cfg, t_range=(0.1, 0.2)), tiny_pixel_prior(), "a cube")
     assert own.manifest.lineage[-1].config["t_range"] == [0.1, 0.2]
 
 
@@ -196,9 +205,9 @@ def test_a_latent_edit_adds_the_pixel_prior_at_refines_weight_and_a_pixel_edit_n
     field, cfg = sphere_field_checkpoint(), replace(CFG, iters=1)
     pixel = tiny_pixel_prior()
     runs = {
-        "beside": edit.run(field, cfg, tiny_latent_prior(), prompt="a cube", pixel_prior=pixel),
-        "alone": edit.run(field, cfg, tiny_latent_prior(), prompt="a cube"),
-        "pixel": edit.run(field, cfg, pixel, prompt="a cube", pixel_prior=tiny_pixel_prior()),
+        "beside": _edit(field, cfg, tiny_latent_prior(), "a cube", pixel),
+        "alone": _edit(field, cfg, tiny_latent_prior(), "a cube"),
+        "pixel": _edit(field, cfg, pixel, "a cube"),
     }
     weights = {k: r.manifest.lineage[-1].config["pixel_weight"] for k, r in runs.items()}
     assert weights == {"beside": RefineConfig().pixel_weight, "alone": 0.0, "pixel": 0.0}

@@ -11,7 +11,9 @@ from builders import tiny_pixel_prior
 from m3d.errors import Terminated
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.formats.manifest import PriorRef
-from m3d.stages.coarse import optimize, resume_run, start_run
+from m3d.stages import coarse
+from m3d.stages.coarse import optimize, start_run
+from m3d.stages.runner import restored
 from m3d.stages.config import PRESETS
 
 CFG = replace(PRESETS["cpu"].coarse, iters=4, batch=1, resolution=16, samples_per_ray=64,
@@ -57,7 +59,7 @@ def test_a_signal_inside_a_step_saves_that_whole_iteration_and_resumes_exactly(s
     assert len(saved) == 1
     checkpoint = checkpoint_from_bytes(saved[0], "x.m3d")
     assert checkpoint.manifest.lineage[-1].iterations == 2  # iteration 1 finished, then stopped
-    resumed = resume_run(checkpoint, "x.m3d")
+    resumed = restored(coarse.STAGE, None, checkpoint, "x.m3d")
     optimize(resumed, prior)
     for name, value in straight.checkpoint().tensors.items():
         assert torch.equal(value, resumed.checkpoint().tensors[name]), name

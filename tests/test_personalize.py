@@ -139,6 +139,8 @@ def test_the_stages_take_their_part_of_a_personalized_file(cli, views, tmp_path)
 
 
 def _tiny_bases():
+    from m3d.stages.personalize import Base
+
     def ref(prior):
         return {
             "id": "tiny",
@@ -146,7 +148,7 @@ def _tiny_bases():
         }
 
     pixel, latent = tiny_pixel_prior(), tiny_latent_prior()
-    return {"pixel": (pixel, ref(pixel)), "latent": (latent, ref(latent))}
+    return {"pixel": Base(pixel, ref(pixel)), "latent": Base(latent, ref(latent))}
 
 
 def _images():
@@ -168,10 +170,14 @@ def test_an_interrupted_run_resumes_to_the_same_weights():
     from m3d.stages import personalize as stage
     from m3d.stages.config import PersonalizeConfig
     from m3d.stages.progress import ProgressEvent
+    from m3d.stages.runner import Saving
 
     cfg = PersonalizeConfig(pixel_iters=4, latent_iters=3, class_images=2, batch=2)
-    request = {"token": "[v]", "class_word": "cube", "seed": 5}
-    whole = stage.run(_images(), cfg, _tiny_bases(), **request)
+
+    def request(images, **resumed):
+        return stage.Request(images, cfg, _tiny_bases(), "[v]", "cube", 5, **resumed)
+
+    whole = stage.run(request(_images()))
     saved = []
 
     def stop_in_latent(label):
@@ -182,18 +188,16 @@ def test_an_interrupted_run_resumes_to_the_same_weights():
         return progress
 
     with pytest.raises(KeyboardInterrupt):
-        stage.run(_images(), cfg, _tiny_bases(), **request, progress_for=stop_in_latent,
-                  on_save=saved.append, save_every=10)  # fmt: skip
+        stage.run(request(_images()), progress_for=stop_in_latent, saving=Saving(saved.append, 10))
     (partial,) = saved
     assert partial.manifest.optimizer is not None
     assert partial.manifest.lineage[-1].config["parts"]["latent"]["iterations"] == 2
-    resumed = stage.run(_images(), cfg, _tiny_bases(), **request, resume=partial, source="p")
+    resumed = stage.run(request(_images(), resume=partial, source="p"))
     assert set(resumed.tensors) == set(whole.tensors)
     for name, value in whole.tensors.items():
         assert torch.equal(resumed.tensors[name], value), name
-    other = _images()[:2]
     with pytest.raises(Exception, match="other images"):
-        stage.run(other, cfg, _tiny_bases(), **request, resume=partial, source="p")
+        stage.run(request(_images()[:2], resume=partial, source="p"))
 
 
 def test_a_ctrl_c_keeps_a_resumable_file_and_resume_finishes_it(m3d_process, views, tmp_path):
@@ -228,6 +232,43 @@ def test_a_ctrl_c_keeps_a_resumable_file_and_resume_finishes_it(m3d_process, vie
     assert finished.returncode == 0, finished.stderr
     record = read_checkpoint_file(out, ("prior",)).manifest.lineage[-1].config["parts"]
     assert record["pixel"]["iterations"] == done + 2 and record["latent"]["iterations"] == 1
+
+
+def _interrupted(args: list[str], out) -> None:
+    """Run `m3d personalize ARGS` as a process until it has saved `out`, then press Ctrl-C."""
+    import signal
+    import subprocess
+    import time
+
+    from helpers import M3D
+
+    process = subprocess.Popen([str(M3D), "personalize", *args], stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while not out.exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 130, err
+
+
+def test_a_resumed_run_personalizes_the_priors_it_recorded_and_no_other(cli, views, tmp_path):
+    out, kept = tmp_path / "pixel.prior", tmp_path / "kept.prior"
+    request = [*views, "--token", "[V]", "--class-word", "cube", "--class-images", "0"]
+    first = ["--prior", "builtin:pixel", "--pixel-iters", "100000", "--save-every", "5"]
+    _interrupted([*request, *first, "-o", str(out)], out)
+    shutil.copy(out, kept)
+    done = read_checkpoint_file(out, ("prior",)).manifest.lineage[-1].config["parts"]
+    assert set(done) == {"pixel"}
+    iters = ["--pixel-iters", str(done["pixel"]["iterations"] + 1), "--latent-iters", "1"]
+    again = [*views, "--token", "[V]", "--class-word", "cube", *iters, "--overwrite"]
+    code, _, err = cli("personalize", *again, "--resume", str(out), "-o", str(out))
+    assert code == 0, err
+    parts = read_checkpoint_file(out, ("prior",)).manifest.lineage[-1].config["parts"]
+    assert set(parts) == {"pixel"}, "no latent part added on resume"
+    assert parts["pixel"]["iterations"] == done["pixel"]["iterations"] + 1
+    other = ["--resume", str(kept), "-o", str(kept), "--prior", "builtin:latent"]
+    code, _, err = cli("personalize", *again, *other)
+    assert code == 2 and b"the run personalizes the pixel prior (--prior builtin:pixel)" in err
 
 
 @pytest.mark.parametrize(

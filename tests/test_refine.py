@@ -4,11 +4,14 @@ from dataclasses import replace
 
 import pytest
 import torch
-from builders import sphere_dmtet_checkpoint, tiny_latent_prior
+from builders import loaded, sphere_dmtet_checkpoint, tiny_latent_prior
 
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.formats.manifest import PriorRef
-from m3d.stages.config import PRESETS
+from m3d.stages import refine, runner
+from m3d.stages.config import PRESETS, RefineConfig
+from m3d.stages.request import Given, recorded_config
+from m3d.stages.runner import Saving
 
 REFINE = replace(PRESETS["cpu"].refine, iters=4, batch=1, resolution=32)
 
@@ -53,7 +56,7 @@ def test_the_texture_and_the_geometry_learn_at_their_own_rates():
 
 @pytest.mark.parametrize("random_background", [0.0, 1.0])
 def test_a_resumed_refine_equals_an_uninterrupted_one(random_background):
-    from m3d.stages.refine import optimize, resume_run, start_run
+    from m3d.stages.refine import optimize, start_run
 
     prior, dmtet = tiny_latent_prior(), sphere_dmtet_checkpoint()
     cfg = replace(REFINE, random_background=random_background, textureless_prob=0.0)
@@ -62,7 +65,7 @@ def test_a_resumed_refine_equals_an_uninterrupted_one(random_background):
     first = start_run(dmtet, "d.m3d", cfg, 2, PriorRef("test"))
     optimize(first, prior, lambda e: None, stop=2)
     data = checkpoint_to_bytes(first.checkpoint(with_optimizer=True))
-    resumed = resume_run(checkpoint_from_bytes(data, "x.m3d"), "x.m3d")
+    resumed = runner.restored(refine.STAGE, None, checkpoint_from_bytes(data, "x.m3d"), "x.m3d")
     assert resumed.iteration == 2 and resumed.cfg.random_background == random_background
     optimize(resumed, prior, lambda e: None)
     for name, value in straight.checkpoint().tensors.items():
@@ -71,8 +74,6 @@ def test_a_resumed_refine_equals_an_uninterrupted_one(random_background):
 
 @pytest.mark.parametrize("random_background", [0.0, 1.0])
 def test_the_views_a_refine_picks_are_rendered_over_solid_colours(random_background, monkeypatch):
-    import m3d.stages.refine as refine
-
     rendered, real = [], refine.render_surface
 
     def spy(*args):
@@ -98,7 +99,7 @@ def test_the_views_a_refine_picks_are_rendered_over_solid_colours(random_backgro
 
 def test_a_refine_recorded_before_the_score_settings_reads_as_the_sds_it_ran():
     from m3d.errors import CheckpointError
-    from m3d.stages.refine import recorded_config, start_run
+    from m3d.stages.refine import start_run
 
     run = start_run(sphere_dmtet_checkpoint(), "d.m3d", replace(REFINE, score="ism"), 1, None)
     saved = run.checkpoint(with_optimizer=True)
@@ -111,16 +112,16 @@ def test_a_refine_recorded_before_the_score_settings_reads_as_the_sds_it_ran():
         checkpoint_to_bytes(replace(saved, manifest=replace(saved.manifest, lineage=lineage))),
         "old.m3d",
     )
-    assert recorded_config(older, "old.m3d").score == "sds"
-    assert recorded_config(saved, "new.m3d").score == "ism"
+    assert recorded_config(older, "old.m3d", "refine", RefineConfig).score == "sds"
+    assert recorded_config(saved, "new.m3d", "refine", RefineConfig).score == "ism"
     partial = replace(record, config={**old, "score": "ism"})  # a damaged record, not an old one
     damaged = replace(saved, manifest=replace(saved.manifest, lineage=(*lineage[:-1], partial)))
     with pytest.raises(CheckpointError, match="no key 'interval'"):
-        recorded_config(damaged, "x.m3d")
+        recorded_config(damaged, "x.m3d", "refine", RefineConfig)
     unknown = replace(record, config={**old, "sharpness": 1})
     broken = replace(saved, manifest=replace(saved.manifest, lineage=(*lineage[:-1], unknown)))
     with pytest.raises(CheckpointError, match="unknown key 'sharpness'"):
-        recorded_config(broken, "x.m3d")
+        recorded_config(broken, "x.m3d", "refine", RefineConfig)
 
 
 def _first_step_gradients(pixel_prior, weight: float) -> dict[str, torch.Tensor]:
@@ -158,34 +159,42 @@ def test_without_a_pixel_prior_the_run_records_no_pixel_weight_and_a_resume_need
     from builders import tiny_pixel_prior
 
     from m3d.errors import InputError
-    from m3d.stages.refine import run as refine
 
-    prior, dmtet, cfg = tiny_latent_prior(), sphere_dmtet_checkpoint(), replace(REFINE, iters=1)
-    plain = refine(dmtet, cfg, prior, prompt="a blue sphere")
+    prior, dmtet = loaded(tiny_latent_prior()), sphere_dmtet_checkpoint()
+    given = Given("a blue sphere", config=replace(REFINE, iters=1), prior=prior, input=dmtet)
+    plain = refine.run(refine.resolve(given))
     assert plain.manifest.lineage[-1].config["pixel_weight"] == 0.0
-    saved = refine(dmtet, cfg, prior, prompt="a blue sphere", pixel_prior=tiny_pixel_prior(),
-                   pixel_prior_name="tiny.prior", save_every=1)  # fmt: skip
+    beside = replace(given, pixel_prior=loaded(tiny_pixel_prior(), "tiny.prior"))
+    saved = refine.run(refine.resolve(beside), saving=Saving(lambda c: None, 1))
     assert saved.manifest.lineage[-1].config["pixel_prior"] == "tiny.prior"
     assert saved.manifest.lineage[-1].config["pixel_weight"] == REFINE.pixel_weight > 0
     from m3d.priors.builtin.model import BuiltinPixelPrior
 
-    beside = BuiltinPixelPrior.beside_guidance_scale  # the pixel prior's own guidance beside
-    assert saved.manifest.lineage[-1].config["pixel_guidance_scale"] == beside
+    own = BuiltinPixelPrior.beside_guidance_scale  # the pixel prior's own guidance beside
+    assert saved.manifest.lineage[-1].config["pixel_guidance_scale"] == own
     assert plain.manifest.lineage[-1].config["pixel_guidance_scale"] is None
     again = checkpoint_from_bytes(checkpoint_to_bytes(saved), "r.m3d")
-    with pytest.raises(InputError, match=r"--resume r.m3d: the run was scored beside the pixel "
-                       r"prior tiny.prior \(pixel_weight 40\); pass --pixel-prior"):  # fmt: skip
-        refine(None, replace(cfg, iters=2), prior, resume=again, source="r.m3d")
-    with pytest.raises(InputError, match="--pixel-prior: a latent prior; give a pixel prior"):
-        refine(dmtet, cfg, prior, prompt="a blue sphere", pixel_prior=tiny_latent_prior())
+    resumed = Given(options={"iters": 2}, prior=prior, resume=again, source="r.m3d")
+    named = "the prior 'tiny.prior'; m3d does not open a prior because a checkpoint names it"
+    with pytest.raises(InputError, match=f"{named}: pass --pixel-prior"):
+        refine.resolve(resumed)
+    record = saved.manifest.lineage[-1]
+    unnamed = replace(record, config={**record.config, "pixel_prior": ""})
+    lineage = (*saved.manifest.lineage[:-1], unnamed)
+    bare = replace(again, manifest=replace(again.manifest, lineage=lineage))
+    scored = r"the run was scored beside the pixel prior \(unnamed\) \(pixel_weight 40\)"
+    with pytest.raises(InputError, match=f"--resume r.m3d: {scored}; pass --pixel-prior"):
+        refine.resolve(replace(resumed, resume=bare))
+    with pytest.raises(InputError, match="--pixel-prior test: a latent prior; give a pixel prior"):
+        refine.resolve(replace(given, pixel_prior=loaded(tiny_latent_prior())))
     with pytest.raises(InputError, match="'dragon' not in"):  # the pixel prior encodes it too
-        refine(dmtet, cfg, prior, prompt="a blue dragon", pixel_prior=tiny_pixel_prior())
+        refine.resolve(replace(beside, prompt="a blue dragon"))
 
 
 def test_a_resumed_refine_beside_a_pixel_prior_equals_an_uninterrupted_one():
     from builders import tiny_pixel_prior
 
-    from m3d.stages.refine import optimize, resume_run, start_run
+    from m3d.stages.refine import optimize, start_run
 
     prior, pixel, dmtet = tiny_latent_prior(), tiny_pixel_prior(), sphere_dmtet_checkpoint()
     straight = start_run(dmtet, "d.m3d", REFINE, 2, PriorRef("test"))
@@ -193,7 +202,7 @@ def test_a_resumed_refine_beside_a_pixel_prior_equals_an_uninterrupted_one():
     first = start_run(dmtet, "d.m3d", REFINE, 2, PriorRef("test"))
     optimize(first, prior, lambda e: None, stop=2, pixel_prior=pixel)
     data = checkpoint_to_bytes(first.checkpoint(with_optimizer=True))
-    resumed = resume_run(checkpoint_from_bytes(data, "x.m3d"), "x.m3d")
+    resumed = runner.restored(refine.STAGE, None, checkpoint_from_bytes(data, "x.m3d"), "x.m3d")
     optimize(resumed, prior, lambda e: None, pixel_prior=pixel)
     alone = start_run(dmtet, "d.m3d", REFINE, 2, PriorRef("test"))
     optimize(alone, prior, lambda e: None)
@@ -205,7 +214,7 @@ def test_a_resumed_refine_beside_a_pixel_prior_equals_an_uninterrupted_one():
 
 
 def test_a_refine_recorded_before_the_pixel_prior_reads_as_without_one():
-    from m3d.stages.refine import recorded_config, start_run
+    from m3d.stages.refine import start_run
 
     run = start_run(sphere_dmtet_checkpoint(), "d.m3d", REFINE, 1, None)
     saved = run.checkpoint(with_optimizer=True)
@@ -214,17 +223,19 @@ def test_a_refine_recorded_before_the_pixel_prior_reads_as_without_one():
     old = {k: v for k, v in record.config.items() if k not in newer}  # has the ISM keys
     lineage = (*saved.manifest.lineage[:-1], replace(record, config=old))
     older = replace(saved, manifest=replace(saved.manifest, lineage=lineage))
-    assert recorded_config(older, "old.m3d").pixel_weight == 0.0
-    assert recorded_config(saved, "new.m3d").pixel_weight == REFINE.pixel_weight
+    assert recorded_config(older, "old.m3d", "refine", RefineConfig).pixel_weight == 0.0
+    recorded = recorded_config(saved, "new.m3d", "refine", RefineConfig)
+    assert recorded.pixel_weight == REFINE.pixel_weight
 
 
 def test_a_refine_recorded_before_random_backgrounds_reads_as_over_the_map_alone():
-    from m3d.stages.refine import recorded_config, start_run
+    from m3d.stages.refine import start_run
 
     saved = start_run(sphere_dmtet_checkpoint(), "d.m3d", REFINE, 1, None).checkpoint()
     record = saved.manifest.lineage[-1]
     old = {k: v for k, v in record.config.items() if k != "random_background"}
     lineage = (*saved.manifest.lineage[:-1], replace(record, config=old))
     older = replace(saved, manifest=replace(saved.manifest, lineage=lineage))
-    assert recorded_config(older, "old.m3d").random_background == 0.0
-    assert recorded_config(saved, "new.m3d").random_background == REFINE.random_background > 0
+    assert recorded_config(older, "old.m3d", "refine", RefineConfig).random_background == 0.0
+    recorded = recorded_config(saved, "new.m3d", "refine", RefineConfig)
+    assert recorded.random_background == REFINE.random_background > 0

@@ -8,9 +8,10 @@ from helpers import invoke
 
 from m3d.errors import InputError
 from m3d.formats.checkpoint import checkpoint_from_bytes
-from m3d.priors.load import load_prior, prior_ref
+from m3d.priors.load import open_prior
 from m3d.stages import coarse, export, refine
 from m3d.stages.config import PRESETS, override
+from m3d.stages.request import Given
 
 CPU = PRESETS["cpu"]
 SMALL = {"iters": 2, "batch": 1, "resolution": 16}
@@ -60,22 +61,23 @@ def pipeline(tmp_path_factory):
 
 
 def test_coarse_from_python_is_the_command(pipeline):
-    prior, _ = load_prior(None, "pixel")
-    cfg = override(CPU.coarse, SMALL)
-    result = coarse.run("a red cube", cfg, prior, seed=3, prior_ref=prior_ref(None, "pixel"))
+    given = Given("a red cube", seed=3, preset="cpu", options=SMALL)
+    result = coarse.run(coarse.resolve(given))
     _assert_same(result, _read(pipeline / "f.m3d"))
-    # The guidance used is the prior's own, and recorded as such.
-    assert result.manifest.lineage[-1].config["guidance_scale"] == prior.guidance_scale
+    # The guidance used is the prior's own for the coarse stage, and recorded as such.
+    prior = open_prior(None, "pixel").model
+    assert result.manifest.lineage[-1].config["guidance_scale"] == prior.coarse_guidance_scale
 
 
 def test_refine_and_export_from_python_are_the_commands(pipeline):
-    prior, _ = load_prior(None, "latent")
-    pixel, _ = load_prior("builtin:pixel", "pixel")  # the command's pixel prior beside it
     field = _read(pipeline / "f.m3d")
-    cfg = override(CPU.refine, SMALL)
-    mesh = refine.run(field, cfg, prior, extract=CPU.extract, prior_ref=prior_ref(None, "latent"),
-                      pixel_prior=pixel, pixel_prior_name="builtin:pixel")  # fmt: skip
+    mesh = refine.run(refine.resolve(Given(preset="cpu", options=SMALL, input=field)))
     _assert_same(mesh, _read(pipeline / "m.m3d"))
+    # The same run from its parts: the config, the priors and the extraction spelled out.
+    latent, pixel = open_prior(None, "latent"), open_prior("builtin:pixel", "pixel")
+    cfg = override(CPU.refine, SMALL)
+    spelled = Given(config=cfg, prior=latent, pixel_prior=pixel, input=field, preset="cpu")
+    _assert_same(refine.run(refine.resolve(spelled)), mesh)
     files, _ = export.run(mesh, CPU.export, target="m.glb")
     assert list(files) == ["m.glb"] and files["m.glb"] == (pipeline / "m.glb").read_bytes()
 
@@ -89,20 +91,22 @@ def test_an_explicit_guidance_scale_wins_and_is_recorded(tmp_path):
 
 
 def test_stages_check_their_input_as_the_commands_do(pipeline):
-    pixel, _ = load_prior(None, "pixel")
-    latent, _ = load_prior(None, "latent")
+    pixel, latent = open_prior(None, "pixel"), open_prior(None, "latent")
     cfg = override(CPU.coarse, SMALL)
     with pytest.raises(InputError, match="give a PROMPT"):
-        coarse.run("   ", cfg, pixel)
+        coarse.resolve(Given("   ", config=cfg, prior=pixel))
     with pytest.raises(InputError, match="'batch' must be at least 1, got 0"):
-        coarse.run("a red cube", replace(cfg, batch=0), pixel)
+        coarse.resolve(Given("a red cube", config=replace(cfg, batch=0), prior=pixel))
     with pytest.raises(InputError, match="not in the builtin priors. vocabulary"):
-        coarse.run("a red frobnicator", cfg, pixel)
+        coarse.resolve(Given("a red frobnicator", config=cfg, prior=pixel))
     mesh = _read(pipeline / "m.m3d")
+    small = override(CPU.refine, SMALL)
     with pytest.raises(InputError, match="is already a dmtet checkpoint"):
-        refine.run(mesh, override(CPU.refine, SMALL), latent, extract=CPU.extract, source="m")
+        refine.resolve(Given(config=small, options={"grid": 32}, input=mesh, source="m"))
     with pytest.raises(InputError, match="refine needs a latent prior"):
-        refine.run(mesh, override(CPU.refine, SMALL), pixel)
+        refine.resolve(Given(config=small, prior=pixel, input=mesh))
+    with pytest.raises(InputError, match="give INPUT or --resume CKPT, not both"):
+        refine.resolve(Given(config=small, prior=latent, input=mesh, resume=mesh))
     with pytest.raises(InputError, match="--no-texture and --vertex-colors: choose one"):
         export.run(mesh, replace(CPU.export, texture=False, vertex_colors=True), target="x.glb")
 

@@ -226,10 +226,12 @@ def test_eval_keeps_the_checkpoint_readers_messages(data, message, m3d, tmp_path
 def test_a_run_whose_step_goes_nan_stops_with_one_line_and_saves_no_nan():
     from dataclasses import replace
 
-    from builders import tiny_pixel_prior
+    from builders import loaded, tiny_pixel_prior
 
     from m3d.stages import coarse
     from m3d.stages.config import PRESETS
+    from m3d.stages.request import Given
+    from m3d.stages.runner import Saving
 
     cfg = replace(PRESETS["cpu"].coarse, iters=6, batch=1, resolution=16, samples_per_ray=64,
                   occupancy_resolution=16)  # fmt: skip
@@ -244,7 +246,8 @@ def test_a_run_whose_step_goes_nan_stops_with_one_line_and_saves_no_nan():
     prior.predict_noise = diverging
     saved = []
     with pytest.raises(M3dError) as caught:
-        coarse.run("a red cube", cfg, prior, on_save=saved.append, save_every=1)
+        request = coarse.resolve(Given("a red cube", config=cfg, prior=loaded(prior)))
+        coarse.run(request, saving=Saving(saved.append, 1))
     assert caught.value.exit_code == 1
     assert str(caught.value) == (
         "coarse: the SDS gradient is not finite at iteration 3; lower --guidance-scale or the "

@@ -1,19 +1,17 @@
 """`m3d eval`: score a mesh against the ground truth of a builtin-world caption."""
 
 import json
-import math
 
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.io import STDIO, input_argument, read_checkpoint
-from m3d.cli.options import seed_option
+from m3d.cli.options import config_options, seed_option
+from m3d.stages.config import EvalConfig
 
 
 @click.command(
-    "eval",
-    context_settings=CONTEXT_SETTINGS,
-    short_help="Score a mesh against the builtin world.",
+    "eval", context_settings=CONTEXT_SETTINGS, short_help="Score a mesh against the builtin world."
 )
 @input_argument
 @click.option("--prompt", default=None, help="The builtin-world caption it was made from.")
@@ -24,30 +22,10 @@ from m3d.cli.options import seed_option
     metavar="PATH",
     help="Also the voxel IoU with this mesh file or checkpoint, in the same frame (iou_against).",
 )
-@click.option(
-    "--resolution",
-    type=click.IntRange(16, 256),
-    default=64,
-    show_default=True,
-    help="Voxels per side for IoU.",
-)
-@click.option(
-    "--samples",
-    type=click.IntRange(100, 1_000_000),
-    default=20000,
-    show_default=True,
-    help="Surface samples for Chamfer, colour and pattern scores.",
-)
+@config_options(EvalConfig, ("resolution", "samples"))
 @seed_option(help="Seed of the surface samples.")
 @verbosity_options
-def eval_command(
-    input_path: str | None,
-    prompt: str | None,
-    against_path: str | None,
-    resolution: int,
-    samples: int,
-    seed: int,
-) -> None:
+def eval_command(input_path, prompt, against_path, seed, **options) -> None:
     """Compare INPUT with the ground truth of a builtin-world caption, or with another mesh;
     print JSON scores.
 
@@ -73,38 +51,15 @@ def eval_command(
       m3d eval mug.ply --prompt "a mug with a red handle" | jq .front_score
       m3d eval blue.glb --against red.glb | jq .iou_against
     """
-    from dataclasses import asdict
+    from m3d.stages import scores
+    from m3d.stages.config import override
 
-    from m3d.errors import InputError
-    from m3d.stages.field_mesh import file_surface, scored_surface
-    from m3d.world.captions import parse
-    from m3d.world.evaluate import evaluate, mesh_iou
-
-    if prompt is None and against_path is None:
-        raise InputError("give --prompt CAPTION (the ground truth), --against PATH, or both")
-    if against_path == "-":
-        raise InputError("--against: give the path of a mesh file or checkpoint, not stdin")
-    description = None if prompt is None else parse(prompt)
+    scores.check_request(prompt, against_path)
     if input_path in STDIO:  # a checkpoint; a mesh file needs a path (its extension names it)
         input_path = "<stdin>"
-        mesh = scored_surface(read_checkpoint(None), input_path)
+        mesh = scores.scored_surface(read_checkpoint(None), input_path)
     else:
-        mesh = file_surface(input_path)
-    scores = {}
-    if description is not None:
-        graded = evaluate(mesh, description, resolution=resolution, samples=samples, seed=seed)
-        scores = asdict(graded)
-    if against_path is not None:
-        scores["iou_against"] = mesh_iou(mesh, file_surface(against_path), resolution)
-    finite = {  # NaN and infinity are not JSON: a score that could not be computed is null
-        k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in scores.items()
-    }
-    report = {
-        "input": input_path,
-        "prompt": prompt,
-        **({"against": against_path} if against_path is not None else {}),
-        "resolution": resolution,
-        "samples": samples,
-        **finite,
-    }
+        mesh = scores.file_surface(input_path)
+    cfg = override(EvalConfig(), options)
+    report = scores.report(mesh, input_path, prompt, against_path, cfg, seed)
     click.echo(json.dumps(report, indent=2, sort_keys=True, allow_nan=False))

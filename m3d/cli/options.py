@@ -5,11 +5,17 @@ None: the preset's value (or, on --resume, the run's) stands."""
 
 import typing
 from collections.abc import Callable, Sequence
+from dataclasses import fields
 from typing import Annotated
 
 import click
 
 from m3d.cli.common import device_option
+
+SCORED = ("iters", "batch", "resolution", "guidance_scale", "pixel_weight", "pixel_guidance_scale")
+"""The scoring options of edit and refine (refine --as field takes them as edit's)."""
+EXTRACT_OPTIONS = ("grid", "threshold")
+"""The extract stage's options (m3d extract, and refine of a field)."""
 
 
 def config_options(cls: type, names: Sequence[str], metavars: dict[str, str] | None = None):
@@ -29,8 +35,11 @@ def option_help(cls: type, name: str) -> str:
 
     text = " ".join(field_docs(cls)[name].split())
     values = _preset_values(cls, name)
-    if "[default:" in text or not values:
+    if "[default:" in text:
         return text
+    if not values:  # a config outside the presets: its field's own default
+        default = next(f.default for f in fields(cls) if f.name == name)
+        return text if default is None else f"{text} [default: {default}]"
     if len(set(values.values())) == 1:
         return f"{text} [default: {next(iter(values.values()))}]"
     return f"{text} [default: {', '.join(f'{v} ({p})' for p, v in values.items())}]"
@@ -147,7 +156,6 @@ def _click_type(base: type, rules: tuple):
 
 
 def _preset_values(cls: type, name: str) -> dict[str, object]:
-    from dataclasses import fields
 
     from m3d.stages.config import PRESETS
 

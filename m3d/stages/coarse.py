@@ -12,7 +12,9 @@ instead, as the prior's training images are), in the loop that the stages share
 draw of iteration k comes from a generator seeded by (seed, k), so a resumed run continues
 exactly where an uninterrupted one would be.
 
-`run` is the stage: what `m3d coarse` calls, with the same defaults and checks.
+`resolve` turns what a caller gives (m3d.stages.request.Given: a prompt, options, a preset, a
+prior, or a run to resume) into a checked request, with every rule of its inputs; `run` is the
+stage (m3d.stages.runner): what `m3d coarse` and `m3d batch` call.
 """
 
 import logging
@@ -24,49 +26,45 @@ import torch
 from m3d.fields.state import build_field, field_tensors, load_field, parameters
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef, StageRecord
-from m3d.formats.optim import unpack_optimizer
+from m3d.geometry.isosurface import auto_threshold
 from m3d.render.backdrop import Backdrop
 from m3d.render.volume import render_volume
-from m3d.stages import sds_loop
-from m3d.stages.config import CoarseConfig, check
+from m3d.stages import request as inputs
+from m3d.stages import runner, sds_loop
+from m3d.stages.config import CoarseConfig
 from m3d.stages.progress import Progress
+from m3d.stages.request import Given, Request
+from m3d.stages.runner import Saving
 from m3d.stages.sds_loop import Rendered, SDSRun
 
 log = logging.getLogger("m3d")
 
 
-def run(
-    prompt: str | None,
-    cfg: CoarseConfig | None,
-    prior,
-    *,
-    progress: Progress | None = None,
-    resume: Checkpoint | None = None,
-    on_save: Callable[[Checkpoint], None] | None = None,
-    save_every: int = 0,
-    seed: int = 0,
-    negative_prompt: str = "",
-    prior_ref: PriorRef | None = None,
-    prior_name: str | None = None,
-    device: str = "cpu",
-    source: str = "<resume>",
-) -> Checkpoint:
-    """The `field` checkpoint of a coarse run for `prompt`, or of the run saved in `resume`
-    (continued; `cfg`, if given, may only extend its `iters`). The prior works in pixels or in
-    latents (`prior_name` is not needed by either). The guidance is `cfg`'s, else the prior's
-    own. `on_save` gets a resumable checkpoint every `save_every` iterations and on
-    Ctrl-C or SIGTERM; the result keeps the optimizer's state when the run saves as it goes."""
-    if resume is not None:
-        state = resume_run(resume, source, device, cfg)
-        sds_loop.check_resumed_prompt(state, prompt, source, "PROMPT")
+def resolve(given: Given) -> Request:
+    """The coarse run `given` asks for: a new run of its prompt (the preset's config with the
+    options given, the prior it names, else the builtin pixel prior), or the run saved in
+    `given.resume`, continued with its own settings (only --iters may change)."""
+    at = inputs.opened(given, "coarse", None, ("field",))
+    not_resumed = {"seed": given.seed, "negative_prompt": given.negative_prompt}
+    cfg = inputs.configured("coarse", CoarseConfig, given, at, **not_resumed)
+    prior = inputs.stage_prior(given, at, "pixel", either=True)
+    if at.resume is not None:
+        prompt, negative, seed = inputs.resumed_prompt(given, at, "PROMPT")
     else:
+        negative, seed = given.negative_prompt or "", given.seed or 0
         missing = "give a PROMPT, or --resume CKPT to continue a run"
-        prompt = sds_loop.check_prompt(prompt, prior, negative_prompt, missing)
-        cfg = check(cfg or CoarseConfig())
-        state = start_run(prompt, cfg, seed, prior_ref, device, negative_prompt)
-    save = None if on_save is None else lambda r: on_save(r.checkpoint(with_optimizer=True))
-    state = optimize_guarded(state, prior, progress, on_save=save, save_every=save_every)
-    return state.checkpoint(with_optimizer=bool(save_every))
+        prompt = inputs.checked_prompt(given.prompt, prior, negative, missing)
+    return Request(
+        cfg, prior, prompt, negative, seed, resume=at.resume, source=at.source, device=given.device
+    )
+
+
+def run(
+    request: Request, *, progress: Progress | None = None, saving: Saving | None = None
+) -> Checkpoint:
+    """The `field` checkpoint of a coarse run (m3d.stages.runner; `resolve` makes the
+    request). The guidance is the config's, else the prior's for the coarse stage."""
+    return runner.run(STAGE, request, progress, saving)
 
 
 COLLAPSED = "coarse-collapsed"
@@ -99,8 +97,8 @@ def optimize_guarded(
                 continue
             used = sum(r.stage == COLLAPSED for r in state.earlier)
             if used >= cfg.restarts:
-                log.warning("coarse: the field %s at iteration %d; no restarts left (--restarts)",
-                            verdict[0], state.iteration)  # fmt: skip
+                message = "coarse: the field %s at iteration %d; no restarts left (--restarts)"
+                log.warning(message, verdict[0], state.iteration)
                 continue
             state = restarted(state, verdict, used + 1)
             break
@@ -121,8 +119,6 @@ def collapse(state: "CoarseRun") -> tuple[str, float] | None:
 def occupied_volume(geometry, cfg: CoarseConfig, resolution: int = 48) -> float:
     """Volume (world units cubed) of the bounding sphere where the density is above the
     automatic surface level, on a `resolution`-cubed grid."""
-    from m3d.geometry.isosurface import auto_threshold
-
     device = next(geometry.parameters()).device
     r = cfg.bound_radius
     axis = torch.linspace(-r, r, resolution, device=device)
@@ -138,10 +134,9 @@ def restarted(state: "CoarseRun", verdict: tuple[str, float], attempt: int) -> "
     lineage that records the attempt given up."""
     what, volume = verdict
     seed = (state.seed + RESTART_SEED_STEP + 2**63) % 2**64 - 2**63
-    log.warning(
-        "coarse: the field %s at iteration %d (volume %.3g); starting again with seed %d "
-        "(restart %d of %d)", what, state.iteration, volume, seed, attempt, state.cfg.restarts,
-    )  # fmt: skip
+    message = "coarse: the field %s at iteration %d (volume %.3g); starting again with seed %d"
+    restart = (what, state.iteration, volume, seed, attempt, state.cfg.restarts)
+    log.warning(message + " (restart %d of %d)", *restart)
     record = StageRecord(
         COLLAPSED,
         {"seed": state.seed, "collapse": what, "volume": volume},
@@ -196,30 +191,28 @@ def start_run(
     )
 
 
-def recorded_config(checkpoint: Checkpoint, source: str) -> CoarseConfig:
-    """The config of the run a resumable field checkpoint was saved from."""
-    return sds_loop.recorded_config(checkpoint, source, "coarse", CoarseConfig)
+def _start(request: Request) -> CoarseRun:
+    prompt, cfg = request.prompt, request.cfg
+    ref, negative = request.prior.ref, request.negative_prompt
+    return start_run(prompt, cfg, request.seed, ref, request.device, negative)
 
 
-def resume_run(
-    checkpoint: Checkpoint, source: str, device: str = "cpu", cfg: CoarseConfig | None = None
-) -> CoarseRun:
-    """The run a resumable field checkpoint was saved from (`cfg` may extend its iters)."""
-    manifest = checkpoint.manifest
-    cfg = sds_loop.resumed_config(recorded_config(checkpoint, source), cfg, source)
+def _restore(cfg: CoarseConfig, checkpoint: Checkpoint, source: str, device: str) -> CoarseRun:
     geometry, background, occupancy = load_field(cfg, checkpoint.tensors, source)
     geometry.to(device), background.to(device)
-    optimizer = _optimizer(cfg, geometry, background)
-    params = parameters(geometry, background)
-    unpack_optimizer(optimizer, params, manifest.optimizer, checkpoint.tensors, source)
     return CoarseRun(
         cfg=cfg,
         geometry=geometry,
         background=background,
         occupancy=occupancy,
-        optimizer=optimizer,
-        **sds_loop.resumed_fields(manifest),  # earlier: the attempts given up, if any
+        optimizer=_optimizer(cfg, geometry, background),
+        **runner.resumed_fields(checkpoint.manifest),  # earlier: the attempts given up, if any
     )
+
+
+def _optimize(run: CoarseRun, request: Request, progress, on_save, save_every) -> CoarseRun:
+    model = request.prior.model
+    return optimize_guarded(run, model, progress, on_save=on_save, save_every=save_every)
 
 
 def _optimizer(cfg: CoarseConfig, geometry, background) -> torch.optim.Optimizer:
@@ -242,46 +235,60 @@ def optimize(
 ) -> CoarseRun:
     """Iterate until `stop` (default cfg.iters); `on_save` every `save_every` iterations. The
     guidance, when the config leaves it open, is the prior's for the coarse stage."""
-    cfg = run.cfg = sds_loop.with_guidance(run.cfg, prior, "coarse_guidance_scale")
+    cfg = run.cfg
     return optimize_field(
-        run, prior, progress, volume=cfg, resolution=cfg.resolution,
-        opacity_weight=cfg.opacity_weight, warmup=cfg.albedo_warmup * cfg.iters,
-        random_background=cfg.random_background,
-        stop=stop, on_save=on_save, save_every=save_every,
-    )  # fmt: skip
+        run,
+        prior,
+        progress,
+        FieldRender(cfg, cfg.resolution, cfg.opacity_weight, cfg.random_background),
+        warmup=cfg.albedo_warmup * cfg.iters,
+        stop=stop,
+        on_save=on_save,
+        save_every=save_every,
+        guidance=prior.coarse_guidance_scale,
+    )
+
+
+@dataclass(frozen=True)
+class FieldRender:
+    """How a field run (coarse, edit) renders: volume-rendered at `resolution` with the
+    occupancy grid, samples and bound of the coarse config `volume`, each view over a random
+    solid colour with probability `random_background` (else the environment map), the opacity
+    regularizer at `opacity_weight`, and the occupancy grid updated every
+    `volume.occupancy_update_every` iterations unless `update_occupancy` is False."""
+
+    volume: CoarseConfig
+    resolution: int
+    opacity_weight: float
+    random_background: float = 0.0
+    update_occupancy: bool = True
 
 
 def optimize_field(
     run: CoarseRun,
     prior,
-    progress: Progress | None = None,
+    progress: Progress | None,
+    how: FieldRender,
     *,
-    volume: CoarseConfig,
-    resolution: int,
-    opacity_weight: float,
     warmup: float = 0.0,
-    random_background: float = 0.0,
-    update_occupancy_grid: bool = True,
     stop: int | None = None,
     on_save: Callable[[CoarseRun], None] | None = None,
     save_every: int = 0,
     pixel_prior=None,
+    guidance: float | None = None,
 ) -> CoarseRun:
-    """The SDS loop over a field (coarse, and edit): rendered at `resolution` with the volume
-    settings of `volume`, its occupancy grid updated every `volume.occupancy_update_every`
-    iterations (unless told not to), albedo only for the first `warmup` iterations, each view
-    over a random solid colour with probability `random_background`; `pixel_prior` as in
-    m3d.stages.sds_loop.optimize."""
+    """The SDS loop over a field (coarse, and edit), rendered as `how` says, albedo only for the
+    first `warmup` iterations; `pixel_prior` and `guidance` as in m3d.stages.sds_loop.optimize."""
+    every = how.volume.occupancy_update_every
 
     def prepare(k: int, generator) -> None:
-        if update_occupancy_grid and k % volume.occupancy_update_every == 0 and k > 0:
+        if how.update_occupancy and k % every == 0 and k > 0:
             update_occupancy(run, generator)
 
-    render = field_render(run, resolution, volume, opacity_weight, random_background)
     return sds_loop.optimize(
         run,
         prior,
-        render,
+        field_render(run, how),
         progress,
         prepare=prepare,
         warmup=warmup,
@@ -289,28 +296,21 @@ def optimize_field(
         on_save=on_save,
         save_every=save_every,
         pixel_prior=pixel_prior,
+        guidance=guidance,
     )
 
 
-def field_render(
-    run: CoarseRun,
-    resolution: int,
-    volume: CoarseConfig,
-    opacity_weight: float,
-    random_background: float = 0.0,
-):
-    """The render of a field run (coarse, edit) for the shared loop: its field volume-rendered at
-    `resolution` with the occupancy grid, samples and bound of the coarse config `volume`, each
-    view over a random solid colour with probability `random_background` (else the environment
-    map), and the opacity regularizer at `opacity_weight`."""
+def field_render(run: CoarseRun, how: FieldRender):
+    """The render of a field run (coarse, edit) for the shared loop, as `how` says."""
+    volume = how.volume
 
     def render(cameras, modes, mix, generator) -> Rendered:
-        backdrop = Backdrop.draw(len(cameras), random_background, generator)
+        backdrop = Backdrop.draw(len(cameras), how.random_background, generator)
         out = render_volume(
             run.geometry,
             run.background,
             cameras,
-            resolution,
+            how.resolution,
             generator,
             run.occupancy,
             volume.samples_per_ray,
@@ -321,7 +321,7 @@ def field_render(
         )
         opacity = out.opacity.mean()
         metrics = {"opacity": float(opacity.detach()), "samples": float(out.samples)}
-        return Rendered(out.images, opacity_weight * opacity, metrics)
+        return Rendered(out.images, how.opacity_weight * opacity, metrics)
 
     return render
 
@@ -334,3 +334,6 @@ def update_occupancy(run: CoarseRun, generator) -> None:
 def _density(geometry):
     device = next(geometry.parameters()).device
     return lambda points: geometry.density(points.to(device))
+
+
+STAGE = runner.Stage("coarse", CoarseConfig, _start, _restore, _optimize)

@@ -322,6 +322,42 @@ class ExportConfig:
 
 
 @dataclass(frozen=True)
+class TurntableConfig:
+    """A turntable of an object (`m3d render`, a batch job's turntable)."""
+
+    views: Annotated[int, Between(1, 720)] | None = None
+    """Views around the object [default: 8 for .png, 48 for .gif and .mp4]."""
+    size: Annotated[int, Between(16, 2048)] = 256
+    """Side of each view (pixels)."""
+    elevation: Annotated[float, Between(-89.0, 89.0)] = 15.0
+    """Camera elevation (degrees)."""
+    fps: Annotated[float, Between(1.0, 120.0)] = 12.0
+    """Frames per second of .gif and .mp4."""
+    background: Annotated[str, OneOf(("white", "environment"))] = "white"
+    """Behind the object: white, or a checkpoint's learned environment map."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Scoring a mesh against the builtin world (`m3d eval`, a batch job's scores)."""
+
+    resolution: Annotated[int, Between(16, 256)] = 64
+    """Voxels per side for IoU."""
+    samples: Annotated[int, Between(100, 1_000_000)] = 20000
+    """Surface samples for Chamfer, colour and pattern scores."""
+
+
+PREVIEW_VIEWS = 8
+"""Views in a stage's --preview turntable grid."""
+PREVIEW_SIZES = {"coarse": 96, "edit": 96, "refine": 128}
+"""Pixels a view of each optimizing command's --preview."""
+BATCH_TURNTABLE = TurntableConfig(views=6, size=128)
+"""A batch job's turntable of its first file."""
+BATCH_EVAL = EvalConfig(samples=5000)
+"""A batch job's scores (builtin-world captions)."""
+
+
+@dataclass(frozen=True)
 class Presets:
     """One config per stage."""
 

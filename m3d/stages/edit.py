@@ -31,105 +31,75 @@ import torch
 from m3d.errors import InputError
 from m3d.fields.state import load_field, parameters
 from m3d.formats.checkpoint import Checkpoint
-from m3d.formats.manifest import PriorRef
-from m3d.formats.optim import unpack_optimizer
-from m3d.stages import sds_loop
-from m3d.stages.coarse import CoarseRun, optimize_field
-from m3d.stages.config import CoarseConfig, EditConfig, check, scored_as_its_prior
-from m3d.stages.mesh_state import stage_config
+from m3d.stages import request as inputs
+from m3d.stages import runner
+from m3d.stages.coarse import CoarseRun, FieldRender, optimize_field
+from m3d.stages.config import CoarseConfig, EditConfig, scored_as_its_prior
+from m3d.stages.lineage import stage_config
 from m3d.stages.progress import Progress
+from m3d.stages.request import Given, Request
+from m3d.stages.runner import Saving
 
 APPEARANCE = ("geometry.density_albedo.out.weight", "geometry.density_albedo.out.bias")
+FINE_FIELD = "refine --as field"
+"""The command of the paper's "fine NeRF": the edit of a field with its own prompt."""
+
+
+def resolve(given: Given, command: str = "edit") -> Request:
+    """The edit `given` asks for: a field checkpoint fine-tuned towards `given.prompt` (the
+    negative prompt and seed default to the input's; the prior it names, else the builtin
+    latent prior, with the pixel prior that comes with it), or the edit saved in
+    `given.resume`, continued with its own settings. `command` FINE_FIELD is the fine NeRF:
+    the prompt defaults to the input's."""
+    at = inputs.opened(given, command, ("field", "dmtet"), ("field",))
+    not_resumed = {"seed": given.seed, "negative_prompt": given.negative_prompt}
+    cfg = inputs.configured("edit", EditConfig, given, at, **not_resumed)
+    prior = inputs.stage_prior(given, at, "latent", either=True)
+    if at.resume is not None:
+        prompt, negative, seed = inputs.resumed_prompt(given, at, "--prompt")
+    else:
+        manifest = field_input(at.input, at.source, command).manifest
+        negative, seed = inputs.inherited(given, manifest)
+        prompt, missing = given.prompt, "give the new prompt: --prompt TEXT"
+        if command == FINE_FIELD:  # the field's own prompt
+            prompt, missing = prompt or manifest.prompt, inputs.no_prompt(at)
+        prompt = inputs.checked_prompt(prompt, prior, negative, missing)
+        cfg = replace(cfg, base_prompt=manifest.prompt or "")
+    pixel = inputs.pixel_prior(given, prior, cfg, at)
+    cfg = inputs.with_pixel_prior(cfg, prior, pixel, at, prompt, negative)
+    return Request(
+        cfg,
+        prior,
+        prompt,
+        negative,
+        seed,
+        pixel_prior=pixel,
+        input=at.input,
+        resume=at.resume,
+        source=at.source,
+        device=given.device,
+    )
 
 
 def run(
-    checkpoint: Checkpoint | None,
-    cfg: EditConfig | None,
-    prior,
-    *,
-    prompt: str | None,
-    negative_prompt: str | None = None,
-    keep_geometry: bool = False,
-    progress: Progress | None = None,
-    resume: Checkpoint | None = None,
-    on_save: Callable[[Checkpoint], None] | None = None,
-    save_every: int = 0,
-    seed: int | None = None,
-    prior_ref: PriorRef | None = None,
-    prior_name: str | None = None,
-    pixel_prior=None,
-    pixel_prior_name: str = "",
-    device: str = "cpu",
-    source: str = "<stdin>",
+    request: Request, *, progress: Progress | None = None, saving: Saving | None = None
 ) -> Checkpoint:
-    """The `field` checkpoint of `checkpoint` (a field checkpoint) fine-tuned towards `prompt`,
-    or of the edit saved in `resume` (continued; `cfg`, if given, may only extend its `iters`).
-    The negative prompt and the seed default to the input's; the guidance is `cfg`'s, else the
-    prior's own; `keep_geometry` (or cfg.keep_geometry) keeps the density exactly. Any prior
-    works (`prior_name` is not needed); a latent one is joined by `pixel_prior` (if given) at
-    the config's `pixel_weight`. `on_save` as in m3d.stages.coarse.run."""
-    if resume is not None:
-        if checkpoint is not None:
-            raise InputError("give INPUT or --resume CKPT, not both")
-        state = resume_run(resume, source, device, cfg)
-        sds_loop.check_resumed_prompt(state, prompt, source, "--prompt")
-        state.cfg = sds_loop.with_pixel_prior(
-            state.cfg, prior, pixel_prior, state.prompt, state.negative_prompt,
-            pixel_prior_name, resumed=source,
-        )  # fmt: skip
-    else:
-        manifest = field_input(checkpoint, source).manifest
-        negative = manifest.negative_prompt if negative_prompt is None else negative_prompt
-        missing = "give the new prompt: --prompt TEXT"
-        prompt = sds_loop.check_prompt(prompt, prior, negative, missing)
-        cfg = cfg or EditConfig()
-        keep = keep_geometry or cfg.keep_geometry
-        cfg = check(replace(cfg, keep_geometry=keep, base_prompt=manifest.prompt or ""))
-        cfg = sds_loop.with_pixel_prior(cfg, prior, pixel_prior, prompt, negative, pixel_prior_name)
-        seed = (manifest.seed or 0) if seed is None else seed
-        state = start_run(checkpoint, source, cfg, seed, prior_ref, device, prompt, negative)
-    save = None if on_save is None else lambda r: on_save(r.checkpoint(with_optimizer=True))
-    optimize(state, prior, progress, on_save=save, save_every=save_every, pixel_prior=pixel_prior)
-    return state.checkpoint(with_optimizer=bool(save_every))
+    """The `field` checkpoint of an edit (m3d.stages.runner; `resolve` makes the request). The
+    guidance is the config's, else the prior's own; a latent prior is joined by the request's
+    pixel prior at the config's `pixel_weight`."""
+    return runner.run(STAGE, request, progress, saving)
 
 
-def refine_field(
-    checkpoint: Checkpoint | None,
-    cfg: EditConfig | None,
-    prior,
-    *,
-    extract=None,
-    prompt: str | None = None,
-    **options,
-) -> Checkpoint:
-    """`m3d refine --as field`: the paper's "fine NeRF", the edit of a field checkpoint with its
-    own prompt (or `prompt`), written as a field checkpoint with an `edit` record. `extract`
-    settings are refused (they belong to a mesh); the other options are `run`'s."""
-    source = options.get("source", "<stdin>")
-    if extract is not None:
-        raise InputError("--grid and --threshold extract a mesh: leave them out with --as field")
-    if options.get("resume") is None:
-        hint = "leave out --as field to refine a mesh"
-        manifest = field_input(checkpoint, source, "refine --as field", hint).manifest
-        prompt = prompt or manifest.prompt
-        if not prompt:
-            raise InputError(f"{source}: the checkpoint has no prompt; pass --prompt")
-    return run(checkpoint, cfg, prior, prompt=prompt, **options)
+HINTS = {"edit": "edit the field, then refine", FINE_FIELD: "leave out --as field to refine a mesh"}
 
 
-def field_input(
-    checkpoint: Checkpoint | None,
-    source: str,
-    command: str = "edit",
-    hint: str = "edit the field, then refine",
-) -> Checkpoint:
+def field_input(checkpoint: Checkpoint, source: str, command: str = "edit") -> Checkpoint:
     """`checkpoint` if it is a field checkpoint; anything else is refused with what to do."""
-    if checkpoint is None:
-        raise InputError(f"{command} needs a field checkpoint: give INPUT, or --resume CKPT")
     kind = checkpoint.manifest.kind
     if kind != "field":
         raise InputError(
-            f"{source}: is a {kind} checkpoint; {command} works on a field checkpoint; {hint}"
+            f"{source}: is a {kind} checkpoint; {command} works on a field checkpoint; "
+            f"{HINTS[command]}"
         )
     return checkpoint
 
@@ -154,41 +124,25 @@ def start_run(
     source: str,
     cfg: EditConfig,
     seed: int,
-    prior_ref: PriorRef | None,
-    device: str,
-    prompt: str,
-    negative_prompt: str,
-) -> EditRun:
+    prior_ref,
+    device: str = "cpu",
+    prompt: str = "",
+    negative_prompt: str = "",
+) -> "EditRun":
     """A new edit of a field checkpoint (its modules loaded, a fresh optimizer)."""
-    manifest = checkpoint.manifest
-    return _edit_run(
-        checkpoint,
-        source,
-        device,
-        cfg,
-        prompt=prompt,
-        negative_prompt=negative_prompt,
-        seed=seed,
-        prior_ref=prior_ref,
-        earlier=manifest.lineage,
-    )
+    fields = {"prompt": prompt, "negative_prompt": negative_prompt, "seed": seed}
+    fields |= {"prior_ref": prior_ref, "earlier": checkpoint.manifest.lineage}
+    return _edit_run(checkpoint, source, device, cfg, **fields)
 
 
-def recorded_config(checkpoint: Checkpoint, source: str) -> EditConfig:
-    """The config of the edit a resumable field checkpoint was saved from."""
-    return sds_loop.recorded_config(checkpoint, source, "edit", EditConfig)
+def _start(request: Request) -> "EditRun":
+    fields = runner.new_fields(request, request.input.manifest.lineage)
+    return _edit_run(request.input, request.source, request.device, request.cfg, **fields)
 
 
-def resume_run(
-    checkpoint: Checkpoint, source: str, device: str = "cpu", cfg: EditConfig | None = None
-) -> EditRun:
-    """The edit a resumable field checkpoint was saved from (`cfg` may extend its iters)."""
-    manifest = checkpoint.manifest
-    cfg = sds_loop.resumed_config(recorded_config(checkpoint, source), cfg, source)
-    state = _edit_run(checkpoint, source, device, cfg, **sds_loop.resumed_fields(manifest))
-    params = state.parameters()
-    unpack_optimizer(state.optimizer, params, manifest.optimizer, checkpoint.tensors, source)
-    return state
+def _restore(cfg: EditConfig, checkpoint: Checkpoint, source: str, device: str) -> "EditRun":
+    fields = runner.resumed_fields(checkpoint.manifest)
+    return _edit_run(checkpoint, source, device, cfg, **fields)
 
 
 def _edit_run(checkpoint: Checkpoint, source: str, device: str, cfg: EditConfig, **run) -> EditRun:
@@ -244,8 +198,23 @@ def optimize(
     SDS settings and framing the config leaves open are the prior's space's (and recorded);
     `pixel_prior` scores the views too at the config's `pixel_weight`."""
     run.cfg = cfg = scored_as_its_prior(run.cfg, prior.space)
+    how = FieldRender(run.volume, cfg.resolution, cfg.opacity_weight, 0.0, not cfg.keep_geometry)
     return optimize_field(
-        run, prior, progress, volume=run.volume, resolution=cfg.resolution,
-        opacity_weight=cfg.opacity_weight, update_occupancy_grid=not cfg.keep_geometry,
-        stop=stop, on_save=on_save, save_every=save_every, pixel_prior=pixel_prior,
-    )  # fmt: skip
+        run,
+        prior,
+        progress,
+        how,
+        stop=stop,
+        on_save=on_save,
+        save_every=save_every,
+        pixel_prior=pixel_prior,
+    )
+
+
+def _optimize(run: EditRun, request: Request, progress, on_save, save_every) -> EditRun:
+    pixel = request.pixel_prior.model if request.pixel_prior is not None else None
+    model = request.prior.model
+    return optimize(run, model, progress, on_save=on_save, save_every=save_every, pixel_prior=pixel)
+
+
+STAGE = runner.Stage("edit", EditConfig, _start, _restore, _optimize)

@@ -139,7 +139,7 @@ def textured(vertices, faces, albedo, cfg: ExportConfig, report=lambda step: Non
 
 def source_surface(checkpoint, source: str, resolution: int) -> Mesh:
     """Step 1: the checkpoint's surface (float64 vertices, for cleanup) and its albedo field."""
-    from m3d.stages.field_mesh import checkpoint_surface
+    from m3d.stages.surfaces import checkpoint_surface
 
     found = checkpoint_surface(checkpoint, source, resolution)
     return Mesh(found.vertices.double(), found.faces.long(), albedo=found.albedo)

@@ -6,8 +6,11 @@ vertex gets SDF = clamp(level − density, −1, 1) (negative inside: the known-
 initialization). The coarse colour branch becomes the volume texture and the environment map
 is kept. A level that gives no surface is an input error that suggests --threshold.
 
-`run` is the stage: what `m3d extract` (and `m3d refine` given a field) calls.
+`resolve` reads what a caller gives (the input, a preset, --grid and --threshold); `run` is the
+stage: what `m3d extract` (and `m3d refine` given a field) calls.
 """
+
+from dataclasses import dataclass
 
 import torch
 
@@ -18,8 +21,27 @@ from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import Manifest, StageRecord
 from m3d.geometry.dmtet import DMTet
 from m3d.geometry.isosurface import auto_threshold, tight_box
+from m3d.stages import request as inputs
 from m3d.stages.config import CoarseConfig, ExtractConfig, check, config_to_dict
-from m3d.stages.mesh_state import MeshModel, mesh_tensors, stage_config
+from m3d.stages.lineage import stage_config
+from m3d.stages.mesh_state import MeshModel, mesh_tensors
+
+
+@dataclass(frozen=True)
+class Extraction:
+    """An extraction to run: the field checkpoint, the settings, the input's name."""
+
+    input: Checkpoint
+    cfg: ExtractConfig
+    source: str
+
+
+def resolve(given: inputs.Given) -> Extraction:
+    """The extraction `given` asks for: its input (a field checkpoint) with the preset's
+    settings and the options given."""
+    cfg = inputs.configured("extract", ExtractConfig, given, inputs.Opened(None, None, ""))
+    at = inputs.opened(given, "extract", ("field",), ("field",))
+    return Extraction(at.input, cfg, at.source)
 
 
 @torch.no_grad()

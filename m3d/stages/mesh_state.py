@@ -12,11 +12,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from m3d.errors import CheckpointError
 from m3d.fields.field import Background, Material
 from m3d.fields.state import copy_weights, hash_config
 from m3d.geometry.dmtet import DMTet
-from m3d.stages.config import CoarseConfig, ExtractConfig, config_from_dict
+from m3d.stages.config import CoarseConfig, ExtractConfig
+from m3d.stages.lineage import stage_config
 
 
 @dataclass
@@ -29,14 +29,6 @@ class MeshModel:
         for module in (self.dmtet, self.material, self.background):
             module.to(device)
         return self
-
-
-def stage_config(manifest, stage: str, cls: type, source: str):
-    """The config of the last `stage` record of a lineage."""
-    record = next((r for r in reversed(manifest.lineage) if r.stage == stage), None)
-    if record is None:
-        raise CheckpointError(f"{source}: its lineage has no {stage} stage; was it written by m3d?")
-    return config_from_dict(cls, record.config, source)
 
 
 def parameters(model: MeshModel) -> dict[str, torch.nn.Parameter]:

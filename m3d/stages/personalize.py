@@ -18,29 +18,183 @@ prior and the iterations it ran. Saved mid-run it also holds the optimizer state
 progress, and `resume` continues from there exactly.
 """
 
-import hashlib
-import json
-import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import torch
 
 from m3d.errors import InputError, quoted
-from m3d.formats.checkpoint import Checkpoint
+from m3d.formats.checkpoint import Checkpoint, read_checkpoint_file
 from m3d.formats.configs import config_from_dict, config_to_dict
 from m3d.formats.manifest import Manifest, StageRecord
 from m3d.formats.optim import pack_optimizer, unpack_optimizer
-from m3d.priors.personal import PERSONALIZE, builtin_part, part_tensors, with_identifier
+from m3d.priors import lora
+from m3d.priors.builtin.text import token_problems, words_of
+from m3d.priors.load import BUILTIN_IDS, load_prior, parse_prior, prior_ref
+from m3d.priors.personal import PERSONALIZE, is_personal
 from m3d.priors.protocol import noise_prediction_loss
-from m3d.priors.subject import SubjectImage, composited, fitted, framed
-from m3d.stages.config import PersonalizeConfig, check
+from m3d.priors.subject import SubjectImage, composited, fitted, framed, read_subject
+from m3d.stages import request as inputs
+from m3d.stages.class_images import class_images, class_prompts
+from m3d.stages.config import PersonalizeConfig, check, override, preset_config
 from m3d.stages.loop import iterate
+from m3d.stages.personalize_lora import LoraParts
+from m3d.stages.personalize_parts import BUILTIN
 from m3d.stages.progress import Progress
+from m3d.stages.request import Given
+from m3d.stages.runner import Saving
 from m3d.world.captions import VIEWS, article, with_view
 
 SPACES = ("pixel", "latent")
-CLASS_SAMPLE_STEPS = 50
+RESUMABLE = ("pixel_iters", "latent_iters")
+"""What a resumed run may change."""
+
+
+@dataclass(frozen=True)
+class Base:
+    """A prior to personalize, and what the file records of it."""
+
+    prior: object
+    record: dict
+
+
+@dataclass(frozen=True)
+class Request:
+    """A personalize run, resolved and checked."""
+
+    images: list[SubjectImage]
+    cfg: PersonalizeConfig
+    bases: dict[str, Base]
+    """The priors to personalize by space, in the order they are trained."""
+    token: str
+    """The identifier, as the vocabulary keeps it."""
+    class_word: str
+    seed: int = 0
+    prior: str = "builtin"
+    """The --prior value the run personalizes (recorded: what a resumed run continues)."""
+    parts: object = BUILTIN
+    """How the parts are made: BUILTIN, or m3d.stages.personalize_lora.LoraParts."""
+    resume: Checkpoint | None = None
+    source: str = ""
+    device: str = "cpu"
+
+
+def resolve(
+    given: Given, images: Sequence[str], token: str | None, class_word: str | None
+) -> Request:
+    """The personalize run `given` asks for: the subject's `images` learned under "a TOKEN
+    WORD" by the priors --prior names (both builtin priors by default, or Stable Diffusion's
+    LoRA adapters), or the run saved in `given.resume`, continued with the priors it recorded
+    and its own settings (only the iterations may change)."""
+    if token is None or class_word is None:
+        missing = "--token" if token is None else "--class-word"
+        raise InputError(
+            f"{missing} is required: e.g. --token '[V]' --class-word mug (the identifier, and "
+            "the kind of thing the subject is)"
+        )
+    subject = read_subject(list(images))
+    at = inputs.opened(given, "personalize", None, ("prior",))
+    options = {k: v for k, v in given.options.items() if v is not None}
+    if at.resume is None:
+        base = given.config or preset_config(inputs.preset(given), "personalize")
+        cfg, seed, value = check(override(base, options)), given.seed or 0, given.prior
+    else:
+        fixed = {k: v for k, v in options.items() if k not in RESUMABLE}
+        inputs.kept_on_resume(at, preset=given.preset, seed=given.seed, **fixed)
+        cfg = override(recorded_config(at.resume, at.source), options)
+        seed, value = at.resume.manifest.seed or 0, resumed_prior(given.prior, at)
+    if value is not None and value.startswith("diffusers:"):
+        bases, word, parts = _lora_bases(value, token, class_word, cfg, given.device)
+    else:
+        bases, parts = _builtin_bases(value, given.device), BUILTIN
+        encode = next(iter(bases.values())).prior.encode_prompts
+        word = check_request(token, class_word, lambda p: encode(p, [""] * len(p)))
+    config = _resumable_record(at.resume, at.source).config if at.resume is not None else {}
+    if config.get("spaces") is not None and list(bases) != config["spaces"]:
+        raise InputError(
+            f"--resume {at.source}: the run personalizes the {' and '.join(config['spaces'])} "
+            f"prior (--prior {config['prior']}); give that --prior, or leave --prior out"
+        )
+    return Request(
+        subject,
+        cfg,
+        bases,
+        word,
+        class_word.lower(),
+        seed,
+        value or "builtin",
+        parts,
+        at.resume,
+        at.source,
+        given.device,
+    )
+
+
+def resumed_prior(given: str | None, at: inputs.Opened) -> str | None:
+    """The --prior value a resumed run personalizes: the one given, else the one its file
+    records where m3d may reload it (a builtin prior; a file or pipeline only when given)."""
+    config = _resumable_record(at.resume, at.source).config
+    recorded = config.get("prior")
+    if recorded is None and set(config.get("parts") or {}) == set(SPACES):
+        recorded = "builtin"  # a file from before the prior was recorded, holding both parts
+    if given is not None:
+        return given
+    if recorded is None:
+        raise InputError(
+            f"--resume {at.source}: the file does not record which priors the run personalizes; "
+            "pass the --prior it was made with"
+        )
+    if recorded not in BUILTIN_IDS:
+        raise InputError(
+            f"--resume {at.source}: the run personalizes {recorded!r}; m3d does not open a prior "
+            "because a file names it: pass --prior explicitly to continue the run (the same "
+            "prior, if you trust it)"
+        )
+    return recorded
+
+
+def _builtin_bases(value: str | None, device: str) -> dict[str, Base]:
+    """The builtin priors to personalize, by space: both, or the one named (a builtin one, or
+    a prior file from the builtin recipes)."""
+    spec = parse_prior(value, "pixel")
+    if spec.backend == "onnx":
+        raise InputError(
+            f"--prior {value}: an ONNX prior cannot be fine-tuned; personalize the prior it was "
+            "exported from (builtin, or diffusers:PATH)"
+        )
+    spaces = SPACES if value in (None, "", "builtin") else None
+    if spaces is None and spec.backend == "builtin":
+        spaces = (spec.target,)
+    file = spec.backend == "file"
+    if file and is_personal(read_checkpoint_file(spec.target, ("prior",), needed_by="--prior")):
+        raise InputError(
+            f"--prior {value}: already personalized; personalize the prior it was made "
+            "from (builtin by default)"
+        )
+    bases = {}
+    for space in spaces or ("pixel",):
+        named = f"builtin:{space}" if spaces else value
+        prior, _ = load_prior(named, space, device)
+        ref = prior_ref(named, prior.space)
+        bases[prior.space] = Base(prior, {"id": ref.id, "sha256": ref.sha256})
+    return bases
+
+
+def _lora_bases(value: str, token: str, class_word: str, cfg: PersonalizeConfig, device: str):
+    """The Stable Diffusion prior to personalize with LoRA adapters, the identifier (checked
+    against its tokenizer) and the parts' maker."""
+    prior = lora.stable_diffusion(value.split(":", 1)[1], device)
+    if len(words_of(class_word)) != 1:
+        raise InputError(f"--class-word {class_word!r}: give one word, e.g. --class-word dog")
+    word = token.lower()
+    vocabulary = prior.tokenizer.get_vocab()
+    if len(words_of(word)) != 1 or word in vocabulary or f"{word}</w>" in vocabulary:
+        raise InputError(
+            f"--token {token!r} is already in the tokenizer's vocabulary (or is not one word); "
+            "choose a word of its own, e.g. --token '[V]'"
+        )
+    bases = {"latent": Base(prior, lora.base_reference(prior.folder))}
+    return bases, word, LoraParts(cfg.lora_rank)
 
 
 def instance_prompt(token: str, class_word: str) -> str:
@@ -48,17 +202,9 @@ def instance_prompt(token: str, class_word: str) -> str:
     return f"{article(token)} {token} {class_word}"
 
 
-def class_prompts(class_word: str, count: int) -> list[str]:
-    """The prompts of the class images: 'a WORD' from each view in turn."""
-    text = f"{article(class_word)} {class_word}"
-    return [with_view(text, VIEWS[i % len(VIEWS)]) for i in range(count)]
-
-
 def check_request(token: str, class_word: str, encode: Callable[[list[str]], object]) -> str:
     """The identifier as the vocabulary keeps it (lower case); InputError for an identifier that
     is not one new word, or a class word the prior cannot encode (`encode`: its tokenizer)."""
-    from m3d.priors.builtin.text import token_problems, words_of
-
     if len(words_of(class_word)) != 1:
         raise InputError(
             f"--class-word {quoted(class_word)}: give one word naming the kind of subject, "
@@ -81,89 +227,6 @@ def check_request(token: str, class_word: str, encode: Callable[[list[str]], obj
 
 
 @dataclass
-class PartRun:
-    """One builtin prior's fine-tuning: what the loop needs (iteration, seconds, seed) and
-    keeps. The denoiser and the identifier's row of the token embedding are trained."""
-
-    space: str
-    prior: object
-    base: dict
-    """What identifies the base prior (a builtin one: its id and weights' sha256)."""
-    optimizer: torch.optim.Optimizer | None
-    iteration: int = 0
-    seconds: float = 0.0
-    seed: int = 0
-
-    def parameters(self) -> dict[str, torch.nn.Parameter]:
-        """The trained parameters by checkpoint name."""
-        named = {f"{self.space}.denoiser.{k}": p for k, p in self.prior.denoiser.named_parameters()}
-        named[f"{self.space}.text_encoder.tokens.weight"] = self.prior.text_encoder.tokens.weight
-        return named
-
-    def groups(self, cfg: PersonalizeConfig) -> list[dict]:
-        """The optimizer's parameter groups, each at its rate."""
-        embedding = self.prior.text_encoder.tokens.weight
-        return [
-            {
-                "params": list(self.prior.denoiser.parameters()),
-                "lr": learning_rate(cfg, self.space),
-            },
-            {"params": [embedding], "lr": cfg.token_lr},
-        ]
-
-    def begin(self) -> Callable[[], None]:
-        """Make the trained parameters trainable; the function that puts them back."""
-        denoiser, embedding = self.prior.denoiser, self.prior.text_encoder.tokens.weight
-        denoiser.train().requires_grad_(True)
-        embedding.requires_grad_(True)
-        rows = torch.zeros(embedding.shape[0], 1, device=embedding.device)
-        rows[-1] = 1  # the identifier's row: every other word keeps its meaning
-        hook = embedding.register_hook(lambda grad: grad * rows.to(grad))
-
-        def end() -> None:
-            hook.remove()
-            denoiser.eval().requires_grad_(False)
-            embedding.requires_grad_(False)
-
-        return end
-
-    def scored(self):
-        """The prior as the training loss calls it (prompts encoded with gradients)."""
-        return self.prior
-
-    def record(self) -> dict:
-        """What the file's `parts` keeps of this part."""
-        return {
-            "kind": "builtin",
-            "prior": config_to_dict(self.prior.config),
-            "base": self.base,
-            "iterations": self.iteration,
-            "seconds": self.seconds,
-        }
-
-    def tensors(self) -> dict[str, torch.Tensor]:
-        return part_tensors(self.space, self.prior)
-
-    def to(self, device: str) -> "PartRun":
-        self.prior.to(device)
-        return self
-
-
-class BuiltinParts:
-    """How the builtin priors are personalized: each one a copy with the identifier added."""
-
-    def new(self, space: str, base, ref: dict, token: str, seed: int) -> PartRun:
-        return PartRun(space, with_identifier(base, token), ref, None, seed=seed)
-
-    def saved(self, checkpoint, record: dict, space, base, ref, source: str, seed: int):
-        prior = builtin_part(checkpoint, record, space, source)
-        return PartRun(space, prior, ref, None, record["iterations"], record["seconds"], seed)
-
-
-BUILTIN = BuiltinParts()
-
-
-@dataclass
 class Personalization:
     """A whole personalize run: its settings, its subject and its parts."""
 
@@ -174,6 +237,10 @@ class Personalization:
     seed: int
     parts: dict = field(default_factory=dict)
     """The parts by space: PartRun (builtin) or m3d.stages.personalize_lora.LoraRun."""
+    prior: str = "builtin"
+    """The --prior value it personalizes."""
+    spaces: list[str] = field(default_factory=list)
+    """The spaces of its parts, in the order they are trained."""
 
     def checkpoint(self, running=None) -> Checkpoint:
         """The personalized prior file; with `running` (a part), the optimizer state of that
@@ -192,6 +259,8 @@ class Personalization:
             "instance_prompt": instance_prompt(self.token, self.class_word),
             "images": self.images,
             "parts": parts,
+            "prior": self.prior,
+            "spaces": self.spaces,
         }
         manifest = Manifest(
             kind="prior",
@@ -214,52 +283,41 @@ def iterations(cfg: PersonalizeConfig, space: str) -> int:
     return cfg.pixel_iters if space == "pixel" else cfg.latent_iters
 
 
-def learning_rate(cfg: PersonalizeConfig, space: str) -> float:
-    return cfg.pixel_lr if space == "pixel" else cfg.latent_lr
-
-
 def run(
-    images: list[SubjectImage],
-    cfg: PersonalizeConfig,
-    bases: dict[str, tuple[object, dict]],
+    request: Request,
     *,
-    token: str,
-    class_word: str,
     progress_for: Callable[[str], Progress] | None = None,
-    resume: Checkpoint | None = None,
-    on_save: Callable[[Checkpoint], None] | None = None,
-    save_every: int = 0,
-    seed: int = 0,
-    source: str = "",
-    device: str = "cpu",
-    kind=None,
+    saving: Saving | None = None,
 ) -> Checkpoint:
     """Personalize each base prior (by space, in order) on the subject's images.
 
-    `bases` maps a space to its prior and what identifies it (the file records it);
     `progress_for(label)` gives the progress callback of each phase (class images, then each
-    part's fine-tuning); the base priors are on `device`. `kind` makes the parts (BUILTIN: a
-    fine-tuned copy of each builtin prior; m3d.stages.personalize_lora.LoraParts: adapters of
-    Stable Diffusion)."""
-    kind = kind or BUILTIN
-    check(cfg)
-    state = Personalization(cfg, token, class_word, [i.record() for i in images], seed)
-    records = saved_records(resume, state, bases, source) if resume is not None else {}
-    for space, (base, ref) in bases.items():
+    part's fine-tuning); `saving` gets a resumable prior file every `saving.every` iterations
+    and on Ctrl-C or SIGTERM. The parts are made by `request.parts` (BUILTIN: a fine-tuned
+    copy of each builtin prior; m3d.stages.personalize_lora.LoraParts: adapters of Stable
+    Diffusion)."""
+    cfg, resume, source, seed = request.cfg, request.resume, request.source, request.seed
+    images = [image.record() for image in request.images]
+    state = Personalization(cfg, request.token, request.class_word, images, seed)
+    state.prior, state.spaces = request.prior, list(request.bases)
+    records = saved_records(resume, state, request.bases, source) if resume is not None else {}
+    for space, base in request.bases.items():
         record = records.get(space)
         done = record is not None and record["iterations"] >= iterations(cfg, space)
         if not done:  # sampled before the part is made: a LoRA part changes its base in place
             label = _phase(progress_for, f"{space} class images")
-            classes = class_images(base, ref, class_word, cfg.class_images, seed, label)
+            classes = class_images(
+                base.prior, base.record, request.class_word, cfg.class_images, seed, label
+            )
         if record is None:
-            part = kind.new(space, base, ref, token, seed)
+            part = request.parts.new(space, base.prior, base.record, request.token, seed)
         else:
-            part = kind.saved(resume, record, space, base, ref, source, seed)
-        state.parts[space] = part.to(device)
+            part = request.parts.saved(resume, record, space, base.prior, base.record, source, seed)
+        state.parts[space] = part.to(request.device)
         if not done:
             running = record is not None and record.get("running", False)
             held = resume if running else None
-            _train(state, part, images, classes, held, progress_for, on_save, save_every, source)
+            _train(state, part, request.images, classes, held, progress_for, saving, source)
     return state.checkpoint()
 
 
@@ -288,8 +346,7 @@ def _train(
     classes: torch.Tensor,
     resume: Checkpoint | None,
     progress_for,
-    on_save,
-    save_every: int,
+    saving: Saving | None,
     source: str,
 ) -> None:
     """Fine-tune one part through the loop of every resumable run (m3d.stages.loop)."""
@@ -329,66 +386,13 @@ def _train(
         part.optimizer.step()
         return metrics
 
-    save = None if on_save is None else (lambda _: on_save(state.checkpoint(part)))
+    save = None if saving is None else (lambda _: saving.write(state.checkpoint(part)))
+    every = saving.every if saving is not None else 0
     total, progress = iterations(cfg, space), _phase(progress_for, space)
     try:
-        iterate(part, total, step, progress, on_save=save, save_every=save_every)
+        iterate(part, total, step, progress, on_save=save, save_every=every)
     finally:
         end()
-
-
-def class_images(
-    base, ref: dict, class_word: str, count: int, seed: int, progress: Progress | None
-) -> torch.Tensor:
-    """`count` samples of the class prompts by the base prior, (N, 3, H, W) uint8, kept in the
-    cache (`class-images/`) under a key of the prior's weights and the request."""
-    from m3d.cache import cache_folder
-    from m3d.priors.sample import sample
-    from m3d.stages.progress import ProgressEvent
-
-    if count == 0:
-        return torch.zeros(0, 3, base.image_size, base.image_size, dtype=torch.uint8)
-    prompts = class_prompts(class_word, count)
-    key = json.dumps(
-        [ref, prompts, seed, CLASS_SAMPLE_STEPS, base.sample_guidance_scale], sort_keys=True
-    )
-    file = (
-        cache_folder("class-images")
-        / f"{hashlib.sha256(key.encode()).hexdigest()[:32]}.safetensors"
-    )
-    kept = _read_class_images(file, count)
-    if kept is not None:
-        return kept
-    generator = torch.Generator().manual_seed(seed)
-    chunks, chunk = [], 16
-    for start in range(0, count, chunk):
-        pixels = sample(base, prompts[start : start + chunk], generator, steps=CLASS_SAMPLE_STEPS)
-        chunks.append((pixels * 255).round().to(torch.uint8))
-        if progress is not None:
-            progress(ProgressEvent(min(start + chunk, count), count))
-    images = torch.cat(chunks)
-    _write_class_images(file, images)
-    return images
-
-
-def _read_class_images(file, count: int) -> torch.Tensor | None:
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
-    try:
-        images = load_file(file)["images"] if file.is_file() else None
-    except (SafetensorError, KeyError, OSError):
-        return None  # a damaged cache entry is sampled again
-    return images if images is not None and len(images) == count else None
-
-
-def _write_class_images(file, images: torch.Tensor) -> None:
-    from safetensors.torch import save_file
-
-    file.parent.mkdir(parents=True, exist_ok=True)
-    temporary = file.with_suffix(f".{os.getpid()}.partial")
-    save_file({"images": images.contiguous()}, temporary)
-    os.replace(temporary, file)
 
 
 def recorded_config(checkpoint: Checkpoint, source: str) -> PersonalizeConfig:
@@ -435,7 +439,7 @@ def saved_records(
                 f"--resume {source}: the run personalized a {space} prior, which this one "
                 "does not; give the same --prior"
             )
-        if saved.get("base") != bases[space][1]:
+        if saved.get("base") != bases[space].record:
             raise InputError(
                 f"--resume {source}: its {space} part was made from another base prior; "
                 "continue it with the prior it was made from"

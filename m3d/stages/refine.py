@@ -8,96 +8,107 @@ each pixel's 3D point over the coarse environment map (kept, not optimized; a
 with SDS from a latent prior (gradients through its encoder; a pixel prior given beside it adds
 its SDS on the views resized to its size), adds the normal-consistency
 regularizer, and takes one Adam step on the SDF, the deformation and the texture, in the loop
-that coarse and refine share (m3d.stages.sds_loop). Every random draw of iteration k comes from
+that the SDS stages share (m3d.stages.sds_loop). Every random draw of iteration k comes from
 a generator seeded by (seed, k), so a resumed run continues exactly where an uninterrupted one
 would be.
 
-`run` is the stage: what `m3d refine` calls, with the same defaults and checks (a field
-checkpoint is extracted first; prompt, negative prompt and seed default to the input's).
+`resolve` turns what a caller gives into a checked request (a field input is extracted first;
+prompt, negative prompt and seed default to the input's); `run` is the stage
+(m3d.stages.runner): what `m3d refine` and `m3d batch` call.
 """
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
 from m3d.errors import InputError, M3dError
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef
-from m3d.formats.optim import unpack_optimizer
 from m3d.geometry.mesh_ops import normal_consistency
 from m3d.render.backdrop import Backdrop
 from m3d.render.raster import edge_topology
 from m3d.render.surface import render_surface
-from m3d.stages import sds_loop
-from m3d.stages.config import ExtractConfig, RefineConfig, check
+from m3d.stages import edit, runner, sds_loop
+from m3d.stages import extract as extraction
+from m3d.stages import request as inputs
+from m3d.stages.config import EditConfig, RefineConfig
 from m3d.stages.mesh_state import MeshModel, load_mesh_model, mesh_tensors, parameters
 from m3d.stages.progress import Progress
+from m3d.stages.request import Given, Request
+from m3d.stages.runner import Saving
 from m3d.stages.sds_loop import Rendered, SDSRun
+
+FIELD_SETTINGS = {f.name for f in fields(EditConfig)}
+"""What `--as field` takes: the edit stage's settings."""
+
+
+def resolve(given: Given, as_field: bool = False) -> Request:
+    """The refine `given` asks for: the mesh of a dmtet checkpoint, or of a field checkpoint
+    extracted first (the preset's extract settings, with --grid and --threshold), optimized
+    towards its prompt (or `given.prompt`; negative prompt and seed default to the input's)
+    with a latent prior and the pixel prior that comes with it; or the refine saved in
+    `given.resume`, continued with its own settings. `as_field`: the paper's fine NeRF, the
+    edit of a field with its own prompt (m3d.stages.edit), which takes the edit stage's
+    settings only."""
+    given, grid = inputs.extract_options(given)
+    if as_field:
+        mesh = [k for k, v in given.options.items() if v is not None and k not in FIELD_SETTINGS]
+        if mesh:
+            option = "--" + mesh[0].replace("_", "-")
+            raise InputError(f"{option}: a mesh refine's setting; --as field fine-tunes a field")
+        if grid:
+            raise InputError(
+                "--grid and --threshold extract a mesh: leave them out with --as field"
+            )
+        return edit.resolve(given, edit.FINE_FIELD)
+    at = inputs.opened(given, "refine", ("field", "dmtet"), ("dmtet",))
+    not_resumed = {"seed": given.seed, "negative_prompt": given.negative_prompt, **grid}
+    cfg = inputs.configured("refine", RefineConfig, given, at, **not_resumed)
+    prior = inputs.stage_prior(given, at, "latent")
+    inputs.check_space(prior, "latent", "refine")  # before its pixel prior's
+    extract = None
+    if at.resume is not None:
+        prompt, negative, seed = inputs.resumed_prompt(given, at, "--prompt")
+    else:
+        manifest = at.input.manifest
+        if manifest.kind == "field":
+            extract = inputs.extract_config(given, grid)
+        elif grid:
+            raise InputError(
+                f"{at.source}: is already a dmtet checkpoint; --grid and --threshold apply to "
+                "a field checkpoint"
+            )
+        negative, seed = inputs.inherited(given, manifest)
+        prompt = given.prompt or manifest.prompt
+        prompt = inputs.checked_prompt(prompt, prior, negative, inputs.no_prompt(at))
+    pixel = inputs.pixel_prior(given, prior, cfg, at)
+    cfg = inputs.with_pixel_prior(cfg, prior, pixel, at, prompt, negative)
+    return Request(
+        cfg,
+        prior,
+        prompt,
+        negative,
+        seed,
+        pixel_prior=pixel,
+        input=at.input,
+        extract=extract,
+        resume=at.resume,
+        source=at.source,
+        device=given.device,
+    )
 
 
 def run(
-    checkpoint: Checkpoint | None,
-    cfg: RefineConfig | None,
-    prior,
-    *,
-    progress: Progress | None = None,
-    resume: Checkpoint | None = None,
-    on_save: Callable[[Checkpoint], None] | None = None,
-    save_every: int = 0,
-    extract: ExtractConfig | None = None,
-    prompt: str | None = None,
-    negative_prompt: str | None = None,
-    seed: int | None = None,
-    prior_ref: PriorRef | None = None,
-    prior_name: str | None = None,
-    pixel_prior=None,
-    pixel_prior_name: str = "",
-    device: str = "cpu",
-    source: str = "<stdin>",
+    request: Request, *, progress: Progress | None = None, saving: Saving | None = None
 ) -> Checkpoint:
-    """The refined `dmtet` checkpoint of `checkpoint` (a dmtet checkpoint, or a field one,
-    extracted first with `extract`), or of the run saved in `resume` (continued; `cfg`, if given,
-    may only extend its `iters`). Prompt, negative prompt and seed default to the input's; the
-    guidance is `cfg`'s, else the prior's own; `pixel_prior` (if given) scores the views too, at
-    the config's `pixel_weight`. `on_save` as in m3d.stages.coarse.run."""
-    sds_loop.check_prior(prior, "latent", "refine", prior_name)
-    if resume is not None:
-        if checkpoint is not None:
-            raise InputError("give INPUT or --resume CKPT, not both")
-        state = resume_run(resume, source, device, cfg)
-        sds_loop.check_resumed_prompt(state, prompt, source, "--prompt")
-        state.cfg = sds_loop.with_pixel_prior(
-            state.cfg, prior, pixel_prior, state.prompt, state.negative_prompt,
-            pixel_prior_name, resumed=source,
-        )  # fmt: skip
-    else:
-        checkpoint = _dmtet_of(checkpoint, extract, source)
-        manifest = checkpoint.manifest
-        negative = manifest.negative_prompt if negative_prompt is None else negative_prompt
-        missing = f"{source}: the checkpoint has no prompt; pass --prompt"
-        prompt = sds_loop.check_prompt(prompt or manifest.prompt, prior, negative, missing)
-        cfg = check(cfg or RefineConfig())
-        cfg = sds_loop.with_pixel_prior(cfg, prior, pixel_prior, prompt, negative, pixel_prior_name)
-        seed = (manifest.seed or 0) if seed is None else seed
-        state = start_run(checkpoint, source, cfg, seed, prior_ref, device, prompt, negative)
-    save = None if on_save is None else lambda r: on_save(r.checkpoint(with_optimizer=True))
-    optimize(state, prior, progress, on_save=save, save_every=save_every, pixel_prior=pixel_prior)
-    return state.checkpoint(with_optimizer=bool(save_every))
-
-
-def _dmtet_of(checkpoint: Checkpoint, extract: ExtractConfig | None, source: str) -> Checkpoint:
-    """A dmtet input as it is; a field input extracted first, with `extract`."""
-    from m3d.stages import extract as extraction
-
-    if checkpoint.manifest.kind == "field":
-        return extraction.run(checkpoint, extract or ExtractConfig(), source=source)
-    if extract is not None:
-        raise InputError(
-            f"{source}: is already a dmtet checkpoint; --grid and --threshold apply to a "
-            "field checkpoint"
-        )
-    return checkpoint
+    """The refined `dmtet` checkpoint (m3d.stages.runner; `resolve` makes the request); a
+    request of `--as field` (an edit config) is the edit stage's run. The guidance is the
+    config's, else the prior's own; the request's pixel prior scores the views too, at the
+    config's `pixel_weight`."""
+    if isinstance(request.cfg, EditConfig):
+        return edit.run(request, progress=progress, saving=saving)
+    return runner.run(STAGE, request, progress, saving)
 
 
 @dataclass(kw_only=True)
@@ -125,15 +136,13 @@ def start_run(
     prompt: str | None = None,
     negative_prompt: str | None = None,
 ) -> RefineRun:
-    """A new refine run on the mesh of a `dmtet` checkpoint (extracted, or refined before)."""
+    """A new refine run on the mesh of a `dmtet` checkpoint (extracted, or refined before);
+    prompt and negative prompt default to the checkpoint's."""
     manifest = checkpoint.manifest
     model = load_mesh_model(manifest, checkpoint.tensors, source).to(device)
-    prompt = prompt or manifest.prompt
-    if not prompt:
-        raise InputError(f"{source}: the checkpoint has no prompt; pass --prompt")
     negative = manifest.negative_prompt if negative_prompt is None else negative_prompt
     return RefineRun(
-        prompt=prompt,
+        prompt=prompt or manifest.prompt,
         negative_prompt=negative,
         cfg=cfg,
         seed=seed,
@@ -144,21 +153,20 @@ def start_run(
     )
 
 
-def recorded_config(checkpoint: Checkpoint, source: str) -> RefineConfig:
-    """The config of the run a resumable refine checkpoint was saved from."""
-    return sds_loop.recorded_config(checkpoint, source, "refine", RefineConfig)
+def _start(request: Request) -> RefineRun:
+    """A new refine run on the mesh of its input (a field input extracted first)."""
+    checkpoint, source = request.input, request.source
+    if checkpoint.manifest.kind == "field":
+        checkpoint = extraction.run(checkpoint, request.extract, source=source)
+    seed, ref, device = request.seed, request.prior.ref, request.device
+    prompt, negative = request.prompt, request.negative_prompt
+    return start_run(checkpoint, source, request.cfg, seed, ref, device, prompt, negative)
 
 
-def resume_run(
-    checkpoint: Checkpoint, source: str, device: str = "cpu", cfg: RefineConfig | None = None
-) -> RefineRun:
-    """The run a resumable refine checkpoint was saved from (`cfg` may extend its iters)."""
-    manifest = checkpoint.manifest
-    cfg = sds_loop.resumed_config(recorded_config(checkpoint, source), cfg, source)
-    model = load_mesh_model(manifest, checkpoint.tensors, source).to(device)
-    optimizer = _optimizer(cfg, model)
-    unpack_optimizer(optimizer, parameters(model), manifest.optimizer, checkpoint.tensors, source)
-    return RefineRun(cfg=cfg, model=model, optimizer=optimizer, **sds_loop.resumed_fields(manifest))
+def _restore(cfg: RefineConfig, checkpoint: Checkpoint, source: str, device: str) -> RefineRun:
+    model = load_mesh_model(checkpoint.manifest, checkpoint.tensors, source).to(device)
+    fields = runner.resumed_fields(checkpoint.manifest)
+    return RefineRun(cfg=cfg, model=model, optimizer=_optimizer(cfg, model), **fields)
 
 
 def _optimizer(cfg: RefineConfig, model: MeshModel) -> torch.optim.Optimizer:
@@ -212,6 +220,21 @@ def optimize(
         return Rendered(out.images, cfg.normal_consistency_weight * smoothness, metrics)
 
     return sds_loop.optimize(
-        run, prior, render, progress, stop=stop, on_save=on_save, save_every=save_every,
+        run,
+        prior,
+        render,
+        progress,
+        stop=stop,
+        on_save=on_save,
+        save_every=save_every,
         pixel_prior=pixel_prior,
-    )  # fmt: skip
+    )
+
+
+def _optimize(run: RefineRun, request: Request, progress, on_save, save_every) -> RefineRun:
+    pixel = request.pixel_prior.model if request.pixel_prior is not None else None
+    model = request.prior.model
+    return optimize(run, model, progress, on_save=on_save, save_every=save_every, pixel_prior=pixel)
+
+
+STAGE = runner.Stage("refine", RefineConfig, _start, _restore, _optimize)

@@ -1,4 +1,4 @@
-"""The optimisation that coarse and refine share: seeded draws, render, SDS, step, save, resume.
+"""The optimisation every SDS stage shares (coarse, edit, refine): seeded draws, render, SDS, step.
 
 Iteration k, with the generator of (seed, k) (m3d.stages.loop):
 1. the stage's `prepare` (the coarse stage updates its occupancy grid here);
@@ -17,22 +17,22 @@ resumed; `SDSRun.checkpoint` writes what every stage shares (prompt, prior, seed
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
 import torch
 from torch import Tensor
 
-from m3d.errors import InputError, M3dError
+from m3d.errors import M3dError
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import Manifest, PriorRef, StageRecord
 from m3d.formats.optim import pack_optimizer
 from m3d.priors.ism import interval_score
-from m3d.priors.protocol import Prior, view_prompts
+from m3d.priors.protocol import PixelPrior, Prior, view_prompts
 from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds
 from m3d.render.cameras import Cameras, sample_cameras
-from m3d.stages.config import config_to_dict
+from m3d.stages.config import CoarseConfig, config_to_dict
 from m3d.stages.loop import iterate
 from m3d.stages.progress import Progress
 
@@ -93,15 +93,13 @@ class SDSRun(ABC):
 
 
 SCORES = {"sds": sds, "ism": interval_score}
-"""The score distillation of each `score` a stage config may name."""
+"""The score distillation of each `score` a stage config may name (config.Score)."""
 
 
 def sds_config(cfg) -> SDSConfig:
     """Score distillation as a stage config sets it (its guidance already resolved); a stage
     with a `score` field may choose interval score matching."""
     ism = {k: getattr(cfg, k) for k in ("score", "interval", "inversion_steps") if hasattr(cfg, k)}
-    if ism.get("score", "sds") not in SCORES:
-        raise ValueError(f"unknown score {ism['score']!r}: choose one of {', '.join(SCORES)}")
     return SDSConfig(cfg.guidance_scale, TimestepRange(tuple(cfg.t_range)), cfg.weighting, **ism)
 
 
@@ -116,42 +114,45 @@ def optimize(
     stop: int | None = None,
     on_save: Callable[[SDSRun], None] | None = None,
     save_every: int = 0,
-    pixel_prior: Prior | None = None,
+    pixel_prior: PixelPrior | None = None,
+    guidance: float | None = None,
 ) -> SDSRun:
     """Iterate `run` until `stop` (default its cfg.iters); see the module's steps. A config
-    without a guidance scale takes the prior's own, which the run then records; `pixel_prior`
-    scores the views too when the config has a `pixel_weight` above 0."""
-    from dataclasses import replace
-
-    run.cfg = with_guidance(run.cfg, prior)
-    guidance = sds_config(run.cfg)
-    weight, pixel = getattr(run.cfg, "pixel_weight", 0.0) or 0.0, None
+    without a guidance scale takes `guidance` (None: the prior's `guidance_scale`), which the
+    run then records; `pixel_prior` scores the views too when the config has a `pixel_weight`
+    above 0, at its `pixel_guidance_scale` (None: the pixel prior's own beside a latent prior)."""
+    own = prior.guidance_scale if guidance is None else guidance
+    run.cfg = with_guidance(run.cfg, "guidance_scale", own)
+    scoring, pixel = sds_config(run.cfg), None
+    weight = getattr(run.cfg, "pixel_weight", 0.0) or 0.0  # coarse has none
     if pixel_prior is not None and weight and prior.space == "latent":
-        run.cfg = with_guidance(run.cfg, pixel_prior, BESIDE, "pixel_guidance_scale")
-        pixel = (pixel_prior, pixel_scoring(pixel_prior, run.cfg.pixel_guidance_scale), weight)
+        beside = pixel_prior.beside_guidance_scale
+        run.cfg = with_guidance(run.cfg, "pixel_guidance_scale", beside)
+        pixel = (pixel_prior, pixel_scoring(run.cfg.pixel_guidance_scale), weight)
     elif hasattr(run.cfg, "pixel_weight"):  # recorded as run: no pixel prior
         run.cfg = replace(run.cfg, pixel_weight=0.0, pixel_guidance_scale=None, pixel_prior="")
 
     def step(k: int, generator: torch.Generator) -> dict[str, float]:
         if prepare is not None:
             prepare(k, generator)
-        return _step(run, prior, render, guidance, generator, warmup, pixel)
+        return _step(run, prior, render, scoring, generator, warmup, pixel)
 
     return iterate(
         run, run.cfg.iters, step, progress, stop=stop, on_save=on_save, save_every=save_every
     )
 
 
-BESIDE = "beside_guidance_scale"
-"""The attribute of a pixel prior's guidance where it scores beside a latent prior."""
+def with_guidance(cfg, field: str, guidance: float):
+    """`cfg` with its guidance `field` resolved: its own if set, else `guidance`."""
+    if getattr(cfg, field) is not None:
+        return cfg
+    return replace(cfg, **{field: float(guidance)})
 
 
-def pixel_scoring(prior: Prior, guidance: float | None = None) -> SDSConfig:
+def pixel_scoring(guidance: float) -> SDSConfig:
     """How a pixel prior scores a latent-prior stage's views: with the coarse stage's timesteps
-    and weighting, at `guidance` (None: the prior's own beside a latent prior)."""
-    from m3d.stages.config import CoarseConfig
-
-    return sds_config(with_guidance(CoarseConfig(guidance_scale=guidance), prior, BESIDE))
+    and weighting, at `guidance`."""
+    return sds_config(CoarseConfig(guidance_scale=guidance))
 
 
 def _step(run: SDSRun, prior, render: Render, guidance, generator, warmup: float, pixel=None):
@@ -196,112 +197,3 @@ def _diverged(run: SDSRun, what: str) -> M3dError:
         f"{run.stage}: {what} is not finite at iteration {run.iteration + 1}; lower "
         "--guidance-scale or the learning rate, or resume from an earlier save"
     )
-
-
-def check_prior(prior: Prior, space: str, stage: str, named: str | None) -> None:
-    """A stage's prior must work in its space."""
-    if prior.space != space:
-        other = "latent" if space == "pixel" else "pixel"
-        raise InputError(
-            f"--prior {named or 'builtin'}: {stage} needs a {space} prior, not a {other} one"
-        )
-
-
-def check_prompt(prompt: str | None, prior: Prior, negative: str, missing: str) -> str:
-    """A prompt the prior can encode (unknown words fail now, not after the first step);
-    `missing` is the message for no prompt, or one of blanks only."""
-    if not prompt or not prompt.strip():
-        raise InputError(missing)
-    prior.encode_prompts([prompt], [negative])
-    return prompt
-
-
-def with_pixel_prior(cfg, prior: Prior, pixel_prior: Prior | None, prompt: str, negative: str,
-                     name: str = "", resumed: str | None = None):  # fmt: skip
-    """`cfg` as a stage of `prior` runs it beside `pixel_prior` (or None; `name`, as
-    --pixel-prior names it, is recorded), which must encode the prompt. A run resumed from
-    `resumed` needs the pixel prior it had; without one `optimize` records none."""
-    from dataclasses import replace
-
-    if pixel_prior is not None and prior.space == "latent":
-        if pixel_prior.space != "pixel":
-            named = f"--pixel-prior {name}" if name else "--pixel-prior"
-            raise InputError(f"{named}: a latent prior; give a pixel prior")
-        pixel_prior.encode_prompts([prompt], [negative])
-        return cfg if resumed is not None else replace(cfg, pixel_prior=name)
-    weight = cfg.pixel_weight or 0.0
-    if resumed is not None and weight > 0:
-        raise InputError(
-            f"--resume {resumed}: the run was scored beside the pixel prior "
-            f"{cfg.pixel_prior or '(unnamed)'} (pixel_weight {weight:g}); pass --pixel-prior "
-            "PRIOR, the one it was made with"
-        )
-    return cfg
-
-
-def check_resumed_prompt(run: SDSRun, prompt: str | None, source: str, option: str) -> None:
-    """A prompt given with --resume must be the run's own."""
-    from m3d.errors import quoted
-
-    if prompt and prompt != run.prompt:
-        raise InputError(
-            f"--resume {source}: the run is for {quoted(run.prompt)}, not {quoted(prompt)}; "
-            f"leave {option} out to continue it"
-        )
-
-
-def with_guidance(cfg, prior: Prior, own: str = "guidance_scale", field: str = "guidance_scale"):
-    """`cfg` with its guidance `field` resolved: its own if set, else the prior's (recorded as
-    used): its attribute `own` where it has one (the coarse stage asks for
-    `coarse_guidance_scale`), else its `guidance_scale`."""
-    from dataclasses import replace
-
-    if getattr(cfg, field) is not None:
-        return cfg
-    scale = getattr(prior, own, None)
-    return replace(cfg, **{field: float(prior.guidance_scale if scale is None else scale)})
-
-
-def recorded_config(checkpoint: Checkpoint, source: str, stage: str, cls: type):
-    """The `cls` config of the `stage` run a resumable checkpoint was saved from."""
-    from m3d.formats.configs import config_from_dict
-
-    manifest = checkpoint.manifest
-    last = manifest.lineage[-1] if manifest.lineage else None
-    if manifest.optimizer is None or last is None or last.stage != stage:
-        raise InputError(f"{source}: not a resumable {stage} run (written without optimizer state)")
-    return config_from_dict(cls, last.config, source)
-
-
-def resumed_fields(manifest: Manifest) -> dict[str, Any]:
-    """The `SDSRun` fields a resumed run takes from its checkpoint's manifest: prompt, negative
-    prompt, seed, prior, the lineage before its own record, and where that record stands."""
-    last = manifest.lineage[-1]
-    return {
-        "prompt": manifest.prompt,
-        "negative_prompt": manifest.negative_prompt,
-        "seed": manifest.seed or 0,
-        "prior_ref": manifest.prior,
-        "earlier": manifest.lineage[:-1],
-        "iteration": last.iterations,
-        "seconds": last.seconds,
-    }
-
-
-def resumed_config(recorded, cfg, source: str):
-    """The config a resumed run continues with: the recorded one, whose `iters` `cfg` may
-    extend; any other difference is refused, not applied."""
-    from dataclasses import fields, replace
-
-    if cfg is None:
-        return recorded
-    for f in fields(recorded):
-        if f.name == "iters":
-            continue
-        mine, theirs = getattr(cfg, f.name), getattr(recorded, f.name)
-        if mine is not None and mine != theirs:
-            raise InputError(
-                f"--resume {source}: the run was made with {f.name} {theirs!r}, not {mine!r}; "
-                "a resumed run keeps its settings (only --iters may change)"
-            )
-    return replace(recorded, iters=cfg.iters)
