@@ -147,12 +147,12 @@ def measure(
 def environment_map(path: str):
     """The environment map of a field or dmtet checkpoint (directions to colours)."""
     from m3d.formats.checkpoint import read_checkpoint_file
+    from m3d.stages.lineage import dmtet_model
     from m3d.stages.surfaces import field_modules
-    from m3d.stages.mesh_state import load_mesh_model
 
     checkpoint = read_checkpoint_file(path, ("field", "dmtet"))
     if checkpoint.manifest.kind == "dmtet":
-        return load_mesh_model(checkpoint.manifest, checkpoint.tensors, path).background
+        return dmtet_model(checkpoint, path).background
     return field_modules(checkpoint, path)[2]
 
 

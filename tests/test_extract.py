@@ -16,7 +16,7 @@ def _level_radius(level: float) -> float:
 
 def test_extract_of_a_known_field_gives_its_sphere_and_keeps_colour_and_environment():
     from m3d.stages import extract
-    from m3d.stages.mesh_state import load_mesh_model
+    from m3d.stages.lineage import dmtet_model
 
     field = sphere_field_checkpoint()
     out = extract.run(field, source="f.m3d", cfg=ExtractConfig(grid=32, threshold="2"))
@@ -24,7 +24,7 @@ def test_extract_of_a_known_field_gives_its_sphere_and_keeps_colour_and_environm
     assert loaded.manifest.kind == "dmtet" and loaded.manifest.prompt == "a red sphere"
     assert [r.stage for r in loaded.manifest.lineage] == ["coarse", "extract"]
     assert loaded.manifest.lineage[-1].config == {"grid": 32, "threshold": "2"}
-    model = load_mesh_model(loaded.manifest, loaded.tensors, "d.m3d")
+    model = dmtet_model(loaded, "d.m3d")
     surface = model.dmtet.surface()
     radius = surface.vertices.detach().norm(dim=-1)
     assert float(radius.mean()) == pytest.approx(_level_radius(2.0), rel=0.02)

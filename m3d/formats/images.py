@@ -1,10 +1,13 @@
-"""Image files, through OpenImageIO: 8-bit PNG (and the other 8-bit formats), half-float EXR."""
+"""Image files, through OpenImageIO: 8-bit PNG (and the other 8-bit formats), half-float EXR;
+and the pictures a user gives (`read_picture`: PNG, JPEG, TIFF, EXR, any bit depth)."""
 
+import hashlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from m3d.errors import M3dError
+from m3d.errors import InputError, M3dError
 
 
 def write_image(path: str | Path, pixels: np.ndarray) -> None:
@@ -72,3 +75,52 @@ def read_image(path: str | Path) -> np.ndarray:
         return image.read_image(format=oiio.UINT8)
     finally:
         image.close()
+
+
+@dataclass(frozen=True)
+class Picture:
+    """A picture a user gave: the sha256 of its file, its sRGB colour (H, W, 3) float32 in [0, 1]
+    (an EXR's linear values turned into sRGB, grey repeated) and its alpha channel (H, W)
+    float32 in [0, 1], or None when it has none."""
+
+    sha256: str
+    color: np.ndarray
+    alpha: np.ndarray | None
+
+
+def read_picture(path: str | Path, min_side: int = 1) -> Picture:
+    """The picture at `path`; a missing, unreadable, damaged or non-finite image, or one under
+    `min_side` pixels on a side, is an InputError that says so."""
+    import OpenImageIO as oiio
+
+    file = Path(path)
+    if not file.is_file():
+        raise InputError(f"{path}: no such image file; give PNG, JPEG, TIFF or EXR pictures")
+    data = file.read_bytes()
+    image = oiio.ImageInput.open(str(file))
+    if image is None:
+        oiio.geterror()  # clear it: OpenImageIO keeps the last error per thread
+        raise InputError(f"{path}: not an image OpenImageIO can read; give PNG, JPEG, TIFF or EXR")
+    try:
+        spec = image.spec()
+        if min(spec.width, spec.height) < min_side:
+            raise InputError(
+                f"{path}: {spec.width}x{spec.height} pixels shows no subject; give pictures of "
+                f"at least {min_side}x{min_side} (a few hundred pixels is typical)"
+            )
+        pixels = image.read_image(format=oiio.FLOAT)
+        alpha_channel, linear = spec.alpha_channel, image.format_name() == "openexr"
+    finally:
+        image.close()
+    if pixels is None:
+        raise InputError(f"{path}: damaged image (its pixels cannot be read)")
+    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, -1)
+    if not np.isfinite(pixels).all():
+        raise InputError(f"{path}: the image holds NaN or infinite values")
+    alpha = None
+    if alpha_channel >= 0:
+        alpha = np.clip(pixels[..., alpha_channel], 0, 1)
+        pixels = np.delete(pixels, alpha_channel, axis=-1)
+    color = pixels[..., :3] if pixels.shape[-1] >= 3 else np.repeat(pixels[..., :1], 3, -1)
+    color = linear_to_srgb(color) if linear else np.clip(color, 0, 1)
+    return Picture(hashlib.sha256(data).hexdigest(), color.astype(np.float32), alpha)

@@ -10,6 +10,9 @@ face over or lays the chart over itself, scaled so that UV area equals surface a
 """
 
 import numpy as np
+import torch
+
+from m3d.geometry.mesh_ops import edge_topology
 
 STRAIGHTENING_ROUNDS = 10  # passes of handing border faces to the chart they mostly border
 
@@ -32,11 +35,7 @@ def chart_labels(faces: np.ndarray) -> np.ndarray:
 
 def face_neighbours(faces: np.ndarray) -> np.ndarray:
     """(m, 3) int64: the face across each edge of each face, -1 on a border or where more than
-    two faces share the edge (m3d.render.raster.edge_topology, on numpy arrays)."""
-    import torch
-
-    from m3d.render.raster import edge_topology
-
+    two faces share the edge (`edge_topology`, on numpy arrays)."""
     return edge_topology(torch.from_numpy(np.ascontiguousarray(faces))).numpy()
 
 

@@ -31,6 +31,7 @@ from torch import Tensor, nn
 
 from m3d.cache import cache_folder
 from m3d.errors import InputError
+from m3d.formats.cached import read_cached, write_cached
 from m3d.priors.diffusers_folder import WEIGHTS, pipeline_space, resolve_folder
 from m3d.priors.protocol import PromptEmbedding
 from m3d.priors.schedule import NoiseSchedule
@@ -158,18 +159,14 @@ class DiffusersPrior:
     def _embedding(self, prompt: str) -> Tensor:
         if prompt in self._memory:
             return self._memory[prompt]
-        from safetensors.torch import load_file, save_file
-
         key = hashlib.sha256((self._cache_key + prompt).encode()).hexdigest()
         file = cache_folder("prompts") / f"{key}.safetensors"
-        if file.is_file():
-            embedding = load_file(file)["embedding"]
+        kept = read_cached(file)
+        if kept is not None and "embedding" in kept:
+            embedding = kept["embedding"]
         else:
             embedding = self._encode(prompt).cpu()
-            file.parent.mkdir(parents=True, exist_ok=True)
-            temporary = file.with_suffix(f".{os.getpid()}.partial")
-            save_file({"embedding": embedding.contiguous()}, temporary)
-            os.replace(temporary, file)
+            write_cached(file, {"embedding": embedding})
         self._memory[prompt] = embedding
         return embedding
 

@@ -12,7 +12,6 @@ learns the subject's size in the frame as part of its appearance, and the stages
 an object closer than a photograph does.
 """
 
-import hashlib
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -24,9 +23,10 @@ from jaxtyping import Float
 from torch import Tensor
 
 from m3d.errors import InputError
+from m3d.formats.images import read_picture
+from m3d.world.captions import VIEWS
 
 MIN_SIDE = 8  # pixels: a smaller image shows no subject
-SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".exr")
 
 
 @dataclass(frozen=True)
@@ -41,8 +41,6 @@ class SubjectImage:
     @property
     def view(self) -> str | None:
         """The view its file name names as a word (`mug-front.png`, `side_2.jpg`), or None."""
-        from m3d.world.captions import VIEWS
-
         words = re.split(r"[^a-z]+", Path(self.name).stem.lower())
         named = [view for view in VIEWS if view in words]
         return named[0] if len(named) == 1 else None
@@ -64,36 +62,10 @@ def read_subject(paths: list[str]) -> list[SubjectImage]:
 
 
 def read_one(path: str) -> SubjectImage:
-    import OpenImageIO as oiio
-
-    file = Path(path)
-    if not file.is_file():
-        raise InputError(f"{path}: no such image file; give PNG, JPEG, TIFF or EXR pictures")
-    data = file.read_bytes()
-    image = oiio.ImageInput.open(str(file))
-    if image is None:
-        oiio.geterror()  # clear it: OpenImageIO keeps the last error per thread
-        raise InputError(f"{path}: not an image OpenImageIO can read; give PNG, JPEG, TIFF or EXR")
-    try:
-        spec = image.spec()
-        if min(spec.width, spec.height) < MIN_SIDE:
-            raise InputError(
-                f"{path}: {spec.width}x{spec.height} pixels shows no subject; give pictures of "
-                f"at least {MIN_SIDE}x{MIN_SIDE} (a few hundred pixels is typical)"
-            )
-        pixels = image.read_image(format=oiio.FLOAT)
-        alpha_channel, linear = spec.alpha_channel, image.format_name() == "openexr"
-    finally:
-        image.close()
-    if pixels is None:
-        raise InputError(f"{path}: damaged image (its pixels cannot be read)")
-    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, -1)
-    if not np.isfinite(pixels).all():
-        raise InputError(f"{path}: the image holds NaN or infinite values")
-    alpha = None
-    if alpha_channel >= 0:
-        alpha = np.clip(pixels[..., alpha_channel], 0, 1)
-        pixels = np.delete(pixels, alpha_channel, axis=-1)
+    """One image of the subject (m3d.formats.images.read_picture), its alpha checked."""
+    picture = read_picture(path, MIN_SIDE)
+    alpha = picture.alpha
+    if alpha is not None:
         if not (alpha > 0.5).any():
             raise InputError(
                 f"{path}: the alpha channel is transparent everywhere, so no subject is left; "
@@ -101,14 +73,10 @@ def read_one(path: str) -> SubjectImage:
             )
         if (alpha >= 0.5).all():
             alpha = None  # nothing cut out: an opaque picture
-    color = pixels[..., :3] if pixels.shape[-1] >= 3 else np.repeat(pixels[..., :1], 3, -1)
-    if linear:
-        from m3d.formats.images import linear_to_srgb
-
-        color = linear_to_srgb(color)
-    rgb = torch.from_numpy(np.ascontiguousarray(np.clip(color, 0, 1))).permute(2, 0, 1).float()
+    color = np.ascontiguousarray(np.clip(picture.color, 0, 1))
+    rgb = torch.from_numpy(color).permute(2, 0, 1).float()
     mask = None if alpha is None else torch.from_numpy(np.ascontiguousarray(alpha))[None].float()
-    return SubjectImage(file.name, hashlib.sha256(data).hexdigest(), rgb, mask)
+    return SubjectImage(Path(path).name, picture.sha256, rgb, mask)
 
 
 def framed(images: list[SubjectImage], span: float) -> list[SubjectImage]:

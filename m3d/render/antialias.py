@@ -14,30 +14,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-
-def edge_topology(faces: Int[Tensor, "F 3"]) -> Int[Tensor, "F 3"]:
-    """For each face and each edge (opposite vertex k), the face across it; -1 if none.
-
-    Edges shared by more than two faces count as boundaries. Compute once per mesh topology and
-    pass to `antialias` when rendering the same faces many times.
-    """
-    f = faces.long()
-    count = f.shape[0]
-    start, end = f[:, [1, 2, 0]].reshape(-1), f[:, [2, 0, 1]].reshape(-1)
-    low, high = torch.minimum(start, end), torch.maximum(start, end)
-    key = low * (int(f.max()) + 1 if count else 1) + high
-    order = torch.argsort(key)
-    sorted_key = key[order]
-    neighbour = torch.full((3 * count,), -1, dtype=torch.long, device=f.device)
-    if count < 2:
-        return neighbour.view(count, 3)
-    pair = sorted_key[1:] == sorted_key[:-1]  # i and i+1 share an edge
-    before = torch.cat([pair.new_zeros(1), pair[:-1]])
-    after = torch.cat([pair[1:], pair.new_zeros(1)])
-    manifold = torch.nonzero(pair & ~before & ~after).squeeze(1)
-    first, second = order[manifold], order[manifold + 1]
-    neighbour[first], neighbour[second] = second // 3, first // 3
-    return neighbour.view(count, 3)
+from m3d.geometry.mesh_ops import edge_topology
 
 
 def antialias(

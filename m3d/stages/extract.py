@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import torch
 
 from m3d.errors import InputError
+from m3d.fields.dmtet_state import MeshModel, mesh_tensors
 from m3d.fields.field import Background, Material
 from m3d.fields.state import load_field
 from m3d.formats.checkpoint import Checkpoint
@@ -24,7 +25,6 @@ from m3d.geometry.isosurface import auto_threshold, tight_box
 from m3d.stages import request as inputs
 from m3d.stages.config import CoarseConfig, ExtractConfig, check, config_to_dict
 from m3d.stages.lineage import stage_config
-from m3d.stages.mesh_state import MeshModel, mesh_tensors
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,7 @@ class Extraction:
 def resolve(given: inputs.Given) -> Extraction:
     """The extraction `given` asks for: its input (a field checkpoint) with the preset's
     settings and the options given."""
-    cfg = inputs.configured("extract", ExtractConfig, given, inputs.Opened(None, None, ""))
+    cfg = inputs.new_config("extract", given)
     at = inputs.opened(given, "extract", ("field",), ("field",))
     return Extraction(at.input, cfg, at.source)
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass, fields
 import torch
 
 from m3d.errors import InputError, M3dError
+from m3d.fields.dmtet_state import MeshModel, mesh_tensors, parameters
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef
 from m3d.geometry.mesh_ops import normal_consistency
@@ -33,7 +34,7 @@ from m3d.stages import edit, runner, sds_loop
 from m3d.stages import extract as extraction
 from m3d.stages import request as inputs
 from m3d.stages.config import EditConfig, RefineConfig
-from m3d.stages.mesh_state import MeshModel, load_mesh_model, mesh_tensors, parameters
+from m3d.stages.lineage import dmtet_model
 from m3d.stages.progress import Progress
 from m3d.stages.request import Given, Request
 from m3d.stages.runner import Saving
@@ -139,7 +140,7 @@ def start_run(
     """A new refine run on the mesh of a `dmtet` checkpoint (extracted, or refined before);
     prompt and negative prompt default to the checkpoint's."""
     manifest = checkpoint.manifest
-    model = load_mesh_model(manifest, checkpoint.tensors, source).to(device)
+    model = dmtet_model(checkpoint, source).to(device)
     negative = manifest.negative_prompt if negative_prompt is None else negative_prompt
     return RefineRun(
         prompt=prompt or manifest.prompt,
@@ -164,7 +165,7 @@ def _start(request: Request) -> RefineRun:
 
 
 def _restore(cfg: RefineConfig, checkpoint: Checkpoint, source: str, device: str) -> RefineRun:
-    model = load_mesh_model(checkpoint.manifest, checkpoint.tensors, source).to(device)
+    model = dmtet_model(checkpoint, source).to(device)
     fields = runner.resumed_fields(checkpoint.manifest)
     return RefineRun(cfg=cfg, model=model, optimizer=_optimizer(cfg, model), **fields)
 

@@ -122,10 +122,9 @@ def configured(stage: str, cls: type, given: Given, at: Opened, **not_resumed) -
     """The config of a new run (`given.config` or the preset's, with the options given), or of
     the run saved in `at.resume` (its own: only --iters may change; the preset and the
     `not_resumed` values, by option name, must be left out)."""
-    options = {k: v for k, v in given.options.items() if v is not None}
     if at.resume is None:
-        base = given.config if given.config is not None else preset_config(preset(given), stage)
-        return check(override(base, options))
+        return new_config(stage, given)
+    options = {k: v for k, v in given.options.items() if v is not None}
     kept_on_resume(at, preset=given.preset, **not_resumed)
     recorded = recorded_config(at.resume, at.source, stage, cls)
     asked = override(given.config or recorded, options)
@@ -137,6 +136,14 @@ def configured(stage: str, cls: type, given: Given, at: Opened, **not_resumed) -
                 "a resumed run keeps its settings (only --iters may change)"
             )
     return replace(recorded, iters=asked.iters)
+
+
+def new_config(stage: str, given: Given) -> Any:
+    """The config of a new run of `stage`: `given.config` or the preset's, with the options
+    given, checked."""
+    options = {k: v for k, v in given.options.items() if v is not None}
+    base = given.config if given.config is not None else preset_config(preset(given), stage)
+    return check(override(base, options))
 
 
 def kept_on_resume(at: Opened, **given) -> None:

@@ -13,8 +13,7 @@ from m3d.formats.checkpoint import Checkpoint
 from m3d.geometry.isosurface import auto_threshold, density_isosurface
 from m3d.geometry.mesh import Mesh
 from m3d.stages.config import CoarseConfig
-from m3d.stages.lineage import stage_config
-from m3d.stages.mesh_state import load_mesh_model
+from m3d.stages.lineage import dmtet_model, stage_config
 
 
 def field_modules(checkpoint: Checkpoint, source: str):
@@ -41,7 +40,7 @@ def field_isosurface(checkpoint: Checkpoint, source: str, resolution: int):
 
 def dmtet_surface(checkpoint: Checkpoint, source: str):
     """A dmtet checkpoint's modules and its mesh; an empty mesh is an InputError."""
-    model = load_mesh_model(checkpoint.manifest, checkpoint.tensors, source)
+    model = dmtet_model(checkpoint, source)
     with torch.no_grad():
         surface = model.dmtet.surface()
     if len(surface.faces) == 0:

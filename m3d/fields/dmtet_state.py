@@ -1,9 +1,10 @@
-"""The fine stage's modules to and from the tensors of a `dmtet` checkpoint.
+"""A DMTet mesh model (the fine stage's modules) to and from the tensors of a `dmtet`
+checkpoint; m3d.fields.state is the coarse field's.
 
 A `dmtet` checkpoint holds the grid's box, SDF and deformation, the volume texture (`material.*`)
 and the environment map kept from the coarse stage (`background.*`); the grid resolution comes
 from the `extract` record of its lineage and the texture's hash grid from the `coarse` record
-(docs/checkpoint-format.md).
+(docs/checkpoint-format.md), which the caller reads (m3d.stages.lineage).
 """
 
 from collections.abc import Mapping
@@ -15,8 +16,6 @@ from torch import Tensor
 from m3d.fields.field import Background, Material
 from m3d.fields.state import copy_weights, hash_config
 from m3d.geometry.dmtet import DMTet
-from m3d.stages.config import CoarseConfig, ExtractConfig
-from m3d.stages.lineage import stage_config
 
 
 @dataclass
@@ -48,15 +47,14 @@ def mesh_tensors(model: MeshModel) -> dict[str, Tensor]:
     return tensors
 
 
-def load_mesh_model(manifest, tensors: Mapping[str, Tensor], source: str) -> MeshModel:
-    """The modules a `dmtet` checkpoint describes, with its weights."""
-    coarse = stage_config(manifest, "coarse", CoarseConfig, source)
-    extract = stage_config(manifest, "extract", ExtractConfig, source)
+def load_mesh_model(coarse, grid: int, tensors: Mapping[str, Tensor], source: str) -> MeshModel:
+    """The modules a `dmtet` checkpoint describes, with its weights: its texture's hash grid
+    and MLP as the coarse config `coarse` has them, its grid of `grid` cells."""
     box = tensors["box"].float()
-    dmtet = DMTet(extract.grid, box[0], box[1])
+    dmtet = DMTet(grid, box[0], box[1])
     material = Material(hash_config(coarse), coarse.mlp_hidden, coarse.bound_radius)
     background = Background(coarse.background_hidden)
     model = MeshModel(dmtet, material, background)
     named = parameters(model) | {f"background.{k}": p for k, p in background.named_parameters()}
-    copy_weights(named, tensors, source, f"its lineage (grid {extract.grid})")
+    copy_weights(named, tensors, source, f"its lineage (grid {grid})")
     return model
