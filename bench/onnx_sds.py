@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from common import emit  # noqa: E402
 
 from m3d.priors.load import load_prior  # noqa: E402
+from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds  # noqa: E402
 
 M3D = Path(sys.executable).parent / "m3d"
@@ -35,7 +36,13 @@ def sds_step(prior):
     generator = torch.Generator().manual_seed(0)
 
     def step():
-        sds(prior, view, ["a red cube, front view"], SDSConfig(), generator).loss.backward()
+        sds(
+            prior,
+            view,
+            ["a red cube, front view"],
+            SDSConfig(100.0, TimestepRange(), "uniform"),
+            generator,
+        ).loss.backward()
 
     return step
 

@@ -31,11 +31,11 @@ from m3d.world.captions import all_descriptions  # noqa: E402
 from m3d.world.objects import OBJECTS, PRIMITIVES  # noqa: E402
 from training.pools import split  # noqa: E402
 from training.quality import (  # noqa: E402
+    camera_use,
     ground_truth_patterns,
     mean_denoising_loss,
     measure,
     measure_patterns,
-    camera_use,
     prompt_use,
     view_use,
 )

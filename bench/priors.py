@@ -25,6 +25,7 @@ from m3d.priors.builtin.model import (  # noqa: E402
     BuiltinPixelPrior,
     LatentConfig,
 )
+from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds  # noqa: E402
 
 CANDIDATES = [(32, (32, 64, 128)), (32, (64, 128, 256)), (64, (32, 64, 128)), (64, (48, 96, 192))]
@@ -40,7 +41,13 @@ def measure(prior, repeats: int) -> dict:
     text = prior.encode_prompts(["a red cube"], [""]).cond.repeat(2, 1, 1)
 
     def step():
-        sds(prior, view, ["a red cube, front view"], SDSConfig(), generator).loss.backward()
+        sds(
+            prior,
+            view,
+            ["a red cube, front view"],
+            SDSConfig(100.0, TimestepRange(), "uniform"),
+            generator,
+        ).loss.backward()
 
     def forward():
         with torch.no_grad():

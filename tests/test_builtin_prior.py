@@ -8,6 +8,7 @@ from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
 from m3d.priors.builtin.text import MAX_TOKENS, TextEncoder, tokenize, vocabulary
 from m3d.priors.builtin.unet import UNet, UNetConfig
 from m3d.priors.protocol import Prior
+from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds
 from m3d.world.captions import VIEWS, all_descriptions, caption, with_view
 
@@ -49,7 +50,7 @@ def test_builtin_pixel_prior_follows_the_protocol_and_drives_sds():
         prior,
         torch.sigmoid(theta),
         ["a red cube, front view", "a red cube, back view"],
-        SDSConfig(guidance_scale=20.0),
+        SDSConfig(20.0, TimestepRange(), "uniform"),
         torch.Generator().manual_seed(0),
     )
     out.loss.backward()

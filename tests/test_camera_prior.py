@@ -13,6 +13,7 @@ from m3d.priors.builtin.model import (
     load_builtin_prior,
     with_camera,
 )
+from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds
 from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
 from training.recipes import PixelRecipe, TrainConfig
@@ -73,7 +74,7 @@ def test_sds_hands_the_cameras_to_both_halves_of_guidance():
 
     prior.predict_noise = spy
     images = torch.rand(2, 3, 16, 16, generator=torch.Generator().manual_seed(1))
-    cfg = SDSConfig(guidance_scale=5.0)
+    cfg = SDSConfig(5.0, TimestepRange(), "uniform")
     prompts = ["a red mug, front view", "a red mug, back view"]
     a = sds(prior, images, prompts, cfg, torch.Generator().manual_seed(2), camera=FRONT_AND_BACK)
     assert torch.equal(seen[-1], torch.cat([FRONT_AND_BACK, FRONT_AND_BACK]))

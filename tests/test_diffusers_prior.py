@@ -9,6 +9,7 @@ from builders import tiny_pipelines
 
 from m3d.errors import InputError
 from m3d.priors.load import load_prior
+from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds
 
 
@@ -33,8 +34,9 @@ def test_pipelines_load_as_priors_with_finite_sds(pipelines, name, space, shape)
     assert prior.guidance_scale == (100.0 if space == "latent" else 20.0)
     image = torch.rand(2, 3, 24, 24, generator=torch.Generator().manual_seed(0))
     image.requires_grad_(True)
-    out = sds(prior, image, ["a red cube, front view", "a red cube, side view"], SDSConfig(),
-              torch.Generator().manual_seed(1))  # fmt: skip
+    prompts = ["a red cube, front view", "a red cube, side view"]
+    config = SDSConfig(100.0, TimestepRange(), "uniform")
+    out = sds(prior, image, prompts, config, torch.Generator().manual_seed(1))
     assert out.finite and torch.isfinite(out.loss)
     assert out.gradient.shape == (2, *shape)
     out.loss.backward()

@@ -17,12 +17,14 @@ from m3d.fields.hashgrid import (
     reference_encode,
 )
 from m3d.fields.kernel import library
+from m3d.fields.state import hash_config
+from m3d.stages.config import PRESETS
 
 SMALL = HashGridConfig(levels=6, log2_size=10, features=3, min_resolution=3, max_resolution=96)
 
 
 def test_paper_levels_grow_exponentially_from_16_to_4096():
-    scales = level_scales(HashGridConfig())
+    scales = level_scales(hash_config(PRESETS["paper"].coarse))
     assert scales[0] == 16 and scales[-1] == 4096 and len(scales) == 16
     ratios = scales[1:] / scales[:-1]
     assert torch.all((ratios > 1.40) & (ratios < 1.50)), "b = exp(ln 256 / 15) = 1.447"

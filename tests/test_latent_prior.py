@@ -10,6 +10,7 @@ from m3d.errors import CheckpointError
 from m3d.priors.builtin.model import BuiltinLatentPrior, LatentConfig
 from m3d.priors.builtin.vae import VAE, VAEConfig
 from m3d.priors.protocol import Prior
+from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds
 from training.recipes import (
     LatentRecipe,
@@ -54,7 +55,7 @@ def test_latent_prior_follows_the_protocol_and_sds_reaches_the_image_through_the
         prior,
         torch.sigmoid(theta),
         ["a red cube with white stripes, front view", "a red cube, side view"],
-        SDSConfig(guidance_scale=10.0, weighting="sigma2"),
+        SDSConfig(10.0, TimestepRange(), "sigma2"),
         torch.Generator().manual_seed(0),
     )
     out.loss.backward()

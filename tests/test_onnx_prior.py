@@ -8,6 +8,7 @@ import torch
 
 from m3d.errors import InputError
 from m3d.priors.load import load_prior
+from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds
 
 
@@ -50,7 +51,11 @@ def test_onnx_prior_gives_the_same_sds_gradient(exported):
         image = torch.rand(1, 3, 128, 128, generator=torch.Generator().manual_seed(1))
         image.requires_grad_(True)
         out = sds(
-            prior, image, ["a red cube, front view"], SDSConfig(), torch.Generator().manual_seed(2)
+            prior,
+            image,
+            ["a red cube, front view"],
+            SDSConfig(100.0, TimestepRange(), "uniform"),
+            torch.Generator().manual_seed(2),
         )
         out.loss.backward()
         gradients.append(image.grad)

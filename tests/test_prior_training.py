@@ -122,6 +122,7 @@ class _Oracle:
     """A prior that knows the answer: its noise prediction points exactly at one image."""
 
     space, image_size, guidance_scale, sample_guidance_scale = "pixel", 8, 3.0, 3.0
+    coarse_guidance_scale = beside_guidance_scale = 3.0
     camera_aware = False
 
     def __init__(self, target):

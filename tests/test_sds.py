@@ -17,7 +17,8 @@ class TinyPrior:
         torch.manual_seed(seed)
         self.space, self.image_size, self.broken = space, size, broken
         self.schedule = NoiseSchedule.scaled_linear(100)
-        self.guidance_scale, self.sample_guidance_scale = 7.5, 3.0
+        self.guidance_scale = self.coarse_guidance_scale = 7.5
+        self.sample_guidance_scale = 3.0
         self.camera_aware = False
         self.vocabulary = {
             w: i for i, w in enumerate(["", "a", "red", "blue", "cube", "front", "side", "view,"])
@@ -119,7 +120,7 @@ def test_latent_sds_differentiates_the_encoder_only():
 def test_negative_prompt_is_the_unconditional_branch():
     prior = TinyPrior("pixel")
     images = torch.rand(2, 3, 8, 8, dtype=torch.float64)
-    config = SDSConfig(guidance_scale=5.0)
+    config = SDSConfig(5.0, TimestepRange(), "uniform")
     plain = sds(prior, images, PROMPTS, config, torch.Generator().manual_seed(1))
     negative = sds(
         prior, images, PROMPTS, config, torch.Generator().manual_seed(1), negative=["blue", "blue"]
@@ -162,7 +163,7 @@ def test_clipping_and_the_nan_guard():
         TinyPrior(),
         torch.sigmoid(theta),
         PROMPTS,
-        SDSConfig(grad_clip=0.01),
+        SDSConfig(100.0, TimestepRange(), "uniform", grad_clip=0.01),
         torch.Generator().manual_seed(0),
     )
     assert clipped.gradient.abs().max() <= 0.01 and clipped.finite
@@ -170,7 +171,7 @@ def test_clipping_and_the_nan_guard():
         TinyPrior(broken=True),
         torch.sigmoid(theta),
         PROMPTS,
-        SDSConfig(),
+        SDSConfig(100.0, TimestepRange(), "uniform"),
         torch.Generator().manual_seed(0),
     )
     broken.loss.backward()
@@ -187,7 +188,7 @@ def test_view_prompts_and_prompt_errors():
             TinyPrior(),
             torch.rand(1, 3, 8, 8, dtype=torch.float64),
             ["a green cube"],
-            SDSConfig(),
+            SDSConfig(100.0, TimestepRange(), "uniform"),
             torch.Generator().manual_seed(0),
         )
 

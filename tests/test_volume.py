@@ -10,6 +10,9 @@ from m3d.fields.hashgrid import HashGridConfig
 from m3d.geometry.occupancy import OccupancyGrid
 from m3d.render.cameras import Cameras
 from m3d.render.volume import render_volume, sphere_interval
+from m3d.stages.config import PRESETS
+
+PAPER = PRESETS["paper"].coarse
 
 
 class Ball(nn.Module):
@@ -76,7 +79,7 @@ def test_opacity_gradient_matches_finite_differences():
 
 def test_occupancy_filter_keeps_the_image_and_drops_empty_samples():
     ball = Ball(sigma=30.0)
-    grid = OccupancyGrid(32, 2.0)
+    grid = OccupancyGrid(32, 2.0, PAPER.occupancy_init, PAPER.occupancy_decay)
     for seed in range(8):  # 20 * 0.6^8 = 0.34: empty cells fall below the threshold 0.01 / step
         grid.update(ball.density, torch.Generator().manual_seed(seed))
     args = (ball, Black(), _front_camera(), 16, torch.Generator().manual_seed(0))
@@ -88,10 +91,16 @@ def test_occupancy_filter_keeps_the_image_and_drops_empty_samples():
 
 
 def test_the_coarse_field_starts_as_a_blob_at_the_origin_and_learns():
-    geometry = Geometry(HashGridConfig(4, 10, 2, 4, 32))
+    shape = (
+        PAPER.mlp_hidden,
+        PAPER.bound_radius,
+        PAPER.density_bias_scale,
+        PAPER.density_bias_radius,
+    )
+    geometry = Geometry(HashGridConfig(4, 10, 2, 4, 32), *shape)
     centre, outside = geometry.density(torch.tensor([[0.0, 0, 0], [1.5, 0, 0]]))
     assert centre > 5 and outside < 1e-3, "softplus(10 (1 - |x| / 0.5)) before any training"
-    out = render_volume(geometry, Background(), _front_camera(), 8,
+    out = render_volume(geometry, Background(PAPER.background_hidden), _front_camera(), 8,
                         torch.Generator().manual_seed(0), samples_per_ray=128)  # fmt: skip
     out.images.mean().backward()
     assert geometry.encoding.table.grad.abs().sum() > 0

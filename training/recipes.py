@@ -57,7 +57,7 @@ class TrainConfig:
     predicts where no camera is given (as the empty prompt does for guidance)."""
 
     # Keys recorded since later versions, and what a run recorded before them trained with.
-    ADDED: ClassVar[dict[str, Any]] = {"camera_drop": 0.0}
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"camera_drop": 0.0},)
 
 
 @dataclass(frozen=True)
@@ -112,7 +112,7 @@ class LatentTrainConfig:
     seed: int = 0
     """Seed of the initial weights, the pool and the data stream."""
 
-    ADDED: ClassVar[dict[str, Any]] = {"camera_drop": 0.0}
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"camera_drop": 0.0},)
 
 
 # The cameras of the latent recipe's pool before it recorded `focal_range` (the coarse stage's):

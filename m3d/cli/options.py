@@ -6,11 +6,11 @@ None: the preset's value (or, on --resume, the run's) stands."""
 import typing
 from collections.abc import Callable, Sequence
 from dataclasses import fields
-from typing import Annotated
 
 import click
 
 from m3d.cli.common import device_option
+from m3d.formats.configs import field_type
 
 SCORED = ("iters", "batch", "resolution", "guidance_scale", "pixel_weight", "pixel_guidance_scale")
 """The scoring options of edit and refine (refine --as field takes them as edit's)."""
@@ -113,27 +113,13 @@ def seed_option(default: int | None = 0, help: str = "Random seed."):
 
 def _option(cls: type, name: str, metavar: str | None):
     hint = typing.get_type_hints(cls, include_extras=True)[name]
-    base, rules = _unwrap(hint)
+    base, rules = field_type(hint)
     flag = "--" + name.replace("_", "-")
     help_text = option_help(cls, name)
     if base is bool:
         return click.option(f"{flag}/--no-{flag[2:]}", name, default=None, help=help_text)
     kind = _click_type(base, rules)
     return click.option(flag, name, type=kind, default=None, metavar=metavar, help=help_text)
-
-
-def _unwrap(hint) -> tuple[type, tuple]:
-    """The base type of a field and its bounds or choices (Optional and Annotated removed)."""
-    rules: tuple = ()
-    while True:
-        origin, args = typing.get_origin(hint), typing.get_args(hint)
-        if origin is Annotated:
-            rules += tuple(hint.__metadata__)
-            hint = args[0]
-        elif origin is not None and type(None) in args:
-            hint = next(a for a in args if a is not type(None))
-        else:
-            return hint, rules
 
 
 def _click_type(base: type, rules: tuple):

@@ -44,10 +44,10 @@ class Geometry(nn.Module):
     def __init__(
         self,
         encoding: HashGridConfig,
-        hidden: int = 32,
-        radius: float = 2.0,
-        bias_scale: float = 10.0,
-        bias_radius: float = 0.5,
+        hidden: int,
+        radius: float,
+        bias_scale: float,
+        bias_radius: float,
     ) -> None:
         super().__init__()
         self.encoding = HashEncoding(encoding)
@@ -87,7 +87,7 @@ def direction_features(directions: Float[Tensor, "N 3"]) -> Float[Tensor, "N Db"
 class Background(MLP):
     """Environment map: colour of a ray direction (an MLP of 16 hidden units)."""
 
-    def __init__(self, hidden: int = 16) -> None:
+    def __init__(self, hidden: int) -> None:
         super().__init__(3 * (1 + 2 * DIRECTION_FREQUENCIES), hidden, 3)
 
     def forward(self, directions: Float[Tensor, "N 3"]) -> Float[Tensor, "N 3"]:
@@ -99,7 +99,7 @@ class Material(nn.Module):
     """The fine stage's volume texture: albedo at world points from a hash encoding and a
     single-layer MLP (the coarse field's colour branch, kept when a field is extracted)."""
 
-    def __init__(self, encoding: HashGridConfig, hidden: int = 32, radius: float = 2.0) -> None:
+    def __init__(self, encoding: HashGridConfig, hidden: int, radius: float) -> None:
         super().__init__()
         self.encoding = HashEncoding(encoding)
         self.albedo = MLP(encoding.output_dim, hidden, 3)

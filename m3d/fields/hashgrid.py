@@ -24,11 +24,13 @@ PRIMES = (1, 2654435761, 805459861)
 
 @dataclass(frozen=True)
 class HashGridConfig:
-    levels: int = 16
-    log2_size: int = 19
-    features: int = 4
-    min_resolution: int = 16
-    max_resolution: int = 4096
+    """A multiresolution hash grid (a coarse config's `hash_*` fields, m3d.fields.state)."""
+
+    levels: int
+    log2_size: int
+    features: int
+    min_resolution: int
+    max_resolution: int
 
     @property
     def output_dim(self) -> int:
@@ -171,7 +173,7 @@ def encode(
 class HashEncoding(nn.Module):
     """The learnable table of a hash encoding; call it on points in [0, 1]³."""
 
-    def __init__(self, config: HashGridConfig = HashGridConfig()) -> None:
+    def __init__(self, config: HashGridConfig) -> None:
         super().__init__()
         self.config = config
         size = 2**config.log2_size

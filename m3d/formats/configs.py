@@ -86,13 +86,12 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
 
 def config_from_dict(cls: type, data: Mapping[str, Any], where: str) -> Any:
     """Rebuild a config recorded by `config_to_dict`; refuse unknown, missing or mistyped keys
-    and values out of bounds. The keys a config gained later (its class's `ADDED`: key -> what
-    a record written before them ran with, None for the field's default) may be missing, all
-    of them together: a record that has some of them is refused for the others. `ADDED` may be
-    a tuple of such dicts, one for each version that added keys, each missing or present whole."""
-    added = getattr(cls, "ADDED", {})
+    and values out of bounds. The keys a config gained later may be missing: its class's
+    `ADDED` holds a dict for each version that added keys (key -> what a record written before
+    them ran with; None: the field's default, which it did not use), and each dict's keys are
+    missing or present together (a record that has some of them is refused for the others)."""
     defaults = {f.name: f.default for f in fields(cls)}
-    for keys in (added,) if isinstance(added, dict) else added:
+    for keys in getattr(cls, "ADDED", ()):
         if keys and not set(keys) & set(data):
             data = {**{k: defaults[k] if v is None else v for k, v in keys.items()}, **data}
     hints = _hints(cls)
@@ -157,6 +156,21 @@ def coerce(value: Any, hint: Any, name: str) -> Any:
     if not ok or (hint is float and not math.isfinite(value)):
         raise InputError(f"'{name}' must be {_TYPE_WORDS.get(hint, hint)}, got {value!r}")
     return value
+
+
+def field_type(hint: Any) -> tuple[Any, tuple]:
+    """The base type of a config field (Optional and Annotated removed) and its rules (bounds,
+    choices)."""
+    rules: tuple = ()
+    while True:
+        origin, args = typing.get_origin(hint), typing.get_args(hint)
+        if origin is Annotated:
+            rules += tuple(hint.__metadata__)
+            hint = args[0]
+        elif origin in (types.UnionType, typing.Union) and type(None) in args:
+            hint = next(a for a in args if a is not type(None))
+        else:
+            return hint, rules
 
 
 _TYPE_WORDS = {int: "an integer", float: "a finite number", str: "a string", bool: "true or false"}

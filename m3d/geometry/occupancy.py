@@ -13,9 +13,7 @@ from torch import Tensor
 
 
 class OccupancyGrid:
-    def __init__(
-        self, resolution: int, radius: float, init: float = 20.0, decay: float = 0.6
-    ) -> None:
+    def __init__(self, resolution: int, radius: float, init: float, decay: float) -> None:
         self.resolution, self.radius, self.decay = resolution, radius, decay
         self.density = torch.full((resolution,) * 3, float(init))
 

@@ -13,7 +13,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor
 
-WEIGHTINGS = ("uniform", "sigma2", "one-minus-alpha-bar")
+from m3d.priors.names import WEIGHTINGS
 
 
 @dataclass(frozen=True)

@@ -23,11 +23,12 @@ from m3d.priors.schedule import TimestepRange
 
 @dataclass(frozen=True)
 class SDSConfig:
-    """How score distillation turns a prior into a loss."""
+    """How score distillation turns a prior into a loss (a stage's config sets the first three:
+    m3d.stages.sds_loop.sds_config)."""
 
-    guidance_scale: float = 100.0
-    timesteps: TimestepRange = TimestepRange()
-    weighting: str = "uniform"
+    guidance_scale: float
+    timesteps: TimestepRange
+    weighting: str
     grad_clip: float | None = None  # clamp each element of w (eps_hat - eps) to +-grad_clip
     score: str = "sds"  # or "ism" (m3d.priors.ism: noise from the view's own DDIM inversion)
     interval: int = 0  # ism: timesteps from the inverted x_s to the scored x_t

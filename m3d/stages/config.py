@@ -32,14 +32,15 @@ from m3d.formats.configs import (  # noqa: F401 (the stages' configs are read an
     override,
 )
 from m3d.formats.mesh_frames import ORIGINS
+from m3d.priors.names import SCORES, WEIGHTINGS
 from m3d.render.camera_distribution import CameraDistribution, Range
 
 Count = Annotated[int, Between(1)]
 Size = Annotated[int, Between(8, 4096)]
 Positive = Annotated[float, Between(0.0)]
 Guidance = Annotated[float, Between(0.0)] | None
-Weighting = Annotated[str, OneOf(("uniform", "sigma2", "one-minus-alpha-bar"))]
-Score = Annotated[str, OneOf(("sds", "ism"))]
+Weighting = Annotated[str, OneOf(WEIGHTINGS)]
+Score = Annotated[str, OneOf(SCORES)]
 
 
 @dataclass(frozen=True)
@@ -125,8 +126,6 @@ class ExtractConfig:
 class RefineConfig(CameraDistribution):
     """The fine stage: DMTet mesh optimized with SDS from a latent prior."""
 
-    # Keys recorded since later versions, and what a refine recorded before them ran with
-    # (None: the field's default, which that refine did not use).
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
         {"score": "sds", "interval": None, "inversion_steps": None},
         {"pixel_weight": 0.0, "pixel_guidance_scale": None, "pixel_prior": ""},
@@ -224,20 +223,16 @@ class EditConfig(CameraDistribution):
     """Chance that a view is rendered textureless (else soft-shaded); no albedo-only warm-up."""
     focal_range: Annotated[Range, Ordered(0.01, 100)] | None = None
     """Focal length range, as a multiple of the image width [default: latent the paper's
-    fine-stage close-ups (at the coarse framing the builtin latent prior grew an edited cube to
-    twice its size: IoU 0.64 -> 0.22; docs/edit.md), pixel the coarse stage's]."""
+    fine-stage close-ups (docs/edit.md), pixel the coarse stage's]."""
     keep_geometry: bool = False
     """Keep the density exactly and optimize the appearance only (the albedo rows of the
     density/albedo MLP's output layer and the background)."""
     base_prompt: str = ""
     """The prompt of the field that was edited (the stage fills it in)."""
 
-    # Keys recorded since a later version; an edit recorded before them had no pixel prior.
-    ADDED: ClassVar[dict[str, Any]] = {
-        "pixel_weight": 0.0,
-        "pixel_guidance_scale": None,
-        "pixel_prior": "",
-    }
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
+        {"pixel_weight": 0.0, "pixel_guidance_scale": None, "pixel_prior": ""},
+    )
 
 
 def scored_as_its_prior(cfg: EditConfig, space: str) -> EditConfig:
@@ -288,7 +283,7 @@ class PersonalizeConfig:
     as they are). The stages' cameras frame an object at 0.5 to 0.8 of their views; a subject
     learned smaller is made smaller."""
 
-    ADDED: ClassVar[dict[str, Any]] = {"subject_span": 0.0}
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"subject_span": 0.0},)
 
 
 @dataclass(frozen=True)
@@ -347,6 +342,20 @@ class EvalConfig:
     """Surface samples for Chamfer, colour and pattern scores."""
 
 
+@dataclass(frozen=True)
+class BatchConfig:
+    """Where `m3d batch` runs its jobs (besides --ray ADDRESS)."""
+
+    jobs: Annotated[int, Between(1, 256)] = 1
+    """Jobs at a time on this machine (its cores divided among them)."""
+    cpus: Annotated[float, Between(0.5)] = 1.0
+    """With --ray: CPUs each job asks for."""
+    gpus: Annotated[float, Between(0.0)] = 0.0
+    """With --ray: GPUs each job asks for."""
+    shared: bool = False
+    """With --ray: OUTDIR is one path on all nodes; workers write there."""
+
+
 PREVIEW_VIEWS = 8
 """Views in a stage's --preview turntable grid."""
 PREVIEW_SIZES = {"coarse": 96, "edit": 96, "refine": 128}
@@ -378,8 +387,7 @@ PRESETS: dict[str, Presets] = {
         PersonalizeConfig(),
         ExportConfig(),
     ),
-    "cpu": Presets(
-        # cpu: measured by bench/coarse.py (docs/performance.md: mean IoU 0.62 over the world).
+    "cpu": Presets(  # why each value: docs/configs.md, "The cpu preset"
         CoarseConfig(
             iters=400,
             batch=4,
@@ -391,39 +399,11 @@ PRESETS: dict[str, Presets] = {
             occupancy_resolution=64,
             occupancy_update_every=5,
             samples_per_ray=128,
-            # The builtin pixel prior learned lit images only: albedo-only renders are foreign
-            # to it (measured on "a red cube": IoU 0.51 with this, 0.36 with the paper's mix).
             albedo_warmup=0.0,
             textureless_prob=0.3,
-            # Half the views over random solid colours: with the environment map alone, fields
-            # emptied while the map drew the object ("a snowman" seed 0: IoU 0.02 -> 0.30; "a
-            # purple torus" seed 1: 0.05 -> 0.54; "a red cube" seed 1: 0.41 -> 0.69; all views
-            # so: 0.32, 0.48, 0.77; docs/performance.md, "Coarse stage over the whole world").
             random_background=0.5,
         ),
-        # Measured (docs/performance.md): a 300-iteration refine on a grid of 48 takes 1 to 4
-        # minutes on the 2-core CPU (two runs at a time, as fast as the machine is that day);
-        # 128² is the builtin latent prior's resolution.
         ExtractConfig(grid=48),
-        # Framed as the coarse stage frames (focal 0.7 to 1.35), not in the paper's close-ups:
-        # the builtin latent prior first learned that framing only, and on close-ups it drove
-        # plain colours off (a red cube's colour error 8.2 -> 14.4; 8.0 framed so; seed-0
-        # fields of bench/refine.py, docs/performance.md). The shipped prior has also learned
-        # close-ups (0.7 to 1.8); refine with it is measured at this framing.
-        # The geometry at 3e-3, not 1e-2: the builtin latent prior adds little shape at 128², and
-        # at 1e-2 IoU fell by up to 0.012 over the plain benchmark runs (up to 0.008 at 3e-3,
-        # about 0.002 of which is the extraction itself; colours unchanged).
-        # The texture at 2e-3, not 1e-2: at 1e-2 the builtin latent prior's pull darkened bright
-        # colours (docs/performance.md, "Refine on the builtin world"); the coarse colours are
-        # already close, and SDS keeps nudging them.
-        # SDS, not ISM: with ISM (and the texture at 1e-2) patterned textures take both colours
-        # but not the world's pattern (pattern scores 0.50 to 0.56), and plain colours suffer
-        # (above the colour-word threshold in 6 of 15 runs, SDS 3; a purple torus 6.2 -> 17.3;
-        # docs/performance.md, "Patterns" and "Refine on the builtin world").
-        # Half the views over random solid colours, as the coarse stage's: the builtin priors
-        # learned their pictures over such backgrounds, and over the fixed environment map alone
-        # refine's colours ended further off, green and yellow most (docs/performance.md, "Refine
-        # on the builtin world").
         RefineConfig(
             iters=300,
             batch=2,
@@ -434,10 +414,6 @@ PRESETS: dict[str, Presets] = {
             random_background=0.5,
         ),
         EditConfig(iters=200, batch=2, resolution=64),
-        # Measured (docs/personalize.md): both builtin priors in 100 s on the 2-core CPU. The
-        # latent prior at 1e-5, not the paper's 1e-6 (a rate for Stable Diffusion's 860M
-        # parameters): at 1e-6 its 300 steps did not learn a teal cube's colour, and refine
-        # turned the teal field olive (colour error 15.8 -> 27.3).
         PersonalizeConfig(pixel_iters=400, latent_iters=300, latent_lr=1e-5, class_images=48),
         ExportConfig(),
     ),

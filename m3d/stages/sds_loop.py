@@ -27,6 +27,7 @@ from m3d.errors import M3dError
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import Manifest, PriorRef, StageRecord
 from m3d.formats.optim import pack_optimizer
+from m3d.priors import names
 from m3d.priors.ism import interval_score
 from m3d.priors.protocol import PixelPrior, Prior, view_prompts
 from m3d.priors.schedule import TimestepRange
@@ -92,8 +93,8 @@ class SDSRun(ABC):
         return Checkpoint(manifest, tensors)
 
 
-SCORES = {"sds": sds, "ism": interval_score}
-"""The score distillation of each `score` a stage config may name (config.Score)."""
+SCORES = dict(zip(names.SCORES, (sds, interval_score), strict=True))
+"""The score distillation of each `score` a stage config may name (m3d.priors.names)."""
 
 
 def sds_config(cfg) -> SDSConfig:

@@ -48,7 +48,7 @@ class BuiltinConfig:
     focal), as multi-view priors do, so that a view's side of the object is its own."""
 
     # Keys recorded since later versions, and what a prior recorded before them was.
-    ADDED: ClassVar[dict[str, Any]] = {"camera": False}
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"camera": False},)
 
     def unet(self) -> UNetConfig:
         return UNetConfig(
@@ -164,7 +164,7 @@ class LatentConfig:
     focal), as multi-view priors do, so that a view's side of the object is its own."""
 
     # Keys recorded since later versions, and what a prior recorded before them was.
-    ADDED: ClassVar[dict[str, Any]] = {"camera": False}
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"camera": False},)
 
     def vae(self) -> VAEConfig:
         return VAEConfig(self.vae_width, self.vae_blocks, self.latent_channels)

@@ -104,9 +104,3 @@ def vae_loss(
     l1 = (decoded - images).abs().mean()
     kl = 0.5 * (mean.square() + log_variance.exp() - 1 - log_variance).mean()
     return l1 + F.mse_loss(decoded, images) + kl_weight * kl, l1
-
-
-def psnr(a: Float[Tensor, "B 3 H W"], b: Float[Tensor, "B 3 H W"]) -> float:
-    """Peak signal-to-noise ratio (dB) of images in [0, 1]."""
-    mse = F.mse_loss(a.clamp(0, 1), b.clamp(0, 1)).item()
-    return 10 * torch.log10(torch.tensor(1.0 / max(mse, 1e-12))).item()
