@@ -1,3 +1,4 @@
 from m3d.cli.main import main
 
-main()
+if __name__ == "__main__":  # not when a worker process of `m3d batch` starts
+    main()

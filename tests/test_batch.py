@@ -113,12 +113,10 @@ def test_an_edit_comes_after_the_job_it_edits(tmp_path):
     ],
 )  # fmt: skip
 def test_every_problem_is_one_error_naming_the_file_and_line(tmp_path, lines, line, message):
-    from m3d.cli.batch import _stage_options
-
     path = tmp_path / "jobs.jsonl"
     path.write_text("\n".join(lines) + "\n")
     with pytest.raises(InputError) as error:
-        read_jobs(path, _stage_options())
+        read_jobs(path)
     assert str(error.value).startswith(f"{path}:") and message in str(error.value)
     assert f"{path}:{line}:" in str(error.value), str(error.value)
 
@@ -198,14 +196,14 @@ def test_a_sweep_runs_its_base_once_and_edits_it(batch_run):
     _, out, _ = batch_run
     results = _results(out)
     logs = "".join((out / r["id"] / "log.txt").read_text() for r in results.values())
-    commands = [line.split()[2] for line in logs.splitlines() if line.startswith("$ m3d")]
-    assert commands.count("coarse") == 4  # the cube, the torus, the broken sphere, the base
-    assert commands.count("edit") == 2
+    stages = [line[2:].split(":")[0] for line in logs.splitlines() if line.startswith("$ ")]
+    assert stages.count("coarse") == 4  # the cube, the torus, the broken sphere, the base
+    assert stages.count("edit") == 2
     base = out / results["cubes-base"]["id"] / "field.m3d"
     for colour in ("blue", "green"):
         variant = results[f"cubes-{colour}"]
         assert variant["prompt"] == f"a {colour} cube" and variant["source"] == "cubes-base"
-        assert f"$ m3d edit {base} --prompt a {colour} cube" in logs
+        assert f"$ edit: {base} towards 'a {colour} cube'" in logs
         assert variant["files"] == [f"cubes-{colour}.glb", f"cubes-{colour}.ply"]
         assert variant["scores"]["iou_against"] is not None  # against the base's mesh
 
@@ -266,7 +264,7 @@ def test_an_interrupted_batch_resumes_where_it_saved(tmp_path):
     again = run([str(M3D), "batch", str(jobs), "-o", str(out)], timeout=600)
     assert again.returncode == 0, again.stderr.decode()
     log = (out / job_id / "log.txt").read_text()
-    assert f"$ m3d coarse --resume {field}" in log
+    assert f"$ coarse: a red cube\n  resumed from {field}" in log
     from m3d.formats.checkpoint import read_checkpoint_file
 
     assert read_checkpoint_file(field).manifest.lineage[-1].iterations == 80
@@ -331,4 +329,4 @@ def test_a_two_node_ray_cluster_spreads_the_jobs_and_returns_an_edit_of_a_base(
         assert record["status"] == "done"
         assert json.loads((folder / "job.json").read_text())["ran_on"] == record["ran_on"]
         assert (folder / f"{name}.glb").is_file() and (folder / "field.m3d").is_file()
-    assert "$ m3d edit " in (out / results["blue"]["id"] / "log.txt").read_text()
+    assert "$ edit: " in (out / results["blue"]["id"] / "log.txt").read_text()

@@ -10,9 +10,16 @@ import pytest
 from m3d.errors import CheckpointError, InputError
 from m3d.stages.config import (
     PRESETS,
+    BatchConfig,
     CoarseConfig,
+    EditConfig,
+    EvalConfig,
+    ExportConfig,
+    ExtractConfig,
+    PersonalizeConfig,
     Presets,
     RefineConfig,
+    TurntableConfig,
     config_from_dict,
     config_to_dict,
     default_preset,
@@ -22,7 +29,20 @@ from m3d.stages.config import (
 )
 
 STAGES = [f.name for f in dataclasses.fields(Presets)]
-CONFIG_CLASSES = [f.type for f in dataclasses.fields(Presets)]
+COMMAND_SETTINGS = [TurntableConfig, EvalConfig, BatchConfig]  # configs outside the presets
+CONFIG_CLASSES = [f.type for f in dataclasses.fields(Presets)] + COMMAND_SETTINGS
+COMMANDS = {
+    ("coarse",): (CoarseConfig,),
+    ("extract",): (ExtractConfig,),
+    ("refine",): (RefineConfig, ExtractConfig),
+    ("edit",): (EditConfig,),
+    ("personalize",): (PersonalizeConfig,),
+    ("export",): (ExportConfig,),
+    ("render",): (TurntableConfig,),
+    ("eval",): (EvalConfig,),
+    ("batch", "run"): (BatchConfig,),
+}
+"""Each command and the configs whose fields its options are."""
 
 
 @pytest.mark.parametrize("cls", CONFIG_CLASSES, ids=lambda c: c.__name__)
@@ -164,24 +184,44 @@ def test_configs_page_shows_every_field_as_the_code_has_it():
         assert section.startswith(config_table(stage) + "\n"), stage
 
 
-@pytest.mark.parametrize("command", ["coarse", "extract", "refine", "edit", "export"])
-def test_command_options_are_the_config_fields_with_their_help(command):
+def test_configs_page_shows_the_command_settings_outside_the_presets():
+    text = (Path(__file__).parents[1] / "docs" / "configs.md").read_text()
+    for cls in COMMAND_SETTINGS:
+        section = text.split(f"## {cls.__name__}\n\n")[1]
+        rows = ["| field | default | meaning |", "| --- | --- | --- |"]
+        docs = field_docs(cls)
+        for name, value in config_to_dict(cls()).items():
+            rows.append(f"| `{name}` | `{value}` | {' '.join(docs[name].split())} |")
+        assert section.startswith("\n".join(rows) + "\n"), cls.__name__
+
+
+@pytest.mark.parametrize("path", list(COMMANDS), ids=" ".join)
+def test_every_option_named_after_a_config_field_is_that_field_with_its_help(path):
     from m3d.cli.main import cli
     from m3d.cli.options import option_help
-    from m3d.stages.config import field_docs
 
-    click_command = cli.commands[command]
-    generated = 0
-    for stage in STAGES:
-        cls = type(getattr(PRESETS["paper"], stage))
-        for param in click_command.params:
-            if param.name in field_docs(cls) and param.help == option_help(cls, param.name):
-                generated += 1
-                assert " ".join(field_docs(cls)[param.name].split()) in param.help
-                assert param.opts[0] == "--" + param.name.replace("_", "-")
-    assert generated >= 2, command
-    help_text = click_command.get_help(click.Context(click_command, info_name=command))
-    assert "--iters" in help_text or "--grid" in help_text or "--faces" in help_text
+    command = cli
+    for name in path:
+        command = command.commands[name]
+    classes, checked = COMMANDS[path], 0
+    for param in command.params:
+        cls = next((c for c in classes if param.name in field_docs(c)), None)
+        if cls is None or not isinstance(param, click.Option):
+            continue
+        assert param.help == option_help(cls, param.name), param.name
+        assert " ".join(field_docs(cls)[param.name].split()) in param.help
+        assert param.opts[0] == "--" + param.name.replace("_", "-")
+        checked += 1
+    assert checked >= 2, path
+
+
+def test_an_option_help_shows_the_defaults_of_each_preset_or_of_its_config():
+    from m3d.cli.options import option_help
+
+    assert option_help(CoarseConfig, "iters").endswith("[default: 5000 (paper), 400 (cpu)]")
+    assert option_help(CoarseConfig, "lr").endswith("[default: 0.01]")
+    assert option_help(TurntableConfig, "size").endswith("[default: 256]")
+    assert "[default: 8 for .png" in option_help(TurntableConfig, "views")
 
 
 def test_resolved_config_travels_in_a_checkpoint_lineage():

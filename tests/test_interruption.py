@@ -13,8 +13,8 @@ from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.formats.manifest import PriorRef
 from m3d.stages import coarse
 from m3d.stages.coarse import optimize, start_run
-from m3d.stages.runner import restored
 from m3d.stages.config import PRESETS
+from m3d.stages.runner import restored
 
 CFG = replace(PRESETS["cpu"].coarse, iters=4, batch=1, resolution=16, samples_per_ray=64,
               occupancy_resolution=16, occupancy_update_every=2, guidance_scale=2.0)  # fmt: skip

@@ -59,7 +59,31 @@ def _offenders(sources: str | None, forbidden: tuple[str, ...]) -> list[str]:
 
 def test_the_walk_sees_imports_inside_functions():
     imports = _imports(PACKAGE / "cli" / "render.py")
-    assert "click" in imports and any(_within(name, "render") for name in imports)
+    assert "click" in imports and any(_within(name, "stages") for name in imports)
+
+
+def _decorators(path: Path) -> set[str]:
+    """The names of the decorators of the module's functions (`command` for @click.command)."""
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.FunctionDef):
+            for decorator in node.decorator_list:
+                call = decorator.func if isinstance(decorator, ast.Call) else decorator
+                found.add(call.attr if isinstance(call, ast.Attribute) else getattr(call, "id", ""))
+    return found
+
+
+def test_no_command_module_imports_another():
+    """A command module imports the shared command-line machinery and the library, never
+    another command; only a group (m3d, m3d prior, m3d batch) imports the commands it adds."""
+    modules = sorted((PACKAGE / "cli").glob("*.py"))
+    commands = {_name(p) for p in modules if _decorators(p) & {"command", "group"}}
+    found = []
+    for path in modules:
+        if "group" in _decorators(path):
+            continue
+        found += [f"{_name(path)} imports {name}" for name in _imports(path) if name in commands]
+    assert commands and found == []
 
 
 def test_nothing_outside_the_commands_imports_them():
@@ -71,7 +95,8 @@ def test_nothing_outside_the_commands_imports_them():
     [
         ("formats", ABOVE_FORMATS),
         ("stages", ("cli", "batch")),
-        ("geometry", ("cli", "batch", "stages")),
+        ("geometry", ("cli", "batch", "stages", "render")),
+        ("batch", ("cli",)),
         ("render", ("cli", "batch", "stages")),
         ("fields", ("cli", "batch", "stages")),
         ("world", ("cli", "batch", "stages")),

@@ -2,8 +2,7 @@
 
 import io
 
-from m3d.cli.progress import ProgressReporter
-from m3d.stages.progress import ProgressEvent
+from m3d.stages.progress import ProgressEvent, ProgressReporter
 
 
 class FakeClock:

@@ -1,31 +1,38 @@
-"""Which jobs of a batch run when, and where: on this machine, or as Ray tasks.
+"""Which jobs of a batch run when, and where: in worker processes on this machine, or as Ray tasks.
 
 Both executors share the bookkeeping of `Batch`: a job whose folder's job.json says done is
 skipped (unless forced, which starts its folder afresh); a job starts once the job it edits is
 done, and fails at once when that one failed; `stop()` (Ctrl-C, SIGTERM) starts nothing more
-and asks the running commands to save.
+and asks the running jobs to save and stop (a second time: to stop at once).
 
-- `run_local`: `jobs` at a time in threads, each job's commands with the machine's cores
-  divided among them.
+A job runs in a worker (m3d.batch.pipeline.run_job: the stages' own functions), which imports
+torch once for all the jobs it runs:
+
+- `run_local`: `jobs` worker processes, each in a session of its own (Ctrl-C at the terminal
+  reaches the batch, which asks each worker once), the machine's cores divided among them.
 - `run_ray`: each job a Ray task asking for `cpus` CPUs and `gpus` GPUs, on the cluster at
   `address` or on a local Ray instance. With `shared` the workers write into OUTDIR themselves
   (it must be the same path on every node); otherwise a worker makes the job in a temporary
   folder and returns its files, which the driver writes into OUTDIR.
 """
 
+import contextlib
 import json
+import multiprocessing
 import os
 import shutil
 import signal
 import tempfile
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+from multiprocessing.connection import wait
 from pathlib import Path
 
 from m3d.batch.jobs import Job
-from m3d.batch.pipeline import Interrupted, Processes, run_job
+from m3d.errors import Terminated
+from m3d.formats.atomic import atomic_write
 
 Event = Callable[[str, Job, dict | None], None]  # (what happened, the job, its record)
+INTERRUPTIONS = (KeyboardInterrupt, Terminated)
 
 
 class Batch:
@@ -34,7 +41,8 @@ class Batch:
     def __init__(self, jobs: list[Job], outdir: Path, force: bool, event: Event) -> None:
         self.outdir, self.event = outdir, event
         self.records: dict[str, dict] = {}
-        self.processes = Processes()
+        self.stopping = False
+        self.on_stop: Callable[[bool], None] = lambda at_once: None
         self.by_name = {job.name: job for job in jobs}
         self.waiting = []
         for job in jobs:
@@ -57,7 +65,7 @@ class Batch:
     def ready(self, limit: int | None = None) -> list[Job]:
         """Jobs that may start now, at most `limit`; a job whose base failed is recorded as
         failed."""
-        if self.processes.stopping:
+        if self.stopping:
             return []
         ready = []
         for job in list(self.waiting):
@@ -78,7 +86,20 @@ class Batch:
         self.event(record["status"], job, record)
 
     def stop(self, at_once: bool = False) -> None:
-        self.processes.stop(at_once)
+        self.stopping = True
+        self.on_stop(at_once)
+
+    def ended(self, job: Job, outcome: tuple[str, object]) -> None:
+        """A job's end in a worker: its record, an interruption, or an error of the worker."""
+        what, value = outcome
+        if what == "record":
+            self.finish(job, value)
+        elif what == "interrupted" and self.stopping:
+            self.event("interrupted", job, None)
+        elif what == "interrupted":  # stopped by a signal from elsewhere
+            self.failed(job, "a stage of the job was interrupted")
+        else:
+            self.failed(job, str(value))
 
     def failed(self, job: Job, error: str) -> None:
         """Record (in its folder too) a job that ended without a record of its own."""
@@ -88,77 +109,148 @@ class Batch:
 
 
 def run_local(batch: Batch, jobs: int) -> None:
-    """Run the batch's jobs, `jobs` at a time, on this machine."""
+    """Run the batch's jobs in `jobs` worker processes on this machine."""
     threads = max(1, (os.cpu_count() or 1) // jobs)
-    running: dict = {}
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
+    workers = [Worker(threads) for _ in range(jobs)]
+    batch.on_stop = lambda at_once: [w.stop(at_once) for w in workers]
+    try:
         while True:
-            for job in batch.ready(jobs - len(running)):
+            idle = [w for w in workers if w.job is None]
+            for worker, job in zip(idle, batch.ready(len(idle)), strict=False):
                 batch.event("started", job, None)
-                future = pool.submit(
-                    run_job, job, batch.folder(job), batch.base(job), batch.processes, threads
-                )
-                running[future] = job
-            if not running:
+                worker.start(job, batch.folder(job), batch.base(job))
+            busy = [w for w in workers if w.job is not None]
+            if not busy:
                 return
-            done, _ = wait(list(running), timeout=1.0, return_when=FIRST_COMPLETED)
-            for future in done:
-                job = running.pop(future)
-                try:
-                    batch.finish(job, future.result())
-                except Interrupted:
-                    if batch.processes.stopping:
-                        batch.event("interrupted", job, None)
-                    else:  # a command stopped by a signal from elsewhere
-                        batch.failed(job, "a command of the job was interrupted")
-                except Exception as error:  # noqa: BLE001 (one job's trouble; the rest go on)
-                    batch.failed(job, f"{type(error).__name__}: {error}")
+            for worker in Worker.ended(busy, timeout=1.0):
+                job, outcome = worker.outcome()
+                batch.ended(job, outcome)
+    finally:
+        for worker in workers:
+            worker.close()
+
+
+class Worker:
+    """A worker process of `run_local`: spawned once (it imports torch once), it runs the jobs
+    it is sent one at a time with `threads` torch threads, and says how each ended."""
+
+    def __init__(self, threads: int) -> None:
+        context = multiprocessing.get_context("spawn")
+        self.connection, theirs = context.Pipe()
+        self.process = context.Process(target=_serve, args=(theirs, threads), daemon=True)
+        self.process.start()
+        theirs.close()
+        self.job: Job | None = None
+        self.stopped = False
+
+    def start(self, job: Job, folder: Path, base: Path | None) -> None:
+        self.job = job
+        self.connection.send((job, folder, base))
+
+    @staticmethod
+    def ended(workers: list["Worker"], timeout: float) -> list["Worker"]:
+        """The workers among `workers` whose job has ended (or whose process has)."""
+        ready = wait([w.connection for w in workers], timeout=timeout)
+        return [w for w in workers if w.connection in ready]
+
+    def outcome(self) -> tuple[Job, tuple[str, object]]:
+        """The job that ended and how: ("record", record), ("interrupted", None) or ("error",
+        message)."""
+        job, self.job = self.job, None
+        try:
+            return job, self.connection.recv()
+        except (EOFError, OSError):
+            self.process.join(timeout=5)
+            code = self.process.exitcode
+            return job, ("error", f"the worker process of the job ended (exit code {code})")
+
+    def stop(self, at_once: bool) -> None:
+        """Ask the running job to save and stop (SIGINT), or to stop at once (a second one)."""
+        if self.job is not None and self.process.is_alive():
+            os.kill(self.process.pid, signal.SIGTERM if at_once else signal.SIGINT)
+
+    def close(self) -> None:
+        if self.process.is_alive():
+            with contextlib.suppress(OSError):  # it has ended already
+                self.connection.send(None)
+            self.process.join(timeout=10)
+        if self.process.is_alive():
+            self.process.kill()
+        self.connection.close()
+
+
+def _serve(connection, threads: int) -> None:
+    """A worker process: jobs from the batch, one at a time, until told to end."""
+    os.setsid()  # Ctrl-C at the terminal goes to the batch, which asks each worker once
+    signal.signal(signal.SIGTERM, _terminated)
+    import torch  # once for all the worker's jobs
+
+    from m3d.batch.pipeline import run_job
+
+    torch.set_num_threads(threads)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    while True:
+        try:
+            task = connection.recv()
+        except (EOFError, *INTERRUPTIONS):
+            return
+        if task is None:
+            return
+        try:
+            connection.send(("record", run_job(*task, device)))
+        except INTERRUPTIONS:
+            connection.send(("interrupted", None))
+        except Exception as error:  # noqa: BLE001 (one job's trouble; the rest go on)
+            connection.send(("error", f"{type(error).__name__}: {error}"))
+
+
+def _terminated(signum: int, frame: object) -> None:
+    raise Terminated()
 
 
 def run_ray(batch: Batch, address: str | None, cpus: float, gpus: float, shared: bool) -> None:
     """Run the batch's jobs as Ray tasks (see the module's docstring)."""
-    import ray
+    import ray  # an optional dependency, used only here
 
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    ray.init(address=address, include_dashboard=False, log_to_driver=False,
-             configure_logging=False)  # fmt: skip
+    ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
     for s, handler in handlers.items():  # ray.init puts its own in place
         signal.signal(s, handler)
+    running: dict = {}
+    batch.on_stop = lambda at_once: [ray.cancel(ref, force=at_once) for ref in running]
     try:
         task = ray.remote(num_cpus=cpus, num_gpus=gpus)(_ray_job)
         threads = max(1, int(cpus))
-        running: dict = {}
         while True:
             for job in batch.ready():
                 batch.event("started", job, None)
                 base = batch.base(job)
                 folder = str(batch.folder(job)) if shared else None
                 base_files = None if shared or base is None else _read_folder(base)
-                ref = task.remote(job, folder, str(base) if shared and base else None,
-                                  base_files, threads)  # fmt: skip
-                running[ref] = job
+                where = str(base) if shared and base else None
+                running[task.remote(job, folder, where, base_files, threads)] = job
             if not running:
                 return
-            if batch.processes.stopping:
-                for ref in running:
-                    ray.cancel(ref)
             done, _ = ray.wait(list(running), num_returns=1, timeout=1.0)
             for ref in done:
                 job = running.pop(ref)
                 try:
-                    record, files = ray.get(ref)
-                except (ray.exceptions.RayError, Interrupted) as error:
-                    cause = getattr(error, "cause", error)
-                    if batch.processes.stopping:
-                        batch.event("interrupted", job, None)
-                    else:
-                        batch.failed(job, f"the Ray task failed: {type(cause).__name__}: {cause}")
-                    continue
+                    outcome, files = ray.get(ref)
+                except ray.exceptions.RayError as error:
+                    outcome, files = _ray_failure(error, batch.stopping), {}
                 if files:
                     _write_folder(batch.folder(job), files)
-                batch.finish(job, record)
+                batch.ended(job, outcome)
     finally:
         ray.shutdown()
+
+
+def _ray_failure(error: Exception, stopping: bool) -> tuple[str, object]:
+    """How a Ray task that raised ended: interrupted when the batch is stopping, else failed."""
+    if stopping:
+        return "interrupted", None
+    cause = getattr(error, "cause", None) or error
+    return "error", f"the Ray task failed: {type(cause).__name__}: {cause}"
 
 
 def _ray_job(job: Job, folder: str | None, base: str | None, base_files, threads: int):
@@ -166,20 +258,24 @@ def _ray_job(job: Job, folder: str | None, base: str | None, base_files, threads
     files it returns (the base's files given as `base_files`). Its record names the Ray node
     it ran on."""
     import ray
+    import torch
 
-    processes = Processes()
+    from m3d.batch.pipeline import run_job
+
+    torch.set_num_threads(threads)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
     ran_on = {"ray_node": ray.get_runtime_context().get_node_id()}
     if folder is not None:
         base_folder = Path(base) if base else None
-        return run_job(job, Path(folder), base_folder, processes, threads, ran_on), {}
+        return ("record", run_job(job, Path(folder), base_folder, device, ran_on)), {}
     with tempfile.TemporaryDirectory() as scratch:
         base_folder = None
         if base_files is not None:
             base_folder = Path(scratch) / "base"
             _write_folder(base_folder, base_files)
         here = Path(scratch) / "job"
-        record = run_job(job, here, base_folder, processes, threads, ran_on)
-        return record, _read_folder(here)
+        record = run_job(job, here, base_folder, device, ran_on)
+        return ("record", record), _read_folder(here)
 
 
 def _read_folder(folder: Path) -> dict[str, bytes]:
@@ -188,8 +284,6 @@ def _read_folder(folder: Path) -> dict[str, bytes]:
 
 def _write_folder(folder: Path, files: dict[str, bytes]) -> None:
     """A returned job's files, job.json last (once it says done, the rest is there)."""
-    from m3d.formats.atomic import atomic_write
-
     folder.mkdir(parents=True, exist_ok=True)
     for name in sorted(files, key=lambda n: n == "job.json"):
         atomic_write(folder / name, files[name], overwrite=True)
@@ -205,5 +299,8 @@ def _finished(folder: Path) -> dict | None:
 
 
 def _failed(job: Job, error: str) -> dict:
-    return {**job.record(), "status": "failed", "error": error, "seconds": {}, "files": [],
-            "total_s": 0.0, "wall_s": 0.0, "ran_on": None}  # fmt: skip
+    return {
+        **job.record(),
+        **{"status": "failed", "error": error, "seconds": {}, "files": []},
+        **{"total_s": 0.0, "wall_s": 0.0, "ran_on": None},
+    }

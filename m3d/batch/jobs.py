@@ -23,12 +23,35 @@ import json
 import re
 import string
 import tomllib
-from dataclasses import asdict, dataclass, field
+import typing
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
+from m3d import __version__
 from m3d.errors import InputError
+from m3d.formats.configs import coerce, config_to_dict, field_type
+from m3d.formats.mesh_export import EXPORTERS, slug
+from m3d.priors.load import parse_prior, prior_ref
+from m3d.stages.config import (
+    PRESETS,
+    CoarseConfig,
+    EditConfig,
+    ExportConfig,
+    ExtractConfig,
+    RefineConfig,
+)
+from m3d.world.captions import parse
 
-STAGE_KEYS = ("coarse", "edit", "refine", "export")
+STAGE_CONFIGS = {
+    "coarse": (CoarseConfig,),
+    "edit": (EditConfig,),
+    "refine": (RefineConfig, ExtractConfig),
+    "export": (ExportConfig,),
+}
+"""The configs whose fields a job's table of each stage may set (refine: its extraction's too)."""
+RECORDED = ("pixel_prior", "base_prompt")
+"""Config fields a stage fills in as it runs: not settings."""
+STAGE_KEYS = tuple(STAGE_CONFIGS)
 KEYS = {
     "name": "a name for the job, unique in the file (default: from the prompt)",
     "prompt": "what to make (a template with {variables} in a sweep)",
@@ -46,7 +69,7 @@ KEYS = {
     "base": "a sweep's shared base prompt: coarse once, then an edit for each variant",
     "from": "the name of the job whose field this one edits",
 }
-FORMATS = ("glb", "gltf", "obj", "ply")
+FORMATS = tuple(suffix.lstrip(".") for suffix in EXPORTERS)
 
 
 @dataclass(frozen=True)
@@ -76,10 +99,8 @@ class Job:
         return {**asdict(self), "formats": list(self.formats)}
 
 
-def read_jobs(path: Path, options: dict[str, dict[str, bool]] | None = None) -> list[Job]:
-    """Every job of a job file, sweeps expanded, checked, with ids; bases before their edits.
-    `options`: the options each stage's command takes, by name: whether it is an on/off flag
-    (unknown ones are refused)."""
+def read_jobs(path: Path) -> list[Job]:
+    """Every job of a job file, sweeps expanded, checked, with ids; bases before their edits."""
     if not path.is_file():
         raise InputError(f"{path}: {'is a directory' if path.is_dir() else 'no such job file'}")
     try:
@@ -91,7 +112,7 @@ def read_jobs(path: Path, options: dict[str, dict[str, bool]] | None = None) -> 
         raise InputError(f"{path}: no jobs (one prompt a line, or .jsonl / .toml)")
     jobs: list[Job] = []
     for where, entry in entries:
-        jobs += _expand(where, entry, options or {})
+        jobs += _expand(where, entry)
     _check_names(jobs)
     jobs = _with_ids(_ordered(jobs))
     check_prompts(jobs)
@@ -136,7 +157,7 @@ def _entries(path: Path, text: str) -> list[tuple[str, dict]]:
     ]
 
 
-def _expand(where: str, entry: dict, options: dict[str, dict[str, bool]]) -> list[Job]:
+def _expand(where: str, entry: dict) -> list[Job]:
     """The jobs of one entry: itself, or a sweep's variants (and its base)."""
     unknown = sorted(set(entry) - set(KEYS))
     if unknown:
@@ -171,7 +192,7 @@ def _expand(where: str, entry: dict, options: dict[str, dict[str, bool]]) -> lis
             raise InputError(f"{where}: the prompt uses {{{missing[0]}}}, which vars does not give")
     elif "{" in prompt or "}" in prompt:
         raise InputError(f"{where}: the prompt has braces but the job no vars; give vars")
-    settings = _settings(where, entry, options)
+    settings = _settings(where, entry)
     name = _text(where, entry, "name") or _default_name(prompt, variables, settings["seed"])
     if not variables:
         if "base" in entry:
@@ -190,14 +211,21 @@ def _expand(where: str, entry: dict, options: dict[str, dict[str, bool]]) -> lis
             job_settings["seed"] = _seed(where, values["seed"])
         text = prompt.format(**values)
         suffix = "-".join(str(v) for v in combination)
-        jobs.append(Job(
-            f"{name}-{suffix}", text, where, source=base or source, sweep=name,
-            values=values, **job_settings,
-        ))  # fmt: skip
+        jobs.append(
+            Job(
+                f"{name}-{suffix}",
+                text,
+                where,
+                source=base or source,
+                sweep=name,
+                values=values,
+                **job_settings,
+            )
+        )
     return jobs
 
 
-def _settings(where: str, entry: dict, options: dict[str, dict[str, bool]]) -> dict:
+def _settings(where: str, entry: dict) -> dict:
     """The keyword arguments of `Job` that an entry sets (besides name, prompt and sources)."""
     settings: dict = {
         "seed": 0 if isinstance(entry.get("seed"), list) else _seed(where, entry.get("seed", 0))
@@ -205,8 +233,10 @@ def _settings(where: str, entry: dict, options: dict[str, dict[str, bool]]) -> d
     for key in ("negative_prompt", "preset", "prior", "refine_prior"):
         if key in entry:
             settings[key] = _text(where, entry, key)
-    if settings.get("preset") not in (None, "cpu", "paper"):
-        raise InputError(f"{where}: preset {settings['preset']!r}: use cpu or paper")
+    if settings.get("preset") not in (None, *PRESETS):
+        raise InputError(
+            f"{where}: preset {settings['preset']!r}: use {' or '.join(sorted(PRESETS))}"
+        )
     for stage in STAGE_KEYS:
         value = entry.get(stage, {})
         if stage == "refine" and value is False:
@@ -215,16 +245,7 @@ def _settings(where: str, entry: dict, options: dict[str, dict[str, bool]]) -> d
         if not isinstance(value, dict):
             raise InputError(f"{where}: {stage}: give a table of {stage} options")
         for key, option in value.items():
-            known = options.get(stage)
-            if known is not None and key not in known:
-                raise InputError(
-                    f"{where}: {stage}.{key}: m3d {stage} has no option --{key.replace('_', '-')}"
-                )
-            if not isinstance(option, str | int | float | bool):
-                raise InputError(f"{where}: {stage}.{key}: give a number, a string or a boolean")
-            if known is not None and known[key] != isinstance(option, bool):
-                wanted = "true or false" if known[key] else "a value, not true or false"
-                raise InputError(f"{where}: {stage}.{key}: give {wanted}")
+            _check_option(where, stage, key, option)
         settings[stage] = dict(value)
     formats = entry.get("formats", ["glb"])
     if isinstance(formats, str):
@@ -236,6 +257,50 @@ def _settings(where: str, entry: dict, options: dict[str, dict[str, bool]]) -> d
         )
     settings["formats"] = tuple(dict.fromkeys(formats))
     return settings
+
+
+def _check_option(where: str, stage: str, key: str, value) -> None:
+    """A setting of a stage's table: a field of the stage's config, of its type and bounds."""
+    hint = _hints(stage).get(key)
+    if hint is None:
+        raise InputError(
+            f"{where}: {stage}.{key}: m3d {stage} has no option --{key.replace('_', '-')}"
+        )
+    if not isinstance(value, str | int | float | bool):
+        raise InputError(f"{where}: {stage}.{key}: give a number, a string or a boolean")
+    flag = _is_flag(hint)
+    if flag != isinstance(value, bool):
+        wanted = "true or false" if flag else "a value, not true or false"
+        raise InputError(f"{where}: {stage}.{key}: give {wanted}")
+    try:
+        coerce(_as_given(hint, value), hint, key)
+    except InputError as error:
+        raise InputError(f"{where}: {stage}.{key}: {error}") from None
+
+
+def stage_options(stage: str, table: dict) -> dict:
+    """A job's table of `stage` as its config's options: a number given for a text setting
+    (`faces = 20000`, `threshold = 2.5`) is the text the command line would give."""
+    hints = _hints(stage)
+    return {key: _as_given(hints[key], value) for key, value in table.items()}
+
+
+def _hints(stage: str) -> dict:
+    """The type of each setting of `stage`'s table, by field name."""
+    found = {}
+    for cls in STAGE_CONFIGS[stage]:
+        found |= typing.get_type_hints(cls, include_extras=True)
+    return {k: v for k, v in found.items() if k not in RECORDED and k != "ADDED"}
+
+
+def _is_flag(hint) -> bool:
+    return field_type(hint)[0] is bool
+
+
+def _as_given(hint, value):
+    text = field_type(hint)[0] is str and isinstance(value, int | float)
+    text = text and not isinstance(value, bool)
+    return str(value) if text else value
 
 
 def _text(where: str, entry: dict, key: str, required: bool = False) -> str | None:
@@ -255,8 +320,6 @@ def _seed(where: str, value) -> int:
 
 def _default_name(prompt: str, variables: dict, seed: int) -> str:
     """The prompt's slug (a template's without its braces), and the seed when not 0."""
-    from m3d.formats.mesh_export import slug
-
     text = prompt.replace("{", " ").replace("}", " ") if variables else prompt
     return slug(text) + (f"-seed-{seed}" if seed and "seed" not in variables else "")
 
@@ -285,8 +348,10 @@ def _ordered(jobs: list[Job]) -> list[Job]:
         chain, current = [], job
         while current.name not in done:
             if current.name in chain:
-                raise InputError(f"{current.where}: from {current.source!r}: a cycle of edits "
-                                 f"({' -> '.join([*chain, current.name])})")  # fmt: skip
+                raise InputError(
+                    f"{current.where}: from {current.source!r}: a cycle of edits "
+                    f"({' -> '.join([*chain, current.name])})"
+                )
             chain.append(current.name)
             if current.source is None:
                 break
@@ -298,13 +363,6 @@ def _ordered(jobs: list[Job]) -> list[Job]:
 
 def _with_ids(jobs: list[Job]) -> list[Job]:
     """Each job with its id, bases first (an edit's id covers its base's)."""
-    from dataclasses import replace
-
-    from m3d import __version__
-    from m3d.formats.configs import config_to_dict
-    from m3d.formats.mesh_export import slug
-    from m3d.stages.config import PRESETS
-
     defaults = {  # a job that leaves a setting to its preset is redone when the preset changes
         name: {stage: config_to_dict(cfg) for stage, cfg in vars(preset).items()}
         for name, preset in PRESETS.items()
@@ -314,29 +372,37 @@ def _with_ids(jobs: list[Job]) -> list[Job]:
     done = []
     for job in jobs:
         content = {
-            "prompt": job.prompt, "negative_prompt": job.negative_prompt, "seed": job.seed,
-            "preset": job.preset, "coarse": job.coarse, "edit": job.edit, "refine": job.refine,
-            "export": job.export, "formats": list(job.formats),
+            "prompt": job.prompt,
+            "negative_prompt": job.negative_prompt,
+            "seed": job.seed,
+            "preset": job.preset,
+            "coarse": job.coarse,
+            "edit": job.edit,
+            "refine": job.refine,
+            "export": job.export,
+            "formats": list(job.formats),
             "prior": _prior_identity(job.prior, "edit" if job.source else "coarse", job.where),
             "refine_prior": _prior_identity(job.refine_prior, "refine", job.where)
-            if job.refine is not None else None,
-            "base": ids.get(job.source) if job.source else None, "m3d": __version__,
+            if job.refine is not None
+            else None,
+            "base": ids.get(job.source) if job.source else None,
+            "m3d": __version__,
             "presets": defaults,
-        }  # fmt: skip
+        }
         digest = hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
         ids[job.name] = f"{slug(job.name)[:48]}-{digest[:10]}"
         twin = next((j for j in done if j.id == ids[job.name]), None)
         if twin is not None:
-            raise InputError(f"{job.where}: the same job as {twin.where} ({twin.name!r}); "
-                             "change one, or leave one out")  # fmt: skip
+            raise InputError(
+                f"{job.where}: the same job as {twin.where} ({twin.name!r}); "
+                "change one, or leave one out"
+            )
         done.append(replace(job, id=ids[job.name]))
     return done
 
 
 def _prior_identity(value: str | None, stage: str, where: str) -> list:
     """The prior's id and the hash of its weights (a missing file or folder is refused)."""
-    from m3d.priors.load import parse_prior, prior_ref
-
     space = {"coarse": "pixel", "edit": "latent", "refine": "latent"}[stage]
     try:
         spec = parse_prior(value, space)
@@ -348,17 +414,15 @@ def _prior_identity(value: str | None, stage: str, where: str) -> list:
     digest = ref.sha256
     folder = Path(spec.target)
     if digest is None and folder.is_dir():  # a pipeline folder: its files' names and sizes
-        listing = sorted((str(p.relative_to(folder)), p.stat().st_size)
-                         for p in folder.rglob("*") if p.is_file())  # fmt: skip
+        listing = sorted(
+            (str(p.relative_to(folder)), p.stat().st_size) for p in folder.rglob("*") if p.is_file()
+        )
         digest = hashlib.sha256(json.dumps(listing).encode()).hexdigest()
     return [ref.id, digest]
 
 
 def check_prompts(jobs: list[Job]) -> None:
     """Every prompt a builtin prior will read is a builtin-world caption."""
-    from m3d.priors.load import parse_prior
-    from m3d.world.captions import parse
-
     for job in jobs:
         priors = [job.prior] + ([job.refine_prior] if job.refine is not None else [])
         for value in priors:

@@ -1,155 +1,79 @@
-"""One job of a batch, stage by stage, in a folder of its own: the `m3d` commands as processes.
+"""One job of a batch, stage by stage, in a folder of its own: the stages' own functions, called
+in the worker that runs the job (a process of `m3d batch`, or a Ray task).
 
-    field.m3d      m3d coarse PROMPT (or m3d edit BASE/field.m3d --prompt PROMPT)
-    mesh.m3d       m3d refine field.m3d (unless the job skips refine)
-    NAME.FORMAT    m3d export, for each format
-    NAME.turntable.png  m3d render of the first exported file
-    scores         m3d eval, when the prompt is a builtin-world caption (and, for an edit, the
-                   voxel IoU with its base's mesh: `iou_against`)
-    log.txt        every command's stderr
-    job.json       the record: status (done or failed), its one-line error, seconds by stage,
-                   scores, files and where it ran (`ran_on`); written last and atomically,
-                   so a job is finished only when job.json says done
+    field.m3d      coarse of PROMPT (or an edit of BASE/field.m3d towards PROMPT)
+    mesh.m3d       refine of field.m3d (unless the job skips refine)
+    NAME.FORMAT    export, for each format
+    NAME.turntable.png  a turntable of the first exported file
+    scores.json    m3d eval's scores, when the prompt is a builtin-world caption (and, for an
+                   edit, the voxel IoU with its base's mesh: `iou_against`)
+    log.txt        a line per stage, its progress and its warnings
+    job.json       the record: status (done or failed), the failing stage's own one-line error,
+                   seconds by stage, scores, files and where it ran (`ran_on`); written last
+                   and atomically, so a job is finished only when job.json says done
 
-Optimizing stages save every `SAVE_EVERY` iterations and on Ctrl-C or SIGTERM; `stages.json`
-lists the stages that finished. A job run again skips those stages and resumes an unfinished
-one from its last save. The commands run with `threads` torch threads each
-(OMP_NUM_THREADS), so that concurrent jobs share the machine's cores instead of fighting.
+Each stage takes the job's settings as its command would (m3d.stages.request.Given: the same
+resolution, defaults and checks). Optimizing stages save every `SAVE_EVERY` iterations and on
+Ctrl-C or SIGTERM; `stages.json` lists the stages that finished. A job run again skips those
+stages and resumes an unfinished one from its last save (with the settings it recorded).
 """
 
 import json
-import os
-import signal
+import logging
 import socket
-import subprocess
-import sys
-import threading
 import time
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
-from m3d.batch.jobs import Job
-from m3d.formats.atomic import atomic_write
+from m3d.batch.jobs import Job, stage_options
+from m3d.errors import InputError, M3dError
+from m3d.formats.atomic import atomic_write, atomic_write_set
+from m3d.formats.checkpoint import checkpoint_to_bytes
+from m3d.formats.mesh_export import slug
+from m3d.stages import coarse, edit, export, refine, scores, views
+from m3d.stages.config import BATCH_EVAL, BATCH_TURNTABLE
+from m3d.stages.progress import ProgressReporter
+from m3d.stages.request import Given, new_config, read_path
+from m3d.stages.runner import Saving
+from m3d.world.captions import parse
 
 SAVE_EVERY = 50
-TURNTABLE = ("--views", "6", "--size", "128")
 
 
-class JobFailed(Exception):
-    """A command of the job failed; the message is its one-line error."""
-
-
-class Interrupted(Exception):
-    """The batch was stopped while the job ran; what it saved stays for a re-run."""
-
-
-class Processes:
-    """The commands running now, so that a stopping batch can ask each to save and stop."""
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._running: set[subprocess.Popen] = set()
-        self.stopping = False
-
-    def run(self, command: list[str], log: Path, env: dict) -> bytes:
-        """Run one m3d command (its stderr appended to `log`) and give its stdout."""
-        if self.stopping:
-            raise Interrupted()
-        with open(log, "ab") as err:
-            err.write(f"$ m3d {' '.join(command[3:])}\n".encode())
-            err.flush()
-            with self._lock:  # started and listed at once, so a stop cannot slip between
-                process = subprocess.Popen(
-                    command, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=err,
-                    env=env, start_new_session=True,  # Ctrl-C reaches the batch, which relays it
-                )  # fmt: skip
-                self._running.add(process)
-                if self.stopping:
-                    os.killpg(process.pid, signal.SIGINT)
-            try:
-                out, _ = process.communicate()
-            except BaseException:  # the job itself stopped (a cancelled Ray task): save too
-                os.killpg(process.pid, signal.SIGINT)
-                process.wait()
-                raise
-            finally:
-                with self._lock:
-                    self._running.discard(process)
-        if process.returncode in (130, 143) or (self.stopping and process.returncode != 0):
-            raise Interrupted()
-        if process.returncode != 0:
-            raise JobFailed(_last_error(log) or f"m3d {command[3]} exited {process.returncode}")
-        return out
-
-    def stop(self, at_once: bool = False) -> None:
-        """Ask every running command to save and stop (Ctrl-C), and start no more; `at_once`:
-        stop them without saving (SIGTERM: the stage stops within its step)."""
-        self.stopping = True
-        with self._lock:
-            for process in self._running:
-                if process.poll() is None:
-                    os.killpg(process.pid, signal.SIGTERM if at_once else signal.SIGINT)
-
-
-def run_job(
-    job: Job, folder: Path, base: Path | None, processes: Processes, threads: int,
-    ran_on: dict | None = None,
-) -> dict:  # fmt: skip
-    """Make the job's files in `folder` (`base`: the folder of the job it edits) and return its
-    record, also written as folder/job.json; a failure is recorded too, an interruption not.
-    The record's `ran_on` says where the job ran: this machine's host name, and whatever
-    `ran_on` adds (a Ray worker's node id)."""
+def run_job(job: Job, folder: Path, base: Path | None, device: str, ran_on: dict | None = None):
+    """Make the job's files in `folder` (`base`: the folder of the job it edits) on `device` and
+    return its record, also written as folder/job.json; a failure is recorded too, an
+    interruption not (it is raised). The record's `ran_on` says where the job ran: this
+    machine's host name, and whatever `ran_on` adds (a Ray worker's node id)."""
     folder.mkdir(parents=True, exist_ok=True)
     began = time.monotonic()
     stages_file = folder / "stages.json"
     finished = json.loads(stages_file.read_text()) if stages_file.is_file() else {}
-    env = {**os.environ, "OMP_NUM_THREADS": str(threads), "MKL_NUM_THREADS": str(threads)}
-    log = folder / "log.txt"
-    m3d = [sys.executable, "-m", "m3d"]
-    record = {**job.record(), "status": "running", "error": None, "files": [],
-              "ran_on": {"host": socket.gethostname(), **(ran_on or {})}}  # fmt: skip
+    where = {"host": socket.gethostname(), **(ran_on or {})}
+    record = {**job.record(), "status": "running", "error": None, "files": [], "ran_on": where}
+    with JobLog(folder / "log.txt") as log:
 
-    def stage(name: str, command: list[str], keep: Path | None = None) -> None:
-        """Run a stage unless it finished before (`keep`: where its stdout goes)."""
-        if name in finished:
-            return
-        start = time.monotonic()
-        out = processes.run(m3d + command, log, env)
-        if keep is not None:
-            atomic_write(keep, out, overwrite=True)
-        finished[name] = round(time.monotonic() - start, 1)
-        atomic_write(stages_file, json.dumps(finished).encode(), overwrite=True)
+        def stage(name: str, work: Callable[[], None], what: str) -> None:
+            """Run a stage unless it finished before; its failure names it."""
+            if name in finished:
+                return
+            log.line(f"$ {name}: {what}")
+            start = time.monotonic()
+            try:
+                work()
+            except M3dError as error:
+                raise JobFailed(f"{name}: {error}") from None
+            finished[name] = round(time.monotonic() - start, 1)
+            atomic_write(stages_file, json.dumps(finished).encode(), overwrite=True)
 
-    try:
-        field = folder / "field.m3d"
-        if job.source is not None:
-            if base is None or not (base / "field.m3d").is_file():
-                raise JobFailed(f"its base job {job.source!r} has no field")
-            stage("edit", _optimizing(
-                ["edit", str(base / "field.m3d"), "--prompt", job.prompt], job, job.edit, field,
-                prior=job.prior,
-            ))  # fmt: skip
-        else:
-            stage("coarse", _optimizing(["coarse", job.prompt], job, job.coarse, field,
-                                        prior=job.prior))  # fmt: skip
-        source = field
-        if job.refine is not None:
-            source = folder / "mesh.m3d"
-            stage("refine", _optimizing(["refine", str(field)], job, job.refine, source,
-                                        prior=job.refine_prior, seeded=False))  # fmt: skip
-        files = []
-        for fmt in job.formats:
-            target = folder / f"{_stem(job)}.{fmt}"
-            stage(f"export.{fmt}", ["export", str(source), "-o", str(target), "--overwrite",
-                                    *_options(job.export), *_preset(job)])  # fmt: skip
-            files.append(target.name)
-        first = folder / files[0]
-        turntable = f"{_stem(job)}.turntable.png"  # beside, not over, an OBJ's NAME.png
-        stage("render", ["render", str(first), "-o", str(folder / turntable),
-                         "--overwrite", *TURNTABLE])  # fmt: skip
-        record["scores"] = _scores(job, first, base, stage, folder / "scores.json")
-        record.update(status="done", files=files, turntable=turntable)
-    except JobFailed as error:
-        record.update(status="failed", error=str(error))
+        try:
+            files = _make(job, folder, base, device, stage, log)
+            record["scores"] = _scores(job, folder / files[0], base, stage, folder)
+            turntable = f"{slug(job.name)}.turntable.png"  # beside, not over, an OBJ's NAME.png
+            record.update(status="done", files=files, turntable=turntable)
+        except JobFailed as error:
+            record.update(status="failed", error=str(error))
     record["seconds"] = dict(finished)
     record["total_s"] = round(sum(v for v in finished.values()), 1)
     record["wall_s"] = round(time.monotonic() - began, 1)
@@ -157,69 +81,119 @@ def run_job(
     return record
 
 
-def _optimizing(
-    command: list[str], job: Job, options: dict, output: Path, prior: str | None,
-    seeded: bool = True,
-) -> list[str]:  # fmt: skip
-    """A coarse, edit or refine command that saves as it goes, resumed from its save if any
-    (a resumed run keeps the settings it recorded: the same options, no preset)."""
-    resumed = output.is_file()
-    if resumed:  # an interrupted run: continue it
-        command = [command[0], "--resume", str(output)]
+class JobFailed(Exception):
+    """A stage of the job failed; the message is its one-line error, named by the stage."""
+
+
+def _make(job: Job, folder: Path, base: Path | None, device: str, stage, log) -> list[str]:
+    """The job's checkpoints, exported files and turntable; the exported files' names."""
+    field, mesh = folder / "field.m3d", folder / "mesh.m3d"
+    common = {"negative_prompt": job.negative_prompt or None, "preset": job.preset}
+    common |= {"device": device}
+    if job.source is not None:
+        if base is None or not (base / "field.m3d").is_file():
+            raise JobFailed(f"its base job {job.source!r} has no field")
+        settings = stage_options("edit", job.edit)
+        edited = Given(job.prompt, seed=job.seed, prior=job.prior, options=settings, **common)
+        edited = replace(edited, input=str(base / "field.m3d"))
+        what = f"{edited.input} towards {job.prompt!r}"
+        stage("edit", lambda: _optimize(edit, edited, field, log), what)
     else:
-        if seeded:
-            command += ["--seed", str(job.seed)]
-        if job.negative_prompt:
-            command += ["--negative-prompt", job.negative_prompt]
-    if prior:
-        command += ["--prior", prior]
-    preset = [] if resumed else _preset(job)
-    return [*command, *_options(options), *preset, "--save-every", str(SAVE_EVERY),
-            "-o", str(output), "--overwrite"]  # fmt: skip
+        settings = stage_options("coarse", job.coarse)
+        made = Given(job.prompt, seed=job.seed, prior=job.prior, options=settings, **common)
+        stage("coarse", lambda: _optimize(coarse, made, field, log), job.prompt)
+    source = field
+    if job.refine is not None:  # seeded as its input
+        source, settings = mesh, stage_options("refine", job.refine)
+        refined = Given(prior=job.refine_prior, options=settings, input=str(field), **common)
+        stage("refine", lambda: _optimize(refine, refined, mesh, log), str(field))
+    files = []
+    for fmt in job.formats:
+        target = folder / f"{slug(job.name)}.{fmt}"
+        stage(f"export.{fmt}", lambda t=target: _export(job, source, t, device), target.name)
+        files.append(target.name)
+    first, turntable = folder / files[0], folder / f"{slug(job.name)}.turntable.png"
+    stage("render", lambda: _turntable(first, turntable), turntable.name)
+    return files
 
 
-def _preset(job: Job) -> list[str]:
-    return ["--preset", job.preset] if job.preset else []
+def _optimize(stage, given: Given, output: Path, log) -> None:
+    """A coarse, edit or refine run of `given` that saves as it goes into `output`, resumed
+    from its save if there is one (a resumed run keeps the settings it recorded: the same
+    options, no preset, seed, negative prompt or input)."""
+    if output.is_file():  # an interrupted run: continue it
+        log.line(f"  resumed from {output}")
+        resumed = {"prior": given.prior, "options": given.options, "device": given.device}
+        given = Given(resume=str(output), **resumed)
+    name = stage.__name__.rsplit(".", 1)[-1]
+    saving = Saving(lambda c: _write(output, c), SAVE_EVERY)
+    with log.progress(name) as progress:
+        result = stage.run(stage.resolve(given), progress=progress, saving=saving)
+    _write(output, result)
 
 
-def _options(options: dict) -> list[str]:
-    """Command-line options of a stage's table: {'iters': 200, 'keep_geometry': True}."""
-    args = []
-    for key, value in options.items():
-        flag = "--" + key.replace("_", "-")
-        if isinstance(value, bool):
-            args.append(flag if value else "--no-" + flag[2:])
-        else:
-            args += [flag, str(value)]
-    return args
+def _write(path: Path, checkpoint) -> None:
+    atomic_write(path, checkpoint_to_bytes(checkpoint), overwrite=True)
 
 
-def _scores(job: Job, mesh: Path, base: Path | None, stage, keep: Path) -> dict | None:
+def _export(job: Job, source: Path, target: Path, device: str) -> None:
+    """The job's export of `source` to `target` (and the files beside it), as m3d export."""
+    given = Given(preset=job.preset, options=stage_options("export", job.export), device=device)
+    cfg = new_config("export", given)
+    names = export.file_names(cfg, str(target))
+    checkpoint = read_path(str(source), ("field", "dmtet"), "export")
+    files, _ = export.run(checkpoint, cfg, target=str(target), source=str(source))
+    order = [*names[1:], names[0]]  # the main file last: once it exists, all do
+    atomic_write_set({target.with_name(n): files[n] for n in order}, overwrite=True)
+
+
+def _turntable(first: Path, target: Path) -> None:
+    """A turntable of the job's first exported file."""
+    suffix = views.check_turntable(str(target), BATCH_TURNTABLE, True, str(first))
+    shown = views.viewable(str(first), None, BATCH_TURNTABLE)
+    atomic_write(target, views.turntable_bytes(shown, suffix, BATCH_TURNTABLE), overwrite=True)
+
+
+def _scores(job: Job, mesh: Path, base: Path | None, stage, folder: Path) -> dict | None:
     """m3d eval's scores of the job's first file, for a builtin-world caption (and, for an
-    edit, the IoU with its base's .glb), kept in `keep`."""
-    from m3d.errors import InputError
-    from m3d.world.captions import parse
-
+    edit, the IoU with its base's .glb), kept in scores.json."""
     try:
         parse(job.prompt)
     except InputError:
         return None
-    command = ["eval", str(mesh), "--prompt", job.prompt, "--samples", "5000"]
     base_files = sorted(base.glob("*.glb")) if base is not None else []
-    if job.source is not None and base_files:
-        command += ["--against", str(base_files[0])]
-    stage("eval", command, keep)
+    against = str(base_files[0]) if job.source is not None and base_files else None
+    keep = folder / "scores.json"
+
+    def score() -> None:
+        surface = scores.file_surface(str(mesh))
+        report = scores.report(surface, str(mesh), job.prompt, against, BATCH_EVAL)
+        text = json.dumps(report, indent=2, sort_keys=True, allow_nan=False) + "\n"
+        atomic_write(keep, text.encode(), overwrite=True)
+
+    stage("eval", score, mesh.name)
     return json.loads(keep.read_text())
 
 
-def _stem(job: Job) -> str:
-    from m3d.formats.mesh_export import slug
+class JobLog:
+    """The job's log.txt: a line per stage, the stages' progress lines and m3d's warnings."""
 
-    return slug(job.name)
+    def __init__(self, path: Path) -> None:
+        self.stream = open(path, "a")  # noqa: SIM115 (closed on exit)
+        self.handler = logging.StreamHandler(self.stream)
+        self.handler.setFormatter(logging.Formatter("m3d: %(message)s"))
 
+    def __enter__(self) -> "JobLog":
+        logging.getLogger("m3d").addHandler(self.handler)
+        return self
 
-def _last_error(log: Path) -> str:
-    """The last line a command wrote that reads as its error."""
-    lines = [line for line in log.read_text(errors="replace").splitlines() if line.strip()]
-    errors = [line for line in lines if "error" in line.lower()]
-    return (errors or lines or [""])[-1].strip()
+    def __exit__(self, *exc: object) -> None:
+        logging.getLogger("m3d").removeHandler(self.handler)
+        self.stream.close()
+
+    def line(self, text: str) -> None:
+        self.stream.write(text + "\n")
+        self.stream.flush()
+
+    def progress(self, label: str) -> ProgressReporter:
+        return ProgressReporter(label, stream=self.stream)

@@ -1,0 +1,110 @@
+"""A batch as a whole: where its jobs run, how Ctrl-C and SIGTERM stop it, and its report.
+
+The first Ctrl-C or SIGTERM starts no new job and asks the running ones to save and stop; a
+second stops them at once. What was done stays in OUTDIR, and the report is written whatever
+happened (m3d.batch.report).
+"""
+
+import signal
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from m3d.batch.executors import Batch, Event, run_local, run_ray
+from m3d.batch.jobs import Job
+from m3d.batch.report import write_report
+from m3d.errors import InputError
+from m3d.stages.config import BatchConfig, check
+from m3d.stages.progress import ProgressEvent, ProgressReporter
+
+
+@dataclass(frozen=True)
+class Where:
+    """Where a batch's jobs run: as `cfg` says on this machine, or as Ray tasks (`ray`: a
+    cluster's address, or "local")."""
+
+    cfg: BatchConfig = BatchConfig()
+    ray: str | None = None
+
+    def check(self) -> "Where":
+        cfg, default = check(self.cfg), BatchConfig()
+        ray_only = (cfg.shared, cfg.gpus, cfg.cpus) != (default.shared, default.gpus, default.cpus)
+        if self.ray is None and ray_only:
+            raise InputError("--cpus, --gpus and --shared are for --ray")
+        if self.ray is not None and cfg.jobs != default.jobs:
+            raise InputError(
+                "--jobs is for this machine; with --ray, the cluster's CPUs and each job's "
+                "--cpus decide how many run at once"
+            )
+        return self
+
+
+@dataclass
+class Outcome:
+    """How a batch ended: its jobs' records, and the signals that stopped it (none: it ran to
+    the end)."""
+
+    batch: Batch
+    stopped: list[int] = field(default_factory=list)
+
+    def count(self, status: str) -> int:
+        return sum(r["status"] == status for r in self.batch.records.values())
+
+    def summary(self, total: int) -> str:
+        """'batch: 5 done, 1 failed, 0 not run, of 6; report: OUTDIR/index.html'."""
+        done, failed = self.count("done"), self.count("failed")
+        counts = f"{done} done, {failed} failed, {total - done - failed} not run, of {total}"
+        return f"batch: {counts}; report: {self.batch.outdir / 'index.html'}"
+
+
+def run_batch(jobs: list[Job], outdir: Path, where: Where, force: bool, event: Event) -> Outcome:
+    """Make every job of `jobs` into OUTDIR/JOB-ID/ where `where` says, then the report;
+    `event(what, job, record)` hears of each job's start and end (and of the first stop, as
+    "stopping" without a job)."""
+    where.check()
+    if outdir.exists() and not outdir.is_dir():
+        raise InputError(f"{outdir}: not a folder")
+    outdir.mkdir(parents=True, exist_ok=True)
+    outcome = Outcome(Batch(jobs, outdir, force, event))
+
+    def stop(signum, frame) -> None:
+        if not outcome.stopped:
+            event("stopping", None, None)
+        outcome.stopped.append(signum)
+        outcome.batch.stop(at_once=len(outcome.stopped) > 1)
+
+    previous = {s: signal.signal(s, stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        cfg = where.cfg
+        if where.ray is None:
+            run_local(outcome.batch, cfg.jobs)
+        else:
+            address = None if where.ray == "local" else where.ray
+            run_ray(outcome.batch, address, cfg.cpus, cfg.gpus, cfg.shared)
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        write_report(outdir, [job.id for job in jobs])
+    return outcome
+
+
+def announced(progress: ProgressReporter, total: int) -> Event:
+    """The events of a batch of `total` jobs told through `progress` (over the jobs that
+    ended): a line for each job's start and end, and for the first stop."""
+    ended = []
+
+    def event(what: str, job: Job | None, record: dict | None) -> None:
+        if what == "stopping":
+            progress.note(
+                "batch: stopping: no new jobs; the running ones save and stop (again: stop "
+                "them at once)"
+            )
+            return
+        if what in ("done", "failed", "skipped"):
+            ended.append(job)
+            progress(ProgressEvent(len(ended), total))
+        detail = ""
+        if record is not None:
+            detail = f": {record['error']}" if what == "failed" else f" ({record['total_s']:.0f} s)"
+        progress.note(f"batch: [{len(ended)}/{total}] {what} {job.id}{detail}")
+
+    return event
