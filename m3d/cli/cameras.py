@@ -35,7 +35,7 @@ from m3d.stages.config import PRESETS
     help="How many cameras.",
 )
 @seed_option()
-@click.option("--orbit", is_flag=True, help="The fixed preview orbit instead of random cameras.")
+@click.option("--orbit", is_flag=True, help="A fixed orbit (distance 2) instead of random cameras.")
 @click.option(
     "--resolution",
     type=click.IntRange(1, 16384),
