@@ -116,15 +116,20 @@ def loaded(model, name: str = "test"):
     return LoadedPrior(model, name, PriorRef(name))
 
 
+def tiny_pixel_config():
+    """The config of a small builtin pixel prior (16x16 images)."""
+    from m3d.priors.builtin.model import BuiltinConfig
+
+    return BuiltinConfig(image_size=16, widths=(16, 32, 64), text_width=32, text_layers=1, heads=2)
+
+
 def tiny_pixel_prior():
     """A small random builtin pixel prior (16x16 images), frozen, whose SDS gradients are not
     zero."""
-    from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
+    from m3d.priors.builtin.model import BuiltinPixelPrior
 
     torch.manual_seed(0)
-    prior = BuiltinPixelPrior(
-        BuiltinConfig(image_size=16, widths=(16, 32, 64), text_width=32, text_layers=1, heads=2)
-    )
+    prior = BuiltinPixelPrior(tiny_pixel_config())
     with torch.no_grad():  # a denoiser with an opinion, so that SDS gradients are not zero
         prior.denoiser.out[-1].weight.normal_(0, 0.05)
     for module in prior.modules().values():

@@ -2,6 +2,8 @@ import logging
 import sys
 
 import pytest
+import torch
+from builders import sphere_dmtet_checkpoint
 from helpers import M3D, TOOL, invoke, run
 
 
@@ -12,6 +14,23 @@ def m3d_logger():
     saved = (logger.handlers[:], logger.level, logger.propagate)
     yield
     logger.handlers[:], logger.level, logger.propagate = saved
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for the module's tests: bit-for-bit equality needs it (refine's parallel
+    CPU reductions add in an order that varies from run to run, about 1e-6 after two
+    iterations). Use with `pytestmark = pytest.mark.usefixtures("one_thread")`."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def sphere_dmtet():
+    """The dmtet checkpoint of a red sphere (grid 32, surface at density 2)."""
+    return sphere_dmtet_checkpoint(32)
 
 
 @pytest.fixture

@@ -134,3 +134,12 @@ def _assert_same_weights(straight, resumed):
         for name, average in straight.ema.items():
             assert torch.equal(average, resumed.ema[name]), name
         assert any(not torch.equal(a, weights[n]) for n, a in straight.ema.items())
+
+
+def scored(path, prompt: str, **settings) -> dict:
+    """What m3d eval reports of the file at `path`, as the library scores it."""
+    from m3d.stages import scores
+    from m3d.stages.config import EvalConfig
+
+    surface = scores.file_surface(str(path))
+    return scores.report(surface, str(path), prompt, None, EvalConfig(**settings))

@@ -5,10 +5,10 @@ from dataclasses import replace
 
 import pytest
 import torch
+from builders import tiny_pixel_config
 
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.priors.builtin.model import (
-    BuiltinConfig,
     BuiltinPixelPrior,
     load_builtin_prior,
     with_camera,
@@ -19,7 +19,7 @@ from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
 from training.recipes import PixelRecipe, TrainConfig
 from training.run import start, train
 
-TINY = BuiltinConfig(image_size=16, widths=(16, 32, 64), text_width=32, text_layers=1, heads=2)
+TINY = tiny_pixel_config()
 FRONT_AND_BACK = torch.tensor([[20.0, 0.0, 1.7, 1.0], [20.0, 180.0, 1.7, 1.0]])
 
 

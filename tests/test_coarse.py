@@ -7,7 +7,7 @@ from dataclasses import replace
 import pytest
 import torch
 from builders import loaded, tiny_pixel_prior
-from helpers import M3D
+from helpers import M3D, scored
 
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.formats.manifest import PriorRef
@@ -88,7 +88,7 @@ def test_coarse_command_writes_a_field_that_info_and_eval_read(tmp_path, m3d, ti
     assert (preview / "coarse.png").stat().st_size > 1000
     scores = m3d("eval", str(out), "--prompt", "a red cube", "--resolution", "32")
     assert scores.returncode == 0, scores.stderr.decode()
-    assert 0 <= json.loads(scores.stdout)["iou"] <= 1
+    assert json.loads(scores.stdout) == scored(out, "a red cube", resolution=32)
 
 
 def test_coarse_pipes_into_info(tmp_path, tiny_prior_file):

@@ -18,17 +18,10 @@ from m3d.stages import coarse, edit, runner
 from m3d.stages.config import PRESETS, CoarseConfig, EditConfig, config_from_dict
 from m3d.stages.request import Given
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # bit for bit
+
 SMALL = ["--iters", "1", "--batch", "1", "--resolution", "16", "-q"]
 CFG = replace(PRESETS["cpu"].edit, iters=3, batch=1, resolution=16)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Bit-for-bit equality needs one thread (as in tests/test_stage_api.py)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture

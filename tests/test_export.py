@@ -1,7 +1,6 @@
 """Export and render: files that validate and reload, textures that match the field, commands."""
 
 import json
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -16,21 +15,10 @@ from m3d.formats.mesh_export import EXPORTERS
 from m3d.formats.meshes import read_mesh
 from m3d.render.bake import fill_empty
 from m3d.render.surface import texture_lookup
-from m3d.stages.config import ExtractConfig
 from m3d.stages.export import ExportConfig, export, textured
 
 VALIDATOR = Path(__file__).parent / "gltf" / "validate.js"
 RADIUS = 0.5 * (1 - float(torch.log(torch.expm1(torch.tensor(2.0)))) / 10)  # level 2
-
-
-@pytest.fixture(scope="module")
-def sphere_dmtet():
-    """The dmtet checkpoint of a red sphere (grid 32, surface at density 2)."""
-    from m3d.stages import extract
-
-    return extract.run(
-        sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=32, threshold="2")
-    )
 
 
 @pytest.fixture(scope="module")
@@ -338,6 +326,13 @@ def test_render_refuses_unknown_formats(m3d, sphere_files, tmp_path):
     assert out.returncode == 2 and "use one of .png, .gif, .mp4" in out.stderr.decode()
 
 
-def test_validator_is_installed():
-    """CI must run the glTF checks: `make test` installs the validator (tests/gltf)."""
-    assert shutil.which("node") and (VALIDATOR.parent / "node_modules" / "gltf-validator").is_dir()
+def test_the_validator_runs_here_and_finds_a_broken_file(sphere_dmtet, tmp_path):
+    """The glTF checks above run (`make test` installs the validator, tests/gltf) and have
+    teeth: an accessor that claims more vertices than its buffer holds is an error."""
+    mesh = export(sphere_dmtet, "d.m3d", ExportConfig(texture_size=64))
+    files = EXPORTERS[".gltf"](mesh, "sphere")
+    tree = json.loads(files["sphere.gltf"])
+    tree["accessors"][0]["count"] += 1000
+    files["sphere.gltf"] = json.dumps(tree).encode()
+    report = _validate(_write(files, tmp_path))
+    assert report["issues"]["numErrors"] > 0, report

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from builders import figure_albedo, figure_mesh, sphere_field_checkpoint
+from builders import figure_albedo, figure_mesh
 
 from m3d.formats.checkpoint import checkpoint_to_bytes
 from m3d.formats.gltf import read_tree
 from m3d.formats.mesh_export import EXPORTERS, Asset, ExportMesh, slug
 from m3d.formats.meshes import read_mesh
-from m3d.stages.config import ExportConfig, ExtractConfig
+from m3d.stages.config import ExportConfig
 from m3d.stages.export import export
 
 VALIDATOR = Path(__file__).parent / "gltf" / "validate.js"
@@ -192,15 +192,6 @@ def test_a_file_m3d_did_not_write_keeps_its_origin(tmp_path):
     assert np.allclose(ply.vertices.mean(0), (0, 5, 0), atol=1e-6)
     assert np.allclose(glb.vertices.mean(0), (0, 5, 0), atol=1e-6)
     assert np.ptp(ply.vertices[:, 2]) == 3 and np.ptp(glb.vertices[:, 2]) == 2  # Z up, Y up
-
-
-@pytest.fixture(scope="module")
-def sphere_dmtet():
-    from m3d.stages import extract
-
-    return extract.run(
-        sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=32, threshold="2")
-    )
 
 
 def test_auto_faces_stay_within_the_bound_and_a_plain_shape_gets_few_charts(sphere_dmtet):

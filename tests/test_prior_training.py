@@ -4,10 +4,11 @@ import sys
 from pathlib import Path
 
 import torch
+from builders import tiny_pixel_config
 from helpers import assert_resume_is_exact
 
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
-from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
+from m3d.priors.builtin.model import BuiltinPixelPrior
 from m3d.stages.loop import generator_for
 from m3d.world.captions import all_descriptions, parse
 from m3d.world.objects import OBJECTS
@@ -38,7 +39,7 @@ def test_training_batches_are_deterministic_per_step():
     )
 
 
-TINY = BuiltinConfig(image_size=16, widths=(16, 32, 64), text_width=32, text_layers=1, heads=2)
+TINY = tiny_pixel_config()
 
 
 def _fresh(cfg):

@@ -14,7 +14,7 @@ from builders import (
     tiny_latent_prior,
     tiny_pixel_prior,
 )
-from helpers import M3D, run
+from helpers import M3D, run, scored
 
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 
@@ -64,7 +64,7 @@ def test_coarse_pipes_into_refine_and_the_result_is_scored(tmp_path, m3d, prior_
     assert refine_cfg["guidance_scale"] == BuiltinLatentPrior.guidance_scale != 100.0
     scores = m3d("eval", str(out), "--prompt", "a red cube", "--resolution", "32")
     assert scores.returncode == 0, scores.stderr.decode()
-    assert 0 <= json.loads(scores.stdout)["iou"] <= 1
+    assert json.loads(scores.stdout) == scored(out, "a red cube", resolution=32)
 
 
 def test_extract_then_refine_with_a_new_prompt_and_a_preview(tmp_path, m3d, prior_files):

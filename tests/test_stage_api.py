@@ -13,6 +13,8 @@ from m3d.stages import coarse, export, refine
 from m3d.stages.config import PRESETS, override
 from m3d.stages.request import Given
 
+pytestmark = pytest.mark.usefixtures("one_thread")  # bit for bit
+
 CPU = PRESETS["cpu"]
 SMALL = {"iters": 2, "batch": 1, "resolution": 16}
 FLAGS = ["--preset", "cpu", "--iters", "2", "--batch", "1", "--resolution", "16"]
@@ -34,16 +36,6 @@ def _assert_same(a, b):
         b.manifest.seed,
         b.manifest.prior,
     )
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Bit-for-bit equality needs one thread: refine's parallel CPU reductions add in an order
-    that varies from run to run (about 1e-6 after two iterations)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
