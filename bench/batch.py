@@ -25,10 +25,19 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 from common import M3D, emit  # noqa: E402
 
-PROMPTS = ["a red cube", "a blue sphere", "a green cylinder", "a yellow cone", "a purple torus",
-           "a white sphere"]  # fmt: skip
-EXECUTORS = {"sequential": ["--jobs", "1"], "jobs-2": ["--jobs", "2"],
-             "ray-local": ["--ray", "--cpus", "1"]}  # fmt: skip
+PROMPTS = [
+    "a red cube",
+    "a blue sphere",
+    "a green cylinder",
+    "a yellow cone",
+    "a purple torus",
+    "a white sphere",
+]
+EXECUTORS = {
+    "sequential": ["--jobs", "1"],
+    "jobs-2": ["--jobs", "2"],
+    "ray-local": ["--ray", "--cpus", "1"],
+}
 AT_A_TIME = {"sequential": 1, "jobs-2": 2, "ray-local": 2}
 
 
@@ -38,17 +47,24 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as folder:
         jobs = Path(folder) / "jobs.jsonl"
-        jobs.write_text("".join(
-            json.dumps({"prompt": p, "preset": "cpu", "coarse": {"iters": args.iters},
-                        "refine": False}) + "\n"
-            for p in PROMPTS
-        ))  # fmt: skip
+        jobs.write_text(
+            "".join(
+                json.dumps(
+                    {"prompt": p, "preset": "cpu", "coarse": {"iters": args.iters}, "refine": False}
+                )
+                + "\n"
+                for p in PROMPTS
+            )
+        )
         rows = {}
         for name, options in EXECUTORS.items():
             out = Path(folder) / name
             start = time.perf_counter()
-            result = subprocess.run([str(M3D), "batch", str(jobs), "-o", str(out), *options],
-                                    capture_output=True, text=True)  # fmt: skip
+            result = subprocess.run(
+                [str(M3D), "batch", str(jobs), "-o", str(out), *options],
+                capture_output=True,
+                text=True,
+            )
             wall = time.perf_counter() - start
             if result.returncode != 0:
                 raise SystemExit(result.stderr)
@@ -57,11 +73,20 @@ def main() -> None:
             job_s = sum(r["total_s"] for r in records)
             overhead = (wall * AT_A_TIME[name] - job_s) / len(records)
             rows[name] = wall
-            emit(bench="batch", executor=name, jobs=len(records), wall_s=round(wall, 1),
-                 job_s=round(job_s, 1), overhead_per_job_s=round(overhead, 1))  # fmt: skip
+            emit(
+                bench="batch",
+                executor=name,
+                jobs=len(records),
+                wall_s=round(wall, 1),
+                job_s=round(job_s, 1),
+                overhead_per_job_s=round(overhead, 1),
+            )
         start = time.perf_counter()
-        subprocess.run([sys.executable, "-c", "import ray; ray.init(include_dashboard=False); "
-                        "ray.shutdown()"], capture_output=True, check=True)  # fmt: skip
+        subprocess.run(
+            [sys.executable, "-c", "import ray; ray.init(include_dashboard=False); ray.shutdown()"],
+            capture_output=True,
+            check=True,
+        )
         ray_start = time.perf_counter() - start
         per_job = (rows["ray-local"] - rows["jobs-2"] - ray_start) * 2 / len(PROMPTS)
         emit(

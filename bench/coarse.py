@@ -95,8 +95,14 @@ def _run(prompt: str, seed: int, folder: Path, args) -> dict:
     restarts = sum(r["stage"] == "coarse-collapsed" for r in info["manifest"]["lineage"])
     run = {"prompt": prompt, "seed": seed, "seconds": seconds, "restarts": restarts, **scores}
     keys = ("iou", "color_error", "pattern_score", "front_score")
-    emit(bench="coarse_run", prompt=prompt, seed=seed, seconds=seconds, restarts=restarts,
-         **{k: scores.get(k) for k in keys})  # fmt: skip
+    emit(
+        bench="coarse_run",
+        prompt=prompt,
+        seed=seed,
+        seconds=seconds,
+        restarts=restarts,
+        **{k: scores.get(k) for k in keys},
+    )
     return run
 
 

@@ -100,7 +100,7 @@ def edit_chain(folder: Path, base: str, new: str, edit_args: list[str]) -> dict:
     seconds = {
         "edit": timed(
             "edit", str(source), "--prompt", new, "-o", str(edited), "--overwrite", *edit_args
-        ),  # fmt: skip
+        ),
         "refine": timed("refine", str(edited), "-o", str(mesh), "--overwrite"),
         "export": timed("export", str(mesh), "-o", str(glb), "--overwrite"),
     }
@@ -148,18 +148,34 @@ def edits(folder: Path, jobs: int, only: list[str] | None, edit_args: list[str])
 def latent_coarse(folder: Path, jobs: int, seeds: int) -> None:
     def one(seed: int) -> dict:
         path = folder / f"{slug(LATENT_COARSE)}-{seed}-latent.field.m3d"
-        seconds = timed("coarse", LATENT_COARSE, "--seed", str(seed), "--prior", "builtin:latent",
-                        "-o", str(path), "--overwrite")  # fmt: skip
-        run = {"prompt": LATENT_COARSE, "seed": seed, "seconds": seconds,
-               "iou": scores(path, LATENT_COARSE)["iou"]}  # fmt: skip
+        seconds = timed(
+            "coarse",
+            LATENT_COARSE,
+            "--seed",
+            str(seed),
+            "--prior",
+            "builtin:latent",
+            "-o",
+            str(path),
+            "--overwrite",
+        )
+        run = {
+            "prompt": LATENT_COARSE,
+            "seed": seed,
+            "seconds": seconds,
+            "iou": scores(path, LATENT_COARSE)["iou"],
+        }
         emit(bench="latent_coarse_run", **run)
         return run
 
     with ThreadPoolExecutor(jobs) as pool:
         runs = list(pool.map(one, range(seeds)))
-    emit(bench="latent_coarse_summary", runs=len(runs),
-         mean_iou=statistics.mean(r["iou"] for r in runs),
-         max_seconds=max(r["seconds"] for r in runs))  # fmt: skip
+    emit(
+        bench="latent_coarse_summary",
+        runs=len(runs),
+        mean_iou=statistics.mean(r["iou"] for r in runs),
+        max_seconds=max(r["seconds"] for r in runs),
+    )
 
 
 def fine_nerf(folder: Path, jobs: int, only: list[str] | None) -> None:
@@ -167,8 +183,9 @@ def fine_nerf(folder: Path, jobs: int, only: list[str] | None) -> None:
         source = field(folder, prompt)
         nerf, mesh = folder / f"{slug(prompt)}-0.nerf.m3d", folder / f"{slug(prompt)}-0.mesh.m3d"
         run = {"prompt": prompt, "coarse": _keys(scores(source, prompt))}
-        run["nerf_seconds"] = timed("refine", str(source), "--as", "field", "-o", str(nerf),
-                                    "--overwrite")  # fmt: skip
+        run["nerf_seconds"] = timed(
+            "refine", str(source), "--as", "field", "-o", str(nerf), "--overwrite"
+        )
         run["dmtet_seconds"] = timed("refine", str(source), "-o", str(mesh), "--overwrite")
         run["nerf"], run["dmtet"] = _keys(scores(nerf, prompt)), _keys(scores(mesh, prompt))
         emit(bench="fine_nerf_run", **run)
@@ -192,8 +209,7 @@ def _keys(report: dict) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--suite", choices=["edits", "latent-coarse", "fine-nerf"],
-                        default="edits")  # fmt: skip
+    parser.add_argument("--suite", choices=["edits", "latent-coarse", "fine-nerf"], default="edits")
     parser.add_argument("--jobs", type=int, default=1, help="Chains at a time (one thread each).")
     parser.add_argument("--seeds", type=int, default=3, help="latent-coarse: seeds.")
     parser.add_argument("--only", action="append", default=None, help="Just this (new) prompt.")

@@ -74,9 +74,11 @@ def step_seconds(checkpoint, source: str) -> dict:
 
     marks, began = {}, time.perf_counter()
     mesh = export(
-        checkpoint, source, ExportConfig(faces=50000),
+        checkpoint,
+        source,
+        ExportConfig(faces=50000),
         lambda e: marks.setdefault(STEPS[e.step - 1], time.perf_counter() - began),
-    )  # fmt: skip
+    )
     steps, last = {}, 0.0
     for name in STEPS:
         steps[name], last = round(marks[name] - last, 2), marks[name]
@@ -123,19 +125,27 @@ def assets(folder: Path) -> None:
             seconds, _ = command_seconds(["export", str(path), "-o", str(glb)], 1)
             mesh = read_mesh(glb)
             row = {
-                "mesh": path.name, "faces": len(mesh.faces), "vertices": len(mesh.vertices),
+                "mesh": path.name,
+                "faces": len(mesh.faces),
+                "vertices": len(mesh.vertices),
                 "charts": chart_count(mesh.faces),
                 "coverage": round(coverage(mesh.uv, mesh.faces), 3),
-                "bytes": glb.stat().st_size, "wall_s": round(seconds, 1),
-            }  # fmt: skip
+                "bytes": glb.stat().st_size,
+                "wall_s": round(seconds, 1),
+            }
             emit(bench="export_asset", **row)
             rows.append(row)
     if rows:
-        emit(bench="export_assets_summary", meshes=len(rows),
-             **{f"median_{k}": statistics.median(r[k] for r in rows)
-                for k in ("faces", "charts", "coverage", "bytes", "wall_s")},
-             min_coverage=min(r["coverage"] for r in rows),
-             covering_60_percent=sum(r["coverage"] >= 0.6 for r in rows))  # fmt: skip
+        emit(
+            bench="export_assets_summary",
+            meshes=len(rows),
+            **{
+                f"median_{k}": statistics.median(r[k] for r in rows)
+                for k in ("faces", "charts", "coverage", "bytes", "wall_s")
+            },
+            min_coverage=min(r["coverage"] for r in rows),
+            covering_60_percent=sum(r["coverage"] >= 0.6 for r in rows),
+        )
 
 
 def main() -> None:
@@ -161,8 +171,14 @@ def main() -> None:
                 ["export", str(path), "-o", glb, "--faces", "50000", "--texture-size", "1024"],
                 args.repeats,
             )
-            emit(bench="export", source=name, wall_s=round(seconds, 2), summary=summary,
-                 target_s=30, **step_seconds(checkpoint, str(path)))  # fmt: skip
+            emit(
+                bench="export",
+                source=name,
+                wall_s=round(seconds, 2),
+                summary=summary,
+                target_s=30,
+                **step_seconds(checkpoint, str(path)),
+            )
         emit(bench="export_unwrap", source="field", **unwrap_baseline(field, "field"))
 
 

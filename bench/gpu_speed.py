@@ -107,14 +107,25 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         field, mesh = Path(folder) / "x.field.m3d", Path(folder) / "x.mesh.m3d"
         stages = {
-            "coarse": ([*group, "coarse", args.prompt, *common, "--save-every", str(10**6)],
-                       field, preset.coarse.batch),
+            "coarse": (
+                [*group, "coarse", args.prompt, *common, "--save-every", str(10**6)],
+                field,
+                preset.coarse.batch,
+            ),
             "refine": ([*group, "refine", str(field), *common], mesh, preset.refine.batch),
-        }  # fmt: skip
+        }
         for stage, (command, output, batch) in stages.items():
             if stage == "refine" and not field.exists():
-                emit(bench="gpu", stage=stage, preset=args.preset, batch=batch, device=name,
-                     it_per_s=None, complete=False, skipped="coarse wrote no field")  # fmt: skip
+                emit(
+                    bench="gpu",
+                    stage=stage,
+                    preset=args.preset,
+                    batch=batch,
+                    device=name,
+                    it_per_s=None,
+                    complete=False,
+                    skipped="coarse wrote no field",
+                )
                 failed = True
                 continue
             result = run_stage([*command, "-o", str(output)], args.timeout)

@@ -45,8 +45,10 @@ def threestudio_helper(clone: str, grid, folder: Path):
     git_dir = Path(clone) / ".git" if (Path(clone) / ".git").exists() else Path(clone)
     source = subprocess.run(
         ["git", "--git-dir", str(git_dir), "show", "HEAD:threestudio/models/isosurface.py"],
-        capture_output=True, text=True, check=True,
-    ).stdout  # fmt: skip
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     import jaxtyping
 
     typing_module = types.ModuleType("threestudio.utils.typing")
@@ -112,8 +114,14 @@ def main() -> None:
                     values = sdf.clone().requires_grad_()
                     deformation = offsets.clone().requires_grad_()
 
-                    def step(impl=impl, values=values, deformation=deformation, grid=grid,
-                             resolution=resolution, theirs=theirs):  # fmt: skip
+                    def step(
+                        impl=impl,
+                        values=values,
+                        deformation=deformation,
+                        grid=grid,
+                        resolution=resolution,
+                        theirs=theirs,
+                    ):
                         positions = grid.vertices + deformation / resolution
                         if impl == "m3d":  # as DMTet.surface: only the cells it crosses
                             cut = grid.tets[crossing_tets(resolution, values.detach() < 0)]
@@ -128,11 +136,22 @@ def main() -> None:
                     faces = step()
                     seconds = median_seconds(step, args.repeats)
                     results[impl] = seconds
-                    emit(bench="marching_tets", impl=impl, grid=resolution, sdf=name,
-                         tets=len(grid.tets), faces=faces, seconds=seconds)  # fmt: skip
+                    emit(
+                        bench="marching_tets",
+                        impl=impl,
+                        grid=resolution,
+                        sdf=name,
+                        tets=len(grid.tets),
+                        faces=faces,
+                        seconds=seconds,
+                    )
                 if have_clone:
-                    emit(bench="marching_tets_ratio", grid=resolution, sdf=name,
-                         threestudio_over_m3d=results["threestudio"] / results["m3d"])  # fmt: skip
+                    emit(
+                        bench="marching_tets_ratio",
+                        grid=resolution,
+                        sdf=name,
+                        threestudio_over_m3d=results["threestudio"] / results["m3d"],
+                    )
 
 
 if __name__ == "__main__":

@@ -80,8 +80,19 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as folder:
         for space in ("pixel", "latent"):
             exported = Path(folder) / space
-            subprocess.run([str(M3D), "prior", "export-onnx", "--prior", f"builtin:{space}",
-                            "-o", str(exported), "-q"], check=True)  # fmt: skip
+            subprocess.run(
+                [
+                    str(M3D),
+                    "prior",
+                    "export-onnx",
+                    "--prior",
+                    f"builtin:{space}",
+                    "-o",
+                    str(exported),
+                    "-q",
+                ],
+                check=True,
+            )
             for threads in args.threads:
                 torch.set_num_threads(threads)
                 torch_prior, _ = load_prior(f"builtin:{space}", space)
@@ -89,10 +100,16 @@ def main() -> None:
                 torch_s, onnx_s = interleaved_seconds(
                     sds_step(torch_prior), sds_step(onnx_prior), args.repeats
                 )
-                emit(bench="onnx_sds", prior=space, threads=threads,
-                     torch_ms=round(1000 * torch_s, 2), onnx_ms=round(1000 * onnx_s, 2),
-                     speedup=round(torch_s / onnx_s, 2), goal=1.5,
-                     max_difference=largest_difference(torch_prior, onnx_prior))  # fmt: skip
+                emit(
+                    bench="onnx_sds",
+                    prior=space,
+                    threads=threads,
+                    torch_ms=round(1000 * torch_s, 2),
+                    onnx_ms=round(1000 * onnx_s, 2),
+                    speedup=round(torch_s / onnx_s, 2),
+                    goal=1.5,
+                    max_difference=largest_difference(torch_prior, onnx_prior),
+                )
 
 
 if __name__ == "__main__":

@@ -74,8 +74,16 @@ def main() -> None:
     dmtet = extract.run(field, source=args.field, cfg=PRESETS["cpu"].extract)
     prior = load_prior(args.prior, "latent")[0]
     cfg = replace(PRESETS["cpu"].refine, focal_range=tuple(args.focal))
-    run = stage.start_run(dmtet, args.field, cfg, 0, prior_ref(args.prior, "latent"), "cpu",
-                          args.prompt, field.manifest.negative_prompt)  # fmt: skip
+    run = stage.start_run(
+        dmtet,
+        args.field,
+        cfg,
+        0,
+        prior_ref(args.prior, "latent"),
+        "cpu",
+        args.prompt,
+        field.manifest.negative_prompt,
+    )
     model, generator = run.model, torch.Generator().manual_seed(0)
     optimizer = torch.optim.Adam(model.material.parameters(), lr=args.lr, eps=1e-15)
     with torch.no_grad():
@@ -86,9 +94,17 @@ def main() -> None:
         t = args.t_start + (args.t_end - args.t_start) * k / max(args.iters - 1, 1)
         cameras = sample_cameras(cfg.batch, cfg, generator)
         mix = torch.rand(cfg.batch, generator=generator)
-        images = render_surface(surface.vertices, surface.faces, model.material,
-                                model.background, cameras, cfg.resolution,
-                                ("soft",) * cfg.batch, mix, topology).images  # fmt: skip
+        images = render_surface(
+            surface.vertices,
+            surface.faces,
+            model.material,
+            model.background,
+            cameras,
+            cfg.resolution,
+            ("soft",) * cfg.batch,
+            mix,
+            topology,
+        ).images
         images = images.permute(0, 3, 1, 2)
         goal = target(images.detach(), view_prompts(args.prompt, cameras.view_labels()), t, cameras)
         loss = (images - goal).square().mean()
@@ -101,9 +117,15 @@ def main() -> None:
     description = parse(args.prompt)
     mesh = file_surface(str(path))
     scores = world_eval.evaluate(mesh, description)
-    emit(bench="pattern_targets", **{k: v for k, v in vars(args).items() if k != "out"},
-         iou=scores.iou, color_error=scores.color_error, pattern_score=scores.pattern_score,
-         **swing(mesh, description), seconds=time.perf_counter() - began)  # fmt: skip
+    emit(
+        bench="pattern_targets",
+        **{k: v for k, v in vars(args).items() if k != "out"},
+        iou=scores.iou,
+        color_error=scores.color_error,
+        pattern_score=scores.pattern_score,
+        **swing(mesh, description),
+        seconds=time.perf_counter() - began,
+    )
 
 
 class Targets:
@@ -142,8 +164,11 @@ class Targets:
         if self.args.noise == "fresh":
             return fresh
         v, faces = self.surface.vertices, self.surface.faces
-        clip = torch.einsum("bij,vj->bvi", cameras.mvp(self.side, self.side).to(v),
-                            torch.cat([v, torch.ones_like(v[:, :1])], -1))  # fmt: skip
+        clip = torch.einsum(
+            "bij,vj->bvi",
+            cameras.mvp(self.side, self.side).to(v),
+            torch.cat([v, torch.ones_like(v[:, :1])], -1),
+        )
         rast = rasterize(clip, faces, (self.side, self.side))
         points = interpolate(v[None], rast, faces)
         cell = ((points + 2.0) / self.args.cell).floor().long().clamp(0, self.cells - 1)
@@ -163,8 +188,11 @@ def swing(mesh, description) -> dict:
     share = ((colors.float() - base) @ axis) / (axis @ axis)
     phase = torch.exp(2j * math.pi * points[:, 2].float() / PERIOD)
     amplitude = 2 * ((share - share.mean()) * phase).mean().abs()
-    return {"ink_mean": share.mean().item(), "ink_sd": share.std().item(),
-            "at_period": amplitude.item()}  # fmt: skip
+    return {
+        "ink_mean": share.mean().item(),
+        "ink_sd": share.std().item(),
+        "at_period": amplitude.item(),
+    }
 
 
 if __name__ == "__main__":

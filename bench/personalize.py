@@ -171,10 +171,20 @@ def main() -> None:
         if not prior.exists():
             start = time.perf_counter()
             subprocess.run(
-                [M3D, "personalize", *map(str, views), "--token", "[V]", "--class-word", word,
-                 "-o", str(prior), *args.extra],
+                [
+                    M3D,
+                    "personalize",
+                    *map(str, views),
+                    "--token",
+                    "[V]",
+                    "--class-word",
+                    word,
+                    "-o",
+                    str(prior),
+                    *args.extra,
+                ],
                 check=True,
-            )  # fmt: skip
+            )
             seconds = round(time.perf_counter() - start, 1)
         personal = folder / "personal.glb"
         personal_seconds = pipeline(f"a [V] {word}", prior, personal)

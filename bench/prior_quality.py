@@ -64,17 +64,27 @@ def main() -> None:
         fronts = random.Random(4).sample(fronted, min(6, len(fronted)))
         if fronts:
             used = view_use(prior, fronts)
-            emit(bench="prior_view_use", prior=args.prior, split=name, captions=len(fronts),
-                 **used)  # fmt: skip
+            emit(bench="prior_view_use", prior=args.prior, split=name, captions=len(fronts), **used)
             if prior.camera_aware:
                 used = camera_use(prior, fronts)
-                emit(bench="prior_camera_use", prior=args.prior, split=name,
-                     captions=len(fronts), **used)  # fmt: skip
+                emit(
+                    bench="prior_camera_use",
+                    prior=args.prior,
+                    split=name,
+                    captions=len(fronts),
+                    **used,
+                )
         plain = [d for d in primitives if split(d) == name and d.pattern == "plain"]
         chosen = random.Random(0).sample(plain, min(args.captions, len(plain)))
         result = measure(prior, chosen, args.samples, steps=args.steps, guidance_scale=g)
-        emit(bench="prior_quality", prior=args.prior, split=name, captions=len(chosen),
-             guidance_scale=g, **result)  # fmt: skip
+        emit(
+            bench="prior_quality",
+            prior=args.prior,
+            split=name,
+            captions=len(chosen),
+            guidance_scale=g,
+            **result,
+        )
         if prior.space == "latent":
             patterned = [d for d in primitives if split(d) == name and d.pattern != "plain"]
             chosen = random.Random(1).sample(patterned, min(args.captions, len(patterned)))

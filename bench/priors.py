@@ -73,8 +73,14 @@ def main() -> None:
         emit(bench="sds_step", image_size=size, widths=list(widths), repeats=repeats, **result)
     latent = LatentConfig()
     result = measure(BuiltinLatentPrior(latent), repeats)
-    emit(bench="sds_step", space="latent", image_size=latent.image_size,
-         widths=list(latent.widths), repeats=repeats, **result)  # fmt: skip
+    emit(
+        bench="sds_step",
+        space="latent",
+        image_size=latent.image_size,
+        widths=list(latent.widths),
+        repeats=repeats,
+        **result,
+    )
 
 
 if __name__ == "__main__":

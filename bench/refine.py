@@ -83,8 +83,9 @@ def refined(folder: Path, prompt: str, seed: int, refine_args: list[str]) -> dic
     name = f"{prompt.replace(' ', '-')}-{seed}"
     field, mesh, glb = (folder / f"{name}.{ext}" for ext in ("field.m3d", "mesh.m3d", "glb"))
     if not field.exists():
-        subprocess.run([M3D, "-q", "coarse", prompt, "--seed", str(seed), "-o", str(field)],
-                       check=True)  # fmt: skip
+        subprocess.run(
+            [M3D, "-q", "coarse", prompt, "--seed", str(seed), "-o", str(field)], check=True
+        )
     command = [M3D, "-q", "refine", str(field), "-o", str(mesh), "--overwrite", *refine_args]
     began = time.perf_counter()
     subprocess.run(command, check=True)

@@ -204,7 +204,7 @@ def main() -> None:
             args.pixel_guidance_scale,
             args.environment,
             args.random_background,
-        )  # fmt: skip
+        )
         for p in priors
         for c in colours
     ]

@@ -80,8 +80,14 @@ def sphere_field_checkpoint(seed: int = 0, rgb_logits=(2.0, -2.0, -2.0)) -> Chec
     from m3d.stages.coarse import start_run
     from m3d.stages.config import PRESETS
 
-    cfg = replace(PRESETS["cpu"].coarse, iters=1, batch=1, resolution=16, samples_per_ray=64,
-                  occupancy_resolution=16)  # fmt: skip
+    cfg = replace(
+        PRESETS["cpu"].coarse,
+        iters=1,
+        batch=1,
+        resolution=16,
+        samples_per_ray=64,
+        occupancy_resolution=16,
+    )
     run = start_run("a red sphere", cfg, seed=seed, prior_ref=PriorRef("test"))
     with torch.no_grad():
         run.geometry.density_albedo.out.weight.zero_()
@@ -153,7 +159,7 @@ def tiny_latent_prior():
             vae_width=16,
             vae_blocks=1,
             latent_channels=4,
-        )  # fmt: skip
+        )
     )
     with torch.no_grad():  # a denoiser with an opinion, so that SDS gradients are not zero
         prior.denoiser.out[-1].weight.normal_(0, 0.05)
@@ -189,9 +195,11 @@ def figure_mesh(texture_size: int = 64):
     both = trimesh.util.concatenate([body, nose, ear])
     both.apply_translation(FIGURE_CENTRE)
     return textured(
-        np.asarray(both.vertices), np.asarray(both.faces), figure_albedo,
+        np.asarray(both.vertices),
+        np.asarray(both.faces),
+        figure_albedo,
         ExportConfig(texture_size=texture_size),
-    )  # fmt: skip
+    )
 
 
 LETTERS = "abcdefghijklmnopqrstuvwxyz"
@@ -207,17 +215,27 @@ def _tokenizer(folder):
     (folder / "vocab.json").write_text(json.dumps({t: i for i, t in enumerate(tokens)}))
     (folder / "merges.txt").write_text("#version: 0.2\n")
     return CLIPTokenizer(
-        str(folder / "vocab.json"), str(folder / "merges.txt"), model_max_length=24,
+        str(folder / "vocab.json"),
+        str(folder / "merges.txt"),
+        model_max_length=24,
         pad_token="!",
-    )  # fmt: skip
+    )
 
 
 def _text_encoder(vocabulary: int):
     from transformers import CLIPTextConfig, CLIPTextModel
 
-    config = CLIPTextConfig(vocab_size=vocabulary, hidden_size=16, intermediate_size=32,
-                            num_hidden_layers=1, num_attention_heads=2, max_position_embeddings=24,
-                            bos_token_id=0, eos_token_id=1, pad_token_id=2)  # fmt: skip
+    config = CLIPTextConfig(
+        vocab_size=vocabulary,
+        hidden_size=16,
+        intermediate_size=32,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        max_position_embeddings=24,
+        bos_token_id=0,
+        eos_token_id=1,
+        pad_token_id=2,
+    )
     return CLIPTextModel(config)
 
 
@@ -225,12 +243,17 @@ def _unet(channels_in: int, channels_out: int, size: int):
     from diffusers import UNet2DConditionModel
 
     return UNet2DConditionModel(
-        sample_size=size, in_channels=channels_in, out_channels=channels_out,
-        block_out_channels=(8, 16), layers_per_block=1, norm_num_groups=4,
+        sample_size=size,
+        in_channels=channels_in,
+        out_channels=channels_out,
+        block_out_channels=(8, 16),
+        layers_per_block=1,
+        norm_num_groups=4,
         down_block_types=("DownBlock2D", "CrossAttnDownBlock2D"),
         up_block_types=("CrossAttnUpBlock2D", "UpBlock2D"),
-        cross_attention_dim=16, attention_head_dim=2,
-    )  # fmt: skip
+        cross_attention_dim=16,
+        attention_head_dim=2,
+    )
 
 
 def tiny_pipelines(root):
@@ -243,23 +266,42 @@ def tiny_pipelines(root):
     torch.manual_seed(0)
     tokenizer = _tokenizer(root / "vocab")
     vae = AutoencoderKL(
-        in_channels=3, out_channels=3, latent_channels=4, block_out_channels=(8, 16),
-        down_block_types=("DownEncoderBlock2D",) * 2, up_block_types=("UpDecoderBlock2D",) * 2,
-        norm_num_groups=4, sample_size=16,
-    )  # fmt: skip
-    scheduler = DDPMScheduler(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012,
-                              clip_sample=False, steps_offset=1)  # fmt: skip
+        in_channels=3,
+        out_channels=3,
+        latent_channels=4,
+        block_out_channels=(8, 16),
+        down_block_types=("DownEncoderBlock2D",) * 2,
+        up_block_types=("UpDecoderBlock2D",) * 2,
+        norm_num_groups=4,
+        sample_size=16,
+    )
+    scheduler = DDPMScheduler(
+        beta_schedule="scaled_linear",
+        beta_start=0.00085,
+        beta_end=0.012,
+        clip_sample=False,
+        steps_offset=1,
+    )
     sd = StableDiffusionPipeline(
-        vae=vae, text_encoder=_text_encoder(len(tokenizer)), tokenizer=tokenizer,
-        unet=_unet(4, 4, 8), scheduler=scheduler, safety_checker=None, feature_extractor=None,
+        vae=vae,
+        text_encoder=_text_encoder(len(tokenizer)),
+        tokenizer=tokenizer,
+        unet=_unet(4, 4, 8),
+        scheduler=scheduler,
+        safety_checker=None,
+        feature_extractor=None,
         requires_safety_checker=False,
-    )  # fmt: skip
+    )
     sd.save_pretrained(root / "sd")
     deepfloyd = IFPipeline(
-        tokenizer=tokenizer, text_encoder=_text_encoder(len(tokenizer)), unet=_unet(3, 6, 16),
+        tokenizer=tokenizer,
+        text_encoder=_text_encoder(len(tokenizer)),
+        unet=_unet(3, 6, 16),
         scheduler=DDPMScheduler(beta_schedule="squaredcos_cap_v2", steps_offset=1),
-        safety_checker=None, feature_extractor=None, watermarker=None,
+        safety_checker=None,
+        feature_extractor=None,
+        watermarker=None,
         requires_safety_checker=False,
-    )  # fmt: skip
+    )
     deepfloyd.save_pretrained(root / "if")
     return root

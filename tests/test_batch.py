@@ -42,8 +42,9 @@ def test_prompt_lines_skip_blanks_and_comments(tmp_path):
     path.write_text("# my assets\na red cube\n\n  a blue sphere  \n# done\n")
     jobs = read_jobs(path)
     assert [(j.prompt, j.where) for j in jobs] == [
-        ("a red cube", f"{path}:2"), ("a blue sphere", f"{path}:4")
-    ]  # fmt: skip
+        ("a red cube", f"{path}:2"),
+        ("a blue sphere", f"{path}:4"),
+    ]
     assert [j.name for j in jobs] == ["a-red-cube", "a-blue-sphere"]
     assert len({j.id for j in jobs}) == 2 and all(j.id.startswith(j.name) for j in jobs)
 
@@ -57,11 +58,21 @@ def test_a_sweep_expands_to_the_product_and_shares_its_base(tmp_path):
     )
     jobs = read_jobs(path)
     names = [j.name for j in jobs]
-    assert names == ["a-red-cube", "s-base", "s-blue-cube", "s-blue-torus", "s-green-cube",
-                     "s-green-torus"]  # fmt: skip
+    assert names == [
+        "a-red-cube",
+        "s-base",
+        "s-blue-cube",
+        "s-blue-torus",
+        "s-green-cube",
+        "s-green-torus",
+    ]
     variants = jobs[2:]
-    assert {j.prompt for j in variants} == {"a blue cube", "a blue torus", "a green cube",
-                                            "a green torus"}  # fmt: skip
+    assert {j.prompt for j in variants} == {
+        "a blue cube",
+        "a blue torus",
+        "a green cube",
+        "a green torus",
+    }
     assert all(j.source == "s-base" and j.sweep == "s" and j.seed == 3 for j in variants)
     assert jobs[1].prompt == "a white sphere" and jobs[1].where == f"{path}:4"
     assert variants[0].values == {"colour": "blue", "shape": "cube"}
@@ -72,8 +83,9 @@ def test_a_seed_list_is_a_seed_sweep_and_ids_follow_the_content(tmp_path):
     assert [j.seed for j in jobs] == [0, 1, 2] and len({j.id for j in jobs}) == 3
     again = read_jobs(_jsonl(tmp_path / "k.jsonl", {"prompt": "a red cube", "seed": [0, 1, 2]}))
     assert [j.id for j in again] == [j.id for j in jobs], "the same content, the same ids"
-    other = read_jobs(_jsonl(tmp_path / "l.jsonl", {"prompt": "a red cube", "seed": [0],
-                                                    "coarse": {"iters": 5}}))  # fmt: skip
+    other = read_jobs(
+        _jsonl(tmp_path / "l.jsonl", {"prompt": "a red cube", "seed": [0], "coarse": {"iters": 5}})
+    )
     assert other[0].id != jobs[0].id
 
 
@@ -93,8 +105,14 @@ def test_an_edit_comes_after_the_job_it_edits(tmp_path):
         (['{"prompt": "a red cube", "colour": 1}'], 1, "unknown key 'colour'"),
         (['{"prompt": "a red cube"}', "{oops"], 2, "not JSON"),
         (['{"prompt": "a red cube", "from": "nobody"}'], 1, "from 'nobody': no job of that name"),
-        (['{"name": "a", "prompt": "a red cube", "from": "b"}',
-          '{"name": "b", "prompt": "a blue cube", "from": "a"}'], 1, "a cycle of edits"),
+        (
+            [
+                '{"name": "a", "prompt": "a red cube", "from": "b"}',
+                '{"name": "b", "prompt": "a blue cube", "from": "a"}',
+            ],
+            1,
+            "a cycle of edits",
+        ),
         (['{"prompt": "a red dragon"}'], 1, "not in the builtin world's vocabulary"),
         (['{"prompt": "a {colour} cube"}'], 1, "the prompt has braces but the job no vars"),
         (['{"prompt": "a {shape} cube", "vars": {"colour": ["red"]}}'], 1, "uses {shape}, which"),
@@ -102,8 +120,14 @@ def test_an_edit_comes_after_the_job_it_edits(tmp_path):
         (['{"prompt": "a red cube", "from": ["x"]}'], 1, "from: give a non-empty string"),
         (['{"prompt": "a red cube", "coarse": {"iters": true}}'], 1, "give a value, not true"),
         (['{"prompt": "a red cube", "edit": {"keep_geometry": 1}}'], 1, "give true or false"),
-        (['{"name": "Red Cube", "prompt": "a red cube"}',
-          '{"name": "red-cube", "prompt": "a red cube"}'], 2, "the same job as"),
+        (
+            [
+                '{"name": "Red Cube", "prompt": "a red cube"}',
+                '{"name": "red-cube", "prompt": "a red cube"}',
+            ],
+            2,
+            "the same job as",
+        ),
         (['{"prompt": "a red cube"}', '{"prompt": "a red cube"}'], 2, "a second job named"),
         (['{"prompt": "a red cube", "formats": ["fbx"]}'], 1, "formats: 'fbx'"),
         (['{"prompt": "a red cube", "coarse": {"itres": 3}}'], 1, "has no option --itres"),
@@ -111,7 +135,7 @@ def test_an_edit_comes_after_the_job_it_edits(tmp_path):
         (['{"prompt": "a red cube", "seed": "zero"}'], 1, "give a 64-bit integer"),
         (['{"prompt": "a red cube", "preset": "fast"}'], 1, "use cpu or paper"),
     ],
-)  # fmt: skip
+)
 def test_every_problem_is_one_error_naming_the_file_and_line(tmp_path, lines, line, message):
     path = tmp_path / "jobs.jsonl"
     path.write_text("\n".join(lines) + "\n")
@@ -154,9 +178,15 @@ def batch_run(tmp_path_factory):
         {"prompt": "a red cube", **TINY},
         {"prompt": "a white torus", **TINY, "formats": ["obj"]},
         {"name": "broken", "prompt": "a blue sphere", **TINY, "refine": {"threshold": "999"}},
-        {"name": "cubes", "prompt": "a {colour} cube", "base": "a red cube",
-         "vars": {"colour": ["blue", "green"]}, **TINY, "formats": ["glb", "ply"]},
-    )  # fmt: skip
+        {
+            "name": "cubes",
+            "prompt": "a {colour} cube",
+            "base": "a red cube",
+            "vars": {"colour": ["blue", "green"]},
+            **TINY,
+            "formats": ["glb", "ply"],
+        },
+    )
     out = folder / "out"
     result = run([str(M3D), "batch", str(jobs), "-o", str(out), "--jobs", "2"], timeout=600)
     return jobs, out, result
@@ -173,8 +203,14 @@ def test_a_batch_makes_every_job_and_records_the_failure(batch_run):
     assert result.returncode == 1, stderr  # one job failed
     assert "batch: 5 done, 1 failed, 0 not run, of 6" in stderr
     results = _results(out)
-    assert set(results) == {"a-red-cube", "a-white-torus", "broken", "cubes-base", "cubes-blue",
-                            "cubes-green"}  # fmt: skip
+    assert set(results) == {
+        "a-red-cube",
+        "a-white-torus",
+        "broken",
+        "cubes-base",
+        "cubes-blue",
+        "cubes-green",
+    }
     assert results["a-white-torus"]["files"] == ["a-white-torus.obj"]
     broken = results["broken"]
     assert broken["status"] == "failed" and "--threshold 999" in broken["error"]
@@ -227,8 +263,12 @@ def test_the_report_opens_in_a_real_browser(batch_run, tmp_path):
     if not shutil.which("chromium") or not (PAGE_CHECK.parent / "node_modules").is_dir():
         pytest.skip("needs Debian's chromium and `npm ci` in tests/viewers (make test does it)")
     shot = tmp_path / "report.png"
-    check = subprocess.run(["node", str(PAGE_CHECK), str(out / "index.html"), str(shot)],
-                           capture_output=True, text=True, timeout=120)  # fmt: skip
+    check = subprocess.run(
+        ["node", str(PAGE_CHECK), str(out / "index.html"), str(shot)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert check.returncode == 0, check.stderr
     report = json.loads(check.stdout)
     assert report["errors"] == [] and report["broken"] == [] and report["images"] == 5, report
@@ -246,11 +286,18 @@ def test_batch_report_rebuilds_the_page(m3d, batch_run):
 
 
 def test_an_interrupted_batch_resumes_where_it_saved(tmp_path):
-    job = {**TINY, "prompt": "a red cube", "preset": "cpu",
-           "coarse": {"iters": 80, "batch": 1, "resolution": 8}}  # fmt: skip
+    job = {
+        **TINY,
+        "prompt": "a red cube",
+        "preset": "cpu",
+        "coarse": {"iters": 80, "batch": 1, "resolution": 8},
+    }
     jobs, out = _jsonl(tmp_path / "j.jsonl", job), tmp_path / "out"
-    process = subprocess.Popen([str(M3D), "batch", str(jobs), "-o", str(out)],
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    process = subprocess.Popen(
+        [str(M3D), "batch", str(jobs), "-o", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     (job_id,) = [j.id for j in read_jobs(jobs)]
     field = out / job_id / "field.m3d"
     deadline = time.monotonic() + 120
@@ -273,11 +320,13 @@ def test_an_interrupted_batch_resumes_where_it_saved(tmp_path):
 
 def test_a_local_ray_cluster_runs_jobs_and_returns_their_files(tmp_path):
     pytest.importorskip("ray")
-    jobs = _jsonl(tmp_path / "j.jsonl", {"prompt": "a red cube", **TINY},
-                  {"prompt": "a blue cube", **TINY})  # fmt: skip
+    jobs = _jsonl(
+        tmp_path / "j.jsonl", {"prompt": "a red cube", **TINY}, {"prompt": "a blue cube", **TINY}
+    )
     out = tmp_path / "out"
-    result = run([str(M3D), "batch", str(jobs), "-o", str(out), "--ray", "--cpus", "1"],
-                 timeout=600)  # fmt: skip
+    result = run(
+        [str(M3D), "batch", str(jobs), "-o", str(out), "--ray", "--cpus", "1"], timeout=600
+    )
     assert result.returncode == 0, result.stderr.decode()
     results = _results(out)
     for name in ("a-red-cube", "a-blue-cube"):
@@ -313,10 +362,22 @@ def test_a_two_node_ray_cluster_spreads_the_jobs_and_returns_an_edit_of_a_base(
         {"prompt": "a red cube", **TINY},
         {"prompt": "a white torus", **TINY},
         {"name": "blue", "prompt": "a blue cube", "from": "a-red-cube", **TINY},
-    )  # fmt: skip
+    )
     out = tmp_path / "out"
-    result = run([str(M3D), "batch", str(jobs), "-o", str(out), "--ray",
-                  two_node_cluster.address, "--cpus", "1"], timeout=600)  # fmt: skip
+    result = run(
+        [
+            str(M3D),
+            "batch",
+            str(jobs),
+            "-o",
+            str(out),
+            "--ray",
+            two_node_cluster.address,
+            "--cpus",
+            "1",
+        ],
+        timeout=600,
+    )
     assert result.returncode == 0, result.stderr.decode()
     results = _results(out)
     nodes = {n.node_id for n in two_node_cluster.list_all_nodes()}

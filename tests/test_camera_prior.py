@@ -91,8 +91,14 @@ def test_every_sds_stage_gives_its_prior_the_cameras_it_sampled():
     from m3d.stages.config import PRESETS
     from m3d.stages.request import Given
 
-    cfg = replace(PRESETS["cpu"].coarse, iters=2, batch=2, resolution=16, samples_per_ray=32,
-                  occupancy_resolution=16)  # fmt: skip
+    cfg = replace(
+        PRESETS["cpu"].coarse,
+        iters=2,
+        batch=2,
+        resolution=16,
+        samples_per_ray=32,
+        occupancy_resolution=16,
+    )
     prior, seen = _aware(), []
     predict = prior.predict_noise
 

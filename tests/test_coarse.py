@@ -17,8 +17,16 @@ from m3d.stages.config import PRESETS
 from m3d.stages.request import Given
 from m3d.stages.runner import Saving
 
-CFG = replace(PRESETS["cpu"].coarse, iters=4, batch=1, resolution=16, samples_per_ray=64,
-              occupancy_resolution=16, occupancy_update_every=2, albedo_warmup=0.25)  # fmt: skip
+CFG = replace(
+    PRESETS["cpu"].coarse,
+    iters=4,
+    batch=1,
+    resolution=16,
+    samples_per_ray=64,
+    occupancy_resolution=16,
+    occupancy_update_every=2,
+    albedo_warmup=0.25,
+)
 
 
 def _run(prompt, cfg, prior, seed=0, saving=None):
@@ -74,8 +82,17 @@ def test_coarse_command_writes_a_field_that_info_and_eval_read(tmp_path, m3d, ti
     out = tmp_path / "cube.field.m3d"
     preview = tmp_path / "previews"
     preview.mkdir()
-    result = m3d("coarse", "a red cube", "--prior", tiny_prior_file, *FAST, "--preview",
-                 str(preview), "-o", str(out))  # fmt: skip
+    result = m3d(
+        "coarse",
+        "a red cube",
+        "--prior",
+        tiny_prior_file,
+        *FAST,
+        "--preview",
+        str(preview),
+        "-o",
+        str(out),
+    )
     assert result.returncode == 0, result.stderr.decode()
     assert "coarse: iteration 2/2" in result.stderr.decode()
     info = json.loads(m3d("info", str(out)).stdout)
@@ -92,8 +109,10 @@ def test_coarse_command_writes_a_field_that_info_and_eval_read(tmp_path, m3d, ti
 
 
 def test_coarse_pipes_into_info(tmp_path, tiny_prior_file):
-    coarse = subprocess.Popen([str(M3D), "coarse", "a blue torus", "--prior", tiny_prior_file,
-                               *FAST, "-q"], stdout=subprocess.PIPE)  # fmt: skip
+    coarse = subprocess.Popen(
+        [str(M3D), "coarse", "a blue torus", "--prior", tiny_prior_file, *FAST, "-q"],
+        stdout=subprocess.PIPE,
+    )
     info = subprocess.run([str(M3D), "info"], stdin=coarse.stdout, capture_output=True, timeout=120)
     coarse.stdout.close()
     assert coarse.wait(timeout=120) == 0 and info.returncode == 0, info.stderr
@@ -105,8 +124,9 @@ def test_coarse_saves_and_resumes_from_its_output(tmp_path, m3d, tiny_prior_file
     args = ["--prior", tiny_prior_file, "--batch", "1", "--resolution", "16", "-o", str(out)]
     first = m3d("coarse", "a red cube", "--iters", "2", "--save-every", "1", *args)
     assert first.returncode == 0, first.stderr.decode()
-    again = m3d("coarse", "--resume", str(out), "--iters", "3", "--save-every", "1", *args,
-                "--overwrite")  # fmt: skip
+    again = m3d(
+        "coarse", "--resume", str(out), "--iters", "3", "--save-every", "1", *args, "--overwrite"
+    )
     assert again.returncode == 0, again.stderr.decode()
     assert "iteration 3/3" in again.stderr.decode() and "iteration 1/3" not in again.stderr.decode()
     other = m3d("coarse", "a blue cube", "--resume", str(out), *args, "--overwrite")
@@ -143,8 +163,9 @@ def test_a_collapsed_field_starts_again_with_a_derived_seed_recorded_in_its_line
     assert "starting again with seed 1000005 (restart 1 of 2)" in caplog.text
     assert "no restarts left" in caplog.text  # the last attempt fails its checks and goes on
     # The run that finished is exactly a fresh run of the derived seed.
-    direct = start_run("a red cube", every_check_fails, seed=5 + 2 * coarse.RESTART_SEED_STEP,
-                       prior_ref=None)  # fmt: skip
+    direct = start_run(
+        "a red cube", every_check_fails, seed=5 + 2 * coarse.RESTART_SEED_STEP, prior_ref=None
+    )
     optimize(direct, prior)
     for name, value in direct.checkpoint(with_optimizer=False).tensors.items():
         assert torch.equal(value, result.tensors[name]), name

@@ -64,11 +64,37 @@ def test_prompt_embeddings_are_cached_on_disk_and_reused(pipelines, cache):
 
 def test_two_iteration_coarse_and_refine_runs_use_them(m3d, pipelines, tmp_path):
     field, mesh = tmp_path / "f.m3d", tmp_path / "m.m3d"
-    out = m3d("coarse", "a red cube", "--prior", f"diffusers:{pipelines / 'if'}", "--iters", "2",
-              "--batch", "1", "--resolution", "16", "-o", str(field))  # fmt: skip
+    out = m3d(
+        "coarse",
+        "a red cube",
+        "--prior",
+        f"diffusers:{pipelines / 'if'}",
+        "--iters",
+        "2",
+        "--batch",
+        "1",
+        "--resolution",
+        "16",
+        "-o",
+        str(field),
+    )
     assert out.returncode == 0, out.stderr.decode()
-    out = m3d("refine", str(field), "--prior", f"diffusers:{pipelines / 'sd'}", "--iters", "2",
-              "--batch", "1", "--resolution", "32", "--grid", "16", "-o", str(mesh))  # fmt: skip
+    out = m3d(
+        "refine",
+        str(field),
+        "--prior",
+        f"diffusers:{pipelines / 'sd'}",
+        "--iters",
+        "2",
+        "--batch",
+        "1",
+        "--resolution",
+        "32",
+        "--grid",
+        "16",
+        "-o",
+        str(mesh),
+    )
     assert out.returncode == 0, out.stderr.decode()
     info = json.loads(m3d("info", str(mesh)).stdout)
     assert info["manifest"]["prior"]["id"] == f"diffusers:{pipelines / 'sd'}"  # --resume reuses it
@@ -119,8 +145,16 @@ def test_stage_refuses_a_prior_of_the_wrong_space_with_exit_2(m3d, pipelines, tm
 
     field = tmp_path / "f.m3d"
     field.write_bytes(checkpoint_to_bytes(sphere_field_checkpoint()))
-    out = m3d("refine", str(field), "--prior", f"diffusers:{pipelines / 'if'}", "--iters", "1",
-              "-o", str(tmp_path / "m.m3d"))  # fmt: skip
+    out = m3d(
+        "refine",
+        str(field),
+        "--prior",
+        f"diffusers:{pipelines / 'if'}",
+        "--iters",
+        "1",
+        "-o",
+        str(tmp_path / "m.m3d"),
+    )
     assert out.returncode == 2 and "refine needs a latent prior" in out.stderr.decode()
 
 
@@ -142,8 +176,14 @@ def test_v_prediction_is_turned_into_noise(pipelines, tmp_path):
 
 
 def test_a_diffusers_unet_exports_to_onnx_and_predicts_the_same(m3d, pipelines, tmp_path):
-    out = m3d("prior", "export-onnx", "--prior", f"diffusers:{pipelines / 'sd'}",
-              "-o", str(tmp_path / "onnx"))  # fmt: skip
+    out = m3d(
+        "prior",
+        "export-onnx",
+        "--prior",
+        f"diffusers:{pipelines / 'sd'}",
+        "-o",
+        str(tmp_path / "onnx"),
+    )
     assert out.returncode == 0, out.stderr.decode()
     assert sorted(p.name for p in (tmp_path / "onnx").iterdir()) == ["denoiser.onnx", "onnx.json"]
     torch_prior, _ = load_prior(f"diffusers:{pipelines / 'sd'}", "latent")
@@ -187,9 +227,15 @@ def test_the_payload_creates_its_marker_when_unpickled(tmp_path):
 
 @pytest.mark.parametrize(
     "planted",
-    ["unet/diffusion_pytorch_model.bin", "tokenizer/pytorch_model.bin", "scheduler/x.pt",
-     "text_encoder/model.pth", "v1-5-pruned.ckpt", "safety_checker/deep/state.PKL"],
-)  # fmt: skip
+    [
+        "unet/diffusion_pytorch_model.bin",
+        "tokenizer/pytorch_model.bin",
+        "scheduler/x.pt",
+        "text_encoder/model.pth",
+        "v1-5-pruned.ckpt",
+        "safety_checker/deep/state.PKL",
+    ],
+)
 def test_a_pickle_anywhere_in_the_folder_is_refused_before_loading(pipelines, tmp_path, planted):
     folder, marker = _copy(pipelines, tmp_path), tmp_path / "unpickled"
     (folder / planted).parent.mkdir(parents=True, exist_ok=True)
@@ -226,13 +272,15 @@ def test_symlinks_out_of_the_folder_are_not_followed_elsewhere(pipelines, tmp_pa
 
 @pytest.mark.parametrize(
     ("component", "entry"),
-    [("tokenizer", ["transformers", "CLIPTextModel"]),
-     ("tokenizer", ["diffusers", "CLIPTokenizer"]),
-     ("scheduler", ["diffusers", "UNet2DConditionModel"]),
-     ("unet", ["diffusers", "AutoencoderKL"]),
-     ("text_encoder", ["transformers", "AutoModel"]),
-     ("vae", "AutoencoderKL")],
-)  # fmt: skip
+    [
+        ("tokenizer", ["transformers", "CLIPTextModel"]),
+        ("tokenizer", ["diffusers", "CLIPTokenizer"]),
+        ("scheduler", ["diffusers", "UNet2DConditionModel"]),
+        ("unet", ["diffusers", "AutoencoderKL"]),
+        ("text_encoder", ["transformers", "AutoModel"]),
+        ("vae", "AutoencoderKL"),
+    ],
+)
 def test_a_component_of_an_unknown_class_is_refused(pipelines, tmp_path, component, entry):
     folder = _copy(pipelines, tmp_path)
     index = json.loads((folder / "model_index.json").read_text())

@@ -44,8 +44,22 @@ def _edit(field, cfg, prior, prompt, pixel_prior=None):
 
 def test_coarse_optimizes_a_field_with_the_builtin_latent_prior(m3d, tmp_path):
     out = tmp_path / "f.m3d"
-    done = m3d("coarse", "a red cube", "--prior", "builtin:latent", "--preset", "cpu", "--iters",
-               "2", "--batch", "1", "--resolution", "16", "-o", str(out))  # fmt: skip
+    done = m3d(
+        "coarse",
+        "a red cube",
+        "--prior",
+        "builtin:latent",
+        "--preset",
+        "cpu",
+        "--iters",
+        "2",
+        "--batch",
+        "1",
+        "--resolution",
+        "16",
+        "-o",
+        str(out),
+    )
     assert done.returncode == 0, done.stderr.decode()
     result = _read(out)
     record = result.manifest.lineage[-1]
@@ -53,8 +67,9 @@ def test_coarse_optimizes_a_field_with_the_builtin_latent_prior(m3d, tmp_path):
     # the latent prior's coarse-stage guidance, not the one the fine stages use
     guidance = BuiltinLatentPrior.coarse_guidance_scale
     assert record.config["guidance_scale"] == guidance != BuiltinLatentPrior.guidance_scale
-    fresh = coarse.start_run("a red cube", config_from_dict(CoarseConfig, record.config, "f"), 0,
-                             None).checkpoint(with_optimizer=False)  # fmt: skip
+    fresh = coarse.start_run(
+        "a red cube", config_from_dict(CoarseConfig, record.config, "f"), 0, None
+    ).checkpoint(with_optimizer=False)
     assert not torch.equal(fresh.tensors["geometry.encoding"], result.tensors["geometry.encoding"])
 
 
@@ -214,8 +229,19 @@ def test_edit_with_the_builtin_priors_records_the_builtin_pixel_prior_beside(m3d
     assert done.returncode == 0, done.stderr.decode()
     config = _read(out).manifest.lineage[-1].config
     assert config["pixel_weight"] == PRESETS["cpu"].refine.pixel_weight > 0
-    pixel = m3d("edit", str(field), "--prompt", "a blue cube", "--prior", "builtin:pixel",
-                "--pixel-prior", "builtin:pixel", *SMALL, "-o", str(tmp_path / "p"))  # fmt: skip
+    pixel = m3d(
+        "edit",
+        str(field),
+        "--prompt",
+        "a blue cube",
+        "--prior",
+        "builtin:pixel",
+        "--pixel-prior",
+        "builtin:pixel",
+        *SMALL,
+        "-o",
+        str(tmp_path / "p"),
+    )
     assert pixel.returncode == 2, pixel.stderr.decode()
     assert "--prior builtin:pixel is a pixel prior; it scores alone" in pixel.stderr.decode()
     recorded = {k: v for k, v in config.items() if not k.startswith("pixel_")}

@@ -98,8 +98,10 @@ def test_gltf_without_a_texture_has_a_white_non_metallic_material_and_linear_col
     (primitive,) = tree["meshes"][0]["primitives"]
     pbr = tree["materials"][primitive["material"]]["pbrMetallicRoughness"]
     assert pbr == {
-        "baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0
-    }  # fmt: skip
+        "baseColorFactor": [1.0, 1.0, 1.0, 1.0],
+        "metallicFactor": 0.0,
+        "roughnessFactor": 1.0,
+    }
     if colors == "none":
         assert "COLOR_0" not in primitive["attributes"] and read_mesh(path).vertex_colors is None
         return
@@ -241,8 +243,9 @@ def test_extract_export_render_through_real_pipes(m3d, sphere_files, tmp_path):
         return out
 
     field = sphere_files / "f.m3d"
-    out = shell(f"{M3D} extract {field} --grid 24 --threshold 2 | {M3D} export -o s.glb "
-                "--texture-size 128")  # fmt: skip
+    out = shell(
+        f"{M3D} extract {field} --grid 24 --threshold 2 | {M3D} export -o s.glb --texture-size 128"
+    )
     assert b"wrote s.glb" in out.stderr
     assert _validate(tmp_path / "s.glb")["issues"]["numErrors"] == 0
     shell(f"{M3D} export {field} --resolution 32 -o f.ply")  # a field, through its isosurface
@@ -258,8 +261,16 @@ def test_extract_export_render_through_real_pipes(m3d, sphere_files, tmp_path):
 
 @pytest.mark.parametrize("name", ["d.m3d", "f.m3d"])
 def test_render_png_of_checkpoints(m3d, sphere_files, tmp_path, name):
-    out = m3d("render", str(sphere_files / name), "-o", str(tmp_path / "t.png"),
-              "--views", "3", "--size", "32")  # fmt: skip
+    out = m3d(
+        "render",
+        str(sphere_files / name),
+        "-o",
+        str(tmp_path / "t.png"),
+        "--views",
+        "3",
+        "--size",
+        "32",
+    )
     assert out.returncode == 0, out.stderr.decode()
     from m3d.formats.images import read_image
 
@@ -271,8 +282,16 @@ def test_render_png_of_checkpoints(m3d, sphere_files, tmp_path, name):
 
 
 def test_render_mp4_has_every_frame(m3d, sphere_files, tmp_path):
-    out = m3d("render", str(sphere_files / "d.m3d"), "-o", str(tmp_path / "t.mp4"),
-              "--views", "5", "--size", "31")  # fmt: skip
+    out = m3d(
+        "render",
+        str(sphere_files / "d.m3d"),
+        "-o",
+        str(tmp_path / "t.mp4"),
+        "--views",
+        "5",
+        "--size",
+        "31",
+    )
     assert out.returncode == 0, out.stderr.decode()
     import av
 
@@ -282,8 +301,16 @@ def test_render_mp4_has_every_frame(m3d, sphere_files, tmp_path):
 
 
 def test_obj_export_writes_material_and_texture_beside_it(m3d, sphere_files, tmp_path):
-    out = m3d("export", str(sphere_files / "d.m3d"), "-o", str(tmp_path / "s.obj"),
-              "--texture-size", "64", "--faces", "2000")  # fmt: skip
+    out = m3d(
+        "export",
+        str(sphere_files / "d.m3d"),
+        "-o",
+        str(tmp_path / "s.obj"),
+        "--texture-size",
+        "64",
+        "--faces",
+        "2000",
+    )
     assert out.returncode == 0, out.stderr.decode()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.mtl", "s.obj", "s.png"]
     data = read_mesh(tmp_path / "s.obj")

@@ -21,13 +21,15 @@ def test_a_patterned_prompts_exported_mesh_shows_more_of_its_pattern_than_its_co
         f"'{M3D}' -q coarse '{PROMPT}' --seed 0 | tee '{field}' | '{M3D}' -q refine {REFINE} "
         f"| '{M3D}' -q export -o '{glb}'"
     )
-    done = subprocess.run(["bash", "-o", "pipefail", "-c", pipeline], capture_output=True,
-                          timeout=1200)  # fmt: skip
+    done = subprocess.run(
+        ["bash", "-o", "pipefail", "-c", pipeline], capture_output=True, timeout=1200
+    )
     assert done.returncode == 0, done.stderr.decode()
 
     def scores(path):
-        out = subprocess.run([str(M3D), "eval", str(path), "--prompt", PROMPT],
-                             capture_output=True, check=True)  # fmt: skip
+        out = subprocess.run(
+            [str(M3D), "eval", str(path), "--prompt", PROMPT], capture_output=True, check=True
+        )
         return json.loads(out.stdout)
 
     coarse, exported = scores(field), scores(glb)

@@ -16,8 +16,16 @@ from m3d.stages.coarse import optimize, start_run
 from m3d.stages.config import PRESETS
 from m3d.stages.runner import restored
 
-CFG = replace(PRESETS["cpu"].coarse, iters=4, batch=1, resolution=16, samples_per_ray=64,
-              occupancy_resolution=16, occupancy_update_every=2, guidance_scale=2.0)  # fmt: skip
+CFG = replace(
+    PRESETS["cpu"].coarse,
+    iters=4,
+    batch=1,
+    resolution=16,
+    samples_per_ray=64,
+    occupancy_resolution=16,
+    occupancy_update_every=2,
+    guidance_scale=2.0,
+)
 
 
 def _signal_inside_step(run, signum: int, at: int, times: int = 1) -> None:
@@ -41,8 +49,9 @@ def _signal_inside_step(run, signum: int, at: int, times: int = 1) -> None:
     run.optimizer.step = slow_step
 
 
-@pytest.mark.parametrize(("signum", "raised"), [(signal.SIGINT, KeyboardInterrupt),
-                                                (signal.SIGTERM, Terminated)])  # fmt: skip
+@pytest.mark.parametrize(
+    ("signum", "raised"), [(signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, Terminated)]
+)
 def test_a_signal_inside_a_step_saves_that_whole_iteration_and_resumes_exactly(signum, raised):
     prior = tiny_pixel_prior()
     straight = start_run("a red cube", CFG, seed=4, prior_ref=PriorRef("test"))

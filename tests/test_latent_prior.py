@@ -244,6 +244,7 @@ def test_a_latent_fine_tune_starts_from_the_file_with_its_autoencoder_frozen(tmp
     assert (
         vae_init.returncode == 2 and "--init: only the pixel and latent" in vae_init.stderr.decode()
     )
-    both = invoke(["latent", "--init", str(path), "--vae", str(path), "-o", str(tmp_path / "l")],
-                  group=main)  # fmt: skip
+    both = invoke(
+        ["latent", "--init", str(path), "--vae", str(path), "-o", str(tmp_path / "l")], group=main
+    )
     assert both.returncode == 2 and "a fine-tune keeps the autoencoder" in both.stderr.decode()

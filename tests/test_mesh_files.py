@@ -271,8 +271,17 @@ def test_gltf_files_are_refused_and_written_as_a_set(m3d, dmtet_file, tmp_path):
     out = m3d("export", str(dmtet_file), "-o", str(tmp_path / "s.gltf"), "--texture-size", "64")
     assert out.returncode == 2 and "s.bin: already exists; pass --overwrite" in out.stderr.decode()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bin"]
-    out = m3d("export", str(dmtet_file), "-o", str(tmp_path / "s.gltf"), "--texture-size", "64",
-              "--overwrite", "--name", "ball")  # fmt: skip
+    out = m3d(
+        "export",
+        str(dmtet_file),
+        "-o",
+        str(tmp_path / "s.gltf"),
+        "--texture-size",
+        "64",
+        "--overwrite",
+        "--name",
+        "ball",
+    )
     assert out.returncode == 0, out.stderr.decode()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bin", "s.gltf", "s.png"]
     log = out.stderr.decode()
@@ -304,16 +313,40 @@ def test_render_draws_every_input_on_white(m3d, dmtet_file, tmp_path):
     out = m3d("export", str(dmtet_file), "-o", str(tmp_path / "s.glb"), "--texture-size", "64")
     assert out.returncode == 0, out.stderr.decode()
     for name, source in (("mesh", tmp_path / "s.glb"), ("ckpt", dmtet_file)):
-        out = m3d("render", str(source), "-o", str(tmp_path / f"{name}.png"), "--views", "2",
-                  "--size", "32")  # fmt: skip
+        out = m3d(
+            "render",
+            str(source),
+            "-o",
+            str(tmp_path / f"{name}.png"),
+            "--views",
+            "2",
+            "--size",
+            "32",
+        )
         assert out.returncode == 0, out.stderr.decode()
         corner = read_image(tmp_path / f"{name}.png")[1, 1]
         assert (corner >= 250).all(), (name, corner)
-    out = m3d("render", str(dmtet_file), "-o", str(tmp_path / "env.png"), "--views", "2",
-              "--size", "32", "--background", "environment")  # fmt: skip
+    out = m3d(
+        "render",
+        str(dmtet_file),
+        "-o",
+        str(tmp_path / "env.png"),
+        "--views",
+        "2",
+        "--size",
+        "32",
+        "--background",
+        "environment",
+    )
     assert out.returncode == 0 and not (read_image(tmp_path / "env.png")[1, 1] >= 250).all()
-    out = m3d("render", str(tmp_path / "s.glb"), "-o", str(tmp_path / "x.png"),
-              "--background", "environment")  # fmt: skip
+    out = m3d(
+        "render",
+        str(tmp_path / "s.glb"),
+        "-o",
+        str(tmp_path / "x.png"),
+        "--background",
+        "environment",
+    )
     assert out.returncode == 2 and "a mesh file has no environment map" in out.stderr.decode()
     assert not (tmp_path / "x.png").exists()
 

@@ -19,8 +19,17 @@ def exported(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("onnx")
     for space in ("pixel", "latent"):
-        out = run([str(M3D), "prior", "export-onnx", "--prior", f"builtin:{space}",
-                   "-o", str(folder / space)])  # fmt: skip
+        out = run(
+            [
+                str(M3D),
+                "prior",
+                "export-onnx",
+                "--prior",
+                f"builtin:{space}",
+                "-o",
+                str(folder / space),
+            ]
+        )
         assert out.returncode == 0, out.stderr.decode()
     return folder
 
@@ -66,8 +75,20 @@ def test_onnx_prior_gives_the_same_sds_gradient(exported):
 
 
 def test_coarse_runs_with_an_onnx_prior(m3d, exported, tmp_path):
-    out = m3d("coarse", "a red cube", "--prior", f"onnx:{exported / 'pixel'}", "--iters", "2",
-              "--batch", "1", "--resolution", "16", "-o", str(tmp_path / "c.m3d"))  # fmt: skip
+    out = m3d(
+        "coarse",
+        "a red cube",
+        "--prior",
+        f"onnx:{exported / 'pixel'}",
+        "--iters",
+        "2",
+        "--batch",
+        "1",
+        "--resolution",
+        "16",
+        "-o",
+        str(tmp_path / "c.m3d"),
+    )
     assert out.returncode == 0, out.stderr.decode()
     info = json.loads(m3d("info", str(tmp_path / "c.m3d")).stdout)
     assert info["manifest"]["prior"]["id"] == f"onnx:{exported / 'pixel'}"
@@ -121,8 +142,9 @@ def test_write_folder_is_all_or_nothing(tmp_path):
     write_folder(target, {**files, "denoiser.onnx": b"new"}, overwrite=True)
     assert (target / "denoiser.onnx").read_bytes() == b"new"
     with pytest.raises(TypeError):  # the second file fails to write
-        write_folder(tmp_path / "failed", {"denoiser.onnx": b"net", "onnx.json": None},
-                     overwrite=False)  # fmt: skip
+        write_folder(
+            tmp_path / "failed", {"denoiser.onnx": b"net", "onnx.json": None}, overwrite=False
+        )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["onnx"], "no partial folder left"
 
 
@@ -142,8 +164,20 @@ def test_a_damaged_denoiser_is_an_input_error_naming_it(m3d, exported, tmp_path,
     message = f"{folder / 'denoiser.onnx'}: not a valid ONNX model ("
     with pytest.raises(InputError, match="write the folder again with `m3d prior export-onnx`"):
         load_prior(f"onnx:{folder}", "pixel")
-    out = m3d("coarse", "a red cube", "--prior", f"onnx:{folder}", "--iters", "1", "--batch",
-              "1", "--resolution", "16", "-o", str(tmp_path / "c.m3d"))  # fmt: skip
+    out = m3d(
+        "coarse",
+        "a red cube",
+        "--prior",
+        f"onnx:{folder}",
+        "--iters",
+        "1",
+        "--batch",
+        "1",
+        "--resolution",
+        "16",
+        "-o",
+        str(tmp_path / "c.m3d"),
+    )
     lines = out.stderr.decode().splitlines()
     assert out.returncode == 2 and len(lines) == 1 and message in lines[0], lines
     assert "internal error" not in lines[0] and not (tmp_path / "c.m3d").exists()
@@ -166,18 +200,26 @@ def _model_with_external_data(initializer: str | None, constant: str | None = No
     value = helper.make_tensor_value_info
     branch = helper.make_graph(
         [helper.make_node("Constant", [], ["c"], value=tensor("c", constant))],
-        "branch", [], [value("c", TensorProto.FLOAT, [4])],
-    )  # fmt: skip
+        "branch",
+        [],
+        [value("c", TensorProto.FLOAT, [4])],
+    )
     graph = helper.make_graph(
         [
             helper.make_node("Add", ["x", "w"], ["s"]),
-            helper.make_node("Constant", [], ["flag"], value=helper.make_tensor(
-                "flag", TensorProto.BOOL, [], [True])),
+            helper.make_node(
+                "Constant",
+                [],
+                ["flag"],
+                value=helper.make_tensor("flag", TensorProto.BOOL, [], [True]),
+            ),
             helper.make_node("If", ["flag"], ["y"], then_branch=branch, else_branch=branch),
         ],
-        "external", [value("x", TensorProto.FLOAT, [4])], [value("y", TensorProto.FLOAT, [4])],
+        "external",
+        [value("x", TensorProto.FLOAT, [4])],
+        [value("y", TensorProto.FLOAT, [4])],
         initializer=[tensor("w", initializer)],
-    )  # fmt: skip
+    )
     return helper.make_model(graph).SerializeToString()
 
 

@@ -135,8 +135,9 @@ def test_an_existing_preview_is_refused_before_the_run(inputs, tmp_path, command
     [("UP.OBJ", ["UP.OBJ", "UP.mtl", "UP.png"]), ("UP.GLB", ["UP.GLB"]), ("UP.Ply", ["UP.Ply"])],
 )
 def test_upper_case_suffixes_export(inputs, tmp_path, name, written):
-    result = invoke(["export", str(inputs / "d.m3d"), "-o", str(tmp_path / name),
-                     "--texture-size", "32", "-q"])  # fmt: skip
+    result = invoke(
+        ["export", str(inputs / "d.m3d"), "-o", str(tmp_path / name), "--texture-size", "32", "-q"]
+    )
     assert result.returncode == 0 and result.stderr == b"", result.stderr.decode()
     assert sorted(os.listdir(tmp_path)) == written
     again = invoke(["export", str(inputs / "d.m3d"), "-o", str(tmp_path / name), "-q"])
@@ -226,8 +227,9 @@ def small_disk(tmp_path):
         pytest.skip("mounting a tmpfs needs root")
     folder = tmp_path / "small"
     folder.mkdir()
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(folder)],
-                             capture_output=True)  # fmt: skip
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(folder)], capture_output=True
+    )
     if mounted.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs: {mounted.stderr.decode().strip()}")
     try:
@@ -247,8 +249,9 @@ def test_a_full_disk_is_one_line_and_leaves_nothing(inputs, small_disk):
 
 def test_a_full_disk_during_a_set_leaves_none_of_it(inputs, small_disk):
     target = small_disk / "x.obj"
-    result = invoke(["export", str(inputs / "d.m3d"), "-o", str(target), "--texture-size", "32",
-                     "-q"])  # fmt: skip
+    result = invoke(
+        ["export", str(inputs / "d.m3d"), "-o", str(target), "--texture-size", "32", "-q"]
+    )
     line = one_line(result, 1)
     assert line == (
         f"m3d export: error: {target}: no space left on device; free some space or write elsewhere"

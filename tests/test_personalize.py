@@ -63,8 +63,9 @@ def views(tmp_path):
 
 def test_both_builtin_priors_are_personalized_into_one_file(cli, views, tmp_path):
     out = tmp_path / "teal.prior"
-    code, _, err = cli("personalize", *views, "--token", "[V]", "--class-word", "cube",
-                       "-o", str(out), *FEW)  # fmt: skip
+    code, _, err = cli(
+        "personalize", *views, "--token", "[V]", "--class-word", "cube", "-o", str(out), *FEW
+    )
     assert code == 0, err
     assert b"personalize pixel" in err and b"personalize latent" in err  # progress of each
     checkpoint = read_checkpoint_file(out, ("prior",))
@@ -117,8 +118,9 @@ def test_the_stages_take_their_part_of_a_personalized_file(cli, views, tmp_path)
     out = tmp_path / "teal.prior"
     cli("personalize", *views, "--token", "[V]", "--class-word", "cube", "-o", str(out), *FEWER)
     field, mesh = tmp_path / "f.m3d", tmp_path / "m.m3d"
-    code, _, err = cli("coarse", "a [V] cube", "--prior", str(out), "--iters", "2",
-                       "-o", str(field))  # fmt: skip
+    code, _, err = cli(
+        "coarse", "a [V] cube", "--prior", str(out), "--iters", "2", "-o", str(field)
+    )
     assert code == 0, err
     code, _, err = cli("refine", str(field), "--prior", str(out), "--iters", "1", "-o", str(mesh))
     assert code == 0, err
@@ -126,15 +128,35 @@ def test_the_stages_take_their_part_of_a_personalized_file(cli, views, tmp_path)
     assert pixel_companion(str(out)) == str(out)
     record = checkpoint_from_bytes(mesh.read_bytes(), str(mesh)).manifest.lineage[-1]
     assert record.config["pixel_weight"] == RefineConfig().pixel_weight > 0
-    code, _, err = cli("edit", str(field), "--prompt", "a [V] cube", "--prior", str(out),
-                       "--iters", "1", "-o", str(tmp_path / "e.m3d"))  # fmt: skip
+    code, _, err = cli(
+        "edit",
+        str(field),
+        "--prompt",
+        "a [V] cube",
+        "--prior",
+        str(out),
+        "--iters",
+        "1",
+        "-o",
+        str(tmp_path / "e.m3d"),
+    )
     assert code == 0, err
     code, _, err = cli("coarse", "a [V] cube", "--iters", "1", "-o", str(tmp_path / "x.m3d"))
     assert code == 2 and b"'[v]' not in the builtin priors' vocabulary" in err
     code, _, err = cli("prior", "export-onnx", "--prior", str(out), "-o", str(tmp_path / "onnx"))
     assert code == 2 and b"cannot be exported to ONNX" in err
-    code, _, err = cli("personalize", *views, "--token", "[W]", "--class-word", "cube",
-                       "--prior", str(out), "-o", str(tmp_path / "again.prior"))  # fmt: skip
+    code, _, err = cli(
+        "personalize",
+        *views,
+        "--token",
+        "[W]",
+        "--class-word",
+        "cube",
+        "--prior",
+        str(out),
+        "-o",
+        str(tmp_path / "again.prior"),
+    )
     assert code == 2 and b"already personalized" in err
 
 
@@ -161,7 +183,7 @@ def _images():
             str(i),
             torch.rand(3, 20, 24, generator=generator),
             torch.rand(1, 20, 24, generator=generator),
-        )  # fmt: skip
+        )
         for i in range(3)
     ]
 
@@ -208,9 +230,25 @@ def test_a_ctrl_c_keeps_a_resumable_file_and_resume_finishes_it(m3d_process, vie
     from helpers import M3D
 
     out = tmp_path / "r.prior"
-    args = [str(M3D), "personalize", *views, "--token", "[V]", "--class-word", "cube",
-            "-o", str(out), "--pixel-iters", "100000", "--latent-iters", "1",
-            "--class-images", "0", "--save-every", "5"]  # fmt: skip
+    args = [
+        str(M3D),
+        "personalize",
+        *views,
+        "--token",
+        "[V]",
+        "--class-word",
+        "cube",
+        "-o",
+        str(out),
+        "--pixel-iters",
+        "100000",
+        "--latent-iters",
+        "1",
+        "--class-images",
+        "0",
+        "--save-every",
+        "5",
+    ]
     process = subprocess.Popen(args, stderr=subprocess.PIPE)
     deadline = time.monotonic() + 120
     while not out.exists() and time.monotonic() < deadline:
@@ -223,12 +261,26 @@ def test_a_ctrl_c_keeps_a_resumable_file_and_resume_finishes_it(m3d_process, vie
     assert saved.manifest.optimizer is not None
     assert not list(tmp_path.glob("*.partial*")) and not list(tmp_path.glob(".*tmp*"))
     done = saved.manifest.lineage[-1].config["parts"]["pixel"]["iterations"]
-    changed = subprocess.run([*args[:-2], "--batch", "2", "--resume", str(out), "--overwrite"],
-                             capture_output=True, timeout=120)  # fmt: skip
+    changed = subprocess.run(
+        [*args[:-2], "--batch", "2", "--resume", str(out), "--overwrite"],
+        capture_output=True,
+        timeout=120,
+    )
     assert changed.returncode == 2 and b"leave out --batch" in changed.stderr
     finished = subprocess.run(
-        [*args[:-6], "--pixel-iters", str(done + 2), "--latent-iters", "1", "--resume", str(out),
-         "--overwrite"], capture_output=True, timeout=120)  # fmt: skip
+        [
+            *args[:-6],
+            "--pixel-iters",
+            str(done + 2),
+            "--latent-iters",
+            "1",
+            "--resume",
+            str(out),
+            "--overwrite",
+        ],
+        capture_output=True,
+        timeout=120,
+    )
     assert finished.returncode == 0, finished.stderr
     record = read_checkpoint_file(out, ("prior",)).manifest.lineage[-1].config["parts"]
     assert record["pixel"]["iterations"] == done + 2 and record["latent"]["iterations"] == 1
@@ -311,9 +363,24 @@ def test_stable_diffusion_gets_lora_adapters_in_a_small_file(cli, views, pipelin
     folder = tmp_path / "sd"
     shutil.copytree(pipelines / "sd", folder)
     out = tmp_path / "sd.prior"
-    code, _, err = cli("personalize", *views, "--token", "[V]", "--class-word", "cube",
-                       "--prior", f"diffusers:{folder}", "-o", str(out), "--latent-iters", "4",
-                       "--class-images", "2", "--lora-lr", "1e-2")  # fmt: skip
+    code, _, err = cli(
+        "personalize",
+        *views,
+        "--token",
+        "[V]",
+        "--class-word",
+        "cube",
+        "--prior",
+        f"diffusers:{folder}",
+        "-o",
+        str(out),
+        "--latent-iters",
+        "4",
+        "--class-images",
+        "2",
+        "--lora-lr",
+        "1e-2",
+    )
     assert code == 0, err
     checkpoint = read_checkpoint_file(out, ("prior",))
     names = set(checkpoint.tensors)
@@ -348,19 +415,44 @@ def test_stable_diffusion_gets_lora_adapters_in_a_small_file(cli, views, pipelin
 
 def test_a_pipeline_that_is_not_stable_diffusion_is_refused(cli, views, pipelines, tmp_path):
     out = str(tmp_path / "o")
-    code, _, err = cli("personalize", *views, "--token", "[V]", "--class-word", "cube",
-                       "--prior", f"diffusers:{pipelines / 'if'}", "-o", out)  # fmt: skip
+    code, _, err = cli(
+        "personalize",
+        *views,
+        "--token",
+        "[V]",
+        "--class-word",
+        "cube",
+        "--prior",
+        f"diffusers:{pipelines / 'if'}",
+        "-o",
+        out,
+    )
     assert code == 2 and b"not a Stable Diffusion pipeline" in err
-    code, _, err = cli("personalize", *views, "--token", "a", "--class-word", "cube",
-                       "--prior", f"diffusers:{pipelines / 'sd'}", "-o", out)  # fmt: skip
+    code, _, err = cli(
+        "personalize",
+        *views,
+        "--token",
+        "a",
+        "--class-word",
+        "cube",
+        "--prior",
+        f"diffusers:{pipelines / 'sd'}",
+        "-o",
+        out,
+    )
     assert code == 2 and b"already in the tokenizer's vocabulary" in err
 
 
 @pytest.mark.parametrize(
     ("name", "view"),
-    [("mug-front.png", "front"), ("side_2.jpg", "side"), ("IMG_0001.png", None),
-     ("front-back.png", None), ("overhead view.tif", "overhead")],
-)  # fmt: skip
+    [
+        ("mug-front.png", "front"),
+        ("side_2.jpg", "side"),
+        ("IMG_0001.png", None),
+        ("front-back.png", None),
+        ("overhead view.tif", "overhead"),
+    ],
+)
 def test_a_file_name_may_name_the_view(name, view):
     from m3d.priors.subject import SubjectImage
 
@@ -444,8 +536,11 @@ def test_a_prior_file_made_before_framing_reads_as_unframed():
 def test_no_subject_is_cut_when_one_view_shows_it_much_larger():
     from m3d.priors.subject import _subject_box, framed
 
-    views = [_cut_out((100, 100), (40, 40, 20, 20)), _cut_out((100, 100), (30, 30, 25, 25)),
-             _cut_out((200, 200), (10, 10, 180, 180))]  # spans 0.2, 0.25 and 0.9  # fmt: skip
+    views = [
+        _cut_out((100, 100), (40, 40, 20, 20)),
+        _cut_out((100, 100), (30, 30, 25, 25)),
+        _cut_out((200, 200), (10, 10, 180, 180)),
+    ]  # spans 0.2, 0.25 and 0.9
     out = framed(views, 0.6)
     for before, after in zip(views, out, strict=True):
         assert float(after.alpha.sum()) == float(before.alpha.sum())  # every subject whole

@@ -104,8 +104,20 @@ def test_a_terminated_training_run_saves_the_step_it_reached(tmp_path):
     import subprocess
 
     out = tmp_path / "pixel.prior"
-    command = [sys.executable, "-m", "training", "pixel", "--size", "16",
-               "--steps", "100000", "--save-every", "100000", "-o", str(out)]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "training",
+        "pixel",
+        "--size",
+        "16",
+        "--steps",
+        "100000",
+        "--save-every",
+        "100000",
+        "-o",
+        str(out),
+    ]
     process = subprocess.Popen(command, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     for line in process.stderr:  # wait until steps are being taken
         if "iteration" in line:
@@ -274,15 +286,18 @@ def test_the_object_mix_draws_every_object_equally_often_and_primitives_half_pla
     from training.pools import _scene_indices
 
     pool = _training_pool()
-    draws = {mix: [pool[i] for i in _scene_indices(pool, 4400, generator_for(1, 0), mix)]
-             for mix in ("captions", "objects")}  # fmt: skip
+    draws = {
+        mix: [pool[i] for i in _scene_indices(pool, 4400, generator_for(1, 0), mix)]
+        for mix in ("captions", "objects")
+    }
     objects = Counter(d.object for d in draws["objects"])
     assert set(objects) == set(OBJECTS)
     assert all(abs(n / 4400 - 1 / len(OBJECTS)) < 0.02 for n in objects.values()), objects
     cubes = [d for d in draws["objects"] if d.object == "cube"]
     assert 0.4 < sum(d.pattern == "plain" for d in cubes) / len(cubes) < 0.6
-    composites = sum(d.object not in ("cube", "sphere", "cylinder", "cone", "torus")
-                     for d in draws["captions"])  # fmt: skip
+    composites = sum(
+        d.object not in ("cube", "sphere", "cylinder", "cone", "torus") for d in draws["captions"]
+    )
     assert composites / 4400 < 0.12, "by caption, composites are rare"
     assert all(split(d) == "train" for d in draws["objects"])
 
@@ -293,8 +308,9 @@ def test_a_fine_tune_starts_from_the_weights_and_lineage_of_its_init_file(tmp_pa
 
     first, tuned = tmp_path / "first.prior", tmp_path / "tuned.prior"
     assert _train_command("--steps", "2", "-o", str(first)).returncode == 0
-    result = _train_command("--init", str(first), "--mix", "objects", "--steps", "1", "-o",
-                            str(tuned))  # fmt: skip
+    result = _train_command(
+        "--init", str(first), "--mix", "objects", "--steps", "1", "-o", str(tuned)
+    )
     assert result.returncode == 0, result.stderr.decode()
     start_file, end_file = read_checkpoint_file(first), read_checkpoint_file(tuned)
     lineage = end_file.manifest.lineage
@@ -306,8 +322,9 @@ def test_a_fine_tune_starts_from_the_weights_and_lineage_of_its_init_file(tmp_pa
         before.denoiser.named_parameters(), after.denoiser.parameters(), strict=True
     ):
         assert (p - q).abs().max() < 1e-2 * max(1.0, p.abs().max().item()), name
-    resumed = _train_command("--resume", str(tuned), "--steps", "2", "-o", str(tuned),
-                             "--overwrite")  # fmt: skip
+    resumed = _train_command(
+        "--resume", str(tuned), "--steps", "2", "-o", str(tuned), "--overwrite"
+    )
     assert resumed.returncode == 0, resumed.stderr.decode()
     assert read_checkpoint_file(tuned).manifest.lineage[:1] == lineage[:1]
 

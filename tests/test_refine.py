@@ -49,8 +49,11 @@ def test_the_texture_and_the_geometry_learn_at_their_own_rates():
         before = {k: v.clone() for k, v in run.checkpoint().tensors.items()}
         optimize(run, prior, lambda e: None, stop=2)
         after = run.checkpoint().tensors
-        moved = {k for k in ("sdf", "deformation", "material.encoding") if not torch.equal(
-            before[k], after[k])}  # fmt: skip
+        moved = {
+            k
+            for k in ("sdf", "deformation", "material.encoding")
+            if not torch.equal(before[k], after[k])
+        }
         assert moved == ({"sdf", "deformation"} if lr else {"material.encoding"}), (lr, moved)
 
 
@@ -209,8 +212,9 @@ def test_a_resumed_refine_beside_a_pixel_prior_equals_an_uninterrupted_one():
     tensors = straight.checkpoint().tensors
     for name, value in tensors.items():
         assert torch.equal(value, resumed.checkpoint().tensors[name]), name
-    assert not torch.equal(tensors["material.encoding"], alone.checkpoint().tensors[
-        "material.encoding"])  # fmt: skip
+    assert not torch.equal(
+        tensors["material.encoding"], alone.checkpoint().tensors["material.encoding"]
+    )
 
 
 def test_a_refine_recorded_before_the_pixel_prior_reads_as_without_one():

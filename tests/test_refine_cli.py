@@ -44,12 +44,16 @@ FAST = ["--iters", "2", "--batch", "1", "--resolution", "32"]
 @pytest.mark.slow
 def test_coarse_pipes_into_refine_and_the_result_is_scored(tmp_path, m3d, prior_files):
     pixel, latent = prior_files
-    coarse = subprocess.Popen([str(M3D), "-q", "coarse", "a red cube", "--prior", pixel, *COARSE],
-                              stdout=subprocess.PIPE)  # fmt: skip
+    coarse = subprocess.Popen(
+        [str(M3D), "-q", "coarse", "a red cube", "--prior", pixel, *COARSE], stdout=subprocess.PIPE
+    )
     out = tmp_path / "cube.mesh.m3d"
-    refine = subprocess.run([str(M3D), "refine", "--prior", latent, *FAST, "--grid", "16",
-                             "-o", str(out)], stdin=coarse.stdout, capture_output=True,
-                            timeout=120)  # fmt: skip
+    refine = subprocess.run(
+        [str(M3D), "refine", "--prior", latent, *FAST, "--grid", "16", "-o", str(out)],
+        stdin=coarse.stdout,
+        capture_output=True,
+        timeout=120,
+    )
     coarse.stdout.close()
     assert coarse.wait(timeout=120) == 0 and refine.returncode == 0, refine.stderr.decode()
     assert "refine: iteration 2/2" in refine.stderr.decode()
@@ -75,9 +79,21 @@ def test_extract_then_refine_with_a_new_prompt_and_a_preview(tmp_path, m3d, prio
     preview = tmp_path / "previews"
     preview.mkdir()
     out = tmp_path / "r.m3d"
-    result = m3d("refine", str(dmtet), "--prompt", "a red sphere with white dots", "--prior",
-                 prior_files[1], *FAST, "--score", "ism", "--preview", str(preview), "-o",
-                 str(out))  # fmt: skip
+    result = m3d(
+        "refine",
+        str(dmtet),
+        "--prompt",
+        "a red sphere with white dots",
+        "--prior",
+        prior_files[1],
+        *FAST,
+        "--score",
+        "ism",
+        "--preview",
+        str(preview),
+        "-o",
+        str(out),
+    )
     assert result.returncode == 0, result.stderr.decode()
     manifest = json.loads(m3d("info", str(out)).stdout)["manifest"]
     assert manifest["prompt"].endswith("white dots")
@@ -90,8 +106,21 @@ def test_an_interrupted_refine_keeps_its_work_and_resumes(tmp_path, prior_files)
     field.write_bytes(checkpoint_to_bytes(sphere_field_checkpoint()))
     out = tmp_path / "run.m3d"
     args = ["--prior", prior_files[1], "--batch", "1", "--resolution", "32", "-o", str(out)]
-    process = subprocess.Popen([str(M3D), "refine", str(field), "--grid", "12", "--iters", "10000",
-                                "--save-every", "1", *args], stderr=subprocess.PIPE)  # fmt: skip
+    process = subprocess.Popen(
+        [
+            str(M3D),
+            "refine",
+            str(field),
+            "--grid",
+            "12",
+            "--iters",
+            "10000",
+            "--save-every",
+            "1",
+            *args,
+        ],
+        stderr=subprocess.PIPE,
+    )
     deadline = time.monotonic() + 100
     while not out.exists() and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -101,10 +130,12 @@ def test_an_interrupted_refine_keeps_its_work_and_resumes(tmp_path, prior_files)
     done = saved.manifest.lineage[-1].iterations
     assert saved.manifest.optimizer is not None and 1 <= done < 10000
     last = process.stderr.read().decode().strip().splitlines()[-1]
-    assert last == (f"m3d refine: interrupted; saved {out} at iteration {done}; continue it "
-                    f"with --resume {out}")  # fmt: skip
-    again = run([str(M3D), "refine", "--resume", str(out), "--iters", str(done + 1), *args,
-                 "--overwrite"])  # fmt: skip
+    assert last == (
+        f"m3d refine: interrupted; saved {out} at iteration {done}; continue it with --resume {out}"
+    )
+    again = run(
+        [str(M3D), "refine", "--resume", str(out), "--iters", str(done + 1), *args, "--overwrite"]
+    )
     assert again.returncode == 0, again.stderr.decode()
     assert f"iteration {done + 1}/{done + 1}" in again.stderr.decode()
     resumed = checkpoint_from_bytes(out.read_bytes(), str(out))
@@ -155,16 +186,31 @@ def test_a_given_pixel_prior_scores_the_views_and_is_recorded(m3d, tmp_path, pri
     pixel, latent = prior_files
     field, out = tmp_path / "f.m3d", tmp_path / "m.m3d"
     field.write_bytes(checkpoint_to_bytes(sphere_field_checkpoint()))
-    done = m3d("refine", str(field), "--prior", latent, "--pixel-prior", pixel,
-               "--pixel-weight", "7", *FAST, "--grid", "16", "-o", str(out))  # fmt: skip
+    done = m3d(
+        "refine",
+        str(field),
+        "--prior",
+        latent,
+        "--pixel-prior",
+        pixel,
+        "--pixel-weight",
+        "7",
+        *FAST,
+        "--grid",
+        "16",
+        "-o",
+        str(out),
+    )
     assert done.returncode == 0, done.stderr.decode()
     record = checkpoint_from_bytes(out.read_bytes(), str(out)).manifest.lineage[-1]
     assert record.config["pixel_weight"] == 7.0
     alone = tmp_path / "a.m3d"  # a recipe's latent prior file comes with no pixel prior
     done = m3d("refine", str(field), "--prior", latent, *FAST, "--grid", "16", "-o", str(alone))
     assert done.returncode == 0, done.stderr.decode()
-    assert checkpoint_from_bytes(alone.read_bytes(), "a").manifest.lineage[-1].config[
-        "pixel_weight"] == 0.0  # fmt: skip
+    assert (
+        checkpoint_from_bytes(alone.read_bytes(), "a").manifest.lineage[-1].config["pixel_weight"]
+        == 0.0
+    )
     assert pixel_companion(None) == pixel_companion("builtin") == "builtin:pixel"
     assert pixel_companion("builtin:latent") == "builtin:pixel"
     assert pixel_companion("builtin:pixel") is None and pixel_companion(latent) is None
@@ -174,8 +220,22 @@ def test_a_given_pixel_prior_scores_the_views_and_is_recorded(m3d, tmp_path, pri
 def test_a_resume_reloads_the_builtin_pixel_prior_it_recorded_and_no_file(m3d, tmp_path):
     field, out = tmp_path / "f.m3d", tmp_path / "m.m3d"
     field.write_bytes(checkpoint_to_bytes(sphere_field_checkpoint()))
-    first = m3d("refine", str(field), "--iters", "1", "--batch", "1", "--resolution", "32",
-                "--grid", "16", "--save-every", "1", "-o", str(out))  # fmt: skip
+    first = m3d(
+        "refine",
+        str(field),
+        "--iters",
+        "1",
+        "--batch",
+        "1",
+        "--resolution",
+        "32",
+        "--grid",
+        "16",
+        "--save-every",
+        "1",
+        "-o",
+        str(out),
+    )
     assert first.returncode == 0, first.stderr.decode()
     config = checkpoint_from_bytes(out.read_bytes(), str(out)).manifest.lineage[-1].config
     assert (config["pixel_prior"], config["pixel_weight"]) == ("builtin:pixel", 40.0)
@@ -191,8 +251,7 @@ def test_a_resume_reloads_the_builtin_pixel_prior_it_recorded_and_no_file(m3d, t
     other = tmp_path / "o.m3d"
     manifest = replace(saved.manifest, lineage=lineage)
     other.write_bytes(checkpoint_to_bytes(replace(saved, manifest=manifest)))
-    refused = m3d("refine", "--resume", str(other), "--iters", "3", "-o", str(other),
-                  "--overwrite")  # fmt: skip
+    refused = m3d("refine", "--resume", str(other), "--iters", "3", "-o", str(other), "--overwrite")
     assert refused.returncode == 2, refused.stderr.decode()
     assert "the prior '/elsewhere/x.prior'; m3d does not open" in refused.stderr.decode()
     assert "pass --pixel-prior explicitly" in refused.stderr.decode()

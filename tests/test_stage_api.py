@@ -76,8 +76,20 @@ def test_refine_and_export_from_python_are_the_commands(pipeline):
 
 def test_an_explicit_guidance_scale_wins_and_is_recorded(tmp_path):
     out = tmp_path / "g.m3d"
-    done = invoke(["coarse", "a red cube", *FLAGS, "--iters", "1", "--guidance-scale", "7", "-o",
-                   str(out), "-q"])  # fmt: skip
+    done = invoke(
+        [
+            "coarse",
+            "a red cube",
+            *FLAGS,
+            "--iters",
+            "1",
+            "--guidance-scale",
+            "7",
+            "-o",
+            str(out),
+            "-q",
+        ]
+    )
     assert done.returncode == 0, done.stderr.decode()
     assert _read(out).manifest.lineage[-1].config["guidance_scale"] == 7.0
 
@@ -107,11 +119,13 @@ def test_a_resumed_run_keeps_its_settings(tmp_path):
     saved = tmp_path / "r.m3d"
     done = invoke(["coarse", "a red cube", *FLAGS, "--save-every", "1", "-o", str(saved), "-q"])
     assert done.returncode == 0, done.stderr.decode()
-    again = invoke(["coarse", "--resume", str(saved), "--batch", "2", "-o", str(saved),
-                    "--overwrite", "-q"])  # fmt: skip
+    again = invoke(
+        ["coarse", "--resume", str(saved), "--batch", "2", "-o", str(saved), "--overwrite", "-q"]
+    )
     assert again.returncode == 2
     assert "the run was made with batch 1, not 2" in again.stderr.decode()
-    longer = invoke(["coarse", "--resume", str(saved), "--iters", "3", "-o", str(saved),
-                     "--overwrite", "-q"])  # fmt: skip
+    longer = invoke(
+        ["coarse", "--resume", str(saved), "--iters", "3", "-o", str(saved), "--overwrite", "-q"]
+    )
     assert longer.returncode == 0, longer.stderr.decode()
     assert _read(saved).manifest.lineage[-1].iterations == 3

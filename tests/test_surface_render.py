@@ -18,8 +18,9 @@ def test_surface_render_shows_the_mesh_over_the_environment_map_and_moves_it():
     background = Background(8)
     cameras = orbit_cameras(2, elevation=10.0, distance=2.0, focal=1.0)
     red = lambda p: torch.tensor([1.0, 0.0, 0.0]).expand(len(p), 3)  # noqa: E731
-    out = render_surface(vertices, surface.faces, red, background, cameras, 32, ("albedo",) * 2,
-                         torch.zeros(2))  # fmt: skip
+    out = render_surface(
+        vertices, surface.faces, red, background, cameras, 32, ("albedo",) * 2, torch.zeros(2)
+    )
     inside, outside = out.masks == 1, out.masks == 0  # not blended by the antialiasing
     assert inside.any() and outside.any()
     assert torch.allclose(out.images[inside], torch.tensor([1.0, 0.0, 0.0]), atol=1e-5)
@@ -47,8 +48,16 @@ def test_a_backdrop_replaces_the_environment_map_behind_the_views_it_picks():
     flat = lambda p: albedo.expand(len(p), 3)  # noqa: E731
     colors = torch.tensor([[0.9, 0.1, 0.8], [0.3, 0.3, 0.3]])
     backdrop = Backdrop(torch.tensor([True, False]), colors)
-    args = (surface.vertices, surface.faces, flat, background, cameras, 32, ("albedo",) * 2,
-            torch.zeros(2))  # fmt: skip
+    args = (
+        surface.vertices,
+        surface.faces,
+        flat,
+        background,
+        cameras,
+        32,
+        ("albedo",) * 2,
+        torch.zeros(2),
+    )
     out, plain = render_surface(*args, backdrop=backdrop), render_surface(*args)
     outside = out.masks == 0
     assert torch.allclose(out.images[0][outside[0]], colors[0]), "the picked view: its colour"

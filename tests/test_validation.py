@@ -233,8 +233,14 @@ def test_a_run_whose_step_goes_nan_stops_with_one_line_and_saves_no_nan():
     from m3d.stages.request import Given
     from m3d.stages.runner import Saving
 
-    cfg = replace(PRESETS["cpu"].coarse, iters=6, batch=1, resolution=16, samples_per_ray=64,
-                  occupancy_resolution=16)  # fmt: skip
+    cfg = replace(
+        PRESETS["cpu"].coarse,
+        iters=6,
+        batch=1,
+        resolution=16,
+        samples_per_ray=64,
+        occupancy_resolution=16,
+    )
     prior = tiny_pixel_prior()
     predict, calls = prior.predict_noise, []
 
@@ -264,8 +270,9 @@ def _with_coarse_config(checkpoint, **changes) -> bytes:
     records = list(checkpoint.manifest.lineage)
     index = next(i for i, r in enumerate(records) if r.stage == "coarse")
     records[index] = replace(records[index], config={**records[index].config, **changes})
-    return checkpoint_to_bytes(Checkpoint(replace(checkpoint.manifest, lineage=tuple(records)),
-                                          checkpoint.tensors))  # fmt: skip
+    return checkpoint_to_bytes(
+        Checkpoint(replace(checkpoint.manifest, lineage=tuple(records)), checkpoint.tensors)
+    )
 
 
 @pytest.mark.parametrize(

@@ -52,8 +52,9 @@ def test_sphere_interval():
 
 def test_opacity_through_a_ball_matches_beer_lambert():
     ball = Ball(sigma=2.0)
-    out = render_volume(ball, Black(), _front_camera(), 9, torch.Generator().manual_seed(0),
-                        samples_per_ray=2048)  # fmt: skip
+    out = render_volume(
+        ball, Black(), _front_camera(), 9, torch.Generator().manual_seed(0), samples_per_ray=2048
+    )
     centre = out.opacity[0, 4, 4]
     assert abs(centre - (1 - math.exp(-2.0 * 1.0))) < 5e-3, "path length 1 through the centre"
     assert out.opacity[0, 0, 0] < 1e-6, "a corner ray misses the ball"
@@ -67,8 +68,9 @@ def test_opacity_through_a_ball_matches_beer_lambert():
 def test_opacity_gradient_matches_finite_differences():
     def opacity(sigma):
         ball = Ball(sigma)
-        out = render_volume(ball, Black(), _front_camera(), 5, torch.Generator().manual_seed(0),
-                            samples_per_ray=256)  # fmt: skip
+        out = render_volume(
+            ball, Black(), _front_camera(), 5, torch.Generator().manual_seed(0), samples_per_ray=256
+        )
         return out.opacity.sum(), ball
 
     total, ball = opacity(1.5)
@@ -100,8 +102,14 @@ def test_the_coarse_field_starts_as_a_blob_at_the_origin_and_learns():
     geometry = Geometry(HashGridConfig(4, 10, 2, 4, 32), *shape)
     centre, outside = geometry.density(torch.tensor([[0.0, 0, 0], [1.5, 0, 0]]))
     assert centre > 5 and outside < 1e-3, "softplus(10 (1 - |x| / 0.5)) before any training"
-    out = render_volume(geometry, Background(PAPER.background_hidden), _front_camera(), 8,
-                        torch.Generator().manual_seed(0), samples_per_ray=128)  # fmt: skip
+    out = render_volume(
+        geometry,
+        Background(PAPER.background_hidden),
+        _front_camera(),
+        8,
+        torch.Generator().manual_seed(0),
+        samples_per_ray=128,
+    )
     out.images.mean().backward()
     assert geometry.encoding.table.grad.abs().sum() > 0
     assert geometry.density_albedo.hidden.weight.grad.abs().sum() > 0
@@ -123,12 +131,20 @@ def test_a_backdrop_replaces_the_environment_map_behind_the_views_it_picks():
     ball, sky = Ball(sigma=50.0), Grey()
     colors = torch.tensor([[0.1, 0.9, 0.3], [0.7, 0.7, 0.7]])
     backdrop = Backdrop(torch.tensor([True, False]), colors)
-    out = render_volume(ball, sky, cameras, 9, torch.Generator().manual_seed(0),
-                        samples_per_ray=512, backdrop=backdrop)  # fmt: skip
+    out = render_volume(
+        ball,
+        sky,
+        cameras,
+        9,
+        torch.Generator().manual_seed(0),
+        samples_per_ray=512,
+        backdrop=backdrop,
+    )
     assert torch.allclose(out.images[0, 0, 0], colors[0]), "the picked view: its solid colour"
     assert torch.allclose(out.images[1, 0, 0], torch.full((3,), 0.5)), "the other: the map"
-    plain = render_volume(ball, sky, cameras, 9, torch.Generator().manual_seed(0),
-                          samples_per_ray=512)  # fmt: skip
+    plain = render_volume(
+        ball, sky, cameras, 9, torch.Generator().manual_seed(0), samples_per_ray=512
+    )
     assert torch.equal(out.images[1], plain.images[1]) and torch.equal(out.opacity, plain.opacity)
     # Behind the ball (opaque at the centre) the backdrop barely shows; the map learns only
     # from the views it is seen in.

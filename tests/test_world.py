@@ -89,8 +89,13 @@ def test_patterns_show_at_128_and_not_at_32():
     cams = sample_cameras(8, COARSE_CAMERAS, torch.Generator().manual_seed(1))
 
     def spread(resolution):
-        image = render(parse("a red cube with white stripes"), cams, resolution,
-                       torch.Generator().manual_seed(0), shading="albedo")  # fmt: skip
+        image = render(
+            parse("a red cube with white stripes"),
+            cams,
+            resolution,
+            torch.Generator().manual_seed(0),
+            shading="albedo",
+        )
         inner = image.masks > 0.999
         return image.images[inner].std(0).mean().item()
 

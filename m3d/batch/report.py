@@ -65,8 +65,23 @@ def write_report(outdir: Path, jobs_order: list[str] | None = None) -> tuple[Pat
 
 
 def _result(record: dict) -> dict:
-    keys = ("id", "name", "prompt", "seed", "status", "error", "sweep", "values", "source",
-            "scores", "seconds", "total_s", "files", "turntable", "ran_on")  # fmt: skip
+    keys = (
+        "id",
+        "name",
+        "prompt",
+        "seed",
+        "status",
+        "error",
+        "sweep",
+        "values",
+        "source",
+        "scores",
+        "seconds",
+        "total_s",
+        "files",
+        "turntable",
+        "ran_on",
+    )
     return {key: record.get(key) for key in keys}
 
 
@@ -80,8 +95,9 @@ def page(found: list[dict]) -> str:
     for sweep, members in groups.items():
         members.sort(key=lambda r: r["name"] != f"{sweep}-base")  # the base first
         title = "Jobs" if sweep is None else f"Sweep {html.escape(sweep)}"
-        cards = "\n".join(_card(r, base=sweep is not None and r["name"] == f"{sweep}-base")
-                          for r in members)  # fmt: skip
+        cards = "\n".join(
+            _card(r, base=sweep is not None and r["name"] == f"{sweep}-base") for r in members
+        )
         sections.append(f"<h2>{title}</h2>\n<div class=grid>\n{cards}\n</div>")
     buttons = (
         "<button onclick=\"sortBy('iou', false)\">IoU, best first</button>"
@@ -103,12 +119,16 @@ def _card(record: dict, base: bool) -> str:
     iou, color = scores.get("iou"), scores.get("color_error")
     against = scores.get("iou_against")
     job = html.escape(record["id"])
-    parts = [f"<div class='card{' failed' if record['status'] != 'done' else ''}"
-             f"{' base' if base else ''}' data-iou='{_number(iou)}' data-color='{_number(color)}' "
-             f"data-time='{_number(record.get('total_s'))}'>"]  # fmt: skip
+    parts = [
+        f"<div class='card{' failed' if record['status'] != 'done' else ''}"
+        f"{' base' if base else ''}' data-iou='{_number(iou)}' data-color='{_number(color)}' "
+        f"data-time='{_number(record.get('total_s'))}'>"
+    ]
     if record.get("turntable"):
-        parts.append(f"<img src='{job}/{html.escape(record['turntable'])}' "
-                     f"alt='turntable of {html.escape(record['prompt'])}'>")  # fmt: skip
+        parts.append(
+            f"<img src='{job}/{html.escape(record['turntable'])}' "
+            f"alt='turntable of {html.escape(record['prompt'])}'>"
+        )
     parts.append(f"<div class=prompt>{html.escape(record['prompt'])}</div>")
     meta = [f"seed {record['seed']}", record["status"], f"{record.get('total_s', 0):.0f} s"]
     if iou is not None:

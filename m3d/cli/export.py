@@ -4,13 +4,11 @@ import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.io import file_output_options, input_argument
-from m3d.cli.options import config_options, given, preset_option
+from m3d.cli.options import config_options, preset_option
 from m3d.stages.config import ExportConfig
 
-OPTIONS = (
-    "texture_size", "faces", "max_error", "texture", "vertex_colors", "texture_format",
-    "resolution", "origin", "embed",
-)  # fmt: skip
+OPTIONS = ("texture_size", "faces", "max_error", "texture", "vertex_colors", "texture_format")
+OPTIONS += ("resolution", "origin", "embed")
 
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Write a textured mesh file.")
@@ -52,51 +50,31 @@ def export(input_path, output_path, preset, overwrite, name, **values) -> None:
 
     from m3d.cli.common import resolve_device
     from m3d.cli.io import Output, read_checkpoint
+    from m3d.cli.progress import command_progress
     from m3d.formats.atomic import atomic_write_set
     from m3d.formats.mesh_export import exporter_for
     from m3d.stages import export as stage
-    from m3d.stages.config import default_preset, override, preset_config
+    from m3d.stages.request import Given, new_config
 
     exporter_for(output_path)  # an unknown format fails before anything else
     stage.check_name(name)
-    preset = preset or default_preset(resolve_device().type)
-    cfg = override(preset_config(preset, "export"), given(values, OPTIONS))
-    target = Path(output_path)
+    cfg = new_config("export", Given(preset=preset, options=values, device=resolve_device().type))
+    target, began = Path(output_path), time.monotonic()
     outputs = {
         name: Output.prepare(str(target.with_name(name)), binary=True, overwrite=overwrite)
         for name in stage.file_names(cfg, output_path)
     }
     checkpoint = read_checkpoint(input_path, ("field", "dmtet"), needed_by="export")
-    began = time.monotonic()
+    with command_progress("export") as shown:
 
-    def progress(event) -> None:
-        _status(f"export: {stage.STEPS[event.step - 1]} done ({time.monotonic() - began:.1f} s)")
+        def progress(event) -> None:
+            step = stage.STEPS[event.step - 1]
+            shown.note(f"export: {step} done ({time.monotonic() - began:.1f} s)")
 
-    files, mesh = stage.run(
-        checkpoint, cfg, target=output_path, progress=progress, source=input_path or "<stdin>",
-        name=name,
-    )  # fmt: skip
-    order = list(files)[1:] + list(files)[:1]  # the main file last: once it exists, all do
-    atomic_write_set({outputs[file].path: files[file] for file in order}, overwrite=overwrite)
-    _status(f"export: wrote {', '.join(files)} ({_summary(mesh)})")
-
-
-def _summary(mesh) -> str:
-    """Faces, vertices and, when textured, the texture and how its charts use it."""
-    text = f"{len(mesh.faces)} faces, {len(mesh.vertices)} vertices"
-    if mesh.texture is None:
-        return text
-    from m3d.geometry.uv import chart_count, coverage
-
-    height, width = mesh.texture.shape[:2]
-    return (
-        f"{text}, {width}x{height} texture, {chart_count(mesh.faces)} UV charts covering "
-        f"{coverage(mesh.uv, mesh.faces):.0%} of it"
-    )
-
-
-def _status(line: str) -> None:
-    from m3d.cli.common import verbosity
-
-    if verbosity() >= 0:
-        click.echo(line, err=True)
+        source = input_path or "<stdin>"
+        files, mesh = stage.run(
+            checkpoint, cfg, target=output_path, progress=progress, source=source, name=name
+        )
+        order = list(files)[1:] + list(files)[:1]  # the main file last: once it exists, all do
+        atomic_write_set({outputs[f].path: files[f] for f in order}, overwrite=overwrite)
+        shown.note(f"export: wrote {', '.join(files)} ({stage.summary(mesh)})")

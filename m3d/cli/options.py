@@ -152,8 +152,3 @@ def _preset_values(cls: type, name: str) -> dict[str, object]:
             if type(cfg) is cls and getattr(cfg, name) is not None:
                 values[preset] = getattr(cfg, name)
     return values
-
-
-def given(values: dict, names: Sequence[str]) -> dict:
-    """The config values a command was given, by field name (None: not given)."""
-    return {name: values[name] for name in names}

@@ -6,11 +6,18 @@ from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.prior_option import prior_option
 
 
-@click.command("export-onnx", context_settings=CONTEXT_SETTINGS,
-               short_help="Write a prior's denoiser as ONNX.")  # fmt: skip
+@click.command(
+    "export-onnx", context_settings=CONTEXT_SETTINGS, short_help="Write a prior's denoiser as ONNX."
+)
 @prior_option
-@click.option("-o", "--output", "output_path", metavar="DIR", required=True,
-              help="The folder to write (created; must not exist unless --overwrite).")  # fmt: skip
+@click.option(
+    "-o",
+    "--output",
+    "output_path",
+    metavar="DIR",
+    required=True,
+    help="The folder to write (created; must not exist unless --overwrite).",
+)
 @click.option("--overwrite", is_flag=True, help="Replace DIR's files if it exists.")
 @verbosity_options
 def export_onnx(prior_path, output_path, overwrite) -> None:

@@ -105,9 +105,15 @@ class _KernelEncode(torch.autograd.Function):
         levels, size, features = table.shape
         out = torch.empty(points.shape[0], levels * features, dtype=torch.float32)
         lib.hashgrid_forward(
-            points.data_ptr(), table.data_ptr(), scales.data_ptr(), out.data_ptr(),
-            points.shape[0], levels, size, features,
-        )  # fmt: skip
+            points.data_ptr(),
+            table.data_ptr(),
+            scales.data_ptr(),
+            out.data_ptr(),
+            points.shape[0],
+            levels,
+            size,
+            features,
+        )
         ctx.save_for_backward(points, scales)
         ctx.table_shape = table.shape
         return out
@@ -121,9 +127,15 @@ class _KernelEncode(torch.autograd.Function):
         grad_table = torch.empty(ctx.table_shape, dtype=torch.float32)  # the kernel zeroes it
         grad_out = grad_out.contiguous().float()
         library().hashgrid_backward(
-            points.data_ptr(), grad_out.data_ptr(), scales.data_ptr(), grad_table.data_ptr(),
-            points.shape[0], levels, size, features,
-        )  # fmt: skip
+            points.data_ptr(),
+            grad_out.data_ptr(),
+            scales.data_ptr(),
+            grad_table.data_ptr(),
+            points.shape[0],
+            levels,
+            size,
+            features,
+        )
         return None, grad_table, None
 
 

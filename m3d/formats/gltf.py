@@ -88,7 +88,7 @@ def asset_tree(
             ARRAY_BUFFER,
             min=positions.min(0).tolist(),
             max=positions.max(0).tolist(),
-        )  # fmt: skip
+        )
     }
     if primitive.normals is not None:
         attributes["NORMAL"] = accessor(
@@ -131,9 +131,13 @@ def asset_tree(
         image = buffer.view(primitive.texture_png)
         tree["images"] = [{"name": name, "bufferView": image, "mimeType": "image/png"}]
         tree["samplers"] = [
-            {"magFilter": LINEAR, "minFilter": LINEAR_MIPMAP_LINEAR, "wrapS": CLAMP_TO_EDGE,
-             "wrapT": CLAMP_TO_EDGE}
-        ]  # fmt: skip
+            {
+                "magFilter": LINEAR,
+                "minFilter": LINEAR_MIPMAP_LINEAR,
+                "wrapS": CLAMP_TO_EDGE,
+                "wrapT": CLAMP_TO_EDGE,
+            }
+        ]
         tree["textures"] = [{"sampler": 0, "source": 0}]
         pbr["baseColorTexture"] = {"index": 0}
     data = bytes(buffer.data) + b"\x00" * (-len(buffer.data) % 4)

@@ -95,9 +95,12 @@ def export_obj(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str,
     body = [line for line in text.splitlines() if not line.startswith(("mtllib", "usemtl", "#"))]
     textured = mesh.texture is not None
     lines = [
-        text_record(placement, ".obj"), *([f"mtllib {stem}.mtl"] if textured else []),
-        f"o {asset.name}", *([f"usemtl {asset.name}"] if textured else []), *body,
-    ]  # fmt: skip
+        text_record(placement, ".obj"),
+        *([f"mtllib {stem}.mtl"] if textured else []),
+        f"o {asset.name}",
+        *([f"usemtl {asset.name}"] if textured else []),
+        *body,
+    ]
     files = {f"{stem}.obj": b""}
     if textured:
         image = f"{stem}.{mesh.texture_format}"
@@ -179,9 +182,12 @@ def _gltf_tree(mesh: ExportMesh, asset: Asset) -> tuple[dict, bytes]:
         texture_png=None if mesh.texture is None else encode_image(mesh.texture, "png"),
     )
     return asset_tree(
-        primitive, Material(METALLIC, ROUGHNESS), asset.name, placement.record(),
+        primitive,
+        Material(METALLIC, ROUGHNESS),
+        asset.name,
+        placement.record(),
         f"m3d {__version__}",
-    )  # fmt: skip
+    )
 
 
 def _rgba8(colors: np.ndarray) -> np.ndarray:

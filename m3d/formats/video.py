@@ -18,8 +18,14 @@ def encode_gif(frames: np.ndarray, fps: float) -> bytes:
 
     images = [Image.fromarray(as_uint8(frame)) for frame in frames]
     buffer = io.BytesIO()
-    images[0].save(buffer, format="GIF", save_all=True, append_images=images[1:],
-                   duration=round(1000 / fps), loop=0)  # fmt: skip
+    images[0].save(
+        buffer,
+        format="GIF",
+        save_all=True,
+        append_images=images[1:],
+        duration=round(1000 / fps),
+        loop=0,
+    )
     return buffer.getvalue()
 
 
@@ -33,8 +39,11 @@ def encode_mp4(frames: np.ndarray, fps: float) -> bytes:
 
     pixels = as_uint8(frames)
     height, width = pixels.shape[1] + pixels.shape[1] % 2, pixels.shape[2] + pixels.shape[2] % 2
-    pixels = np.pad(pixels, ((0, 0), (0, height - pixels.shape[1]), (0, width - pixels.shape[2]),
-                             (0, 0)), mode="edge")  # fmt: skip
+    pixels = np.pad(
+        pixels,
+        ((0, 0), (0, height - pixels.shape[1]), (0, width - pixels.shape[2]), (0, 0)),
+        mode="edge",
+    )
     buffer = io.BytesIO()
     with av.open(buffer, mode="w", format="mp4") as container:
         stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1000))

@@ -70,9 +70,12 @@ def decimate_within(
 
 
 def surface_distance(
-    vertices: np.ndarray, faces: np.ndarray, other_vertices: np.ndarray, other_faces: np.ndarray,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    other_vertices: np.ndarray,
+    other_faces: np.ndarray,
     samples: int = 20000,
-) -> float:  # fmt: skip
+) -> float:
     """The larger of the two one-sided Hausdorff distances between two surfaces, measured at
     every vertex of each and at `samples` points on its faces. The points are drawn with a
     fixed seed and handed to pymeshlab as vertices (all of which it then measures), since its
@@ -90,11 +93,14 @@ def surface_distance(
         meshes.add_mesh(pymeshlab.Mesh(points))
     return max(
         meshes.get_hausdorff_distance(
-            sampledmesh=2 + a, targetmesh=1 - a, samplevert=True, sampleface=False,
+            sampledmesh=2 + a,
+            targetmesh=1 - a,
+            samplevert=True,
+            sampleface=False,
             samplenum=len(meshes.mesh(2 + a).vertex_matrix()),
         )["max"]
         for a in (0, 1)
-    )  # fmt: skip
+    )
 
 
 def _surface_points(vertices: np.ndarray, faces: np.ndarray, count: int) -> np.ndarray:

@@ -64,9 +64,13 @@ def builtin_part(checkpoint, part: dict, space: str, source: str):
     if not isinstance(recorded, dict):
         raise CheckpointError(f"{source}: damaged: its {space} part has no 'prior' config")
     return builtin_prior(
-        recorded, space == "latent", checkpoint.tensors, lambda name: f"{space}.{name}", source,
+        recorded,
+        space == "latent",
+        checkpoint.tensors,
+        lambda name: f"{space}.{name}",
+        source,
         f"(its {space} part)",
-    )  # fmt: skip
+    )
 
 
 def with_identifier(base, token: str):

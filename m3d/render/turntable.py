@@ -57,12 +57,21 @@ def field_viewable(geometry, background, cfg) -> Viewable:
     def draw(cameras: Cameras, size: int, mode: str) -> Tensor:
         views = [
             render_volume(
-                geometry, background, cameras[i : i + 1], size,
-                torch.Generator().manual_seed(0), grid, cfg.samples_per_ray * 2,
-                cfg.bound_radius, (mode,), torch.zeros(1),
-            ).images[0].cpu()
+                geometry,
+                background,
+                cameras[i : i + 1],
+                size,
+                torch.Generator().manual_seed(0),
+                grid,
+                cfg.samples_per_ray * 2,
+                cfg.bound_radius,
+                (mode,),
+                torch.zeros(1),
+            )
+            .images[0]
+            .cpu()
             for i in range(len(cameras))
-        ]  # fmt: skip
+        ]
         return torch.stack(views)
 
     return Viewable(draw)
@@ -80,9 +89,16 @@ def mesh_viewable(vertices: Tensor, faces: Tensor, albedo, background, chunk: in
         for start in range(0, len(cameras), chunk):
             part = cameras[start : start + chunk].to(vertices.device)
             out = render_surface(
-                vertices, faces, albedo, background, part, size, (mode,) * len(part),
-                torch.zeros(len(part)), topology,
-            )  # fmt: skip
+                vertices,
+                faces,
+                albedo,
+                background,
+                part,
+                size,
+                (mode,) * len(part),
+                torch.zeros(len(part)),
+                topology,
+            )
             images.append(out.images.cpu())
         return torch.cat(images).clamp(0, 1)
 

@@ -137,6 +137,20 @@ def textured(vertices, faces, albedo, cfg: ExportConfig, report=lambda step: Non
     )
 
 
+def summary(mesh: ExportMesh) -> str:
+    """Faces, vertices and, when textured, the texture and how its charts use it."""
+    text = f"{len(mesh.faces)} faces, {len(mesh.vertices)} vertices"
+    if mesh.texture is None:
+        return text
+    from m3d.geometry.uv import chart_count, coverage
+
+    height, width = mesh.texture.shape[:2]
+    return (
+        f"{text}, {width}x{height} texture, {chart_count(mesh.faces)} UV charts covering "
+        f"{coverage(mesh.uv, mesh.faces):.0%} of it"
+    )
+
+
 def source_surface(checkpoint, source: str, resolution: int) -> Mesh:
     """Step 1: the checkpoint's surface (float64 vertices, for cleanup) and its albedo field."""
     from m3d.stages.surfaces import checkpoint_surface

@@ -72,8 +72,9 @@ def pose_problems(report: dict, up: int, front: str) -> list[str]:
     if abs(low) > 1e-3 or abs(high - 1.0) > 1e-3:
         problems.append(f"not standing 1.0 tall on {axis} = 0: {axis} {low}..{high}")
     if report["nose"] != front or report["ear"] != "+X":
-        problems.append(f"faces {report['nose']} with its right {report['ear']}, "
-                        f"not {front} and +X")  # fmt: skip
+        problems.append(
+            f"faces {report['nose']} with its right {report['ear']}, not {front} and +X"
+        )
     return problems
 
 
@@ -129,8 +130,10 @@ def main() -> int:
     folder.mkdir(parents=True, exist_ok=True)
     files = write_figures(folder)
     failed = False
-    for viewer, run, judge in (("blender", blender, blender_problems),
-                               ("three.js", three, three_problems)):  # fmt: skip
+    for viewer, run, judge in (
+        ("blender", blender, blender_problems),
+        ("three.js", three, three_problems),
+    ):
         if not available()[viewer]:
             print(f"{viewer}: not installed, skipped")
             continue

@@ -279,9 +279,13 @@ def load_builtin_prior(checkpoint, source: str) -> BuiltinPrior:
         return f"ema.{name}" if averaged else name
 
     return builtin_prior(
-        recorded, stage == LATENT_RECIPE, checkpoint.tensors, stored, source,
+        recorded,
+        stage == LATENT_RECIPE,
+        checkpoint.tensors,
+        stored,
+        source,
         "(give a file written by the builtin training recipes)",
-    )  # fmt: skip
+    )
 
 
 def builtin_prior(recorded, latent: bool, tensors, stored, source: str, hint: str):
