@@ -27,6 +27,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from torch import Tensor, nn
 
 from m3d.cache import cache_folder
@@ -73,8 +74,6 @@ class DiffusersPrior:
 
         def component(name: str, library):
             """A component, of a class and with weights that pipeline_space checked."""
-            from safetensors import SafetensorError
-
             cls = getattr(library, index[name][1], None)
             if cls is None:
                 raise InputError(

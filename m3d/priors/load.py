@@ -25,7 +25,13 @@ from importlib import resources
 from pathlib import Path
 
 from m3d.errors import InputError
+from m3d.formats.checkpoint import read_checkpoint_file
 from m3d.formats.manifest import PriorRef
+from m3d.priors.builtin.model import load_builtin_prior
+from m3d.priors.builtin.text import vocabulary
+from m3d.priors.diffusers_prior import load_diffusers_prior
+from m3d.priors.onnx_prior import load_onnx_prior
+from m3d.priors.personal import is_personal, load_personal, parts_of
 from m3d.priors.protocol import Prior
 
 SPACES = ("pixel", "latent")
@@ -130,18 +136,10 @@ def _check_same_weights(recorded: PriorRef, value: str, space: str, named: str) 
 
 def load_prior(value: str | None, space: str, device: str = "cpu"):
     """The prior `--prior value` names, on `device`; errors are InputError/CheckpointError."""
-    from m3d.formats.checkpoint import read_checkpoint_file
-    from m3d.priors.builtin.model import load_builtin_prior
-    from m3d.priors.personal import is_personal, load_personal
-
     spec = parse_prior(value, space)
     if spec.backend == "onnx":
-        from m3d.priors.onnx_prior import load_onnx_prior
-
         return load_onnx_prior(spec.target, device)
     if spec.backend == "diffusers":
-        from m3d.priors.diffusers_prior import load_diffusers_prior
-
         return load_diffusers_prior(spec.target, device), None
     if spec.backend == "builtin":
         path = shipped_weights(spec.target)
@@ -185,9 +183,6 @@ def pixel_companion(value: str | None) -> str | None:
     """The `--prior` value of the pixel prior that comes with the latent prior `value`: the
     builtin pixel prior for the builtin latent one, a personalized file's own pixel part; None
     for any other prior (a diffusers, ONNX or builtin-recipe latent prior, or a pixel prior)."""
-    from m3d.formats.checkpoint import read_checkpoint_file
-    from m3d.priors.personal import is_personal, parts_of
-
     spec = parse_prior(value, "latent")
     if spec.backend == "builtin":
         return "builtin:pixel" if spec.target == "latent" else None
@@ -201,8 +196,6 @@ def pixel_companion(value: str | None) -> str | None:
 def describe(prior, checkpoint, source: str) -> dict:
     """What `m3d prior info` reports of a loaded prior: kind, space, resolution, parameter
     count, and for a prior file its training steps and vocabulary (None: free text)."""
-    from m3d.priors.builtin.text import vocabulary
-
     backend = parse_prior(source, prior.space).backend
     record = checkpoint.manifest.lineage[-1] if checkpoint is not None else None
     parameters = sum(p.numel() for m in prior.modules().values() for p in m.parameters())

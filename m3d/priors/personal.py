@@ -17,6 +17,8 @@ from dataclasses import replace
 import torch
 
 from m3d.errors import CheckpointError, InputError
+from m3d.priors.builtin.model import builtin_prior
+from m3d.priors.lora import load_lora_part
 
 PERSONALIZE = "personalize"
 
@@ -50,16 +52,12 @@ def load_personal(checkpoint, source: str, space: str, device: str = "cpu"):
         )
     part = parts[space]
     if part.get("kind") == "lora":
-        from m3d.priors.lora import load_lora_part
-
         return load_lora_part(checkpoint, part, source, device)
     return builtin_part(checkpoint, part, space, source).to(device)
 
 
 def builtin_part(checkpoint, part: dict, space: str, source: str):
     """A builtin prior rebuilt from a personalized file's part, weights loaded, frozen."""
-    from m3d.priors.builtin.model import builtin_prior
-
     recorded = part.get("prior")
     if not isinstance(recorded, dict):
         raise CheckpointError(f"{source}: damaged: its {space} part has no 'prior' config")

@@ -25,6 +25,7 @@ from torch import Tensor
 from m3d.errors import InputError
 from m3d.formats.images import read_picture
 from m3d.world.captions import VIEWS
+from m3d.world.render import backgrounds
 
 MIN_SIDE = 8  # pixels: a smaller image shows no subject
 
@@ -136,7 +137,5 @@ def composited(
     """A cut-out over a random background (drawn from `generator`); an opaque image as it is."""
     if alpha is None:
         return rgb
-    from m3d.world.render import backgrounds
-
     background = backgrounds(1, rgb.shape[-1], generator)[0].permute(2, 0, 1)
     return alpha * rgb + (1 - alpha) * background

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from jaxtyping import Float, Int
 from torch import Tensor
 
@@ -35,8 +36,6 @@ class VertexAlbedo:
 
 def texture_lookup(texture: Float[Tensor, "H W 3"]) -> Callable[[Tensor], Tensor]:
     """Bilinear samples of a texture image at UVs ((0, 0): bottom-left, repeating)."""
-    import torch.nn.functional as F
-
     image = texture.permute(2, 0, 1)[None]
 
     def lookup(uv: Float[Tensor, "N 2"]) -> Float[Tensor, "N 3"]:

@@ -15,7 +15,12 @@ import torch
 from jaxtyping import Float
 from torch import Tensor
 
+from m3d.formats.meshes import read_mesh
+from m3d.geometry.mesh_ops import edge_topology
+from m3d.geometry.occupancy import OccupancyGrid
 from m3d.render.cameras import Cameras, orbit_cameras
+from m3d.render.surface import VertexAlbedo, render_surface, texture_lookup
+from m3d.render.volume import render_volume
 
 MODES = ("diffuse", "textureless")
 
@@ -46,9 +51,6 @@ def fitting_distance(radius: float | None) -> float:
 
 def field_viewable(geometry, background, cfg) -> Viewable:
     """A coarse field, volume-rendered at twice its training samples per ray."""
-    from m3d.geometry.occupancy import OccupancyGrid
-    from m3d.render.volume import render_volume
-
     device = next(geometry.parameters()).device
     grid = OccupancyGrid(cfg.occupancy_resolution, cfg.bound_radius, init=0.0, decay=1.0)
     for seed in range(2):  # the field as it is now, not an optimizer's lagging grid
@@ -79,9 +81,6 @@ def field_viewable(geometry, background, cfg) -> Viewable:
 
 def mesh_viewable(vertices: Tensor, faces: Tensor, albedo, background, chunk: int = 4) -> Viewable:
     """A triangle mesh, rasterized; `albedo` a volume texture or a VertexAlbedo."""
-    from m3d.render.raster import edge_topology
-    from m3d.render.surface import render_surface
-
     topology = edge_topology(faces)
 
     def draw(cameras: Cameras, size: int, mode: str) -> Tensor:
@@ -109,9 +108,6 @@ def mesh_file_viewable(path: str | Path) -> Viewable:
     """A mesh file in the world frame on a white background, coloured by its texture or vertex
     colours, else grey; one that would not fit the view (further than `FAR` from the origin) is
     centred and scaled to 0.8."""
-    from m3d.formats.meshes import read_mesh
-    from m3d.render.surface import VertexAlbedo, texture_lookup
-
     data = read_mesh(path)
     vertices = torch.from_numpy(data.vertices).float()
     if vertices.norm(dim=-1).max() > FAR:

@@ -22,9 +22,14 @@ import torch
 
 from m3d.errors import InputError
 from m3d.formats.mesh_export import Asset, ExportMesh, exporter_for, slug
+from m3d.geometry.cleanup import clean, decimate, decimate_within
 from m3d.geometry.mesh import Mesh
+from m3d.geometry.mesh_ops import vertex_normals
+from m3d.geometry.uv import chart_count, coverage, unwrap
+from m3d.render.bake import bake
 from m3d.stages.config import ExportConfig, check
 from m3d.stages.progress import Progress, ProgressEvent
+from m3d.stages.surfaces import checkpoint_surface
 
 STEPS = ("surface", "cleanup", "decimation", "unwrap", "bake")
 
@@ -95,8 +100,6 @@ def export(checkpoint, source: str, cfg: ExportConfig, progress: Progress | None
 
     surface = source_surface(checkpoint, source, cfg.resolution)
     report("surface")
-    from m3d.geometry.cleanup import clean, decimate, decimate_within
-
     vertices, faces = clean(surface.vertices, surface.faces, cfg.min_component)
     if len(faces) == 0:
         raise InputError(f"{source}: nothing is left of the surface after removing specks")
@@ -117,9 +120,6 @@ def textured(vertices, faces, albedo, cfg: ExportConfig, report=lambda step: Non
         for step in ("unwrap", "bake"):
             report(step)
         return ExportMesh(vertices.astype(np.float32), faces, vertex_colors=colors, normals=normals)
-    from m3d.geometry.uv import unwrap
-    from m3d.render.bake import bake
-
     cut = unwrap(vertices, faces, cfg.texture_size)
     report("unwrap")
     positions = torch.from_numpy(vertices[cut.source]).float()
@@ -142,8 +142,6 @@ def summary(mesh: ExportMesh) -> str:
     text = f"{len(mesh.faces)} faces, {len(mesh.vertices)} vertices"
     if mesh.texture is None:
         return text
-    from m3d.geometry.uv import chart_count, coverage
-
     height, width = mesh.texture.shape[:2]
     return (
         f"{text}, {width}x{height} texture, {chart_count(mesh.faces)} UV charts covering "
@@ -153,15 +151,11 @@ def summary(mesh: ExportMesh) -> str:
 
 def source_surface(checkpoint, source: str, resolution: int) -> Mesh:
     """Step 1: the checkpoint's surface (float64 vertices, for cleanup) and its albedo field."""
-    from m3d.stages.surfaces import checkpoint_surface
-
     found = checkpoint_surface(checkpoint, source, resolution)
     return Mesh(found.vertices.double(), found.faces.long(), albedo=found.albedo)
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    from m3d.geometry.mesh_ops import vertex_normals
-
     normals = vertex_normals(torch.from_numpy(vertices).float(), torch.from_numpy(faces))
     return normals.numpy()
 

@@ -18,6 +18,8 @@ import time
 from collections.abc import Callable, Mapping
 from typing import Protocol, runtime_checkable
 
+import torch
+
 from m3d.errors import Terminated
 from m3d.stages.progress import Progress, ProgressEvent
 
@@ -33,8 +35,6 @@ class Resumable(Protocol):
 
 def generator_for(seed: int, k: int):
     """The generator of iteration k of a run seeded `seed`."""
-    import torch
-
     return torch.Generator().manual_seed((seed * 1_000_003 + k) % 2**64)
 
 

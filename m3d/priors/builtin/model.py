@@ -8,14 +8,15 @@ paper's). Weights come from the training recipes (the repository's `training` pa
 """
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Annotated, Any, ClassVar
 
 import torch
 from jaxtyping import Float, Int
 from torch import Tensor, nn
 
-from m3d.formats.configs import Between
+from m3d.errors import CheckpointError
+from m3d.formats.configs import Between, config_from_dict
 from m3d.priors.builtin import vae
 from m3d.priors.builtin.text import TextEncoder, text_problems, tokenize
 from m3d.priors.builtin.unet import UNet, UNetConfig, Width
@@ -236,8 +237,6 @@ class BuiltinLatentPrior(BuiltinPrior):
 def with_camera(prior: BuiltinPrior) -> BuiltinPrior:
     """A camera-aware copy of a builtin prior: its weights, and a camera branch whose last
     layer is zero, so that it predicts exactly what `prior` does until the branch is trained."""
-    from dataclasses import replace
-
     aware = type(prior)(replace(prior.config, camera=True))
     for name, module in prior.modules().items():
         missing, unexpected = aware.modules()[name].load_state_dict(
@@ -258,8 +257,6 @@ VAE_RECIPE = "train-vae"  # an autoencoder alone: what a latent recipe starts fr
 def load_builtin_prior(checkpoint, source: str) -> BuiltinPrior:
     """The prior stored in a `prior` checkpoint written by a training recipe (pixel or latent),
     with the moving average of its weights where the file has one."""
-    from m3d.errors import CheckpointError
-
     record = checkpoint.manifest.lineage[-1] if checkpoint.manifest.lineage else None
     stage = record.stage if record is not None else None
     if stage not in (PIXEL_RECIPE, LATENT_RECIPE):
@@ -292,9 +289,6 @@ def builtin_prior(recorded, latent: bool, tensors, stored, source: str, hint: st
     """A builtin prior built from its recorded config, its modules' weights loaded from the
     tensors under `stored(name)`, frozen (a fine-tuner turns on what it trains). A config
     that builds no model or weights that do not fit it are a CheckpointError."""
-    from m3d.errors import CheckpointError
-    from m3d.formats.configs import config_from_dict
-
     config = config_from_dict(LatentConfig if latent else BuiltinConfig, recorded, source)
     if problems := config.problems():  # torch would fail building or running its modules
         raise CheckpointError(
@@ -309,8 +303,6 @@ def builtin_prior(recorded, latent: bool, tensors, stored, source: str, hint: st
 
 def load_weights(module: nn.Module, name: str, tensors: Mapping[str, Tensor], source: str) -> None:
     """Load the tensors stored under `name.` into `module`; any mismatch is a CheckpointError."""
-    from m3d.errors import CheckpointError
-
     state = {k[len(name) + 1 :]: v.float() for k, v in tensors.items() if k.startswith(f"{name}.")}
     try:
         missing, unexpected = module.load_state_dict(state, strict=False)
