@@ -27,7 +27,7 @@ from pathlib import Path
 from m3d.errors import InputError
 from m3d.formats.checkpoint import read_checkpoint_file
 from m3d.formats.manifest import PriorRef
-from m3d.priors.builtin.model import load_builtin_prior
+from m3d.priors.builtin.model import BuiltinPrior, load_builtin_prior
 from m3d.priors.builtin.text import vocabulary
 from m3d.priors.diffusers_prior import load_diffusers_prior
 from m3d.priors.onnx_prior import load_onnx_prior
@@ -199,7 +199,7 @@ def describe(prior, checkpoint, source: str) -> dict:
     backend = parse_prior(source, prior.space).backend
     record = checkpoint.manifest.lineage[-1] if checkpoint is not None else None
     parameters = sum(p.numel() for m in prior.modules().values() for p in m.parameters())
-    tokens = getattr(getattr(prior, "config", None), "tokens", ())
+    tokens = prior.config.tokens if isinstance(prior, BuiltinPrior) else ()  # identifiers added
     return {
         "prior": source,
         "kind": {"file": "builtin"}.get(backend, backend),

@@ -88,13 +88,18 @@ class LoraRun:
 
 class _WithGradients:
     """A Stable Diffusion prior whose prompts are encoded afresh, with gradients (its own
-    encode_prompts caches them without)."""
+    encode_prompts caches them without); the rest of the protocol is the prior's."""
 
     def __init__(self, prior) -> None:
         self.prior = prior
-
-    def __getattr__(self, name: str):
-        return getattr(self.prior, name)
+        self.space, self.image_size, self.schedule = prior.space, prior.image_size, prior.schedule
+        self.guidance_scale = prior.guidance_scale
+        self.coarse_guidance_scale = prior.coarse_guidance_scale
+        self.sample_guidance_scale = prior.sample_guidance_scale
+        self.camera_aware = prior.camera_aware
+        self.latent_shape, self.decode_latents = prior.latent_shape, prior.decode_latents
+        self.encode_images, self.predict_noise = prior.encode_images, prior.predict_noise
+        self.modules = prior.modules
 
     def encode_prompts(self, prompts, negative) -> PromptEmbedding:
         prior = self.prior
