@@ -147,8 +147,7 @@ def measure(
 def environment_map(path: str):
     """The environment map of a field or dmtet checkpoint (directions to colours)."""
     from m3d.formats.checkpoint import read_checkpoint_file
-    from m3d.stages.lineage import dmtet_model
-    from m3d.stages.surfaces import field_modules
+    from m3d.stages.surfaces import dmtet_model, field_modules
 
     checkpoint = read_checkpoint_file(path, ("field", "dmtet"))
     if checkpoint.manifest.kind == "dmtet":

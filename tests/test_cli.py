@@ -39,6 +39,24 @@ def test_help_imports_no_torch():
     assert "HEAVY=\n" in result.stderr
 
 
+def test_info_validates_a_checkpoint_without_torch(tmp_path):
+    """`m3d info` answers in a fraction of a second: it reads the manifest and checks the
+    lineage's configs without importing torch."""
+    from builders import tiny_checkpoint
+
+    from m3d.formats.checkpoint import checkpoint_to_bytes
+
+    path = tmp_path / "x.m3d"
+    path.write_bytes(checkpoint_to_bytes(tiny_checkpoint()))
+    code = (
+        "import sys\nfrom m3d.cli.common import run\nfrom m3d.cli.main import cli\n"
+        f"try:\n    run(cli, ['info', {str(path)!r}])\nexcept SystemExit as e:\n    code = e.code\n"
+        "print('CODE=' + str(code) + ' TORCH=' + str('torch' in sys.modules), file=sys.stderr)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert "CODE=0 TORCH=False" in result.stderr, result.stderr
+
+
 @pytest.mark.parametrize("command", COMMANDS)
 def test_every_command_help_has_a_shell_example(command, m3d):
     result = m3d(command, "--help")

@@ -16,7 +16,7 @@ def _level_radius(level: float) -> float:
 
 def test_extract_of_a_known_field_gives_its_sphere_and_keeps_colour_and_environment():
     from m3d.stages import extract
-    from m3d.stages.lineage import dmtet_model
+    from m3d.stages.surfaces import dmtet_model
 
     field = sphere_field_checkpoint()
     out = extract.run(field, source="f.m3d", cfg=ExtractConfig(grid=32, threshold="2"))

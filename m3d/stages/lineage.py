@@ -8,7 +8,6 @@ every command, `m3d info` included.
 """
 
 from m3d.errors import CheckpointError
-from m3d.fields.dmtet_state import load_mesh_model
 from m3d.formats.configs import config_from_dict
 from m3d.formats.manifest import Manifest
 from m3d.stages.config import CoarseConfig, EditConfig, ExtractConfig, RefineConfig
@@ -35,11 +34,3 @@ def stage_config(manifest: Manifest, stage: str, cls: type, source: str):
     if record is None:
         raise CheckpointError(f"{source}: its lineage has no {stage} stage; was it written by m3d?")
     return config_from_dict(cls, record.config, source)
-
-
-def dmtet_model(checkpoint, source: str):
-    """The DMTet mesh model of a `dmtet` checkpoint, built as its lineage's coarse and extract
-    records say (m3d.fields.dmtet_state)."""
-    coarse = stage_config(checkpoint.manifest, "coarse", CoarseConfig, source)
-    extract = stage_config(checkpoint.manifest, "extract", ExtractConfig, source)
-    return load_mesh_model(coarse, extract.grid, checkpoint.tensors, source)

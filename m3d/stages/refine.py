@@ -34,11 +34,11 @@ from m3d.stages import edit, runner, sds_loop
 from m3d.stages import extract as extraction
 from m3d.stages import request as inputs
 from m3d.stages.config import EditConfig, RefineConfig
-from m3d.stages.lineage import dmtet_model
 from m3d.stages.progress import Progress
 from m3d.stages.request import Given, Request
 from m3d.stages.runner import Saving
 from m3d.stages.sds_loop import Rendered, SDSRun
+from m3d.stages.surfaces import dmtet_model
 
 FIELD_SETTINGS = {f.name for f in fields(EditConfig)}
 """What `--as field` takes: the edit stage's settings."""

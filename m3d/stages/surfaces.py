@@ -8,12 +8,13 @@ dmtet checkpoint's is its marching-tetrahedra mesh, coloured by its volume textu
 import torch
 
 from m3d.errors import InputError
+from m3d.fields.dmtet_state import load_mesh_model
 from m3d.fields.state import load_field
 from m3d.formats.checkpoint import Checkpoint
 from m3d.geometry.isosurface import auto_threshold, density_isosurface
 from m3d.geometry.mesh import Mesh
-from m3d.stages.config import CoarseConfig
-from m3d.stages.lineage import dmtet_model, stage_config
+from m3d.stages.config import CoarseConfig, ExtractConfig
+from m3d.stages.lineage import stage_config
 
 
 def field_modules(checkpoint: Checkpoint, source: str):
@@ -36,6 +37,14 @@ def field_isosurface(checkpoint: Checkpoint, source: str, resolution: int):
     except InputError as error:
         raise InputError(f"{source}: {error}") from None
     return geometry, found.surface
+
+
+def dmtet_model(checkpoint, source: str):
+    """The DMTet mesh model of a `dmtet` checkpoint, built as its lineage's coarse and extract
+    records say (m3d.fields.dmtet_state)."""
+    coarse = stage_config(checkpoint.manifest, "coarse", CoarseConfig, source)
+    extract = stage_config(checkpoint.manifest, "extract", ExtractConfig, source)
+    return load_mesh_model(coarse, extract.grid, checkpoint.tensors, source)
 
 
 def dmtet_surface(checkpoint: Checkpoint, source: str):
