@@ -125,6 +125,9 @@ def run_local(batch: Batch, jobs: int) -> None:
             for worker in Worker.ended(busy, timeout=1.0):
                 job, outcome = worker.outcome()
                 batch.ended(job, outcome)
+                if not worker.process.is_alive():  # it died with its job: a new one instead
+                    worker.close()
+                    workers[workers.index(worker)] = Worker(threads)
     finally:
         for worker in workers:
             worker.close()
