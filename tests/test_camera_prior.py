@@ -5,20 +5,21 @@ from dataclasses import replace
 
 import pytest
 import torch
+from builders import tiny_pixel_config
 
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.priors.builtin.model import (
-    BuiltinConfig,
     BuiltinPixelPrior,
     load_builtin_prior,
     with_branches,
 )
+from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds
 from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
 from training.recipes import PixelRecipe, TrainConfig
 from training.run import start, train
 
-TINY = BuiltinConfig(image_size=16, widths=(16, 32, 64), text_width=32, text_layers=1, heads=2)
+TINY = tiny_pixel_config()
 FRONT_AND_BACK = torch.tensor([[20.0, 0.0, 1.7, 1.0], [20.0, 180.0, 1.7, 1.0]])
 
 
@@ -73,7 +74,7 @@ def test_sds_hands_the_cameras_to_both_halves_of_guidance():
 
     prior.predict_noise = spy
     images = torch.rand(2, 3, 16, 16, generator=torch.Generator().manual_seed(1))
-    cfg = SDSConfig(guidance_scale=5.0)
+    cfg = SDSConfig(5.0, TimestepRange(), "uniform")
     prompts = ["a red mug, front view", "a red mug, back view"]
     a = sds(prior, images, prompts, cfg, torch.Generator().manual_seed(2), camera=FRONT_AND_BACK)
     assert torch.equal(seen[-1], torch.cat([FRONT_AND_BACK, FRONT_AND_BACK]))
@@ -84,11 +85,20 @@ def test_sds_hands_the_cameras_to_both_halves_of_guidance():
 
 
 def test_every_sds_stage_gives_its_prior_the_cameras_it_sampled():
+    from builders import loaded
+
     from m3d.stages import coarse
     from m3d.stages.config import PRESETS
+    from m3d.stages.request import Given
 
-    cfg = replace(PRESETS["cpu"].coarse, iters=2, batch=2, resolution=16, samples_per_ray=32,
-                  occupancy_resolution=16)  # fmt: skip
+    cfg = replace(
+        PRESETS["cpu"].coarse,
+        iters=2,
+        batch=2,
+        resolution=16,
+        samples_per_ray=32,
+        occupancy_resolution=16,
+    )
     prior, seen = _aware(), []
     predict = prior.predict_noise
 
@@ -97,7 +107,7 @@ def test_every_sds_stage_gives_its_prior_the_cameras_it_sampled():
         return predict(noisy, t, embedding, camera)
 
     prior.predict_noise = spy
-    coarse.run("a red cube", cfg, prior)
+    coarse.run(coarse.resolve(Given("a red cube", config=cfg, prior=loaded(prior))))
     assert len(seen) == 2 and all(c is not None and c.shape == (4, 4) for c in seen)
     cameras = torch.cat(seen)
     low, high = cfg.distance_range

@@ -1,7 +1,6 @@
 """Export and render: files that validate and reload, textures that match the field, commands."""
 
 import json
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -16,21 +15,10 @@ from m3d.formats.mesh_export import EXPORTERS
 from m3d.formats.meshes import read_mesh
 from m3d.render.bake import fill_empty
 from m3d.render.surface import texture_lookup
-from m3d.stages.config import ExtractConfig
 from m3d.stages.export import ExportConfig, export, textured
 
 VALIDATOR = Path(__file__).parent / "gltf" / "validate.js"
 RADIUS = 0.5 * (1 - float(torch.log(torch.expm1(torch.tensor(2.0)))) / 10)  # level 2
-
-
-@pytest.fixture(scope="module")
-def sphere_dmtet():
-    """The dmtet checkpoint of a red sphere (grid 32, surface at density 2)."""
-    from m3d.stages import extract
-
-    return extract.run(
-        sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=32, threshold="2")
-    )
 
 
 @pytest.fixture(scope="module")
@@ -110,8 +98,10 @@ def test_gltf_without_a_texture_has_a_white_non_metallic_material_and_linear_col
     (primitive,) = tree["meshes"][0]["primitives"]
     pbr = tree["materials"][primitive["material"]]["pbrMetallicRoughness"]
     assert pbr == {
-        "baseColorFactor": [1.0, 1.0, 1.0, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0
-    }  # fmt: skip
+        "baseColorFactor": [1.0, 1.0, 1.0, 1.0],
+        "metallicFactor": 0.0,
+        "roughnessFactor": 1.0,
+    }
     if colors == "none":
         assert "COLOR_0" not in primitive["attributes"] and read_mesh(path).vertex_colors is None
         return
@@ -254,8 +244,9 @@ def test_extract_export_render_through_real_pipes(m3d, sphere_files, tmp_path):
         return out
 
     field = sphere_files / "f.m3d"
-    out = shell(f"{M3D} extract {field} --grid 24 --threshold 2 | {M3D} export -o s.glb "
-                "--texture-size 128")  # fmt: skip
+    out = shell(
+        f"{M3D} extract {field} --grid 24 --threshold 2 | {M3D} export -o s.glb --texture-size 128"
+    )
     assert b"wrote s.glb" in out.stderr
     assert _validate(tmp_path / "s.glb")["issues"]["numErrors"] == 0
     shell(f"{M3D} export {field} --resolution 32 -o f.ply")  # a field, through its isosurface
@@ -271,8 +262,16 @@ def test_extract_export_render_through_real_pipes(m3d, sphere_files, tmp_path):
 
 @pytest.mark.parametrize("name", ["d.m3d", "f.m3d"])
 def test_render_png_of_checkpoints(m3d, sphere_files, tmp_path, name):
-    out = m3d("render", str(sphere_files / name), "-o", str(tmp_path / "t.png"),
-              "--views", "3", "--size", "32")  # fmt: skip
+    out = m3d(
+        "render",
+        str(sphere_files / name),
+        "-o",
+        str(tmp_path / "t.png"),
+        "--views",
+        "3",
+        "--size",
+        "32",
+    )
     assert out.returncode == 0, out.stderr.decode()
     from m3d.formats.images import read_image
 
@@ -284,8 +283,16 @@ def test_render_png_of_checkpoints(m3d, sphere_files, tmp_path, name):
 
 
 def test_render_mp4_has_every_frame(m3d, sphere_files, tmp_path):
-    out = m3d("render", str(sphere_files / "d.m3d"), "-o", str(tmp_path / "t.mp4"),
-              "--views", "5", "--size", "31")  # fmt: skip
+    out = m3d(
+        "render",
+        str(sphere_files / "d.m3d"),
+        "-o",
+        str(tmp_path / "t.mp4"),
+        "--views",
+        "5",
+        "--size",
+        "31",
+    )
     assert out.returncode == 0, out.stderr.decode()
     import av
 
@@ -295,8 +302,16 @@ def test_render_mp4_has_every_frame(m3d, sphere_files, tmp_path):
 
 
 def test_obj_export_writes_material_and_texture_beside_it(m3d, sphere_files, tmp_path):
-    out = m3d("export", str(sphere_files / "d.m3d"), "-o", str(tmp_path / "s.obj"),
-              "--texture-size", "64", "--faces", "2000")  # fmt: skip
+    out = m3d(
+        "export",
+        str(sphere_files / "d.m3d"),
+        "-o",
+        str(tmp_path / "s.obj"),
+        "--texture-size",
+        "64",
+        "--faces",
+        "2000",
+    )
     assert out.returncode == 0, out.stderr.decode()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.mtl", "s.obj", "s_obj_albedo.png"]
     data = read_mesh(tmp_path / "s.obj")
@@ -368,6 +383,13 @@ def test_render_refuses_unknown_formats(m3d, sphere_files, tmp_path):
     assert out.returncode == 2 and "use one of .png, .gif, .mp4" in out.stderr.decode()
 
 
-def test_validator_is_installed():
-    """CI must run the glTF checks: `make test` installs the validator (tests/gltf)."""
-    assert shutil.which("node") and (VALIDATOR.parent / "node_modules" / "gltf-validator").is_dir()
+def test_the_validator_runs_here_and_finds_a_broken_file(sphere_dmtet, tmp_path):
+    """The glTF checks above run (`make test` installs the validator, tests/gltf) and have
+    teeth: an accessor that claims more vertices than its buffer holds is an error."""
+    mesh = export(sphere_dmtet, "d.m3d", ExportConfig(texture_size=64))
+    files = EXPORTERS[".gltf"](mesh, "sphere")
+    tree = json.loads(files["sphere.gltf"])
+    tree["accessors"][0]["count"] += 1000
+    files["sphere.gltf"] = json.dumps(tree).encode()
+    report = _validate(_write(files, tmp_path))
+    assert report["issues"]["numErrors"] > 0, report

@@ -11,11 +11,21 @@ from builders import tiny_pixel_prior
 from m3d.errors import Terminated
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.formats.manifest import PriorRef
-from m3d.stages.coarse import optimize, resume_run, start_run
+from m3d.stages import coarse
+from m3d.stages.coarse import optimize, start_run
 from m3d.stages.config import PRESETS
+from m3d.stages.runner import restored
 
-CFG = replace(PRESETS["cpu"].coarse, iters=4, batch=1, resolution=16, samples_per_ray=64,
-              occupancy_resolution=16, occupancy_update_every=2, guidance_scale=2.0)  # fmt: skip
+CFG = replace(
+    PRESETS["cpu"].coarse,
+    iters=4,
+    batch=1,
+    resolution=16,
+    samples_per_ray=64,
+    occupancy_resolution=16,
+    occupancy_update_every=2,
+    guidance_scale=2.0,
+)
 
 
 def _signal_inside_step(run, signum: int, at: int, times: int = 1) -> None:
@@ -39,8 +49,9 @@ def _signal_inside_step(run, signum: int, at: int, times: int = 1) -> None:
     run.optimizer.step = slow_step
 
 
-@pytest.mark.parametrize(("signum", "raised"), [(signal.SIGINT, KeyboardInterrupt),
-                                                (signal.SIGTERM, Terminated)])  # fmt: skip
+@pytest.mark.parametrize(
+    ("signum", "raised"), [(signal.SIGINT, KeyboardInterrupt), (signal.SIGTERM, Terminated)]
+)
 def test_a_signal_inside_a_step_saves_that_whole_iteration_and_resumes_exactly(signum, raised):
     prior = tiny_pixel_prior()
     straight = start_run("a red cube", CFG, seed=4, prior_ref=PriorRef("test"))
@@ -57,7 +68,7 @@ def test_a_signal_inside_a_step_saves_that_whole_iteration_and_resumes_exactly(s
     assert len(saved) == 1
     checkpoint = checkpoint_from_bytes(saved[0], "x.m3d")
     assert checkpoint.manifest.lineage[-1].iterations == 2  # iteration 1 finished, then stopped
-    resumed = resume_run(checkpoint, "x.m3d")
+    resumed = restored(coarse.STAGE, None, checkpoint, "x.m3d")
     optimize(resumed, prior)
     for name, value in straight.checkpoint().tensors.items():
         assert torch.equal(value, resumed.checkpoint().tensors[name]), name

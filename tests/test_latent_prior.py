@@ -10,6 +10,7 @@ from m3d.errors import CheckpointError
 from m3d.priors.builtin.model import BuiltinLatentPrior, LatentConfig
 from m3d.priors.builtin.vae import VAE, VAEConfig
 from m3d.priors.protocol import Prior
+from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds
 from training.recipes import (
     LatentRecipe,
@@ -54,7 +55,7 @@ def test_latent_prior_follows_the_protocol_and_sds_reaches_the_image_through_the
         prior,
         torch.sigmoid(theta),
         ["a red cube with white stripes, front view", "a red cube, side view"],
-        SDSConfig(guidance_scale=10.0, weighting="sigma2"),
+        SDSConfig(10.0, TimestepRange(), "sigma2"),
         torch.Generator().manual_seed(0),
     )
     out.loss.backward()
@@ -243,6 +244,7 @@ def test_a_latent_fine_tune_starts_from_the_file_with_its_autoencoder_frozen(tmp
     assert (
         vae_init.returncode == 2 and "--init: only the pixel and latent" in vae_init.stderr.decode()
     )
-    both = invoke(["latent", "--init", str(path), "--vae", str(path), "-o", str(tmp_path / "l")],
-                  group=main)  # fmt: skip
+    both = invoke(
+        ["latent", "--init", str(path), "--vae", str(path), "-o", str(tmp_path / "l")], group=main
+    )
     assert both.returncode == 2 and "a fine-tune keeps the autoencoder" in both.stderr.decode()

@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from builders import figure_albedo, figure_mesh, sphere_field_checkpoint
+from builders import figure_albedo, figure_mesh
 
 from m3d.formats.checkpoint import checkpoint_to_bytes
 from m3d.formats.gltf import read_tree
 from m3d.formats.mesh_export import EXPORTERS, Asset, ExportMesh, slug
 from m3d.formats.meshes import read_mesh
-from m3d.stages.config import ExportConfig, ExtractConfig
+from m3d.stages.config import ExportConfig
 from m3d.stages.export import export
 
 VALIDATOR = Path(__file__).parent / "gltf" / "validate.js"
@@ -194,15 +194,6 @@ def test_a_file_m3d_did_not_write_keeps_its_origin(tmp_path):
     assert np.ptp(ply.vertices[:, 2]) == 3 and np.ptp(glb.vertices[:, 2]) == 2  # Z up, Y up
 
 
-@pytest.fixture(scope="module")
-def sphere_dmtet():
-    from m3d.stages import extract
-
-    return extract.run(
-        sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=32, threshold="2")
-    )
-
-
 def test_auto_faces_stay_within_the_bound_and_a_plain_shape_gets_few_charts(sphere_dmtet):
     from m3d.geometry.cleanup import clean, surface_distance
     from m3d.geometry.uv import chart_count, coverage
@@ -280,8 +271,17 @@ def test_gltf_files_are_refused_and_written_as_a_set(m3d, dmtet_file, tmp_path):
     out = m3d("export", str(dmtet_file), "-o", str(tmp_path / "s.gltf"), "--texture-size", "64")
     assert out.returncode == 2 and "s.bin: already exists; pass --overwrite" in out.stderr.decode()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bin"]
-    out = m3d("export", str(dmtet_file), "-o", str(tmp_path / "s.gltf"), "--texture-size", "64",
-              "--overwrite", "--name", "ball")  # fmt: skip
+    out = m3d(
+        "export",
+        str(dmtet_file),
+        "-o",
+        str(tmp_path / "s.gltf"),
+        "--texture-size",
+        "64",
+        "--overwrite",
+        "--name",
+        "ball",
+    )
     assert out.returncode == 0, out.stderr.decode()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.bin", "s.gltf", "s_gltf_albedo.png"]
     log = out.stderr.decode()
@@ -313,16 +313,40 @@ def test_render_draws_every_input_on_white(m3d, dmtet_file, tmp_path):
     out = m3d("export", str(dmtet_file), "-o", str(tmp_path / "s.glb"), "--texture-size", "64")
     assert out.returncode == 0, out.stderr.decode()
     for name, source in (("mesh", tmp_path / "s.glb"), ("ckpt", dmtet_file)):
-        out = m3d("render", str(source), "-o", str(tmp_path / f"{name}.png"), "--views", "2",
-                  "--size", "32")  # fmt: skip
+        out = m3d(
+            "render",
+            str(source),
+            "-o",
+            str(tmp_path / f"{name}.png"),
+            "--views",
+            "2",
+            "--size",
+            "32",
+        )
         assert out.returncode == 0, out.stderr.decode()
         corner = read_image(tmp_path / f"{name}.png")[1, 1]
         assert (corner >= 250).all(), (name, corner)
-    out = m3d("render", str(dmtet_file), "-o", str(tmp_path / "env.png"), "--views", "2",
-              "--size", "32", "--background", "environment")  # fmt: skip
+    out = m3d(
+        "render",
+        str(dmtet_file),
+        "-o",
+        str(tmp_path / "env.png"),
+        "--views",
+        "2",
+        "--size",
+        "32",
+        "--background",
+        "environment",
+    )
     assert out.returncode == 0 and not (read_image(tmp_path / "env.png")[1, 1] >= 250).all()
-    out = m3d("render", str(tmp_path / "s.glb"), "-o", str(tmp_path / "x.png"),
-              "--background", "environment")  # fmt: skip
+    out = m3d(
+        "render",
+        str(tmp_path / "s.glb"),
+        "-o",
+        str(tmp_path / "x.png"),
+        "--background",
+        "environment",
+    )
     assert out.returncode == 2 and "a mesh file has no environment map" in out.stderr.decode()
     assert not (tmp_path / "x.png").exists()
 

@@ -73,7 +73,9 @@ def test_extended_guidance_is_the_papers_formula_below_the_threshold_only():
     t = torch.tensor([200, 800])  # below and above half of the 1000 steps
     embedding = prior.encode_prompts(["a red cube"] * 2, ["", ""])
     tokens = _tokens(prior)
-    cfg = SDSConfig(guidance_scale=5.0, weighting="uniform", style_weights=(2.0, 3.0))
+    cfg = SDSConfig(
+        guidance_scale=5.0, timesteps=TimestepRange(), weighting="uniform", style_weights=(2.0, 3.0)
+    )
     got, finite = guided_residual(prior, cfg, noisy, t, embedding, target, None, tokens)
     assert finite
     with torch.no_grad():
@@ -105,7 +107,7 @@ def test_sds_with_a_reference_scores_one_more_batch():
 
     prior.predict_noise = spy
     images = torch.rand(2, 3, 16, 16, generator=torch.Generator().manual_seed(1))
-    cfg = SDSConfig(guidance_scale=5.0, timesteps=TimestepRange((0.02, 0.98)))
+    cfg = SDSConfig(guidance_scale=5.0, timesteps=TimestepRange((0.02, 0.98)), weighting="uniform")
     prompts = ["a red cube, front view"] * 2
     sds(prior, images, prompts, cfg, torch.Generator().manual_seed(2))
     styled = replace(cfg, style_weights=(2.5, 2.5))

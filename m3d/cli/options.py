@@ -5,11 +5,17 @@ None: the preset's value (or, on --resume, the run's) stands."""
 
 import typing
 from collections.abc import Callable, Sequence
-from typing import Annotated
+from dataclasses import fields
 
 import click
 
 from m3d.cli.common import device_option
+from m3d.formats.configs import field_type
+
+SCORED = ("iters", "batch", "resolution", "guidance_scale", "pixel_weight", "pixel_guidance_scale")
+"""The scoring options of edit and refine (refine --as field takes them as edit's)."""
+EXTRACT_OPTIONS = ("grid", "threshold")
+"""The extract stage's options (m3d extract, and refine of a field)."""
 
 
 def config_options(cls: type, names: Sequence[str], metavars: dict[str, str] | None = None):
@@ -29,8 +35,11 @@ def option_help(cls: type, name: str) -> str:
 
     text = " ".join(field_docs(cls)[name].split())
     values = _preset_values(cls, name)
-    if "[default:" in text or not values:
+    if "[default:" in text:
         return text
+    if not values:  # a config outside the presets: its field's own default
+        default = next(f.default for f in fields(cls) if f.name == name)
+        return text if default is None else f"{text} [default: {default}]"
     if len(set(values.values())) == 1:
         return f"{text} [default: {next(iter(values.values()))}]"
     return f"{text} [default: {', '.join(f'{v} ({p})' for p, v in values.items())}]"
@@ -104,27 +113,13 @@ def seed_option(default: int | None = 0, help: str = "Random seed."):
 
 def _option(cls: type, name: str, metavar: str | None):
     hint = typing.get_type_hints(cls, include_extras=True)[name]
-    base, rules = _unwrap(hint)
+    base, rules = field_type(hint)
     flag = "--" + name.replace("_", "-")
     help_text = option_help(cls, name)
     if base is bool:
         return click.option(f"{flag}/--no-{flag[2:]}", name, default=None, help=help_text)
     kind = _click_type(base, rules)
     return click.option(flag, name, type=kind, default=None, metavar=metavar, help=help_text)
-
-
-def _unwrap(hint) -> tuple[type, tuple]:
-    """The base type of a field and its bounds or choices (Optional and Annotated removed)."""
-    rules: tuple = ()
-    while True:
-        origin, args = typing.get_origin(hint), typing.get_args(hint)
-        if origin is Annotated:
-            rules += tuple(hint.__metadata__)
-            hint = args[0]
-        elif origin is not None and type(None) in args:
-            hint = next(a for a in args if a is not type(None))
-        else:
-            return hint, rules
 
 
 def _click_type(base: type, rules: tuple):
@@ -147,7 +142,6 @@ def _click_type(base: type, rules: tuple):
 
 
 def _preset_values(cls: type, name: str) -> dict[str, object]:
-    from dataclasses import fields
 
     from m3d.stages.config import PRESETS
 
@@ -158,8 +152,3 @@ def _preset_values(cls: type, name: str) -> dict[str, object]:
             if type(cfg) is cls and getattr(cfg, name) is not None:
                 values[preset] = getattr(cfg, name)
     return values
-
-
-def given(values: dict, names: Sequence[str]) -> dict:
-    """The config values a command was given, by field name (None: not given)."""
-    return {name: values[name] for name in names}

@@ -24,11 +24,13 @@ PRIMES = (1, 2654435761, 805459861)
 
 @dataclass(frozen=True)
 class HashGridConfig:
-    levels: int = 16
-    log2_size: int = 19
-    features: int = 4
-    min_resolution: int = 16
-    max_resolution: int = 4096
+    """A multiresolution hash grid (a coarse config's `hash_*` fields, m3d.fields.state)."""
+
+    levels: int
+    log2_size: int
+    features: int
+    min_resolution: int
+    max_resolution: int
 
     @property
     def output_dim(self) -> int:
@@ -103,9 +105,15 @@ class _KernelEncode(torch.autograd.Function):
         levels, size, features = table.shape
         out = torch.empty(points.shape[0], levels * features, dtype=torch.float32)
         lib.hashgrid_forward(
-            points.data_ptr(), table.data_ptr(), scales.data_ptr(), out.data_ptr(),
-            points.shape[0], levels, size, features,
-        )  # fmt: skip
+            points.data_ptr(),
+            table.data_ptr(),
+            scales.data_ptr(),
+            out.data_ptr(),
+            points.shape[0],
+            levels,
+            size,
+            features,
+        )
         ctx.save_for_backward(points, scales)
         ctx.table_shape = table.shape
         return out
@@ -119,9 +127,15 @@ class _KernelEncode(torch.autograd.Function):
         grad_table = torch.empty(ctx.table_shape, dtype=torch.float32)  # the kernel zeroes it
         grad_out = grad_out.contiguous().float()
         library().hashgrid_backward(
-            points.data_ptr(), grad_out.data_ptr(), scales.data_ptr(), grad_table.data_ptr(),
-            points.shape[0], levels, size, features,
-        )  # fmt: skip
+            points.data_ptr(),
+            grad_out.data_ptr(),
+            scales.data_ptr(),
+            grad_table.data_ptr(),
+            points.shape[0],
+            levels,
+            size,
+            features,
+        )
         return None, grad_table, None
 
 
@@ -171,7 +185,7 @@ def encode(
 class HashEncoding(nn.Module):
     """The learnable table of a hash encoding; call it on points in [0, 1]³."""
 
-    def __init__(self, config: HashGridConfig = HashGridConfig()) -> None:
+    def __init__(self, config: HashGridConfig) -> None:
         super().__init__()
         self.config = config
         size = 2**config.log2_size

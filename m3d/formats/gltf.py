@@ -25,7 +25,6 @@ FLOAT, UNSIGNED_BYTE, UNSIGNED_SHORT, UNSIGNED_INT = 5126, 5121, 5123, 5125
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 LINEAR, LINEAR_MIPMAP_LINEAR, CLAMP_TO_EDGE = 9729, 9987, 33071
 TRIANGLES = 4
-_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
 
 
 @dataclass(frozen=True)
@@ -89,7 +88,7 @@ def asset_tree(
             ARRAY_BUFFER,
             min=positions.min(0).tolist(),
             max=positions.max(0).tolist(),
-        )  # fmt: skip
+        )
     }
     if primitive.normals is not None:
         attributes["NORMAL"] = accessor(
@@ -132,9 +131,13 @@ def asset_tree(
         image = buffer.view(primitive.texture_png)
         tree["images"] = [{"name": name, "bufferView": image, "mimeType": "image/png"}]
         tree["samplers"] = [
-            {"magFilter": LINEAR, "minFilter": LINEAR_MIPMAP_LINEAR, "wrapS": CLAMP_TO_EDGE,
-             "wrapT": CLAMP_TO_EDGE}
-        ]  # fmt: skip
+            {
+                "magFilter": LINEAR,
+                "minFilter": LINEAR_MIPMAP_LINEAR,
+                "wrapS": CLAMP_TO_EDGE,
+                "wrapT": CLAMP_TO_EDGE,
+            }
+        ]
         tree["textures"] = [{"sampler": 0, "source": 0}]
         pbr["baseColorTexture"] = {"index": 0}
     data = bytes(buffer.data) + b"\x00" * (-len(buffer.data) % 4)

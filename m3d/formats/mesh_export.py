@@ -106,9 +106,12 @@ def export_obj(mesh: ExportMesh, stem: str, asset: Asset = Asset()) -> dict[str,
     body = [line for line in text.splitlines() if not line.startswith(("mtllib", "usemtl", "#"))]
     textured = mesh.texture is not None
     lines = [
-        text_record(placement, ".obj"), *([f"mtllib {stem}.mtl"] if textured else []),
-        f"o {asset.name}", *([f"usemtl {asset.name}"] if textured else []), *body,
-    ]  # fmt: skip
+        text_record(placement, ".obj"),
+        *([f"mtllib {stem}.mtl"] if textured else []),
+        f"o {asset.name}",
+        *([f"usemtl {asset.name}"] if textured else []),
+        *body,
+    ]
     files = {f"{stem}.obj": b""}
     if textured:
         image = texture_name(stem, ".obj", mesh.texture_format)
@@ -207,9 +210,12 @@ def _gltf_tree(mesh: ExportMesh, asset: Asset) -> tuple[dict, bytes]:
 
     primitive, placement = _primitive(mesh, asset, ".glb")
     return asset_tree(
-        primitive, Material(METALLIC, ROUGHNESS), asset.name, placement.record(),
+        primitive,
+        Material(METALLIC, ROUGHNESS),
+        asset.name,
+        placement.record(),
         f"m3d {__version__}",
-    )  # fmt: skip
+    )
 
 
 def _usd_files(mesh: ExportMesh, stem: str, asset: Asset, packaging: str) -> dict[str, bytes]:

@@ -27,10 +27,12 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import torch
+from safetensors import SafetensorError
 from torch import Tensor, nn
 
 from m3d.cache import cache_folder
 from m3d.errors import InputError
+from m3d.formats.cached import read_cached, write_cached
 from m3d.priors.diffusers_folder import WEIGHTS, pipeline_space, resolve_folder
 from m3d.priors.protocol import PromptEmbedding
 from m3d.priors.schedule import NoiseSchedule
@@ -66,13 +68,13 @@ class DiffusersPrior:
 
         self.space, self.folder, self.device = space, folder, device
         self.dtype = torch.float16 if device.type == "cuda" else torch.float32
-        self.guidance_scale = GUIDANCE[space]
+        self.guidance_scale = self.coarse_guidance_scale = GUIDANCE[space]
+        if space == "pixel":  # beside a latent prior too (a PixelPrior)
+            self.beside_guidance_scale = GUIDANCE[space]
         self.sample_guidance_scale = 7.5  # the diffusers pipelines' own default
 
         def component(name: str, library):
             """A component, of a class and with weights that pipeline_space checked."""
-            from safetensors import SafetensorError
-
             cls = getattr(library, index[name][1], None)
             if cls is None:
                 raise InputError(
@@ -157,21 +159,22 @@ class DiffusersPrior:
 
     # --- prompt embeddings, cached in memory and on disk -----------------------------------------
 
+    def forget_prompts(self) -> None:
+        """Drop the embeddings kept in memory (after its text encoder changed: a new word, or
+        a trained identifier)."""
+        self._memory.clear()
+
     def _embedding(self, prompt: str) -> Tensor:
         if prompt in self._memory:
             return self._memory[prompt]
-        from safetensors.torch import load_file, save_file
-
         key = hashlib.sha256((self._cache_key + prompt).encode()).hexdigest()
         file = cache_folder("prompts") / f"{key}.safetensors"
-        if file.is_file():
-            embedding = load_file(file)["embedding"]
+        kept = read_cached(file)
+        if kept is not None and "embedding" in kept:
+            embedding = kept["embedding"]
         else:
             embedding = self._encode(prompt).cpu()
-            file.parent.mkdir(parents=True, exist_ok=True)
-            temporary = file.with_suffix(f".{os.getpid()}.partial")
-            save_file({"embedding": embedding.contiguous()}, temporary)
-            os.replace(temporary, file)
+            write_cached(file, {"embedding": embedding})
         self._memory[prompt] = embedding
         return embedding
 

@@ -11,20 +11,28 @@
 The builtin priors' weights ship inside the package (m3d/priors/builtin/weights, safetensors in
 float16, written by `python -m training.ship`) and load in a fraction of a second.
 
+A stage takes a `LoadedPrior` (`open_prior`): the prior with the `--prior` value that names it
+and what a checkpoint records of it.
+
 `--resume` loads the prior given on its command line, or the one its checkpoint records only when
 that is a builtin prior with the recorded weights (`resume_prior`): a checkpoint never makes m3d
 open a file or folder it names.
 """
 
+import hashlib
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from m3d.errors import InputError
-
-if TYPE_CHECKING:
-    from m3d.formats.manifest import PriorRef
+from m3d.formats.checkpoint import read_checkpoint_file
+from m3d.formats.manifest import PriorRef
+from m3d.priors.builtin.model import BuiltinPrior, load_builtin_prior
+from m3d.priors.builtin.text import vocabulary
+from m3d.priors.diffusers_prior import load_diffusers_prior
+from m3d.priors.onnx_prior import load_onnx_prior
+from m3d.priors.personal import is_personal, load_personal, parts_of
+from m3d.priors.protocol import Prior
 
 SPACES = ("pixel", "latent")
 
@@ -63,12 +71,8 @@ def shipped_weights(space: str) -> Path:
     return Path(str(resources.files("m3d.priors.builtin") / "weights" / f"{space}.safetensors"))
 
 
-def prior_ref(value: str | None, space: str):
+def prior_ref(value: str | None, space: str) -> PriorRef:
     """What a checkpoint records of the prior it was made with: its id and weights' hash."""
-    import hashlib
-
-    from m3d.formats.manifest import PriorRef
-
     spec = parse_prior(value, space)
     path = shipped_weights(spec.target) if spec.backend == "builtin" else Path(spec.target)
     if spec.backend == "onnx":
@@ -82,7 +86,7 @@ STAGES = {"pixel": "coarse", "latent": "refine"}
 
 
 def resume_prior(
-    recorded: "PriorRef | None", given: str | None, space: str, option: str = "--prior"
+    recorded: PriorRef | None, given: str | None, space: str, option: str = "--prior"
 ) -> str | None:
     """The `--prior` value a `--resume` run loads, or None for the builtin prior of `space`.
 
@@ -115,7 +119,7 @@ def resume_prior(
     return recorded.id
 
 
-def _check_same_weights(recorded: "PriorRef", value: str, space: str, named: str) -> None:
+def _check_same_weights(recorded: PriorRef, value: str, space: str, named: str) -> None:
     """Refuse to continue a run with weights other than the recorded ones."""
     spec = parse_prior(value, space)
     if spec.backend == "file" and not Path(spec.target).is_file():
@@ -132,18 +136,10 @@ def _check_same_weights(recorded: "PriorRef", value: str, space: str, named: str
 
 def load_prior(value: str | None, space: str, device: str = "cpu"):
     """The prior `--prior value` names, on `device`; errors are InputError/CheckpointError."""
-    from m3d.formats.checkpoint import read_checkpoint_file
-    from m3d.priors.builtin.model import load_builtin_prior
-    from m3d.priors.personal import is_personal, load_personal
-
     spec = parse_prior(value, space)
     if spec.backend == "onnx":
-        from m3d.priors.onnx_prior import load_onnx_prior
-
         return load_onnx_prior(spec.target, device)
     if spec.backend == "diffusers":
-        from m3d.priors.diffusers_prior import load_diffusers_prior
-
         return load_diffusers_prior(spec.target, device), None
     if spec.backend == "builtin":
         path = shipped_weights(spec.target)
@@ -162,13 +158,31 @@ def load_prior(value: str | None, space: str, device: str = "cpu"):
     return prior.to(device), checkpoint
 
 
+@dataclass(frozen=True)
+class LoadedPrior:
+    """A prior as a stage takes it: the model, the `--prior` value that named it (None: the
+    builtin prior of its space) and what a checkpoint records of it."""
+
+    model: Prior
+    value: str | None
+    ref: PriorRef
+
+    @property
+    def name(self) -> str:
+        """How messages name it, as `--prior` does."""
+        return self.value or "builtin"
+
+
+def open_prior(value: str | None, space: str, device: str = "cpu") -> LoadedPrior:
+    """The prior `--prior value` names (`space`: the stage's, for no value), on `device`."""
+    model, _ = load_prior(value, space, device)
+    return LoadedPrior(model, value, prior_ref(value, space))
+
+
 def pixel_companion(value: str | None) -> str | None:
     """The `--prior` value of the pixel prior that comes with the latent prior `value`: the
     builtin pixel prior for the builtin latent one, a personalized file's own pixel part; None
     for any other prior (a diffusers, ONNX or builtin-recipe latent prior, or a pixel prior)."""
-    from m3d.formats.checkpoint import read_checkpoint_file
-    from m3d.priors.personal import is_personal, parts_of
-
     spec = parse_prior(value, "latent")
     if spec.backend == "builtin":
         return "builtin:pixel" if spec.target == "latent" else None
@@ -182,12 +196,10 @@ def pixel_companion(value: str | None) -> str | None:
 def describe(prior, checkpoint, source: str) -> dict:
     """What `m3d prior info` reports of a loaded prior: kind, space, resolution, parameter
     count, and for a prior file its training steps and vocabulary (None: free text)."""
-    from m3d.priors.builtin.text import vocabulary
-
     backend = parse_prior(source, prior.space).backend
     record = checkpoint.manifest.lineage[-1] if checkpoint is not None else None
     parameters = sum(p.numel() for m in prior.modules().values() for p in m.parameters())
-    tokens = getattr(getattr(prior, "config", None), "tokens", ())
+    tokens = prior.config.tokens if isinstance(prior, BuiltinPrior) else ()  # identifiers added
     return {
         "prior": source,
         "kind": {"file": "builtin"}.get(backend, backend),

@@ -8,14 +8,15 @@ paper's). Weights come from the training recipes (the repository's `training` pa
 """
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Annotated, Any, ClassVar
 
 import torch
 from jaxtyping import Float, Int
 from torch import Tensor, nn
 
-from m3d.formats.configs import Between
+from m3d.errors import CheckpointError
+from m3d.formats.configs import Between, config_from_dict
 from m3d.priors.builtin import vae
 from m3d.priors.builtin.reference import ReferenceEncoder
 from m3d.priors.builtin.text import TextEncoder, text_problems, tokenize
@@ -72,27 +73,17 @@ class BuiltinConfig:
         return found
 
 
-class BuiltinPixelPrior:
-    """A pixel-space prior over the builtin world's captions."""
+class BuiltinPrior:
+    """What both builtin priors share: the world-vocabulary text encoder and a U-Net denoiser.
+    Their SDS guidance values were chosen on the builtin world (docs/builtin-priors.md,
+    "Using the priors in score distillation")."""
 
-    space = "pixel"
-    guidance_scale = 2.0
-    """The SDS guidance a stage uses with this prior unless told otherwise. Measured on the
-    builtin world (docs/performance.md, "Coarse stage end to end"): at the paper's 100, and
-    still at 10, the albedo runs to the corners of the RGB cube (pure red, green, blue) and
-    every colour error sits at its saturated value; at 1 colours are right but a torus loses
-    its hole or vanishes; 2 keeps both."""
-    beside_guidance_scale = 3.0
-    """Its guidance where it scores beside a latent prior (refine and edit,
-    `pixel_guidance_scale`), chosen on whole refine runs beside the builtin latent prior at
-    `pixel_weight` 40 (docs/performance.md, "Refine on the builtin world": a yellow cone's
-    colour error 6.1 at 2, 3.5 at 3; a red cube edited to yellow 8.0 and 2.4). With it the sum
-    settles every colour within 8% of its brightness (bench/sds_colour.py); alone, at 3, it
-    brightens white and yellow past 1.1."""
-    sample_guidance_scale = 3.0
-    """The guidance `m3d prior sample` and the quality judge draw samples with (model card)."""
+    space: str
+    guidance_scale: float
+    coarse_guidance_scale: float
+    sample_guidance_scale: float
 
-    def __init__(self, config: BuiltinConfig = BuiltinConfig()) -> None:
+    def __init__(self, config) -> None:
         self.config = config
         self.image_size = config.image_size
         self.schedule = NoiseSchedule.linear(config.steps)
@@ -142,10 +133,24 @@ class BuiltinPixelPrior:
             named["reference_encoder"] = self.reference_encoder
         return named
 
-    def to(self, device: torch.device | str) -> "BuiltinPixelPrior":
+    def to(self, device: torch.device | str) -> "BuiltinPrior":
         for module in self.modules().values():
             module.to(device)
         return self
+
+
+class BuiltinPixelPrior(BuiltinPrior):
+    """A pixel-space prior over the builtin world's captions."""
+
+    space = "pixel"
+    guidance_scale = 2.0
+    coarse_guidance_scale = 2.0
+    beside_guidance_scale = 3.0
+    """Its guidance where it scores beside a latent prior (refine and edit)."""
+    sample_guidance_scale = 3.0
+
+    def __init__(self, config: BuiltinConfig = BuiltinConfig()) -> None:
+        super().__init__(config)
 
 
 @dataclass(frozen=True)
@@ -216,37 +221,16 @@ class LatentConfig:
         return found
 
 
-class BuiltinLatentPrior(BuiltinPixelPrior):
+class BuiltinLatentPrior(BuiltinPrior):
     """A latent-space prior over the builtin world's captions, at 128²."""
 
     space = "latent"
     guidance_scale = 5.0
-    """As the pixel prior's, measured in refine (`cpu` preset, fields from the coarse stage at
-    2; docs/performance.md, "Refine on the builtin world"): lower guidance lets the prior's
-    pull darken bright colours (a red cube held at one colour drifts 6.6 colour units from its
-    true red in 200 steps at 2, 2.9 at 5; 3 seeds of refine at full texture rate: red cubes
-    4.7 -> 8.6 at 2, 5.1 at 3.5, 3.9 at 5), higher guidance saturates them (pure red at 100,
-    blue spheres begin to at 5)."""
     coarse_guidance_scale = 3.0
-    """The coarse stage's (`m3d coarse --prior builtin:latent`: 32² renders resized to 128², t
-    up to 0.98), measured on "a green cylinder" at seeds 0 to 2 (docs/performance.md, "Edit on
-    the builtin world"): mean IoU 0.48 at 2, 0.82 at 3, 0.72 at 4, 0.59 at 5; at 5 the field
-    grows fuzzy and loose, at 2 it thins. Edit and refine keep `guidance_scale`."""
     sample_guidance_scale = 5.0
-    """Measured on 40 held-out patterned captions x 4 views x 2 samples (docs/builtin-priors.md):
-    the judge finds the prompted pattern in 60% of samples at 3, 75% at 5 (73% of ground-truth
-    renders of the same captions) and 79% at 7.5, where the held-out colour falls from 78% to
-    66%."""
 
     def __init__(self, config: LatentConfig = LatentConfig()) -> None:
-        self.config = config
-        self.image_size = config.image_size
-        self.schedule = NoiseSchedule.linear(config.steps)
-        self.text_encoder = TextEncoder(
-            config.text_width, config.text_layers, config.heads, config.tokens
-        )
-        self.denoiser = UNet(config.unet())
-        self.reference_encoder = ReferenceEncoder(config.text_width) if config.reference else None
+        super().__init__(config)
         self.vae = VAE(config.vae())
         side = config.image_size // 4
         self.latent_shape = (config.latent_channels, side, side)
@@ -281,13 +265,11 @@ BRANCHES = ("camera.", "referenced.", "attend2_reference.", "attend3_reference."
 
 
 def with_branches(
-    prior: BuiltinPixelPrior, camera: bool = False, reference: bool = False
-) -> BuiltinPixelPrior:
+    prior: BuiltinPrior, camera: bool = False, reference: bool = False
+) -> BuiltinPrior:
     """A copy of a builtin prior with a camera branch and/or reference conditioning added (what
     it has already, it keeps): its weights, and new layers whose outputs start at zero, so that
     it predicts exactly what `prior` does until they are trained."""
-    from dataclasses import replace
-
     config = replace(
         prior.config,
         camera=prior.config.camera or camera,
@@ -310,11 +292,9 @@ LATENT_RECIPE = "train-latent"
 VAE_RECIPE = "train-vae"  # an autoencoder alone: what a latent recipe starts from, not a prior
 
 
-def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
+def load_builtin_prior(checkpoint, source: str) -> BuiltinPrior:
     """The prior stored in a `prior` checkpoint written by a training recipe (pixel or latent),
     with the moving average of its weights where the file has one."""
-    from m3d.errors import CheckpointError
-
     record = checkpoint.manifest.lineage[-1] if checkpoint.manifest.lineage else None
     stage = record.stage if record is not None else None
     if stage not in (PIXEL_RECIPE, LATENT_RECIPE):
@@ -334,18 +314,19 @@ def load_builtin_prior(checkpoint, source: str) -> BuiltinPixelPrior:
         return f"ema.{name}" if averaged else name
 
     return builtin_prior(
-        recorded, stage == LATENT_RECIPE, checkpoint.tensors, stored, source,
+        recorded,
+        stage == LATENT_RECIPE,
+        checkpoint.tensors,
+        stored,
+        source,
         "(give a file written by the builtin training recipes)",
-    )  # fmt: skip
+    )
 
 
 def builtin_prior(recorded, latent: bool, tensors, stored, source: str, hint: str):
     """A builtin prior built from its recorded config, its modules' weights loaded from the
     tensors under `stored(name)`, frozen (a fine-tuner turns on what it trains). A config
     that builds no model or weights that do not fit it are a CheckpointError."""
-    from m3d.errors import CheckpointError
-    from m3d.formats.configs import config_from_dict
-
     config = config_from_dict(LatentConfig if latent else BuiltinConfig, recorded, source)
     if problems := config.problems():  # torch would fail building or running its modules
         raise CheckpointError(
@@ -360,8 +341,6 @@ def builtin_prior(recorded, latent: bool, tensors, stored, source: str, hint: st
 
 def load_weights(module: nn.Module, name: str, tensors: Mapping[str, Tensor], source: str) -> None:
     """Load the tensors stored under `name.` into `module`; any mismatch is a CheckpointError."""
-    from m3d.errors import CheckpointError
-
     state = {k[len(name) + 1 :]: v.float() for k, v in tensors.items() if k.startswith(f"{name}.")}
     try:
         missing, unexpected = module.load_state_dict(state, strict=False)
