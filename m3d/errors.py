@@ -18,6 +18,13 @@ class M3dError(Exception):
     exit_code = 1
 
 
+class ReaderGone(M3dError):
+    """stdout was closed by its reader (a pipe into `head`): exit code 141, as for a process
+    killed by SIGPIPE, and nothing is printed."""
+
+    exit_code = 141
+
+
 class InputError(M3dError):
     """Bad input or usage that the user can correct; exit code 2."""
 

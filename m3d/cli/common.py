@@ -13,7 +13,7 @@ from typing import Any, NoReturn
 
 import click
 
-from m3d.errors import InputError, M3dError, Terminated
+from m3d.errors import InputError, M3dError, ReaderGone, Terminated
 
 CONTEXT_SETTINGS = {"help_option_names": ["-h", "--help"], "max_content_width": 100}
 log = logging.getLogger("m3d")
@@ -145,6 +145,9 @@ def run(group: click.Command, argv: list[str] | None = None, prog_name: str = "m
         code = _fail(
             f"{where}: error: {error.format_message()}{hint}", error.exit_code, prefix=False
         )
+    except ReaderGone:
+        _silence_stdout()
+        code = ReaderGone.exit_code  # the reader went away, as `head` does; say nothing
     except M3dError as error:
         if settings.verbosity > 0:
             traceback.print_exc()
@@ -153,7 +156,7 @@ def run(group: click.Command, argv: list[str] | None = None, prog_name: str = "m
         code = _fail(f"terminated; {settings.kept or 'nothing was written'}", 143, settings)
     except BrokenPipeError:
         _silence_stdout()
-        code = 141  # the reader went away, as `head` does; say nothing
+        code = ReaderGone.exit_code
     except Exception as error:  # a bug: say so in one line, traceback with -v
         if settings.verbosity > 0:
             traceback.print_exc()
@@ -182,7 +185,13 @@ def _raise_terminated(signum: int, frame: object) -> None:
 
 
 def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that flushing it at exit says nothing more."""
     import os
 
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # an in-memory stdout: nothing to silence
+        return
     devnull = os.open(os.devnull, os.O_WRONLY)
-    os.dup2(devnull, sys.stdout.fileno())
+    os.dup2(devnull, fd)
+    os.close(devnull)

@@ -6,7 +6,7 @@ import math
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
-from m3d.cli.io import STDIO, input_argument, read_checkpoint
+from m3d.cli.io import STDIO, echo_data, input_argument, read_checkpoint
 from m3d.cli.options import seed_option
 
 
@@ -107,4 +107,4 @@ def eval_command(
         "samples": samples,
         **finite,
     }
-    click.echo(json.dumps(report, indent=2, sort_keys=True, allow_nan=False))
+    echo_data(json.dumps(report, indent=2, sort_keys=True, allow_nan=False))

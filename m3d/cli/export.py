@@ -48,10 +48,10 @@ def export(input_path, output_path, preset, overwrite, name, **values) -> None:
       m3d export cube.mesh.m3d -o cube.gltf --embed --name hero-cube --overwrite
     """
     import time
-    from pathlib import Path
 
     from m3d.cli.common import resolve_device
     from m3d.cli.io import Output, read_checkpoint
+    from m3d.errors import InputError
     from m3d.formats.atomic import atomic_write_set
     from m3d.formats.mesh_export import exporter_for
     from m3d.stages import export as stage
@@ -61,7 +61,11 @@ def export(input_path, output_path, preset, overwrite, name, **values) -> None:
     stage.check_name(name)
     preset = preset or default_preset(resolve_device().type)
     cfg = override(preset_config(preset, "export"), given(values, OPTIONS))
-    target = Path(output_path)
+    target = Output.prepare(output_path, binary=True, overwrite=overwrite).path
+    if target is None:
+        raise InputError(f"{output_path}: is stdout; export writes files: give a file path")
+    output_path = str(target)  # a link is written through, as if its target were given
+    exporter_for(output_path)
     outputs = {
         name: Output.prepare(str(target.with_name(name)), binary=True, overwrite=overwrite)
         for name in stage.file_names(cfg, output_path)

@@ -6,7 +6,7 @@ import math
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
-from m3d.cli.io import input_argument, read_input
+from m3d.cli.io import echo_data, input_argument, read_input
 
 LISTED = 10
 
@@ -55,4 +55,4 @@ def info(input_path: str | None, all_tensors: bool) -> None:
         "manifest": manifest_to_dict(manifest),
         "tensors": summary,
     }
-    click.echo(json.dumps(report, indent=2, sort_keys=True))
+    echo_data(json.dumps(report, indent=2, sort_keys=True))

@@ -3,11 +3,17 @@
 An `Output` is prepared before any work starts, so a run that could not write its result fails in
 its first second, not after an hour; the bytes are written at the end, atomically.
 A special file given as -o is never replaced: text goes into a named pipe or terminal, and
-anything else is refused.
+anything else is refused. A symbolic link is written through to its target; /dev/stdout (and
+/dev/fd/1, /proc/self/fd/1) is stdout.
+
+Every byte sent to stdout is written, flushed and checked (`write_stdout`): a full disk is an
+M3dError (exit 1), a reader that went away `ReaderGone` (exit 141, nothing said).
 """
 
+import errno
 import os
 import re
+import select
 import stat
 import sys
 from dataclasses import dataclass
@@ -15,8 +21,8 @@ from pathlib import Path
 
 import click
 
-from m3d.errors import InputError
-from m3d.formats.atomic import atomic_write, refuse_special
+from m3d.errors import InputError, M3dError, ReaderGone
+from m3d.formats.atomic import atomic_write, open_descriptor, refuse_special, write_target
 
 STDIO = (None, "-")
 TERMINAL_NAMES = re.compile(r"/dev/(tty|pts/|console$)")
@@ -94,7 +100,9 @@ class Output:
     @classmethod
     def prepare(cls, path: str | None, *, binary: bool, overwrite: bool = False) -> "Output":
         """Check now that the result can be written; raise InputError if not."""
-        if path in STDIO:
+        if path in STDIO or open_descriptor(path) == "fd 1":  # /dev/stdout is stdout
+            if sys.stdout is None:
+                raise InputError("stdout is closed: pass -o PATH, or give the command a stdout")
             if binary and sys.stdout.isatty():
                 raise InputError(
                     "refusing to write a binary checkpoint to a terminal: redirect it "
@@ -111,6 +119,7 @@ class Output:
             )
         if not binary and _text_stream(target):
             return cls(target, binary, overwrite, stream=True)
+        target = write_target(target)  # through a link, to the file it points to
         refuse_special(target)
         if target.exists() and not overwrite:
             raise InputError(f"{path}: already exists; pass --overwrite to replace it")
@@ -129,13 +138,74 @@ class Output:
         """Write the whole result; to a file through a temporary file and a rename."""
         payload = data.encode("utf-8") if isinstance(data, str) else data
         if self.path is None:
-            sys.stdout.buffer.write(payload)
-            sys.stdout.buffer.flush()
+            write_stdout(payload)
         elif self.stream:
-            with open(self.path, "wb") as stream:
-                stream.write(payload)
+            fd = os.open(self.path, os.O_WRONLY | os.O_NOCTTY)
+            try:
+                _write_all(lambda view: os.write(fd, view), payload, fd, self.name)
+            finally:
+                os.close(fd)
         else:
             atomic_write(self.path, payload, overwrite=self.overwrite)
+
+
+def echo_data(text: str) -> None:
+    """A line of text (JSON) on stdout, as `write_stdout` writes."""
+    write_stdout((text + "\n").encode("utf-8"))
+
+
+def write_stdout(payload: bytes) -> None:
+    """Write every byte of `payload` to stdout, after what was printed before it; flushed to
+    disk when stdout is a file. A full disk or another write error is an M3dError; a closed
+    reader is ReaderGone (exit 141, as for a process killed by SIGPIPE)."""
+    stream = sys.stdout
+    if stream is None:
+        raise M3dError("stdout is closed; nothing was written (pass -o PATH)")
+    try:
+        stream.flush()  # text printed before goes first
+    except BrokenPipeError:
+        raise ReaderGone() from None
+    except OSError as error:
+        raise _write_error(error, "<stdout>") from None
+    try:
+        fd = stream.fileno()
+    except (AttributeError, OSError, ValueError):  # an in-memory stdout (a test, a notebook)
+        _write_all(stream.buffer.write, payload, None, "<stdout>")
+        stream.buffer.flush()
+        return
+    _write_all(lambda view: os.write(fd, view), payload, fd, "<stdout>")
+    try:
+        if stat.S_ISREG(os.fstat(fd).st_mode):
+            os.fsync(fd)
+    except OSError as error:
+        if error.errno not in (errno.EINVAL, errno.EROFS):
+            raise _write_error(error, "<stdout>") from None
+
+
+def _write_all(write, payload: bytes, fd: int | None, name: str) -> None:
+    """Call `write` (which may write less than asked) until all of `payload` is written to
+    `name`, the stream on file descriptor `fd` (None: an in-memory one)."""
+    view, done = memoryview(payload), 0
+    while done < len(view):
+        try:
+            count = write(view[done:])
+        except BlockingIOError:  # stdout left non-blocking by another process: wait for room
+            count = None
+        except BrokenPipeError:
+            raise ReaderGone() from None
+        except OSError as error:
+            raise _write_error(error, name) from None
+        if count is None:
+            if fd is not None:
+                select.select([], [fd], [])
+            continue
+        done += count
+
+
+def _write_error(error: OSError, name: str) -> M3dError:
+    if error.errno in (errno.ENOSPC, errno.EDQUOT):
+        return M3dError(f"{name}: no space left on device; free some space or write elsewhere")
+    return M3dError(f"{name}: cannot write ({error.strerror or error}); the output is incomplete")
 
 
 def _text_stream(path: Path) -> bool:

@@ -5,6 +5,7 @@ import json
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
+from m3d.cli.io import echo_data
 from m3d.cli.prior_onnx import export_onnx
 from m3d.cli.prior_option import prior_option
 from m3d.cli.prior_sample import sample
@@ -48,11 +49,11 @@ def info(prior_path: str | None) -> None:
         held = read_checkpoint_file(prior_path, ("prior",), needed_by="--prior")
         if is_personal(held):  # each part described (a LoRA part from its record alone)
             report = describe_personal(held, prior_path, lambda p: describe(p, None, prior_path))
-            click.echo(json.dumps(report, indent=2, sort_keys=True))
+            echo_data(json.dumps(report, indent=2, sort_keys=True))
             return
     prior_model, checkpoint = load_prior(prior_path, "pixel")
     report = describe(prior_model, checkpoint, parse_prior(prior_path, "pixel").describe())
-    click.echo(json.dumps(report, indent=2, sort_keys=True))
+    echo_data(json.dumps(report, indent=2, sort_keys=True))
 
 
 prior.add_command(sample)

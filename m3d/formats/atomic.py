@@ -10,6 +10,9 @@
   was being written. With it, the new file keeps the replaced one's permission bits and, where
   the writer may set them, its owner and group.
 - Only regular files are replaced: a named pipe, socket or device is refused (`InputError`).
+- A symbolic link is written through (`write_target`): the file it points to is replaced, its
+  temporary beside it in the target's folder, and the link is kept. A path that names an open
+  file descriptor (/dev/stdout, /dev/fd/N, /proc/self/fd/N) is no file to replace and is refused.
 - Temporaries left by a writer that was killed (`kill -9`, a power cut) are removed by the next
   write to the same target, once their writer's process id no longer runs.
 - A full disk is one line naming the path (`M3dError`, exit 1).
@@ -26,6 +29,8 @@ from pathlib import Path
 from m3d.errors import InputError, M3dError
 
 SUFFIX = ".partial"
+DESCRIPTOR = re.compile(r"/proc/(self|thread-self|\d+)(?:/task/\d+)?/fd/(\d+)")
+_LINK_HOPS = 40  # as the kernel's own limit on links followed
 _FULL = {errno.ENOSPC, errno.EDQUOT}
 _SPECIAL = {
     stat.S_IFIFO: "named pipe (FIFO)",
@@ -51,7 +56,7 @@ def atomic_write_set(files: dict[Path, bytes], *, overwrite: bool) -> None:
     renamed are removed again). With `overwrite`, a failure of a rename itself, after every byte
     is on disk, can leave the earlier files of the set replaced.
     """
-    targets = {Path(path): data for path, data in files.items()}
+    targets = {write_target(path): data for path, data in files.items()}
     for path in targets:
         refuse_special(path)
     temporaries: dict[Path, str] = {}
@@ -76,6 +81,36 @@ def atomic_write_set(files: dict[Path, bytes], *, overwrite: bool) -> None:
                 f"{current}: no space left on device; free some space or write elsewhere"
             ) from None
         raise
+
+
+def write_target(path: str | Path) -> Path:
+    """Where writing `path` puts the file: `path` itself, or through its symbolic links the file
+    they point to. A path naming an open file descriptor is an InputError."""
+    descriptor = open_descriptor(path)
+    if descriptor is not None:
+        raise InputError(
+            f"{path}: names an open file descriptor ({descriptor}), not a file; m3d writes "
+            "files, or stdout (leave out -o, or pass -o -)"
+        )
+    return Path(os.path.realpath(path)) if os.path.islink(path) else Path(path)
+
+
+def open_descriptor(path: str | Path) -> str | None:
+    """If `path`, followed through its links, is one of /proc's file-descriptor entries
+    (/dev/stdout, /dev/fd/N and /proc/self/fd/N are): "fd N" for this process's descriptor N,
+    "fd N of process P" for another's; else None."""
+    current = Path(os.path.abspath(path))
+    for _ in range(_LINK_HOPS):
+        current = Path(os.path.realpath(current.parent)) / current.name
+        found = DESCRIPTOR.fullmatch(str(current))
+        if found:
+            pid, number = found.groups()
+            mine = pid in ("self", "thread-self") or int(pid) == os.getpid()
+            return f"fd {number}" if mine else f"fd {number} of process {pid}"
+        if not current.is_symlink():
+            return None
+        current = current.parent / os.readlink(current)
+    return None
 
 
 def special_kind(path: Path) -> str | None:
