@@ -60,15 +60,17 @@ def file_output_options(what: str, overwrite: str = "Replace OUTPUT if it exists
 
 
 def read_input(path: str | None) -> tuple[bytes, str]:
-    """The bytes of `path`, or of stdin; and the name to use for it in messages."""
+    """The bytes of the checkpoint at `path`, or on stdin, read no further than its header
+    says they go; and the name to use for it in messages."""
     from m3d.formats.checkpoint import read_file
+    from m3d.formats.container import read_container
 
     if path in STDIO:
         if sys.stdin is None or sys.stdin.isatty():
             raise InputError(
                 'no input: give a checkpoint path, or pipe one in (m3d coarse "..." | m3d info)'
             )
-        return sys.stdin.buffer.read(), "<stdin>"
+        return read_container(sys.stdin.buffer, "<stdin>"), "<stdin>"
     return read_file(path), path
 
 

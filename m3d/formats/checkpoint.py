@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from m3d.errors import CheckpointError, InputError, M3dError, NotACheckpointError
-from m3d.formats.container import nonfinite_count, parse_container
+from m3d.formats.container import nonfinite_count, parse_container, read_container
 from m3d.formats.manifest import METADATA_KEY, Manifest, manifest_from_json, manifest_to_json
 from m3d.formats.optim import check_optimizer
 from m3d.formats.schema import check_tensors
@@ -118,9 +118,12 @@ def read_checkpoint_file(
 
 
 def read_file(path: str | Path) -> bytes:
-    """The bytes of the file at `path`; a missing, directory or unreadable path is an InputError."""
+    """The bytes of the checkpoint file at `path`, read no further than its header says they
+    go (`read_container`: /dev/zero is no endless read); a missing, directory or unreadable
+    path is an InputError."""
     try:
-        return Path(path).read_bytes()
+        with open(path, "rb") as file:
+            return read_container(file, str(path))
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
     except IsADirectoryError:

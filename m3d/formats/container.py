@@ -8,12 +8,19 @@ before the safetensors library sees the bytes, lets every damaged input get a pr
 
 import json
 import math
+import os
+import stat
 import struct
 from dataclasses import dataclass
+from io import BufferedIOBase
 
-from m3d.errors import CheckpointError, NotACheckpointError
+from m3d.errors import CheckpointError, M3dError, NotACheckpointError
+from m3d.formats import json_text
 
 MAX_HEADER_BYTES = 100_000_000  # the safetensors library's own limit
+SNIFF_BYTES = 512  # what is read to say what a file that is no checkpoint is
+TRAILING_BYTES = 1 << 20  # how much of what follows the tensor data is read to count it
+_READ_CHUNK = 1 << 26
 
 DTYPE_SIZES = {
     "BOOL": 1,
@@ -87,29 +94,17 @@ def parse_container(data: bytes, source: str) -> Container:
             f"{source}: input is empty (0 bytes), expected an m3d checkpoint; "
             "if it came from a pipe, the command before it probably failed"
         )
-    header_len = struct.unpack("<Q", data[:8])[0] if len(data) >= 8 else None
-    looks_like_header = data[8:9] == b"{" and header_len is not None and header_len >= 2
-    if not looks_like_header or header_len > MAX_HEADER_BYTES:
+    header_len = _header_length(data)
+    if header_len is None:
         raise NotACheckpointError(f"{source}: {_not_a_checkpoint(data)}")
     if 8 + header_len > len(data):
         raise CheckpointError(
             f"{source}: truncated: its header says {header_len} bytes but only {len(data) - 8} "
             "follow; the file was cut short (interrupted copy or download?)"
         )
-    # 2. The JSON header.
-    try:
-        header = json.loads(data[8 : 8 + header_len].decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise NotACheckpointError(f"{source}: {_not_a_checkpoint(data)}") from None
-    if not isinstance(header, dict):
-        raise NotACheckpointError(
-            f"{source}: not an m3d checkpoint (its header is not a JSON object)"
-        )
-    metadata = header.pop("__metadata__", None) or {}
-    if not isinstance(metadata, dict) or not all(isinstance(v, str) for v in metadata.values()):
-        raise CheckpointError(f"{source}: damaged: '__metadata__' must map strings to strings")
-    # 3. Tensor entries and the extent of the data.
-    tensors = {name: _entry(name, spec, source) for name, spec in header.items()}
+    # 2. The JSON header, then its tensor entries.
+    metadata, tensors = _header(data, header_len, source)
+    # 3. The extent of the data.
     data_start = 8 + header_len
     available = len(data) - data_start
     needed = max((t.end for t in tensors.values()), default=0)
@@ -120,11 +115,104 @@ def parse_container(data: bytes, source: str) -> Container:
         )
     _check_layout(tensors, source)
     if available > needed:
-        raise CheckpointError(
-            f"{source}: damaged: {available - needed} unexpected bytes follow the tensor data "
-            "(were two files concatenated?)"
-        )
+        raise CheckpointError(_trailing(source, str(available - needed)))
     return Container(metadata=metadata, tensors=tensors, data_start=data_start)
+
+
+def read_container(file: BufferedIOBase, source: str) -> bytes:
+    """The bytes of the checkpoint in `file`, read no further than its header says they go.
+
+    What is no checkpoint is recognised in its first bytes (so `/dev/zero` or `/dev/urandom`
+    is refused after 520 bytes); a header over MAX_HEADER_BYTES is never read; after the tensor
+    data the header declares, at most TRAILING_BYTES more are read (a longer tail is refused
+    here, a shorter one by `parse_container`, which says how long it is). `parse_container`
+    then checks the bytes returned as it checks any."""
+    size = _regular_size(file)
+    head = _read(file, 8 + SNIFF_BYTES, source)
+    header_len = _header_length(head)
+    if header_len is None:
+        return head
+    data = head + _read(file, 8 + header_len - len(head), source)
+    if len(data) < 8 + header_len:
+        return data  # cut short inside the header
+    try:
+        _, tensors = _header(data, header_len, source)
+    except CheckpointError:
+        return data  # parse_container says what is wrong with the header
+    total = 8 + header_len + max((t.end for t in tensors.values()), default=0)
+    if size is not None:  # a file: read again from its start, in one piece up to its end
+        if size > total + TRAILING_BYTES:
+            raise CheckpointError(_trailing(source, f"{size - total}"))
+        file.seek(-len(data), os.SEEK_CUR)
+        try:
+            return file.read(size)
+        except MemoryError:
+            raise M3dError(f"{source}: not enough memory to read its {size} bytes") from None
+    data += _read(file, total + TRAILING_BYTES - len(data), source)
+    if len(data) == total + TRAILING_BYTES and _read(file, 1, source):
+        raise CheckpointError(_trailing(source, f"more than {TRAILING_BYTES}"))
+    return data
+
+
+def _header_length(data: bytes) -> int | None:
+    """The header length the first 8 bytes give, if what follows them starts like a header."""
+    if len(data) < 9 or data[8:9] != b"{":
+        return None
+    length = struct.unpack("<Q", data[:8])[0]
+    return length if 2 <= length <= MAX_HEADER_BYTES else None
+
+
+def _header(data: bytes, header_len: int, source: str):
+    """The metadata and tensor entries of the JSON header in `data`."""
+    try:
+        header = json_text.loads(data[8 : 8 + header_len].decode("utf-8"))
+    except json_text.TooDeep:
+        raise CheckpointError(
+            f"{source}: damaged: its header nests JSON deeper than {json_text.MAX_DEPTH} levels"
+        ) from None
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise NotACheckpointError(f"{source}: {_not_a_checkpoint(data)}") from None
+    if not isinstance(header, dict):
+        raise NotACheckpointError(
+            f"{source}: not an m3d checkpoint (its header is not a JSON object)"
+        )
+    metadata = header.pop("__metadata__", None) or {}
+    if not isinstance(metadata, dict) or not all(isinstance(v, str) for v in metadata.values()):
+        raise CheckpointError(f"{source}: damaged: '__metadata__' must map strings to strings")
+    return metadata, {name: _entry(name, spec, source) for name, spec in header.items()}
+
+
+def _trailing(source: str, count: str) -> str:
+    return (
+        f"{source}: damaged: {count} unexpected bytes follow the tensor data "
+        "(were two files concatenated?)"
+    )
+
+
+def _regular_size(file: BufferedIOBase) -> int | None:
+    """What is left to read of `file` if it is a regular file, else None (a pipe, a device,
+    an in-memory stream)."""
+    try:
+        info = os.fstat(file.fileno())
+        return info.st_size - file.tell() if stat.S_ISREG(info.st_mode) else None
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def _read(file: BufferedIOBase, count: int, source: str) -> bytes:
+    """Up to `count` bytes of `file` (fewer at its end), read in pieces: a count a header
+    declares is not allocated before the bytes are there."""
+    chunks, left = [], count
+    try:
+        while left > 0:
+            chunk = file.read(min(left, _READ_CHUNK))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            left -= len(chunk)
+        return chunks[0] if len(chunks) == 1 else b"".join(chunks)
+    except MemoryError:
+        raise M3dError(f"{source}: not enough memory to read it ({count} bytes declared)") from None
 
 
 def _check_layout(tensors: dict[str, TensorEntry], source: str) -> None:

@@ -21,6 +21,8 @@ from urllib.parse import quote
 
 import numpy as np
 
+from m3d.formats import json_text
+
 FLOAT, UNSIGNED_BYTE, UNSIGNED_SHORT, UNSIGNED_INT = 5126, 5121, 5123, 5125
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 LINEAR, LINEAR_MIPMAP_LINEAR, CLAMP_TO_EDGE = 9729, 9987, 33071
@@ -180,11 +182,11 @@ def gltf_files(tree: dict, data: bytes, stem: str, embed: bool) -> dict[str, byt
 def read_tree(raw: bytes) -> dict:
     """The JSON of a .glb or .gltf file's bytes."""
     if raw[:4] != b"glTF":
-        return json.loads(raw)
+        return json_text.loads(raw)
     size, kind = struct.unpack_from("<I4s", raw, 12)
     if kind != b"JSON":
         raise ValueError("the first chunk of a .glb is not JSON")
-    return json.loads(raw[20 : 20 + size])
+    return json_text.loads(raw[20 : 20 + size])
 
 
 def _json(tree: dict) -> bytes:

@@ -1,10 +1,22 @@
-"""Image files, through OpenImageIO: 8-bit PNG (and the other 8-bit formats), half-float EXR."""
+"""Image files, through OpenImageIO: 8-bit PNG (and the other 8-bit formats), half-float EXR.
 
+Images m3d is handed are opened with `open_image`: its header's pixel count is bounded before
+any pixel is decoded (a 69-byte PNG can claim 20000x20000 pixels), and what the decoders print
+on their own (libpng's "libpng error: ...") is kept off stderr: the reason is in m3d's one line.
+"""
+
+import contextlib
+import os
+import sys
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
-from m3d.errors import M3dError
+from m3d.errors import InputError, M3dError
+
+MAX_PIXELS = 50_000_000  # 8000x6000 and more; m3d resizes what it reads to a prior's size
 
 
 def write_image(path: str | Path, pixels: np.ndarray) -> None:
@@ -65,10 +77,71 @@ def read_image(path: str | Path) -> np.ndarray:
     """(H, W, C) uint8 pixels of an image file."""
     import OpenImageIO as oiio
 
-    image = oiio.ImageInput.open(str(path))
+    with open_image(path, "give a PNG, JPEG, TIFF or EXR image") as image:
+        return read_pixels(image, path, oiio.UINT8)
+
+
+@contextlib.contextmanager
+def open_image(path: str | Path, what_to_do: str) -> Iterator:
+    """An OpenImageIO ImageInput of the image file at `path`, closed afterwards; a file it
+    cannot open, or whose header claims more than MAX_PIXELS, is an InputError that ends with
+    `what_to_do`."""
+    import OpenImageIO as oiio
+
+    with quiet_decoders():
+        image = oiio.ImageInput.open(str(path))
     if image is None:
-        raise M3dError(f"{path}: cannot read image ({oiio.geterror()})")
+        reason = _first_line(oiio.geterror())  # read, so that it is cleared too
+        raise InputError(f"{path}: not an image OpenImageIO can read ({reason}); {what_to_do}")
     try:
-        return image.read_image(format=oiio.UINT8)
+        spec = image.spec()
+        pixels = spec.width * spec.height * max(1, spec.depth)
+        if pixels > MAX_PIXELS:
+            raise InputError(
+                f"{path}: {spec.width}x{spec.height} pixels ({pixels / 1e6:.0f} megapixels) is "
+                f"more than m3d decodes ({MAX_PIXELS / 1e6:.0f} megapixels); scale the picture "
+                "down"
+            )
+        yield image
     finally:
         image.close()
+
+
+def read_pixels(image, path: str | Path, pixel_format) -> np.ndarray:
+    """The (H, W, C) pixels of an `open_image` in OpenImageIO's `pixel_format`; pixels that
+    cannot be decoded are an InputError naming the decoder's reason."""
+    with quiet_decoders():
+        pixels = image.read_image(format=pixel_format)
+    if pixels is None:
+        reason = _first_line(image.geterror())
+        raise InputError(f"{path}: damaged image (its pixels cannot be read: {reason})")
+    spec = image.spec()
+    return np.asarray(pixels).reshape(spec.height, spec.width, -1)
+
+
+@contextlib.contextmanager
+def quiet_decoders() -> Iterator[None]:
+    """Keep what native decoders write to file descriptor 2 themselves off stderr (OpenImageIO
+    reports the same reason through its errors, which m3d's messages name)."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (AttributeError, OSError, ValueError):  # no descriptor 2 to guard
+        yield
+        return
+    try:
+        with tempfile.TemporaryFile() as sink:
+            os.dup2(sink.fileno(), 2)
+            try:
+                yield
+            finally:
+                os.dup2(saved, 2)
+    finally:
+        os.close(saved)
+
+
+def _first_line(text: str) -> str:
+    """The most telling line of a decoder's error text: its longest (libpng's says where and
+    what), or a word for none."""
+    lines = [line.strip() for line in (text or "").splitlines() if line.strip()]
+    return max(lines, key=len) if lines else "no reason given"

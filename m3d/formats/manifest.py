@@ -12,6 +12,7 @@ from typing import Any
 
 from m3d import __version__
 from m3d.errors import CheckpointError, NotACheckpointError
+from m3d.formats import json_text
 
 FORMAT_NAME = "m3d-checkpoint"
 SCHEMA_VERSION = 1
@@ -81,7 +82,11 @@ def manifest_to_dict(manifest: Manifest) -> dict[str, Any]:
 def manifest_from_json(text: str, source: str) -> Manifest:
     """Parse and check a manifest; raise CheckpointError naming `source` and the bad key."""
     try:
-        data = json.loads(text, parse_constant=_no_constant)
+        data = json_text.loads(text, parse_constant=_no_constant)
+    except json_text.TooDeep:
+        raise CheckpointError(
+            f"{source}: damaged: its m3d manifest nests deeper than {json_text.MAX_DEPTH} levels"
+        ) from None
     except json.JSONDecodeError:
         raise CheckpointError(f"{source}: damaged: its m3d manifest is not valid JSON") from None
     check = _Checker(source)

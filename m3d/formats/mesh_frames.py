@@ -24,6 +24,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from m3d.formats import json_text
+
 if TYPE_CHECKING:  # numpy is imported where it is used: the command line's --help stays light
     import numpy as np
 
@@ -127,12 +129,12 @@ def read_placement(path: Path) -> Placement | None:
     prefix = RECORD_LINES[path.suffix.lower()].encode()
     with open(path, "rb") as file:
         for _ in range(64):
-            line = file.readline()
+            line = file.readline(1 << 16)  # a record is one short line
             if not line or line.startswith(b"end_header"):
                 break
             if line.startswith(prefix):
                 try:
-                    return placement_from(json.loads(line[len(prefix) :]))
+                    return placement_from(json_text.loads(line[len(prefix) :]))
                 except ValueError:
                     return None
     return None

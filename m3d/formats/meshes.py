@@ -19,6 +19,7 @@ from m3d.formats.mesh_export import ExportMesh
 from m3d.formats.mesh_frames import Placement, placement_from, read_placement, to_world
 
 MESH_SUFFIXES = (".glb", ".gltf", ".obj", ".ply", ".off", ".stl")
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
 def read_mesh(path: str | Path) -> ExportMesh:
@@ -40,17 +41,46 @@ def read_mesh(path: str | Path) -> ExportMesh:
         ) from None
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
         raise InputError(f"{path}: holds no triangles")
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    points = np.asarray(mesh.vertices, np.float64)
+    check_mesh(path, points, faces)
     suffix = file.suffix.lower()
     gltf = suffix in (".glb", ".gltf")
-    vertices = to_world(np.asarray(mesh.vertices, np.float32), suffix, _placement(file, gltf))
+    vertices = to_world(points.astype(np.float32), suffix, _placement(file, gltf))
     uv, texture = _texture(mesh)
+    if uv is not None and not np.isfinite(uv).all():
+        raise InputError(f"{path}: its texture coordinates hold NaN or infinite values")
     return ExportMesh(
         vertices,
-        np.asarray(mesh.faces, dtype=np.int64),
+        faces,
         uv=uv,
         texture=texture,
         vertex_colors=_vertex_colors(mesh, colors, gltf, textured=texture is not None),
     )
+
+
+def check_mesh(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Refuse (InputError) a mesh whose faces name vertices it does not have, or whose vertices
+    are not finite numbers (or would not be once in float32): no later step could draw or
+    measure it."""
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise InputError(f"{path}: its faces are not triangles (shape {list(faces.shape)})")
+    low, high = int(faces.min()), int(faces.max())
+    if low < 0 or high >= len(vertices):
+        bad = low if low < 0 else high
+        raise InputError(
+            f"{path}: a face names vertex {bad}, but the mesh has {len(vertices)} vertices "
+            "(numbered from 0); the file is damaged"
+        )
+    bad = np.count_nonzero(
+        ~np.isfinite(vertices).all(axis=1) | (np.abs(vertices) > _FLOAT32_MAX).any(axis=1)
+    )
+    if bad:
+        raise InputError(
+            f"{path}: {bad} of its {len(vertices)} vertices {'has' if bad == 1 else 'have'} NaN "
+            "or infinite coordinates; "
+            "m3d reads only meshes with finite vertices"
+        )
 
 
 def _resolver(folder: Path):

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from m3d.errors import InputError
+from m3d.formats import json_text
 from m3d.formats.atomic import atomic_write, umask
 
 FORMAT, VERSION = "m3d-onnx-prior", 1
@@ -74,7 +75,7 @@ def read_onnx_folder(folder: str) -> OnnxFolder:
 def read_manifest(path: Path) -> dict:
     """onnx.json's contents, refused unless it is a version-1 m3d-onnx-prior manifest."""
     try:
-        manifest = json.loads(Path(path).read_bytes())
+        manifest = json_text.loads(Path(path).read_bytes())
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise InputError(f"{path}: not valid JSON ({error})") from None
     found = (manifest.get("format"), manifest.get("version")) if isinstance(manifest, dict) else ()

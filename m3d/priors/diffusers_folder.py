@@ -14,6 +14,7 @@ import os
 from pathlib import Path
 
 from m3d.errors import InputError
+from m3d.formats import json_text
 
 LATENT_PIPELINES = ("StableDiffusionPipeline",)
 PIXEL_PIPELINES = ("IFPipeline",)
@@ -75,7 +76,7 @@ def pipeline_space(folder: Path, name: str) -> tuple[str, dict]:
             "(no model_index.json)"
         )
     try:
-        index = json.loads(index_file.read_text())
+        index = json_text.loads(index_file.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise InputError(f"{index_file}: not valid JSON ({error})") from None
     kind = index.get("_class_name", "?") if isinstance(index, dict) else "?"

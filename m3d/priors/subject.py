@@ -66,28 +66,20 @@ def read_subject(paths: list[str]) -> list[SubjectImage]:
 def read_one(path: str) -> SubjectImage:
     import OpenImageIO as oiio
 
+    from m3d.formats.images import open_image, read_pixels
+
     file = Path(path)
     if not file.is_file():
         raise InputError(f"{path}: no such image file; give PNG, JPEG, TIFF or EXR pictures")
-    data = file.read_bytes()
-    image = oiio.ImageInput.open(str(file))
-    if image is None:
-        oiio.geterror()  # clear it: OpenImageIO keeps the last error per thread
-        raise InputError(f"{path}: not an image OpenImageIO can read; give PNG, JPEG, TIFF or EXR")
-    try:
+    with open_image(file, "give PNG, JPEG, TIFF or EXR") as image:
         spec = image.spec()
         if min(spec.width, spec.height) < MIN_SIDE:
             raise InputError(
                 f"{path}: {spec.width}x{spec.height} pixels shows no subject; give pictures of "
                 f"at least {MIN_SIDE}x{MIN_SIDE} (a few hundred pixels is typical)"
             )
-        pixels = image.read_image(format=oiio.FLOAT)
+        pixels = read_pixels(image, file, oiio.FLOAT).astype(np.float32, copy=False)
         alpha_channel, linear = spec.alpha_channel, image.format_name() == "openexr"
-    finally:
-        image.close()
-    if pixels is None:
-        raise InputError(f"{path}: damaged image (its pixels cannot be read)")
-    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, -1)
     if not np.isfinite(pixels).all():
         raise InputError(f"{path}: the image holds NaN or infinite values")
     alpha = None
@@ -108,7 +100,9 @@ def read_one(path: str) -> SubjectImage:
         color = linear_to_srgb(color)
     rgb = torch.from_numpy(np.ascontiguousarray(np.clip(color, 0, 1))).permute(2, 0, 1).float()
     mask = None if alpha is None else torch.from_numpy(np.ascontiguousarray(alpha))[None].float()
-    return SubjectImage(file.name, hashlib.sha256(data).hexdigest(), rgb, mask)
+    with open(file, "rb") as opened:
+        digest = hashlib.file_digest(opened, "sha256").hexdigest()
+    return SubjectImage(file.name, digest, rgb, mask)
 
 
 def framed(images: list[SubjectImage], span: float) -> list[SubjectImage]:

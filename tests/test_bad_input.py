@@ -1,0 +1,247 @@
+"""Bad input is one line and exit code 2, whatever it is: JSON nested without end, inputs that
+never end, mesh files whose faces or vertices are wrong, images whose header claims more pixels
+than memory holds, pipeline folders that are no pipeline, numbers that are not finite or are
+too large. Each case checks the exit code, the exact line and that nothing is left behind."""
+
+import json
+import os
+import resource
+import struct
+import subprocess
+import zlib
+
+import numpy as np
+import pytest
+from builders import sphere_dmtet_checkpoint, sphere_field_checkpoint, tiny_checkpoint
+from helpers import M3D, invoke, run
+from safetensors.torch import save
+
+from m3d.formats.checkpoint import checkpoint_to_bytes
+from m3d.formats.gltf import Material, Primitive, asset_tree, glb
+from m3d.formats.manifest import manifest_to_json
+
+DEEP = 100_000  # levels of nesting, far beyond any parser's recursion limit
+
+
+def error_line(result, code: int = 2) -> str:
+    """The one line of stderr of a command that exited with `code`."""
+    text = result.stderr.decode()
+    assert result.returncode == code, text
+    assert "Traceback" not in text and text.count("\n") == 1, text
+    return text.strip()
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("inputs")
+    (folder / "f.m3d").write_bytes(checkpoint_to_bytes(sphere_field_checkpoint()))
+    (folder / "d.m3d").write_bytes(checkpoint_to_bytes(sphere_dmtet_checkpoint(grid=6)))
+    return folder
+
+
+def with_manifest(manifest_text: str, kind: str = "field") -> bytes:
+    """A checkpoint of `kind` whose manifest is `manifest_text`, verbatim."""
+    tensors = dict(tiny_checkpoint(kind).tensors)
+    return save(tensors, metadata={"m3d.manifest": manifest_text})
+
+
+# 1. JSON nested without end
+
+
+def test_a_header_nested_without_end_is_one_line():
+    header = ('{"__metadata__":{},"x":' + "[" * DEEP + "]" * DEEP + "}").encode()
+    header += b" " * (-len(header) % 8)
+    result = invoke(["info"], input=struct.pack("<Q", len(header)) + header)
+    assert error_line(result) == (
+        "m3d info: error: <stdin>: damaged: its header nests JSON deeper than 64 levels"
+    )
+
+
+@pytest.mark.parametrize("depth", [DEEP, 500])
+def test_a_manifest_nested_without_end_is_one_line(depth):
+    """100,000 levels overflow the parser; 500 parse, and would overflow what walks them."""
+    text = manifest_to_json(tiny_checkpoint("field").manifest)
+    text = text[:-1] + ', "extra": ' + "[" * depth + "]" * depth + "}"
+    result = invoke(["info"], input=with_manifest(text))
+    assert error_line(result) == (
+        "m3d info: error: <stdin>: damaged: its m3d manifest nests deeper than 64 levels"
+    )
+
+
+# 2. inputs without end: read no further than a checkpoint's header says
+
+
+def _within_a_gibibyte():
+    """Run the child in 1 GiB of address space: an unbounded read fails there at once."""
+    resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30))
+
+
+def test_info_of_dev_zero_reads_a_few_bytes_and_refuses():
+    result = run([M3D, "info", "/dev/zero"], preexec_fn=_within_a_gibibyte)
+    assert error_line(result) == (
+        "m3d info: error: /dev/zero: not an m3d checkpoint (m3d checkpoints are safetensors "
+        "files with a manifest)"
+    )
+
+
+def test_info_of_random_bytes_on_stdin_refuses():
+    with open("/dev/urandom", "rb") as endless:
+        command = [M3D, "info"]
+        result = subprocess.run(
+            command, stdin=endless, capture_output=True, timeout=60, preexec_fn=_within_a_gibibyte
+        )
+    assert error_line(result).startswith("m3d info: error: <stdin>: ")
+    assert "not an m3d checkpoint" in result.stderr.decode()
+
+
+def test_a_checkpoint_followed_by_an_endless_stream_is_refused(inputs):
+    """`cat f.m3d /dev/zero | m3d info`: the checkpoint, then more than a tail is read."""
+    command = f"cat {inputs / 'f.m3d'} /dev/zero | {M3D} info"
+    result = subprocess.run(
+        command, shell=True, capture_output=True, timeout=60, preexec_fn=_within_a_gibibyte
+    )
+    assert error_line(result) == (
+        "m3d info: error: <stdin>: damaged: more than 1048576 unexpected bytes follow the tensor "
+        "data (were two files concatenated?)"
+    )
+
+
+def test_a_short_tail_is_counted_and_a_long_one_in_a_file_too(inputs, tmp_path):
+    data = (inputs / "f.m3d").read_bytes()
+    result = invoke(["info"], input=data + b"\0" * 100)
+    assert error_line(result) == (
+        "m3d info: error: <stdin>: damaged: 100 unexpected bytes follow the tensor data (were "
+        "two files concatenated?)"
+    )
+    twice = tmp_path / "twice.m3d"
+    twice.write_bytes(data + data)  # more than the tail read, counted from the file's size
+    assert error_line(invoke(["info", str(twice)])) == (
+        f"m3d info: error: {twice}: damaged: {len(data)} unexpected bytes follow the tensor data "
+        "(were two files concatenated?)"
+    )
+
+
+# 3. mesh files: every face names a vertex, every vertex is finite
+
+
+def glb_file(path, positions, faces):
+    primitive = Primitive(np.asarray(positions, np.float32), np.asarray(faces))
+    tree, data = asset_tree(primitive, Material(0.0, 1.0), "x", {}, "test")
+    path.write_bytes(glb(tree, data))
+    return path
+
+
+TETRAHEDRON = [[0, 0, 0], [0.5, 0, 0], [0, 0.5, 0], [0, 0, 0.5]]
+TETRAHEDRON_FACES = [[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]
+
+
+def obj_file(path, x: str):
+    lines = [f"v {x} 0 0", "v 0 0.5 0", "v 0 0 0.5", "v 0.5 0.5 0.5"]
+    path.write_text("\n".join(lines + ["f 1 2 3", "f 1 2 4", "f 1 3 4", "f 2 3 4"]) + "\n")
+    return path
+
+
+@pytest.fixture
+def bad_meshes(tmp_path):
+    nan = [list(p) for p in TETRAHEDRON]
+    nan[3][0] = float("nan")
+    return {
+        "index": glb_file(tmp_path / "index.glb", TETRAHEDRON, TETRAHEDRON_FACES[:3] + [[1, 2, 9]]),
+        "nan-glb": glb_file(tmp_path / "nan.glb", nan, TETRAHEDRON_FACES),
+        "nan-obj": obj_file(tmp_path / "nan.obj", "nan"),
+        "inf-obj": obj_file(tmp_path / "inf.obj", "inf"),
+        "huge-obj": obj_file(tmp_path / "huge.obj", "1e39"),  # finite, but not in float32
+    }
+
+
+EXPECTED = {
+    "index": "a face names vertex 9, but the mesh has 4 vertices (numbered from 0); the file is "
+    "damaged",
+    **{
+        name: "1 of its 4 vertices has NaN or infinite coordinates; m3d reads only meshes with "
+        "finite vertices"
+        for name in ("nan-glb", "nan-obj", "inf-obj", "huge-obj")
+    },
+}
+
+
+@pytest.mark.parametrize("case", list(EXPECTED))
+def test_a_damaged_mesh_is_refused_by_render_and_eval(bad_meshes, tmp_path, case):
+    path = bad_meshes[case]
+    good = glb_file(tmp_path / "good.glb", TETRAHEDRON, TETRAHEDRON_FACES)
+    image = tmp_path / "out.png"
+    runs = {
+        "render": invoke(["render", str(path), "-o", str(image), "--views", "1", "--size", "16"]),
+        "eval": invoke(["eval", str(path), "--prompt", "a red cube", "--samples", "100"]),
+        "eval --against": invoke(["eval", str(good), "--against", str(path)]),
+    }
+    for command, result in runs.items():
+        name = command.split()[0]
+        assert error_line(result) == f"m3d {name}: error: {path}: {EXPECTED[case]}", command
+        assert result.stdout == b""
+    assert not image.exists()
+
+
+def test_a_good_tetrahedron_is_scored_and_rendered(tmp_path):
+    """The refusals above are of the damage, not of the shape."""
+    good = glb_file(tmp_path / "good.glb", TETRAHEDRON, TETRAHEDRON_FACES)
+    result = invoke(["eval", str(good), "--against", str(good)])
+    assert result.returncode == 0, result.stderr.decode()
+    assert json.loads(result.stdout)["iou_against"] == pytest.approx(1.0)
+    image = tmp_path / "good.png"
+    result = invoke(["render", str(good), "-o", str(image), "--views", "1", "--size", "16"])
+    assert result.returncode == 0 and image.stat().st_size > 0, result.stderr.decode()
+
+
+# 4. images: a header's pixel count bounded before decoding; decoder messages in our line
+
+
+def png_bytes(width: int, height: int, padding: int = 0) -> bytes:
+    """A PNG whose header says `width` x `height` RGBA, holding a few bytes of pixels, and
+    `padding` bytes of text (a file large enough for its reader to believe its header)."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        crc = zlib.crc32(kind + data) & 0xFFFFFFFF
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
+
+    header = struct.pack(">IIBBBBB", width, height, 8, 6, 0, 0, 0)
+    text = chunk(b"tEXt", b"pad\x00" + b"x" * padding) if padding else b""
+    pixels = chunk(b"IDAT", zlib.compress(b"\x00" * 64))
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + text + pixels + chunk(b"IEND", b"")
+
+
+def personalize(*images, out):
+    words = ["--token", "[V]", "--class-word", "mug", "-o", str(out)]
+    return invoke(["personalize", *map(str, images), *words])
+
+
+def test_a_png_claiming_20000_squared_pixels_is_refused_before_decoding(tmp_path):
+    huge = tmp_path / "huge.png"
+    huge.write_bytes(png_bytes(20000, 20000, padding=400_000))
+    out = tmp_path / "p.prior"
+    assert error_line(personalize(huge, out=out)) == (
+        f"m3d personalize: error: {huge}: 20000x20000 pixels (400 megapixels) is more than m3d "
+        "decodes (50 megapixels); scale the picture down"
+    )
+    assert sorted(os.listdir(tmp_path)) == ["huge.png"]
+
+
+def test_a_corrupt_png_is_one_line_with_the_decoders_reason(tmp_path):
+    """libpng prints its own line on file descriptor 2: a real process shows it if let through."""
+    from m3d.formats.images import encode_image
+
+    good = encode_image(np.random.default_rng(0).random((32, 32, 3)))
+    cut = tmp_path / "cut.png"
+    cut.write_bytes(good[: len(good) // 2])
+    words = ["--token", "[V]", "--class-word", "mug", "-o", str(tmp_path / "p.prior")]
+    assert error_line(run([M3D, "personalize", str(cut), *words])) == (
+        f"m3d personalize: error: {cut}: damaged image (its pixels cannot be read: PNG read "
+        "error: IDAT: Read error: hit end of file in png reader)"
+    )
+    bad_header = tmp_path / "header.png"
+    bad_header.write_bytes(good[:12] + b"\x00" * 8 + good[20:])
+    line = error_line(personalize(bad_header, out=tmp_path / "p.prior"))
+    prefix = f"m3d personalize: error: {bad_header}: not an image OpenImageIO can read ("
+    assert line.startswith(prefix), line
+    assert line.endswith("); give PNG, JPEG, TIFF or EXR")
+    assert sorted(os.listdir(tmp_path)) == ["cut.png", "header.png"]
