@@ -245,3 +245,123 @@ def test_a_corrupt_png_is_one_line_with_the_decoders_reason(tmp_path):
     assert line.startswith(prefix), line
     assert line.endswith("); give PNG, JPEG, TIFF or EXR")
     assert sorted(os.listdir(tmp_path)) == ["cut.png", "header.png"]
+
+
+# 5. priors: folders bounded to what a pipeline holds; files whose parts do not fit refused
+
+
+@pytest.fixture(scope="module")
+def pipelines(tmp_path_factory):
+    from builders import tiny_pipelines
+
+    return tiny_pipelines(tmp_path_factory.mktemp("pipelines"))
+
+
+@pytest.fixture(autouse=True)
+def prompt_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("M3D_CACHE", str(tmp_path / "cache"))
+
+
+NO_PRIOR = {
+    "diffusers:/": "--prior diffusers:/: / is not a diffusers pipeline folder (no "
+    "model_index.json)",
+    "/": "--prior /: is a folder, not a prior file (a pipeline folder is diffusers:PATH, an "
+    "exported ONNX prior onnx:DIR)",
+    "onnx:/": "--prior onnx:/: not an m3d ONNX prior folder (no denoiser.onnx); write one with "
+    "`m3d prior export-onnx -o DIR`",
+}
+
+
+@pytest.mark.parametrize("value", list(NO_PRIOR))
+def test_a_folder_that_is_no_prior_is_refused_without_walking_it(value):
+    from m3d.errors import InputError
+    from m3d.priors.load import prior_ref
+
+    with pytest.raises(InputError) as refused:
+        prior_ref(value, "latent")
+    assert str(refused.value) == NO_PRIOR[value]
+
+
+def test_a_job_file_naming_the_root_as_a_pipeline_is_refused_at_once(tmp_path):
+    jobs = tmp_path / "jobs.toml"
+    jobs.write_text('[[job]]\nprompt = "a red cube"\nprior = "diffusers:/"\n')
+    result = run([M3D, "batch", str(jobs), "-o", str(tmp_path / "out")])
+    assert error_line(result).endswith(
+        "--prior diffusers:/: / is not a diffusers pipeline folder (no model_index.json)"
+    )
+    assert sorted(os.listdir(tmp_path)) == ["jobs.toml"]
+
+
+def test_a_pipeline_is_identified_by_its_components_files(pipelines, tmp_path):
+    import shutil
+
+    from m3d.priors.load import prior_ref
+
+    folder = tmp_path / "sd"
+    shutil.copytree(pipelines / "sd", folder)
+    first = prior_ref(f"diffusers:{folder}", "latent").sha256
+    (folder / "notes").mkdir()  # not a component: not looked at
+    (folder / "notes" / "big.txt").write_text("x" * 1000)
+    assert prior_ref(f"diffusers:{folder}", "latent").sha256 == first
+    with open(folder / "unet" / "config.json", "a") as config:
+        config.write(" ")
+    assert prior_ref(f"diffusers:{folder}", "latent").sha256 not in (first, None)
+
+
+def test_a_tokenizer_without_model_max_length_is_refused(pipelines, tmp_path):
+    import shutil
+
+    from m3d.errors import InputError
+    from m3d.priors.load import load_prior
+
+    folder = tmp_path / "sd"
+    shutil.copytree(pipelines / "sd", folder)
+    config_file = folder / "tokenizer" / "tokenizer_config.json"
+    config = json.loads(config_file.read_text())
+    del config["model_max_length"]
+    config_file.write_text(json.dumps(config))
+    with pytest.raises(InputError) as refused:
+        load_prior(f"diffusers:{folder}", "latent")
+    assert str(refused.value) == (
+        f"{folder / 'tokenizer'}: its tokenizer sets no model_max_length (the text encoder takes "
+        '24 tokens); set "model_max_length": 24 in its tokenizer_config.json'
+    )
+
+
+@pytest.fixture(scope="module")
+def lora_prior(pipelines, tmp_path_factory):
+    """A personalized Stable Diffusion prior (LoRA adapters of rank 4), trained one step."""
+    from m3d.formats.images import write_image
+
+    folder = tmp_path_factory.mktemp("lora")
+    images = []
+    for i, colour in enumerate(((0.1, 0.5, 0.5), (0.2, 0.6, 0.4))):
+        images.append(folder / f"view-{i}.png")
+        write_image(images[-1], np.broadcast_to(np.float32(colour), (16, 16, 3)).copy())
+    out = folder / "sd.prior"
+    args = ["--token", "[V]", "--class-word", "cube", "--prior", f"diffusers:{pipelines / 'sd'}"]
+    few = ["--latent-iters", "1", "--class-images", "0"]
+    result = invoke(["personalize", *map(str, images), *args, *few, "-o", str(out)])
+    assert result.returncode == 0, result.stderr.decode()
+    return out
+
+
+def test_a_lora_prior_whose_rank_does_not_fit_its_tensors_is_one_line(lora_prior, inputs, tmp_path):
+    from dataclasses import replace
+
+    from m3d.formats.checkpoint import read_checkpoint_file
+
+    checkpoint = read_checkpoint_file(lora_prior, ("prior",))
+    record = checkpoint.manifest.lineage[-1]
+    parts = record.config["parts"]
+    config = {**record.config, "parts": {**parts, "latent": {**parts["latent"], "rank": 8}}}
+    lineage = (*checkpoint.manifest.lineage[:-1], replace(record, config=config))
+    manifest = replace(checkpoint.manifest, lineage=lineage)
+    damaged = tmp_path / "rank.prior"
+    damaged.write_bytes(checkpoint_to_bytes(replace(checkpoint, manifest=manifest)))
+    out = tmp_path / "out.m3d"
+    result = invoke(["refine", str(inputs / "d.m3d"), "--prior", str(damaged), "-o", str(out)])
+    line = error_line(result)
+    assert line.startswith(f"m3d refine: error: {damaged}: damaged: adapter 'lora."), line
+    assert line.endswith("which does not fit its LoRA part's rank 8")
+    assert sorted(os.listdir(tmp_path)) == ["rank.prior"]

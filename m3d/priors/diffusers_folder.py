@@ -11,6 +11,7 @@ A folder is refused, with the file it is about, when
 
 import json
 import os
+import re
 from pathlib import Path
 
 from m3d.errors import InputError
@@ -40,6 +41,7 @@ CLASSES = {  # component: (library, the classes m3d loads it as)
 }
 WEIGHTS = ("unet", "vae", "text_encoder")  # the components with tensors, all safetensors
 PICKLES = (".bin", ".pt", ".pth", ".ckpt", ".pkl", ".pickle")
+_COMPONENT = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")  # a folder name, never .. or a path
 
 
 def resolve_folder(target: str, allow_download: bool = False) -> Path:
@@ -103,6 +105,35 @@ def pipeline_space(folder: Path, name: str) -> tuple[str, dict]:
         if component in NEEDS[space]:
             check_weights(folder / component)
     return space, index
+
+
+def pipeline_identity(folder: Path, name: str) -> str:
+    """The sha256 of what identifies the pipeline in `folder`: its model_index.json and the
+    names and sizes of the files in the component folders the index names (one level each).
+    Nothing else is looked at: a folder without model_index.json (`diffusers:/`) is refused
+    before any listing."""
+    import hashlib
+
+    index_file = folder / "model_index.json"
+    if not index_file.is_file():
+        raise InputError(
+            f"--prior diffusers:{name}: {folder} is not a diffusers pipeline folder "
+            "(no model_index.json)"
+        )
+    raw = index_file.read_bytes()
+    try:
+        index = json_text.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise InputError(f"{index_file}: not valid JSON ({error})") from None
+    named = index if isinstance(index, dict) else {}
+    components = sorted(k for k in named if _COMPONENT.fullmatch(k) and (folder / k).is_dir())
+    listing = [
+        (f"{component}/{entry.name}", entry.stat().st_size)
+        for component in components
+        for entry in sorted((folder / component).iterdir())
+        if entry.is_file()
+    ]
+    return hashlib.sha256(raw + json.dumps(listing).encode()).hexdigest()
 
 
 def refuse_pickles(folder: Path, components: list[Path]) -> None:

@@ -83,6 +83,7 @@ class DiffusersPrior:
 
         self.tokenizer = component("tokenizer", transformers)
         self.text_encoder = component("text_encoder", transformers).eval().requires_grad_(False)
+        _check_prompt_length(self.tokenizer, self.text_encoder, folder)
         self.denoiser = DiffusersUNet(component("unet", diffusers).eval().requires_grad_(False))
         scheduler = component("scheduler", diffusers)
         self.prediction = scheduler.config.get("prediction_type", "epsilon")
@@ -191,6 +192,25 @@ class DiffusersUNet(nn.Module):
     def forward(self, noisy: Tensor, t: Tensor, text: Tensor) -> Tensor:
         out = self.unet(noisy, t, encoder_hidden_states=text).sample
         return out[:, : noisy.shape[1]]
+
+
+MAX_PROMPT_TOKENS = 4096  # transformers' placeholder for "not set" is 10**30
+
+
+def _check_prompt_length(tokenizer, text_encoder, folder: Path) -> None:
+    """Prompts are padded to the tokenizer's model_max_length: it must be set, and within the
+    positions the text encoder has (CLIP's max_position_embeddings)."""
+    length = tokenizer.model_max_length
+    positions = getattr(text_encoder.config, "max_position_embeddings", None)
+    limit = positions or MAX_PROMPT_TOKENS
+    if isinstance(length, int) and 1 <= length <= limit:
+        return
+    told = "sets no model_max_length" if length > MAX_PROMPT_TOKENS else f"has {length}"
+    fits = f"the text encoder takes {positions} tokens" if positions else "77 is usual"
+    raise InputError(
+        f'{folder / "tokenizer"}: its tokenizer {told} ({fits}); set "model_max_length": '
+        f"{positions or 77} in its tokenizer_config.json"
+    )
 
 
 def _model_key(folder: Path) -> str:

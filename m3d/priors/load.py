@@ -64,15 +64,34 @@ def shipped_weights(space: str) -> Path:
 
 
 def prior_ref(value: str | None, space: str):
-    """What a checkpoint records of the prior it was made with: its id and weights' hash."""
+    """What a checkpoint records of the prior it was made with: its id and weights' hash (a
+    pipeline folder's `pipeline_identity`; None for what is not here to hash, such as a
+    Hugging Face id). Only the files a prior of its kind holds are read: a folder given as a
+    prior file, an ONNX folder without its denoiser and a folder that is no pipeline are
+    InputErrors, found without walking them."""
     import hashlib
 
     from m3d.formats.manifest import PriorRef
+    from m3d.priors.diffusers_folder import pipeline_identity
 
     spec = parse_prior(value, space)
     path = shipped_weights(spec.target) if spec.backend == "builtin" else Path(spec.target)
-    if spec.backend == "onnx":
+    if spec.backend == "diffusers":
+        folder = Path(spec.target.partition("#")[0]).expanduser()
+        digest = pipeline_identity(folder, spec.target) if folder.is_dir() else None
+        return PriorRef(spec.describe(), digest)
+    if spec.backend == "onnx" and path.is_dir():
         path = path / "denoiser.onnx"
+        if not path.is_file():
+            raise InputError(
+                f"--prior {spec.describe()}: not an m3d ONNX prior folder (no denoiser.onnx); "
+                "write one with `m3d prior export-onnx -o DIR`"
+            )
+    if spec.backend == "file" and path.is_dir():
+        raise InputError(
+            f"--prior {value}: is a folder, not a prior file (a pipeline folder is "
+            "diffusers:PATH, an exported ONNX prior onnx:DIR)"
+        )
     digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
     return PriorRef(spec.describe(), digest)
 

@@ -35,6 +35,25 @@ def base_reference(folder: Path) -> dict:
     }
 
 
+def check_rank(rank, adapters: dict[str, torch.Tensor], source: str) -> int:
+    """The rank a LoRA part records, once every adapter's shape agrees with it (lora_A is
+    (rank, in), lora_B (out, rank)); checked before the pipeline is loaded."""
+    if not isinstance(rank, int) or isinstance(rank, bool) or rank < 1:
+        raise CheckpointError(
+            f"{source}: damaged: its LoRA part's rank is {rank!r}, not a whole number from 1"
+        )
+    if not adapters:
+        raise CheckpointError(f"{source}: damaged: its LoRA part has no adapters (lora.*)")
+    for name, tensor in sorted(adapters.items()):
+        side = 0 if ".lora_A." in name else 1 if ".lora_B." in name else None
+        if side is None or tensor.dim() != 2 or tensor.shape[side] != rank:
+            raise CheckpointError(
+                f"{source}: damaged: adapter 'lora.{name}' has shape {list(tensor.shape)}, which "
+                f"does not fit its LoRA part's rank {rank}"
+            )
+    return rank
+
+
 def stable_diffusion(value: str, device: str):
     """The Stable Diffusion prior `diffusers:value` names; any other pipeline is an InputError."""
     from m3d.priors.diffusers_folder import pipeline_space, resolve_folder
@@ -118,17 +137,33 @@ def load_lora_part(checkpoint, part: dict, source: str, device: str = "cpu"):
                 f"{source}: the pipeline at {folder} is not the one it was trained on (its "
                 f"{key.split('_sha')[0].replace('_', ' ')} differs); personalize it again"
             )
-    prior = stable_diffusion(str(folder), device)
     token = part.get("token")
     if not isinstance(token, str) or "token.embedding" not in checkpoint.tensors:
         raise CheckpointError(f"{source}: damaged: its LoRA part has no identifier")
-    index = add_identifier(prior, token)
-    with torch.no_grad():
-        vector = checkpoint.tensors["token.embedding"].reshape(-1)
-        prior.text_encoder.get_input_embeddings().weight[index] = vector.to(prior.dtype)
-    add_adapters(prior, int(part.get("rank", 4)))
     state = {k[5:]: v for k, v in checkpoint.tensors.items() if k.startswith("lora.")}
-    result = set_peft_model_state_dict(prior.denoiser.unet, state)
+    rank = check_rank(part.get("rank", 4), state, source)
+    prior = stable_diffusion(str(folder), device)
+    index = add_identifier(prior, token)
+    vector = checkpoint.tensors["token.embedding"].reshape(-1)
+    width = prior.text_encoder.get_input_embeddings().weight.shape[1]
+    if vector.numel() != width:
+        raise CheckpointError(
+            f"{source}: damaged: its identifier's embedding has {vector.numel()} values, but "
+            f"the pipeline's text encoder embeds words in {width}"
+        )
+    with torch.no_grad():
+        prior.text_encoder.get_input_embeddings().weight[index] = vector.to(prior.dtype)
+    add_adapters(prior, rank)
+    try:
+        result = set_peft_model_state_dict(prior.denoiser.unet, state)
+    except RuntimeError as error:  # torch lists every mismatch; the first says what is wrong
+        problem = next(
+            (line.strip() for line in str(error).splitlines() if "size mismatch" in line),
+            str(error).splitlines()[0],
+        )
+        raise CheckpointError(
+            f"{source}: adapters that do not fit the pipeline ({problem})"
+        ) from None
     if getattr(result, "unexpected_keys", None):
         raise CheckpointError(f"{source}: adapters that fit no layer ({result.unexpected_keys[0]})")
     prior.denoiser.unet.to(prior.device, prior.dtype).eval().requires_grad_(False)
