@@ -139,7 +139,10 @@ def _check_same_weights(recorded: "PriorRef", value: str, space: str, named: str
     spec = parse_prior(value, space)
     if spec.backend == "file" and not Path(spec.target).is_file():
         return  # loading it says what is wrong
-    digest = prior_ref(value, space).sha256
+    try:
+        digest = prior_ref(value, space).sha256
+    except InputError:  # a folder that is no prior of its kind: no weights to compare
+        digest = None
     if digest != recorded.sha256:
         raise InputError(
             f"--resume: the run was made with {recorded.id} (weights sha256 "
