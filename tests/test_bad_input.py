@@ -365,3 +365,93 @@ def test_a_lora_prior_whose_rank_does_not_fit_its_tensors_is_one_line(lora_prior
     assert line.startswith(f"m3d refine: error: {damaged}: damaged: adapter 'lora."), line
     assert line.endswith("which does not fit its LoRA part's rank 8")
     assert sorted(os.listdir(tmp_path)) == ["rank.prior"]
+
+
+# 6. numbers: every float option finite, every count bounded, a recorded seed a 64-bit integer
+
+
+@pytest.mark.parametrize(
+    ("args", "option", "value"),
+    [
+        (["render", "{d}", "-o", "{out}.gif", "--views", "2", "--size", "16"], "--fps", "nan"),
+        (
+            ["render", "{d}", "-o", "{out}.png", "--views", "2", "--size", "16"],
+            "--elevation",
+            "nan",
+        ),
+        (["render", "{d}", "-o", "{out}.png"], "--elevation", "-inf"),
+        (["coarse", "a red cube", "-o", "{out}.m3d"], "--guidance-scale", "inf"),
+        (["refine", "{d}", "-o", "{out}.m3d"], "--pixel-weight", "nan"),
+        (["prior", "sample", "a red cube", "-o", "{out}.png"], "--guidance-scale", "nan"),
+    ],
+)
+def test_a_float_option_that_is_not_finite_is_refused(inputs, tmp_path, args, option, value):
+    line = [a.format(d=inputs / "d.m3d", out=tmp_path / "out") for a in args]
+    result = invoke([*line, option, value])
+    command = " ".join(args[:2]) if args[0] == "prior" else args[0]
+    assert error_line(result) == (
+        f"m3d {command}: error: Invalid value for '{option}': '{value}' is not a finite number. "
+        f"(see 'm3d {command} --help')"
+    )
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize(
+    ("args", "option"),
+    [
+        (["coarse", "a red cube"], "--iters"),
+        (["refine", "{d}"], "--iters"),
+        (["coarse", "a red cube"], "--save-every"),
+        (["edit", "{f}", "--prompt", "a blue sphere"], "--iters"),
+    ],
+)
+def test_a_count_beyond_a_million_is_refused(inputs, tmp_path, args, option):
+    named = {"d": inputs / "d.m3d", "f": inputs / "f.m3d"}
+    line = [a.format(**named) for a in args] + ["-o", str(tmp_path / "out.m3d")]
+    result = invoke([*line, option, "99999999999999999999"])
+    assert error_line(result) == (
+        f"m3d {args[0]}: error: Invalid value for '{option}': 99999999999999999999 is not in the "
+        f"range 1<=x<=1000000. (see 'm3d {args[0]} --help')"
+    )
+    assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (
+            {"seed": 2**64},
+            "manifest key 'seed' is 18446744073709551616, outside "
+            "-9223372036854775808 to 9223372036854775807",
+        ),
+        (
+            {"seed": -(2**63) - 1},
+            "manifest key 'seed' is -9223372036854775809, outside "
+            "-9223372036854775808 to 9223372036854775807",
+        ),
+        (
+            {"lineage.iterations": -1},
+            "manifest key 'lineage[0].iterations' is -1, outside 0 to 9223372036854775807",
+        ),
+    ],
+)
+def test_a_recorded_number_out_of_range_is_refused(tmp_path, change, message):
+    data = json.loads(manifest_to_json(tiny_checkpoint("field").manifest))
+    ((key, value),) = change.items()
+    if key == "seed":
+        data["seed"] = value
+    else:
+        data["lineage"][0]["iterations"] = value
+    path = tmp_path / "x.m3d"
+    path.write_bytes(with_manifest(json.dumps(data)))
+    assert error_line(invoke(["info", str(path)])) == f"m3d info: error: {path}: damaged: {message}"
+
+
+def test_a_manifest_number_too_large_for_a_float_is_refused(tmp_path):
+    text = manifest_to_json(tiny_checkpoint("field").manifest)
+    text = text.replace('"seconds": 0.5', '"seconds": 1e400')
+    assert "1e400" in text
+    result = invoke(["info"], input=with_manifest(text))
+    assert error_line(result) == (
+        "m3d info: error: <stdin>: damaged: its m3d manifest is not valid JSON"
+    )

@@ -14,7 +14,7 @@ import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, kept_on_interrupt, verbosity_options
 from m3d.cli.io import Output
-from m3d.cli.options import seed_option
+from m3d.cli.options import Finite, count, seed_option
 from m3d.errors import InputError
 from training.pools import MIXES
 
@@ -24,7 +24,7 @@ from training.pools import MIXES
 @click.option("-o", "--output", "output_path", required=True, help="The prior file to write.")
 @click.option("--overwrite", is_flag=True, help="Replace OUTPUT if it exists.")
 @click.option(
-    "--steps", type=click.IntRange(1), default=None, help="Optimizer steps [default: the recipe's]."
+    "--steps", type=count(), default=None, help="Optimizer steps [default: the recipe's]."
 )
 @click.option(
     "--size", type=click.IntRange(8, 128), default=32, show_default=True, help="Image size (pixel)."
@@ -32,7 +32,7 @@ from training.pools import MIXES
 @click.option("--vae", "vae_path", default=None, help="The autoencoder a new latent prior uses.")
 @click.option(
     "--save-every",
-    type=click.IntRange(1),
+    type=count(),
     default=500,
     show_default=True,
     help="Steps between saves.",
@@ -54,7 +54,7 @@ from training.pools import MIXES
 )
 @click.option(
     "--focal-range",
-    type=(click.FloatRange(0.1), click.FloatRange(0.1)),
+    type=(Finite(0.1), Finite(0.1)),
     default=None,
     help="Latent: focal lengths of the pool's cameras [default: the recipe's, 0.7 1.8].",
 )

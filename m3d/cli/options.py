@@ -3,6 +3,7 @@ the code cannot drift: a field's option is `--field-name`, of the field's type a
 the field's docstring as help and the presets' values as its default. An option left out is
 None: the preset's value (or, on --resume, the run's) stands."""
 
+import math
 import typing
 from collections.abc import Callable, Sequence
 from typing import Annotated
@@ -10,6 +11,8 @@ from typing import Annotated
 import click
 
 from m3d.cli.common import device_option
+from m3d.formats.configs import MAX_COUNT
+from m3d.formats.manifest import SEEDS
 
 
 def config_options(cls: type, names: Sequence[str], metavars: dict[str, str] | None = None):
@@ -91,9 +94,25 @@ class Seed(click.ParamType):
 
     def convert(self, value, param, ctx) -> int:
         number = click.INT.convert(value, param, ctx)
-        if not -(2**63) <= number < 2**63:
+        if number not in SEEDS:
             self.fail(f"{value} is not a 64-bit integer (-2**63 to 2**63 - 1).", param, ctx)
         return number
+
+
+class Finite(click.FloatRange):
+    """A finite number (NaN and infinities refused), within the bounds given, if any: the type
+    of every float option."""
+
+    def convert(self, value, param, ctx) -> float:
+        number = click.FLOAT.convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{value!r} is not a finite number.", param, ctx)
+        return super().convert(number, param, ctx)
+
+
+def count(low: int = 1, high: int = MAX_COUNT):
+    """The type of an option that counts iterations, steps or saves: at most MAX_COUNT."""
+    return click.IntRange(low, high)
 
 
 def seed_option(default: int | None = 0, help: str = "Random seed."):
@@ -140,8 +159,10 @@ def _click_type(base: type, rules: tuple):
             if base is int:
                 low, high = (None if v is None else int(v) for v in (lo, hi))
                 return click.IntRange(low, high)
-            return click.FloatRange(lo, hi)
-    if base in (int, float, str):
+            return Finite(lo, hi)
+    if base is float:
+        return Finite()
+    if base in (int, str):
         return base
     raise TypeError(f"no command-line option for a field of type {base!r}")
 

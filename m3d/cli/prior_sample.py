@@ -4,7 +4,7 @@ import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.io import Output, output_options
-from m3d.cli.options import seed_option
+from m3d.cli.options import Finite, seed_option
 from m3d.cli.prior_option import prior_option
 
 
@@ -27,7 +27,7 @@ from m3d.cli.prior_option import prior_option
 )
 @click.option(
     "--guidance-scale",
-    type=float,
+    type=Finite(),
     default=None,
     help="Classifier-free guidance [default: the prior's own: builtin pixel 3, builtin latent 5, "
     "diffusers 7.5].",

@@ -4,6 +4,7 @@ import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
 from m3d.cli.io import file_output_options, input_argument
+from m3d.cli.options import Finite
 
 FORMATS = (".png", ".gif", ".mp4")
 
@@ -19,9 +20,9 @@ FORMATS = (".png", ".gif", ".mp4")
 )
 @click.option("--size", type=click.IntRange(16, 2048), default=256, show_default=True,
               help="Side of each view (pixels).")  # fmt: skip
-@click.option("--elevation", type=click.FloatRange(-89, 89), default=15.0, show_default=True,
+@click.option("--elevation", type=Finite(-89, 89), default=15.0, show_default=True,
               help="Camera elevation (degrees).")  # fmt: skip
-@click.option("--fps", type=click.FloatRange(1, 120), default=12.0, show_default=True,
+@click.option("--fps", type=Finite(1, 120), default=12.0, show_default=True,
               help="Frames per second of .gif and .mp4.")  # fmt: skip
 @click.option(
     "--background",

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from m3d.cli.io import Output
+from m3d.cli.options import count
 
 
 def run_options(preview_file: str):
@@ -22,7 +23,7 @@ def run_options(preview_file: str):
         )(f)
         f = click.option(
             "--save-every",
-            type=click.IntRange(1),
+            type=count(),
             default=None,
             metavar="N",
             help="Write a resumable checkpoint to OUTPUT every N iterations and on Ctrl-C.",

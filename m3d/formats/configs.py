@@ -19,6 +19,8 @@ from typing import Annotated, Any
 
 from m3d.errors import CheckpointError, InputError
 
+MAX_COUNT = 1_000_000  # the most any count of iterations or steps takes (the paper runs 5000)
+
 
 @dataclass(frozen=True)
 class Between:

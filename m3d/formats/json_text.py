@@ -1,5 +1,5 @@
 """JSON read from files m3d is handed (checkpoint headers and manifests, glTF, pipeline and ONNX
-folders), parsed with a bound on how deeply it nests.
+folders), parsed with a bound on how deeply it nests, and with finite numbers only.
 
 Python's parser recurses once per level, so `[[[[...]]]]` 100,000 levels deep is a
 RecursionError, and a value just under its limit makes every later walk over it (printing it,
@@ -9,6 +9,7 @@ messages.
 """
 
 import json
+import math
 from typing import Any
 
 MAX_DEPTH = 64
@@ -23,7 +24,10 @@ class TooDeep(json.JSONDecodeError):
 
 
 def loads(text: str | bytes, **options) -> Any:
-    """`json.loads(text, **options)`, refusing values nested deeper than MAX_DEPTH."""
+    """`json.loads(text, **options)`, refusing values nested deeper than MAX_DEPTH and numbers
+    that are not finite (NaN and Infinity are not JSON; 1e400 would be read as infinity)."""
+    options.setdefault("parse_float", _finite)
+    options.setdefault("parse_constant", _no_constant)
     try:
         value = json.loads(text, **options)
     except RecursionError:
@@ -49,3 +53,14 @@ def _depth_over(value: Any, limit: int) -> bool:
             return True
         stack.extend((child, depth + 1) for child in children)
     return False
+
+
+def _finite(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise json.JSONDecodeError(f"{text} is too large a number", text, 0)
+    return value
+
+
+def _no_constant(name: str) -> None:
+    raise json.JSONDecodeError(f"{name} is not JSON", name, 0)

@@ -14,6 +14,8 @@ from m3d import __version__
 from m3d.errors import CheckpointError, NotACheckpointError
 from m3d.formats import json_text
 
+SEEDS = range(-(2**63), 2**63)  # a seed is a 64-bit integer, as torch's generators take
+COUNTS = range(0, 2**63)  # iterations and optimizer steps
 FORMAT_NAME = "m3d-checkpoint"
 SCHEMA_VERSION = 1
 METADATA_KEY = "m3d.manifest"
@@ -82,7 +84,7 @@ def manifest_to_dict(manifest: Manifest) -> dict[str, Any]:
 def manifest_from_json(text: str, source: str) -> Manifest:
     """Parse and check a manifest; raise CheckpointError naming `source` and the bad key."""
     try:
-        data = json_text.loads(text, parse_constant=_no_constant)
+        data = json_text.loads(text)  # NaN and Infinity refused: they are not JSON
     except json_text.TooDeep:
         raise CheckpointError(
             f"{source}: damaged: its m3d manifest nests deeper than {json_text.MAX_DEPTH} levels"
@@ -115,18 +117,13 @@ def manifest_from_json(text: str, source: str) -> Manifest:
         prompt=check.key(data, "prompt", str),
         negative_prompt=check.key(data, "negative_prompt", str),
         prior=_prior(prior, check) if prior is not None else None,
-        seed=check.optional(data, "seed", int),
+        seed=check.within(check.optional(data, "seed", int), SEEDS, "seed"),
         lineage=tuple(_record(r, i, check) for i, r in enumerate(check.key(data, "lineage", list))),
         optimizer=_optimizer(optimizer, check) if optimizer is not None else None,
         created=check.key(data, "created", str),
         m3d_version=check.key(data, "m3d_version", str),
         schema_version=version,
     )
-
-
-def _no_constant(name: str) -> None:
-    """NaN, Infinity and -Infinity are not JSON; Python's parser would accept them."""
-    raise json.JSONDecodeError(f"{name} is not JSON", name, 0)
 
 
 def _prior(data: dict, check: "_Checker") -> PriorRef:
@@ -141,7 +138,9 @@ def _record(data: object, index: int, check: "_Checker") -> StageRecord:
     return StageRecord(
         stage=check.key(data, "stage", str, where),
         config=check.key(data, "config", dict, where),
-        iterations=check.key(data, "iterations", int, where),
+        iterations=check.within(
+            check.key(data, "iterations", int, where), COUNTS, f"{where}.iterations"
+        ),
         seconds=float(check.key(data, "seconds", (int, float), where)),
         m3d_version=check.key(data, "m3d_version", str, where),
     )
@@ -154,7 +153,7 @@ def _optimizer(data: dict, check: "_Checker") -> OptimizerState:
         raise CheckpointError(f"{check.source}: damaged: manifest key 'optimizer' is malformed")
     return OptimizerState(
         name=check.key(data, "name", str, "optimizer"),
-        step=check.key(data, "step", int, "optimizer"),
+        step=check.within(check.key(data, "step", int, "optimizer"), COUNTS, "optimizer.step"),
         param_groups=groups,
         params=params,
     )
@@ -182,6 +181,14 @@ class _Checker:
 
     def optional(self, data: dict, name: str, expected: type, where: str = "") -> Any:
         return None if data.get(name) is None else self.key(data, name, expected, where)
+
+    def within(self, value: int | None, allowed: range, path: str) -> int | None:
+        if value is not None and value not in allowed:
+            raise CheckpointError(
+                f"{self.source}: damaged: manifest key '{path}' is {value}, outside "
+                f"{allowed.start} to {allowed.stop - 1}"
+            )
+        return value
 
 
 _JSON_NAMES = {

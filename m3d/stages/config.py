@@ -19,6 +19,7 @@ from typing import Annotated, Any, ClassVar
 
 from m3d.errors import InputError
 from m3d.formats.configs import (  # noqa: F401 (the stages' configs are read and written so)
+    MAX_COUNT,
     AutoOrCount,
     AutoOrNumber,
     Between,
@@ -34,7 +35,7 @@ from m3d.formats.configs import (  # noqa: F401 (the stages' configs are read an
 from m3d.formats.mesh_frames import ORIGINS
 from m3d.render.camera_distribution import CameraDistribution, Range
 
-Count = Annotated[int, Between(1)]
+Count = Annotated[int, Between(1, MAX_COUNT)]
 Size = Annotated[int, Between(8, 4096)]
 Positive = Annotated[float, Between(0.0)]
 Guidance = Annotated[float, Between(0.0)] | None
@@ -257,11 +258,11 @@ class PersonalizeConfig:
     """DreamBooth fine-tuning of the priors on a few images of one subject (Magic3D §6,
     "personalized text-to-3D")."""
 
-    pixel_iters: Annotated[int, Between(0, 1_000_000)] = 1500
+    pixel_iters: Annotated[int, Between(0, MAX_COUNT)] = 1500
     """Fine-tuning iterations of the pixel (coarse) prior (paper: 1500)."""
     pixel_lr: Annotated[float, Between(0.0, 1.0)] = 1e-5
     """Adam learning rate of the pixel prior's denoiser (paper: 1e-5)."""
-    latent_iters: Annotated[int, Between(0, 1_000_000)] = 800
+    latent_iters: Annotated[int, Between(0, MAX_COUNT)] = 800
     """Fine-tuning iterations of the latent (refine) prior (paper: 800)."""
     latent_lr: Annotated[float, Between(0.0, 1.0)] = 1e-6
     """Adam learning rate of the latent prior's denoiser (paper: 1e-6)."""
