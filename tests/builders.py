@@ -19,9 +19,13 @@ def _mlp(prefix: str, out: int, hidden: int, inputs: int, g: torch.Generator) ->
     }
 
 
+TINY_GRID = 4  # the extract grid of a tiny dmtet checkpoint: (4 + 1)³ vertices
+
+
 def tiny_tensors(kind: str, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Random tensors of the sizes `tiny_checkpoint`'s lineage asks for."""
     g = torch.Generator().manual_seed(seed)
-    background = _mlp("background", 3, 4, 3, g)
+    background = _mlp("background", 3, 4, 15, g)
     if kind == "field":
         return {
             "geometry.encoding": torch.randn(64, 2, generator=g),
@@ -33,8 +37,8 @@ def tiny_tensors(kind: str, seed: int = 0) -> dict[str, torch.Tensor]:
     if kind == "dmtet":
         return {
             "box": torch.tensor([[-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]),
-            "sdf": torch.randn(10, generator=g),
-            "deformation": torch.randn(10, 3, generator=g),
+            "sdf": torch.randn((TINY_GRID + 1) ** 3, generator=g),
+            "deformation": torch.randn((TINY_GRID + 1) ** 3, 3, generator=g),
             "material.encoding": torch.randn(64, 2, generator=g),
             **_mlp("material.albedo", 3, 8, 4, g),
             **background,
@@ -45,28 +49,35 @@ def tiny_tensors(kind: str, seed: int = 0) -> dict[str, torch.Tensor]:
 
 
 def _tiny_coarse_config() -> dict:
+    """The cpu preset's coarse config with the sizes of `tiny_tensors`: a hash grid of 2 levels
+    of 32 entries of 2 features, MLPs of 8 hidden units, a background of 4, occupancy 4³."""
     from dataclasses import replace
 
     from m3d.stages.config import PRESETS, config_to_dict
 
-    return config_to_dict(replace(PRESETS["cpu"].coarse, iters=2, guidance_scale=2.0))
+    cfg = replace(PRESETS["cpu"].coarse, iters=2, guidance_scale=2.0, hash_levels=2)
+    cfg = replace(cfg, hash_log2_size=5, hash_features=2, mlp_hidden=8, background_hidden=4)
+    return config_to_dict(replace(cfg, occupancy_resolution=4))
 
 
 def tiny_checkpoint(kind: str = "field", seed: int = 0) -> Checkpoint:
+    """A small checkpoint of `kind` whose tensors have the sizes its lineage asks for (a field's
+    coarse record; a dmtet's coarse and extract records); random values."""
+    from m3d.stages.config import ExtractConfig, config_to_dict
+
+    lineage = (
+        StageRecord(stage="coarse", config=_tiny_coarse_config(), iterations=2, seconds=0.5),
+    )
+    if kind == "dmtet":
+        extract = config_to_dict(ExtractConfig(grid=TINY_GRID, threshold="2"))
+        lineage += (StageRecord(stage="extract", config=extract),)
     manifest = Manifest(
         kind=kind,
         prompt="a red cube",
         negative_prompt="blurry",
         prior=PriorRef(id="builtin:pixel", sha256="0" * 64),
         seed=seed,
-        lineage=(
-            StageRecord(
-                stage="coarse",
-                config=_tiny_coarse_config(),
-                iterations=2,
-                seconds=0.5,
-            ),
-        ),
+        lineage=lineage,
     )
     return Checkpoint(manifest=manifest, tensors=tiny_tensors(kind, seed))
 

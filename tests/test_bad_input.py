@@ -455,3 +455,90 @@ def test_a_manifest_number_too_large_for_a_float_is_refused(tmp_path):
     assert error_line(result) == (
         "m3d info: error: <stdin>: damaged: its m3d manifest is not valid JSON"
     )
+
+
+# 7. what `m3d info` calls valid, the stages load: the lineage a kind needs, its tensors' sizes
+
+
+def test_the_sizes_info_checks_are_those_of_the_modules():
+    """m3d.fields.sizes works the sizes out without torch; the loaders build the modules."""
+    import torch
+
+    from m3d.fields.field import Background, Material
+    from m3d.fields.sizes import field_sizes, mesh_sizes
+    from m3d.fields.state import build_field, hash_config, parameters
+    from m3d.formats.configs import config_from_dict
+    from m3d.geometry.dmtet import DMTet
+    from m3d.stages.config import PRESETS, CoarseConfig
+
+    tiny = config_from_dict(CoarseConfig, tiny_checkpoint().manifest.lineage[0].config, "tiny")
+    for coarse in (tiny, PRESETS["cpu"].coarse, PRESETS["paper"].coarse):
+        with torch.device("meta"):
+            geometry, background, occupancy = build_field(coarse)
+            material = Material(hash_config(coarse), coarse.mlp_hidden, coarse.bound_radius)
+            environment = Background(coarse.background_hidden)
+        built = {k: p.numel() for k, p in parameters(geometry, background).items()}
+        assert field_sizes(coarse) == built | {"occupancy.density": occupancy.density.numel()}
+        named = {f"material.albedo.{k}": p for k, p in material.albedo.named_parameters()}
+        named |= {f"background.{k}": p for k, p in environment.named_parameters()}
+        dmtet = DMTet(6, torch.zeros(3), torch.ones(3))
+        built = {k: p.numel() for k, p in named.items()} | {
+            "sdf": dmtet.sdf.numel(),
+            "deformation": dmtet.deformation.numel(),
+            "material.encoding": material.encoding.table.numel(),
+        }
+        assert mesh_sizes(coarse, 6) == built
+
+
+def test_tiny_checkpoints_load_in_the_stages():
+    from m3d.fields.state import load_field
+    from m3d.stages.config import CoarseConfig
+    from m3d.stages.mesh_state import load_mesh_model, stage_config
+
+    field = tiny_checkpoint("field")
+    load_field(stage_config(field.manifest, "coarse", CoarseConfig, "f"), field.tensors, "f")
+    dmtet = tiny_checkpoint("dmtet")
+    load_mesh_model(dmtet.manifest, dmtet.tensors, "d")
+
+
+@pytest.mark.parametrize("kind", ["field", "dmtet"])
+def test_a_checkpoint_without_the_records_of_its_kind_is_refused_by_info_too(kind, tmp_path):
+    data = json.loads(manifest_to_json(tiny_checkpoint(kind).manifest))
+    data["lineage"] = [
+        r for r in data["lineage"] if r["stage"] != ("extract" if kind == "dmtet" else "coarse")
+    ]
+    path = tmp_path / "x.m3d"
+    path.write_bytes(with_manifest(json.dumps(data), kind))
+    missing = "extract" if kind == "dmtet" else "coarse"
+    message = (
+        f"{path}: a {kind} checkpoint whose lineage has no {missing} record (the configs that "
+        "give its tensors' sizes); was it written by m3d?"
+    )
+    assert error_line(invoke(["info", str(path)])) == f"m3d info: error: {message}"
+    command = ["extract", str(path)] if kind == "field" else ["export", str(path)]
+    out = ["-o", str(tmp_path / ("out.m3d" if kind == "field" else "out.glb"))]
+    assert error_line(invoke([*command, *out])) == f"m3d {command[0]}: error: {message}"
+
+
+def test_a_checkpoint_whose_tensors_do_not_fit_its_lineage_is_refused_by_info_too(tmp_path):
+    data = json.loads(manifest_to_json(tiny_checkpoint("field").manifest))
+    data["lineage"][0]["config"]["mlp_hidden"] = 9  # a flipped bit: 8 -> 9
+    path = tmp_path / "x.m3d"
+    path.write_bytes(with_manifest(json.dumps(data)))
+    message = (
+        f"{path}: tensor 'geometry.density_albedo.hidden.bias' has 8 values but its coarse config "
+        "asks for 9; the file is damaged"
+    )
+    assert error_line(invoke(["info", str(path)])) == f"m3d info: error: {message}"
+
+
+def test_preview_naming_a_file_says_so(inputs, tmp_path):
+    preview = tmp_path / "preview.png"
+    preview.write_bytes(b"an image")
+    out = tmp_path / "out.m3d"
+    result = invoke(["refine", str(inputs / "d.m3d"), "--preview", str(preview), "-o", str(out)])
+    assert error_line(result) == (
+        f"m3d refine: error: --preview {preview}: is a file, not a folder; give the folder to "
+        "write refine.png in"
+    )
+    assert sorted(os.listdir(tmp_path)) == ["preview.png"]

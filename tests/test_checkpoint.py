@@ -180,7 +180,7 @@ BAD_INPUTS = {
     ),
     "inconsistent-size": (
         raw_checkpoint("dmtet", {**tiny_tensors("dmtet"), "deformation": torch.zeros(11, 3)}),
-        "tensor 'sdf' has shape [10], expected [N=11] (N as in 'deformation')",
+        "tensor 'sdf' has shape [125], expected [N=11] (N as in 'deformation')",
     ),
     "prior-without-weights": (
         raw_checkpoint("prior", {"text_encoder.w": torch.zeros(1)}),

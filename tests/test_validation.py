@@ -187,7 +187,7 @@ def test_commands_refuse_before_any_work(name, command, m3d, tmp_path):
 
 
 def test_the_writer_refuses_nan_as_a_runtime_error():
-    tensors = {**tiny_tensors("dmtet"), "sdf": torch.full((10,), torch.nan)}
+    tensors = {**tiny_tensors("dmtet"), "sdf": torch.full((125,), torch.nan)}
     with pytest.raises(M3dError, match="tensor 'sdf' holds NaN") as caught:
         checkpoint_to_bytes(Checkpoint(tiny_checkpoint("dmtet").manifest, tensors))
     assert caught.value.exit_code == 1

@@ -38,7 +38,9 @@ def info(input_path: str | None, all_tensors: bool) -> None:
 
     data, source = read_input(input_path)
     manifest, entries = read_manifest(data, source)  # checks the tensors too
-    check_lineage(manifest, source)
+    check_lineage(
+        manifest, source, {name: math.prod(shape) for name, (_, shape) in entries.items()}
+    )
     listed = [
         {"name": name, "dtype": dtype, "shape": list(shape)}
         for name, (dtype, shape) in sorted(entries.items())

@@ -85,7 +85,8 @@ def read_checkpoint(path: str | None, kinds: tuple[str, ...] | None = None, need
     else:
         source = path
         checkpoint = read_checkpoint_file(path, kinds=kinds, needed_by=needed_by)
-    check_lineage(checkpoint.manifest, source)
+    sizes = {name: tensor.numel() for name, tensor in checkpoint.tensors.items()}
+    check_lineage(checkpoint.manifest, source, sizes)
     return checkpoint
 
 

@@ -51,6 +51,11 @@ def check_run_outputs(
     if not preview_dir:
         return None
     if not Path(preview_dir).is_dir():
+        if Path(preview_dir).exists():
+            raise InputError(
+                f"--preview {preview_dir}: is a file, not a folder; give the folder to write "
+                f"{preview_file} in"
+            )
         raise InputError(f"--preview {preview_dir}: no such folder; create it first")
     target = str(Path(preview_dir) / preview_file)
     return Output.prepare(target, binary=True, overwrite=output.overwrite)

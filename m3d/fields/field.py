@@ -16,8 +16,7 @@ from jaxtyping import Float
 from torch import Tensor, nn
 
 from m3d.fields.hashgrid import HashEncoding, HashGridConfig
-
-DIRECTION_FREQUENCIES = 2
+from m3d.fields.sizes import DIRECTION_FREQUENCIES
 
 
 class MLP(nn.Module):

@@ -55,8 +55,9 @@ def read_onnx_folder(folder: str) -> OnnxFolder:
     files and a version-1 onnx.json; InputError says what is wrong and how to write one."""
     root = Path(folder)
     if not root.is_dir():
+        what = "is a file, not a folder" if root.exists() else "no such folder"
         raise InputError(
-            f"--prior onnx:{folder}: no such folder; write one with `m3d prior export-onnx -o DIR`"
+            f"--prior onnx:{folder}: {what}; write one with `m3d prior export-onnx -o DIR`"
         )
     missing = [name for name in FILES if not (root / name).is_file()]
     manifest = {} if "onnx.json" in missing else read_manifest(root / "onnx.json")

@@ -107,7 +107,8 @@ def scored_surface(checkpoint, source: str) -> Mesh:
             f"{source}: is a {checkpoint.kind} checkpoint; m3d eval scores field and dmtet "
             "checkpoints and mesh files"
         )
-    check_lineage(checkpoint.manifest, source)
+    sizes = {name: tensor.numel() for name, tensor in checkpoint.tensors.items()}
+    check_lineage(checkpoint.manifest, source, sizes)
     return scored_mesh(checkpoint_surface(checkpoint, source))
 
 
