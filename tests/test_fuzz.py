@@ -1,23 +1,40 @@
-"""Damaged checkpoints, made by flipping and cutting bytes of valid ones (seeded): `m3d info` and
-`m3d export` either accept one (exit 0) or refuse it with one line (exit 2), never with a runtime
-failure or a traceback."""
+"""Damaged files, made by flipping and cutting bytes of valid ones (seeded): a command either
+refuses one with one line (exit 2) or accepts it (exit 0), never with a runtime failure or a
+traceback; and an accepted file must be one that reads validly.
 
+- Checkpoints to `m3d info` and `m3d export`: exit 0 passes only if the damaged bytes are a
+  checkpoint the stages load (the safetensors library decodes the same tensors, the stage's
+  modules are built from its lineage) and the output equals that of the same checkpoint
+  written afresh (`m3d info`'s report; the exported file, byte for byte).
+- Mesh files (.glb, .obj, .ply) to `m3d render` and `m3d eval`: exit 0 passes only if the file
+  reads as a mesh (every face names a vertex, every vertex is finite), the scores are numbers
+  or null and the turntable is an image of the size asked for.
+"""
+
+import json
+import math
 import random
 
+import numpy as np
 import pytest
+import torch
 from builders import sphere_dmtet_checkpoint, tiny_checkpoint
 from helpers import invoke
+from safetensors.torch import load
 
-from m3d.formats.checkpoint import checkpoint_to_bytes
+from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 
 CASES = 400
 EXPORTED = 24  # export is slower: a subset of the cases
+MESH_CASES = 40  # per mesh format
+EXPORT = ["--texture-size", "16", "--faces", "0"]
+EVAL = ["--prompt", "a red sphere", "--resolution", "16", "--samples", "100"]
 
 
-def damaged(data: bytes, rng: random.Random) -> bytes:
-    """One to four byte flips, or a cut, or both; often in the header, where a flip matters."""
+def damaged(data: bytes, rng: random.Random, header_end: int) -> bytes:
+    """One to four byte flips, or a cut, or both; often before `header_end`, where a flip
+    matters most."""
     out = bytearray(data)
-    header_end = 8 + int.from_bytes(data[:8], "little")
     for _ in range(rng.randint(0, 4)):
         where = rng.randrange(header_end) if rng.random() < 0.7 else rng.randrange(len(out))
         out[where] ^= 1 << rng.randrange(8)
@@ -28,14 +45,6 @@ def damaged(data: bytes, rng: random.Random) -> bytes:
     return bytes(out)
 
 
-@pytest.fixture(scope="module")
-def originals():
-    return {
-        "field": checkpoint_to_bytes(tiny_checkpoint("field")),
-        "dmtet": checkpoint_to_bytes(sphere_dmtet_checkpoint(grid=6)),
-    }
-
-
 def _assert_clean(result, args):
     err = result.stderr.decode(errors="replace")
     assert result.returncode in (0, 2), (args, err)
@@ -44,15 +53,121 @@ def _assert_clean(result, args):
         assert len(err.splitlines()) == 1, (args, err)
 
 
-def test_damaged_checkpoints_are_accepted_or_refused_cleanly(originals, tmp_path):
+# 1. checkpoints
+
+
+@pytest.fixture(scope="module")
+def originals():
+    return {
+        "field": checkpoint_to_bytes(tiny_checkpoint("field")),
+        "dmtet": checkpoint_to_bytes(sphere_dmtet_checkpoint(grid=6)),
+    }
+
+
+def read_validly(data: bytes):
+    """The checkpoint `data` holds, read as the library reads it and built as the stages build
+    it; an assertion error if any of that fails."""
+    from m3d.fields.state import load_field
+    from m3d.stages.config import CoarseConfig
+    from m3d.stages.mesh_state import load_mesh_model, stage_config
+
+    checkpoint = checkpoint_from_bytes(data, "damaged")
+    plain = load(data)  # the safetensors library's own reading
+    assert plain.keys() == checkpoint.tensors.keys()
+    assert all(torch.equal(plain[name], t) for name, t in checkpoint.tensors.items())
+    if checkpoint.kind == "field":
+        coarse = stage_config(checkpoint.manifest, "coarse", CoarseConfig, "damaged")
+        load_field(coarse, checkpoint.tensors, "damaged")
+    elif checkpoint.kind == "dmtet":
+        load_mesh_model(checkpoint.manifest, checkpoint.tensors, "damaged")
+    return checkpoint
+
+
+def _report(stdout: bytes) -> dict:
+    report = json.loads(stdout)
+    del report["bytes"]  # a fresh file may be laid out otherwise; what it holds is the same
+    return report
+
+
+def test_damaged_checkpoints_are_refused_or_read_validly(originals, tmp_path):
     rng = random.Random(20240613)
-    exported = 0
+    exported = accepted = 0
     for case in range(CASES):
         kind = "dmtet" if case % 2 else "field"
-        data = damaged(originals[kind], rng)
-        _assert_clean(invoke(["info"], input=data), ("info", case))
+        original = originals[kind]
+        data = damaged(original, rng, 8 + int.from_bytes(original[:8], "little"))
+        result = invoke(["info"], input=data)
+        _assert_clean(result, ("info", case))
+        if result.returncode == 0:
+            accepted += 1
+            fresh = checkpoint_to_bytes(read_validly(data))
+            again = invoke(["info"], input=fresh)
+            assert again.returncode == 0, ("info", case, again.stderr.decode())
+            assert _report(result.stdout) == _report(again.stdout), ("info", case)
         if kind == "dmtet" and exported < EXPORTED:
             exported += 1
             out = tmp_path / f"{case}.glb"
-            args = ["export", "-o", str(out), "--texture-size", "16", "--faces", "0"]
-            _assert_clean(invoke(args, input=data), ("export", case))
+            result = invoke(["export", "-o", str(out), *EXPORT], input=data)
+            _assert_clean(result, ("export", case))
+            if result.returncode == 0:
+                fresh = checkpoint_to_bytes(read_validly(data))
+                again = tmp_path / f"{case}.fresh.glb"
+                assert invoke(["export", "-o", str(again), *EXPORT], input=fresh).returncode == 0
+                assert out.read_bytes() == again.read_bytes(), ("export", case)
+    assert 0 < accepted < CASES  # both branches were taken
+
+
+# 2. mesh files
+
+
+@pytest.fixture(scope="module")
+def meshes(tmp_path_factory):
+    """The sphere exported as .glb (textured), .obj (geometry only) and .ply (vertex colours)."""
+    folder = tmp_path_factory.mktemp("meshes")
+    source = folder / "d.m3d"
+    source.write_bytes(checkpoint_to_bytes(sphere_dmtet_checkpoint(grid=6)))
+    files = {}
+    for suffix, extra in ((".glb", []), (".obj", ["--no-texture"]), (".ply", [])):
+        path = folder / f"sphere{suffix}"
+        result = invoke(["export", str(source), "-o", str(path), *EXPORT, *extra, "-q"])
+        assert result.returncode == 0, result.stderr.decode()
+        files[suffix] = path.read_bytes()
+    return files
+
+
+def _header_end(data: bytes, suffix: str) -> int:
+    """Where the part of a mesh file that describes the rest ends: a .glb's JSON chunk, a
+    .ply's header; all of an .obj, which is text."""
+    if suffix == ".glb":
+        return 20 + int.from_bytes(data[12:16], "little")
+    if suffix == ".ply":
+        return data.index(b"end_header") + len(b"end_header\n")
+    return len(data)
+
+
+@pytest.mark.parametrize("suffix", [".glb", ".obj", ".ply"])
+def test_damaged_mesh_files_are_refused_or_read_validly(meshes, tmp_path, suffix):
+    from m3d.formats.images import read_image
+    from m3d.formats.meshes import read_mesh
+
+    rng = random.Random(f"meshes{suffix}")
+    original = meshes[suffix]
+    accepted = 0
+    for case in range(MESH_CASES):
+        path = tmp_path / f"{case}{suffix}"
+        path.write_bytes(damaged(original, rng, _header_end(original, suffix)))
+        scored = invoke(["eval", str(path), *EVAL])
+        _assert_clean(scored, ("eval", suffix, case))
+        image = tmp_path / f"{case}.png"
+        drawn = invoke(["render", str(path), "-o", str(image), "--views", "1", "--size", "16"])
+        _assert_clean(drawn, ("render", suffix, case))
+        assert (scored.returncode == 0) == (drawn.returncode == 0), (suffix, case)
+        if scored.returncode == 0:
+            accepted += 1
+            mesh = read_mesh(path)  # the reading both commands made
+            assert np.isfinite(mesh.vertices).all() and mesh.faces.max() < len(mesh.vertices)
+            scores = json.loads(scored.stdout)
+            numbers = [v for k, v in scores.items() if k not in ("input", "prompt")]
+            assert all(v is None or math.isfinite(v) for v in numbers), (suffix, case, scores)
+            assert read_image(image).shape[:2] == (32, 16), (suffix, case)
+    assert 0 < accepted < MESH_CASES, (suffix, accepted)
