@@ -232,6 +232,43 @@ def _unet(channels_in: int, channels_out: int, size: int):
     )  # fmt: skip
 
 
+def paper_sized_stable_diffusion(folder):
+    """A tiny random Stable Diffusion pipeline of the paper's refine sizes, saved with
+    save_pretrained in `folder`: 512² images through a VAE that downsamples 8 times (as SD's
+    does) to 4 x 64 x 64 latents, a U-Net of 8 and 16 channels, the letter tokenizer."""
+    from diffusers import AutoencoderKL, DDPMScheduler, StableDiffusionPipeline
+
+    torch.manual_seed(0)
+    tokenizer = _tokenizer(folder.parent / f"{folder.name}-vocab")
+    vae = AutoencoderKL(
+        latent_channels=4,
+        block_out_channels=(8, 8, 8, 8),
+        down_block_types=("DownEncoderBlock2D",) * 4,
+        up_block_types=("UpDecoderBlock2D",) * 4,
+        norm_num_groups=4,
+        sample_size=512,
+    )
+    scheduler = DDPMScheduler(
+        beta_schedule="scaled_linear",
+        beta_start=0.00085,
+        beta_end=0.012,
+        clip_sample=False,
+        steps_offset=1,
+    )
+    pipeline = StableDiffusionPipeline(
+        vae=vae,
+        text_encoder=_text_encoder(len(tokenizer)),
+        tokenizer=tokenizer,
+        unet=_unet(4, 4, 64),
+        scheduler=scheduler,
+        safety_checker=None,
+        feature_extractor=None,
+        requires_safety_checker=False,
+    )
+    pipeline.save_pretrained(folder)
+    return folder
+
+
 def tiny_pipelines(root):
     """A tiny Stable Diffusion pipeline (latents 4 x 8 x 8 of 16² images) and a tiny IF-like
     stage I pipeline (16² pixels, learned-variance output), saved with save_pretrained under

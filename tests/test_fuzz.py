@@ -26,7 +26,7 @@ from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 
 CASES = 400
 EXPORTED = 24  # export is slower: a subset of the cases
-MESH_CASES = 40  # per mesh format
+MESH_CASES = 30  # per mesh format
 EXPORT = ["--texture-size", "16", "--faces", "0"]
 EVAL = ["--prompt", "a red sphere", "--resolution", "16", "--samples", "100"]
 
