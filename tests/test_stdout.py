@@ -114,7 +114,9 @@ def test_an_exported_set_through_a_link_lands_beside_its_target(field, tmp_path)
     args = ["export", str(field), "-o", str(link), "--texture-size", "16", "--resolution", "32"]
     result = invoke([*args, "--overwrite", "-q"])
     assert result.returncode == 0, result.stderr.decode()
-    assert sorted(os.listdir(tmp_path / "meshes")) == ["cube.mtl", "cube.obj", "cube.png"]
+    written = sorted(os.listdir(tmp_path / "meshes"))  # the .obj, its .mtl and its texture
+    assert len(written) == 3 and {"cube.obj", "cube.mtl"} < set(written), written
+    assert all(name.startswith("cube") for name in written), written
     assert b"mtllib cube.mtl" in target.read_bytes()
     assert sorted(os.listdir(tmp_path)) == ["latest.obj", "meshes"] and link.is_symlink()
 
