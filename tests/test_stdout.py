@@ -143,12 +143,16 @@ def test_a_path_of_fd_1_is_the_stdout_the_command_was_given(field, name):
     assert_checkpoint(result.stdout)
 
 
-def test_another_descriptor_as_output_is_refused(field, tmp_path):
-    result = invoke([*EXTRACT, str(field), "-o", "/proc/self/fd/2", "--overwrite"])
+DESCRIPTORS = {"/proc/self/fd/2": "fd 2", "/proc/1/fd/1": "fd 1 of process 1"}
+
+
+@pytest.mark.parametrize("path", list(DESCRIPTORS))
+def test_another_descriptor_as_output_is_refused(field, path):
+    result = invoke([*EXTRACT, str(field), "-o", path, "--overwrite"])
     assert result.returncode == 2
     assert one_line(result.stderr) == (
-        "m3d extract: error: /proc/self/fd/2: names an open file descriptor (fd 2), not a file; "
-        "m3d writes files, or stdout (leave out -o, or pass -o -)"
+        f"m3d extract: error: {path}: names an open file descriptor ({DESCRIPTORS[path]}), not a "
+        "file; m3d writes files, or stdout (leave out -o, or pass -o -)"
     )
 
 

@@ -22,9 +22,16 @@ from pathlib import Path
 import click
 
 from m3d.errors import InputError, M3dError, ReaderGone
-from m3d.formats.atomic import atomic_write, open_descriptor, refuse_special, write_target
+from m3d.formats.atomic import (
+    Descriptor,
+    atomic_write,
+    open_descriptor,
+    refuse_special,
+    write_target,
+)
 
 STDIO = (None, "-")
+STDOUT = Descriptor(1)  # this process's descriptor 1
 TERMINAL_NAMES = re.compile(r"/dev/(tty|pts/|console$)")
 
 
@@ -103,7 +110,8 @@ class Output:
     @classmethod
     def prepare(cls, path: str | None, *, binary: bool, overwrite: bool = False) -> "Output":
         """Check now that the result can be written; raise InputError if not."""
-        if path in STDIO or open_descriptor(path) == "fd 1":  # /dev/stdout is stdout
+        descriptor = None if path in STDIO else open_descriptor(path)
+        if path in STDIO or descriptor == STDOUT:  # /dev/stdout is stdout
             if sys.stdout is None:
                 raise InputError("stdout is closed: pass -o PATH, or give the command a stdout")
             if binary and sys.stdout.isatty():
@@ -113,6 +121,17 @@ class Output:
                 )
             return cls(None, binary, overwrite)
         target = Path(path)
+        if descriptor is not None:  # /dev/fd/N: text goes into a pipe or terminal, else refused
+            if not binary and _text_stream(target):
+                return cls(target, binary, overwrite, stream=True)
+            write_target(target)
+        try:
+            return cls._prepare_file(target, path, binary, overwrite)
+        except PermissionError:
+            raise InputError(f"{path}: permission denied; give another path") from None
+
+    @classmethod
+    def _prepare_file(cls, target: Path, path: str, binary: bool, overwrite: bool) -> "Output":
         if target.is_dir():
             raise InputError(f"{path}: is a directory; give a file name for -o")
         if target.is_symlink() and not target.exists():

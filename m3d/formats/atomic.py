@@ -24,6 +24,7 @@ import os
 import re
 import stat
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 
 from m3d.errors import InputError, M3dError
@@ -83,6 +84,19 @@ def atomic_write_set(files: dict[Path, bytes], *, overwrite: bool) -> None:
         raise
 
 
+@dataclass(frozen=True)
+class Descriptor:
+    """An open file descriptor that a path names: its number, and the process it belongs to
+    (None: this one)."""
+
+    number: int
+    process: int | None = None
+
+    def __str__(self) -> str:
+        owner = "" if self.process is None else f" of process {self.process}"
+        return f"fd {self.number}{owner}"
+
+
 def write_target(path: str | Path) -> Path:
     """Where writing `path` puts the file: `path` itself, or through its symbolic links the file
     they point to. A path naming an open file descriptor is an InputError."""
@@ -95,10 +109,9 @@ def write_target(path: str | Path) -> Path:
     return Path(os.path.realpath(path)) if os.path.islink(path) else Path(path)
 
 
-def open_descriptor(path: str | Path) -> str | None:
-    """If `path`, followed through its links, is one of /proc's file-descriptor entries
-    (/dev/stdout, /dev/fd/N and /proc/self/fd/N are): "fd N" for this process's descriptor N,
-    "fd N of process P" for another's; else None."""
+def open_descriptor(path: str | Path) -> Descriptor | None:
+    """The descriptor `path` names if, followed through its links, it is one of /proc's
+    file-descriptor entries (/dev/stdout, /dev/fd/N and /proc/self/fd/N are); else None."""
     current = Path(os.path.abspath(path))
     for _ in range(_LINK_HOPS):
         current = Path(os.path.realpath(current.parent)) / current.name
@@ -106,7 +119,7 @@ def open_descriptor(path: str | Path) -> str | None:
         if found:
             pid, number = found.groups()
             mine = pid in ("self", "thread-self") or int(pid) == os.getpid()
-            return f"fd {number}" if mine else f"fd {number} of process {pid}"
+            return Descriptor(int(number), None if mine else int(pid))
         if not current.is_symlink():
             return None
         current = current.parent / os.readlink(current)
