@@ -5,7 +5,7 @@ import json
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
-from m3d.cli.io import STDIO, input_argument, read_checkpoint
+from m3d.cli.io import STDIO, echo_data, input_argument, read_checkpoint
 from m3d.cli.options import config_options, seed_option
 from m3d.stages.config import EvalConfig
 
@@ -62,4 +62,4 @@ def eval_command(input_path, prompt, against_path, seed, **options) -> None:
         mesh = scores.file_surface(input_path)
     cfg = override(EvalConfig(), options)
     report = scores.report(mesh, input_path, prompt, against_path, cfg, seed)
-    click.echo(json.dumps(report, indent=2, sort_keys=True, allow_nan=False))
+    echo_data(json.dumps(report, indent=2, sort_keys=True, allow_nan=False))

@@ -6,7 +6,7 @@ import math
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
-from m3d.cli.io import input_argument, read_input
+from m3d.cli.io import echo_data, input_argument, read_input
 
 LISTED = 10
 
@@ -38,7 +38,9 @@ def info(input_path: str | None, all_tensors: bool) -> None:
 
     data, source = read_input(input_path)
     manifest, entries = read_manifest(data, source)  # checks the tensors too
-    check_lineage(manifest, source)
+    check_lineage(
+        manifest, source, {name: math.prod(shape) for name, (_, shape) in entries.items()}
+    )
     listed = [
         {"name": name, "dtype": dtype, "shape": list(shape)}
         for name, (dtype, shape) in sorted(entries.items())
@@ -55,4 +57,4 @@ def info(input_path: str | None, all_tensors: bool) -> None:
         "manifest": manifest_to_dict(manifest),
         "tensors": summary,
     }
-    click.echo(json.dumps(report, indent=2, sort_keys=True))
+    echo_data(json.dumps(report, indent=2, sort_keys=True))

@@ -9,6 +9,7 @@ import click
 
 from m3d.cli.common import kept_on_interrupt, resolve_device
 from m3d.cli.io import Output, read_checkpoint
+from m3d.cli.options import count
 from m3d.errors import InputError
 
 RESUME = "Continue the run saved in CKPT (with --iters: up to that many)."
@@ -28,7 +29,7 @@ def run_options(preview_file: str | None, resumed="CKPT", saved="checkpoint", re
         )(f)
         f = click.option(
             "--save-every",
-            type=click.IntRange(1),
+            type=count(),
             default=None,
             metavar="N",
             help=f"Write a resumable {saved} to OUTPUT every N iterations and on Ctrl-C.",
@@ -92,6 +93,11 @@ class Run:
             raise InputError(f"--save-every writes the {saved} to OUTPUT: give -o PATH")
         folder, shown = params.pop("preview_dir", None), None
         if folder:
+            if Path(folder).exists() and not Path(folder).is_dir():
+                raise InputError(
+                    f"--preview {folder}: is a file, not a folder; give the folder to write "
+                    f"{preview} in"
+                )
             if not Path(folder).is_dir():
                 raise InputError(f"--preview {folder}: no such folder; create it first")
             shown = Output.prepare(str(Path(folder) / preview), binary=True, overwrite=overwrite)

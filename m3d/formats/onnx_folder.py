@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from m3d.errors import InputError
+from m3d.formats import json_text
 from m3d.formats.atomic import atomic_write, umask
 
 FORMAT, VERSION = "m3d-onnx-prior", 1
@@ -54,8 +55,9 @@ def read_onnx_folder(folder: str) -> OnnxFolder:
     files and a version-1 onnx.json; InputError says what is wrong and how to write one."""
     root = Path(folder)
     if not root.is_dir():
+        what = "is a file, not a folder" if root.exists() else "no such folder"
         raise InputError(
-            f"--prior onnx:{folder}: no such folder; write one with `m3d prior export-onnx -o DIR`"
+            f"--prior onnx:{folder}: {what}; write one with `m3d prior export-onnx -o DIR`"
         )
     missing = [name for name in FILES if not (root / name).is_file()]
     manifest = {} if "onnx.json" in missing else read_manifest(root / "onnx.json")
@@ -74,7 +76,7 @@ def read_onnx_folder(folder: str) -> OnnxFolder:
 def read_manifest(path: Path) -> dict:
     """onnx.json's contents, refused unless it is a version-1 m3d-onnx-prior manifest."""
     try:
-        manifest = json.loads(Path(path).read_bytes())
+        manifest = json_text.loads(Path(path).read_bytes())
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise InputError(f"{path}: not valid JSON ({error})") from None
     found = (manifest.get("format"), manifest.get("version")) if isinstance(manifest, dict) else ()

@@ -29,6 +29,7 @@ from m3d.formats.checkpoint import read_checkpoint_file
 from m3d.formats.manifest import PriorRef
 from m3d.priors.builtin.model import BuiltinPrior, load_builtin_prior
 from m3d.priors.builtin.text import vocabulary
+from m3d.priors.diffusers_folder import pipeline_identity
 from m3d.priors.diffusers_prior import load_diffusers_prior
 from m3d.priors.onnx_prior import load_onnx_prior
 from m3d.priors.personal import is_personal, load_personal, parts_of
@@ -72,11 +73,29 @@ def shipped_weights(space: str) -> Path:
 
 
 def prior_ref(value: str | None, space: str) -> PriorRef:
-    """What a checkpoint records of the prior it was made with: its id and weights' hash."""
+    """What a checkpoint records of the prior it was made with: its id and weights' hash (a
+    pipeline folder's `pipeline_identity`; None for what is not here to hash, such as a
+    Hugging Face id). Only the files a prior of its kind holds are read: a folder given as a
+    prior file, an ONNX folder without its denoiser and a folder that is no pipeline are
+    InputErrors, found without walking them."""
     spec = parse_prior(value, space)
     path = shipped_weights(spec.target) if spec.backend == "builtin" else Path(spec.target)
-    if spec.backend == "onnx":
+    if spec.backend == "diffusers":
+        folder = Path(spec.target.partition("#")[0]).expanduser()
+        digest = pipeline_identity(folder, spec.target) if folder.is_dir() else None
+        return PriorRef(spec.describe(), digest)
+    if spec.backend == "onnx" and path.is_dir():
         path = path / "denoiser.onnx"
+        if not path.is_file():
+            raise InputError(
+                f"--prior {spec.describe()}: not an m3d ONNX prior folder (no denoiser.onnx); "
+                "write one with `m3d prior export-onnx -o DIR`"
+            )
+    if spec.backend == "file" and path.is_dir():
+        raise InputError(
+            f"--prior {value}: is a folder, not a prior file (a pipeline folder is "
+            "diffusers:PATH, an exported ONNX prior onnx:DIR)"
+        )
     digest = hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
     return PriorRef(spec.describe(), digest)
 
@@ -124,7 +143,10 @@ def _check_same_weights(recorded: PriorRef, value: str, space: str, named: str) 
     spec = parse_prior(value, space)
     if spec.backend == "file" and not Path(spec.target).is_file():
         return  # loading it says what is wrong
-    digest = prior_ref(value, space).sha256
+    try:
+        digest = prior_ref(value, space).sha256
+    except InputError:  # a folder that is no prior of its kind: no weights to compare
+        digest = None
     if digest != recorded.sha256:
         raise InputError(
             f"--resume: the run was made with {recorded.id} (weights sha256 "

@@ -19,7 +19,7 @@ from m3d.formats.configs import config_from_dict
 from m3d.formats.manifest import PriorRef
 from m3d.priors.load import LoadedPrior, open_prior, pixel_companion, resume_prior
 from m3d.stages.config import ExtractConfig, check, default_preset, override, preset_config
-from m3d.stages.lineage import check_lineage
+from m3d.stages.lineage import check_checkpoint
 
 Reader = Callable[[str | None, tuple[str, ...], str], Checkpoint]
 """How a stage reads a checkpoint it was given by path: (path, kinds, needed_by); the command
@@ -31,7 +31,7 @@ def read_path(path: str | None, kinds: tuple[str, ...], needed_by: str) -> Check
     if path is None or path == "-":
         raise InputError(f"{needed_by} needs a checkpoint: give INPUT, or --resume CKPT")
     checkpoint = read_checkpoint_file(path, kinds, needed_by=needed_by)
-    check_lineage(checkpoint.manifest, path)
+    check_checkpoint(checkpoint, path)
     return checkpoint
 
 

@@ -18,7 +18,7 @@ from m3d.formats.meshes import MESH_SUFFIXES, read_mesh
 from m3d.geometry.cleanup import quadric_decimation
 from m3d.geometry.mesh import Mesh
 from m3d.stages.config import EvalConfig
-from m3d.stages.lineage import check_lineage
+from m3d.stages.lineage import check_checkpoint
 from m3d.stages.surfaces import checkpoint_surface
 from m3d.world.captions import parse
 from m3d.world.evaluate import evaluate, mesh_iou
@@ -92,7 +92,7 @@ def scored_surface(checkpoint: Checkpoint, source: str) -> Mesh:
             f"{source}: is a {checkpoint.kind} checkpoint; m3d eval scores field and dmtet "
             "checkpoints and mesh files"
         )
-    check_lineage(checkpoint.manifest, source)
+    check_checkpoint(checkpoint, source)
     return scored_mesh(checkpoint_surface(checkpoint, source))
 
 
