@@ -96,7 +96,8 @@ class _WithGradients:
         self.guidance_scale = prior.guidance_scale
         self.coarse_guidance_scale = prior.coarse_guidance_scale
         self.sample_guidance_scale = prior.sample_guidance_scale
-        self.camera_aware = prior.camera_aware
+        self.camera_aware, self.image_conditioned = prior.camera_aware, prior.image_conditioned
+        self.encode_references = prior.encode_references
         self.latent_shape, self.decode_latents = prior.latent_shape, prior.decode_latents
         self.encode_images, self.predict_noise = prior.encode_images, prior.predict_noise
         self.modules = prior.modules
