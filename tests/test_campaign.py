@@ -7,6 +7,7 @@ import re
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -130,6 +131,7 @@ def test_a_resume_point_resumes_close_to_the_run_it_rounds():
         ('[a]\nkind = "pixel"\n', "needs kind (pixel, vae, latent) and steps"),
         ('[a]\nkind = "pixel"\nsteps = 3\nsped = 2\n', "unknown key 'sped'"),
         ("[a\n", "not a readable campaign file"),
+        ('[a]\nkind = "pixel"\nsteps = 3\ntrain = 2\n', "train is a table of recipe settings"),
     ],
 )
 def test_a_campaign_file_it_cannot_run_is_refused_naming_what(tmp_path, text, message):
@@ -139,6 +141,23 @@ def test_a_campaign_file_it_cannot_run_is_refused_naming_what(tmp_path, text, me
     plan.write_text(text)
     with pytest.raises(InputError, match=re.escape(message)):
         load_plan(plan)
+
+
+def test_a_plan_retunes_a_run_it_resumes_to_the_settings_it_names_and_only_those():
+    from m3d.errors import InputError
+    from training.worker import retuned
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(steps=2, scenes=1, views=1, shape_only=0.0)
+    run = start(PixelRecipe(BuiltinPixelPrior(replace(TINY, reference=True)), cfg))
+    assert retuned(run, {"shape_only": 0.5, "reference_drop": 0.25})
+    assert (run.recipe.cfg.shape_only, run.recipe.cfg.reference_drop) == (0.5, 0.25)
+    assert not retuned(run, {"shape_only": 0.5})  # what it trains on already
+    train(run)
+    record = run.checkpoint().manifest.lineage[-1].config["train"]
+    assert (record["shape_only"], record["reference_drop"]) == (0.5, 0.25)
+    with pytest.raises(InputError, match="train.lr: not a setting a run can change as it goes"):
+        retuned(run, {"lr": 1.0})
 
 
 def test_the_project_campaign_file_names_runs_that_begin():

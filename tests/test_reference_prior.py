@@ -11,7 +11,16 @@ from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, guided_residual, sds
 from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
 from m3d.world.captions import parse
-from training.pools import REFERENCE_RESOLUTION, reference, split, style_of, training_batch
+from training.pools import (
+    REFERENCE_RESOLUTION,
+    drawn_reference,
+    reference,
+    shape_caption,
+    split,
+    style_of,
+    training_batch,
+)
+from training.quality import reference_use
 from training.recipes import PixelRecipe, TrainConfig
 from training.run import named_parameters, start, train
 
@@ -144,6 +153,37 @@ def test_content_references_show_the_scene_from_beside_each_view():
     assert plain.references is None
     # A scene is drawn before its references: the first scene is the same either way.
     assert torch.equal(plain.images[:2], batch.images[:2])
+
+
+def test_scenes_with_a_style_image_are_captioned_by_their_shape_alone_at_the_share_asked():
+    description = parse("a red cube with white stripes")
+    assert shape_caption(description, "a red cube with white stripes, back view") == (
+        "a cube, back view"
+    )
+    g = torch.Generator().manual_seed(0)
+    cameras = sample_cameras(1, COARSE_CAMERAS, g)
+    kinds = [drawn_reference(description, cameras, g)[1] for _ in range(12)]
+    assert 0 < sum(kinds) < 12  # style and content images both drawn
+    shapes = {"a cube", "a sphere", "a cylinder", "a cone", "a torus"}
+
+    def shape_only_captions(share: float) -> int:
+        g = torch.Generator().manual_seed(2)
+        batch = training_batch(g, 16, 10, 1, drop=0.0, references=True, shape_only=share)
+        return sum(p.split(",")[0] in shapes for p in batch.prompts)
+
+    assert shape_only_captions(0.0) == 0
+    assert 0 < shape_only_captions(1.0) < 10  # the scenes whose reference is a style image
+
+
+def test_reference_use_is_zero_for_a_prior_that_ignores_its_reference_only():
+    torch.manual_seed(0)
+    plain = BuiltinPixelPrior(TINY)
+    with torch.no_grad():
+        plain.denoiser.out[-1].weight.normal_(0, 0.05)
+    ignoring = with_branches(plain, reference=True)  # reference layers still zero
+    descriptions = [parse(c) for c in ("a red cube", "a blue sphere", "a green cone")]
+    assert reference_use(ignoring, descriptions, views=2)["gain"] == 0.0
+    assert reference_use(_referenced(), descriptions, views=2)["gain"] != 0.0
 
 
 def test_the_pixel_recipe_trains_the_reference_encoder_and_attention():

@@ -196,6 +196,7 @@ class _Stream(torch.utils.data.IterableDataset):
                 self.cfg.views,
                 mix=self.cfg.mix,
                 references=self.references,
+                shape_only=self.cfg.shape_only,
             )
             yield b.images, b.prompts, b.cameras, b.references
             k += 1

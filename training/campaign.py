@@ -57,6 +57,7 @@ class Plan:
     mix: str | None = None
     branch_lr_scale: float | None = None
     focal_range: tuple[float, float] | None = None
+    train: dict | None = None  # recipe settings the run trains on from now (shape_only, ...)
     save_minutes: float = 10.0
     accept_every: int = 2000
     seed: int = 0
@@ -77,6 +78,8 @@ def load_plan(path: Path = PLAN) -> dict[str, Plan]:
             raise InputError(f"{path}: [{name}] has unknown key '{unknown[0]}'")
         if table.get("kind") not in KINDS or not isinstance(table.get("steps"), int):
             raise InputError(f"{path}: [{name}] needs kind ({', '.join(KINDS)}) and steps")
+        if not isinstance(table.get("train", {}), dict):
+            raise InputError(f"{path}: [{name}] train is a table of recipe settings")
         if "focal_range" in table:
             table = table | {"focal_range": tuple(table["focal_range"])}
         plans[name] = Plan(**table)

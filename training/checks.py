@@ -3,7 +3,7 @@
 A smaller draw of the judges of bench/prior_quality.py, on fixed held-out captions, so that the
 numbers of one run's checks are comparable with each other: the denoising loss, how much the
 prediction uses the prompt, the whole camera, and (on objects with a front) the view word and
-the camera's azimuth (front against back), and
+the camera's azimuth (front against back), an image-conditioned prior's style reference, and
 the share of samples with the right colour (pixel) or the prompted pattern (latent). The full
 acceptance suite is bench/prior_quality.py and bench/sds_colour.py (docs/builtin-priors.md).
 """
@@ -20,6 +20,7 @@ from training.quality import (
     measure,
     measure_patterns,
     prompt_use,
+    reference_use,
     view_use,
 )
 
@@ -38,6 +39,9 @@ def quick_checks(prior, captions: int = 6, samples: int = 1) -> dict[str, float]
         scores["camera_use"] = camera_use(prior, fronts, views=16)["gain"]
         scores["camera_gain"] = camera_gain(prior, random.Random(5).sample(heldout, 8))["gain"]
     primitives = [d for d in heldout if d.object in PRIMITIVES]
+    if prior.image_conditioned:
+        styled = random.Random(6).sample(primitives, min(8, len(primitives)))
+        scores["reference_use"] = reference_use(prior, styled)["gain"]
     if prior.space == "pixel":
         plain = [d for d in primitives if d.pattern == "plain"]
         chosen = random.Random(0).sample(plain, min(captions, len(plain)))

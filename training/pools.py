@@ -24,7 +24,7 @@ import m3d
 from m3d.render.camera_distribution import CameraDistribution
 from m3d.render.cameras import COARSE_CAMERAS, Cameras, sample_cameras
 from m3d.world.appearance import COLORS
-from m3d.world.captions import Description, all_descriptions, describe
+from m3d.world.captions import Description, all_descriptions, article, caption, describe
 from m3d.world.objects import OBJECTS, PRIMITIVES
 from m3d.world.render import render
 
@@ -72,10 +72,13 @@ def training_batch(
     drop: float = 0.1,
     mix: str = "captions",
     references: bool = False,
+    shape_only: float = 0.0,
 ) -> Batch:
     """`scenes` training scenes (drawn as `mix` says, one of MIXES) with `views` cameras each,
     rendered at `size`, all drawn from `generator`; with `references`, a reference image for
-    each view (`reference`)."""
+    each view (`reference`), and a `shape_only` share of the scenes given a style image
+    captioned by their object alone ("a cube, front view"), so that the image is what says
+    their colour and pattern (a style image's use: a shape-only prompt beside it)."""
     pool = _training_pool()
     images, prompts, shots, seen = [], [], [], []
     for index in _scene_indices(pool, scenes, generator, mix):
@@ -85,10 +88,14 @@ def training_batch(
         ]
         result = render(pool[index], cameras, size, generator, shading)
         images.append(result.images.permute(0, 3, 1, 2))
-        prompts += list(result.prompts)
         shots.append(cameras.conditioning())
+        scene_prompts = list(result.prompts)
         if references:
-            seen.append(reference(pool[index], cameras, generator))
+            image, styled = drawn_reference(pool[index], cameras, generator)
+            seen.append(image)
+            if styled and shape_only and torch.rand((), generator=generator) < shape_only:
+                scene_prompts = [shape_caption(pool[index], p) for p in scene_prompts]
+        prompts += scene_prompts
     dropped = torch.rand(len(prompts), generator=generator) < drop  # for classifier-free guidance
     kept = ["" if d else p for p, d in zip(prompts, dropped.tolist(), strict=True)]
     return Batch(torch.cat(images), kept, torch.cat(shots), torch.cat(seen) if seen else None)
@@ -103,11 +110,18 @@ STYLE_SHARE = 0.5
 def reference(
     description: Description, cameras: Cameras, generator: torch.Generator
 ) -> Float[Tensor, "V 3 r r"]:
+    """A reference image for each of a scene's views (`drawn_reference`)."""
+    return drawn_reference(description, cameras, generator)[0]
+
+
+def drawn_reference(
+    description: Description, cameras: Cameras, generator: torch.Generator
+) -> tuple[Float[Tensor, "V 3 r r"], bool]:
     """A reference image for each of a scene's views, all drawn from `generator`: a style
     image (another primitive, of the training split, in the scene's colour and pattern, from
     any camera; one for all views) or a content image (the same scene from beside each view's
     camera: azimuth within 30° and elevation within 10° of it, so that the view label stays
-    about the same)."""
+    about the same); and whether it is a style image."""
     views = len(cameras)
     style = (
         style_of(description, generator)
@@ -117,7 +131,7 @@ def reference(
     if style is not None:
         shot = sample_cameras(1, COARSE_CAMERAS, generator)
         image = render(style, shot, REFERENCE_RESOLUTION, generator, _shading(generator)).images
-        return image.permute(0, 3, 1, 2).expand(views, -1, -1, -1)
+        return image.permute(0, 3, 1, 2).expand(views, -1, -1, -1), True
     nearby = sample_cameras(views, COARSE_CAMERAS, generator)
     turn = (torch.rand(views, generator=generator) * 2 - 1) * 30.0
     lift = (torch.rand(views, generator=generator) * 2 - 1) * 10.0
@@ -129,8 +143,15 @@ def reference(
         nearby.light_position,
     )
     shading = _shading(generator)
-    return render(description, nearby, REFERENCE_RESOLUTION, generator, shading).images.permute(
-        0, 3, 1, 2
+    image = render(description, nearby, REFERENCE_RESOLUTION, generator, shading).images
+    return image.permute(0, 3, 1, 2), False
+
+
+def shape_caption(description: Description, prompt: str) -> str:
+    """`prompt` (a render's caption of `description`, with its view suffix) with the caption
+    replaced by the object alone: "a red cube, front view" -> "a cube, front view"."""
+    return prompt.replace(
+        caption(description), f"{article(description.object)} {description.object}"
     )
 
 

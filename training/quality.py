@@ -266,10 +266,20 @@ def prompt_use(
 
 
 def _errors(
-    prior, images, prompts, others, timestep: int, generator, cameras=None, turned=None
+    prior,
+    images,
+    prompts,
+    others,
+    timestep: int,
+    generator,
+    cameras=None,
+    turned=None,
+    references=None,
+    swapped=None,
 ) -> tuple[float, float]:
-    """The noise-prediction error of `images` at `timestep` with `prompts` (and `cameras`),
-    then with `others` (and `turned`, else the same cameras), for the same noise."""
+    """The noise-prediction error of `images` at `timestep` with `prompts` (and `cameras`, and
+    `references`' tokens), then with `others` (and `turned`, else the same cameras; `swapped`,
+    else the same references), for the same noise."""
     from m3d.priors.protocol import add_noise
 
     with torch.no_grad():
@@ -278,9 +288,15 @@ def _errors(
         noise = torch.randn(x.shape, generator=generator)
         noisy = add_noise(prior.schedule, x, noise, t)
         errors = []
-        for texts, camera in ((prompts, cameras), (others, cameras if turned is None else turned)):
+        second = (
+            others,
+            cameras if turned is None else turned,
+            references if swapped is None else swapped,
+        )
+        for texts, camera, seen in ((prompts, cameras, references), second):
             embedding = prior.encode_prompts(texts, [""] * len(texts)).cond
-            predicted = prior.predict_noise(noisy, t, embedding, camera)
+            tokens = None if seen is None else prior.encode_references(seen)
+            predicted = prior.predict_noise(noisy, t, embedding, camera, tokens)
             errors.append((predicted - noise).square().mean().item())
     return errors[0], errors[1]
 
@@ -362,4 +378,43 @@ def camera_gain(
         "error_right": right,
         "error_shuffled": wrong,
         "gain": 1 - right / wrong,
+    }
+
+
+def reference_use(
+    prior, descriptions: list[Description], timestep: int = 600, views: int = 4, seed: int = 0
+) -> dict:
+    """How much an image-conditioned denoiser's prediction uses its style reference: the
+    prediction error of each view with a reference in its own style (another primitive in its
+    colour and pattern, as the recipes draw them: training.pools.style_of) against the reference
+    of the next description (rotated), at one noise level, each with its prompt (`gain_joint`)
+    and with none (`gain`: what a style image alone says of a shape-only prompt's colour).
+    Descriptions without a style are skipped. `gain` as in `prompt_use`: 0 for a prior that
+    ignores its reference."""
+    from m3d.render.cameras import COARSE_CAMERAS, sample_cameras
+    from training.pools import PRIOR_SHADINGS, REFERENCE_RESOLUTION, style_of
+
+    generator = torch.Generator().manual_seed(seed)
+    styled = [(d, s) for d in descriptions if (s := style_of(d, generator)) is not None]
+    images, prompts, styles = [], [], []
+    renders = fixed_renders(prior.image_size, [d for d, _ in styled], views, generator)
+    for k, ((description, style), (result, _)) in enumerate(zip(styled, renders, strict=True)):
+        shot = sample_cameras(1, COARSE_CAMERAS, generator)
+        shading = PRIOR_SHADINGS[k % len(PRIOR_SHADINGS)]
+        image = render(style, shot, REFERENCE_RESOLUTION, generator, shading).images
+        images.append(result.images.permute(0, 3, 1, 2))
+        prompts += [caption(description)] * views
+        styles.append(image.permute(0, 3, 1, 2).expand(views, -1, -1, -1))
+    images, own = torch.cat(images), torch.cat(styles)
+    other = torch.roll(own, shifts=views, dims=0)  # the next description's style
+    joint = _errors(prior, images, prompts, prompts, timestep, generator, None, None, own, other)
+    empty = [""] * len(prompts)
+    alone = _errors(prior, images, empty, empty, timestep, generator, None, None, own, other)
+    return {
+        "timestep": timestep,
+        "views": len(prompts),
+        "error_right": alone[0],
+        "error_other": alone[1],
+        "gain": 1 - alone[0] / alone[1],
+        "gain_joint": 1 - joint[0] / joint[1],
     }

@@ -61,12 +61,16 @@ class TrainConfig:
     branch_lr_scale: Annotated[float, Between(0.0, 1000.0)] = 1.0
     """The learning rate of a prior's added branches (camera, reference) as a multiple of `lr`
     (a fine-tune trains them from zero beside weights that are already trained)."""
+    shape_only: Annotated[float, Between(0.0, 1.0)] = 0.5
+    """An image-conditioned prior: share of the scenes given a style image that are captioned
+    by their object alone, so that the image is what says their colour and pattern."""
 
     # Keys recorded since later versions, and what a run recorded before them trained with.
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
         {"camera_drop": 0.0},
         {"reference_drop": 0.0},
         {"branch_lr_scale": 1.0},
+        {"shape_only": 0.0},
     )
 
 
@@ -172,6 +176,7 @@ class PixelRecipe:
             cfg.views,
             mix=cfg.mix,
             references=prior.image_conditioned,
+            shape_only=cfg.shape_only,
         )
         camera = dropped_cameras(prior, batch.cameras, cfg.camera_drop, generator)
         reference = dropped_references(prior, batch.references, cfg.reference_drop, generator)

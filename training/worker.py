@@ -7,9 +7,11 @@ all of it to the run's log as JSON lines.
 """
 
 import time
+from dataclasses import asdict, fields, replace
 
 import torch
 
+from m3d.errors import InputError
 from m3d.formats.atomic import atomic_write
 from m3d.formats.checkpoint import Checkpoint, checkpoint_to_bytes, read_checkpoint_file
 from m3d.priors.builtin.model import load_builtin_prior
@@ -38,6 +40,8 @@ def work(name: str, plan, files) -> None:
             reference=plan.reference,
             branch_lr_scale=run.recipe.cfg.branch_lr_scale,
         )
+    if plan.train and retuned(run, plan.train):
+        files.record(event="retuned", step=run.iteration, **plan.train)
     saved = {"step": None}
 
     def save(current: TrainingRun) -> None:
@@ -54,6 +58,20 @@ def work(name: str, plan, files) -> None:
     if saved["step"] != run.iteration:
         save(run)
     files.record(event="finished", step=run.iteration, checks=checks_of(run))
+
+
+def retuned(run: TrainingRun, settings: dict) -> bool:
+    """Whether the run's recipe config changed to `settings` (recipe config fields whose
+    values the run trains on from its next step, as its later saves record); fields that
+    shape the model or the optimizer are the plan's own keys, not these."""
+    cfg = run.recipe.cfg
+    known = {f.name for f in fields(cfg)} - {"steps", "seed", "lr", "branch_lr_scale", "ema"}
+    if unknown := sorted(set(settings) - known):
+        raise InputError(f"train.{unknown[0]}: not a setting a run can change as it goes")
+    if all(asdict(cfg)[k] == v for k, v in settings.items()):
+        return False
+    run.recipe.cfg = replace(cfg, **settings)
+    return True
 
 
 def _grows(plan, recipe) -> bool:
