@@ -175,6 +175,23 @@ def test_scenes_with_a_style_image_are_captioned_by_their_shape_alone_at_the_sha
     assert 0 < shape_only_captions(1.0) < 10  # the scenes whose reference is a style image
 
 
+def test_a_latent_pool_captions_by_shape_alone_only_the_renders_given_a_style_image():
+    from training.pools import Pool
+    from training.recipes import shape_prompts
+
+    g = torch.Generator().manual_seed(0)
+    style = torch.randint(0, 256, (1, 3, 4, 4), generator=g, dtype=torch.uint8).expand(
+        2, -1, -1, -1
+    )
+    content = torch.randint(0, 256, (2, 3, 4, 4), generator=g, dtype=torch.uint8)
+    prompts = ("a red cube, front view", "a red cube, back view")
+    prompts += ("a mug with a blue body, side view", "a mug with a blue body, front view")
+    pool = Pool(torch.zeros(4, 3, 8, 8, dtype=torch.uint8), prompts, torch.zeros(4, 4))
+    assert shape_prompts(pool, 2) == [None] * 4
+    pool = Pool(pool.images, prompts, pool.cameras, torch.cat([style, content]))
+    assert shape_prompts(pool, 2) == ["a cube, front view", "a cube, back view", None, None]
+
+
 def test_reference_use_is_zero_for_a_prior_that_ignores_its_reference_only():
     torch.manual_seed(0)
     plain = BuiltinPixelPrior(TINY)

@@ -30,8 +30,16 @@ from m3d.priors.builtin.model import (
 from m3d.priors.builtin.vae import VAE, VAEConfig, vae_loss
 from m3d.priors.protocol import denoising_loss, noise_prediction_loss
 from m3d.render.camera_distribution import COARSE_CAMERAS
+from m3d.world.captions import parse
 from m3d.world.render import SHADINGS
-from training.pools import MIXES, PRIOR_SHADINGS, Pool, rendered_pool, training_batch
+from training.pools import (
+    MIXES,
+    PRIOR_SHADINGS,
+    Pool,
+    rendered_pool,
+    shape_caption,
+    training_batch,
+)
 
 
 @dataclass(frozen=True)
@@ -127,6 +135,9 @@ class LatentTrainConfig:
     """An image-conditioned prior: share of views trained without their reference image."""
     branch_lr_scale: Annotated[float, Between(0.0, 1000.0)] = 1.0
     """The learning rate of a prior's added branches as a multiple of `lr`."""
+    shape_only: Annotated[float, Between(0.0, 1.0)] = 0.5
+    """An image-conditioned prior: share of the renders given a style image that are captioned
+    by their object alone."""
     seed: int = 0
     """Seed of the initial weights, the pool and the data stream."""
 
@@ -134,6 +145,7 @@ class LatentTrainConfig:
         {"camera_drop": 0.0},
         {"reference_drop": 0.0},
         {"branch_lr_scale": 1.0},
+        {"shape_only": 0.0},
     )
 
 
@@ -267,6 +279,7 @@ class LatentRecipe:
             )
         self.prompts, self.cameras = pool.prompts, pool.cameras
         self.references = pool.references  # uint8, when the prior reads them
+        self.shape_prompts = shape_prompts(pool, cfg.views)
 
     @property
     def ema_decay(self) -> float:
@@ -286,6 +299,11 @@ class LatentRecipe:
         prompts = [
             "" if d else self.prompts[i] for i, d in zip(indices.tolist(), dropped, strict=True)
         ]
+        if cfg.shape_only and self.references is not None:
+            shaped = (torch.rand(cfg.batch, generator=generator) < cfg.shape_only).tolist()
+            for k, (i, d, s) in enumerate(zip(indices.tolist(), dropped, shaped, strict=True)):
+                if s and not d and self.shape_prompts[i] is not None:
+                    prompts[k] = self.shape_prompts[i]
         latents = self.latents[indices]
         camera = dropped_cameras(self.prior, self.cameras[indices], cfg.camera_drop, generator)
         shown = None if self.references is None else self.references[indices].float() / 255
@@ -295,6 +313,20 @@ class LatentRecipe:
             self.prior, latents, prompts, generator, cfg.min_snr, camera, reference
         )
         return loss, {}
+
+
+def shape_prompts(pool: Pool, views: int) -> list[str | None]:
+    """Each pool render's prompt captioned by its object alone (training.pools.shape_caption)
+    where its reference is a style image (one image for all the views of its scene, as
+    training.pools.reference draws them), else None; all None for a pool without references."""
+    if pool.references is None:
+        return [None] * len(pool.prompts)
+    scenes = pool.references.reshape(-1, views, *pool.references.shape[1:])
+    styled = (scenes == scenes[:, :1]).flatten(2).all(2).all(1).tolist()
+    return [
+        shape_caption(parse(prompt), prompt) if styled[i // views] else None
+        for i, prompt in enumerate(pool.prompts)
+    ]
 
 
 def pool_of(prior: BuiltinLatentPrior, cfg: LatentTrainConfig, progress=None, cache=None) -> Pool:
