@@ -295,8 +295,11 @@ def _errors(
         )
         for texts, camera, seen in ((prompts, cameras, references), second):
             embedding = prior.encode_prompts(texts, [""] * len(texts)).cond
-            tokens = None if seen is None else prior.encode_references(seen)
-            predicted = prior.predict_noise(noisy, t, embedding, camera, tokens)
+            if seen is None:
+                predicted = prior.predict_noise(noisy, t, embedding, camera)
+            else:
+                tokens = prior.encode_references(seen)
+                predicted = prior.predict_noise(noisy, t, embedding, camera, tokens)
             errors.append((predicted - noise).square().mean().item())
     return errors[0], errors[1]
 
