@@ -358,12 +358,13 @@ def tiny_pipelines(root):
 def batch_folder(folder, entries: list[dict], turntable: bytes, failed=()):
     """A batch's OUTDIR as `m3d batch` leaves it, without running its jobs: the jobs of a job
     file of `entries` (read by m3d.batch.jobs), each in its folder with the record that
-    m3d.batch.pipeline writes: done, with `turntable` (PNG bytes) as its turntable, scores and
-    times that differ from job to job; or, named in `failed`, failed with a one-line error.
-    Returns OUTDIR (folder/out)."""
+    m3d.batch.pipeline writes (its files named by their paths in OUTDIR): done, with
+    `turntable` (PNG bytes) as its turntable, scores and times that differ from job to job; or,
+    named in `failed`, failed with a one-line error. Returns OUTDIR (folder/out)."""
     import json
 
     from m3d.batch.jobs import read_jobs
+    from m3d.batch.records import in_batch
     from m3d.formats.mesh_export import slug
 
     jobs_file = folder / "jobs.jsonl"
@@ -381,10 +382,12 @@ def batch_folder(folder, entries: list[dict], turntable: bytes, failed=()):
         else:
             stem = slug(job.name)
             (out / job.id / f"{stem}.turntable.png").write_bytes(turntable)
+            glb = in_batch(job.id, f"{stem}.glb")
             scores = {"iou": round(0.9 - 0.37 * i % 0.5, 3), "color_error": 2.0 + 1.5 * i}
+            scores["input"] = glb
             if job.source is not None:
                 scores["iou_against"] = 0.8
-            files = {"files": [f"{stem}.glb"], "turntable": f"{stem}.turntable.png"}
-            record.update(status="done", error=None, scores=scores, **files)
+            files = {"files": [glb], "turntable": in_batch(job.id, f"{stem}.turntable.png")}
+            record.update(status="done", error=None, scores=scores, viewed=glb, **files)
         (out / job.id / "job.json").write_text(json.dumps(record, indent=1))
     return out

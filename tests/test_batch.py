@@ -1,12 +1,14 @@
 """`m3d batch`: the job file and its checks, real batches through the command line (failures,
-re-runs, interruptions, a sweep on a shared base), a real local Ray cluster, and the report in
-a real headless browser."""
+re-runs, interruptions, a sweep on a shared base, several formats into one folder, records
+that name their files in the batch folder), a real local Ray cluster, and the report in a real
+headless browser."""
 
 import json
 import shutil
 import signal
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -14,7 +16,8 @@ import pytest
 from helpers import M3D
 
 from m3d.batch.jobs import read_jobs
-from m3d.errors import InputError
+from m3d.batch.records import check_record
+from m3d.errors import InputError, M3dError
 
 TINY = {
     "coarse": {"iters": 2, "batch": 1, "resolution": 8},
@@ -134,6 +137,23 @@ def test_an_edit_comes_after_the_job_it_edits(tmp_path):
         (['{"prompt": "a red cube", "prior": "missing.prior"}'], 1, "no such file or folder"),
         (['{"prompt": "a red cube", "seed": "zero"}'], 1, "give a 64-bit integer"),
         (['{"prompt": "a red cube", "preset": "fast"}'], 1, "use cpu or paper"),
+        (
+            ['{"prompt": "a red cube", "vars": {"colour": ["red", "blue"]}}'],
+            1,
+            "vars.colour: the prompt does not use {colour}, so every value would make the same",
+        ),
+        (
+            ['{"prompt": "a {colour} cube", "vars": {"colour": ["red"], "size": [1, 2]}}'],
+            1,
+            "vars.size: the prompt does not use {size}",
+        ),
+        (['{"prompt": "a {colour!r} cube", "vars": {"colour": ["red"]}}'], 1, "as {colour}"),
+        (['{"prompt": "a {colour:>9} cube", "vars": {"colour": ["red"]}}'], 1, "as {colour}"),
+        (['{"prompt": "a {c} cube", "vars": {"c": ["red"], "a\\nb": [1]}}'], 1, "vars: 'a\\nb'"),
+        (['{"prompt": "a red cube", "coarse": {"it\\ners": 1}}'], 1, "coarse.'it\\ners': m3d"),
+        (['{"prompt": "a red cube", "name": "' + "n" * 5000 + '"}'], 1, "name: 5,000 characters"),
+        (["[" * 65 + "]" * 65], 1, "nested deeper than 64 levels"),
+        (['{"prompt": "a red cube", "seed": 1e400}'], 1, "not JSON (1e400 is too large"),
     ],
 )
 def test_every_problem_is_one_error_naming_the_file_and_line(tmp_path, lines, line, message):
@@ -143,6 +163,106 @@ def test_every_problem_is_one_error_naming_the_file_and_line(tmp_path, lines, li
         read_jobs(path)
     assert str(error.value).startswith(f"{path}:") and message in str(error.value)
     assert f"{path}:{line}:" in str(error.value), str(error.value)
+
+
+def test_every_value_of_a_sweep_is_used_and_the_seed_may_be_swept_alone(tmp_path):
+    path = _jsonl(
+        tmp_path / "j.jsonl",
+        {
+            "name": "s",
+            "prompt": "a {colour} cube",
+            "vars": {"colour": ["red", "blue"]},
+            "seed": [1, 2],
+        },
+        {"name": "t", "prompt": "a {colour} torus", "vars": {"colour": ["red"], "seed": [3, 4]}},
+    )
+    jobs = read_jobs(path)
+    assert [(j.prompt, j.seed) for j in jobs] == [
+        ("a red cube", 1),
+        ("a red cube", 2),
+        ("a blue cube", 1),
+        ("a blue cube", 2),
+        ("a red torus", 3),
+        ("a red torus", 4),
+    ]
+    assert jobs[0].variables == {"colour": ["red", "blue"], "seed": [1, 2]}, "the whole sweep"
+
+
+def test_a_sweep_past_the_limit_is_refused_before_it_is_expanded(tmp_path):
+    """3 variables of 100 values: 10^6 jobs, refused by counting (no job made), in well under
+    a second, naming the entry; --max-jobs raises the limit, within its own bounds."""
+    values = {name: [f"{name}{i}" for i in range(100)] for name in "abc"}
+    path = _jsonl(
+        tmp_path / "j.jsonl", {"prompt": "a red cube"}, {"prompt": "{a}{b}{c}", "vars": values}
+    )
+    start = time.monotonic()
+    with pytest.raises(InputError) as error:
+        read_jobs(path)
+    assert time.monotonic() - start < 1.0
+    assert str(error.value) == (
+        f"{path}: 1,000,001 jobs, more than --max-jobs 1,000; {path}:2 alone makes 1,000,000; "
+        "give fewer values, split the file, or raise --max-jobs"
+    )
+    sweep = {"prompt": "a {colour} cube", "vars": {"colour": ["red", "blue"]}, "base": "a red cube"}
+    path = _jsonl(tmp_path / "k.jsonl", sweep)
+    with pytest.raises(InputError, match="3 jobs, more than --max-jobs 2"):
+        read_jobs(path, max_jobs=2)  # two variants and their base
+    assert len(read_jobs(path, max_jobs=3)) == 3
+
+
+def test_the_batch_says_how_many_jobs_before_any_work(m3d, tmp_path):
+    path = tmp_path / "j.toml"
+    path.write_text(
+        '[[job]]\nprompt = "a red cube"\n\n[[job]]\nname = "c"\nprompt = "a {colour} cube"\n'
+        'base = "a red cube"\nvars = { colour = ["blue", "green"] }\n'
+    )
+    out = tmp_path / "out"
+    result = m3d("batch", str(path), "-o", str(out), "--dry-run")
+    assert result.returncode == 0 and result.stdout == b""
+    assert result.stderr.decode() == f"batch: {path}: 4 jobs, 0 done before in {out}, 4 to run\n"
+    assert not out.exists(), "a dry run writes nothing"
+    big = _jsonl(
+        tmp_path / "big.jsonl", {"prompt": "{a}{b}", "vars": {"a": [1] * 99, "b": [2] * 99}}
+    )
+    result = m3d("batch", str(big), "-o", str(out))
+    lines = result.stderr.decode().splitlines()
+    assert result.returncode == 2 and len(lines) == 1 and "9,801 jobs, more than" in lines[0]
+    refused = m3d("batch", str(big), "-o", str(out), "--max-jobs", "1000000")
+    assert refused.returncode == 2 and "--max-jobs" in refused.stderr.decode()
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("suffix", [".txt", ".jsonl"])
+def test_a_200000_character_prompt_is_one_short_line(tmp_path, suffix):
+    """Through the real command: exit 2 with one line, not the prompt echoed back."""
+    prompt = ("a red cube " * 18_182).strip()  # 200,001 characters
+    path = tmp_path / f"long{suffix}"
+    path.write_text(json.dumps({"prompt": prompt}) + "\n" if suffix == ".jsonl" else prompt + "\n")
+    result = run([str(M3D), "batch", str(path), "-o", str(tmp_path / "out")], timeout=120)
+    lines = result.stderr.decode().splitlines()
+    assert result.returncode == 2 and len(lines) == 1, lines
+    assert lines[0] == (
+        f"m3d batch: error: {path}:1: prompt: 200,001 characters, more than the 4096 it may have"
+    )
+    assert not (tmp_path / "out").exists()
+
+
+def test_usd_formats_and_several_formats_of_a_job_are_read(tmp_path, monkeypatch):
+    pytest.importorskip("pxr", reason="USD export needs usd-core: pip install 'm3d[usd]'")
+    path = _jsonl(
+        tmp_path / "j.jsonl", {"prompt": "a red cube", "formats": ["obj", "gltf", "usdz"]}
+    )
+    (job,) = read_jobs(path)
+    assert job.formats == ("obj", "gltf", "usdz")
+    for fmt in ("usda", "usdc", "usdz"):
+        assert read_jobs(_jsonl(tmp_path / "k.jsonl", {"prompt": "a red cube", "formats": fmt}))
+    monkeypatch.setitem(sys.modules, "pxr", None)  # usd-core as if not installed
+    with pytest.raises(M3dError) as error:
+        read_jobs(path)
+    assert str(error.value) == (
+        f"{path}:1: formats: usdz: USD files (.usda, .usdc, .usdz) need Pixar's usd-core: "
+        "pip install 'm3d[usd]'"
+    )
 
 
 def test_toml_jobs_are_named_by_their_header_lines(tmp_path):
@@ -169,14 +289,15 @@ def test_a_bad_job_file_exits_2_before_any_work(m3d, tmp_path):
 
 @pytest.fixture(scope="module")
 def batch_run(tmp_path_factory):
-    """A real batch of 6 tiny jobs through the command line, 2 at a time: three plain ones (one
-    failing on purpose) and a sweep of two colour edits on a shared base; four can start at
-    once."""
+    """A real batch of 7 tiny jobs through the command line, 2 at a time: four plain ones (one
+    failing on purpose, one exporting three formats into its folder, USD first, one exporting
+    USD alone) and a sweep of two colour edits on a shared base; five can start at once."""
     folder = tmp_path_factory.mktemp("batch")
     jobs = _jsonl(
         folder / "jobs.jsonl",
         {"prompt": "a red cube", **TINY},
-        {"prompt": "a white torus", **TINY, "formats": ["obj"]},
+        {"prompt": "a white torus", **TINY, "formats": ["usdz", "obj", "gltf"]},
+        {"name": "usd-only", "prompt": "a blue cube", **TINY, "formats": ["usda"]},
         {"name": "broken", "prompt": "a blue sphere", **TINY, "refine": {"threshold": "999"}},
         {
             "name": "cubes",
@@ -201,24 +322,27 @@ def test_a_batch_makes_every_job_and_records_the_failure(batch_run):
     jobs, out, result = batch_run
     stderr = result.stderr.decode()
     assert result.returncode == 1, stderr  # one job failed
-    assert "batch: 5 done, 1 failed, 0 not run, of 6" in stderr
+    assert stderr.startswith(f"batch: {jobs}: 7 jobs, 0 done before in {out}, 7 to run\n")
+    assert "batch: 6 done, 1 failed, 0 not run, of 7" in stderr
     results = _results(out)
     assert set(results) == {
         "a-red-cube",
         "a-white-torus",
+        "usd-only",
         "broken",
         "cubes-base",
         "cubes-blue",
         "cubes-green",
     }
-    assert results["a-white-torus"]["files"] == ["a-white-torus.obj"]
     broken = results["broken"]
     assert broken["status"] == "failed" and "--threshold 999" in broken["error"]
     assert "\n" not in broken["error"]
     assert all(r["ran_on"] == {"host": socket.gethostname()} for r in results.values())
     cube = results["a-red-cube"]
-    folder = out / cube["id"]
-    assert cube["status"] == "done" and cube["files"] == ["a-red-cube.glb"]
+    folder, job_id = out / cube["id"], cube["id"]
+    assert cube["status"] == "done" and cube["files"] == [f"{job_id}/a-red-cube.glb"]
+    assert cube["turntable"] == f"{job_id}/a-red-cube.turntable.png"
+    assert cube["viewed"] == cube["scores"]["input"] == f"{job_id}/a-red-cube.glb"
     assert {"field.m3d", "a-red-cube.glb", "a-red-cube.turntable.png", "log.txt", "job.json"} <= {
         p.name for p in folder.iterdir()
     }
@@ -228,20 +352,89 @@ def test_a_batch_makes_every_job_and_records_the_failure(batch_run):
     assert len(read_mesh(folder / "a-red-cube.glb").faces) > 0
 
 
+def test_records_name_every_file_by_its_path_in_the_batch_folder(batch_run):
+    """results.jsonl and each job.json name the same files, all of which exist, by their path
+    relative to the batch folder: files (side files included), turntable, viewed, scores.input
+    and scores.against."""
+    _, out, _ = batch_run
+    for name, record in _results(out).items():
+        on_disk = json.loads((out / record["id"] / "job.json").read_text())
+        check_record(on_disk)
+        assert {k: on_disk.get(k) for k in record} == record, name
+        if record["status"] != "done":
+            continue
+        scores = record["scores"] or {}
+        paths = [*record["files"], record["turntable"], record["viewed"]]
+        paths += [scores[k] for k in ("input", "against") if k in scores]
+        for path in paths:
+            assert not Path(path).is_absolute() and (out / path).is_file(), (name, path)
+            assert path.startswith(record["id"] + "/") or path == scores.get("against"), path
+
+
+def test_a_job_exports_several_formats_into_one_folder_and_views_one_m3d_reads(batch_run):
+    """usdz, obj and gltf side by side, no file written twice; the turntable and the scores
+    are of the .obj (m3d render and eval read no USD), and each file holds the same mesh."""
+    _, out, _ = batch_run
+    torus = _results(out)["a-white-torus"]
+    job_id = torus["id"]
+    names = [
+        "a-white-torus.usdz",
+        "a-white-torus.obj",
+        "a-white-torus.mtl",
+        "a-white-torus_obj_albedo.png",
+        "a-white-torus.gltf",
+        "a-white-torus.bin",
+        "a-white-torus_gltf_albedo.png",
+    ]
+    assert torus["files"] == [f"{job_id}/{n}" for n in names]
+    assert torus["viewed"] == torus["scores"]["input"] == f"{job_id}/a-white-torus.obj"
+    folder = out / job_id
+    assert "a-white-torus_obj_albedo.png" in (folder / "a-white-torus.mtl").read_text()
+    gltf = json.loads((folder / "a-white-torus.gltf").read_text())
+    assert [i["uri"] for i in gltf["images"]] == ["a-white-torus_gltf_albedo.png"]
+    from pxr import Usd, UsdGeom
+
+    from m3d.formats.meshes import read_mesh
+
+    faces = {len(read_mesh(folder / f"a-white-torus.{s}").faces) for s in ("obj", "gltf")}
+    stage = Usd.Stage.Open(str(folder / "a-white-torus.usdz"))
+    meshes = [UsdGeom.Mesh(p) for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+    faces |= {len(m.GetFaceVertexCountsAttr().Get()) for m in meshes}
+    assert len(meshes) == 1 and len(faces) == 1 and faces.pop() > 0
+
+
+def test_a_job_of_usd_alone_is_viewed_and_scored_from_its_checkpoint(batch_run):
+    _, out, _ = batch_run
+    usd = _results(out)["usd-only"]
+    job_id = usd["id"]
+    assert usd["files"] == [f"{job_id}/usd-only.usda", f"{job_id}/usd-only_usda_albedo.png"]
+    assert usd["viewed"] == usd["scores"]["input"] == f"{job_id}/field.m3d"
+    assert usd["scores"]["iou"] is not None
+    from m3d.formats.images import read_image
+
+    assert read_image(out / usd["turntable"]).shape[:2] == (256, 6 * 128)  # 6 views, 2 rows
+    assert "@./usd-only_usda_albedo.png@" in (out / job_id / "usd-only.usda").read_text()
+
+
 def test_a_sweep_runs_its_base_once_and_edits_it(batch_run):
     _, out, _ = batch_run
     results = _results(out)
     logs = "".join((out / r["id"] / "log.txt").read_text() for r in results.values())
     stages = [line[2:].split(":")[0] for line in logs.splitlines() if line.startswith("$ ")]
-    assert stages.count("coarse") == 4  # the cube, the torus, the broken sphere, the base
+    assert stages.count("coarse") == 5  # the cube, the torus, the USD cube, the sphere, the base
     assert stages.count("edit") == 2
-    base = out / results["cubes-base"]["id"] / "field.m3d"
+    base = results["cubes-base"]
+    assert base["variables"] == {"colour": ["blue", "green"]} and base["values"] == {}
     for colour in ("blue", "green"):
         variant = results[f"cubes-{colour}"]
         assert variant["prompt"] == f"a {colour} cube" and variant["source"] == "cubes-base"
-        assert f"$ edit: {base} towards 'a {colour} cube'" in logs
-        assert variant["files"] == [f"cubes-{colour}.glb", f"cubes-{colour}.ply"]
+        assert f"$ edit: {out / base['id'] / 'field.m3d'} towards 'a {colour} cube'" in logs
+        job_id = variant["id"]
+        assert variant["files"] == [f"{job_id}/cubes-{colour}.glb", f"{job_id}/cubes-{colour}.ply"]
+        assert variant["values"] == {"colour": colour}
+        assert variant["variables"] == {"colour": ["blue", "green"]}
         assert variant["scores"]["iou_against"] is not None  # against the base's mesh
+        assert variant["scores"]["against"] == base["viewed"] == f"{base['id']}/cubes-base.glb"
 
 
 def test_a_rerun_skips_the_jobs_done(batch_run):
@@ -249,7 +442,8 @@ def test_a_rerun_skips_the_jobs_done(batch_run):
     stamps = {p: p.stat().st_mtime_ns for p in out.glob("*/field.m3d")}
     again = run([str(M3D), "batch", str(jobs), "-o", str(out), "--jobs", "2"], timeout=600)
     stderr = again.stderr.decode()
-    assert again.returncode == 1 and stderr.count(" skipped ") == 5, stderr
+    assert again.returncode == 1 and stderr.count(" skipped ") == 6, stderr
+    assert stderr.startswith(f"batch: {jobs}: 7 jobs, 6 done before in {out}, 1 to run\n")
     assert "started broken" in stderr  # a failed job is tried again
     assert all(p.stat().st_mtime_ns == t for p, t in stamps.items() if "broken" not in str(p))
 
@@ -257,7 +451,7 @@ def test_a_rerun_skips_the_jobs_done(batch_run):
 def test_the_report_opens_in_a_real_browser(batch_run, tmp_path):
     _, out, _ = batch_run
     page = (out / "index.html").read_text()
-    assert "m3d batch: 5 of 6 jobs done" in page and "Sweep cubes" in page
+    assert "m3d batch: 6 of 7 jobs done" in page and "Sweep cubes" in page
     assert page.index("cubes-base") < page.index("cubes-blue.glb"), "the base first"
     assert "http" not in page.replace("https://", "").split("<body>")[0], "no CDN"
     if not shutil.which("chromium") or not (PAGE_CHECK.parent / "node_modules").is_dir():
@@ -271,7 +465,7 @@ def test_the_report_opens_in_a_real_browser(batch_run, tmp_path):
     )
     assert check.returncode == 0, check.stderr
     report = json.loads(check.stdout)
-    assert report["errors"] == [] and report["broken"] == [] and report["images"] == 5, report
+    assert report["errors"] == [] and report["broken"] == [] and report["images"] == 6, report
     from m3d.formats.images import read_image
 
     assert read_image(shot).shape[1] == 1280
@@ -282,7 +476,7 @@ def test_batch_report_rebuilds_the_page(m3d, batch_run):
     (out / "index.html").unlink()
     result = m3d("batch", "report", str(out))
     assert result.returncode == 0 and (out / "index.html").is_file()
-    assert "6 jobs" in result.stderr.decode()
+    assert "7 jobs" in result.stderr.decode()
 
 
 def test_an_interrupted_batch_resumes_where_it_saved(tmp_path):

@@ -1,20 +1,27 @@
 """A batch as a whole: where its jobs run, how Ctrl-C and SIGTERM stop it, and its report.
 
-The first Ctrl-C or SIGTERM starts no new job and asks the running ones to save and stop; a
-second stops them at once. What was done stays in OUTDIR, and the report is written whatever
-happened (m3d.batch.report).
+One batch at a time holds OUTDIR (m3d.batch.lock). The first Ctrl-C or SIGTERM starts no new
+job and asks the running ones to save and stop; a second stops them at once. What was done
+stays in OUTDIR, and the report is written whatever happened (m3d.batch.report).
 """
 
+import importlib.util
+import logging
 import signal
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from m3d.batch.cluster import check_reachable, parse_address
 from m3d.batch.executors import Batch, Event, run_local, run_ray
 from m3d.batch.jobs import Job
+from m3d.batch.lock import holding
+from m3d.batch.records import finished
 from m3d.batch.report import write_report
 from m3d.errors import InputError
-from m3d.stages.config import BatchConfig, check
+from m3d.stages.config import RAY_CONNECT_S, BatchConfig, check
 from m3d.stages.progress import ProgressEvent, ProgressReporter
+
+log = logging.getLogger("m3d")
 
 
 @dataclass(frozen=True)
@@ -35,6 +42,11 @@ class Where:
                 "--jobs is for this machine; with --ray, the cluster's CPUs and each job's "
                 "--cpus decide how many run at once"
             )
+        if self.ray is not None:
+            if self.ray != "local":
+                parse_address(self.ray)
+            if importlib.util.find_spec("ray") is None:
+                raise InputError("--ray needs Ray, which is not installed: pip install 'm3d[ray]'")
         return self
 
 
@@ -61,9 +73,16 @@ def run_batch(jobs: list[Job], outdir: Path, where: Where, force: bool, event: E
     `event(what, job, record)` hears of each job's start and end (and of the first stop, as
     "stopping" without a job)."""
     where.check()
+    if where.ray not in (None, "local"):
+        check_reachable(where.ray, RAY_CONNECT_S)
     if outdir.exists() and not outdir.is_dir():
         raise InputError(f"{outdir}: not a folder")
     outdir.mkdir(parents=True, exist_ok=True)
+    with holding(outdir):
+        return _run(jobs, outdir, where, force, event)
+
+
+def _run(jobs: list[Job], outdir: Path, where: Where, force: bool, event: Event) -> Outcome:
     outcome = Outcome(Batch(jobs, outdir, force, event))
 
     def stop(signum, frame) -> None:
@@ -83,8 +102,19 @@ def run_batch(jobs: list[Job], outdir: Path, where: Where, force: bool, event: E
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
-        write_report(outdir, [job.id for job in jobs])
+        _, _, left_out = write_report(outdir, [job.id for job in jobs])
+        for problem in left_out:
+            log.warning("%s", problem)
     return outcome
+
+
+def planned(jobs_file: str, jobs: list[Job], outdir: Path, force: bool) -> str:
+    """What a batch of `jobs` into OUTDIR is about to do: 'jobs.toml: 6 jobs, 2 done before in
+    assets, 4 to run'."""
+    done = 0 if force else sum(finished(outdir / job.id) is not None for job in jobs)
+    before = "every one run again (--force)" if force else f"{done} done before in {outdir}"
+    count = f"{len(jobs)} job{'s' if len(jobs) != 1 else ''}"
+    return f"{jobs_file}: {count}, {before}, {len(jobs) - done} to run"
 
 
 def announced(progress: ProgressReporter, total: int) -> Event:

@@ -9,7 +9,10 @@ A job runs in a worker (m3d.batch.pipeline.run_job: the stages' own functions), 
 torch once for all the jobs it runs:
 
 - `run_local`: `jobs` worker processes, each in a session of its own (Ctrl-C at the terminal
-  reaches the batch, which asks each worker once), the machine's cores divided among them.
+  reaches the batch, which asks each worker once), the machine's cores divided among them. A
+  worker whose batch ends without asking it (SIGKILL) is told as a Ctrl-C (the parent-death
+  signal on Linux, else a watch on its parent): its job saves and stops, and nothing outlives
+  the batch.
 - `run_ray`: each job a Ray task asking for `cpus` CPUs and `gpus` GPUs, on the cluster at
   `address` or on a local Ray instance. With `shared` the workers write into OUTDIR themselves
   (it must be the same path on every node); otherwise a worker makes the job in a temporary
@@ -22,13 +25,17 @@ import multiprocessing
 import os
 import shutil
 import signal
+import sys
 import tempfile
+import threading
+import time
 from collections.abc import Callable
 from multiprocessing.connection import wait
 from pathlib import Path
 
 from m3d.batch.jobs import Job
-from m3d.errors import Terminated
+from m3d.batch.records import finished
+from m3d.errors import InputError, M3dError, Terminated
 from m3d.formats.atomic import atomic_write
 
 Event = Callable[[str, Job, dict | None], None]  # (what happened, the job, its record)
@@ -49,7 +56,7 @@ class Batch:
             folder = self.folder(job)
             if force and folder.exists():
                 shutil.rmtree(folder)
-            record = _finished(folder)
+            record = finished(folder)
             if record is not None:
                 self.records[job.name] = record
                 event("skipped", job, record)
@@ -140,7 +147,8 @@ class Worker:
     def __init__(self, threads: int) -> None:
         context = multiprocessing.get_context("spawn")
         self.connection, theirs = context.Pipe()
-        self.process = context.Process(target=_serve, args=(theirs, threads), daemon=True)
+        args = (theirs, threads, os.getpid())
+        self.process = context.Process(target=_serve, args=args, daemon=True)
         self.process.start()
         theirs.close()
         self.job: Job | None = None
@@ -182,10 +190,12 @@ class Worker:
         self.connection.close()
 
 
-def _serve(connection, threads: int) -> None:
-    """A worker process: jobs from the batch, one at a time, until told to end."""
+def _serve(connection, threads: int, parent: int) -> None:
+    """A worker process: jobs from the batch, one at a time, until told to end (or until the
+    batch, process `parent`, is gone)."""
     os.setsid()  # Ctrl-C at the terminal goes to the batch, which asks each worker once
     signal.signal(signal.SIGTERM, _terminated)
+    _stop_with(parent)
     import torch  # once for all the worker's jobs
 
     from m3d.batch.pipeline import run_job
@@ -195,16 +205,45 @@ def _serve(connection, threads: int) -> None:
     while True:
         try:
             task = connection.recv()
-        except (EOFError, *INTERRUPTIONS):
+        except (EOFError, OSError, *INTERRUPTIONS):
             return
         if task is None:
             return
         try:
-            connection.send(("record", run_job(*task, device)))
+            outcome = ("record", run_job(*task, device))
         except INTERRUPTIONS:
-            connection.send(("interrupted", None))
+            outcome = ("interrupted", None)
         except Exception as error:  # noqa: BLE001 (one job's trouble; the rest go on)
-            connection.send(("error", f"{type(error).__name__}: {error}"))
+            outcome = ("error", f"{type(error).__name__}: {error}")
+        try:
+            connection.send(outcome)
+        except OSError:  # the batch is gone
+            return
+
+
+PR_SET_PDEATHSIG = 1  # prctl(2)
+
+
+def _stop_with(parent: int) -> None:
+    """Have this worker interrupted (SIGINT: its job saves and stops) when process `parent`
+    ends, however it ends: through the kernel's parent-death signal on Linux, else by a
+    thread that watches for the worker being handed to another parent."""
+    if sys.platform == "linux":
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGINT, 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
+    else:
+        threading.Thread(target=_watch, args=(parent,), daemon=True).start()
+    if os.getppid() != parent:  # it ended before the signal was asked for
+        os.kill(os.getpid(), signal.SIGINT)
+
+
+def _watch(parent: int) -> None:
+    while os.getppid() == parent:
+        time.sleep(0.5)
+    os.kill(os.getpid(), signal.SIGINT)
 
 
 def _terminated(signum: int, frame: object) -> None:
@@ -216,9 +255,18 @@ def run_ray(batch: Batch, address: str | None, cpus: float, gpus: float, shared:
     import ray  # an optional dependency, used only here
 
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    for s, handler in handlers.items():  # ray.init puts its own in place
-        signal.signal(s, handler)
+    try:
+        ray.init(
+            address=address, include_dashboard=False, log_to_driver=False, configure_logging=False
+        )
+    except ConnectionError as error:  # `auto` and no cluster
+        raise InputError(f"--ray {address}: {_first_line(error)}") from None
+    except Exception as error:  # noqa: BLE001 (Ray's many ways of not starting: one line)
+        where = f"the cluster at {address}" if address else "a local Ray"
+        raise M3dError(f"--ray: Ray could not start on {where}: {_first_line(error)}") from None
+    finally:
+        for s, handler in handlers.items():  # ray.init puts its own in place
+            signal.signal(s, handler)
     running: dict = {}
     batch.on_stop = lambda at_once: [ray.cancel(ref, force=at_once) for ref in running]
     try:
@@ -248,12 +296,17 @@ def run_ray(batch: Batch, address: str | None, cpus: float, gpus: float, shared:
         ray.shutdown()
 
 
+def _first_line(error: Exception) -> str:
+    lines = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {lines[0] if lines else ''}"[:300]
+
+
 def _ray_failure(error: Exception, stopping: bool) -> tuple[str, object]:
     """How a Ray task that raised ended: interrupted when the batch is stopping, else failed."""
     if stopping:
         return "interrupted", None
     cause = getattr(error, "cause", None) or error
-    return "error", f"the Ray task failed: {type(cause).__name__}: {cause}"
+    return "error", f"the Ray task failed: {_first_line(cause)}"
 
 
 def _ray_job(job: Job, folder: str | None, base: str | None, base_files, threads: int):
@@ -292,18 +345,9 @@ def _write_folder(folder: Path, files: dict[str, bytes]) -> None:
         atomic_write(folder / name, files[name], overwrite=True)
 
 
-def _finished(folder: Path) -> dict | None:
-    """The record of a job done before, or None."""
-    try:
-        record = json.loads((folder / "job.json").read_text())
-    except (OSError, ValueError):
-        return None
-    return record if isinstance(record, dict) and record.get("status") == "done" else None
-
-
 def _failed(job: Job, error: str) -> dict:
     return {
         **job.record(),
         **{"status": "failed", "error": error, "seconds": {}, "files": []},
-        **{"total_s": 0.0, "wall_s": 0.0, "ran_on": None},
+        **{"total_s": 0.0, "wall_s": 0.0, "ran_on": None, "turntable": None, "viewed": None},
     }

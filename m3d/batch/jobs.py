@@ -7,10 +7,13 @@ Three forms, by extension:
   defaults.
 
 A job with `vars` is a sweep: its prompt is a template (`"a {colour} cube"`) expanded over the
-product of the variables' values; `seed` may be a list, which sweeps it too. With `base`, a
-sweep shares one base: a job of the base prompt runs the coarse stage once, and every variant
-edits its field (`m3d edit`) instead of starting from nothing. `from` names another job whose
-field this one edits.
+product of the variables' values, each of which the template uses; `seed` may be a list, which
+sweeps it too. With `base`, a sweep shares one base: a job of the base prompt runs the coarse
+stage once, and every variant edits its field (`m3d edit`) instead of starting from nothing.
+`from` names another job whose field this one edits.
+
+A file makes at most `max_jobs` jobs (BatchConfig, `--max-jobs`), counted before any sweep is
+expanded; a text (a prompt, a name) has at most `TEXT_CHARS` characters.
 
 A job's id is its name's slug and a hash of everything that decides its result (prompt, seed,
 preset, stage options, formats, the priors' identities and weights' hashes, the base job's id
@@ -20,6 +23,7 @@ and m3d's version), so that a re-run finds the jobs it has already done.
 import hashlib
 import itertools
 import json
+import math
 import re
 import string
 import tomllib
@@ -28,12 +32,14 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from m3d import __version__
-from m3d.errors import InputError
+from m3d.errors import InputError, M3dError, quoted
+from m3d.formats import json_text
 from m3d.formats.configs import coerce, config_to_dict, field_type
-from m3d.formats.mesh_export import EXPORTERS, slug
+from m3d.formats.mesh_export import EXPORTERS, exporter_for, slug
 from m3d.priors.load import parse_prior, prior_ref
 from m3d.stages.config import (
     PRESETS,
+    BatchConfig,
     CoarseConfig,
     EditConfig,
     ExportConfig,
@@ -70,6 +76,8 @@ KEYS = {
     "from": "the name of the job whose field this one edits",
 }
 FORMATS = tuple(suffix.lstrip(".") for suffix in EXPORTERS)
+TEXT_CHARS = 4096
+"""The most characters of a prompt, a name or a prior (a text encoder reads 77 tokens)."""
 
 
 @dataclass(frozen=True)
@@ -92,6 +100,7 @@ class Job:
     source: str | None = None  # the name of the job whose field this one edits
     sweep: str | None = None  # the sweep it belongs to
     values: dict = field(default_factory=dict)  # its variables' values in the sweep
+    variables: dict = field(default_factory=dict)  # the sweep's variables: name -> values
     id: str = ""
 
     def record(self) -> dict:
@@ -99,8 +108,9 @@ class Job:
         return {**asdict(self), "formats": list(self.formats)}
 
 
-def read_jobs(path: Path) -> list[Job]:
-    """Every job of a job file, sweeps expanded, checked, with ids; bases before their edits."""
+def read_jobs(path: Path, max_jobs: int = BatchConfig.max_jobs) -> list[Job]:
+    """Every job of a job file, sweeps expanded, checked, with ids; bases before their edits.
+    A file that would make more than `max_jobs` jobs is refused before any is made."""
     if not path.is_file():
         raise InputError(f"{path}: {'is a directory' if path.is_dir() else 'no such job file'}")
     try:
@@ -110,6 +120,7 @@ def read_jobs(path: Path) -> list[Job]:
     entries = _entries(path, text)
     if not entries:
         raise InputError(f"{path}: no jobs (one prompt a line, or .jsonl / .toml)")
+    _check_count(path, entries, max_jobs)
     jobs: list[Job] = []
     for where, entry in entries:
         jobs += _expand(where, entry)
@@ -128,7 +139,7 @@ def _entries(path: Path, text: str) -> list[tuple[str, dict]]:
             if not line.strip() or line.lstrip().startswith("#"):
                 continue
             try:
-                entry = json.loads(line)
+                entry = json_text.loads(line)
             except json.JSONDecodeError as error:
                 raise InputError(f"{path}:{number}: not JSON ({error.msg})") from None
             if not isinstance(entry, dict):
@@ -140,6 +151,8 @@ def _entries(path: Path, text: str) -> list[tuple[str, dict]]:
             data = tomllib.loads(text)
         except tomllib.TOMLDecodeError as error:
             raise InputError(f"{path}: not TOML ({error})") from None
+        except RecursionError:
+            raise InputError(f"{path}: not TOML m3d reads (nested too deeply)") from None
         unknown = sorted(set(data) - {"job"})
         tables = data.get("job", [])
         if unknown or not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
@@ -155,6 +168,32 @@ def _entries(path: Path, text: str) -> list[tuple[str, dict]]:
         for number, line in enumerate(text.splitlines(), 1)
         if line.strip() and not line.lstrip().startswith("#")
     ]
+
+
+def _check_count(path: Path, entries: list[tuple[str, dict]], max_jobs: int) -> None:
+    """Refuse a file that would make more than `max_jobs` jobs, counted without making them."""
+    counts = [(_count(entry), where) for where, entry in entries]
+    total = sum(count for count, _ in counts)
+    if total <= max_jobs:
+        return
+    largest, where = max(counts, key=lambda c: c[0])
+    alone = f"; {where} alone makes {largest:,}" if largest > 1 else ""
+    raise InputError(
+        f"{path}: {total:,} jobs, more than --max-jobs {max_jobs:,}{alone}; "
+        "give fewer values, split the file, or raise --max-jobs"
+    )
+
+
+def _count(entry: dict) -> int:
+    """How many jobs an entry makes: the product of its variables' counts (a seed list counts
+    as one), and its base. What is not a list here is refused later, as one job."""
+    raw = entry.get("vars")
+    lists = [v for v in raw.values() if isinstance(v, list)] if isinstance(raw, dict) else []
+    if isinstance(entry.get("seed"), list):
+        lists.append(entry["seed"])
+    if not lists:
+        return 1
+    return math.prod(len(values) for values in lists) + ("base" in entry)
 
 
 def _expand(where: str, entry: dict) -> list[Job]:
@@ -173,23 +212,21 @@ def _expand(where: str, entry: dict) -> list[Job]:
             raise InputError(f"{where}: seed is a list and a variable too; give one of them")
         variables["seed"] = seeds
     for name, values in variables.items():
+        if not name.isidentifier():
+            raise InputError(
+                f"{where}: vars: {_shown(name)}: name a variable as {{colour}} names it"
+            )
         if not isinstance(values, list) or not values:
             raise InputError(f"{where}: vars.{name}: give a non-empty list of values")
         if not all(isinstance(v, str | int | float) and not isinstance(v, bool) for v in values):
             raise InputError(f"{where}: vars.{name}: give strings or numbers")
+        if any(isinstance(v, str) and len(v) > TEXT_CHARS for v in values):
+            raise InputError(f"{where}: vars.{name}: a value of more than {TEXT_CHARS} characters")
     source = _text(where, entry, "from")
     if source is not None and "base" in entry:
         raise InputError(f"{where}: from and base: a sweep edits its base; give one of them")
     if variables:
-        try:
-            used = {f for _, f, _, _ in string.Formatter().parse(prompt) if f is not None}
-        except ValueError as error:
-            raise InputError(f"{where}: the prompt template: {error}") from None
-        if any(not f.isidentifier() for f in used):
-            raise InputError(f"{where}: the prompt template: name each variable, as {{colour}}")
-        missing = sorted(used - set(variables))
-        if missing:
-            raise InputError(f"{where}: the prompt uses {{{missing[0]}}}, which vars does not give")
+        _check_template(where, prompt, variables)
     elif "{" in prompt or "}" in prompt:
         raise InputError(f"{where}: the prompt has braces but the job no vars; give vars")
     settings = _settings(where, entry)
@@ -202,7 +239,8 @@ def _expand(where: str, entry: dict) -> list[Job]:
     if "base" in entry:  # with the entry's seed, or 0 when the seed is swept
         base = f"{name}-base"
         base_settings = {**settings, "seed": 0} if "seed" in variables else settings
-        jobs.append(Job(base, _text(where, entry, "base"), where, sweep=name, **base_settings))
+        base_prompt = _text(where, entry, "base")
+        jobs.append(Job(base, base_prompt, where, sweep=name, variables=variables, **base_settings))
     names = list(variables)
     for combination in itertools.product(*(variables[n] for n in names)):
         values = dict(zip(names, combination, strict=True))
@@ -210,6 +248,10 @@ def _expand(where: str, entry: dict) -> list[Job]:
         if "seed" in values:
             job_settings["seed"] = _seed(where, values["seed"])
         text = prompt.format(**values)
+        if len(text) > TEXT_CHARS:
+            raise InputError(
+                f"{where}: the prompt {quoted(text)}: more than {TEXT_CHARS} characters"
+            )
         suffix = "-".join(str(v) for v in combination)
         jobs.append(
             Job(
@@ -219,10 +261,33 @@ def _expand(where: str, entry: dict) -> list[Job]:
                 source=base or source,
                 sweep=name,
                 values=values,
+                variables=variables,
                 **job_settings,
             )
         )
     return jobs
+
+
+def _check_template(where: str, prompt: str, variables: dict) -> None:
+    """A sweep's prompt names each variable plainly ({colour}): every one of `variables` (but
+    the seed, which sweeps the seed itself) and no other."""
+    try:
+        fields = [(f, spec, conv) for _, f, spec, conv in string.Formatter().parse(prompt)]
+    except ValueError as error:
+        raise InputError(f"{where}: the prompt template: {error}") from None
+    fields = [(f, spec, conv) for f, spec, conv in fields if f is not None]
+    if any(not f.isidentifier() or spec or conv for f, spec, conv in fields):
+        raise InputError(f"{where}: the prompt template: name each variable, as {{colour}}")
+    used = {f for f, _, _ in fields}
+    missing = sorted(used - set(variables))
+    if missing:
+        raise InputError(f"{where}: the prompt uses {{{missing[0]}}}, which vars does not give")
+    unused = [name for name in variables if name not in used and name != "seed"]
+    if unused:
+        raise InputError(
+            f"{where}: vars.{unused[0]}: the prompt does not use {{{unused[0]}}}, so every "
+            "value would make the same job; use it in the prompt, or leave it out"
+        )
 
 
 def _settings(where: str, entry: dict) -> dict:
@@ -235,7 +300,7 @@ def _settings(where: str, entry: dict) -> dict:
             settings[key] = _text(where, entry, key)
     if settings.get("preset") not in (None, *PRESETS):
         raise InputError(
-            f"{where}: preset {settings['preset']!r}: use {' or '.join(sorted(PRESETS))}"
+            f"{where}: preset {quoted(settings['preset'])}: use {' or '.join(sorted(PRESETS))}"
         )
     for stage in STAGE_KEYS:
         value = entry.get(stage, {})
@@ -253,8 +318,13 @@ def _settings(where: str, entry: dict) -> dict:
     bad = [f for f in formats if f not in FORMATS] if isinstance(formats, list) else [formats]
     if bad or not formats:
         raise InputError(
-            f"{where}: formats: {bad[0] if bad else '[]'!r}; use some of {', '.join(FORMATS)}"
+            f"{where}: formats: {_shown(bad[0] if bad else [])}; use some of {', '.join(FORMATS)}"
         )
+    for suffix in dict.fromkeys(formats):
+        try:  # an optional dependency missing (USD) is said now, not after the job's stages
+            exporter_for(f"job.{suffix}")
+        except M3dError as error:
+            raise type(error)(f"{where}: formats: {suffix}: {error}") from None
     settings["formats"] = tuple(dict.fromkeys(formats))
     return settings
 
@@ -263,11 +333,12 @@ def _check_option(where: str, stage: str, key: str, value) -> None:
     """A setting of a stage's table: a field of the stage's config, of its type and bounds."""
     hint = _hints(stage).get(key)
     if hint is None:
-        raise InputError(
-            f"{where}: {stage}.{key}: m3d {stage} has no option --{key.replace('_', '-')}"
-        )
+        option = f"--{key.replace('_', '-')}" if key.isidentifier() else _shown(key)
+        raise InputError(f"{where}: {stage}.{_key(key)}: m3d {stage} has no option {option}")
     if not isinstance(value, str | int | float | bool):
         raise InputError(f"{where}: {stage}.{key}: give a number, a string or a boolean")
+    if isinstance(value, str) and len(value) > TEXT_CHARS:
+        raise InputError(f"{where}: {stage}.{key}: more than {TEXT_CHARS} characters")
     flag = _is_flag(hint)
     if flag != isinstance(value, bool):
         wanted = "true or false" if flag else "a value, not true or false"
@@ -309,13 +380,29 @@ def _text(where: str, entry: dict, key: str, required: bool = False) -> str | No
         return None
     if not isinstance(value, str) or not value.strip():
         raise InputError(f"{where}: {key}: give a non-empty string")
-    return value.strip()
+    text = value.strip()
+    if len(text) > TEXT_CHARS:
+        raise InputError(
+            f"{where}: {key}: {len(text):,} characters, more than the {TEXT_CHARS} it may have"
+        )
+    return text
 
 
 def _seed(where: str, value) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not -(2**63) <= value < 2**63:
-        raise InputError(f"{where}: seed {value!r}: give a 64-bit integer")
+        raise InputError(f"{where}: seed {_shown(value)}: give a 64-bit integer")
     return value
+
+
+def _shown(value) -> str:
+    """A value of the file as a message shows it: its repr, cut short."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:60] + "…"
+
+
+def _key(key: str) -> str:
+    """A key of a table as a message names it."""
+    return key if key.isidentifier() else _shown(key)
 
 
 def _default_name(prompt: str, variables: dict, seed: int) -> str:
@@ -367,8 +454,17 @@ def _with_ids(jobs: list[Job]) -> list[Job]:
         name: {stage: config_to_dict(cfg) for stage, cfg in vars(preset).items()}
         for name, preset in PRESETS.items()
     }
+    presets = hashlib.sha256(json.dumps(defaults, sort_keys=True).encode()).hexdigest()
+    identities: dict[tuple, list] = {}
+
+    def identity(value: str | None, stage: str, where: str) -> list:
+        """A prior's identity, hashed once for all the jobs that use it."""
+        if (value, stage) not in identities:
+            identities[value, stage] = _prior_identity(value, stage, where)
+        return identities[value, stage]
 
     ids: dict[str, str] = {}
+    seen: dict[str, Job] = {}
     done = []
     for job in jobs:
         content = {
@@ -381,22 +477,23 @@ def _with_ids(jobs: list[Job]) -> list[Job]:
             "refine": job.refine,
             "export": job.export,
             "formats": list(job.formats),
-            "prior": _prior_identity(job.prior, "edit" if job.source else "coarse", job.where),
-            "refine_prior": _prior_identity(job.refine_prior, "refine", job.where)
+            "prior": identity(job.prior, "edit" if job.source else "coarse", job.where),
+            "refine_prior": identity(job.refine_prior, "refine", job.where)
             if job.refine is not None
             else None,
             "base": ids.get(job.source) if job.source else None,
             "m3d": __version__,
-            "presets": defaults,
+            "presets": presets,
         }
         digest = hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
         ids[job.name] = f"{slug(job.name)[:48]}-{digest[:10]}"
-        twin = next((j for j in done if j.id == ids[job.name]), None)
+        twin = seen.get(ids[job.name])
         if twin is not None:
             raise InputError(
-                f"{job.where}: the same job as {twin.where} ({twin.name!r}); "
+                f"{job.where}: the same job as {twin.where} ({quoted(twin.name)}); "
                 "change one, or leave one out"
             )
+        seen[ids[job.name]] = job
         done.append(replace(job, id=ids[job.name]))
     return done
 
@@ -406,28 +503,24 @@ def _prior_identity(value: str | None, stage: str, where: str) -> list:
     space = {"coarse": "pixel", "edit": "latent", "refine": "latent"}[stage]
     try:
         spec = parse_prior(value, space)
+        if spec.backend != "builtin" and not Path(spec.target).exists():
+            raise InputError(f"prior {quoted(value)}: no such file or folder")
+        ref = prior_ref(value, space)  # a pipeline folder: the identity of what it holds
     except InputError as error:
         raise InputError(f"{where}: {error}") from None
-    if spec.backend != "builtin" and not Path(spec.target).exists():
-        raise InputError(f"{where}: prior {value!r}: no such file or folder")
-    ref = prior_ref(value, space)
-    digest = ref.sha256
-    folder = Path(spec.target)
-    if digest is None and folder.is_dir():  # a pipeline folder: its files' names and sizes
-        listing = sorted(
-            (str(p.relative_to(folder)), p.stat().st_size) for p in folder.rglob("*") if p.is_file()
-        )
-        digest = hashlib.sha256(json.dumps(listing).encode()).hexdigest()
-    return [ref.id, digest]
+    return [ref.id, ref.sha256]
 
 
 def check_prompts(jobs: list[Job]) -> None:
-    """Every prompt a builtin prior will read is a builtin-world caption."""
+    """Every prompt a builtin prior will read is a builtin-world caption (each prompt read
+    once, however many jobs it has)."""
+    read: set[str] = set()
     for job in jobs:
         priors = [job.prior] + ([job.refine_prior] if job.refine is not None else [])
-        for value in priors:
-            if parse_prior(value, "pixel").backend == "builtin":
-                try:
-                    parse(job.prompt)
-                except InputError as error:
-                    raise InputError(f"{job.where}: {error}") from None
+        builtin = any(parse_prior(value, "pixel").backend == "builtin" for value in priors)
+        if builtin and job.prompt not in read:
+            try:
+                parse(job.prompt)
+            except InputError as error:
+                raise InputError(f"{job.where}: {error}") from None
+            read.add(job.prompt)

@@ -3,14 +3,22 @@ in the worker that runs the job (a process of `m3d batch`, or a Ray task).
 
     field.m3d      coarse of PROMPT (or an edit of BASE/field.m3d towards PROMPT)
     mesh.m3d       refine of field.m3d (unless the job skips refine)
-    NAME.FORMAT    export, for each format
-    NAME.turntable.png  a turntable of the first exported file
-    scores.json    m3d eval's scores, when the prompt is a builtin-world caption (and, for an
-                   edit, the voxel IoU with its base's mesh: `iou_against`)
+    NAME.FORMAT    export, for each format, with the files beside it that its format names
+                   after itself (NAME.mtl and NAME_obj_albedo.png, NAME.bin, ...)
+    NAME.turntable.png  a turntable of the job's viewed file: the first exported file that
+                   m3d render and m3d eval read (.glb, .gltf, .obj, .ply; not USD), else the
+                   checkpoint the files were exported from
+    scores.json    m3d eval's scores of the viewed file, when the prompt is a builtin-world
+                   caption (and, for an edit, the voxel IoU with its base's viewed file:
+                   `iou_against`)
     log.txt        a line per stage, its progress and its warnings
     job.json       the record: status (done or failed), the failing stage's own one-line error,
                    seconds by stage, scores, files and where it ran (`ran_on`); written last
                    and atomically, so a job is finished only when job.json says done
+
+A record names files by their path in the batch folder (m3d.batch.records: `JOB-ID/NAME.glb`),
+its files (side files included), turntable, viewed file and the scores' `input` and `against`
+alike, wherever the job ran (a Ray worker's temporary folder included).
 
 Each stage takes the job's settings as its command would (m3d.stages.request.Given: the same
 resolution, defaults and checks). Optimizing stages save every `SAVE_EVERY` iterations and on
@@ -27,6 +35,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from m3d.batch.jobs import Job, stage_options
+from m3d.batch.records import BadRecord, in_batch, job_file, read_record
 from m3d.errors import InputError, M3dError
 from m3d.formats.atomic import atomic_write, atomic_write_set
 from m3d.formats.checkpoint import checkpoint_to_bytes
@@ -68,10 +77,14 @@ def run_job(job: Job, folder: Path, base: Path | None, device: str, ran_on: dict
             atomic_write(stages_file, json.dumps(finished).encode(), overwrite=True)
 
         try:
-            files = _make(job, folder, base, device, stage, log)
-            record["scores"] = _scores(job, folder / files[0], base, stage, folder)
-            turntable = f"{slug(job.name)}.turntable.png"  # beside, not over, an OBJ's NAME.png
-            record.update(status="done", files=files, turntable=turntable)
+            files, viewed = _make(job, folder, base, device, stage, log)
+            record["scores"] = _scores(job, viewed, base, stage, folder)
+            record.update(
+                status="done",
+                files=[in_batch(job.id, name) for name in files],
+                turntable=in_batch(job.id, _turntable_name(job)),
+                viewed=in_batch(job.id, viewed.name),
+            )
         except JobFailed as error:
             record.update(status="failed", error=str(error))
     record["seconds"] = dict(finished)
@@ -85,8 +98,9 @@ class JobFailed(Exception):
     """A stage of the job failed; the message is its one-line error, named by the stage."""
 
 
-def _make(job: Job, folder: Path, base: Path | None, device: str, stage, log) -> list[str]:
-    """The job's checkpoints, exported files and turntable; the exported files' names."""
+def _make(job: Job, folder: Path, base: Path | None, device: str, stage, log):
+    """The job's checkpoints, exported files and turntable; the names of the exported files
+    (each format's main file, then the files beside it) and the viewed file."""
     field, mesh = folder / "field.m3d", folder / "mesh.m3d"
     common = {"negative_prompt": job.negative_prompt or None, "preset": job.preset}
     common |= {"device": device}
@@ -107,14 +121,24 @@ def _make(job: Job, folder: Path, base: Path | None, device: str, stage, log) ->
         source, settings = mesh, stage_options("refine", job.refine)
         refined = Given(prior=job.refine_prior, options=settings, input=str(field), **common)
         stage("refine", lambda: _optimize(refine, refined, mesh, log), str(field))
-    files = []
+    files, readable = [], []
     for fmt in job.formats:
         target = folder / f"{slug(job.name)}.{fmt}"
+        names = _export_names(job, target, device)
         stage(f"export.{fmt}", lambda t=target: _export(job, source, t, device), target.name)
-        files.append(target.name)
-    first, turntable = folder / files[0], folder / f"{slug(job.name)}.turntable.png"
-    stage("render", lambda: _turntable(first, turntable), turntable.name)
-    return files
+        files += names
+        if views.is_mesh_file(str(target)):
+            readable.append(target)
+    if len(set(files)) < len(files):  # the formats name their side files apart
+        raise JobFailed(f"export: two formats write the same file: {sorted(files)}")
+    viewed = readable[0] if readable else source
+    turntable = folder / _turntable_name(job)
+    stage("render", lambda: _turntable(viewed, turntable), turntable.name)
+    return files, viewed
+
+
+def _turntable_name(job: Job) -> str:
+    return f"{slug(job.name)}.turntable.png"  # beside, not over, any format's files
 
 
 def _optimize(stage, given: Given, output: Path, log) -> None:
@@ -136,10 +160,22 @@ def _write(path: Path, checkpoint) -> None:
     atomic_write(path, checkpoint_to_bytes(checkpoint), overwrite=True)
 
 
+def _export_config(job: Job, device: str):
+    given = Given(preset=job.preset, options=stage_options("export", job.export), device=device)
+    return new_config("export", given)
+
+
+def _export_names(job: Job, target: Path, device: str) -> list[str]:
+    """The names of the files the export to `target` writes, the main one first."""
+    try:
+        return export.file_names(_export_config(job, device), str(target))
+    except M3dError as error:
+        raise JobFailed(f"export.{target.suffix.lstrip('.')}: {error}") from None
+
+
 def _export(job: Job, source: Path, target: Path, device: str) -> None:
     """The job's export of `source` to `target` (and the files beside it), as m3d export."""
-    given = Given(preset=job.preset, options=stage_options("export", job.export), device=device)
-    cfg = new_config("export", given)
+    cfg = _export_config(job, device)
     names = export.file_names(cfg, str(target))
     checkpoint = read_path(str(source), ("field", "dmtet"), "export")
     files, _ = export.run(checkpoint, cfg, target=str(target), source=str(source))
@@ -147,32 +183,49 @@ def _export(job: Job, source: Path, target: Path, device: str) -> None:
     atomic_write_set({target.with_name(n): files[n] for n in order}, overwrite=True)
 
 
-def _turntable(first: Path, target: Path) -> None:
-    """A turntable of the job's first exported file."""
-    suffix = views.check_turntable(str(target), BATCH_TURNTABLE, True, str(first))
-    shown = views.viewable(str(first), None, BATCH_TURNTABLE)
+def _turntable(viewed: Path, target: Path) -> None:
+    """A turntable of the job's viewed file (a mesh file, or a checkpoint)."""
+    mesh_file = views.is_mesh_file(str(viewed))
+    suffix = views.check_turntable(str(target), BATCH_TURNTABLE, mesh_file, str(viewed))
+    checkpoint = None if mesh_file else read_path(str(viewed), ("field", "dmtet"), "render")
+    shown = views.viewable(str(viewed), checkpoint, BATCH_TURNTABLE)
     atomic_write(target, views.turntable_bytes(shown, suffix, BATCH_TURNTABLE), overwrite=True)
 
 
-def _scores(job: Job, mesh: Path, base: Path | None, stage, folder: Path) -> dict | None:
-    """m3d eval's scores of the job's first file, for a builtin-world caption (and, for an
-    edit, the IoU with its base's .glb), kept in scores.json."""
+def _scores(job: Job, viewed: Path, base: Path | None, stage, folder: Path) -> dict | None:
+    """m3d eval's scores of the job's viewed file, for a builtin-world caption (and, for an
+    edit, the IoU with its base's viewed file), kept in scores.json; the files named by their
+    paths in the batch folder."""
     try:
         parse(job.prompt)
     except InputError:
         return None
-    base_files = sorted(base.glob("*.glb")) if base is not None else []
-    against = str(base_files[0]) if job.source is not None and base_files else None
+    against = _base_viewed(base) if job.source is not None else None
     keep = folder / "scores.json"
 
     def score() -> None:
-        surface = scores.file_surface(str(mesh))
-        report = scores.report(surface, str(mesh), job.prompt, against, BATCH_EVAL)
+        surface = scores.file_surface(str(viewed))
+        other = None if against is None else str(job_file(base, against))
+        report = scores.report(surface, str(viewed), job.prompt, other, BATCH_EVAL)
+        report["input"] = in_batch(job.id, viewed.name)
+        if against is not None:
+            report["against"] = against
         text = json.dumps(report, indent=2, sort_keys=True, allow_nan=False) + "\n"
         atomic_write(keep, text.encode(), overwrite=True)
 
-    stage("eval", score, mesh.name)
+    stage("eval", score, viewed.name)
     return json.loads(keep.read_text())
+
+
+def _base_viewed(base: Path | None) -> str | None:
+    """The viewed file of the job in `base` (its path in the batch folder), if it has one."""
+    if base is None:
+        return None
+    try:
+        viewed = read_record(base / "job.json").get("viewed")
+    except (OSError, BadRecord):
+        return None
+    return viewed if viewed is not None and job_file(base, viewed).is_file() else None
 
 
 class JobLog:

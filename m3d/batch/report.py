@@ -6,18 +6,25 @@ seed, status, scores, time, links to its files and, for a failed job, its error.
 turntable (the `m3d render` grid of the job: shaded views above, the same views without
 texture below) shows one view at a time, shaded over textureless; dragging it, or the arrow
 keys on it, turns the object through the views. A sweep is a table with its first variable's
-values as rows and the others' as columns, its base beside it. The status filter hides the
-cards of other statuses; the sort buttons order the list of jobs outside sweeps by IoU, colour
-error or time. Both files are built from the job.json of every job folder, so `m3d batch
-report OUTDIR` rebuilds them from what is on disk.
+values as rows and the others' as columns (every value its records name, so a variant without
+a record still has its cell), its base beside it. The status filter hides the cards of other
+statuses; the sort buttons order the list of jobs outside sweeps by IoU, colour error or time.
+Both files are built from the job.json of every job folder (m3d.batch.records: checked, and a
+record that is not one is left out and said), so `m3d batch report OUTDIR` rebuilds them from
+what is on disk.
 """
 
 import html
+import itertools
 import json
+import math
 from pathlib import Path
+from urllib.parse import quote
 
+from m3d.batch.records import BadRecord, in_batch, read_record
 from m3d.formats.atomic import atomic_write
 
+MAX_CELLS = 100_000  # the most jobs a job file makes (BatchConfig.max_jobs at its highest)
 STYLE = """
 body { font: 14px system-ui, sans-serif; margin: 1.5em; background: #fafafa; color: #222; }
 h1 { font-size: 1.4em; } h2 { font-size: 1.1em; margin-top: 1.5em; }
@@ -98,30 +105,35 @@ document.querySelectorAll('.turn').forEach(setUp);
 """
 
 
-def records(outdir: Path) -> list[dict]:
-    """The job.json of every job folder in OUTDIR, oldest first."""
-    found = []
+def records(outdir: Path) -> tuple[list[dict], list[str]]:
+    """The record in the job.json of every job folder in OUTDIR, in the folders' order, and a
+    line for each job.json left out (what is wrong with it, where)."""
+    found, left_out = [], []
     for path in sorted(outdir.glob("*/job.json")):
         try:
-            record = json.loads(path.read_text())
-        except (OSError, ValueError):
-            continue
-        if isinstance(record, dict) and "id" in record:
-            found.append(record)
-    return found
+            found.append(read_record(path))
+        except OSError as error:
+            left_out.append(f"{path}: cannot be read ({error.strerror or error}); left out")
+        except BadRecord as error:
+            left_out.append(
+                f"{path}: not a job record m3d wrote ({error}); left out of the report: fix "
+                "it, or delete it and run the batch again"
+            )
+    return found, left_out
 
 
-def write_report(outdir: Path, jobs_order: list[str] | None = None) -> tuple[Path, Path]:
+def write_report(outdir: Path, jobs_order: list[str] | None = None) -> tuple[Path, Path, list]:
     """Write OUTDIR/results.jsonl and OUTDIR/index.html; `jobs_order`: job ids in the job
-    file's order (else the folders' order)."""
-    found = records(outdir)
+    file's order (else the folders' order). Returns the two paths and a line for each record
+    left out."""
+    found, left_out = records(outdir)
     if jobs_order is not None:
         rank = {job_id: i for i, job_id in enumerate(jobs_order)}
         found.sort(key=lambda r: rank.get(r["id"], len(rank)))
     lines = "".join(json.dumps(_result(r), sort_keys=True) + "\n" for r in found)
     atomic_write(outdir / "results.jsonl", lines.encode(), overwrite=True)
     atomic_write(outdir / "index.html", page(found).encode(), overwrite=True)
-    return outdir / "results.jsonl", outdir / "index.html"
+    return outdir / "results.jsonl", outdir / "index.html", left_out
 
 
 def _result(record: dict) -> dict:
@@ -134,12 +146,14 @@ def _result(record: dict) -> dict:
         "error",
         "sweep",
         "values",
+        "variables",
         "source",
         "scores",
         "seconds",
         "total_s",
         "files",
         "turntable",
+        "viewed",
         "ran_on",
     )
     return {key: record.get(key) for key in keys}
@@ -180,18 +194,30 @@ def page(found: list[dict]) -> str:
 def _sweep(members: list[dict]) -> str:
     """A sweep's table: the first variable's values as rows, the others' as columns (one
     variable: a single row), a cell for each variant; the base (the job without values) beside
-    it. A variant whose record is missing leaves its cell empty."""
+    it. The values are those the records' `variables` name (and any a variant has beyond
+    them), so a variant whose record is missing still has its cell, saying so; where two
+    records share a cell, the first (the job file's) is shown."""
     bases = [r for r in members if not r.get("values")]
     variants = [r for r in members if r.get("values")]
-    names = list(dict.fromkeys(name for r in variants for name in r["values"]))
+    variables = _variables(members)
+    if math.prod(len(v) for v in variables.values()) > MAX_CELLS:  # not as m3d wrote it
+        variables = _variables(variants, recorded=False)
+    names = list(variables)
     across, down = (names, []) if len(names) == 1 else (names[1:], names[:1])
 
-    def key(record: dict, variables: list[str]) -> str:
-        return " · ".join(str(record["values"].get(v, "")) for v in variables)
+    def key(values: dict, among: list[str]) -> str:
+        return " · ".join(str(values.get(v, "")) for v in among)
 
-    rows = list(dict.fromkeys(key(r, down) for r in variants))
-    columns = list(dict.fromkeys(key(r, across) for r in variants))
-    cells = {(key(r, down), key(r, across)): r for r in variants}
+    def keys(among: list[str]) -> list[str]:
+        combinations = itertools.product(*(variables[v] for v in among))
+        return list(
+            dict.fromkeys(key(dict(zip(among, c, strict=True)), among) for c in combinations)
+        )
+
+    rows, columns = keys(down), keys(across)
+    cells: dict[tuple[str, str], dict] = {}
+    for r in variants:
+        cells.setdefault((key(r["values"], down), key(r["values"], across)), r)
     corner = " · ".join(across) if not down else f"{down[0]} ↓ {' · '.join(across)} →"
     head = "".join(f"<th scope=col>{html.escape(c)}</th>" for c in columns)
     body = []
@@ -211,11 +237,26 @@ def _sweep(members: list[dict]) -> str:
     return f"<div class=sweep>{base}{table}</div>"
 
 
+def _variables(members: list[dict], recorded: bool = True) -> dict[str, list]:
+    """A sweep's variables and their values, in order: those its records' `variables` name
+    (unless not `recorded`), then any value a variant has that they do not."""
+    variables: dict[str, list] = {}
+    for record in members if recorded else []:
+        for name, values in (record.get("variables") or {}).items():
+            variables.setdefault(name, [])
+            variables[name] += [v for v in values if v not in variables[name]]
+    for record in members:
+        for name, value in (record.get("values") or {}).items():
+            variables.setdefault(name, [])
+            if value not in variables[name]:
+                variables[name].append(value)
+    return variables
+
+
 def _card(record: dict, base: bool = False) -> str:
     scores = record.get("scores") or {}
     iou, color = scores.get("iou"), scores.get("color_error")
     against = scores.get("iou_against")
-    job = html.escape(record["id"])
     status = record["status"]
     classes = "card" + (" failed" if status != "done" else "") + (" base" if base else "")
     total = _number(record.get("total_s"))
@@ -227,12 +268,13 @@ def _card(record: dict, base: bool = False) -> str:
         parts.append(
             f"<div class=turn tabindex=0 role=slider aria-label='turn {prompt}' "
             f"aria-valuemin=0 aria-valuenow=0 data-frame=0><img draggable=false "
-            f"src='{job}/{html.escape(record['turntable'])}' alt='turntable of {prompt}'></div>"
+            f"src='{_href(record['turntable'])}' alt='turntable of {prompt}'></div>"
         )
     else:
         parts.append("<div class=none>no turntable</div>")
     parts.append(f"<div class=info><div class=prompt>{prompt}</div>")
-    meta = [f"seed {record['seed']}", status, f"{record.get('total_s') or 0:.0f} s"]
+    seed = "" if record.get("seed") is None else f"seed {record['seed']}"
+    meta = [seed, status, f"{record.get('total_s') or 0:.0f} s"]
     if iou is not None:
         meta.append(f"IoU {iou:.3f}")
     if color is not None:
@@ -241,13 +283,19 @@ def _card(record: dict, base: bool = False) -> str:
         meta.append(f"IoU with base {against:.3f}")
     if base:
         meta.append("base")
-    parts.append(f"<div class=meta>{html.escape(' · '.join(meta))}</div>")
+    parts.append(f"<div class=meta>{html.escape(' · '.join(m for m in meta if m))}</div>")
     if record.get("error"):
         parts.append(f"<div class=error>{html.escape(record['error'])}</div>")
-    links = [f"<a href='{job}/{html.escape(f)}'>{html.escape(f)}</a>" for f in record["files"]]
-    links.append(f"<a href='{job}/log.txt'>log</a>")
+    files = record.get("files") or []
+    links = [f"<a href='{_href(f)}'>{html.escape(f.rsplit('/', 1)[-1])}</a>" for f in files]
+    links.append(f"<a href='{_href(in_batch(record['id'], 'log.txt'))}'>log</a>")
     parts.append(f"<div class=meta>{' '.join(links)}</div></div></div>")
     return "".join(parts)
+
+
+def _href(path: str) -> str:
+    """A link to the file at `path` in the batch folder (the page's own folder)."""
+    return html.escape(quote(path))
 
 
 def _number(value) -> str:

@@ -42,26 +42,30 @@ def batch() -> None:
 @click.argument("jobs_file", metavar="JOBS", type=click.Path(dir_okay=False))
 @click.option("-o", "--output", "outdir", required=True, type=OUTDIR, help="Folder of the jobs.")
 @click.option("--ray", **RAY)
-@config_options(BatchConfig, ("jobs", "cpus", "gpus", "shared"))
+@config_options(BatchConfig, ("jobs", "cpus", "gpus", "shared", "max_jobs"))
 @click.option("--force", is_flag=True, help="Run every job again, even those done.")
+@click.option("--dry-run", is_flag=True, help="Check JOBS and say what it makes; run nothing.")
 @verbosity_options
-def run_batch(jobs_file, outdir, ray, force, **options) -> int:
+def run_batch(jobs_file, outdir, ray, force, dry_run, **options) -> int:
     """Make every job of JOBS into OUTDIR/JOB-ID/ (checkpoints, files, turntable, scores, log),
     then OUTDIR/results.jsonl and OUTDIR/index.html.
 
     JOBS holds a prompt a line, or JSON lines (.jsonl) or TOML (.toml) jobs with their settings,
-    sweeps and edits of a shared base (docs/batch.md); it is checked whole before any work. Jobs
-    done are skipped, interrupted ones resume from their last save, a failed one does not stop
-    the others. Exit code 0 when every job is done, 1 when any is not, 2 for a bad job file.
+    sweeps and edits of a shared base (docs/batch.md); it is checked whole, and the number of
+    jobs it makes said, before any work (--dry-run: only that). Jobs done are skipped,
+    interrupted ones resume from their last save, a failed one does not stop the others; one
+    batch at a time runs in OUTDIR. Exit code 0 when every job is done, 1 when any is not, 2
+    for a bad job file or a folder another batch holds.
 
     \b
     Examples:
       m3d batch prompts.txt -o assets/ --jobs 2
+      m3d batch sweep.toml -o sweep/ --dry-run
       m3d batch jobs.jsonl -o assets/ --ray 10.0.0.1:6379 --cpus 4 --gpus 1
     """
     from pathlib import Path
 
-    from m3d.batch.driver import Where, announced, run_batch
+    from m3d.batch.driver import Where, announced, planned, run_batch
     from m3d.batch.jobs import read_jobs
     from m3d.cli.common import kept_on_interrupt
     from m3d.cli.progress import command_progress
@@ -69,8 +73,11 @@ def run_batch(jobs_file, outdir, ray, force, **options) -> int:
     from m3d.stages.config import override
 
     where = Where(override(BatchConfig(), options), ray).check()
-    jobs, out = read_jobs(Path(jobs_file)), Path(outdir)
+    jobs, out = read_jobs(Path(jobs_file), where.cfg.max_jobs), Path(outdir)
     with command_progress("batch", unit="job") as progress:
+        progress.note(f"batch: {planned(jobs_file, jobs, out, force)}")
+        if dry_run:
+            return 0
         outcome = run_batch(jobs, out, where, force, announced(progress, len(jobs)))
         progress.note(outcome.summary(len(jobs)))
     done = outcome.count("done")

@@ -355,6 +355,8 @@ class BatchConfig:
     """With --ray: GPUs each job asks for."""
     shared: bool = False
     """With --ray: OUTDIR is one path on all nodes; workers write there."""
+    max_jobs: Annotated[int, Between(1, 100_000)] = 1000
+    """The most jobs a job file may make (sweeps expanded); a larger file is refused unread."""
 
 
 PREVIEW_VIEWS = 8
@@ -365,6 +367,8 @@ BATCH_TURNTABLE = TurntableConfig(views=6, size=128)
 """A batch job's turntable of its first file."""
 BATCH_EVAL = EvalConfig(samples=5000)
 """A batch job's scores (builtin-world captions)."""
+RAY_CONNECT_S = 5.0
+"""Seconds `m3d batch --ray ADDRESS` waits for the cluster at ADDRESS to answer."""
 
 
 @dataclass(frozen=True)
