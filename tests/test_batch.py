@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -513,9 +514,13 @@ def test_an_interrupted_batch_resumes_where_it_saved(tmp_path):
 
 
 def test_a_local_ray_cluster_runs_jobs_and_returns_their_files(tmp_path):
+    """Made in a worker's temporary folder, the files come back into OUTDIR and the records
+    name them there (scores.input included), not where the worker made them."""
     pytest.importorskip("ray")
     jobs = _jsonl(
-        tmp_path / "j.jsonl", {"prompt": "a red cube", **TINY}, {"prompt": "a blue cube", **TINY}
+        tmp_path / "j.jsonl",
+        {"prompt": "a red cube", **TINY},
+        {"prompt": "a blue cube", **TINY, "formats": ["usdc", "glb"]},
     )
     out = tmp_path / "out"
     result = run(
@@ -524,10 +529,19 @@ def test_a_local_ray_cluster_runs_jobs_and_returns_their_files(tmp_path):
     assert result.returncode == 0, result.stderr.decode()
     results = _results(out)
     for name in ("a-red-cube", "a-blue-cube"):
-        folder = out / results[name]["id"]
-        assert results[name]["status"] == "done"
+        record, job_id = results[name], results[name]["id"]
+        folder = out / job_id
+        assert record["status"] == "done"
         assert (folder / f"{name}.glb").is_file() and (folder / f"{name}.turntable.png").is_file()
-        assert json.loads((folder / "job.json").read_text())["status"] == "done"
+        on_disk = json.loads((folder / "job.json").read_text())
+        assert {key: on_disk.get(key) for key in record} == record
+        assert record["viewed"] == record["scores"]["input"] == f"{job_id}/{name}.glb"
+        assert all((out / path).is_file() for path in record["files"])
+        scores = json.loads((folder / "scores.json").read_text())
+        assert scores["input"] == f"{job_id}/{name}.glb"
+    blue = results["a-blue-cube"]
+    names = ["a-blue-cube.usdc", "a-blue-cube_usdc_albedo.png", "a-blue-cube.glb"]
+    assert blue["files"] == [f"{blue['id']}/{name}" for name in names]
 
 
 @pytest.fixture
@@ -585,3 +599,172 @@ def test_a_two_node_ray_cluster_spreads_the_jobs_and_returns_an_edit_of_a_base(
         assert json.loads((folder / "job.json").read_text())["ran_on"] == record["ran_on"]
         assert (folder / f"{name}.glb").is_file() and (folder / "field.m3d").is_file()
     assert "$ edit: " in (out / results["blue"]["id"] / "log.txt").read_text()
+
+
+# --- one batch a folder, nothing left behind, a cluster that does not answer ------------------
+
+
+def _descendants(pid: int) -> list[int]:
+    """The processes under `pid` (children, their children, ...), from /proc."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            parent = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        children.setdefault(parent, []).append(int(stat.parent.name))
+    found, todo = [], [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+def _running(pid: int) -> bool:
+    """Whether process `pid` runs (a zombie, ended but not reaped, does not)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
+def _wait_for(check, seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while not check():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.2)
+    return True
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
+def test_a_folder_takes_one_batch_and_a_killed_batch_leaves_no_worker_and_no_lock(tmp_path):
+    """A second batch on a folder in use is refused (exit 2, one line naming the first);
+    SIGKILL of the first ends its worker too (the parent-death signal: its job saves and
+    stops), and the folder is free again."""
+    job = {**TINY, "prompt": "a red cube", "coarse": {"iters": 5000, "batch": 1, "resolution": 8}}
+    jobs, out = _jsonl(tmp_path / "j.jsonl", job), tmp_path / "out"
+    first = subprocess.Popen(
+        [str(M3D), "batch", str(jobs), "-o", str(out)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        (job_id,) = [j.id for j in read_jobs(jobs)]
+        log = out / job_id / "log.txt"
+        running = lambda: log.is_file() and "coarse: iteration" in log.read_text()  # noqa: E731
+        assert _wait_for(running, 120), "the job's coarse stage did not start"
+        second = run([str(M3D), "batch", str(jobs), "-o", str(out)], timeout=120)
+        assert second.returncode == 2 and second.stdout == b""
+        assert second.stderr.decode().splitlines() == [
+            f"m3d batch: error: {out}: another m3d batch is running in this folder (process "
+            f"{first.pid} on {socket.gethostname()}, since "
+            + second.stderr.decode().split(", since ")[1].split(")")[0]
+            + "); wait for it to end, or give another -o"
+        ]
+        workers = _descendants(first.pid)
+        assert workers and all(_running(pid) for pid in workers)
+        first.kill()
+        first.wait(timeout=30)
+        assert _wait_for(lambda: not any(_running(pid) for pid in workers), 60), [
+            pid for pid in workers if _running(pid)
+        ]
+    finally:
+        if first.poll() is None:
+            first.kill()
+    from m3d.batch.lock import holding
+    from m3d.formats.checkpoint import read_checkpoint_file
+
+    with holding(out):  # free: the kernel let go of the lock with its holder
+        pass
+    saved = read_checkpoint_file(out / job_id / "field.m3d")  # the interrupted job's save
+    assert 0 < saved.manifest.lineage[-1].iterations < 5000
+    assert not (out / job_id / "job.json").exists(), "not taken for done"
+
+
+@pytest.fixture
+def listener():
+    """A TCP port on this machine that accepts connections; what it says, if anything, is up
+    to the test."""
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    yield f"127.0.0.1:{server.getsockname()[1]}", server
+    server.close()
+
+
+@pytest.mark.parametrize(
+    ("address", "message"),
+    [
+        ("not an address", "--ray 'not an address': not a Ray address; give HOST:PORT"),
+        ("10.0.0.1", "--ray '10.0.0.1': not a Ray address"),
+        ("host:99999", "--ray 'host:99999': not a Ray address"),
+        ("http://host:6379", "--ray 'http://host:6379': not a Ray address"),
+        ("127.0.0.1:1", "--ray 127.0.0.1:1: cannot connect (Connection refused); start one"),
+    ],
+)
+def test_a_ray_address_that_is_none_or_has_no_cluster_is_one_line_at_once(
+    m3d, tmp_path, address, message
+):
+    jobs, out = _jsonl(tmp_path / "j.jsonl", {"prompt": "a red cube"}), tmp_path / "out"
+    start = time.monotonic()
+    result = m3d("batch", str(jobs), "-o", str(out), "--ray", address)
+    lines = result.stderr.decode().splitlines()
+    assert result.returncode == 2 and len(lines) == 1 and message in lines[0], lines
+    assert time.monotonic() - start < 5 and not out.exists()
+
+
+def test_a_ray_address_where_nothing_answers_times_out_in_seconds(m3d, tmp_path, listener):
+    address, _ = listener
+    jobs, out = _jsonl(tmp_path / "j.jsonl", {"prompt": "a red cube"}), tmp_path / "out"
+    start = time.monotonic()
+    result = m3d("batch", str(jobs), "-o", str(out), "--ray", address)
+    waited = time.monotonic() - start
+    assert result.returncode == 2 and result.stderr.decode().splitlines() == [
+        f"m3d batch: error: --ray {address}: no Ray cluster answered within 5 s; start one "
+        "with `ray start --head`, or give the address it printed"
+    ]
+    assert 5 <= waited < 15 and not out.exists()
+
+
+def test_a_ray_address_where_something_else_listens_is_refused(m3d, tmp_path, listener):
+    address, server = listener
+    answer = threading.Thread(target=lambda: server.accept()[0].sendall(b"HTTP/1.1 400 \r\n\r\n"))
+    answer.start()
+    jobs, out = _jsonl(tmp_path / "j.jsonl", {"prompt": "a red cube"}), tmp_path / "out"
+    result = m3d("batch", str(jobs), "-o", str(out), "--ray", address)
+    answer.join()
+    assert result.returncode == 2 and result.stderr.decode().splitlines() == [
+        f"m3d batch: error: --ray {address}: what listens there is not a Ray cluster; start one "
+        "with `ray start --head`, or give the address it printed"
+    ]
+
+
+@pytest.mark.slow  # Ray's agents notice in about a minute that their raylet is gone
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads processes from /proc")
+def test_a_killed_batch_on_a_local_ray_leaves_no_ray_process(tmp_path):
+    pytest.importorskip("ray")
+    job = {**TINY, "prompt": "a red cube", "coarse": {"iters": 5000, "batch": 1, "resolution": 8}}
+    jobs, err = _jsonl(tmp_path / "j.jsonl", job), tmp_path / "stderr"
+    with open(err, "wb") as stderr:
+        batch = subprocess.Popen(
+            [str(M3D), "batch", str(jobs), "-o", str(tmp_path / "out"), "--ray"],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=stderr,
+        )
+    try:
+        assert _wait_for(lambda: b"started" in err.read_bytes(), 180), err.read_bytes()
+        time.sleep(5)  # the task is running on its Ray worker
+        ray_processes = _descendants(batch.pid)
+        assert len(ray_processes) >= 3  # at least the GCS, the raylet and the job's worker
+        batch.kill()
+        batch.wait(timeout=30)
+        assert _wait_for(lambda: not any(_running(pid) for pid in ray_processes), 180), [
+            Path(f"/proc/{pid}/cmdline").read_bytes()[:80] for pid in ray_processes if _running(pid)
+        ]
+    finally:
+        if batch.poll() is None:
+            batch.kill()

@@ -8,6 +8,7 @@ stays in OUTDIR, and the report is written whatever happened (m3d.batch.report).
 import importlib.util
 import logging
 import signal
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,8 +71,9 @@ class Outcome:
 
 def run_batch(jobs: list[Job], outdir: Path, where: Where, force: bool, event: Event) -> Outcome:
     """Make every job of `jobs` into OUTDIR/JOB-ID/ where `where` says, then the report;
-    `event(what, job, record)` hears of each job's start and end (and of the first stop, as
-    "stopping" without a job)."""
+    `event(what, job, record)` hears of each job's start and end, and without a job of the
+    batch being "ready" (OUTDIR held, no job started: what is wrong before that is raised) and
+    of the first stop ("stopping")."""
     where.check()
     if where.ray not in (None, "local"):
         check_reachable(where.ray, RAY_CONNECT_S)
@@ -83,6 +85,7 @@ def run_batch(jobs: list[Job], outdir: Path, where: Where, force: bool, event: E
 
 
 def _run(jobs: list[Job], outdir: Path, where: Where, force: bool, event: Event) -> Outcome:
+    event("ready", None, None)
     outcome = Outcome(Batch(jobs, outdir, force, event))
 
     def stop(signum, frame) -> None:
@@ -117,12 +120,16 @@ def planned(jobs_file: str, jobs: list[Job], outdir: Path, force: bool) -> str:
     return f"{jobs_file}: {count}, {before}, {len(jobs) - done} to run"
 
 
-def announced(progress: ProgressReporter, total: int) -> Event:
+def announced(progress: ProgressReporter, total: int, plan: Callable[[], str]) -> Event:
     """The events of a batch of `total` jobs told through `progress` (over the jobs that
-    ended): a line for each job's start and end, and for the first stop."""
+    ended): `plan()` once the batch is ready, a line for each job's start and end, and for the
+    first stop."""
     ended = []
 
     def event(what: str, job: Job | None, record: dict | None) -> None:
+        if what == "ready":
+            progress.note(f"batch: {plan()}")
+            return
         if what == "stopping":
             progress.note(
                 "batch: stopping: no new jobs; the running ones save and stop (again: stop "

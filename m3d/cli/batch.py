@@ -63,6 +63,7 @@ def run_batch(jobs_file, outdir, ray, force, dry_run, **options) -> int:
       m3d batch sweep.toml -o sweep/ --dry-run
       m3d batch jobs.jsonl -o assets/ --ray 10.0.0.1:6379 --cpus 4 --gpus 1
     """
+    from functools import partial
     from pathlib import Path
 
     from m3d.batch.driver import Where, announced, planned, run_batch
@@ -74,11 +75,12 @@ def run_batch(jobs_file, outdir, ray, force, dry_run, **options) -> int:
 
     where = Where(override(BatchConfig(), options), ray).check()
     jobs, out = read_jobs(Path(jobs_file), where.cfg.max_jobs), Path(outdir)
+    plan = partial(planned, jobs_file, jobs, out, force)
     with command_progress("batch", unit="job") as progress:
-        progress.note(f"batch: {planned(jobs_file, jobs, out, force)}")
         if dry_run:
+            progress.note(f"batch: {plan()}")
             return 0
-        outcome = run_batch(jobs, out, where, force, announced(progress, len(jobs)))
+        outcome = run_batch(jobs, out, where, force, announced(progress, len(jobs), plan))
         progress.note(outcome.summary(len(jobs)))
     done = outcome.count("done")
     if outcome.stopped:
