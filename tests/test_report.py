@@ -85,3 +85,84 @@ def test_in_chromium_the_report_turns_filters_sorts_and_fetches_nothing_from_out
     assert seen["filter"]["done"] == ["done"] * 7 and len(seen["filter"]["every"]) == 8
     ious = [float(v) for v in seen["sorted"] if v]
     assert len(ious) == 2 and ious == sorted(ious, reverse=True), seen["sorted"]
+
+
+def test_a_sweep_variant_without_a_record_still_has_its_cell(tmp_path, turntable):
+    """The grid comes from the sweep's variables, which every record carries: with the folder
+    of cubes-green-torus gone, the table is still 2 x 2, that cell saying so."""
+    out = batch_folder(tmp_path, JOBS, turntable, failed={"broken"})
+    (gone,) = [p for p in out.iterdir() if p.name.startswith("cubes-green-torus-")]
+    shutil.rmtree(gone)
+    write_report(out)
+    page = (out / "index.html").read_text()
+    assert "<table class=sweep-grid data-rows=2 data-columns=2>" in page
+    assert page.count("<td class=missing>no job</td>") == 1
+    table = page.split("<table class=sweep-grid")[1].split("</table>")[0]
+    rows = table.split("<tr>")[2:]  # after the head's row
+    assert [row.count("<td class=missing>") for row in rows] == [0, 1], "green, torus"
+    assert rows[1].startswith("<th scope=row>green</th>") and "a green cube" in rows[1]
+
+
+def _edited(out: Path, name: str, change) -> Path:
+    """The job.json of the job `name` in OUTDIR, rewritten by `change` (record -> text or
+    bytes)."""
+    (path,) = [p / "job.json" for p in out.iterdir() if p.name.startswith(f"{name}-")]
+    text = change(json.loads(path.read_text()))
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    return path
+
+
+EDITS = {
+    "seed a word": (lambda r: json.dumps({**r, "seed": "zero"}), "seed: 'zero' is not an integer"),
+    "time a word": (lambda r: json.dumps({**r, "total_s": "abc"}), "total_s: 'abc' is not a"),
+    "no prompt": (
+        lambda r: json.dumps({k: v for k, v in r.items() if k != "prompt"}),
+        "no 'prompt'",
+    ),
+    "status": (lambda r: json.dumps({**r, "status": "great"}), "status: 'great'; a record says"),
+    "file outside": (
+        lambda r: json.dumps({**r, "files": ["../../x.glb"]}),
+        "files: ['../../x.glb']",
+    ),
+    "link": (lambda r: json.dumps({**r, "turntable": "javascript:alert(1)"}), "turntable: 'javas"),
+    "score a word": (lambda r: json.dumps({**r, "scores": {"iou": "high"}}), "scores: {'iou': 'h"),
+    "values a list": (lambda r: json.dumps({**r, "values": ["red"]}), "values: ['red'] is not"),
+    "a list": (lambda r: json.dumps([r]), "not a JSON object"),
+    "cut short": (lambda r: json.dumps(r)[:40], "not JSON"),
+    "nested": (lambda r: "[" * 100_000 + "]" * 100_000, "not JSON (nested deeper than 64"),
+    "infinite": (lambda r: json.dumps(r)[:-1] + ', "total_s": 1e400}', "not JSON (1e400 is too"),
+    "not text": (lambda r: b'{"id": "\xff"}', "not UTF-8 text"),
+}
+
+
+@pytest.mark.parametrize("edit", list(EDITS))
+def test_batch_report_over_a_hand_edited_record_names_it_and_reports_the_rest(
+    m3d, tmp_path, turntable, edit
+):
+    change, problem = EDITS[edit]
+    out = batch_folder(tmp_path, JOBS[:2] + JOBS[3:], turntable, failed={"broken"})
+    path = _edited(out, "a-red-cube", change)
+    result = m3d("batch", "report", str(out))
+    lines = result.stderr.decode().splitlines()
+    assert result.returncode == 2 and len(lines) == 2, lines
+    assert lines[0] == f"batch: 2 jobs in {out / 'index.html'} and {out / 'results.jsonl'}"
+    assert lines[1].startswith(f"m3d batch: error: {path}: not a job record m3d wrote (")
+    assert problem in lines[1] and lines[1].endswith(
+        "left out of the report: fix it, or delete it and run the batch again"
+    )
+    results = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    assert sorted(r["name"] for r in results) == ["a-white-torus", "broken"]  # folder order
+    assert "a red cube" not in (out / "index.html").read_text()
+
+
+def test_a_hand_edited_record_is_not_taken_for_done(tmp_path, turntable):
+    """A batch run again over a record that is not one runs its job again."""
+    from m3d.batch.executors import Batch
+    from m3d.batch.jobs import read_jobs
+
+    out = batch_folder(tmp_path, JOBS[:1] + JOBS[3:], turntable)
+    _edited(out, "a-red-cube", lambda r: json.dumps({**r, "files": "a-red-cube.glb"}))
+    events = []
+    batch = Batch(read_jobs(tmp_path / "jobs.jsonl"), out, False, lambda *e: events.append(e))
+    assert [job.name for job in batch.waiting] == ["a-red-cube"]
+    assert [(what, job.name) for what, job, _ in events] == [("skipped", "a-white-torus")]

@@ -7,6 +7,7 @@ every key the batch and the report read has the type they expect, or raises `Bad
 which key is wrong; keys it does not know are kept as they are.
 """
 
+import json
 import math
 from pathlib import Path, PurePosixPath
 
@@ -49,8 +50,10 @@ def read_record(path: Path) -> dict:
         raise BadRecord(f"more than {RECORD_BYTES} bytes; m3d writes a few thousand")
     try:
         record = json_text.loads(data)
-    except (ValueError, UnicodeDecodeError) as error:
-        raise BadRecord(f"not JSON ({error})") from None
+    except json.JSONDecodeError as error:
+        raise BadRecord(f"not JSON ({error.msg})") from None
+    except UnicodeDecodeError:
+        raise BadRecord("not UTF-8 text") from None
     if not isinstance(record, dict):
         raise BadRecord("not a JSON object")
     check_record(record)
