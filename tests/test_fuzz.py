@@ -172,3 +172,135 @@ def test_damaged_mesh_files_are_refused_or_read_validly(meshes, tmp_path, suffix
             assert all(v is None or math.isfinite(v) for v in numbers), (suffix, case, scores)
             assert read_image(image).shape[:2] == (32, 16), (suffix, case)
     assert 0 < accepted < MESH_CASES, (suffix, accepted)
+
+
+# 3. job files
+
+JOB_CASES = 150  # per form, half of them bytes damaged, half values swapped
+JOBS = [
+    {"prompt": "a red cube", "seed": 3, "coarse": {"iters": 10}, "formats": ["glb", "obj"]},
+    {
+        "name": "s",
+        "prompt": "a {colour} cube",
+        "base": "a red cube",
+        "vars": {"colour": ["blue", "green"]},
+        "seed": [0, 1],
+        "edit": {"keep_geometry": True},
+    },
+    {"name": "e", "prompt": "a blue torus", "from": "s-base", "refine": False, "preset": "cpu"},
+]
+ODD_VALUES = [
+    None,
+    True,
+    -1,
+    2**70,
+    1e308,
+    0.5,
+    "",
+    " ",
+    "x" * 5000,
+    "a {colour} cube",
+    "{",
+    "}{",
+    "a\nb",
+    [],
+    [[]],
+    ["glb", "glb"],
+    [None],
+    {},
+    {"iters": "ten"},
+    {"colour": []},
+    {"colour": ["red"], "x y": [1]},
+    {"": [1]},
+    "diffusers:/",
+    "builtin:latent",
+    "s-base",
+    "e",
+    7,  # and values that are right somewhere
+    False,
+    "a pink mug",
+    "paper",
+    ["obj"],
+    {"iters": 5},
+    {"colour": ["red", "white"]},
+]
+
+
+def _job_file(form: str, jobs: list[dict]) -> str:
+    """`jobs` written in one of the three forms (prompt lines keep the prompts alone)."""
+    import tomli_w
+
+    if form == ".jsonl":
+        return "".join(json.dumps(job) + "\n" for job in jobs)
+    if form == ".toml":
+        return tomli_w.dumps({"job": _no_nulls(jobs)})
+    prompts = [job.get("prompt") for job in jobs if "vars" not in job]
+    return "".join(f"{prompt}\n# a comment\n\n" for prompt in [*prompts, "a pink mug"])
+
+
+def _no_nulls(value):
+    """`value` without its nulls, which TOML does not have."""
+    if isinstance(value, dict):
+        return {k: _no_nulls(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list):
+        return [_no_nulls(v) for v in value if v is not None]
+    return value
+
+
+def _swapped(rng: random.Random) -> list[dict]:
+    """The valid jobs with one to three values (or keys) swapped for odd ones."""
+    jobs = json.loads(json.dumps(JOBS))
+    for _ in range(rng.randint(1, 3)):
+        job = rng.choice(jobs)
+        where = job
+        key = rng.choice([*job, "vars", "coarse", "refine", "colour", "extra"])
+        if isinstance(job.get(key), dict) and rng.random() < 0.5:  # inside a table
+            where, key = job[key], rng.choice([*job[key], "iters", "colour", "nope"])
+        where[key] = rng.choice(ODD_VALUES)
+    return jobs
+
+
+def _check_jobs(jobs) -> None:
+    """What a job file read without complaint must be: unique names and ids, every edit after
+    the job it edits, and each job's record one that m3d.batch.records accepts."""
+    from m3d.batch.records import check_record
+
+    assert len({j.name for j in jobs}) == len({j.id for j in jobs}) == len(jobs)
+    seen = set()
+    for job in jobs:
+        assert job.source is None or job.source in seen, (job.name, job.source)
+        seen.add(job.name)
+        check_record({**job.record(), "status": "failed", "files": [], "seconds": {}})
+
+
+@pytest.mark.parametrize("form", [".jsonl", ".toml", ".txt"])
+def test_damaged_job_files_are_refused_in_a_line_or_read_validly(tmp_path, form):
+    """Through `m3d batch JOBS --dry-run`: exit 2 with one line, or exit 0 saying how many
+    jobs the file makes, which are then the jobs the library reads, valid each; never an
+    internal error."""
+    pytest.importorskip("tomli_w")
+    from m3d.batch.jobs import read_jobs
+
+    rng = random.Random(f"jobs{form}")
+    original = _job_file(form, JOBS).encode()
+    accepted = 0
+    for case in range(JOB_CASES):
+        if case % 2 or form == ".txt":
+            data = damaged(original, rng, len(original))
+        else:
+            data = _job_file(form, _swapped(rng)).encode()
+        path = tmp_path / f"{case}{form}"
+        path.write_bytes(data)
+        out = tmp_path / f"out{case}"
+        result = invoke(["batch", str(path), "-o", str(out), "--dry-run"])
+        _assert_clean(result, ("batch", form, case, data[:200]))
+        assert len(result.stderr) < 1000, ("a short line", form, case, result.stderr)
+        assert not out.exists(), "a dry run writes nothing"
+        if result.returncode == 0:
+            accepted += 1
+            jobs = read_jobs(path)
+            _check_jobs(jobs)
+            count = f"{len(jobs)} job{'s' if len(jobs) != 1 else ''}"
+            said = f"batch: {path}: {count}, 0 done before in {out}, {len(jobs)} to run\n"
+            assert result.stderr.decode() == said, (form, case)
+    assert 0 < accepted < JOB_CASES, (form, accepted)
