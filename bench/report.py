@@ -27,8 +27,10 @@ sys.path.insert(0, str(Path(__file__).parents[1] / "tests"))
 from builders import batch_folder, figure_mesh  # noqa: E402
 from common import M3D, emit  # noqa: E402
 
-from m3d.batch.pipeline import TURNTABLE  # noqa: E402
 from m3d.batch.report import write_report  # noqa: E402
+from m3d.stages.config import BATCH_TURNTABLE  # noqa: E402
+
+TURNTABLE = ["--views", str(BATCH_TURNTABLE.views), "--size", str(BATCH_TURNTABLE.size)]
 
 CHECK = Path(__file__).parents[1] / "tests" / "viewers" / "report_check.mjs"
 SWEEP = {"colour": ["blue", "green"], "shape": ["cube", "torus"]}
@@ -60,7 +62,7 @@ def main() -> None:
         command = [M3D, "render", str(mesh), "-o", str(turntable), *TURNTABLE]
         subprocess.run(command, check=True, capture_output=True)
         out = batch_folder(root, JOBS, turntable.read_bytes(), failed={"broken"})
-        _, page = write_report(out)
+        _, page, _ = write_report(out)
         jobs = len(list(out.glob("*/job.json")))
         check = ["node", str(CHECK), str(page), str(args.loads)]
         check = subprocess.run(check, check=True, capture_output=True, text=True)
