@@ -290,9 +290,10 @@ def test_a_bad_job_file_exits_2_before_any_work(m3d, tmp_path):
 
 @pytest.fixture(scope="module")
 def batch_run(tmp_path_factory):
-    """A real batch of 7 tiny jobs through the command line, 2 at a time: four plain ones (one
-    failing on purpose, one exporting three formats into its folder, USD first, one exporting
-    USD alone) and a sweep of two colour edits on a shared base; five can start at once."""
+    """A real batch of 8 tiny jobs through the command line, 2 at a time: five plain ones (two
+    failing on purpose, one in refine, one for its export options before any stage; one
+    exporting three formats into its folder, USD first, one exporting USD alone) and a sweep of
+    two colour edits on a shared base; six can start at once."""
     folder = tmp_path_factory.mktemp("batch")
     jobs = _jsonl(
         folder / "jobs.jsonl",
@@ -300,6 +301,7 @@ def batch_run(tmp_path_factory):
         {"prompt": "a white torus", **TINY, "formats": ["usdz", "obj", "gltf"]},
         {"name": "usd-only", "prompt": "a blue cube", **TINY, "formats": ["usda"]},
         {"name": "broken", "prompt": "a blue sphere", **TINY, "refine": {"threshold": "999"}},
+        {"name": "embedded", "prompt": "a red cone", **TINY, "export": {"embed": True}},
         {
             "name": "cubes",
             "prompt": "a {colour} cube",
@@ -323,14 +325,15 @@ def test_a_batch_makes_every_job_and_records_the_failure(batch_run):
     jobs, out, result = batch_run
     stderr = result.stderr.decode()
     assert result.returncode == 1, stderr  # one job failed
-    assert stderr.startswith(f"batch: {jobs}: 7 jobs, 0 done before in {out}, 7 to run\n")
-    assert "batch: 6 done, 1 failed, 0 not run, of 7" in stderr
+    assert stderr.startswith(f"batch: {jobs}: 8 jobs, 0 done before in {out}, 8 to run\n")
+    assert "batch: 6 done, 2 failed, 0 not run, of 8" in stderr
     results = _results(out)
     assert set(results) == {
         "a-red-cube",
         "a-white-torus",
         "usd-only",
         "broken",
+        "embedded",
         "cubes-base",
         "cubes-blue",
         "cubes-green",
@@ -338,6 +341,11 @@ def test_a_batch_makes_every_job_and_records_the_failure(batch_run):
     broken = results["broken"]
     assert broken["status"] == "failed" and "--threshold 999" in broken["error"]
     assert "\n" not in broken["error"]
+    embedded = results["embedded"]  # its export options checked before its stages ran
+    assert embedded["status"] == "failed" and embedded["seconds"] == {}
+    assert embedded["error"] == (
+        "export.glb: --embed is for .gltf files, not .glb; a .glb is one file already"
+    )
     assert all(r["ran_on"] == {"host": socket.gethostname()} for r in results.values())
     cube = results["a-red-cube"]
     folder, job_id = out / cube["id"], cube["id"]
@@ -444,7 +452,7 @@ def test_a_rerun_skips_the_jobs_done(batch_run):
     again = run([str(M3D), "batch", str(jobs), "-o", str(out), "--jobs", "2"], timeout=600)
     stderr = again.stderr.decode()
     assert again.returncode == 1 and stderr.count(" skipped ") == 6, stderr
-    assert stderr.startswith(f"batch: {jobs}: 7 jobs, 6 done before in {out}, 1 to run\n")
+    assert stderr.startswith(f"batch: {jobs}: 8 jobs, 6 done before in {out}, 2 to run\n")
     assert "started broken" in stderr  # a failed job is tried again
     assert all(p.stat().st_mtime_ns == t for p, t in stamps.items() if "broken" not in str(p))
 
@@ -452,7 +460,7 @@ def test_a_rerun_skips_the_jobs_done(batch_run):
 def test_the_report_opens_in_a_real_browser(batch_run, tmp_path):
     _, out, _ = batch_run
     page = (out / "index.html").read_text()
-    assert "m3d batch: 6 of 7 jobs done" in page and "Sweep cubes" in page
+    assert "m3d batch: 6 of 8 jobs done" in page and "Sweep cubes" in page
     assert page.index("cubes-base") < page.index("cubes-blue.glb"), "the base first"
     assert "http" not in page.replace("https://", "").split("<body>")[0], "no CDN"
     if not shutil.which("chromium") or not (PAGE_CHECK.parent / "node_modules").is_dir():
@@ -477,7 +485,7 @@ def test_batch_report_rebuilds_the_page(m3d, batch_run):
     (out / "index.html").unlink()
     result = m3d("batch", "report", str(out))
     assert result.returncode == 0 and (out / "index.html").is_file()
-    assert "7 jobs" in result.stderr.decode()
+    assert "8 jobs" in result.stderr.decode()
 
 
 def test_an_interrupted_batch_resumes_where_it_saved(tmp_path):
@@ -768,3 +776,13 @@ def test_a_killed_batch_on_a_local_ray_leaves_no_ray_process(tmp_path):
     finally:
         if batch.poll() is None:
             batch.kill()
+
+
+def test_ray_not_installed_is_one_line_before_any_work(m3d, tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # Ray as if not installed
+    jobs, out = _jsonl(tmp_path / "j.jsonl", {"prompt": "a red cube"}), tmp_path / "out"
+    result = m3d("batch", str(jobs), "-o", str(out), "--ray")
+    assert result.returncode == 2 and result.stderr.decode().splitlines() == [
+        "m3d batch: error: --ray needs Ray, which is not installed: pip install 'm3d[ray]'"
+    ]
+    assert not out.exists()

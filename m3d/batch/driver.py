@@ -5,7 +5,6 @@ job and asks the running ones to save and stop; a second stops them at once. Wha
 stays in OUTDIR, and the report is written whatever happened (m3d.batch.report).
 """
 
-import importlib.util
 import logging
 import signal
 from collections.abc import Callable
@@ -46,8 +45,12 @@ class Where:
         if self.ray is not None:
             if self.ray != "local":
                 parse_address(self.ray)
-            if importlib.util.find_spec("ray") is None:
-                raise InputError("--ray needs Ray, which is not installed: pip install 'm3d[ray]'")
+            try:
+                import ray  # noqa: F401 (an optional dependency: said before any work)
+            except ImportError:
+                raise InputError(
+                    "--ray needs Ray, which is not installed: pip install 'm3d[ray]'"
+                ) from None
         return self
 
 

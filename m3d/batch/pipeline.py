@@ -102,6 +102,10 @@ def _make(job: Job, folder: Path, base: Path | None, device: str, stage, log):
     """The job's checkpoints, exported files and turntable; the names of the exported files
     (each format's main file, then the files beside it) and the viewed file."""
     field, mesh = folder / "field.m3d", folder / "mesh.m3d"
+    targets = [folder / f"{slug(job.name)}.{fmt}" for fmt in job.formats]
+    files = [name for target in targets for name in _export_names(job, target, device)]
+    if len(set(files)) < len(files):  # the formats name their side files apart
+        raise JobFailed(f"export: two formats would write one file: {sorted(files)}")
     common = {"negative_prompt": job.negative_prompt or None, "preset": job.preset}
     common |= {"device": device}
     if job.source is not None:
@@ -121,16 +125,10 @@ def _make(job: Job, folder: Path, base: Path | None, device: str, stage, log):
         source, settings = mesh, stage_options("refine", job.refine)
         refined = Given(prior=job.refine_prior, options=settings, input=str(field), **common)
         stage("refine", lambda: _optimize(refine, refined, mesh, log), str(field))
-    files, readable = [], []
-    for fmt in job.formats:
-        target = folder / f"{slug(job.name)}.{fmt}"
-        names = _export_names(job, target, device)
-        stage(f"export.{fmt}", lambda t=target: _export(job, source, t, device), target.name)
-        files += names
-        if views.is_mesh_file(str(target)):
-            readable.append(target)
-    if len(set(files)) < len(files):  # the formats name their side files apart
-        raise JobFailed(f"export: two formats write the same file: {sorted(files)}")
+    for target in targets:
+        what = target.name
+        stage(f"export.{target.suffix[1:]}", lambda t=target: _export(job, source, t, device), what)
+    readable = [target for target in targets if views.is_mesh_file(str(target))]
     viewed = readable[0] if readable else source
     turntable = folder / _turntable_name(job)
     stage("render", lambda: _turntable(viewed, turntable), turntable.name)
