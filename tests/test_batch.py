@@ -786,3 +786,12 @@ def test_ray_not_installed_is_one_line_before_any_work(m3d, tmp_path, monkeypatc
         "m3d batch: error: --ray needs Ray, which is not installed: pip install 'm3d[ray]'"
     ]
     assert not out.exists()
+
+
+def test_an_outdir_that_cannot_be_made_is_one_line(m3d, tmp_path):
+    jobs = _jsonl(tmp_path / "j.jsonl", {"prompt": "a red cube"})
+    out = jobs / "out"  # under a file
+    result = m3d("batch", str(jobs), "-o", str(out))
+    assert result.returncode == 2 and result.stderr.decode().splitlines() == [
+        f"m3d batch: error: {out}: cannot be made (Not a directory); give another -o"
+    ]

@@ -82,7 +82,10 @@ def run_batch(jobs: list[Job], outdir: Path, where: Where, force: bool, event: E
         check_reachable(where.ray, RAY_CONNECT_S)
     if outdir.exists() and not outdir.is_dir():
         raise InputError(f"{outdir}: not a folder")
-    outdir.mkdir(parents=True, exist_ok=True)
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InputError(f"{outdir}: cannot be made ({error.strerror}); give another -o") from None
     with holding(outdir):
         return _run(jobs, outdir, where, force, event)
 

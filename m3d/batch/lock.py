@@ -25,7 +25,10 @@ LOCK_NAME = ".m3d-batch.lock"
 def holding(outdir: Path) -> Iterator[None]:
     """Hold OUTDIR's lock for the body of the `with`; an InputError if another process has it."""
     path = outdir / LOCK_NAME
-    descriptor = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        descriptor = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    except OSError as error:
+        raise InputError(f"{path}: cannot be written ({error.strerror}); give another -o") from None
     try:
         try:
             fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -33,6 +36,11 @@ def holding(outdir: Path) -> Iterator[None]:
             raise InputError(
                 f"{outdir}: another m3d batch is running in this folder ({_holder(path)}); "
                 "wait for it to end, or give another -o"
+            ) from None
+        except OSError as error:  # a file system without locks
+            raise InputError(
+                f"{path}: cannot be locked ({error.strerror}); give -o a folder on a file "
+                "system with locks"
             ) from None
         holder = {"pid": os.getpid(), "host": socket.gethostname(), "since": time.time()}
         os.ftruncate(descriptor, 0)
