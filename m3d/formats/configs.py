@@ -38,6 +38,19 @@ class Between:
 
 
 @dataclass(frozen=True)
+class EachBetween:
+    """Bounds of each number of a tuple field (inclusive; None: unbounded)."""
+
+    low: int | float | None = None
+    high: int | float | None = None
+
+    def check(self, value: tuple) -> str | None:
+        bounds = Between(self.low, self.high)
+        problem = next((bounds.check(v) for v in value if bounds.check(v)), None)
+        return None if problem is None else f"numbers each {problem}"
+
+
+@dataclass(frozen=True)
 class Ordered:
     """A (low, high) pair with low <= high, both within [lowest, highest]."""
 

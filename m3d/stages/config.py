@@ -23,6 +23,7 @@ from m3d.formats.configs import (  # noqa: F401 (the stages' configs are read an
     AutoOrCount,
     AutoOrNumber,
     Between,
+    EachBetween,
     OneOf,
     Ordered,
     check,
@@ -45,7 +46,29 @@ Score = Annotated[str, OneOf(SCORES)]
 
 
 @dataclass(frozen=True)
-class CoarseConfig(CameraDistribution):
+class StyleGuidance:
+    """How reference images guide an SDS stage (--style, --reference: the paper's extended
+    classifier-free guidance, docs/style.md); what the stage records of the images."""
+
+    style_weights: Annotated[tuple[float, float], EachBetween(0.0, 1e4)] = (50.0, 50.0)
+    """With --style or --reference: (w_text, w_joint), the paper's weights of the text's
+    guidance and of the text-and-image guidance, of its guidance scale 100; each is scaled by
+    the run's guidance_scale / 100 (50,50 at a guidance of 5: 2.5 and 2.5) [default: 50,50]."""
+    style_below: Annotated[float, Between(0.0, 1.0)] = 0.5
+    """With --style or --reference: the image guides only where the noise level is below this
+    fraction of the schedule (0: never; 1: at every timestep)."""
+    style_image: str = ""
+    """The sha256 of the --style image's file (the stage fills it in; empty: none)."""
+    reference_images: tuple[str, ...] = ()
+    """The --reference images, as VIEW=sha256 of each file (the stage fills it in)."""
+
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
+        {"style_weights": None, "style_below": None, "style_image": "", "reference_images": ()},
+    )
+
+
+@dataclass(frozen=True)
+class CoarseConfig(StyleGuidance, CameraDistribution):
     """The coarse stage: hash-grid neural field optimized with SDS (pixel or latent prior)."""
 
     iters: Count = 5000
@@ -124,13 +147,14 @@ class ExtractConfig:
 
 
 @dataclass(frozen=True)
-class RefineConfig(CameraDistribution):
+class RefineConfig(StyleGuidance, CameraDistribution):
     """The fine stage: DMTet mesh optimized with SDS from a latent prior."""
 
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
         {"score": "sds", "interval": None, "inversion_steps": None},
         {"pixel_weight": 0.0, "pixel_guidance_scale": None, "pixel_prior": ""},
         {"random_background": 0.0},
+        *StyleGuidance.ADDED,
     )
 
     iters: Count = 3000
@@ -180,7 +204,7 @@ class RefineConfig(CameraDistribution):
 
 
 @dataclass(frozen=True)
-class EditConfig(CameraDistribution):
+class EditConfig(StyleGuidance, CameraDistribution):
     """Prompt-based editing: fine-tune a coarse field towards a new prompt with SDS (paper §6).
 
     The paper gives no settings for this step: its SDS settings and framing are those of the
@@ -233,6 +257,7 @@ class EditConfig(CameraDistribution):
 
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
         {"pixel_weight": 0.0, "pixel_guidance_scale": None, "pixel_prior": ""},
+        *StyleGuidance.ADDED,
     )
 
 
