@@ -68,7 +68,7 @@ class References:
             directions = _unit(points[:, 0], points[:, 1]).to(views)  # (K, 3)
             best.append((views @ directions.T).amax(1))  # cosine of the nearest of the label's
         index = torch.stack(best, 1).argmax(1)
-        return self.tokens.to(views.device)[index]
+        return self.tokens[index.to(self.tokens.device)]
 
 
 def scaled_weights(weights: tuple[float, float], guidance_scale: float) -> tuple[float, float]:

@@ -32,6 +32,7 @@ from m3d.render.volume import render_volume
 from m3d.stages import request as inputs
 from m3d.stages import runner, sds_loop
 from m3d.stages.config import CoarseConfig
+from m3d.stages.guidance import guided
 from m3d.stages.progress import Progress
 from m3d.stages.request import Given, Request
 from m3d.stages.runner import Saving
@@ -54,8 +55,17 @@ def resolve(given: Given) -> Request:
         negative, seed = given.negative_prompt or "", given.seed or 0
         missing = "give a PROMPT, or --resume CKPT to continue a run"
         prompt = inputs.checked_prompt(given.prompt, prior, negative, missing)
+    cfg, guide = guided(given, cfg, prior, at.source, resumed=at.resume is not None)
     return Request(
-        cfg, prior, prompt, negative, seed, resume=at.resume, source=at.source, device=given.device
+        cfg,
+        prior,
+        prompt,
+        negative,
+        seed,
+        resume=at.resume,
+        source=at.source,
+        device=given.device,
+        guide=guide,
     )
 
 
@@ -145,7 +155,7 @@ def restarted(state: "CoarseRun", verdict: tuple[str, float], attempt: int) -> "
     )
     device = str(next(state.geometry.parameters()).device)
     fresh = start_run(state.prompt, state.cfg, seed, state.prior_ref, device, state.negative_prompt)
-    fresh.earlier = (*state.earlier, record)
+    fresh.earlier, fresh.references = (*state.earlier, record), state.references
     return fresh
 
 

@@ -35,6 +35,7 @@ from m3d.stages import request as inputs
 from m3d.stages import runner
 from m3d.stages.coarse import CoarseRun, FieldRender, optimize_field
 from m3d.stages.config import CoarseConfig, EditConfig, scored_as_its_prior
+from m3d.stages.guidance import guided
 from m3d.stages.lineage import stage_config
 from m3d.stages.progress import Progress
 from m3d.stages.request import Given, Request
@@ -67,6 +68,7 @@ def resolve(given: Given, command: str = "edit") -> Request:
         cfg = replace(cfg, base_prompt=manifest.prompt or "")
     pixel = inputs.pixel_prior(given, prior, cfg, at)
     cfg = inputs.with_pixel_prior(cfg, prior, pixel, at, prompt, negative)
+    cfg, guide = guided(given, cfg, prior, at.source, resumed=at.resume is not None)
     return Request(
         cfg,
         prior,
@@ -78,6 +80,7 @@ def resolve(given: Given, command: str = "edit") -> Request:
         resume=at.resume,
         source=at.source,
         device=given.device,
+        guide=guide,
     )
 
 

@@ -34,6 +34,7 @@ from m3d.stages import edit, runner, sds_loop
 from m3d.stages import extract as extraction
 from m3d.stages import request as inputs
 from m3d.stages.config import EditConfig, RefineConfig
+from m3d.stages.guidance import guided
 from m3d.stages.progress import Progress
 from m3d.stages.request import Given, Request
 from m3d.stages.runner import Saving
@@ -85,6 +86,7 @@ def resolve(given: Given, as_field: bool = False) -> Request:
         prompt = inputs.checked_prompt(prompt, prior, negative, inputs.no_prompt(at))
     pixel = inputs.pixel_prior(given, prior, cfg, at)
     cfg = inputs.with_pixel_prior(cfg, prior, pixel, at, prompt, negative)
+    cfg, guide = guided(given, cfg, prior, at.source, resumed=at.resume is not None)
     return Request(
         cfg,
         prior,
@@ -97,6 +99,7 @@ def resolve(given: Given, as_field: bool = False) -> Request:
         resume=at.resume,
         source=at.source,
         device=given.device,
+        guide=guide,
     )
 
 

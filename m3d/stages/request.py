@@ -4,9 +4,9 @@
 Every rule about a run's inputs lives in the stage's `resolve`, built from the pieces here: where
 it starts (an input, or a run to resume, not both), its config (the preset's with the options
 given, or the resumed run's own with --iters), its prior (a resumed run's only when the
-checkpoint may name it), the pixel prior that comes with a latent one, and the prompt. A
-command, a batch job or a notebook gives what the user gave; what comes back is complete, and
-the stage's `run` checks nothing again.
+checkpoint may name it), the pixel prior that comes with a latent one, the reference images
+that guide it (m3d.stages.guidance), and the prompt. A command, a batch job or a notebook gives
+what the user gave; what comes back is complete, and the stage's `run` checks nothing again.
 """
 
 from collections.abc import Callable, Mapping
@@ -16,9 +16,11 @@ from typing import Any
 from m3d.errors import InputError, quoted
 from m3d.formats.checkpoint import Checkpoint, read_checkpoint_file
 from m3d.formats.configs import config_from_dict
+from m3d.formats.images import Picture
 from m3d.formats.manifest import PriorRef
 from m3d.priors.load import LoadedPrior, open_prior, pixel_companion, resume_prior
 from m3d.stages.config import ExtractConfig, check, default_preset, override, preset_config
+from m3d.stages.guidance import Guide
 from m3d.stages.lineage import check_checkpoint
 
 Reader = Callable[[str | None, tuple[str, ...], str], Checkpoint]
@@ -60,6 +62,10 @@ class Given:
     """How messages name the input (default: its path, or <stdin>)."""
     device: str = "cpu"
     read: Reader = read_path
+    style: str | Picture | None = None
+    """The `--style` image: a path, or a picture read already (m3d.formats.images)."""
+    references: Mapping[str, str | Picture] = field(default_factory=dict)
+    """The `--reference` images by view (front, side, back, overhead): paths or pictures."""
 
 
 @dataclass(frozen=True)
@@ -80,6 +86,8 @@ class Request:
     resume: Checkpoint | None = None
     source: str = "<stdin>"
     device: str = "cpu"
+    guide: Guide | None = None
+    """The reference images that guide the run beside its prompt (None: none)."""
 
 
 @dataclass(frozen=True)

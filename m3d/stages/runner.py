@@ -5,9 +5,10 @@ run's modules and optimizer from the request (a fresh field, the input's field, 
 mesh), `restore` a resumed run's from its checkpoint, and `optimize` renders and scores in the
 loop they share (m3d.stages.sds_loop); the stage resolved the request's config before
 (m3d.stages.request: the preset's with the options given, or the resumed run's own). The
-runner restores a resumed run's optimizer state, saves the run as it goes (`Saving`: every
-`every` iterations and on Ctrl-C or SIGTERM) and gives the final checkpoint, with the
-optimizer's state when the run saved as it went.
+runner restores a resumed run's optimizer state, encodes the request's reference images once
+for the run's priors (m3d.stages.guidance), saves the run as it goes (`Saving`: every `every`
+iterations and on Ctrl-C or SIGTERM) and gives the final checkpoint, with the optimizer's state
+when the run saved as it went.
 """
 
 from collections.abc import Callable
@@ -54,6 +55,9 @@ def run(
         state = stage.start(request)
     else:
         state = restored(stage, request.cfg, request.resume, request.source, request.device)
+    if request.guide is not None:  # encoded once, for the whole run
+        pixel = request.pixel_prior.model if request.pixel_prior is not None else None
+        state.references = request.guide.encoded(request.prior.model, pixel)
     every = saving.every if saving is not None else 0
     on_save = None if saving is None else lambda r: saving.write(r.checkpoint(with_optimizer=True))
     state = stage.optimize(state, request, progress, on_save, every)

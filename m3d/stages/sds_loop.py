@@ -7,9 +7,12 @@ Iteration k, with the generator of (seed, k) (m3d.stages.loop):
    probability `textureless_prob`, else soft-lit with a random amount of shading;
 4. the stage's `render`: the views, its regularizer loss and its metrics;
 5. SDS on the views with DreamFusion's view-dependent prompts and the views' cameras (which a
-   camera-aware prior reads and the others ignore); a latent-prior stage given a
-   pixel prior adds that prior's SDS, `pixel_weight` times, on the views resized to its size,
-   with the coarse stage's timesteps and weighting, at `pixel_guidance_scale`;
+   camera-aware prior reads and the others ignore), and, for a run guided by reference images
+   (`SDSRun.references`), each view's reference under the paper's extended guidance at the
+   config's `style_weights` (scaled to the run's guidance) below `style_below`; a latent-prior
+   stage given a pixel prior adds that prior's SDS, `pixel_weight` times, on the views resized
+   to its size, with the coarse stage's timesteps and weighting, at `pixel_guidance_scale`
+   (with the references too where that prior reads images);
 6. one optimizer step on SDS plus the regularizer.
 A run is saved as a checkpoint of its stage's kind, with the optimizer's state when it is to be
 resumed; `SDSRun.checkpoint` writes what every stage shares (prompt, prior, seed, lineage).
@@ -30,10 +33,12 @@ from m3d.formats.optim import pack_optimizer
 from m3d.priors import names
 from m3d.priors.ism import interval_score
 from m3d.priors.protocol import PixelPrior, Prior, view_prompts
+from m3d.priors.references import scaled_weights
 from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds
 from m3d.render.cameras import Cameras, sample_cameras
 from m3d.stages.config import CoarseConfig, config_to_dict
+from m3d.stages.guidance import Encoded
 from m3d.stages.loop import iterate
 from m3d.stages.progress import Progress
 
@@ -66,6 +71,7 @@ class SDSRun(ABC):
     earlier: tuple[StageRecord, ...] = ()  # the lineage of the input
     iteration: int = 0
     seconds: float = 0.0
+    references: Encoded | None = None  # the run's reference images, encoded (not saved)
 
     @abstractmethod
     def tensors(self) -> dict[str, Tensor]:
@@ -97,10 +103,14 @@ SCORES = dict(zip(names.SCORES, (sds, interval_score), strict=True))
 """The score distillation of each `score` a stage config may name (m3d.priors.names)."""
 
 
-def sds_config(cfg) -> SDSConfig:
+def sds_config(cfg, guided: bool = False) -> SDSConfig:
     """Score distillation as a stage config sets it (its guidance already resolved); a stage
-    with a `score` field may choose interval score matching."""
+    with a `score` field may choose interval score matching. `guided`: with reference images,
+    at the config's style weights in the units of its guidance, below its `style_below`."""
     ism = {k: getattr(cfg, k) for k in ("score", "interval", "inversion_steps") if hasattr(cfg, k)}
+    if guided:
+        weights = scaled_weights(tuple(cfg.style_weights), cfg.guidance_scale)
+        ism |= {"style_weights": weights, "style_below": cfg.style_below}
     return SDSConfig(cfg.guidance_scale, TimestepRange(tuple(cfg.t_range)), cfg.weighting, **ism)
 
 
@@ -124,12 +134,14 @@ def optimize(
     above 0, at its `pixel_guidance_scale` (None: the pixel prior's own beside a latent prior)."""
     own = prior.guidance_scale if guidance is None else guidance
     run.cfg = with_guidance(run.cfg, "guidance_scale", own)
-    scoring, pixel = sds_config(run.cfg), None
+    references = run.references
+    scoring, pixel = sds_config(run.cfg, guided=references is not None), None
     weight = getattr(run.cfg, "pixel_weight", 0.0) or 0.0  # coarse has none
     if pixel_prior is not None and weight and prior.space == "latent":
         beside = pixel_prior.beside_guidance_scale
         run.cfg = with_guidance(run.cfg, "pixel_guidance_scale", beside)
-        pixel = (pixel_prior, pixel_scoring(run.cfg.pixel_guidance_scale), weight)
+        styled = run.cfg if references is not None and references.pixel is not None else None
+        pixel = (pixel_prior, pixel_scoring(run.cfg.pixel_guidance_scale, styled), weight)
     elif hasattr(run.cfg, "pixel_weight"):  # recorded as run: no pixel prior
         run.cfg = replace(run.cfg, pixel_weight=0.0, pixel_guidance_scale=None, pixel_prior="")
 
@@ -150,10 +162,14 @@ def with_guidance(cfg, field: str, guidance: float):
     return replace(cfg, **{field: float(guidance)})
 
 
-def pixel_scoring(guidance: float) -> SDSConfig:
+def pixel_scoring(guidance: float, styled=None) -> SDSConfig:
     """How a pixel prior scores a latent-prior stage's views: with the coarse stage's timesteps
-    and weighting, at `guidance`."""
-    return sds_config(CoarseConfig(guidance_scale=guidance))
+    and weighting, at `guidance`; guided by reference images at the style weights and threshold
+    of the config `styled` (None: not guided)."""
+    cfg = CoarseConfig(guidance_scale=guidance)
+    if styled is not None:
+        cfg = replace(cfg, style_weights=styled.style_weights, style_below=styled.style_below)
+    return sds_config(cfg, guided=styled is not None)
 
 
 def _step(run: SDSRun, prior, render: Render, guidance, generator, warmup: float, pixel=None):
@@ -170,13 +186,18 @@ def _step(run: SDSRun, prior, render: Render, guidance, generator, warmup: float
     negative = [run.negative_prompt] * cfg.batch
     images = out.images.permute(0, 3, 1, 2)
     views = cameras.conditioning()  # what a camera-aware prior reads beside the view words
+    refs = run.references
+    shown = None if refs is None else refs.prior.for_views(cameras)
     score = SCORES[guidance.score]
-    scored = score(prior, images, prompts, guidance, generator, negative, run.iteration, views)
+    scored = score(
+        prior, images, prompts, guidance, generator, negative, run.iteration, views, shown
+    )
     loss, finite, metrics = scored.loss + out.regularizer, scored.finite, {}
     if pixel is not None:
         pixel_prior, scoring, weight = pixel
+        beside = None if refs is None or refs.pixel is None else refs.pixel.for_views(cameras)
         extra = sds(
-            pixel_prior, images, prompts, scoring, generator, negative, run.iteration, views
+            pixel_prior, images, prompts, scoring, generator, negative, run.iteration, views, beside
         )
         loss, finite = loss + weight * extra.loss, finite and extra.finite
         metrics["pixel_sds_grad2"] = float(extra.gradient.square().mean())
