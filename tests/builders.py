@@ -179,6 +179,41 @@ def tiny_latent_prior():
     return prior
 
 
+def tiny_referenced_prior(latent: bool = False):
+    """`tiny_pixel_prior` (or `tiny_latent_prior`) that also reads reference images, its
+    reference attention not zero (so that an image changes its predictions)."""
+    from m3d.priors.builtin.model import with_branches
+
+    plain = tiny_latent_prior() if latent else tiny_pixel_prior()
+    prior = with_branches(plain, reference=True)
+    generator = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for layer in (prior.denoiser.attend2_reference, prior.denoiser.attend3_reference):
+            weight = layer.attention.out_proj.weight
+            weight.copy_(torch.randn(weight.shape, generator=generator) * 0.5)
+    for module in prior.modules().values():
+        module.eval().requires_grad_(False)
+    return prior
+
+
+def prior_file(path, prior):
+    """A builtin prior written as a prior file (`--prior PATH`), as its recipe records it."""
+    from m3d.formats.checkpoint import Checkpoint, checkpoint_to_bytes
+    from m3d.formats.configs import config_to_dict
+    from m3d.formats.manifest import Manifest, StageRecord
+    from m3d.priors.builtin.model import LATENT_RECIPE, PIXEL_RECIPE
+
+    recipe = PIXEL_RECIPE if prior.space == "pixel" else LATENT_RECIPE
+    record = StageRecord(recipe, {"prior": config_to_dict(prior.config)})
+    tensors = {
+        f"{name}.{key}": value.contiguous()
+        for name, module in prior.modules().items()
+        for key, value in module.state_dict().items()
+    }
+    path.write_bytes(checkpoint_to_bytes(Checkpoint(Manifest("prior", lineage=(record,)), tensors)))
+    return path
+
+
 FIGURE_CENTRE = (0.1, 0.2, 0.3)
 
 

@@ -3,6 +3,7 @@
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
+from m3d.cli.guidance import guidance_options
 from m3d.cli.io import input_argument, output_options
 from m3d.cli.options import (
     SCORED,
@@ -24,6 +25,7 @@ OPTIONS = (*SCORED, "keep_geometry")
 @pixel_prior_option
 @preset_option
 @config_options(EditConfig, OPTIONS)
+@guidance_options(EditConfig)
 @seed_option(default=None, help="Random seed [default: the input's].")
 @run_options("edit.png")
 @output_options
@@ -43,6 +45,7 @@ def edit(**params) -> None:
       m3d edit cube.field.m3d --prompt "a blue cube" | m3d refine | m3d export -o blue.glb
       m3d edit cube.field.m3d --prompt "a blue cube" --keep-geometry -o b.m3d --save-every 50
       m3d edit --resume b.m3d -o b.m3d --overwrite
+      m3d edit cube.field.m3d --prompt "a cube" --prior styled.prior --style blue.png -o b.m3d
     """
     from m3d.cli.runs import Run
     from m3d.stages import edit as stage

@@ -140,9 +140,37 @@ def _option(cls: type, name: str, metavar: str | None):
     return click.option(flag, name, type=kind, default=None, metavar=metavar, help=help_text)
 
 
-def _click_type(base: type, rules: tuple):
+class Numbers(click.ParamType):
+    """Comma-separated finite numbers ("50,50"), as many as the field's tuple holds, which
+    the field's rules accept."""
+
+    name = "numbers"
+
+    def __init__(self, count: int, rules: tuple) -> None:
+        self.count, self.rules = count, rules
+
+    def convert(self, value, param, ctx) -> tuple[float, ...]:
+        if isinstance(value, tuple):
+            return value
+        parts = str(value).split(",")
+        try:
+            numbers = tuple(float(part) for part in parts)
+        except ValueError:
+            numbers = ()
+        if len(numbers) != self.count or not all(math.isfinite(n) for n in numbers):
+            self.fail(f"{value!r}: give {self.count} numbers separated by a comma", param, ctx)
+        for rule in self.rules:
+            problem = rule.check(numbers)
+            if problem:
+                self.fail(f"{value!r}: give {problem}", param, ctx)
+        return numbers
+
+
+def _click_type(base: object, rules: tuple):
     from m3d.stages.config import Between, OneOf
 
+    if typing.get_origin(base) is tuple:
+        return Numbers(len(typing.get_args(base)), rules)
     for rule in rules:
         if not isinstance(rule, Between | OneOf):
             return Checked(rule)

@@ -3,6 +3,7 @@
 import click
 
 from m3d.cli.common import CONTEXT_SETTINGS, verbosity_options
+from m3d.cli.guidance import guidance_options
 from m3d.cli.io import input_argument, output_options
 from m3d.cli.options import (
     EXTRACT_OPTIONS,
@@ -33,6 +34,7 @@ AS = click.Choice(["mesh", "field"])
 @pixel_prior_option
 @preset_option
 @config_options(RefineConfig, OPTIONS)
+@guidance_options(RefineConfig)
 @seed_option(default=None, help="Random seed [default: the input's].")
 @config_options(ExtractConfig, EXTRACT_OPTIONS, {"threshold": "auto|X"})
 @run_options("refine.png")
@@ -56,6 +58,7 @@ def refine(as_kind, **params) -> None:
       m3d refine cube.field.m3d -o cube.mesh.m3d --save-every 50 --preview previews/
       m3d refine --resume cube.mesh.m3d -o cube.mesh.m3d --overwrite
       m3d refine cube.field.m3d --as field -o cube.fine.field.m3d
+      m3d refine cube.field.m3d --prior diffusers:sd15#ip-adapter=ipa --style s.png -o c.m3d
     """
     from m3d.cli.runs import Run
     from m3d.stages import refine as stage

@@ -69,6 +69,8 @@ GIVEN = {
     "pixel_value": "pixel_prior",
     "input_path": "input",
     "resume_path": "resume",
+    "style_path": "style",
+    "reference_paths": "references",
 }
 """The command parameters that are not config options: the `Given` field each one fills."""
 
