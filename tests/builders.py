@@ -390,6 +390,47 @@ def tiny_pipelines(root):
     return root
 
 
+def tiny_ip_adapter(folder, pipeline):
+    """A tiny random IP-Adapter for the Stable Diffusion pipeline folder `pipeline` (as
+    `tiny_pipelines` writes it), in `folder`: ip-adapter.safetensors (the image projection to 4
+    tokens, and the keys and values of each cross-attention layer) and image_encoder/, a tiny
+    random CLIP image encoder (16² images, embeddings of 12)."""
+    from diffusers import UNet2DConditionModel
+    from safetensors.torch import save_file
+    from transformers import CLIPVisionConfig, CLIPVisionModelWithProjection
+
+    torch.manual_seed(0)
+    folder.mkdir(parents=True, exist_ok=True)
+    config = CLIPVisionConfig(
+        hidden_size=16,
+        intermediate_size=32,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        image_size=16,
+        patch_size=8,
+        projection_dim=12,
+    )
+    CLIPVisionModelWithProjection(config).save_pretrained(folder / "image_encoder")
+    unet = UNet2DConditionModel.from_pretrained(pipeline / "unet")
+    g = torch.Generator().manual_seed(0)
+    cross = unet.config.cross_attention_dim
+    tensors = {
+        "image_proj.proj.weight": torch.randn(4 * cross, 12, generator=g),
+        "image_proj.proj.bias": torch.randn(4 * cross, generator=g),
+        "image_proj.norm.weight": torch.ones(cross),
+        "image_proj.norm.bias": torch.zeros(cross),
+    }
+    key = 1  # diffusers numbers the cross-attention layers 1, 3, 5, ...
+    for name in unet.attn_processors:
+        if name.endswith("attn2.processor"):
+            width = unet.get_submodule(name.removesuffix(".processor")).to_k.weight.shape[0]
+            for part in ("to_k_ip", "to_v_ip"):
+                tensors[f"ip_adapter.{key}.{part}.weight"] = torch.randn(width, cross, generator=g)
+            key += 2
+    save_file(tensors, folder / "ip-adapter.safetensors")
+    return folder
+
+
 def batch_folder(folder, entries: list[dict], turntable: bytes, failed=()):
     """A batch's OUTDIR as `m3d batch` leaves it, without running its jobs: the jobs of a job
     file of `entries` (read by m3d.batch.jobs), each in its folder with the record that

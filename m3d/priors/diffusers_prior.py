@@ -15,8 +15,10 @@ The folder is checked before anything is loaded (m3d.priors.diffusers_folder): n
 anywhere in it, each component of a class known for it, weights in readable safetensors only.
 
 fp16 on CUDA, fp32 on CPU. OPTIONS, comma-separated: `attention-slicing`, `vae-slicing` (on by
-default on CUDA), and `cpu-offload`, which keeps the text encoder on the CPU (prompts are encoded
-once and cached, so it is used only for new prompts). Prompt embeddings are cached in memory and
+default on CUDA), `cpu-offload`, which keeps the text encoder on the CPU (prompts are encoded
+once and cached, so it is used only for new prompts), and `ip-adapter=DIR`, an IP-Adapter that
+makes a Stable Diffusion prior read reference images (m3d.priors.ip_adapter; --style,
+--reference). Prompt embeddings are cached in memory and
 on disk (`$M3D_CACHE`, else `$XDG_CACHE_HOME/m3d`, else ~/.cache/m3d, in `prompts/`), keyed by the
 model's text encoder and the prompt, as safetensors files.
 """
@@ -34,35 +36,60 @@ from m3d.cache import cache_folder
 from m3d.errors import InputError
 from m3d.formats.cached import read_cached, write_cached
 from m3d.priors.diffusers_folder import WEIGHTS, pipeline_space, resolve_folder
+from m3d.priors.ip_adapter import adapter_files, load_ip_adapter
 from m3d.priors.protocol import PromptEmbedding
 from m3d.priors.schedule import NoiseSchedule
 
-OPTIONS = ("attention-slicing", "vae-slicing", "cpu-offload")
+OPTIONS = ("attention-slicing", "vae-slicing", "cpu-offload", "ip-adapter=DIR")
 GUIDANCE = {"latent": 100.0, "pixel": 20.0}  # threestudio's known-good Magic3D settings
+
+
+def parse_options(value: str) -> tuple[str, list[str], str | None]:
+    """The target of `diffusers:value` (PATH_OR_ID[#OPTIONS]), its flags and its IP-Adapter
+    (None: none); an unknown option is an InputError."""
+    target, _, options = value.partition("#")
+    chosen, adapter = [], None
+    for option in (o for o in options.split(",") if o):
+        name, equals, argument = option.partition("=")
+        if name == "ip-adapter" and equals and argument:
+            adapter = argument
+        elif option in OPTIONS[:3]:
+            chosen.append(option)
+        else:
+            raise InputError(
+                f"--prior diffusers:{value}: unknown option {option!r}; use {', '.join(OPTIONS)}"
+            )
+    if adapter is not None and "attention-slicing" in chosen:  # sliced attention drops it
+        raise InputError(
+            f"--prior diffusers:{value}: attention-slicing replaces an IP-Adapter's attention; "
+            "leave one of them out"
+        )
+    return target, chosen, adapter
 
 
 def load_diffusers_prior(value: str, device: str = "cpu", allow_download: bool = False):
     """The prior `diffusers:value` names (value: PATH_OR_ID[#OPTIONS])."""
-    target, _, options = value.partition("#")
-    chosen = [o for o in options.split(",") if o]
-    unknown = [o for o in chosen if o not in OPTIONS]
-    if unknown:
-        raise InputError(
-            f"--prior diffusers:{value}: unknown option {unknown[0]!r}; use {', '.join(OPTIONS)}"
-        )
+    target, chosen, adapter = parse_options(value)
+    files = adapter_files(adapter) if adapter is not None else None
     allow_download = allow_download or os.environ.get("M3D_ALLOW_DOWNLOAD") == "1"
     folder = resolve_folder(target, allow_download)
     space, index = pipeline_space(folder, target)
-    return DiffusersPrior(folder, space, index, torch.device(device), chosen)
+    if files is not None and space != "latent":
+        raise InputError(
+            f"--prior diffusers:{value}: an IP-Adapter is for a Stable Diffusion pipeline, not "
+            "DeepFloyd IF"
+        )
+    return DiffusersPrior(folder, space, index, torch.device(device), chosen, files)
 
 
 class DiffusersPrior:
     """A diffusers pipeline's components behind the Prior protocol."""
 
     camera_aware = False  # the pipelines know a view by its prompt's view words only
-    image_conditioned = False
 
-    def __init__(self, folder: Path, space: str, index: dict, device, options) -> None:
+    def __init__(
+        self, folder: Path, space: str, index: dict, device, options, adapter=None
+    ) -> None:
         import diffusers
         import transformers
 
@@ -106,6 +133,9 @@ class DiffusersPrior:
                 self.vae.enable_slicing()
         else:
             self.image_size = side
+        self.adapter = None  # IP-Adapter (m3d.priors.ip_adapter): reference images
+        if adapter is not None:
+            self.adapter = load_ip_adapter(adapter, unet)
         if "attention-slicing" in options:
             unet.set_attention_slice("auto")
         self.offload = "cpu-offload" in options
@@ -130,8 +160,15 @@ class DiffusersPrior:
         decoded = self.vae.decode((latents / self.scaling).to(self.dtype)).sample.float()
         return ((decoded + 1) / 2).clamp(0, 1)
 
+    @property
+    def image_conditioned(self) -> bool:
+        return self.adapter is not None
+
     def encode_references(self, images: Tensor) -> Tensor:
-        raise ValueError("encode_references: this pipeline has no image conditioning")
+        """The IP-Adapter's tokens of reference images in [0, 1] (any size)."""
+        if self.adapter is None:
+            raise ValueError("encode_references: this pipeline has no image conditioning")
+        return self.adapter.tokens(images.to(self.device))
 
     def predict_noise(
         self,
@@ -141,7 +178,11 @@ class DiffusersPrior:
         camera: Tensor | None = None,
         reference: Tensor | None = None,
     ) -> Tensor:
-        out = self.denoiser(noisy.to(self.dtype), t, embedding).float()
+        if self.adapter is not None and reference is None:  # a row of zero tokens: none
+            tokens = self.adapter.projection_shape
+            reference = torch.zeros(len(noisy), *tokens, device=noisy.device, dtype=self.dtype)
+        image = None if reference is None else reference.to(noisy.device, self.dtype)
+        out = self.denoiser(noisy.to(self.dtype), t, embedding, image).float()
         if self.prediction == "v_prediction":
             abar = self.schedule.alphas_cumprod.to(noisy.device)[t].view(-1, 1, 1, 1)
             out = abar.sqrt() * out + (1 - abar).sqrt() * noisy
@@ -156,6 +197,8 @@ class DiffusersPrior:
         for name, module in self.modules().items():
             keep_on_cpu = name == "text_encoder" and self.offload
             module.to("cpu" if keep_on_cpu else self.device, self.dtype)
+        if self.adapter is not None:
+            self.adapter.to(self.device, self.dtype)
         return self
 
     # --- prompt embeddings, cached in memory and on disk -----------------------------------------
@@ -199,14 +242,16 @@ class DiffusersPrior:
 
 class DiffusersUNet(nn.Module):
     """A diffusers U-Net behind the builtin denoisers' call: eps(x_t, t, text tokens), with IF's
-    learned-variance channels dropped (also what `m3d prior export-onnx` exports)."""
+    learned-variance channels dropped (also what `m3d prior export-onnx` exports); an
+    IP-Adapter's U-Net also takes the image's tokens, through its added conditions."""
 
     def __init__(self, unet: nn.Module) -> None:
         super().__init__()
         self.unet = unet
 
-    def forward(self, noisy: Tensor, t: Tensor, text: Tensor) -> Tensor:
-        out = self.unet(noisy, t, encoder_hidden_states=text).sample
+    def forward(self, noisy: Tensor, t: Tensor, text: Tensor, image: Tensor | None = None):
+        added = None if image is None else {"image_embeds": [image[:, None]]}
+        out = self.unet(noisy, t, encoder_hidden_states=text, added_cond_kwargs=added).sample
         return out[:, : noisy.shape[1]]
 
 

@@ -30,7 +30,8 @@ from m3d.formats.manifest import PriorRef
 from m3d.priors.builtin.model import BuiltinPrior, load_builtin_prior
 from m3d.priors.builtin.text import vocabulary
 from m3d.priors.diffusers_folder import pipeline_identity
-from m3d.priors.diffusers_prior import load_diffusers_prior
+from m3d.priors.diffusers_prior import load_diffusers_prior, parse_options
+from m3d.priors.ip_adapter import adapter_files
 from m3d.priors.onnx_prior import load_onnx_prior
 from m3d.priors.personal import is_personal, load_personal, parts_of
 from m3d.priors.protocol import Prior
@@ -81,8 +82,12 @@ def prior_ref(value: str | None, space: str) -> PriorRef:
     spec = parse_prior(value, space)
     path = shipped_weights(spec.target) if spec.backend == "builtin" else Path(spec.target)
     if spec.backend == "diffusers":
-        folder = Path(spec.target.partition("#")[0]).expanduser()
+        target, _, adapter = parse_options(spec.target)
+        folder = Path(target).expanduser()
         digest = pipeline_identity(folder, spec.target) if folder.is_dir() else None
+        if digest is not None and adapter is not None:  # the IP-Adapter's files too
+            both = digest + adapter_files(adapter).identity()
+            digest = hashlib.sha256(both.encode()).hexdigest()
         return PriorRef(spec.describe(), digest)
     if spec.backend == "onnx" and path.is_dir():
         path = path / "denoiser.onnx"

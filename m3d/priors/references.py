@@ -44,7 +44,8 @@ class References:
         if not prior.image_conditioned:
             raise InputError(
                 "--style/--reference: this prior has no image conditioning; use a builtin prior "
-                "trained with references or a Stable Diffusion folder with --ip-adapter"
+                "trained with references or Stable Diffusion with an IP-Adapter "
+                "(diffusers:PATH#ip-adapter=DIR)"
             )
         if not images or ("style" in images and len(images) > 1):
             raise ValueError("References.encode: a style image alone, or labelled directions")
