@@ -218,3 +218,58 @@ def test_references_go_to_every_image_conditioned_prior_of_the_run(files):
     assert guide.encoded(latent, builtin.model).pixel is None
     with pytest.raises(InputError, match="no image conditioning"):
         guide.encoded(builtin.model)
+
+
+def _style_sweep(files, tmp_path):
+    from m3d.batch.jobs import read_jobs
+
+    jobs_file = tmp_path / "jobs.jsonl"
+    entry = {
+        "prompt": "a cube",
+        "prior": str(files / "pixel.prior"),
+        "style": str(files / "{colour}.png"),
+        "vars": {"colour": ["red", "blue"]},
+        "coarse": {**SMALL, "style_weights": [40, 60]},
+        "refine": False,
+        "preset": "cpu",
+    }
+    jobs_file.write_text(json.dumps(entry) + "\n")
+    return read_jobs(jobs_file)
+
+
+def test_a_batch_sweep_varies_the_style_image(files, tmp_path):
+    jobs = _style_sweep(files, tmp_path)
+    assert [j.style for j in jobs] == [str(files / "red.png"), str(files / "blue.png")]
+    assert jobs[0].id != jobs[1].id and jobs[0].coarse["style_weights"] == [40, 60]
+
+
+@pytest.mark.slow
+def test_a_batch_job_runs_its_stages_with_its_style(files, tmp_path):
+    from m3d.batch.pipeline import run_job
+
+    jobs = _style_sweep(files, tmp_path)
+    record = run_job(jobs[0], tmp_path / "out", None, "cpu")
+    assert record["status"] == "done", record["error"]
+    made = _read(tmp_path / "out" / "field.m3d").manifest.lineage[-1].config
+    assert made["style_image"] == _sha(files / "red.png")
+    assert made["style_weights"] == [40.0, 60.0]
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"style": "missing.png"}, "style 'missing.png': no such image file"),
+        ({"reference": {"left": "a.png"}}, "reference.left: not a view; use front, side"),
+        ({"reference": "front.png"}, "reference: give a table of images by view"),
+        ({"style": "{shade}.png"}, "use only the sweep's {variables}"),
+        ({"coarse": {"style_image": "x"}}, "coarse.style_image: m3d coarse has no option"),
+    ],
+)
+def test_a_batch_job_s_images_are_checked_before_any_work(files, tmp_path, change, message):
+    from m3d.batch.jobs import read_jobs
+
+    entry = {"prompt": "a {colour} cube", "vars": {"colour": ["red"]}, **change}
+    jobs_file = tmp_path / "jobs.jsonl"
+    jobs_file.write_text(json.dumps(entry) + "\n")
+    with pytest.raises(InputError, match=message.replace("{", r"\{").replace("}", r"\}")):
+        read_jobs(jobs_file)

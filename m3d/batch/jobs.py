@@ -32,6 +32,7 @@ from m3d.errors import InputError
 from m3d.formats.configs import coerce, config_to_dict, field_type
 from m3d.formats.mesh_export import EXPORTERS, slug
 from m3d.priors.load import parse_prior, prior_ref
+from m3d.priors.references import DIRECTIONS
 from m3d.stages.config import (
     PRESETS,
     CoarseConfig,
@@ -49,7 +50,7 @@ STAGE_CONFIGS = {
     "export": (ExportConfig,),
 }
 """The configs whose fields a job's table of each stage may set (refine: its extraction's too)."""
-RECORDED = ("pixel_prior", "base_prompt")
+RECORDED = ("pixel_prior", "base_prompt", "style_image", "reference_images")
 """Config fields a stage fills in as it runs: not settings."""
 STAGE_KEYS = tuple(STAGE_CONFIGS)
 KEYS = {
@@ -60,6 +61,8 @@ KEYS = {
     "preset": "cpu or paper (default: m3d's for the device)",
     "prior": "prior of the coarse stage and of edits (default: the builtin one)",
     "refine_prior": "prior of the refine stage (default: the builtin latent prior)",
+    "style": "a style image guiding every view of coarse (or the edit) and refine ({variables})",
+    "reference": "content images by view ({'front': 'f.png'}), as --reference ({variables})",
     "coarse": "options of m3d coarse, by name ({'iters': 200})",
     "edit": "options of m3d edit",
     "refine": "options of m3d refine, or false to export the coarse field",
@@ -92,6 +95,8 @@ class Job:
     source: str | None = None  # the name of the job whose field this one edits
     sweep: str | None = None  # the sweep it belongs to
     values: dict = field(default_factory=dict)  # its variables' values in the sweep
+    style: str | None = None  # the --style image of its optimizing stages
+    reference: dict = field(default_factory=dict)  # the --reference images, by view
     id: str = ""
 
     def record(self) -> dict:
@@ -197,11 +202,12 @@ def _expand(where: str, entry: dict) -> list[Job]:
     if not variables:
         if "base" in entry:
             raise InputError(f"{where}: base is for a sweep; give vars, or use from")
-        return [Job(name, prompt, where, source=source, **settings)]
+        return [Job(name, prompt, where, source=source, **_images(where, settings, {}))]
     jobs, base = [], None
     if "base" in entry:  # with the entry's seed, or 0 when the seed is swept
         base = f"{name}-base"
         base_settings = {**settings, "seed": 0} if "seed" in variables else settings
+        base_settings = _images(where, base_settings, None)
         jobs.append(Job(base, _text(where, entry, "base"), where, sweep=name, **base_settings))
     names = list(variables)
     for combination in itertools.product(*(variables[n] for n in names)):
@@ -219,10 +225,32 @@ def _expand(where: str, entry: dict) -> list[Job]:
                 source=base or source,
                 sweep=name,
                 values=values,
-                **job_settings,
+                **_images(where, job_settings, values),
             )
         )
     return jobs
+
+
+def _images(where: str, settings: dict, values: dict | None) -> dict:
+    """`settings` with its image paths filled in with the sweep's `values` (None: a sweep's
+    base, which takes only the images that are no templates)."""
+    named = {"style": settings.get("style"), **settings.get("reference", {})}
+    filled = {}
+    for key, path in named.items():
+        if path is None:
+            continue
+        if values is None:
+            if "{" not in path:
+                filled[key] = path
+            continue
+        try:
+            filled[key] = path.format(**values)
+        except (KeyError, IndexError, ValueError):
+            raise InputError(
+                f"{where}: {key} {path!r}: use only the sweep's {{variables}}"
+            ) from None
+    style = filled.pop("style", None)
+    return {**settings, "style": style, "reference": filled}
 
 
 def _settings(where: str, entry: dict) -> dict:
@@ -230,9 +258,11 @@ def _settings(where: str, entry: dict) -> dict:
     settings: dict = {
         "seed": 0 if isinstance(entry.get("seed"), list) else _seed(where, entry.get("seed", 0))
     }
-    for key in ("negative_prompt", "preset", "prior", "refine_prior"):
+    for key in ("negative_prompt", "preset", "prior", "refine_prior", "style"):
         if key in entry:
             settings[key] = _text(where, entry, key)
+    if "reference" in entry:
+        settings["reference"] = _references(where, entry["reference"])
     if settings.get("preset") not in (None, *PRESETS):
         raise InputError(
             f"{where}: preset {settings['preset']!r}: use {' or '.join(sorted(PRESETS))}"
@@ -259,6 +289,20 @@ def _settings(where: str, entry: dict) -> dict:
     return settings
 
 
+def _references(where: str, value) -> dict:
+    """A job's content references: a table of view -> image path."""
+    if not isinstance(value, dict) or not value:
+        raise InputError(
+            f'{where}: reference: give a table of images by view, {{"front": "f.png"}}'
+        )
+    for view, path in value.items():
+        if view not in DIRECTIONS:
+            raise InputError(f"{where}: reference.{view}: not a view; use {', '.join(DIRECTIONS)}")
+        if not isinstance(path, str) or not path.strip():
+            raise InputError(f"{where}: reference.{view}: give an image path")
+    return dict(value)
+
+
 def _check_option(where: str, stage: str, key: str, value) -> None:
     """A setting of a stage's table: a field of the stage's config, of its type and bounds."""
     hint = _hints(stage).get(key)
@@ -266,8 +310,8 @@ def _check_option(where: str, stage: str, key: str, value) -> None:
         raise InputError(
             f"{where}: {stage}.{key}: m3d {stage} has no option --{key.replace('_', '-')}"
         )
-    if not isinstance(value, str | int | float | bool):
-        raise InputError(f"{where}: {stage}.{key}: give a number, a string or a boolean")
+    if not isinstance(value, str | int | float | bool | list):
+        raise InputError(f"{where}: {stage}.{key}: give a number, a string, a boolean or a list")
     flag = _is_flag(hint)
     if flag != isinstance(value, bool):
         wanted = "true or false" if flag else "a value, not true or false"
@@ -386,6 +430,7 @@ def _with_ids(jobs: list[Job]) -> list[Job]:
             if job.refine is not None
             else None,
             "base": ids.get(job.source) if job.source else None,
+            "images": _image_identities(job),
             "m3d": __version__,
             "presets": defaults,
         }
@@ -419,6 +464,18 @@ def _prior_identity(value: str | None, stage: str, where: str) -> list:
         )
         digest = hashlib.sha256(json.dumps(listing).encode()).hexdigest()
     return [ref.id, digest]
+
+
+def _image_identities(job: Job) -> dict:
+    """The sha256 of each image file a job is guided by (a missing one is refused)."""
+    named = {"style": job.style, **job.reference} if job.style else dict(job.reference)
+    found = {}
+    for key, path in named.items():
+        file = Path(path)
+        if not file.is_file():
+            raise InputError(f"{job.where}: {key} {path!r}: no such image file")
+        found[key] = hashlib.sha256(file.read_bytes()).hexdigest()
+    return found
 
 
 def check_prompts(jobs: list[Job]) -> None:

@@ -89,7 +89,7 @@ def _make(job: Job, folder: Path, base: Path | None, device: str, stage, log) ->
     """The job's checkpoints, exported files and turntable; the exported files' names."""
     field, mesh = folder / "field.m3d", folder / "mesh.m3d"
     common = {"negative_prompt": job.negative_prompt or None, "preset": job.preset}
-    common |= {"device": device}
+    common |= {"device": device, "style": job.style, "references": job.reference}
     if job.source is not None:
         if base is None or not (base / "field.m3d").is_file():
             raise JobFailed(f"its base job {job.source!r} has no field")
@@ -124,6 +124,7 @@ def _optimize(stage, given: Given, output: Path, log) -> None:
     if output.is_file():  # an interrupted run: continue it
         log.line(f"  resumed from {output}")
         resumed = {"prior": given.prior, "options": given.options, "device": given.device}
+        resumed |= {"style": given.style, "references": given.references}
         given = Given(resume=str(output), **resumed)
     name = stage.__name__.rsplit(".", 1)[-1]
     saving = Saving(lambda c: _write(output, c), SAVE_EVERY)
