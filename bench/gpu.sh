@@ -7,8 +7,12 @@
 # 1. the tests marked `gpu` (python -m pytest -m gpu): one `gpu_tests` line;
 # 2. the `paper` preset's coarse and refine iterations per second at its batch (32) on CUDA,
 #    through the real commands with the builtin priors (bench/gpu_speed.py): one line per stage;
-# 3. the hash encoding's forward+backward on CUDA against the naive gather (bench/hashgrid.py).
-# Each part has its own time limit, so the whole stays under 8 minutes on one H100.
+# 3. the hash encoding's forward+backward on CUDA against the naive gather (bench/hashgrid.py);
+# 4. image guidance on a real Stable Diffusion with an IP-Adapter (bench/gpu_style.py): coarse
+#    and refine with and without --style, when M3D_SD and M3D_IP_ADAPTER name local folders
+#    (else one `skipped` line).
+# Each part has its own time limit, so the whole stays under 8 minutes on one H100 (10 with
+# part 4).
 # Exit status: 2 without a CUDA device (one line on stderr), 1 if a part failed, else 0.
 
 set -u
@@ -50,5 +54,8 @@ timeout 300 "$PY" bench/gpu_speed.py --device cuda --preset paper --iters 30 --t
 
 # 3. The hash encoding on CUDA (the paper's and the cpu preset's tables).
 timeout 60 "$PY" bench/hashgrid.py --device cuda --repeats 5 || status=1
+
+# 4. Image guidance through an IP-Adapter (each of its four runs at most 40 s).
+timeout 200 "$PY" bench/gpu_style.py --device cuda --preset paper --iters 20 --timeout 40 || status=1
 
 exit $status
