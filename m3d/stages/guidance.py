@@ -25,8 +25,7 @@ from m3d.priors.references import DIRECTIONS, References
 
 WORKS = (
     "give a prior trained with reference images (a prior file of the builtin recipes with "
-    "reference conditioning) or Stable Diffusion with an IP-Adapter "
-    "(--prior diffusers:PATH#ip-adapter=DIR)"
+    "--reference) or Stable Diffusion with an IP-Adapter (--prior diffusers:PATH#ip-adapter=DIR)"
 )
 """What a prior without image conditioning could be replaced with."""
 
