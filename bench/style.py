@@ -25,9 +25,11 @@ then one per summary.
     .venv/bin/python bench/style.py --prior PIXEL.prior --latent-prior LATENT.prior
         [--part style|ablation|content|cost] [--jobs 2] [--seeds 3] [--iters N]
         [--keep DIR] [--plot docs/style-ablation.png]
+    .venv/bin/python bench/style.py --prior P --plot docs/style-ablation.png --from LINES.jsonl
 """
 
 import argparse
+import json
 import os
 import statistics
 import subprocess
@@ -60,6 +62,7 @@ SHAPE_KEPT = 0.5  # IoU with the prompt's shape
 FRONT_RIGHT = 0.5  # front_score above it: the feature on its side, not mirrored
 VIEWS = {"front": 0.0, "side": 90.0, "back": 180.0}
 REFERENCE_SIZE = 32
+COLOUR_AXIS = 60.0  # the plot's colour-error axis
 
 
 def main() -> None:
@@ -73,7 +76,13 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--keep", default=None)
     parser.add_argument("--plot", default=None, help="Where to draw the ablation (PNG).")
+    parser.add_argument("--from", dest="lines", default=None, help="Draw --plot from these lines.")
     args = parser.parse_args()
+    if args.lines:  # the plot of an ablation run before, from its JSON lines
+        lines = Path(args.lines).read_text().splitlines()
+        table = [json.loads(line) for line in lines if '"style_ablation"' in line]
+        plot(table, Path(args.plot))
+        return
     folder = Path(args.keep or tempfile.mkdtemp())
     folder.mkdir(parents=True, exist_ok=True)
     parts = args.part or ["style", "ablation", "content", "cost"]
@@ -317,7 +326,7 @@ def plot(table: list[dict], path: Path) -> None:
     image = Image.new("RGB", (width, height), "white")
     draw = ImageDraw.Draw(image)
     panels = [("joint", "w_joint (w_text 50)", "w_joint"), ("below", "threshold (50,50)", "below")]
-    series = [("color_error", 40.0, (200, 40, 40)), ("iou", 1.0, (40, 90, 200))]
+    series = [("color_error", COLOUR_AXIS, (200, 40, 40)), ("iou", 1.0, (40, 90, 200))]
     series += [("iou_style", 1.0, (120, 120, 120))]
     side = (width - 3 * margin) // 2
     for p, (sweep, title, key) in enumerate(panels):
@@ -325,9 +334,13 @@ def plot(table: list[dict], path: Path) -> None:
         left, top, bottom = margin + p * (side + margin), 40, height - margin
         draw.rectangle([left, top, left + side, bottom], outline="black")
         draw.text((left, 12), title, fill="black")
+        for share in (0.0, 0.5, 1.0):  # the axes: colour error 0 to COLOUR_AXIS, IoU 0 to 1
+            y = bottom - (bottom - top) * share
+            draw.text((left - 26, y - 6), f"{COLOUR_AXIS * share:g}", fill=(200, 40, 40))
+            draw.text((left + side + 4, y - 6), f"{share:g}", fill=(40, 90, 200))
         xs = [r[key] for r in rows]
         low, high = min(xs), max(xs) or 1.0
-        cut = top + (bottom - top) * (1 - COLOR_WORDS_APART / 40.0)
+        cut = top + (bottom - top) * (1 - COLOR_WORDS_APART / COLOUR_AXIS)
         draw.line([left, cut, left + side, cut], fill=(230, 170, 170))
         for name, scale, colour in series:
             points = [
@@ -343,7 +356,8 @@ def plot(table: list[dict], path: Path) -> None:
         for r in rows:
             x = left + side * (r[key] - low) / ((high - low) or 1.0)
             draw.text((x - 8, bottom + 6), f"{r[key]:g}", fill="black")
-    legend = "red: colour error (0-40, pale line 8.1)  blue: IoU prompt's shape  grey: IoU style's"
+    legend = "red: colour error (left axis; pale line: 8.1, the colour taken below it)   "
+    legend += "blue: IoU with the prompt's shape   grey: IoU with the style image's shape (right)"
     draw.text((margin, height - 22), legend, fill="black")
     image.save(path)
 
