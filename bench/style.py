@@ -14,6 +14,10 @@ by `m3d eval` against world captions. Parts (`--part`, repeatable; default all):
   colour error, IoU with the prompt's shape and with the style's; the plot `--plot PNG`.
 - `content`: "a mug" with front, side and back renders of the mug as --reference, and without,
   over `--seeds` seeds. Goal: front_score above 0.5 (the handle on its side) in 2 of 3.
+- `prior`: how much the prior's prediction moves with the style image, against how much it moves
+  with the prompt, on renders of the first pair's prompt shape at the timesteps below the
+  threshold: median of |eps(text, image) - eps(text)| / |eps(text) - eps()| (the image term's
+  share of the guidance at equal weights; what the other parts can take from the prior).
 - `cost`: one SDS step on the cpu preset's coarse batch with and without a style image (the
   extended guidance's one more denoiser batch; median of `--repeats`), and the whole pipeline
   (coarse, refine with the latent prior beside the pixel prior, export) with and without
@@ -69,7 +73,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--prior", required=True, help="An image-conditioned pixel prior file.")
     parser.add_argument("--latent-prior", default=None, help="Its latent prior (cost: refine).")
-    parser.add_argument("--part", action="append", choices=["style", "ablation", "content", "cost"])
+    parser.add_argument("--part", action="append", choices=list(PARTS))
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--iters", type=int, default=None)
@@ -85,7 +89,7 @@ def main() -> None:
         return
     folder = Path(args.keep or tempfile.mkdtemp())
     folder.mkdir(parents=True, exist_ok=True)
-    parts = args.part or ["style", "ablation", "content", "cost"]
+    parts = args.part or list(PARTS)
     for part in parts:
         PARTS[part](folder, args)
 
@@ -296,6 +300,36 @@ def cost_part(folder: Path, args) -> None:
         )
 
 
+def prior_part(folder: Path, args) -> None:
+    from m3d.formats.images import read_picture
+    from m3d.priors.load import open_prior
+    from m3d.priors.protocol import add_noise
+    from m3d.stages.guidance import picture_tensor
+
+    prior = open_prior(args.prior, "pixel").model
+    shape, style = PAIRS[0]
+    picture = picture_tensor(read_picture(style_image(style, folder)))
+    generator = torch.Generator().manual_seed(0)
+    cameras = sample_cameras(16, COARSE_CAMERAS, generator)
+    shot = render(describe(shape, "white"), cameras, prior.image_size, generator, "diffuse")
+    x = prior.encode_images(shot.images.permute(0, 3, 1, 2))
+    prompts = [f"a {shape}, {view} view" for view in cameras.view_labels()]
+    embedding = prior.encode_prompts(prompts, [""] * len(prompts))
+    with torch.no_grad():
+        tokens = prior.encode_references(picture).expand(len(x), -1, -1)
+        shares = {}
+        for fraction in (0.1, 0.25, 0.4):
+            t = torch.full((len(x),), int(fraction * prior.schedule.steps))
+            noise = torch.randn(x.shape, generator=generator)
+            noisy = add_noise(prior.schedule, x, noise, t)
+            empty = prior.predict_noise(noisy, t, embedding.uncond)
+            text = prior.predict_noise(noisy, t, embedding.cond)
+            both = prior.predict_noise(noisy, t, embedding.cond, None, tokens)
+            image = (both - text).flatten(1).norm(dim=1)
+            shares[fraction] = float((image / (text - empty).flatten(1).norm(dim=1)).median())
+    emit(bench="style_prior", image_share={f"t={k:g}": round(v, 3) for k, v in shares.items()})
+
+
 def pipeline(folder: Path, args, image: Path | None) -> float:
     """Seconds of coarse, refine and export of the first pair's prompt, with `image` as style."""
     name = "styled" if image else "plain"
@@ -311,7 +345,13 @@ def pipeline(folder: Path, args, image: Path | None) -> float:
     return total
 
 
-PARTS = {"style": style_part, "ablation": ablation_part, "content": content_part, "cost": cost_part}
+PARTS = {
+    "style": style_part,
+    "ablation": ablation_part,
+    "content": content_part,
+    "prior": prior_part,
+    "cost": cost_part,
+}
 
 
 # --- the plot ---------------------------------------------------------------------------------
