@@ -179,6 +179,41 @@ def tiny_latent_prior():
     return prior
 
 
+def tiny_referenced_prior(latent: bool = False):
+    """`tiny_pixel_prior` (or `tiny_latent_prior`) that also reads reference images, its
+    reference attention not zero (so that an image changes its predictions)."""
+    from m3d.priors.builtin.model import with_branches
+
+    plain = tiny_latent_prior() if latent else tiny_pixel_prior()
+    prior = with_branches(plain, reference=True)
+    generator = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for layer in (prior.denoiser.attend2_reference, prior.denoiser.attend3_reference):
+            weight = layer.attention.out_proj.weight
+            weight.copy_(torch.randn(weight.shape, generator=generator) * 0.5)
+    for module in prior.modules().values():
+        module.eval().requires_grad_(False)
+    return prior
+
+
+def prior_file(path, prior):
+    """A builtin prior written as a prior file (`--prior PATH`), as its recipe records it."""
+    from m3d.formats.checkpoint import Checkpoint, checkpoint_to_bytes
+    from m3d.formats.configs import config_to_dict
+    from m3d.formats.manifest import Manifest, StageRecord
+    from m3d.priors.builtin.model import LATENT_RECIPE, PIXEL_RECIPE
+
+    recipe = PIXEL_RECIPE if prior.space == "pixel" else LATENT_RECIPE
+    record = StageRecord(recipe, {"prior": config_to_dict(prior.config)})
+    tensors = {
+        f"{name}.{key}": value.contiguous()
+        for name, module in prior.modules().items()
+        for key, value in module.state_dict().items()
+    }
+    path.write_bytes(checkpoint_to_bytes(Checkpoint(Manifest("prior", lineage=(record,)), tensors)))
+    return path
+
+
 FIGURE_CENTRE = (0.1, 0.2, 0.3)
 
 
@@ -353,6 +388,47 @@ def tiny_pipelines(root):
     )
     deepfloyd.save_pretrained(root / "if")
     return root
+
+
+def tiny_ip_adapter(folder, pipeline):
+    """A tiny random IP-Adapter for the Stable Diffusion pipeline folder `pipeline` (as
+    `tiny_pipelines` writes it), in `folder`: ip-adapter.safetensors (the image projection to 4
+    tokens, and the keys and values of each cross-attention layer) and image_encoder/, a tiny
+    random CLIP image encoder (16² images, embeddings of 12)."""
+    from diffusers import UNet2DConditionModel
+    from safetensors.torch import save_file
+    from transformers import CLIPVisionConfig, CLIPVisionModelWithProjection
+
+    torch.manual_seed(0)
+    folder.mkdir(parents=True, exist_ok=True)
+    config = CLIPVisionConfig(
+        hidden_size=16,
+        intermediate_size=32,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        image_size=16,
+        patch_size=8,
+        projection_dim=12,
+    )
+    CLIPVisionModelWithProjection(config).save_pretrained(folder / "image_encoder")
+    unet = UNet2DConditionModel.from_pretrained(pipeline / "unet")
+    g = torch.Generator().manual_seed(0)
+    cross = unet.config.cross_attention_dim
+    tensors = {
+        "image_proj.proj.weight": torch.randn(4 * cross, 12, generator=g),
+        "image_proj.proj.bias": torch.randn(4 * cross, generator=g),
+        "image_proj.norm.weight": torch.ones(cross),
+        "image_proj.norm.bias": torch.zeros(cross),
+    }
+    key = 1  # diffusers numbers the cross-attention layers 1, 3, 5, ...
+    for name in unet.attn_processors:
+        if name.endswith("attn2.processor"):
+            width = unet.get_submodule(name.removesuffix(".processor")).to_k.weight.shape[0]
+            for part in ("to_k_ip", "to_v_ip"):
+                tensors[f"ip_adapter.{key}.{part}.weight"] = torch.randn(width, cross, generator=g)
+            key += 2
+    save_file(tensors, folder / "ip-adapter.safetensors")
+    return folder
 
 
 def batch_folder(folder, entries: list[dict], turntable: bytes, failed=()):

@@ -20,6 +20,7 @@ preset, stage options, formats, the priors' identities and weights' hashes, the 
 and m3d's version), so that a re-run finds the jobs it has already done.
 """
 
+import contextlib
 import hashlib
 import itertools
 import json
@@ -37,6 +38,7 @@ from m3d.formats import json_text
 from m3d.formats.configs import coerce, config_to_dict, field_type
 from m3d.formats.mesh_export import EXPORTERS, exporter_for, slug
 from m3d.priors.load import parse_prior, prior_ref
+from m3d.priors.references import DIRECTIONS
 from m3d.stages.config import (
     PRESETS,
     BatchConfig,
@@ -55,7 +57,7 @@ STAGE_CONFIGS = {
     "export": (ExportConfig,),
 }
 """The configs whose fields a job's table of each stage may set (refine: its extraction's too)."""
-RECORDED = ("pixel_prior", "base_prompt")
+RECORDED = ("pixel_prior", "base_prompt", "style_image", "reference_images")
 """Config fields a stage fills in as it runs: not settings."""
 STAGE_KEYS = tuple(STAGE_CONFIGS)
 KEYS = {
@@ -66,6 +68,8 @@ KEYS = {
     "preset": "cpu or paper (default: m3d's for the device)",
     "prior": "prior of the coarse stage and of edits (default: the builtin one)",
     "refine_prior": "prior of the refine stage (default: the builtin latent prior)",
+    "style": "a style image guiding every view of coarse (or the edit) and refine ({variables})",
+    "reference": "content images by view ({'front': 'f.png'}), as --reference ({variables})",
     "coarse": "options of m3d coarse, by name ({'iters': 200})",
     "edit": "options of m3d edit",
     "refine": "options of m3d refine, or false to export the coarse field",
@@ -101,6 +105,8 @@ class Job:
     sweep: str | None = None  # the sweep it belongs to
     values: dict = field(default_factory=dict)  # its variables' values in the sweep
     variables: dict = field(default_factory=dict)  # the sweep's variables: name -> values
+    style: str | None = None  # the --style image of its optimizing stages
+    reference: dict = field(default_factory=dict)  # the --reference images, by view
     id: str = ""
 
     def record(self) -> dict:
@@ -225,20 +231,22 @@ def _expand(where: str, entry: dict) -> list[Job]:
     source = _text(where, entry, "from")
     if source is not None and "base" in entry:
         raise InputError(f"{where}: from and base: a sweep edits its base; give one of them")
-    if variables:
-        _check_template(where, prompt, variables)
-    elif "{" in prompt or "}" in prompt:
+    if not variables and ("{" in prompt or "}" in prompt):
         raise InputError(f"{where}: the prompt has braces but the job no vars; give vars")
     settings = _settings(where, entry)
+    if variables:
+        images = [settings.get("style"), *settings.get("reference", {}).values()]
+        _check_template(where, prompt, variables, [p for p in images if isinstance(p, str)])
     name = _text(where, entry, "name") or _default_name(prompt, variables, settings["seed"])
     if not variables:
         if "base" in entry:
             raise InputError(f"{where}: base is for a sweep; give vars, or use from")
-        return [Job(name, prompt, where, source=source, **settings)]
+        return [Job(name, prompt, where, source=source, **_images(where, settings, {}))]
     jobs, base = [], None
     if "base" in entry:  # with the entry's seed, or 0 when the seed is swept
         base = f"{name}-base"
         base_settings = {**settings, "seed": 0} if "seed" in variables else settings
+        base_settings = _images(where, base_settings, None)
         base_prompt = _text(where, entry, "base")
         jobs.append(Job(base, base_prompt, where, sweep=name, variables=variables, **base_settings))
     names = list(variables)
@@ -262,15 +270,15 @@ def _expand(where: str, entry: dict) -> list[Job]:
                 sweep=name,
                 values=values,
                 variables=variables,
-                **job_settings,
+                **_images(where, job_settings, values),
             )
         )
     return jobs
 
 
-def _check_template(where: str, prompt: str, variables: dict) -> None:
+def _check_template(where: str, prompt: str, variables: dict, images: list) -> None:
     """A sweep's prompt names each variable plainly ({colour}): every one of `variables` (but
-    the seed, which sweeps the seed itself) and no other."""
+    the seed, which sweeps the seed itself, and those its `images`' paths name) and no other."""
     try:
         fields = [(f, spec, conv) for _, f, spec, conv in string.Formatter().parse(prompt)]
     except ValueError as error:
@@ -282,6 +290,9 @@ def _check_template(where: str, prompt: str, variables: dict) -> None:
     missing = sorted(used - set(variables))
     if missing:
         raise InputError(f"{where}: the prompt uses {{{missing[0]}}}, which vars does not give")
+    for path in images:  # a variable may sweep an image alone (_images checks these templates)
+        with contextlib.suppress(ValueError):
+            used |= {f for _, f, _, _ in string.Formatter().parse(path) if f}
     unused = [name for name in variables if name not in used and name != "seed"]
     if unused:
         raise InputError(
@@ -290,14 +301,38 @@ def _check_template(where: str, prompt: str, variables: dict) -> None:
         )
 
 
+def _images(where: str, settings: dict, values: dict | None) -> dict:
+    """`settings` with its image paths filled in with the sweep's `values` (None: a sweep's
+    base, which takes only the images that are no templates)."""
+    named = {"style": settings.get("style"), **settings.get("reference", {})}
+    filled = {}
+    for key, path in named.items():
+        if path is None:
+            continue
+        if values is None:
+            if "{" not in path:
+                filled[key] = path
+            continue
+        try:
+            filled[key] = path.format(**values)
+        except (KeyError, IndexError, ValueError):
+            raise InputError(
+                f"{where}: {key} {path!r}: use only the sweep's {{variables}}"
+            ) from None
+    style = filled.pop("style", None)
+    return {**settings, "style": style, "reference": filled}
+
+
 def _settings(where: str, entry: dict) -> dict:
     """The keyword arguments of `Job` that an entry sets (besides name, prompt and sources)."""
     settings: dict = {
         "seed": 0 if isinstance(entry.get("seed"), list) else _seed(where, entry.get("seed", 0))
     }
-    for key in ("negative_prompt", "preset", "prior", "refine_prior"):
+    for key in ("negative_prompt", "preset", "prior", "refine_prior", "style"):
         if key in entry:
             settings[key] = _text(where, entry, key)
+    if "reference" in entry:
+        settings["reference"] = _references(where, entry["reference"])
     if settings.get("preset") not in (None, *PRESETS):
         raise InputError(
             f"{where}: preset {quoted(settings['preset'])}: use {' or '.join(sorted(PRESETS))}"
@@ -329,14 +364,28 @@ def _settings(where: str, entry: dict) -> dict:
     return settings
 
 
+def _references(where: str, value) -> dict:
+    """A job's content references: a table of view -> image path."""
+    if not isinstance(value, dict) or not value:
+        raise InputError(
+            f'{where}: reference: give a table of images by view, {{"front": "f.png"}}'
+        )
+    for view, path in value.items():
+        if view not in DIRECTIONS:
+            raise InputError(f"{where}: reference.{view}: not a view; use {', '.join(DIRECTIONS)}")
+        if not isinstance(path, str) or not path.strip():
+            raise InputError(f"{where}: reference.{view}: give an image path")
+    return dict(value)
+
+
 def _check_option(where: str, stage: str, key: str, value) -> None:
     """A setting of a stage's table: a field of the stage's config, of its type and bounds."""
     hint = _hints(stage).get(key)
     if hint is None:
         option = f"--{key.replace('_', '-')}" if key.isidentifier() else _shown(key)
         raise InputError(f"{where}: {stage}.{_key(key)}: m3d {stage} has no option {option}")
-    if not isinstance(value, str | int | float | bool):
-        raise InputError(f"{where}: {stage}.{key}: give a number, a string or a boolean")
+    if not isinstance(value, str | int | float | bool | list):
+        raise InputError(f"{where}: {stage}.{key}: give a number, a string, a boolean or a list")
     if isinstance(value, str) and len(value) > TEXT_CHARS:
         raise InputError(f"{where}: {stage}.{key}: more than {TEXT_CHARS} characters")
     flag = _is_flag(hint)
@@ -482,6 +531,7 @@ def _with_ids(jobs: list[Job]) -> list[Job]:
             if job.refine is not None
             else None,
             "base": ids.get(job.source) if job.source else None,
+            "images": _image_identities(job),
             "m3d": __version__,
             "presets": presets,
         }
@@ -509,6 +559,18 @@ def _prior_identity(value: str | None, stage: str, where: str) -> list:
     except InputError as error:
         raise InputError(f"{where}: {error}") from None
     return [ref.id, ref.sha256]
+
+
+def _image_identities(job: Job) -> dict:
+    """The sha256 of each image file a job is guided by (a missing one is refused)."""
+    named = {"style": job.style, **job.reference} if job.style else dict(job.reference)
+    found = {}
+    for key, path in named.items():
+        file = Path(path)
+        if not file.is_file():
+            raise InputError(f"{job.where}: {key} {path!r}: no such image file")
+        found[key] = hashlib.sha256(file.read_bytes()).hexdigest()
+    return found
 
 
 def check_prompts(jobs: list[Job]) -> None:
