@@ -64,8 +64,9 @@ class Given:
     read: Reader = read_path
     style: str | Picture | None = None
     """The `--style` image: a path, or a picture read already (m3d.formats.images)."""
-    references: Mapping[str, str | Picture] = field(default_factory=dict)
-    """The `--reference` images by view (front, side, back, overhead): paths or pictures."""
+    references: Mapping[str, str | Picture] | None = None
+    """The `--reference` images by view (front, side, back, overhead): paths or pictures
+    (None: none)."""
 
 
 @dataclass(frozen=True)
