@@ -650,7 +650,9 @@ def _wait_for(check, seconds: float) -> bool:
 def test_a_folder_takes_one_batch_and_a_killed_batch_leaves_no_worker_and_no_lock(tmp_path):
     """A second batch on a folder in use is refused (exit 2, one line naming the first);
     SIGKILL of the first ends its worker too (the parent-death signal: its job saves and
-    stops), and the folder is free again."""
+    stops), and the folder is free again. The batch starts with SIGINT ignored, as a background
+    job of a non-interactive shell does (`m3d batch ... &` in a script): its worker still hears
+    the parent-death signal."""
     job = {**TINY, "prompt": "a red cube", "coarse": {"iters": 5000, "batch": 1, "resolution": 8}}
     jobs, out = _jsonl(tmp_path / "j.jsonl", job), tmp_path / "out"
     first = subprocess.Popen(
@@ -658,6 +660,7 @@ def test_a_folder_takes_one_batch_and_a_killed_batch_leaves_no_worker_and_no_loc
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN),
     )
     try:
         (job_id,) = [j.id for j in read_jobs(jobs)]

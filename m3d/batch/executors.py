@@ -30,6 +30,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable
+from functools import partial
 from multiprocessing.connection import wait
 from pathlib import Path
 
@@ -194,6 +195,9 @@ def _serve(connection, threads: int, parent: int) -> None:
     """A worker process: jobs from the batch, one at a time, until told to end (or until the
     batch, process `parent`, is gone)."""
     os.setsid()  # Ctrl-C at the terminal goes to the batch, which asks each worker once
+    # The batch's stop requests are SIGINT and SIGTERM, heard even where the batch was started
+    # with SIGINT ignored (a background job of a non-interactive shell: `m3d batch ... &`).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, _terminated)
     _stop_with(parent)
     import torch  # once for all the worker's jobs
@@ -225,19 +229,31 @@ PR_SET_PDEATHSIG = 1  # prctl(2)
 
 
 def _stop_with(parent: int) -> None:
-    """Have this worker interrupted (SIGINT: its job saves and stops) when process `parent`
+    """Have this worker interrupted once (SIGINT: its job saves and stops) when process `parent`
     ends, however it ends: through the kernel's parent-death signal on Linux, else by a
-    thread that watches for the worker being handed to another parent."""
+    thread that watches for the worker being handed to another parent.
+
+    The kernel sends the parent-death signal each time the worker's parent thread ends, so a
+    batch with several threads that is killed sends it several times; a second SIGINT would
+    stop the job at once, unsaved. So the signal is SIGUSR1, and its handler interrupts the job
+    only once, and only when the worker has been handed to a process other than `parent`."""
     if sys.platform == "linux":
         import ctypes
 
+        signal.signal(signal.SIGUSR1, partial(_parent_ended, parent, []))
         libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGINT, 0, 0, 0) != 0:
+        if libc.prctl(PR_SET_PDEATHSIG, signal.SIGUSR1, 0, 0, 0) != 0:
             raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
     else:
         threading.Thread(target=_watch, args=(parent,), daemon=True).start()
     if os.getppid() != parent:  # it ended before the signal was asked for
         os.kill(os.getpid(), signal.SIGINT)
+
+
+def _parent_ended(parent: int, told: list, signum: int, frame: object) -> None:
+    if os.getppid() != parent and not told:
+        told.append(True)
+        signal.raise_signal(signal.SIGINT)
 
 
 def _watch(parent: int) -> None:
