@@ -12,6 +12,13 @@ def quoted(text: str, limit: int = 80) -> str:
     return repr(text) if len(text) <= limit else repr(text[:limit]) + "…"
 
 
+def quoted_words(words: list[str], limit: int = 5) -> str:
+    """The first `limit` of `words`, each quoted (and cut) for a one-line message, and how many
+    more there are."""
+    shown = ", ".join(quoted(w, 20) for w in words[:limit])
+    return shown + (f" and {len(words) - limit} more" if len(words) > limit else "")
+
+
 class M3dError(Exception):
     """A runtime failure, reported as one line; exit code 1."""
 

@@ -62,6 +62,24 @@ def test_prompts_outside_the_world_are_errors(prompt, message):
     assert caught.value.exit_code == 2
 
 
+@pytest.mark.parametrize(
+    "prompt",
+    [
+        " ".join(f"word{i}" for i in range(20_000)),  # 20,000 unknown words
+        "a cube " * 30_000,  # known words, not a caption
+    ],
+)
+def test_a_long_prompt_outside_the_world_is_refused_in_a_short_line(prompt):
+    """The message quotes the prompt's start and names at most five unknown words."""
+    with pytest.raises(InputError) as caught:
+        parse(prompt)
+    message = str(caught.value)
+    assert len(message) < 600 and "\n" not in message, len(message)
+    assert message.startswith(f"prompt {prompt[:80]!r}…")
+    if "word0" in prompt:
+        assert "'word0', 'word1', 'word2', 'word3', 'word4' and 19995 more not in" in message
+
+
 def test_patterns_are_functions_of_the_surface_point():
     points = torch.rand(2000, 3, generator=torch.Generator().manual_seed(0)) - 0.5
     for pattern in PATTERNS[1:]:

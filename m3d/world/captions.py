@@ -11,7 +11,7 @@ overhead), the labels of m3d.render.cameras.view_label.
 
 from dataclasses import dataclass
 
-from m3d.errors import InputError
+from m3d.errors import InputError, quoted, quoted_words
 from m3d.world.appearance import COLORS, PATTERNS
 from m3d.world.objects import OBJECTS, PRIMITIVES
 
@@ -70,16 +70,16 @@ def parse(text: str) -> Description:
             words[-1] = words[-1].rstrip(",")
     known = set(COLORS) | set(OBJECTS) | set(PATTERNS) | {"a", "an", "with"}
     known |= {p for spec in OBJECTS.values() for p in spec.part_names}
-    unknown = [w for w in words if w not in known]
+    unknown = list(dict.fromkeys(w for w in words if w not in known))
     if unknown:
         raise InputError(
-            f"prompt {text!r}: {', '.join(repr(w) for w in unknown)} not in the builtin world's "
+            f"prompt {quoted(text)}: {quoted_words(unknown)} not in the builtin world's "
             f"vocabulary ({vocabulary_line()}); use --prior diffusers:PATH for free text"
         )
     description = _parse_words(words)
     if description is None or caption(description) != " ".join(words):
         raise InputError(
-            f"prompt {text!r} is not a builtin-world caption; examples: 'a red cube', "
+            f"prompt {quoted(text)} is not a builtin-world caption; examples: 'a red cube', "
             "'a blue torus with white stripes', 'a mushroom with a blue cap' (see docs/world.md)"
         )
     return description

@@ -12,7 +12,7 @@ import torch
 from jaxtyping import Float, Int
 from torch import Tensor, nn
 
-from m3d.errors import InputError, quoted
+from m3d.errors import InputError, quoted, quoted_words
 from m3d.world.appearance import COLORS, PATTERNS
 from m3d.world.captions import VIEWS
 from m3d.world.objects import OBJECTS
@@ -29,11 +29,6 @@ def vocabulary() -> tuple[str, ...]:
     return (PAD, *dict.fromkeys(words))
 
 
-def _words(words: list[str], limit: int = 5) -> str:
-    shown = ", ".join(quoted(w, 20) for w in words[:limit])
-    return shown + (f" and {len(words) - limit} more" if len(words) > limit else "")
-
-
 def words_of(prompt: str) -> list[str]:
     """The words a prompt is tokenized into: lower case, split at spaces, commas and periods."""
     return prompt.lower().replace(",", " ").replace(".", " ").split()
@@ -47,10 +42,10 @@ def tokenize(prompts: list[str], added: tuple[str, ...] = ()) -> Int[Tensor, "B 
     rows = []
     for prompt in prompts:
         words = words_of(prompt)
-        unknown = [w for w in words if w not in index]
+        unknown = list(dict.fromkeys(w for w in words if w not in index))
         if unknown:
             raise InputError(
-                f"prompt {quoted(prompt)}: {_words(unknown)} not in the builtin "
+                f"prompt {quoted(prompt)}: {quoted_words(unknown)} not in the builtin "
                 f"priors' vocabulary ({' '.join(words_known[1:])}); use --prior diffusers:PATH "
                 "for free text"
             )
