@@ -1,6 +1,9 @@
 """The builtin latent prior: its VAE, the latent denoiser behind the protocol, their recipes."""
 
 import dataclasses
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -143,6 +146,30 @@ def test_a_cached_pool_is_read_back_as_rendered_and_a_damaged_one_is_rendered_ag
         rendered_pool(2, 2, 16, 0, ("diffuse",), cache=tmp_path).images, first.images
     )
     assert not list(tmp_path.glob("*.partial"))
+
+
+def test_a_pool_is_keyed_on_every_module_its_renders_load_and_on_no_other():
+    """The modules a fresh interpreter loads to render a pool scene are all in the pool key's
+    sources (their imports are read, not run, so a lazy import counts too); the optimizing
+    stages, the commands and the priors are not, so editing them keeps a rendered pool."""
+    from training.pools import render_sources
+
+    script = (
+        "import sys; from training.pools import rendered_pool; "
+        "rendered_pool(1, 2, 16, 0, ('diffuse', 'soft'), references=True); "
+        "print('\\n'.join(m.__file__ for n, m in sys.modules.items() "
+        "if n.startswith('m3d.') and getattr(m, '__file__', None)))"
+    )
+    root = Path(__file__).parents[1]
+    loaded = subprocess.run(
+        [sys.executable, "-c", script], cwd=root, capture_output=True, text=True, check=True
+    ).stdout.split()
+    modules = {str(Path(f).resolve().relative_to(root)) for f in loaded}
+    modules = {m for m in modules if not m.endswith("__init__.py")}
+    sources = set(render_sources())
+    assert {"m3d/world/render.py", "m3d/world/captions.py", "m3d/render/raster.py"} <= sources
+    assert modules <= sources, modules - sources
+    assert not {s for s in sources if s.startswith(("m3d/stages/", "m3d/cli/", "m3d/priors/"))}
 
 
 def test_the_latent_recipe_sees_the_refine_close_ups_and_older_files_resume_as_they_were(

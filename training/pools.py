@@ -9,6 +9,7 @@ the data of an uninterrupted one.
 Images are lit and coloured (diffuse or soft shading), like the photographs real priors learn.
 """
 
+import ast
 import hashlib
 import json
 import logging
@@ -278,15 +279,48 @@ def _bytes(images: Tensor) -> Tensor:
 
 
 def _pool_key(scenes, views, size, seed, shadings, cameras: CameraDistribution, references) -> str:
-    """What a pool depends on: its arguments and the source of the world and the renderer."""
+    """What a pool depends on: its arguments, this module, and the source of every m3d module
+    its renders import (`render_sources`), so that an edit elsewhere in m3d keeps the pool."""
     arguments = [scenes, views, size, seed, list(shadings), asdict(cameras)]
     digest = hashlib.sha256(json.dumps(arguments + ([True] if references else [])).encode())
-    package = Path(m3d.__file__).resolve().parent
-    for folder in ("world", "render"):
-        for source in sorted((package / folder).glob("*.py")):
-            digest.update(source.name.encode() + source.read_bytes())
+    package = Path(m3d.__file__).resolve().parent.parent
+    for source in render_sources():
+        digest.update(source.encode() + (package / source).read_bytes())
     digest.update(Path(__file__).read_bytes())
     return digest.hexdigest()[:24]
+
+
+RENDER_ROOTS = ("m3d.world.render", "m3d.render.cameras", "m3d.render.camera_distribution")
+"""The m3d modules a pool's renders call into (the world's renderer, the cameras)."""
+
+
+@cache
+def render_sources() -> tuple[str, ...]:
+    """The files (relative to the repository) of RENDER_ROOTS and of every m3d module they
+    import, directly or not: their imports read from the source, not run."""
+    root = Path(m3d.__file__).resolve().parent.parent
+    found: dict[str, str] = {}
+    todo = list(RENDER_ROOTS)
+    while todo:
+        name = todo.pop()
+        if name in found:
+            continue
+        path = next((p for p in _module_files(root, name) if p.is_file()), None)
+        if path is None:  # a name imported from a module, not a module
+            found[name] = ""
+            continue
+        found[name] = str(path.relative_to(root))
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("m3d"):
+                todo += [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+            elif isinstance(node, ast.Import):
+                todo += [a.name for a in node.names if a.name.startswith("m3d")]
+    return tuple(sorted(source for source in found.values() if source))
+
+
+def _module_files(root: Path, name: str) -> tuple[Path, Path]:
+    parts = name.split(".")
+    return root.joinpath(*parts).with_suffix(".py"), root.joinpath(*parts, "__init__.py")
 
 
 def _read_pool(file: Path, count: int, references: bool = False) -> Pool | None:
