@@ -336,25 +336,13 @@ def camera_use(
     with a front: the prediction error of each view (its own prompt, view word included) with
     its camera against the camera turned half-way round (azimuth + 180°), at one noise level.
     `gain` as in `prompt_use`: 0 for a prior that reads no camera."""
-    generator = torch.Generator().manual_seed(seed)
-    images, prompts, cameras = [], [], []
-    for result, shot in fixed_renders(prior.image_size, descriptions, views, generator):
-        images.append(result.images.permute(0, 3, 1, 2))
-        prompts += list(result.prompts)
-        cameras.append(shot.conditioning())
-    cameras = torch.cat(cameras)
-    turned = cameras.clone()
-    turned[:, 1] = (turned[:, 1] + 360.0) % 360.0 - 180.0  # azimuth + 180°, in [-180, 180)
-    right, wrong = _errors(
-        prior, torch.cat(images), prompts, prompts, timestep, generator, cameras, turned
-    )
-    return {
-        "timestep": timestep,
-        "views": len(prompts),
-        "error_right": right,
-        "error_turned": wrong,
-        "gain": 1 - right / wrong,
-    }
+
+    def turned(cameras: Tensor, generator: torch.Generator) -> Tensor:
+        other = cameras.clone()
+        other[:, 1] = (other[:, 1] + 360.0) % 360.0 - 180.0  # azimuth + 180°, in [-180, 180)
+        return other
+
+    return _camera_errors(prior, descriptions, timestep, views, seed, turned, "error_turned")
 
 
 def camera_gain(
@@ -364,6 +352,16 @@ def camera_gain(
     frame as much as its angles): the prediction error of each view with its own camera
     against another view's (the batch's cameras shuffled), its own prompt both times. `gain` as
     in `prompt_use`: 0 for a prior that reads no camera."""
+
+    def shuffled(cameras: Tensor, generator: torch.Generator) -> Tensor:
+        return cameras[torch.randperm(len(cameras), generator=generator)]
+
+    return _camera_errors(prior, descriptions, timestep, views, seed, shuffled, "error_shuffled")
+
+
+def _camera_errors(prior, descriptions, timestep: int, views: int, seed: int, other, name: str):
+    """The prediction error of `views` renders of each description with their own cameras and
+    with `other(cameras, generator)`, each with its own prompt; `gain` = 1 − own / other."""
     generator = torch.Generator().manual_seed(seed)
     images, prompts, cameras = [], [], []
     for result, shot in fixed_renders(prior.image_size, descriptions, views, generator):
@@ -371,15 +369,15 @@ def camera_gain(
         prompts += list(result.prompts)
         cameras.append(shot.conditioning())
     cameras = torch.cat(cameras)
-    shuffled = cameras[torch.randperm(len(cameras), generator=generator)]
+    changed = other(cameras, generator)
     right, wrong = _errors(
-        prior, torch.cat(images), prompts, prompts, timestep, generator, cameras, shuffled
+        prior, torch.cat(images), prompts, prompts, timestep, generator, cameras, changed
     )
     return {
         "timestep": timestep,
         "views": len(prompts),
         "error_right": right,
-        "error_shuffled": wrong,
+        name: wrong,
         "gain": 1 - right / wrong,
     }
 
