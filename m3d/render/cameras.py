@@ -176,21 +176,19 @@ def camera_records(cameras: Cameras, size: int) -> list[dict]:
     """One JSON-ready record per camera (`m3d cameras`): index, view label, resolution `size`,
     angles (degrees), distance, focal multiplier, position, light position, and the camera-to-world
     and model-view-projection (for a `size`-square image) matrices as nested lists."""
-    c2w, mvp = cameras.camera_to_world(), cameras.mvp(size, size)
+    columns = {  # each computed once for the batch (position and light are properties)
+        "azimuth": cameras.azimuth,
+        "elevation": cameras.elevation,
+        "distance": cameras.distance,
+        "focal": cameras.focal,
+        "position": cameras.position,
+        "light_position": cameras.light_position,
+        "camera_to_world": cameras.camera_to_world(),
+        "mvp": cameras.mvp(size, size),
+    }
+    values = {name: column.tolist() for name, column in columns.items()}
     return [
-        {
-            "index": i,
-            "view": view,
-            "resolution": size,
-            "azimuth": cameras.azimuth[i].item(),
-            "elevation": cameras.elevation[i].item(),
-            "distance": cameras.distance[i].item(),
-            "focal": cameras.focal[i].item(),
-            "position": cameras.position[i].tolist(),
-            "light_position": cameras.light_position[i].tolist(),
-            "camera_to_world": c2w[i].tolist(),
-            "mvp": mvp[i].tolist(),
-        }
+        {"index": i, "view": view, "resolution": size} | {k: v[i] for k, v in values.items()}
         for i, view in enumerate(cameras.view_labels())
     ]
 
