@@ -278,8 +278,10 @@ def cost_part(folder: Path, args) -> None:
     tokens = References.encode(prior, {"style": picture}).tokens.expand(cfg.batch, -1, -1)
 
     def step(config, reference):
-        def once():
-            generator = torch.Generator().manual_seed(0)
+        seeds = iter(range(10**6))
+
+        def once():  # each call its own draw: timesteps on both sides of the threshold
+            generator = torch.Generator().manual_seed(next(seeds))
             out = sds(prior, images, prompts, config, generator, None, 0, None, reference)
             out.loss.backward()
 

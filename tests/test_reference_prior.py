@@ -106,7 +106,7 @@ def test_extended_guidance_is_the_papers_formula_below_the_threshold_only():
     assert torch.allclose(text_only, plain - target, atol=1e-5)
 
 
-def test_sds_with_a_reference_scores_one_more_batch():
+def test_sds_with_a_reference_scores_the_views_below_the_threshold_once_more():
     prior, calls = _referenced(), []
     predict = prior.predict_noise
 
@@ -119,9 +119,14 @@ def test_sds_with_a_reference_scores_one_more_batch():
     cfg = SDSConfig(guidance_scale=5.0, timesteps=TimestepRange((0.02, 0.98)), weighting="uniform")
     prompts = ["a red cube, front view"] * 2
     sds(prior, images, prompts, cfg, torch.Generator().manual_seed(2))
-    styled = replace(cfg, style_weights=(2.5, 2.5))
-    sds(prior, images, prompts, styled, torch.Generator().manual_seed(2), reference=_tokens(prior))
-    assert calls == [(4, False), (6, True)]
+    below = []
+    for seed in range(8):  # timesteps on both sides of the threshold
+        styled = replace(cfg, style_weights=(2.5, 2.5))
+        g = torch.Generator().manual_seed(seed)
+        out = sds(prior, images, prompts, styled, g, reference=_tokens(prior))
+        below.append(int((out.t < styled.style_below * prior.schedule.steps).sum()))
+    assert calls == [(4, False)] + [(4 + n, True) for n in below]
+    assert set(below) >= {0, 1} or set(below) >= {1, 2}, below
 
 
 def test_style_references_keep_the_colour_and_pattern_on_another_training_object():

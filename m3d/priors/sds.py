@@ -122,22 +122,30 @@ def guided_residual(
     With a `reference` and `config.style_weights` (w_text, w_joint), the paper's extended
     guidance: eps_hat = eps(∅) + w_text [eps(text) − eps(∅)] + w_joint [eps(text, image) −
     eps(∅)], the joint term's eps(text, image) taken only at timesteps below `style_below` of
-    the schedule (above it, eps(text): plain guidance at w_text + w_joint); one more batch of
-    the denoiser."""
+    the schedule (above it, eps(text): plain guidance at w_text + w_joint); the denoiser's batch
+    grows by the views below the threshold only."""
     joint = reference is not None and config.style_weights is not None
-    copies = 3 if joint else 2
-    camera = None if camera is None else torch.cat([camera] * copies).to(noisy.device)
-    texts = [embedding.uncond, embedding.cond] + ([embedding.cond] if joint else [])
-    inputs = (torch.cat([noisy] * copies), torch.cat([t] * copies), torch.cat(texts), camera)
+    copies = [slice(None), slice(None)]  # the views of each copy: all, all (and those below)
+    texts = [embedding.uncond, embedding.cond]
+    if joint:
+        rows = (t < config.style_below * prior.schedule.steps).nonzero()[:, 0].cpu()
+        copies, texts = [*copies, rows], [*texts, embedding.cond]
+    inputs = (
+        torch.cat([noisy[r] for r in copies]),
+        torch.cat([t[r] for r in copies]),
+        torch.cat([text[r] for text, r in zip(texts, copies, strict=True)]),
+        None if camera is None else torch.cat([camera[r] for r in copies]).to(noisy.device),
+    )
     if not joint:
         uncond, cond = prior.predict_noise(*inputs).chunk(2)
         guided = uncond + config.guidance_scale * (cond - uncond)
     else:
         none = torch.zeros_like(reference)
-        references = torch.cat([none, none, reference]).to(noisy.device)
-        uncond, cond, both = prior.predict_noise(*inputs, references).chunk(3)
-        below = (t < config.style_below * prior.schedule.steps).view(-1, *([1] * (noisy.dim() - 1)))
-        both = torch.where(below.to(noisy.device), both, cond)
+        references = torch.cat([none, none, reference[rows]]).to(noisy.device)  # 0: no image
+        predicted = prior.predict_noise(*inputs, references)
+        batch = len(noisy)
+        uncond, cond = predicted[:batch], predicted[batch : 2 * batch]
+        both = cond.index_copy(0, rows.to(cond.device), predicted[2 * batch :])  # else eps(text)
         w_text, w_joint = config.style_weights
         guided = uncond + w_text * (cond - uncond) + w_joint * (both - uncond)
     weight = prior.schedule.weight(t, config.weighting).to(noisy.dtype)

@@ -112,18 +112,18 @@ class UNet(nn.Module):
             camera = camera.to(x.dtype)
             present = (camera[:, 2:3] > 0).to(x.dtype)
             emb = emb + self.camera(camera_features(camera)) * present
-        shown = None  # (B, 1) per row: 1 where a reference is given
+        shown = None  # (B,) per row: whether a reference is given (a row of zeros is none)
         if self.config.reference and reference is not None:
             reference = reference.to(x.dtype)
-            shown = (reference.abs().flatten(1).amax(1, keepdim=True) > 0).to(x.dtype)
-            emb = emb + self.referenced(reference.mean(1)) * shown
+            shown = reference.abs().flatten(1).amax(1) > 0
+            emb = _added_rows(lambda r: self.referenced(reference[r].mean(1)), emb, shown)
         h1 = self.down1(self.stem(x), emb)  # H
         h2 = self.attend2(self.down2(self.pool1(h1), emb), text)  # H/2
         if shown is not None:
-            h2 = h2 + self.attend2_reference.attended(h2, reference) * shown[:, :, None, None]
+            h2 = _attended_rows(self.attend2_reference, h2, reference, shown)
         h3 = self.attend3(self.middle(self.pool2(h2), emb), text)  # H/4
         if shown is not None:
-            h3 = h3 + self.attend3_reference.attended(h3, reference) * shown[:, :, None, None]
+            h3 = _attended_rows(self.attend3_reference, h3, reference, shown)
         u2 = self.up2(torch.cat([F.interpolate(h3, scale_factor=2.0, mode="nearest"), h2], 1), emb)
         u1 = self.up1(torch.cat([F.interpolate(u2, scale_factor=2.0, mode="nearest"), h1], 1), emb)
         return self.out(u1)
@@ -167,6 +167,21 @@ class CrossAttention(nn.Module):
         query = self.norm(x).flatten(2).transpose(1, 2)  # (B, HW, C)
         attended, _ = self.attention(query, tokens, tokens, need_weights=False)
         return attended.transpose(1, 2).reshape(b, c, h, w)
+
+
+def _attended_rows(attention: "CrossAttention", x: Tensor, tokens: Tensor, shown: Tensor):
+    """`x` with what `attention` to `tokens` adds, on the `shown` rows (`_added_rows`)."""
+    return _added_rows(lambda rows: attention.attended(x[rows], tokens[rows]), x, shown)
+
+
+def _added_rows(term, x: Tensor, shown: Tensor) -> Tensor:
+    """`x` plus `term(rows)` (a function of the rows it is computed on) on the `shown` rows
+    only: the others are not computed. An ONNX export, a graph of fixed shapes, computes every
+    row and masks the others out, which adds exactly nothing to them too."""
+    if torch.onnx.is_in_onnx_export():
+        return x + term(slice(None)) * shown.to(x.dtype).view(-1, *([1] * (x.dim() - 1)))
+    rows = shown.nonzero()[:, 0]
+    return x.index_add(0, rows, term(rows))
 
 
 def camera_features(camera: Float[Tensor, "B 4"]) -> Float[Tensor, "B 6"]:
