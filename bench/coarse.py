@@ -2,11 +2,12 @@
 
 For each prompt of a suite and seed: `m3d coarse PROMPT --seed S` with the `cpu` preset and the
 builtin pixel prior, timed as a whole process, then `m3d eval` of the field against the prompt's
-ground truth. Suites:
+ground truth (IoU, Chamfer, colour, pattern and front scores, roughness). Suites:
 
 - `plain` (the default): the five primitives in five colours. Goals: mean IoU >= 0.6, colour
   error below 8.1 (half the CIEDE2000 distance of the closest two colour words, blue and purple),
-  at most 5 minutes per run on the 2-core CPU.
+  roughness within 1.25 of the ground truth's 1 (0.8 to 1.25), at most 5 minutes per run on the
+  2-core CPU.
 - `all`: the five plain primitives, the six composites in their default colours (the mushroom
   with a blue cap) and three patterned primitives (stripes on a white body, dots, checks), 42
   runs at 3 seeds. Goals: no run below IoU 0.5; mean IoU >= 0.75 over the primitives (plain
@@ -94,7 +95,7 @@ def _run(prompt: str, seed: int, folder: Path, args) -> dict:
     )
     restarts = sum(r["stage"] == "coarse-collapsed" for r in info["manifest"]["lineage"])
     run = {"prompt": prompt, "seed": seed, "seconds": seconds, "restarts": restarts, **scores}
-    keys = ("iou", "color_error", "pattern_score", "front_score")
+    keys = ("iou", "chamfer", "color_error", "pattern_score", "front_score", "roughness")
     emit(
         bench="coarse_run",
         prompt=prompt,
@@ -109,6 +110,11 @@ def _run(prompt: str, seed: int, folder: Path, args) -> dict:
 def _mean(values) -> float | None:
     values = [v for v in values if v is not None]
     return statistics.mean(values) if values else None
+
+
+def _range(values) -> list[float] | None:
+    values = [v for v in values if v is not None]
+    return [min(values), max(values)] if values else None
 
 
 def _summary(runs: list[dict], args) -> None:
@@ -142,6 +148,10 @@ def _summary(runs: list[dict], args) -> None:
             if p in by_prompt and q in by_prompt
         },
         mean_color_error=_mean(colour),
+        roughness_range=_range(r["roughness"] for r in runs),
+        roughness_within_1_25=sum(
+            r["roughness"] is not None and 0.8 <= r["roughness"] <= 1.25 for r in runs
+        ),
         color_ok=sum(c < COLOR_WORDS_APART for c in colour) / len(colour) if colour else None,
         fronts_right=fronts,
         median_seconds=statistics.median(r["seconds"] for r in runs),

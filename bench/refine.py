@@ -43,7 +43,7 @@ PATTERNED = [
     "a red cylinder with white checks",
 ]
 PLAIN = ["a red cube", "a blue sphere", "a green cylinder", "a purple torus", "a yellow cone"]
-KEYS = ("iou", "chamfer", "color_error", "pattern_score")
+KEYS = ("iou", "chamfer", "color_error", "pattern_score", "roughness")
 STAGES = ("coarse", "refined", "exported")
 
 

@@ -85,6 +85,28 @@ def test_ground_truth_scores_perfectly():
     assert scores.pattern_score is None and scores.front_score is None
     cube = evaluate(painted("a red cube"), parse("a red cube"), samples=SAMPLES)
     assert cube.iou == 1.0 and cube.color_error == 0.0
+    assert scores.roughness == pytest.approx(1.0, abs=0.02) and cube.roughness == 1.0
+
+
+def test_roughness_is_one_at_any_size_and_tells_rough_and_rounded_surfaces_apart():
+    cube = parse("a red cube")
+    truth = painted("a red cube", subdivide=4)
+    half = Mesh(truth.vertices * 0.5, truth.faces)
+    assert evaluate(half, cube, samples=SAMPLES).roughness == pytest.approx(1.0, abs=0.03)
+    g = torch.Generator().manual_seed(0)
+    bumps = Mesh(
+        truth.vertices + 0.02 * torch.randn(truth.vertices.shape, generator=g), truth.faces
+    )
+    assert evaluate(bumps, cube, samples=SAMPLES).roughness > 1.25
+    ball = trimesh.creation.icosphere(4, radius=0.5)
+    sphere = Mesh(torch.tensor(ball.vertices).float(), torch.tensor(ball.faces))
+    assert evaluate(sphere, cube, samples=SAMPLES).roughness == pytest.approx(0.806, abs=0.03)
+    speck = trimesh.creation.icosphere(1, radius=0.1)
+    loose = Mesh(
+        torch.cat([truth.vertices, torch.tensor(speck.vertices).float() + 0.8]),
+        torch.cat([truth.faces, torch.tensor(speck.faces) + len(truth.vertices)]),
+    )
+    assert evaluate(loose, cube, samples=SAMPLES).roughness > 1.015, "a floater adds area"
 
 
 def test_another_shape_and_a_wrong_colour_score_badly():
@@ -199,6 +221,7 @@ def test_eval_command_reads_a_mesh_file_and_prints_json(tmp_path, m3d):
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert set(report) >= {"iou", "chamfer", "color_error", "pattern_score", "front_score"}
+    assert report["roughness"] == pytest.approx(1.0, abs=0.03)  # what batches record too
     assert (
         report["iou"] == 1.0
         and report["front_score"] == pytest.approx(1.0)

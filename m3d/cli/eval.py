@@ -37,7 +37,9 @@ def eval_command(input_path, prompt, against_path, seed, **options) -> None:
     without a front), chamfer (world units), color_error (mean CIEDE2000 of the albedo; null for
     a mesh without colours), pattern_score (balanced accuracy of pattern against base colour;
     patterned captions only), front_score (feature on the right side and not mirrored; objects
-    with a front only); a score that cannot be computed is null. With --against OTHER (a
+    with a front only), roughness (outer area over the ground truth's at the same volume: 1 for
+    the true shape at any size, above for a rough surface or floaters, below for one rounder
+    than the truth); a score that cannot be computed is null. With --against OTHER (a
     mesh file or checkpoint, read as INPUT is), also iou_against: the voxel IoU of the two
     surfaces in one frame, with no turns (how much of its input an edit kept); --prompt may
     then be left out, and the caption's keys are then absent. See docs/world.md.

@@ -6,8 +6,10 @@ outer-surface samples, mean CIEDE2000 between the predicted albedo and the groun
 each predicted sample (the part is that of the nearest ground-truth sample), a pattern score
 (balanced accuracy of telling pattern from base colour on the main part, best over shifts of
 the pattern within one period and, for objects without a front, over the same turns about the
-up axis as the IoU; patterned captions only) and a front
-score (feature on the correct side and not on the mirrored one, objects with a front only).
+up axis as the IoU; patterned captions only), a front score (feature on the correct side and not
+on the mirrored one, objects with a front only) and a roughness (the outer surface's area over
+the ground truth's scaled to the same volume: 1 for the true shape at any size, above 1 for a
+rough or loose surface, below 1 for a rounder one).
 """
 
 import math
@@ -33,6 +35,7 @@ class Scores:
     color_error: float | None
     pattern_score: float | None
     front_score: float | None
+    roughness: float | None
 
 
 def ground_truth(description: Description) -> Mesh:
@@ -52,19 +55,11 @@ def evaluate(
     target = occupancy(truth.vertices, truth.faces, resolution)
     # 1. IoU, over rotations about z when the object has no front; the best pose is kept.
     angles = [0.0] if spec.front else [2 * math.pi * k / ROTATIONS for k in range(ROTATIONS)]
-    best = max(
-        (
-            (
-                _iou(
-                    occupancy(_rotate(predicted.vertices, a), predicted.faces, resolution), target
-                ),
-                a,
-            )
-            for a in angles
-        ),
-        key=lambda pair: pair[0],
-    )
-    iou, angle = best
+    iou, angle = -1.0, 0.0
+    for a in angles:
+        voxels = occupancy(_rotate(predicted.vertices, a), predicted.faces, resolution)
+        if (score := _iou(voxels, target)) > iou:
+            iou, angle = score, a
     albedo = predicted.albedo
     if albedo is not None and angle:  # the field is queried in the mesh's own frame
         albedo = lambda points: predicted.albedo(_rotate(points, -angle))  # noqa: E731
@@ -82,7 +77,18 @@ def evaluate(
     to_truth, nearest = _nearest(pred_points, true_points)
     to_pred, _ = _nearest(true_points, pred_points)
     chamfer = 0.5 * (to_truth.mean() + to_pred.mean()).item()
-    # 3. Colours against the ground-truth albedo there.
+    # 3. Roughness: the outer surface's area against the truth's at the same volume.
+    areas = (
+        _outer_area(posed, len(pred_points), samples),
+        _outer_area(truth, len(true_points), samples),
+    )
+    fine = 2 * resolution  # volumes finer than the IoU's voxels: a cube's faces fall between them
+    volumes = (
+        occupancy(posed.vertices, posed.faces, fine),
+        occupancy(truth.vertices, truth.faces, fine),
+    )
+    roughness = _roughness(areas, tuple(int(v.sum()) for v in volumes))
+    # 4. Colours against the ground-truth albedo there.
     part = torch.from_numpy(object_mesh(description.object).face_part)[true_face[nearest]]
     true_colors, shown = _albedo(description, pred_points, part)  # part from the nearest sample
     color_error = (
@@ -100,7 +106,26 @@ def evaluate(
             for a in turns
         )
     front = _front_score(posed, description, resolution, target) if spec.front else None
-    return Scores(iou, chamfer, color_error, pattern, front)
+    return Scores(iou, chamfer, color_error, pattern, front, roughness)
+
+
+def _outer_area(mesh: Mesh, kept: int, drawn: int) -> float:
+    """Area of the outer surface: the faces' area times the share of the `drawn` area-weighted
+    samples that were `kept` as visible (all, for a single level set)."""
+    tri = mesh.vertices.double()[mesh.faces.long()]
+    area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).norm(dim=-1).sum()
+    return 0.5 * float(area) * kept / drawn
+
+
+def _roughness(areas: tuple[float, float], voxels: tuple[int, int]) -> float | None:
+    """The predicted outer area over the true one scaled to the predicted volume (`voxels`:
+    the voxel counts of both, on one grid), so that a copy of the truth at any size scores 1:
+    above 1 a rougher or loose surface, below 1 one rounder than the truth. None for an empty
+    mesh."""
+    (predicted, true), (filled, target) = areas, voxels
+    if filled == 0 or true == 0:
+        return None
+    return predicted / true * (target / filled) ** (2 / 3)
 
 
 def _front_score(
