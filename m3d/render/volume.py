@@ -21,12 +21,24 @@ from m3d.render.shading import shade
 
 
 @dataclass(frozen=True)
+class Samples:
+    """The packed ray samples a render evaluated, for regularizers of the field's surface."""
+
+    points: Float[Tensor, "N 3"]
+    weights: Float[Tensor, " N"]  # compositing weight of each sample
+    normals: Float[Tensor, "N 3"]  # the field's predicted normal there
+    directions: Float[Tensor, "N 3"]  # its ray's unit direction
+    rays: int  # rays of the render
+
+
+@dataclass(frozen=True)
 class VolumeRender:
     images: Float[Tensor, "B H W 3"]  # shaded colour over the background
     opacity: Float[Tensor, "B H W"]
     depth: Float[Tensor, "B H W"]
     normals: Float[Tensor, "B H W 3"]
     samples: int  # field evaluations (after occupancy filtering)
+    packed: Samples | None = None
 
 
 def sphere_interval(origins: Tensor, directions: Tensor, radius: float) -> tuple[Tensor, Tensor]:
@@ -113,4 +125,5 @@ def render_volume(
         depth.view(shape),
         normals.view(*shape, 3),
         int(ray.numel()),
+        Samples(points_d, weight, sample.normal, directions.to(device)[ray_d], count),
     )

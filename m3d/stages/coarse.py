@@ -5,7 +5,9 @@ the field by volume rendering over occupancy-filtered samples, shades each view 
 the first `albedo_warmup` of the run, then textureless or soft-lit), scores the views with SDS
 using DreamFusion's view-dependent prompts (from a pixel prior as in the paper, or from a latent
 one: the views are resized to the prior's image size and its encoder is differentiated), adds
-the opacity regularizer, and takes one Adam step (the background at `background_lr_scale` times
+the opacity regularizer and the surface regularizers (the tie between the predicted normals and
+the density's own, DreamFusion's orientation loss; m3d.render.regularizers), and takes one
+Adam step (the background at `background_lr_scale` times
 the rate; a `random_background` share of the views is composited over random solid colours
 instead, as the prior's training images are), in the loop that the stages share
 (m3d.stages.sds_loop); `field_render` is the render that the edit stage reuses. Every random
@@ -27,6 +29,7 @@ from m3d.fields.state import build_field, field_tensors, load_field, parameters
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef, StageRecord
 from m3d.geometry.isosurface import auto_threshold
+from m3d.render import regularizers
 from m3d.render.backdrop import Backdrop
 from m3d.render.volume import render_volume
 from m3d.stages import request as inputs
@@ -300,6 +303,10 @@ def optimize_field(
     )
 
 
+TIE_SAMPLES = 4096
+"""Samples a view batch's normal tie is measured at."""
+
+
 def field_render(run: CoarseRun, how: FieldRender):
     """The render of a field run (coarse, edit) for the shared loop, as `how` says."""
     volume = how.volume
@@ -321,7 +328,18 @@ def field_render(run: CoarseRun, how: FieldRender):
         )
         opacity = out.opacity.mean()
         metrics = {"opacity": float(opacity.detach()), "samples": float(out.samples)}
-        return Rendered(out.images, how.opacity_weight * opacity, metrics)
+        loss = how.opacity_weight * opacity
+        if volume.orientation_weight:
+            orient = regularizers.orientation(out.packed)
+            loss = loss + volume.orientation_weight * orient
+            metrics["orientation"] = float(orient.detach())
+        if volume.normal_tie_weight:
+            step = 2 * volume.bound_radius / volume.hash_max_resolution
+            density = run.geometry.density
+            tie = regularizers.normal_tie(density, out.packed, TIE_SAMPLES, step, generator)
+            loss = loss + volume.normal_tie_weight * tie
+            metrics["normal_tie"] = float(tie.detach())
+        return Rendered(out.images, loss, metrics)
 
     return render
 

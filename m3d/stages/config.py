@@ -100,6 +100,12 @@ class CoarseConfig(CameraDistribution):
     """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
     opacity_weight: Positive = 1e-3
     """Weight of the opacity (sparsity) regularizer (not given by the paper)."""
+    orientation_weight: Positive = 0.0
+    """Weight of DreamFusion's orientation loss: predicted normals that face away from the
+    camera, weighted by their samples' compositing weights."""
+    normal_tie_weight: Positive = 0.0
+    """Weight of the tie between the predicted normals and the density's own (its gradient by
+    central differences, at samples drawn by compositing weight)."""
     albedo_warmup: Annotated[float, Between(0.0, 1.0)] = 0.2
     """Fraction of the iterations rendered albedo-only before shading starts."""
     textureless_prob: Annotated[float, Between(0.0, 1.0)] = 0.5
@@ -111,6 +117,10 @@ class CoarseConfig(CameraDistribution):
     """Fractions of the iterations at which the field's volume is checked for a collapse."""
     restarts: Annotated[int, Between(0, 10)] = 2
     """Times a collapsed field starts again, each with a seed derived from the last."""
+
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
+        {"orientation_weight": 0.0, "normal_tie_weight": 0.0},
+    )
 
 
 @dataclass(frozen=True)
@@ -403,6 +413,8 @@ PRESETS: dict[str, Presets] = {
             albedo_warmup=0.0,
             textureless_prob=0.3,
             random_background=0.5,
+            orientation_weight=100.0,
+            normal_tie_weight=10.0,
         ),
         ExtractConfig(grid=48),
         RefineConfig(
