@@ -18,6 +18,11 @@ class M3dError(Exception):
     exit_code = 1
 
 
+class CollapsedError(M3dError):
+    """A stage's field ended collapsed (empty, or filling its bound): a runtime failure that
+    names the collapse and what to try; nothing is written."""
+
+
 class ReaderGone(M3dError):
     """stdout was closed by its reader (a pipe into `head`): exit code 141, as for a process
     killed by SIGPIPE, and nothing is printed."""

@@ -11,7 +11,7 @@ from helpers import M3D, scored
 
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.formats.manifest import PriorRef
-from m3d.stages import coarse, runner
+from m3d.stages import coarse, collapse, runner
 from m3d.stages.coarse import optimize, start_run
 from m3d.stages.config import PRESETS
 from m3d.stages.request import Given
@@ -152,16 +152,16 @@ def test_coarse_refuses_bad_input_up_front(args, message, m3d, tmp_path, tiny_pr
 
 def test_a_collapsed_field_starts_again_with_a_derived_seed_recorded_in_its_lineage(caplog):
     prior = tiny_pixel_prior()
-    every_check_fails = replace(CFG, collapse_volume=(1e5, 1e6), restarts=2)
+    every_check_fails = replace(CFG, collapse_volume=(1e5, 1e6), restarts=2, keep_collapsed=True)
     result = _run("a red cube", every_check_fails, prior, seed=5)
     lineage = result.manifest.lineage
-    assert [r.stage for r in lineage] == [coarse.COLLAPSED, coarse.COLLAPSED, "coarse"]
+    assert [r.stage for r in lineage] == [coarse.COLLAPSED, coarse.COLLAPSED, "coarse", "collapsed"]
     assert [r.config["seed"] for r in lineage[:2]] == [5, 5 + coarse.RESTART_SEED_STEP]
     assert all(r.config["collapse"] == "emptied" and r.iterations == 1 for r in lineage[:2])
     assert result.manifest.seed == 5 + 2 * coarse.RESTART_SEED_STEP
-    assert lineage[-1].iterations == CFG.iters
+    assert lineage[2].iterations == CFG.iters
     assert "starting again with seed 1000005 (restart 1 of 2)" in caplog.text
-    assert "no restarts left" in caplog.text  # the last attempt fails its checks and goes on
+    assert "the field emptied (occupied volume" in caplog.text  # kept: it goes on to the end
     # The run that finished is exactly a fresh run of the derived seed.
     direct = start_run(
         "a red cube", every_check_fails, seed=5 + 2 * coarse.RESTART_SEED_STEP, prior_ref=None
@@ -172,7 +172,7 @@ def test_a_collapsed_field_starts_again_with_a_derived_seed_recorded_in_its_line
 
 
 def test_a_restart_seed_stays_a_64_bit_seed():
-    cfg = replace(CFG, iters=2, collapse_volume=(1e5, 1e6), restarts=1)
+    cfg = replace(CFG, iters=2, collapse_volume=(1e5, 1e6), restarts=1, keep_collapsed=True)
     result = _run("a red cube", cfg, tiny_pixel_prior(), seed=2**63 - 1)
     assert result.manifest.seed == -(2**63) + coarse.RESTART_SEED_STEP - 1
     checkpoint_from_bytes(checkpoint_to_bytes(result), "x.m3d")  # a seed the format takes
@@ -180,13 +180,13 @@ def test_a_restart_seed_stays_a_64_bit_seed():
 
 def test_a_field_that_fills_its_bound_is_a_collapse_and_a_healthy_one_is_not():
     run = start_run("a red cube", CFG, seed=0, prior_ref=None)
-    volume = coarse.occupied_volume(run.geometry, CFG)
+    volume = collapse.occupied_volume(run.geometry, CFG)
     assert 0.05 < volume < 1.0  # the initial density blob, radius under 0.5
-    assert coarse.collapse(run) is None
-    run.cfg = replace(CFG, collapse_volume=(0.0, volume / 2))
-    assert coarse.collapse(run) == ("fills its bound", volume)
-    run.cfg = replace(CFG, collapse_volume=(volume * 2, 10.0))
-    assert coarse.collapse(run) == ("emptied", volume)
+    assert collapse.collapse(run.geometry, CFG) is None
+    full = collapse.collapse(run.geometry, replace(CFG, collapse_volume=(0.0, volume / 2)))
+    assert (full.what, full.volume) == ("fills its bound", volume)
+    empty = collapse.collapse(run.geometry, replace(CFG, collapse_volume=(volume * 2, 10.0)))
+    assert (empty.what, empty.volume) == ("emptied", volume)
 
 
 class _Box(torch.nn.Module):
@@ -202,12 +202,13 @@ class _Box(torch.nn.Module):
 
 def test_occupied_volume_measures_the_volume_of_a_known_shape():
     for half, volume in [((0.5, 0.5, 0.5), 1.0), ((0.8, 0.4, 0.2), 0.512)]:
-        assert coarse.occupied_volume(_Box(half), CFG, resolution=96) == pytest.approx(volume, 0.15)
+        measured = collapse.occupied_volume(_Box(half), CFG, resolution=96)
+        assert measured == pytest.approx(volume, 0.15)
 
 
 def test_a_run_resumed_after_a_restart_ends_as_the_uninterrupted_one():
     prior = tiny_pixel_prior()
-    cfg = replace(CFG, collapse_volume=(1e5, 1e6), restarts=1)
+    cfg = replace(CFG, collapse_volume=(1e5, 1e6), restarts=1, keep_collapsed=True)
     straight = _run("a red cube", cfg, prior, seed=3)
     saved = []  # as files hold them: the tensors at the time of the save
     keep = Saving(lambda c: saved.append(checkpoint_from_bytes(checkpoint_to_bytes(c), "x")), 1)
@@ -215,6 +216,7 @@ def test_a_run_resumed_after_a_restart_ends_as_the_uninterrupted_one():
     after = next(c for c in saved if len(c.manifest.lineage) == 2)  # saved after the restart
     assert after.manifest.lineage[-1].iterations == 1
     resumed = coarse.run(coarse.resolve(Given(prior=loaded(prior), resume=after)))
-    assert [r.stage for r in resumed.manifest.lineage] == [coarse.COLLAPSED, "coarse"]
+    stages = [r.stage for r in resumed.manifest.lineage]
+    assert stages == [coarse.COLLAPSED, "coarse", "collapsed"]
     for name, value in straight.tensors.items():
         assert torch.equal(value, resumed.tensors[name]), name

@@ -8,7 +8,7 @@ from m3d.cli.options import config_options, preset_option, seed_option, stage_pr
 from m3d.cli.runs import run_options
 from m3d.stages.config import CoarseConfig
 
-OPTIONS = ("iters", "batch", "resolution", "guidance_scale", "restarts")
+OPTIONS = ("iters", "batch", "resolution", "guidance_scale", "restarts", "keep_collapsed")
 
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Prompt to a coarse neural field.")

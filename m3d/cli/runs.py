@@ -82,6 +82,7 @@ class Run:
     output: Output
     every: int
     preview: Output | None
+    saved: bool = False  # a save of this run is in OUTPUT
 
     @classmethod
     def prepare(cls, label: str, params: dict, preview: str | None = None, saved="checkpoint"):
@@ -121,6 +122,7 @@ class Run:
     def save(self, checkpoint) -> None:
         self.write(checkpoint)
         self.output = replace(self.output, overwrite=True)  # the run's own file from now on
+        self.saved = True
         name, iteration = self.output.name, checkpoint.manifest.lineage[-1].iterations
         kept_on_interrupt(
             f"saved {name} at iteration {iteration}; continue it with --resume {name}"
@@ -135,9 +137,15 @@ class Run:
         """Run the stage on `request` with the command's progress, then write the checkpoint
         and the preview if asked (a preview that cannot be drawn or written loses nothing)."""
         from m3d.cli.progress import command_progress
+        from m3d.errors import CollapsedError
 
-        with command_progress(self.label) as progress:
-            result = stage.run(request, progress=progress, saving=self.saving())
+        try:
+            with command_progress(self.label) as progress:
+                result = stage.run(request, progress=progress, saving=self.saving())
+        except CollapsedError:
+            if self.saved:  # a collapsed run leaves nothing, not even its saves
+                self.output.path.unlink(missing_ok=True)
+            raise
         self.write(result)
         if self.preview is not None:
             from m3d.stages.config import PREVIEW_SIZES

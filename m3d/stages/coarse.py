@@ -12,7 +12,8 @@ the rate; a `random_background` share of the views is composited over random sol
 instead, as the prior's training images are), in the loop that the stages share
 (m3d.stages.sds_loop); `field_render` is the render that the edit stage reuses. Every random
 draw of iteration k comes from a generator seeded by (seed, k), so a resumed run continues
-exactly where an uninterrupted one would be.
+exactly where an uninterrupted one would be. A field that collapses starts again with a derived
+seed, and a run whose last attempt collapses is a failure (m3d.stages.collapse).
 
 `resolve` turns what a caller gives (m3d.stages.request.Given: a prompt, options, a preset, a
 prior, or a run to resume) into a checked request, with every rule of its inputs; `run` is the
@@ -28,12 +29,12 @@ import torch
 from m3d.fields.state import build_field, field_tensors, load_field, parameters
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import PriorRef, StageRecord
-from m3d.geometry.isosurface import auto_threshold
 from m3d.render import regularizers
 from m3d.render.backdrop import Backdrop
 from m3d.render.volume import render_volume
 from m3d.stages import request as inputs
 from m3d.stages import runner, sds_loop
+from m3d.stages.collapse import Collapse, collapse, ended_collapsed
 from m3d.stages.config import CoarseConfig
 from m3d.stages.progress import Progress
 from m3d.stages.request import Given, Request
@@ -84,58 +85,36 @@ def optimize_guarded(
     on_save: Callable[["CoarseRun"], None] | None = None,
     save_every: int = 0,
 ) -> "CoarseRun":
-    """`optimize` to the end, checking the field's volume at the config's `collapse_checks`;
-    a field that has emptied or fills its bound starts again with a derived seed (at most
-    `restarts` times), and the attempt given up is recorded in the lineage. Returns the run
+    """`optimize` to the end, checking the field's volume at the config's `collapse_checks`
+    and at the end (m3d.stages.collapse); a field that has emptied or fills its bound starts
+    again with a derived seed (at most `restarts` times), and the attempt given up is recorded
+    in the lineage. The last attempt's collapse ends the run as a failure at that check
+    (`keep_collapsed`: it runs to the end and is kept, recorded as collapsed). Returns the run
     that finished."""
     while True:
         cfg = state.cfg
-        checks = sorted({round(f * cfg.iters) for f in cfg.collapse_checks})
-        for at in [c for c in checks if c > state.iteration] + [None]:
+        checks = sorted({round(f * cfg.iters) for f in cfg.collapse_checks} | {cfg.iters})
+        for at in [c for c in checks if c > state.iteration] or [cfg.iters]:
             optimize(state, prior, progress, stop=at, on_save=on_save, save_every=save_every)
-            if at is None:
-                return state
-            verdict = collapse(state)
-            if verdict is None:
+            found = collapse(state.geometry, cfg)
+            if found is None:
+                if at == cfg.iters:
+                    return state
                 continue
             used = sum(r.stage == COLLAPSED for r in state.earlier)
-            if used >= cfg.restarts:
-                message = "coarse: the field %s at iteration %d; no restarts left (--restarts)"
-                log.warning(message, verdict[0], state.iteration)
-                continue
-            state = restarted(state, verdict, used + 1)
-            break
+            if used < cfg.restarts:
+                state = restarted(state, found, used + 1)
+                break
+            if at == cfg.iters or not cfg.keep_collapsed:
+                tried = f" after {used} restart{'s' * (used > 1)}" if used else ""
+                return ended_collapsed(state, found, tried)
+            log.warning("coarse: the field %s at iteration %d", found.describe(), at)
 
 
-def collapse(state: "CoarseRun") -> tuple[str, float] | None:
-    """('emptied' or 'fills its bound', volume) when the field's occupied volume is outside the
-    config's `collapse_volume`; None when it is not."""
-    low, high = state.cfg.collapse_volume
-    volume = occupied_volume(state.geometry, state.cfg)
-    if volume < low:
-        return "emptied", volume
-    if volume > high:
-        return "fills its bound", volume
-    return None
-
-
-def occupied_volume(geometry, cfg: CoarseConfig, resolution: int = 48) -> float:
-    """Volume (world units cubed) of the bounding sphere where the density is above the
-    automatic surface level, on a `resolution`-cubed grid."""
-    device = next(geometry.parameters()).device
-    r = cfg.bound_radius
-    axis = torch.linspace(-r, r, resolution, device=device)
-    points = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
-    with torch.no_grad():
-        dense = geometry.density(points) > auto_threshold(cfg.samples_per_ray)
-    inside = points.norm(dim=-1) < r
-    return float((dense & inside).sum()) * (2 * r / (resolution - 1)) ** 3
-
-
-def restarted(state: "CoarseRun", verdict: tuple[str, float], attempt: int) -> "CoarseRun":
+def restarted(state: "CoarseRun", found: Collapse, attempt: int) -> "CoarseRun":
     """A fresh run in place of a collapsed one: the next derived seed, the same config, and a
     lineage that records the attempt given up."""
-    what, volume = verdict
+    what, volume = found.what, found.volume
     seed = (state.seed + RESTART_SEED_STEP + 2**63) % 2**64 - 2**63
     message = "coarse: the field %s at iteration %d (volume %.3g); starting again with seed %d"
     restart = (what, state.iteration, volume, seed, attempt, state.cfg.restarts)

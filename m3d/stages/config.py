@@ -117,9 +117,12 @@ class CoarseConfig(CameraDistribution):
     """Fractions of the iterations at which the field's volume is checked for a collapse."""
     restarts: Annotated[int, Between(0, 10)] = 2
     """Times a collapsed field starts again, each with a seed derived from the last."""
+    keep_collapsed: bool = False
+    """Write a field whose last attempt ends collapsed anyway (exit 0), recorded as collapsed
+    in its lineage; later stages refuse it (without: exit 1, nothing written)."""
 
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
-        {"orientation_weight": 0.0, "normal_tie_weight": 0.0},
+        {"orientation_weight": 0.0, "normal_tie_weight": 0.0, "keep_collapsed": False},
     )
 
 
@@ -238,11 +241,15 @@ class EditConfig(CameraDistribution):
     keep_geometry: bool = False
     """Keep the density exactly and optimize the appearance only (the albedo rows of the
     density/albedo MLP's output layer and the background)."""
+    keep_collapsed: bool = False
+    """Write an edit whose field ends collapsed anyway (exit 0), recorded as collapsed in its
+    lineage; later stages refuse it (without: exit 1, nothing written)."""
     base_prompt: str = ""
     """The prompt of the field that was edited (the stage fills it in)."""
 
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
         {"pixel_weight": 0.0, "pixel_guidance_scale": None, "pixel_prior": ""},
+        {"keep_collapsed": False},
     )
 
 

@@ -12,6 +12,9 @@ and takes one step. There is no albedo-only warm-up: the field is already traine
 draw of iteration k comes from a generator seeded by (seed, k), so a resumed edit continues
 exactly where an uninterrupted one would be.
 
+The volume is checked for a collapse at the input's `collapse_checks` and at the end, and an
+edit that collapses is a failure (m3d.stages.collapse; it does not start again).
+
 With `keep_geometry` the density is kept exactly: the field's density and albedo come from one
 MLP head over one hash encoding, so only the albedo rows of that head's output layer are
 optimized (the gradient of its density row is zeroed, the encoding, the hidden layer and the
@@ -34,6 +37,7 @@ from m3d.formats.checkpoint import Checkpoint
 from m3d.stages import request as inputs
 from m3d.stages import runner
 from m3d.stages.coarse import CoarseRun, FieldRender, optimize_field
+from m3d.stages.collapse import collapse, ended_collapsed
 from m3d.stages.config import CoarseConfig, EditConfig, scored_as_its_prior
 from m3d.stages.lineage import stage_config
 from m3d.stages.progress import Progress
@@ -211,10 +215,35 @@ def optimize(
     )
 
 
+def optimize_guarded(
+    run: EditRun,
+    prior,
+    progress: Progress | None = None,
+    *,
+    on_save: Callable[[EditRun], None] | None = None,
+    save_every: int = 0,
+    pixel_prior=None,
+) -> EditRun:
+    """`optimize` to the end, checking the field's volume at its coarse record's
+    `collapse_checks` and at the end (m3d.stages.collapse): an edit that empties the field or
+    fills its bound ends there as a failure (`keep_collapsed`: it runs to the end and is kept,
+    recorded as collapsed). An edit does not start again: its field is its input's."""
+    cfg, volume = run.cfg, run.volume
+    checks = sorted({round(f * cfg.iters) for f in volume.collapse_checks} | {cfg.iters})
+    for at in [c for c in checks if c > run.iteration] or [cfg.iters]:
+        optimize(run, prior, progress, at, on_save, save_every, pixel_prior)
+        found = None if cfg.keep_geometry else collapse(run.geometry, volume)
+        if found is not None and (at == cfg.iters or not cfg.keep_collapsed):
+            return ended_collapsed(run, found)
+    return run
+
+
 def _optimize(run: EditRun, request: Request, progress, on_save, save_every) -> EditRun:
     pixel = request.pixel_prior.model if request.pixel_prior is not None else None
     model = request.prior.model
-    return optimize(run, model, progress, on_save=on_save, save_every=save_every, pixel_prior=pixel)
+    return optimize_guarded(
+        run, model, progress, on_save=on_save, save_every=save_every, pixel_prior=pixel
+    )
 
 
 STAGE = runner.Stage("edit", EditConfig, _start, _restore, _optimize)

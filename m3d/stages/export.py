@@ -28,6 +28,7 @@ from m3d.geometry.mesh import Mesh
 from m3d.geometry.mesh_ops import vertex_normals
 from m3d.geometry.uv import chart_count, coverage, unwrap
 from m3d.render.bake import bake
+from m3d.stages.collapse import refuse_collapsed
 from m3d.stages.config import ExportConfig, check
 from m3d.stages.progress import Progress, ProgressEvent
 from m3d.stages.surfaces import checkpoint_surface
@@ -104,6 +105,7 @@ def export(checkpoint, source: str, cfg: ExportConfig, progress: Progress | None
         if progress is not None:
             progress(ProgressEvent(STEPS.index(step) + 1, len(STEPS), metrics={}))
 
+    refuse_collapsed(checkpoint, source, "export")
     surface = source_surface(checkpoint, source, cfg.resolution)
     report("surface")
     vertices, faces = clean(surface.vertices, surface.faces, cfg.min_component)

@@ -23,6 +23,7 @@ from m3d.formats.manifest import Manifest, StageRecord
 from m3d.geometry.dmtet import DMTet
 from m3d.geometry.isosurface import auto_threshold, tight_box
 from m3d.stages import request as inputs
+from m3d.stages.collapse import refuse_collapsed
 from m3d.stages.config import CoarseConfig, ExtractConfig, check, config_to_dict
 from m3d.stages.lineage import stage_config
 
@@ -53,6 +54,7 @@ def run(checkpoint: Checkpoint, cfg: ExtractConfig, *, source: str = "<stdin>") 
             "checkpoint (from m3d coarse)"
         )
     check(cfg)
+    refuse_collapsed(checkpoint, source, "extract")
     coarse = stage_config(checkpoint.manifest, "coarse", CoarseConfig, source)
     geometry, background, _ = load_field(coarse, checkpoint.tensors, source)
     geometry.eval()

@@ -18,6 +18,7 @@ from m3d.formats.checkpoint import Checkpoint, read_checkpoint_file
 from m3d.formats.configs import config_from_dict
 from m3d.formats.manifest import PriorRef
 from m3d.priors.load import LoadedPrior, open_prior, pixel_companion, resume_prior
+from m3d.stages.collapse import refuse_collapsed
 from m3d.stages.config import ExtractConfig, check, default_preset, override, preset_config
 from m3d.stages.lineage import check_checkpoint
 
@@ -99,11 +100,13 @@ def opened(given: Given, needed_by: str, kinds: tuple[str, ...] | None, resumed:
         if given.input is not None:
             raise InputError("give INPUT or --resume CKPT, not both")
         source = _name(given.resume, given.source)
-        return Opened(None, _read(given, given.resume, resumed, "--resume"), source)
+        resume = _read(given, given.resume, resumed, "--resume")
+        return Opened(None, refuse_collapsed(resume, source, f"{needed_by} --resume"), source)
     if kinds is None:
         return Opened(None, None, given.source or "<stdin>")
     source = _name(given.input, given.source)
-    return Opened(_read(given, given.input, kinds, needed_by), None, source)
+    opened = _read(given, given.input, kinds, needed_by)
+    return Opened(refuse_collapsed(opened, source, needed_by), None, source)
 
 
 def _name(value: str | Checkpoint | None, source: str | None) -> str:

@@ -33,6 +33,7 @@ from m3d.priors.protocol import PixelPrior, Prior, view_prompts
 from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds
 from m3d.render.cameras import Cameras, sample_cameras
+from m3d.stages.collapse import collapsed_record
 from m3d.stages.config import CoarseConfig, config_to_dict
 from m3d.stages.loop import iterate
 from m3d.stages.progress import Progress
@@ -66,6 +67,7 @@ class SDSRun(ABC):
     earlier: tuple[StageRecord, ...] = ()  # the lineage of the input
     iteration: int = 0
     seconds: float = 0.0
+    collapsed: dict[str, Any] | None = None  # kept though collapsed (m3d.stages.collapse)
 
     @abstractmethod
     def tensors(self) -> dict[str, Tensor]:
@@ -87,7 +89,7 @@ class SDSRun(ABC):
             negative_prompt=self.negative_prompt,
             prior=self.prior_ref,
             seed=self.seed,
-            lineage=(*self.earlier, stage),
+            lineage=(*self.earlier, stage, *collapsed_record(self)),
             optimizer=record,
         )
         return Checkpoint(manifest, tensors)
