@@ -91,21 +91,52 @@ def test_a_pipe_of_coarse_edit_refine_records_the_edit(tmp_path):
     assert record.config["guidance_scale"] == 5.0  # the builtin latent prior's own
 
 
-@pytest.mark.parametrize("keep", [False, True])
-def test_a_resumed_edit_equals_an_uninterrupted_one(keep):
-    prior, cfg = tiny_latent_prior(), replace(CFG, keep_geometry=keep, base_prompt="a red sphere")
+@pytest.mark.parametrize(("keep", "structure"), [(False, 0.0), (True, 0.0), (False, 100.0)])
+def test_a_resumed_edit_equals_an_uninterrupted_one(keep, structure):
+    prior = tiny_latent_prior()
+    cfg = replace(CFG, keep_geometry=keep, structure_weight=structure, base_prompt="a red sphere")
     field = sphere_field_checkpoint()
     straight = edit.start_run(field, "f", cfg, 1, None, "cpu", "a blue cube", "")
     edit.optimize(straight, prior)
     first = edit.start_run(field, "f", cfg, 1, None, "cpu", "a blue cube", "")
     edit.optimize(first, prior, stop=2)
-    data = checkpoint_to_bytes(first.checkpoint(with_optimizer=True))
+    saved = first.checkpoint(with_optimizer=True)
+    assert (edit.ANCHOR in saved.tensors) == bool(structure)  # only a resumable save holds it
+    assert edit.ANCHOR not in first.checkpoint(with_optimizer=False).tensors
+    data = checkpoint_to_bytes(saved)
     resumed = runner.restored(edit.STAGE, None, checkpoint_from_bytes(data, "x.m3d"), "x.m3d")
     assert resumed.iteration == 2 and resumed.cfg == straight.cfg
     edit.optimize(resumed, prior)
     for name, value in straight.checkpoint().tensors.items():
         assert torch.equal(value, resumed.checkpoint().tensors[name]), name
     assert [r.stage for r in resumed.checkpoint().manifest.lineage] == ["coarse", "edit"]
+
+
+def test_the_structure_term_holds_an_edit_to_its_input():
+    from m3d.stages.structure import Anchor, occupancy, structure_loss
+
+    field = sphere_field_checkpoint()
+    volume = PRESETS["cpu"].coarse  # the sphere's samples per ray and bound
+    geometry = load_field(
+        replace(volume, samples_per_ray=64, occupancy_resolution=16), field.tensors, "f"
+    )[0]
+    anchor = Anchor.of(geometry, replace(volume, samples_per_ray=64))
+    assert anchor.at(torch.tensor([[0.0, 0.0, 0.0], [1.5, 1.5, 1.5]])).tolist() == pytest.approx(
+        [1.0, 0.0], abs=1e-3
+    )
+    level = anchor.level  # the sphere's density softplus(10 (1 - |x| / 0.5)) is there at:
+    radius = 0.5 * (1 - float(torch.log(torch.expm1(torch.tensor(level)))) / 10)
+    assert float(anchor.at(torch.tensor([[radius, 0.0, 0.0]]))) == pytest.approx(0.5, abs=0.05)
+    assert float(occupancy(torch.tensor(level), level)) == pytest.approx(0.5)
+    prior, ends = tiny_latent_prior(), {}
+    for weight in (0.0, 1000.0):
+        cfg = replace(CFG, iters=4, structure_weight=weight, pixel_weight=0.0)
+        run = edit.start_run(field, "f", cfg, 1, None, "cpu", "a blue cube", "")
+        edit.optimize(run, prior)
+        with torch.no_grad():
+            held = structure_loss(run.geometry, anchor, torch.Generator().manual_seed(0))
+        ends[weight] = float(held)
+    assert ends[1000.0] < 0.5 * ends[0.0]
 
 
 def test_keep_geometry_leaves_the_density_bit_identical():

@@ -14,7 +14,7 @@ from m3d.cli.options import (
 from m3d.cli.runs import pixel_prior_option, run_options
 from m3d.stages.config import EditConfig
 
-OPTIONS = (*SCORED, "keep_geometry", "keep_collapsed")
+OPTIONS = (*SCORED, "keep_geometry", "structure_weight", "keep_collapsed")
 
 
 @click.command(context_settings=CONTEXT_SETTINGS, short_help="Edit a field with a new prompt.")

@@ -56,6 +56,7 @@ SCHEMAS: dict[str, KindSchema] = {
             **_BACKGROUND,
             "occupancy.density": TensorSpec(("R", "R", "R")),
         },
+        optional={"edit.anchor": TensorSpec(("A", "A", "A"), FLOATS)},  # a resumable edit's
         families=_OPTIMIZER,
     ),
     "dmtet": KindSchema(

@@ -40,6 +40,7 @@ from m3d.stages.progress import Progress
 from m3d.stages.request import Given, Request
 from m3d.stages.runner import Saving
 from m3d.stages.sds_loop import Rendered, SDSRun
+from m3d.stages.structure import Anchor, structure_loss
 
 log = logging.getLogger("m3d")
 
@@ -236,7 +237,8 @@ class FieldRender:
     """How a field run (coarse, edit) renders: volume-rendered at `resolution` with the
     occupancy grid, samples and bound of the coarse config `volume`, each view over a random
     solid colour with probability `random_background` (else the environment map), the opacity
-    regularizer at `opacity_weight`, and the occupancy grid updated every
+    regularizer at `opacity_weight`, the coarse config's surface regularizers, an edit's
+    structure term at `structure_weight` towards `anchor`, and the occupancy grid updated every
     `volume.occupancy_update_every` iterations unless `update_occupancy` is False."""
 
     volume: CoarseConfig
@@ -244,6 +246,8 @@ class FieldRender:
     opacity_weight: float
     random_background: float = 0.0
     update_occupancy: bool = True
+    anchor: Anchor | None = None  # an edit's structure term (m3d.stages.structure)
+    structure_weight: float = 0.0
 
 
 def optimize_field(
@@ -318,6 +322,10 @@ def field_render(run: CoarseRun, how: FieldRender):
             tie = regularizers.normal_tie(density, out.packed, TIE_SAMPLES, step, generator)
             loss = loss + volume.normal_tie_weight * tie
             metrics["normal_tie"] = float(tie.detach())
+        if how.anchor is not None and how.structure_weight:
+            held = structure_loss(run.geometry, how.anchor, generator)
+            loss = loss + how.structure_weight * held
+            metrics["structure"] = float(held.detach())
         return Rendered(out.images, loss, metrics)
 
     return render

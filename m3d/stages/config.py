@@ -241,6 +241,10 @@ class EditConfig(CameraDistribution):
     keep_geometry: bool = False
     """Keep the density exactly and optimize the appearance only (the albedo rows of the
     density/albedo MLP's output layer and the background)."""
+    structure_weight: Positive = 1000.0
+    """Weight of the structure term: the edited field's occupancy held to its input's at random
+    points, so that the surface moves only where the prompt pulls harder (0: a free density;
+    docs/edit.md)."""
     keep_collapsed: bool = False
     """Write an edit whose field ends collapsed anyway (exit 0), recorded as collapsed in its
     lineage; later stages refuse it (without: exit 1, nothing written)."""
@@ -249,7 +253,7 @@ class EditConfig(CameraDistribution):
 
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
         {"pixel_weight": 0.0, "pixel_guidance_scale": None, "pixel_prior": ""},
-        {"keep_collapsed": False},
+        {"structure_weight": 0.0, "keep_collapsed": False},
     )
 
 

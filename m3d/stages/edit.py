@@ -12,8 +12,10 @@ and takes one step. There is no albedo-only warm-up: the field is already traine
 draw of iteration k comes from a generator seeded by (seed, k), so a resumed edit continues
 exactly where an uninterrupted one would be.
 
-The volume is checked for a collapse at the input's `collapse_checks` and at the end, and an
-edit that collapses is a failure (m3d.stages.collapse; it does not start again).
+The structure term (m3d.stages.structure, `structure_weight`) holds the edited field's
+occupancy to its input's, so that its surface moves only where the new prompt pulls harder; the
+volume is checked for a collapse at the input's `collapse_checks` and at the end, and an edit
+that collapses is a failure (m3d.stages.collapse; it does not start again).
 
 With `keep_geometry` the density is kept exactly: the field's density and albedo come from one
 MLP head over one hash encoding, so only the albedo rows of that head's output layer are
@@ -31,9 +33,10 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from m3d.errors import InputError
+from m3d.errors import CheckpointError, InputError
 from m3d.fields.state import load_field, parameters
 from m3d.formats.checkpoint import Checkpoint
+from m3d.geometry.isosurface import auto_threshold
 from m3d.stages import request as inputs
 from m3d.stages import runner
 from m3d.stages.coarse import CoarseRun, FieldRender, optimize_field
@@ -43,8 +46,11 @@ from m3d.stages.lineage import stage_config
 from m3d.stages.progress import Progress
 from m3d.stages.request import Given, Request
 from m3d.stages.runner import Saving
+from m3d.stages.structure import Anchor
 
 APPEARANCE = ("geometry.density_albedo.out.weight", "geometry.density_albedo.out.bias")
+ANCHOR = "edit.anchor"
+"""The tensor of a resumable edit's anchor (m3d.stages.structure)."""
 FINE_FIELD = "refine --as field"
 """The command of the paper's "fine NeRF": the edit of a field with its own prompt."""
 
@@ -114,6 +120,13 @@ class EditRun(CoarseRun):
 
     stage = "edit"
     volume: CoarseConfig  # the input's coarse config: architecture and volume rendering
+    anchor: Anchor | None = None  # the input's occupancy, for the structure term
+
+    def checkpoint(self, with_optimizer: bool = True) -> Checkpoint:
+        made = super().checkpoint(with_optimizer)
+        if with_optimizer and self.anchor is not None:  # a resumed edit holds to its input
+            made.tensors[ANCHOR] = self.anchor.grid
+        return made
 
     def parameters(self) -> dict[str, torch.nn.Parameter]:
         named = parameters(self.geometry, self.background)
@@ -146,13 +159,19 @@ def _start(request: Request) -> "EditRun":
 
 def _restore(cfg: EditConfig, checkpoint: Checkpoint, source: str, device: str) -> "EditRun":
     fields = runner.resumed_fields(checkpoint.manifest)
-    return _edit_run(checkpoint, source, device, cfg, **fields)
+    return _edit_run(checkpoint, source, device, cfg, resumed=True, **fields)
 
 
-def _edit_run(checkpoint: Checkpoint, source: str, device: str, cfg: EditConfig, **run) -> EditRun:
+def _edit_run(
+    checkpoint: Checkpoint, source: str, device: str, cfg: EditConfig, resumed=False, **run
+) -> EditRun:
     volume = stage_config(checkpoint.manifest, "coarse", CoarseConfig, source)
     geometry, background, occupancy = load_field(volume, checkpoint.tensors, source)
     geometry.to(device), background.to(device)
+    anchor = None
+    if cfg.structure_weight and not cfg.keep_geometry:
+        anchor = _saved_anchor(checkpoint, volume, source) if resumed else None
+        anchor = anchor or Anchor.of(geometry, volume)  # a new edit: its input's occupancy
     optimizer = _optimizer(cfg, geometry, background)
     return EditRun(
         cfg=cfg,
@@ -161,8 +180,21 @@ def _edit_run(checkpoint: Checkpoint, source: str, device: str, cfg: EditConfig,
         background=background,
         occupancy=occupancy,
         optimizer=optimizer,
+        anchor=anchor,
         **run,
     )
+
+
+def _saved_anchor(checkpoint: Checkpoint, volume: CoarseConfig, source: str) -> Anchor:
+    """The anchor a resumable edit saved."""
+    grid = checkpoint.tensors.get(ANCHOR)
+    if grid is None:
+        raise CheckpointError(
+            f"{source}: a resumable edit with a structure term but no '{ANCHOR}' tensor; "
+            "was it written by m3d?"
+        )
+    level = auto_threshold(volume.samples_per_ray)
+    return Anchor.from_grid(grid.float(), volume.bound_radius, level)
 
 
 def _optimizer(cfg: EditConfig, geometry, background) -> torch.optim.Optimizer:
@@ -202,7 +234,16 @@ def optimize(
     SDS settings and framing the config leaves open are the prior's space's (and recorded);
     `pixel_prior` scores the views too at the config's `pixel_weight`."""
     run.cfg = cfg = scored_as_its_prior(run.cfg, prior.space)
-    how = FieldRender(run.volume, cfg.resolution, cfg.opacity_weight, 0.0, not cfg.keep_geometry)
+    kept = cfg.keep_geometry
+    how = FieldRender(
+        run.volume,
+        cfg.resolution,
+        cfg.opacity_weight,
+        0.0,
+        not kept,
+        run.anchor,
+        cfg.structure_weight,
+    )
     return optimize_field(
         run,
         prior,
