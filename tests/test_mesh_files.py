@@ -211,6 +211,22 @@ def test_auto_faces_stay_within_the_bound_and_a_plain_shape_gets_few_charts(sphe
     assert chart_count(mesh.faces) <= 16 and coverage(mesh.uv, mesh.faces) >= 0.5
 
 
+def test_auto_faces_never_exceed_the_budget_however_rough_the_surface():
+    from m3d.geometry.cleanup import clean, decimate_within, surface_distance
+
+    sphere = trimesh.creation.icosphere(5, 0.5)  # 20,480 faces, roughened beyond the bound
+    g = np.random.default_rng(0)
+    rough = np.asarray(sphere.vertices) * (1 + 0.02 * g.standard_normal((len(sphere.vertices), 1)))
+    vertices, faces = clean(rough, np.asarray(sphere.faces))
+    diagonal = float(np.linalg.norm(np.ptp(vertices, 0)))
+    capped = decimate_within(vertices, faces, 0.003, budget=2000)
+    assert abs(len(capped[1]) - 2000) <= 100, len(capped[1])
+    assert surface_distance(vertices, faces, *capped) > 0.003 * diagonal, "the bound was not met"
+    smooth = clean(np.asarray(sphere.vertices), np.asarray(sphere.faces))
+    within = decimate_within(*smooth, 0.003, budget=2000)
+    assert len(within[1]) < 2000 and surface_distance(*smooth, *within) <= 0.0036 * diagonal
+
+
 def test_a_loose_layout_is_tried_again_by_shape_and_with_other_charts_the_tightest_kept(
     sphere_dmtet, monkeypatch
 ):

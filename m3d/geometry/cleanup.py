@@ -6,8 +6,8 @@ makes the orientation consistent and outward; `decimate` reduces the face count 
 fast-simplification's quadric decimation and cleans again, since collapses can leave
 degenerate faces. `decimate_within` finds the fewest faces whose surface stays within a
 distance of the original, relative to its size (`surface_distance`: the symmetric Hausdorff
-distance at seeded samples, measured with pymeshlab). Arrays are numpy: vertices (n, 3)
-float64, faces (m, 3) int64; `clean` also takes a `Mesh`'s CPU tensors.
+distance at seeded samples, measured with pymeshlab), within a budget of faces. Arrays are
+numpy: vertices (n, 3) float64, faces (m, 3) int64; `clean` also takes a `Mesh`'s CPU tensors.
 """
 
 import numpy as np
@@ -51,14 +51,20 @@ def decimate(vertices: np.ndarray, faces: np.ndarray, target: int) -> tuple[np.n
 
 
 def decimate_within(
-    vertices: np.ndarray, faces: np.ndarray, bound: float, floor: int = 200
+    vertices: np.ndarray, faces: np.ndarray, bound: float, budget: int, floor: int = 200
 ) -> tuple[np.ndarray, np.ndarray]:
     """The decimation with the fewest faces (to within 10%, at least `floor`) whose surface lies
-    within `bound` times the bounding-box diagonal of the original; a bisection on the face
-    count, since the distance grows as faces go."""
+    within `bound` times the bounding-box diagonal of the original, and never more than about
+    `budget` faces: a surface too rough to keep within `bound` in that many (a noisy field's
+    isosurface) is decimated to the budget. A bisection on the face count, since the distance
+    grows as faces go."""
     limit = bound * float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
     best = (vertices, faces)
-    low, high = floor, len(faces)  # the answer lies in (low, high]
+    if len(faces) > budget:
+        best = decimate(vertices, faces, budget)
+        if surface_distance(vertices, faces, *best) > limit:
+            return best  # too rough to keep within the bound in the budget's faces
+    low, high = floor, len(best[1])  # the answer lies in (low, high]
     while high > 1.1 * low and high > floor:
         target = int(np.sqrt(low * high))
         candidate = decimate(vertices, faces, target)

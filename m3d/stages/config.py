@@ -320,6 +320,9 @@ class ExportConfig:
     max_error: Annotated[float, Between(0.0001, 0.1)] = 0.003
     """--faces auto's bound: the largest distance between the decimated and the full surface,
     as a share of the bounding-box diagonal."""
+    face_budget: Annotated[int, Between(200, MAX_COUNT)] = 20000
+    """--faces auto's most faces: a surface too rough to keep within --max-error in that many
+    is decimated to about this many (--faces N asks for more)."""
     texture: bool = True
     """Bake the colour into a texture (--no-texture: geometry only, no colours)."""
     vertex_colors: bool = False

@@ -113,7 +113,7 @@ def export(checkpoint, source: str, cfg: ExportConfig, progress: Progress | None
         raise InputError(f"{source}: nothing is left of the surface after removing specks")
     report("cleanup")
     if cfg.faces == "auto":
-        vertices, faces = decimate_within(vertices, faces, cfg.max_error)
+        vertices, faces = decimate_within(vertices, faces, cfg.max_error, cfg.face_budget)
     elif int(cfg.faces):
         vertices, faces = decimate(vertices, faces, int(cfg.faces))
     report("decimation")
