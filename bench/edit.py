@@ -12,6 +12,11 @@ Suites (`cpu` preset, builtin priors; every stage a timed `m3d` process, scored 
   base mesh >= 0.8 in every texture edit; the edited mesh's IoU against its caption at most
   0.05 below the base mesh's against its own; the geometry edit closer to the cylinder than to
   the cube; `m3d edit` at most 3 minutes, base field to edited .glb at most 8.
+- `colours`: colour-only edits in the default mode (blue → red sphere, white → purple cube
+  from the white cube's seed-1 field, green → yellow cylinder, red → blue cube) and one shape
+  edit (a red cube → a red sphere), as in `edits`. Goals: every colour-only edit keeps its
+  base's structure (IoU with the base .glb >= 0.85) and takes its colour (under 8.1); the
+  shape edit's IoU against a sphere >= 0.7; an edit that collapses is a failure, not a mesh.
 - `latent-coarse`: `m3d coarse "a green cylinder" --prior builtin:latent`, 3 seeds. Goals: mean
   IoU >= 0.6, under 5 minutes a run.
 - `fine-nerf`: the fine NeRF (`m3d refine --as field`) against the DMTet fine stage (`m3d
@@ -22,7 +27,7 @@ Suites (`cpu` preset, builtin priors; every stage a timed `m3d` process, scored 
 that of a run sharing the machine. `--keep DIR` keeps every file and reuses coarse fields (and
 base meshes) found there.
 
-    .venv/bin/python bench/edit.py [--suite edits|latent-coarse|fine-nerf] [--jobs 2]
+    .venv/bin/python bench/edit.py [--suite edits|colours|latent-coarse|fine-nerf] [--jobs 2]
         [--keep DIR] [--only NEW_PROMPT] [-- EDIT ARGS]
 """
 
@@ -48,6 +53,15 @@ TEXTURE_EDITS = [
     ("a house", "a house with a blue roof"),
 ]
 GEOMETRY_EDITS = [("a red cube", "a red cylinder")]
+COLOUR_EDITS = [  # (base, its seed, new)
+    ("a blue sphere", 0, "a red sphere"),
+    ("a white cube", 1, "a purple cube"),
+    ("a green cylinder", 0, "a yellow cylinder"),
+    ("a red cube", 0, "a blue cube"),
+]
+SHAPE_EDIT = ("a red cube", 0, "a red sphere")
+KEPT_COLOUR_EDIT = 0.85  # IoU with the base mesh a colour-only edit keeps
+SPHERE_IOU = 0.7
 LATENT_COARSE = "a green cylinder"
 FINE_NERF = [
     "a red cube",
@@ -73,49 +87,59 @@ def timed(*args: str) -> float:
     return time.perf_counter() - began
 
 
-def field(folder: Path, prompt: str) -> Path:
-    """The seed-0 coarse field of `prompt` (bench/coarse.py's name), made unless it is there."""
-    path = folder / f"{slug(prompt)}-0.field.m3d"
+def field(folder: Path, prompt: str, seed: int = 0) -> Path:
+    """The coarse field of `prompt` at `seed` (bench/coarse.py's name), made unless it is there."""
+    path = folder / f"{slug(prompt)}-{seed}.field.m3d"
     if not path.exists():
-        timed("coarse", prompt, "--seed", "0", "-o", str(path))
+        timed("coarse", prompt, "--seed", str(seed), "-o", str(path))
     return path
 
 
-def base_mesh(folder: Path, prompt: str) -> Path:
+def base_mesh(folder: Path, prompt: str, seed: int = 0) -> Path:
     """The base field refined and exported, made unless it is there (shared between edits)."""
-    source = field(folder, prompt)
-    glb = folder / f"{slug(prompt)}-0.glb"
+    source = field(folder, prompt, seed)
+    glb = folder / f"{slug(prompt)}-{seed}.glb"
     if not glb.exists():
-        mesh = folder / f"{slug(prompt)}-0.mesh.m3d"
+        mesh = folder / f"{slug(prompt)}-{seed}.mesh.m3d"
         timed("refine", str(source), "-o", str(mesh), "--overwrite")
         timed("export", str(mesh), "-o", str(glb), "--overwrite")
     return glb
 
 
-def edit_chain(folder: Path, base: str, new: str, edit_args: list[str]) -> dict:
-    source = field(folder, base)
-    base_glb = base_mesh(folder, base)
-    name = f"{slug(base)}-to-{slug(new)}"
+def edit_chain(folder: Path, base: str, new: str, edit_args: list[str], seed: int = 0) -> dict:
+    source = field(folder, base, seed)
+    base_glb = base_mesh(folder, base, seed)
+    name = f"{slug(base)}-{seed}-to-{slug(new)}" if seed else f"{slug(base)}-to-{slug(new)}"
     edited, mesh, glb = (folder / f"{name}{s}" for s in (".field.m3d", ".mesh.m3d", ".glb"))
-    seconds = {
-        "edit": timed(
+    began = time.perf_counter()
+    try:
+        edit_s = timed(
             "edit", str(source), "--prompt", new, "-o", str(edited), "--overwrite", *edit_args
-        ),
+        )
+    except subprocess.CalledProcessError as failed:  # a collapse is a failure, said so
+        run = {"base": base, "seed": seed, "prompt": new, "failed": failed.returncode}
+        run["edit_seconds"] = time.perf_counter() - began
+        emit(bench="edit_run", **run)
+        return run
+    seconds = {
+        "edit": edit_s,
         "refine": timed("refine", str(edited), "-o", str(mesh), "--overwrite"),
         "export": timed("export", str(mesh), "-o", str(glb), "--overwrite"),
     }
     after, before = scores(glb, new, against=base_glb), scores(base_glb, base)
     run = {
         "base": base,
+        "seed": seed,
         "prompt": new,
         "iou": after["iou"],
         "color_error": after["color_error"],
+        "roughness": after["roughness"],
         "iou_with_base_mesh": after["iou_against"],
         "base_iou": before["iou"],
         "edit_seconds": seconds["edit"],
         "total_seconds": sum(seconds.values()),
     }
-    if (base, new) in GEOMETRY_EDITS:
+    if (base, new) in GEOMETRY_EDITS or (base, seed, new) == SHAPE_EDIT:
         run["iou_against_base_caption"] = scores(glb, base)["iou"]
     emit(bench="edit_run", **run)
     return run
@@ -126,8 +150,9 @@ def edits(folder: Path, jobs: int, only: list[str] | None, edit_args: list[str])
     with ThreadPoolExecutor(jobs) as pool:  # base fields and meshes first: edits share them
         list(pool.map(lambda base: base_mesh(folder, base), dict.fromkeys(b for b, _ in chosen)))
         runs = list(pool.map(lambda pair: edit_chain(folder, *pair, edit_args), chosen))
-    texture = [r for r in runs if (r["base"], r["prompt"]) in TEXTURE_EDITS]
-    geometry = [r for r in runs if (r["base"], r["prompt"]) in GEOMETRY_EDITS]
+    done = [r for r in runs if "failed" not in r]
+    texture = [r for r in done if (r["base"], r["prompt"]) in TEXTURE_EDITS]
+    geometry = [r for r in done if (r["base"], r["prompt"]) in GEOMETRY_EDITS]
     emit(
         bench="edit_summary",
         texture_edits=len(texture),
@@ -139,9 +164,33 @@ def edits(folder: Path, jobs: int, only: list[str] | None, edit_args: list[str])
         iou_kept=sum(r["iou"] >= r["base_iou"] - IOU_SLACK for r in texture),
         geometry_closer_to_new=sum(r["iou"] > r["iou_against_base_caption"] for r in geometry),
         geometry_edits=len(geometry),
+        failed=[r["prompt"] for r in runs if "failed" in r],
         max_edit_seconds=max(r["edit_seconds"] for r in runs),
         max_total_seconds=max(r["total_seconds"] for r in runs),
         median_edit_seconds=statistics.median(r["edit_seconds"] for r in runs),
+    )
+
+
+def colours(folder: Path, jobs: int, only: list[str] | None, edit_args: list[str]) -> None:
+    chosen = [e for e in [*COLOUR_EDITS, SHAPE_EDIT] if not only or e[2] in only]
+    with ThreadPoolExecutor(jobs) as pool:  # base fields and meshes first: edits share them
+        list(pool.map(lambda b: base_mesh(folder, *b), dict.fromkeys(e[:2] for e in chosen)))
+        runs = list(pool.map(lambda e: edit_chain(folder, e[0], e[2], edit_args, e[1]), chosen))
+    done = [r for r in runs if "failed" not in r]
+    colour = [r for r in done if (r["base"], r["seed"], r["prompt"]) != SHAPE_EDIT]
+    shape = [r for r in done if (r["base"], r["seed"], r["prompt"]) == SHAPE_EDIT]
+    emit(
+        bench="edit_colours_summary",
+        edits=len(runs),
+        failed=[r["prompt"] for r in runs if "failed" in r],
+        min_iou_with_base_mesh=min((r["iou_with_base_mesh"] for r in colour), default=None),
+        structure_kept=sum(r["iou_with_base_mesh"] >= KEPT_COLOUR_EDIT for r in colour),
+        colour_right=sum(
+            r["color_error"] is not None and r["color_error"] < COLOR_WORDS_APART for r in colour
+        ),
+        shape_iou=[r["iou"] for r in shape],
+        shape_at_0_7=sum(r["iou"] >= SPHERE_IOU for r in shape),
+        max_edit_seconds=max((r["edit_seconds"] for r in runs), default=None),
     )
 
 
@@ -209,7 +258,8 @@ def _keys(report: dict) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--suite", choices=["edits", "latent-coarse", "fine-nerf"], default="edits")
+    suites = ["edits", "colours", "latent-coarse", "fine-nerf"]
+    parser.add_argument("--suite", choices=suites, default="edits")
     parser.add_argument("--jobs", type=int, default=1, help="Chains at a time (one thread each).")
     parser.add_argument("--seeds", type=int, default=3, help="latent-coarse: seeds.")
     parser.add_argument("--only", action="append", default=None, help="Just this (new) prompt.")
@@ -222,6 +272,8 @@ def main() -> None:
     folder.mkdir(parents=True, exist_ok=True)
     if args.suite == "edits":
         edits(folder, args.jobs, args.only, args.edit_args)
+    elif args.suite == "colours":
+        colours(folder, args.jobs, args.only, args.edit_args)
     elif args.suite == "latent-coarse":
         latent_coarse(folder, args.jobs, args.seeds)
     else:

@@ -15,6 +15,12 @@ back: faces, vertices, UV charts and the share of the texture they cover, file s
 time. The goals: a few thousand faces for a plain primitive, a handful of charts, at least 60%
 of the texture covered.
 
+Coarse fields (`--fields DIR`). Every `*.field.m3d` in DIR (the fields that `bench/coarse.py
+--keep DIR` leaves) is exported as a batch job with `refine = false` exports it, by the real
+command with the defaults, to .glb, and once more unbounded (`--faces 0 --no-texture`, to .ply);
+both are scored by `m3d eval` against the field's prompt. The goals: at most 20,000 faces for
+every plain primitive, the Chamfer distance within 5% of the unbounded surface's.
+
 USD (`--usd MESH`). The checkpoint MESH (the demo cube: `m3d coarse "a red cube" --seed 0 |
 m3d refine`) is exported by the real command to .glb and .usdz, in turn, `--repeats` times
 (and once to .usdc and .usda): the median wall time of each process and the size of what it writes
@@ -25,6 +31,7 @@ of UsdUtils.ComplianceChecker (with ARKit's rules for .usdz).
 
     .venv/bin/python bench/export.py [--grid 64] [--repeats 3]
     .venv/bin/python bench/export.py --assets DIR
+    .venv/bin/python bench/export.py --fields DIR
     .venv/bin/python bench/export.py --usd cube.mesh.m3d [--repeats 5]
 """
 
@@ -157,6 +164,50 @@ def assets(folder: Path) -> None:
         )
 
 
+def fields(folder: Path) -> None:
+    """Every `*.field.m3d` in `folder` exported as a batch job with `refine = false` exports
+    it: the defaults (`--faces auto`) to .glb, and the unbounded surface (`--faces 0
+    --no-texture`, nothing to unwrap) to .ply; both scored against the field's prompt."""
+    from common import m3d_eval
+
+    from m3d.formats.checkpoint import read_checkpoint_file
+    from m3d.formats.meshes import read_mesh
+
+    rows = []
+    with tempfile.TemporaryDirectory() as out:
+        glb, ply = Path(out) / "a.glb", Path(out) / "full.ply"
+        for path in sorted(folder.glob("*.field.m3d")):
+            prompt = read_checkpoint_file(path).manifest.prompt
+            seconds, _ = command_seconds(["export", str(path), "-o", str(glb)], 1)
+            full_s, _ = command_seconds(
+                ["export", str(path), "-o", str(ply), "--faces", "0", "--no-texture"], 1
+            )
+            bounded, unbounded = m3d_eval(glb, prompt), m3d_eval(ply, prompt)
+            row = {
+                "field": path.name,
+                "faces": len(read_mesh(glb).faces),
+                "unbounded_faces": len(read_mesh(ply).faces),
+                "bytes": glb.stat().st_size,
+                "wall_s": round(seconds, 1),
+                "chamfer": bounded["chamfer"],
+                "unbounded_chamfer": unbounded["chamfer"],
+                "chamfer_ratio": round(bounded["chamfer"] / unbounded["chamfer"], 4),
+                "iou": bounded["iou"],
+                "roughness": bounded["roughness"],
+            }
+            emit(bench="export_field", **row)
+            rows.append(row)
+    if rows:
+        emit(
+            bench="export_fields_summary",
+            fields=len(rows),
+            max_faces=max(r["faces"] for r in rows),
+            max_bytes=max(r["bytes"] for r in rows),
+            max_chamfer_ratio=max(r["chamfer_ratio"] for r in rows),
+            median_wall_s=statistics.median(r["wall_s"] for r in rows),
+        )
+
+
 def usd(mesh: Path, repeats: int) -> None:
     suffixes = (".glb", ".usdz", ".usdc", ".usda")
     times: dict[str, list[float]] = {s: [] for s in suffixes}
@@ -230,7 +281,11 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--assets", type=Path, default=None, help="Folder of *.mesh.m3d files.")
     parser.add_argument("--usd", type=Path, default=None, help="A mesh checkpoint to export.")
+    parser.add_argument("--fields", type=Path, default=None, help="Folder of *.field.m3d files.")
     args = parser.parse_args()
+    if args.fields is not None:
+        fields(args.fields)
+        return
     if args.usd is not None:
         usd(args.usd, args.repeats)
         return

@@ -10,21 +10,30 @@ each scored by `m3d eval`. Two sets:
   field's, and the fields' pattern scores at most 0.6 (the 32² coarse stage cannot see them);
 - plain: 5 primitives × `--seeds` seeds. Goal: every colour error under the colour-word
   threshold after refine, mean Chamfer distance at least 15% below the fields', mean IoU at
-  least 0.03 above, no run's IoU more than 0.01 below its field's;
+  least 0.03 above, no run's IoU more than 0.01 below its field's, every cube's IoU at least
+  0.8 after refine;
+- cubes: the red cube at `--seeds` seeds (seed 0 is `make demo`'s) and the yellow cube at
+  seed 0. Goal: every IoU at least 0.8 after refine;
 
 and at most 5 minutes per refine run on the 2-core CPU. One JSON line per run, then one summary
-per set and the refine times.
+per set and the refine times. `--jobs 2` runs two chains at a time, each with one thread.
 
-    .venv/bin/python bench/refine.py [--set patterned|plain] [--seeds 3] [--keep DIR]
-        [--only PROMPT] [-- REFINE ARGS]
+`--levers`: instead of the chains, each field refined with each of LEVERS (the `cpu` preset's
+refine config with one setting changed: what holds the surface still), one JSON line per
+refine with the field's and the mesh's scores.
+
+    .venv/bin/python bench/refine.py [--set patterned|plain|cubes] [--seeds 3] [--jobs 1]
+        [--keep DIR] [--only PROMPT] [--levers] [-- REFINE ARGS]
 """
 
 import argparse
+import os
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -43,32 +52,59 @@ PATTERNED = [
     "a red cylinder with white checks",
 ]
 PLAIN = ["a red cube", "a blue sphere", "a green cylinder", "a purple torus", "a yellow cone"]
+CUBES = [("a red cube", None), ("a yellow cube", 1)]  # (prompt, seeds: None for --seeds)
+CUBE_IOU = 0.8
 KEYS = ("iou", "chamfer", "color_error", "pattern_score", "roughness")
 STAGES = ("coarse", "refined", "exported")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
-    parser.add_argument("--set", choices=("patterned", "plain"), action="append", default=None)
+    sets = ("patterned", "plain", "cubes")
+    parser.add_argument("--set", choices=sets, action="append", default=None)
     parser.add_argument("--seeds", type=int, default=3, help="Seeds of each plain prompt.")
+    parser.add_argument("--jobs", type=int, default=1, help="Chains at a time (one thread each).")
     parser.add_argument("--only", action="append", default=None, help="Just this prompt.")
     parser.add_argument("--keep", default=None, help="Folder for the fields and meshes.")
+    parser.add_argument("--levers", action="store_true", help="Each of LEVERS, not an export.")
+    parser.add_argument(
+        "--lever", nargs=3, metavar=("NAME", "FIELD", "MESH"), help=argparse.SUPPRESS
+    )
     parser.add_argument("refine_args", nargs="*", help="Extra `m3d refine` options (after --).")
     args = parser.parse_args()
+    if args.lever:
+        return lever(*args.lever)
+    if args.jobs > 1:
+        os.environ["OMP_NUM_THREADS"] = "1"
     folder = Path(args.keep or tempfile.mkdtemp())
     folder.mkdir(parents=True, exist_ok=True)
-    sets = {"patterned": (PATTERNED, 1), "plain": (PLAIN, args.seeds)}
-    runs = []
-    for kind in args.set or list(sets):
-        prompts, seeds = sets[kind]
-        for prompt in [p for p in prompts if not args.only or p in args.only]:
-            for seed in range(seeds):
-                run = refined(folder, prompt, seed, args.refine_args)
-                runs.append(run | {"set": kind})
-                emit(bench="refine_run", set=kind, **run)
+    chosen = {
+        "patterned": [(p, 1) for p in PATTERNED],
+        "plain": [(p, args.seeds) for p in PLAIN],
+        "cubes": [(p, n or args.seeds) for p, n in CUBES],
+    }
+    chains = [
+        (kind, prompt, seed)
+        for kind in args.set or sets[:2]
+        for prompt, seeds in chosen[kind]
+        if not args.only or prompt in args.only
+        for seed in range(seeds)
+    ]
+
+    if args.levers:
+        return levers(folder, chains, args.jobs)
+
+    def chain(job) -> dict:
+        kind, prompt, seed = job
+        run = refined(folder, prompt, seed, args.refine_args)
+        emit(bench="refine_run", set=kind, **run)
+        return run | {"set": kind}
+
+    with ThreadPoolExecutor(args.jobs) as pool:
+        runs = list(pool.map(chain, chains))
     for kind in sets:
-        if chosen := [r for r in runs if r["set"] == kind]:
-            emit(**summary(kind, chosen))
+        if these := [r for r in runs if r["set"] == kind]:
+            emit(**summary(kind, these))
     if runs:
         emit(
             bench="refine_time",
@@ -78,14 +114,76 @@ def main() -> None:
         )
 
 
-def refined(folder: Path, prompt: str, seed: int, refine_args: list[str]) -> dict:
-    """One coarse → refine → export run, with its scores at each step."""
-    name = f"{prompt.replace(' ', '-')}-{seed}"
-    field, mesh, glb = (folder / f"{name}.{ext}" for ext in ("field.m3d", "mesh.m3d", "glb"))
+LEVERS = {
+    "preset": {},
+    "lr 1e-2": {"lr": 1e-2},
+    "lr 1e-2, normal consistency 1000": {"lr": 1e-2, "normal_consistency_weight": 1000.0},
+    "lr 1e-2, close-ups": {"lr": 1e-2, "focal_range": (1.2, 1.8)},
+    "lr 1e-2, latent prior alone": {"lr": 1e-2, "pixel_weight": 0.0},
+}
+"""What may hold the fine stage's surface still: the `cpu` preset's refine config with one
+setting changed (the geometry's learning rate, the normal-consistency weight, the paper's
+close-up framing, the pixel prior beside the latent one)."""
+
+
+def levers(folder: Path, chains: list, jobs: int) -> None:
+    """`--levers`: each chain's field refined with each of LEVERS (in a process of its own,
+    one thread each with --jobs 2), the refined mesh scored against the field."""
+    runs = [(prompt, seed, name) for _, prompt, seed in chains for name in LEVERS]
+
+    def one(run) -> None:
+        prompt, seed, name = run
+        field = coarse_field(folder, prompt, seed)
+        mesh = folder / f"{field.name.split('.')[0]}-{slug(name)}.mesh.m3d"
+        command = [sys.executable, __file__, "--lever", name, str(field), str(mesh)]
+        began = time.perf_counter()
+        subprocess.run(command, check=True)
+        before, after = scores(field, prompt), scores(mesh, prompt)
+        line = {"prompt": prompt, "seed": seed, "lever": name}
+        line["seconds"] = time.perf_counter() - began
+        line |= {f"coarse_{k}": before[k] for k in KEYS} | {f"refined_{k}": after[k] for k in KEYS}
+        emit(bench="refine_lever", **line)
+
+    with ThreadPoolExecutor(jobs) as pool:
+        list(pool.map(one, runs))
+
+
+def lever(name: str, field: str, mesh: str) -> None:
+    """One refine of `field` with the lever `name`, written to `mesh` (the stage's API: the
+    settings are not all options of `m3d refine`)."""
+    from dataclasses import replace
+
+    from m3d.formats.atomic import atomic_write
+    from m3d.formats.checkpoint import checkpoint_to_bytes
+    from m3d.stages import refine
+    from m3d.stages.config import PRESETS
+    from m3d.stages.request import Given
+
+    cfg = replace(PRESETS["cpu"].refine, **LEVERS[name])
+    result = refine.run(refine.resolve(Given(input=field, config=cfg)))
+    atomic_write(mesh, checkpoint_to_bytes(result), overwrite=True)
+
+
+def slug(text: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in text).strip("-")
+
+
+def coarse_field(folder: Path, prompt: str, seed: int) -> Path:
+    """The coarse field of `prompt` at `seed` in `folder` (bench/coarse.py's name), made unless
+    it is there."""
+    field = folder / f"{prompt.replace(' ', '-')}-{seed}.field.m3d"
     if not field.exists():
         subprocess.run(
             [M3D, "-q", "coarse", prompt, "--seed", str(seed), "-o", str(field)], check=True
         )
+    return field
+
+
+def refined(folder: Path, prompt: str, seed: int, refine_args: list[str]) -> dict:
+    """One coarse → refine → export run, with its scores at each step."""
+    name = f"{prompt.replace(' ', '-')}-{seed}"
+    mesh, glb = (folder / f"{name}.{ext}" for ext in ("mesh.m3d", "glb"))
+    field = coarse_field(folder, prompt, seed)
     command = [M3D, "-q", "refine", str(field), "-o", str(mesh), "--overwrite", *refine_args]
     began = time.perf_counter()
     subprocess.run(command, check=True)
@@ -112,6 +210,10 @@ def summary(kind: str, runs: list[dict]) -> dict:
     else:
         line["colour_misses"] = sum(r["exported_color_error"] >= COLOR_WORDS_APART for r in runs)
         line["chamfer_change"] = line["exported_chamfer"] / line["coarse_chamfer"] - 1
+    cubes = [r for r in runs if r["prompt"].endswith("cube")]
+    if cubes:
+        line["cube_ious"] = {f"{r['prompt']} {r['seed']}": r["exported_iou"] for r in cubes}
+        line["cubes_at_0_8"] = sum(r["exported_iou"] >= CUBE_IOU for r in cubes)
     return line
 
 
