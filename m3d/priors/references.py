@@ -44,7 +44,8 @@ class References:
         if not prior.image_conditioned:
             raise InputError(
                 "--style/--reference: this prior has no image conditioning; use a builtin prior "
-                "trained with references or a Stable Diffusion folder with --ip-adapter"
+                "trained with references or Stable Diffusion with an IP-Adapter "
+                "(diffusers:PATH#ip-adapter=DIR)"
             )
         if not images or ("style" in images and len(images) > 1):
             raise ValueError("References.encode: a style image alone, or labelled directions")
@@ -68,7 +69,7 @@ class References:
             directions = _unit(points[:, 0], points[:, 1]).to(views)  # (K, 3)
             best.append((views @ directions.T).amax(1))  # cosine of the nearest of the label's
         index = torch.stack(best, 1).argmax(1)
-        return self.tokens.to(views.device)[index]
+        return self.tokens[index.to(self.tokens.device)]
 
 
 def scaled_weights(weights: tuple[float, float], guidance_scale: float) -> tuple[float, float]:

@@ -23,6 +23,7 @@ from m3d.formats.configs import (  # noqa: F401 (the stages' configs are read an
     AutoOrCount,
     AutoOrNumber,
     Between,
+    EachBetween,
     OneOf,
     Ordered,
     check,
@@ -45,7 +46,29 @@ Score = Annotated[str, OneOf(SCORES)]
 
 
 @dataclass(frozen=True)
-class CoarseConfig(CameraDistribution):
+class StyleGuidance:
+    """How reference images guide an SDS stage (--style, --reference: the paper's extended
+    classifier-free guidance, docs/style.md); what the stage records of the images."""
+
+    style_weights: Annotated[tuple[float, float], EachBetween(0.0, 1e4)] = (50.0, 50.0)
+    """With --style or --reference: (w_text, w_joint), the paper's weights of the text's
+    guidance and of the text-and-image guidance, of its guidance scale 100; each is scaled by
+    the run's guidance_scale / 100 (50,50 at a guidance of 5: 2.5 and 2.5) [default: 50,50]."""
+    style_below: Annotated[float, Between(0.0, 1.0)] = 0.5
+    """With --style or --reference: the image guides only where the noise level is below this
+    fraction of the schedule (0: never; 1: at every timestep)."""
+    style_image: str = ""
+    """The sha256 of the --style image's file (the stage fills it in; empty: none)."""
+    reference_images: tuple[str, ...] = ()
+    """The --reference images, as VIEW=sha256 of each file (the stage fills it in)."""
+
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
+        {"style_weights": None, "style_below": None, "style_image": "", "reference_images": ()},
+    )
+
+
+@dataclass(frozen=True)
+class CoarseConfig(StyleGuidance, CameraDistribution):
     """The coarse stage: hash-grid neural field optimized with SDS (pixel or latent prior)."""
 
     iters: Count = 5000
@@ -122,6 +145,7 @@ class CoarseConfig(CameraDistribution):
     in its lineage; later stages refuse it (without: exit 1, nothing written)."""
 
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
+        *StyleGuidance.ADDED,
         {"orientation_weight": 0.0, "normal_tie_weight": 0.0, "keep_collapsed": False},
     )
 
@@ -137,13 +161,14 @@ class ExtractConfig:
 
 
 @dataclass(frozen=True)
-class RefineConfig(CameraDistribution):
+class RefineConfig(StyleGuidance, CameraDistribution):
     """The fine stage: DMTet mesh optimized with SDS from a latent prior."""
 
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
         {"score": "sds", "interval": None, "inversion_steps": None},
         {"pixel_weight": 0.0, "pixel_guidance_scale": None, "pixel_prior": ""},
         {"random_background": 0.0},
+        *StyleGuidance.ADDED,
     )
 
     iters: Count = 3000
@@ -193,7 +218,7 @@ class RefineConfig(CameraDistribution):
 
 
 @dataclass(frozen=True)
-class EditConfig(CameraDistribution):
+class EditConfig(StyleGuidance, CameraDistribution):
     """Prompt-based editing: fine-tune a coarse field towards a new prompt with SDS (paper §6).
 
     The paper gives no settings for this step: its SDS settings and framing are those of the
@@ -253,6 +278,7 @@ class EditConfig(CameraDistribution):
 
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
         {"pixel_weight": 0.0, "pixel_guidance_scale": None, "pixel_prior": ""},
+        *StyleGuidance.ADDED,
         {"structure_weight": 0.0, "keep_collapsed": False},
     )
 
@@ -379,6 +405,8 @@ class BatchConfig:
     """With --ray: GPUs each job asks for."""
     shared: bool = False
     """With --ray: OUTDIR is one path on all nodes; workers write there."""
+    max_jobs: Annotated[int, Between(1, 100_000)] = 1000
+    """The most jobs a job file may make (sweeps expanded); a larger file is refused unread."""
 
 
 PREVIEW_VIEWS = 8
@@ -389,6 +417,8 @@ BATCH_TURNTABLE = TurntableConfig(views=6, size=128)
 """A batch job's turntable of its first file."""
 BATCH_EVAL = EvalConfig(samples=5000)
 """A batch job's scores (builtin-world captions)."""
+RAY_CONNECT_S = 5.0
+"""Seconds `m3d batch --ray ADDRESS` waits for the cluster at ADDRESS to answer."""
 
 
 @dataclass(frozen=True)
