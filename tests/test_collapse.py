@@ -157,13 +157,26 @@ def test_an_edit_that_collapses_fails_and_one_kept_is_recorded():
     assert edit.run(edit.resolve(appearance)).manifest.lineage[-1].stage == "edit"
 
 
-def test_a_batch_records_a_collapsed_job_as_failed_with_the_stage_message(tmp_path):
-    settings = {"iters": 2, "batch": 1, "resolution": 8, "restarts": 0}
+def test_a_batch_records_a_collapsed_job_as_failed_with_the_stage_message(
+    tmp_path,
+    tiny_prior_file,  # noqa: F811 (the fixture)
+):
+    settings = {"iters": 4, "batch": 1, "resolution": 16, "restarts": 0}
+    settings |= {"samples_per_ray": 64, "occupancy_resolution": 16}
+    job = {"prompt": "a red cube", "coarse": settings, "refine": False, "prior": tiny_prior_file}
     path = tmp_path / "jobs.jsonl"
-    path.write_text(json.dumps({"prompt": "a red cube", "coarse": settings, "refine": False}))
+    path.write_text(json.dumps(job))
     (job,) = read_jobs(path)  # a job file cannot give a range: the job is changed here
     job = replace(job, coarse=job.coarse | NEVER_HEALTHY)
+    # the save of an interrupted try, which the batch resumes
+    cfg = replace(PRESETS["cpu"].coarse, **settings, **NEVER_HEALTHY)
+    saved = coarse.start_run("a red cube", cfg, seed=0, prior_ref=None)
+    (tmp_path / "job").mkdir()
+    (tmp_path / "job" / "field.m3d").write_bytes(checkpoint_to_bytes(saved.checkpoint()))
     record = run_job(job, tmp_path / "job", None, "cpu")
     assert record["status"] == "failed"
     assert record["error"].startswith("coarse: the field emptied (occupied volume ")
-    assert not (tmp_path / "job" / "field.m3d").exists()
+    assert "at iteration 1; try another --seed" in record["error"]
+    assert json.loads((tmp_path / "job" / "job.json").read_text())["error"] == record["error"]
+    assert "resumed from" in (tmp_path / "job" / "log.txt").read_text()
+    assert not (tmp_path / "job" / "field.m3d").exists(), "its save is gone: a retry starts afresh"

@@ -36,7 +36,7 @@ from pathlib import Path
 
 from m3d.batch.jobs import Job, stage_options
 from m3d.batch.records import BadRecord, in_batch, job_file, read_record
-from m3d.errors import InputError, M3dError
+from m3d.errors import CollapsedError, InputError, M3dError
 from m3d.formats.atomic import atomic_write, atomic_write_set
 from m3d.formats.checkpoint import checkpoint_to_bytes
 from m3d.formats.mesh_export import slug
@@ -142,7 +142,8 @@ def _turntable_name(job: Job) -> str:
 def _optimize(stage, given: Given, output: Path, log) -> None:
     """A coarse, edit or refine run of `given` that saves as it goes into `output`, resumed
     from its save if there is one (a resumed run keeps the settings it recorded: the same
-    options, no preset, seed, negative prompt or input)."""
+    options, no preset, seed, negative prompt or input). A run that ends collapsed leaves no
+    save."""
     if output.is_file():  # an interrupted run: continue it
         log.line(f"  resumed from {output}")
         resumed = {"prior": given.prior, "options": given.options, "device": given.device}
@@ -150,8 +151,12 @@ def _optimize(stage, given: Given, output: Path, log) -> None:
         given = Given(resume=str(output), **resumed)
     name = stage.__name__.rsplit(".", 1)[-1]
     saving = Saving(lambda c: _write(output, c), SAVE_EVERY)
-    with log.progress(name) as progress:
-        result = stage.run(stage.resolve(given), progress=progress, saving=saving)
+    try:
+        with log.progress(name) as progress:
+            result = stage.run(stage.resolve(given), progress=progress, saving=saving)
+    except CollapsedError:  # its saves are not a run to resume: the next try starts afresh
+        output.unlink(missing_ok=True)
+        raise
     _write(output, result)
 
 
