@@ -221,6 +221,7 @@ def test_eval_command_reads_a_mesh_file_and_prints_json(tmp_path, m3d):
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     assert set(report) >= {"iou", "chamfer", "color_error", "pattern_score", "front_score"}
+    assert report["roughness"] == pytest.approx(1.0, abs=0.03)  # what batches record too
     assert (
         report["iou"] == 1.0
         and report["front_score"] == pytest.approx(1.0)

@@ -123,6 +123,12 @@ class CoarseConfig(StyleGuidance, CameraDistribution):
     """SDS weighting w(t): uniform, sigma2 or one-minus-alpha-bar."""
     opacity_weight: Positive = 1e-3
     """Weight of the opacity (sparsity) regularizer (not given by the paper)."""
+    orientation_weight: Positive = 0.0
+    """Weight of DreamFusion's orientation loss: predicted normals that face away from the
+    camera, weighted by their samples' compositing weights."""
+    normal_tie_weight: Positive = 0.0
+    """Weight of the tie between the predicted normals and the density's own (its gradient by
+    central differences, at samples drawn by compositing weight)."""
     albedo_warmup: Annotated[float, Between(0.0, 1.0)] = 0.2
     """Fraction of the iterations rendered albedo-only before shading starts."""
     textureless_prob: Annotated[float, Between(0.0, 1.0)] = 0.5
@@ -134,6 +140,14 @@ class CoarseConfig(StyleGuidance, CameraDistribution):
     """Fractions of the iterations at which the field's volume is checked for a collapse."""
     restarts: Annotated[int, Between(0, 10)] = 2
     """Times a collapsed field starts again, each with a seed derived from the last."""
+    keep_collapsed: bool = False
+    """Write a field whose last attempt ends collapsed anyway (exit 0), recorded as collapsed
+    in its lineage; later stages refuse it (without: exit 1, nothing written)."""
+
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
+        *StyleGuidance.ADDED,
+        {"orientation_weight": 0.0, "normal_tie_weight": 0.0, "keep_collapsed": False},
+    )
 
 
 @dataclass(frozen=True)
@@ -252,12 +266,20 @@ class EditConfig(StyleGuidance, CameraDistribution):
     keep_geometry: bool = False
     """Keep the density exactly and optimize the appearance only (the albedo rows of the
     density/albedo MLP's output layer and the background)."""
+    structure_weight: Positive = 1000.0
+    """Weight of the structure term: the edited field's occupancy held to its input's at random
+    points, so that the surface moves only where the prompt pulls harder (0: a free density;
+    docs/edit.md)."""
+    keep_collapsed: bool = False
+    """Write an edit whose field ends collapsed anyway (exit 0), recorded as collapsed in its
+    lineage; later stages refuse it (without: exit 1, nothing written)."""
     base_prompt: str = ""
     """The prompt of the field that was edited (the stage fills it in)."""
 
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
         {"pixel_weight": 0.0, "pixel_guidance_scale": None, "pixel_prior": ""},
         *StyleGuidance.ADDED,
+        {"structure_weight": 0.0, "keep_collapsed": False},
     )
 
 
@@ -324,6 +346,9 @@ class ExportConfig:
     max_error: Annotated[float, Between(0.0001, 0.1)] = 0.003
     """--faces auto's bound: the largest distance between the decimated and the full surface,
     as a share of the bounding-box diagonal."""
+    face_budget: Annotated[int, Between(200, MAX_COUNT)] = 20000
+    """--faces auto's most faces: a surface too rough to keep within --max-error in that many
+    is decimated to about this many (--faces N asks for more)."""
     texture: bool = True
     """Bake the colour into a texture (--no-texture: geometry only, no colours)."""
     vertex_colors: bool = False
@@ -432,6 +457,8 @@ PRESETS: dict[str, Presets] = {
             albedo_warmup=0.0,
             textureless_prob=0.3,
             random_background=0.5,
+            orientation_weight=100.0,
+            normal_tie_weight=10.0,
         ),
         ExtractConfig(grid=48),
         RefineConfig(

@@ -37,6 +37,7 @@ from m3d.priors.references import scaled_weights
 from m3d.priors.schedule import TimestepRange
 from m3d.priors.sds import SDSConfig, sds
 from m3d.render.cameras import Cameras, sample_cameras
+from m3d.stages.collapse import collapsed_record
 from m3d.stages.config import CoarseConfig, config_to_dict
 from m3d.stages.guidance import Encoded
 from m3d.stages.loop import iterate
@@ -72,6 +73,7 @@ class SDSRun(ABC):
     iteration: int = 0
     seconds: float = 0.0
     references: Encoded | None = None  # the run's reference images, encoded (not saved)
+    collapsed: dict[str, Any] | None = None  # kept though collapsed (m3d.stages.collapse)
 
     @abstractmethod
     def tensors(self) -> dict[str, Tensor]:
@@ -93,7 +95,7 @@ class SDSRun(ABC):
             negative_prompt=self.negative_prompt,
             prior=self.prior_ref,
             seed=self.seed,
-            lineage=(*self.earlier, stage),
+            lineage=(*self.earlier, stage, *collapsed_record(self)),
             optimizer=record,
         )
         return Checkpoint(manifest, tensors)
