@@ -2,6 +2,7 @@
 test helper script; a figure mesh that tells its up and front apart."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -467,3 +468,19 @@ def batch_folder(folder, entries: list[dict], turntable: bytes, failed=()):
             record.update(status="done", error=None, scores=scores, viewed=glb, **files)
         (out / job.id / "job.json").write_text(json.dumps(record, indent=1))
     return out
+
+
+def small_coarse_config(**changes):
+    """The `cpu` preset's coarse config at a test's size (4 iterations of one 16² view, 64
+    samples a ray, a 16³ occupancy grid updated every other iteration), with `changes`."""
+    from m3d.stages.config import PRESETS
+
+    small = {
+        "iters": 4,
+        "batch": 1,
+        "resolution": 16,
+        "samples_per_ray": 64,
+        "occupancy_resolution": 16,
+        "occupancy_update_every": 2,
+    }
+    return replace(PRESETS["cpu"].coarse, **(small | changes))

@@ -6,27 +6,17 @@ from dataclasses import replace
 
 import pytest
 import torch
-from builders import loaded, tiny_pixel_prior
+from builders import loaded, small_coarse_config, tiny_pixel_prior
 from helpers import M3D, scored
 
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.formats.manifest import PriorRef
 from m3d.stages import coarse, collapse, runner
 from m3d.stages.coarse import optimize, start_run
-from m3d.stages.config import PRESETS
 from m3d.stages.request import Given
 from m3d.stages.runner import Saving
 
-CFG = replace(
-    PRESETS["cpu"].coarse,
-    iters=4,
-    batch=1,
-    resolution=16,
-    samples_per_ray=64,
-    occupancy_resolution=16,
-    occupancy_update_every=2,
-    albedo_warmup=0.25,
-)
+CFG = small_coarse_config(albedo_warmup=0.25)
 
 
 def _run(prompt, cfg, prior, seed=0, saving=None):

@@ -6,7 +6,13 @@ import json
 from dataclasses import replace
 
 import pytest
-from builders import loaded, sphere_field_checkpoint, tiny_latent_prior, tiny_pixel_prior
+from builders import (
+    loaded,
+    small_coarse_config,
+    sphere_field_checkpoint,
+    tiny_latent_prior,
+    tiny_pixel_prior,
+)
 from test_coarse import tiny_prior_file  # noqa: F401 (fixture)
 
 from m3d.batch.jobs import read_jobs
@@ -19,15 +25,7 @@ from m3d.stages.config import PRESETS, ExportConfig, ExtractConfig
 from m3d.stages.request import Given
 from m3d.stages.runner import Saving
 
-CFG = replace(
-    PRESETS["cpu"].coarse,
-    iters=4,
-    batch=1,
-    resolution=16,
-    samples_per_ray=64,
-    occupancy_resolution=16,
-    occupancy_update_every=2,
-)
+CFG = small_coarse_config()
 NEVER_HEALTHY = {"collapse_volume": (1e5, 1e6)}  # every field has "emptied"
 
 

@@ -2,30 +2,19 @@
 
 import os
 import signal
-from dataclasses import replace
 
 import pytest
 import torch
-from builders import tiny_pixel_prior
+from builders import small_coarse_config, tiny_pixel_prior
 
 from m3d.errors import Terminated
 from m3d.formats.checkpoint import checkpoint_from_bytes, checkpoint_to_bytes
 from m3d.formats.manifest import PriorRef
 from m3d.stages import coarse
 from m3d.stages.coarse import optimize, start_run
-from m3d.stages.config import PRESETS
 from m3d.stages.runner import restored
 
-CFG = replace(
-    PRESETS["cpu"].coarse,
-    iters=4,
-    batch=1,
-    resolution=16,
-    samples_per_ray=64,
-    occupancy_resolution=16,
-    occupancy_update_every=2,
-    guidance_scale=2.0,
-)
+CFG = small_coarse_config(guidance_scale=2.0)
 
 
 def _signal_inside_step(run, signum: int, at: int, times: int = 1) -> None:
