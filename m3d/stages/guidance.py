@@ -67,7 +67,9 @@ def guided(
         unused = [k for k in ("style_weights", "style_below") if options.get(k) is not None]
         if unused and not resumed:
             flag = "--" + unused[0].replace("_", "-")
-            raise InputError(f"{flag}: weighs the image guidance; give --style IMAGE too")
+            raise InputError(
+                f"{flag}: weighs the image guidance; give --style IMAGE or --reference VIEW=IMAGE"
+            )
     recorded = _hashes(pictures)
     if resumed:
         _check_resumed(cfg, recorded, source)
