@@ -197,15 +197,16 @@ def tiny_referenced_prior(latent: bool = False):
     return prior
 
 
-def prior_file(path, prior):
-    """A builtin prior written as a prior file (`--prior PATH`), as its recipe records it."""
+def prior_file(path, prior, config_changes: dict | None = None):
+    """A builtin prior written as a prior file (`--prior PATH`), as its recipe records it (with
+    `config_changes` to its recorded config)."""
     from m3d.formats.checkpoint import Checkpoint, checkpoint_to_bytes
     from m3d.formats.configs import config_to_dict
     from m3d.formats.manifest import Manifest, StageRecord
     from m3d.priors.builtin.model import LATENT_RECIPE, PIXEL_RECIPE
 
     recipe = PIXEL_RECIPE if prior.space == "pixel" else LATENT_RECIPE
-    record = StageRecord(recipe, {"prior": config_to_dict(prior.config)})
+    record = StageRecord(recipe, {"prior": config_to_dict(prior.config) | (config_changes or {})})
     tensors = {
         f"{name}.{key}": value.contiguous()
         for name, module in prior.modules().items()

@@ -60,23 +60,9 @@ def test_builtin_pixel_prior_follows_the_protocol_and_drives_sds():
 
 def _prior_file(path, latent: bool, changes: dict):
     """A tiny builtin prior written as a prior file whose recorded config has `changes`."""
-    from builders import tiny_latent_prior, tiny_pixel_prior
+    from builders import prior_file, tiny_latent_prior, tiny_pixel_prior
 
-    from m3d.formats.checkpoint import Checkpoint, checkpoint_to_bytes
-    from m3d.formats.configs import config_to_dict
-    from m3d.formats.manifest import Manifest, StageRecord
-    from m3d.priors.builtin.model import LATENT_RECIPE, PIXEL_RECIPE
-
-    prior = tiny_latent_prior() if latent else tiny_pixel_prior()
-    config = config_to_dict(prior.config) | changes
-    record = StageRecord(LATENT_RECIPE if latent else PIXEL_RECIPE, {"prior": config})
-    tensors = {
-        f"{name}.{key}": value.contiguous()
-        for name, module in prior.modules().items()
-        for key, value in module.state_dict().items()
-    }
-    path.write_bytes(checkpoint_to_bytes(Checkpoint(Manifest("prior", lineage=(record,)), tensors)))
-    return path
+    return prior_file(path, tiny_latent_prior() if latent else tiny_pixel_prior(), changes)
 
 
 @pytest.mark.parametrize(
