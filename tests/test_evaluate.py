@@ -315,8 +315,8 @@ def test_hidden_samples_of_closed_parts_match_the_full_winding_number():
     vertices = torch.tensor(np.concatenate([split, b.vertices + [0.6, 0, 0]]), dtype=torch.float32)
     faces = torch.tensor(np.concatenate([faces_a, b.faces + len(split)]))
     mesh = Mesh(vertices, faces)
-    labels = _face_parts(vertices, faces)
-    assert labels is not None and len(labels.unique()) == 2
+    labels, closed = _face_parts(vertices, faces)
+    assert len(labels.unique()) == 2 and bool(closed[labels].all())
     g = torch.Generator().manual_seed(0)
     face = torch.randint(0, len(faces), (400,), generator=g)
     tri = vertices[faces[face]]
@@ -325,7 +325,13 @@ def test_hidden_samples_of_closed_parts_match_the_full_winding_number():
     fast = _winding_of_other_parts(points, face, mesh) < 0.5
     full = winding_number(points, vertices, faces) < 0.5
     assert torch.equal(fast, full) and 0 < int((~fast).sum()) < 200, "some hidden, not all"
-    assert _face_parts(vertices, faces[:-1]) is None, "an open part: the full sum is used"
+    opened = Mesh(vertices, faces[1:])  # a hole in the first sphere: its own faces are summed
+    labels, closed = _face_parts(vertices, faces[1:])
+    assert closed[labels].tolist() == [False] * (len(faces_a) - 1) + [True] * len(b.faces)
+    kept = face > 0
+    fast = _winding_of_other_parts(points[kept], face[kept] - 1, opened)
+    full = winding_number(points[kept], vertices, faces[1:])
+    assert torch.allclose(fast, full, atol=1e-5)
 
 
 def _box(extents, center=(0.0, 0.0, 0.0)) -> Mesh:

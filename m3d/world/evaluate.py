@@ -210,30 +210,32 @@ def _sample_faces(mesh: Mesh, n: int, generator: torch.Generator) -> tuple[Tenso
 
 
 def _winding_of_other_parts(points: Tensor, face: Tensor, mesh: Mesh) -> Tensor:
-    """Winding number of each point (just outside its face) with respect to the mesh. When every
-    connected part is closed, a point outside its own part gets nothing from it, so only the
-    other parts are summed: the same number for far fewer point-triangle pairs (a 30k-face mesh
-    with a few specks: seconds instead of minutes)."""
-    labels = _face_parts(mesh.vertices, mesh.faces)
-    if labels is None:
-        return winding_number(points, mesh.vertices, mesh.faces)
+    """Winding number of each point (just outside its face) with respect to the mesh. A point
+    just outside a closed connected part gets nothing from it, so for a part that is closed only
+    the other parts are summed: the same number for far fewer point-triangle pairs (a 30k-face
+    mesh with a few specks: seconds instead of minutes; a 290k-face surface with a pinhole:
+    seconds instead of hours). An open part's own faces are summed too."""
+    labels, closed = _face_parts(mesh.vertices, mesh.faces)
     out = torch.zeros(len(points))
     for part in labels.unique():
-        mine, others = labels[face] == part, labels != part
-        if mine.any() and others.any():
-            out[mine] = winding_number(points[mine], mesh.vertices, mesh.faces[others])
+        mine = labels[face] == part
+        summed = labels != part if closed[part] else torch.ones_like(labels, dtype=torch.bool)
+        if mine.any() and summed.any():
+            out[mine] = winding_number(points[mine], mesh.vertices, mesh.faces[summed])
     return out
 
 
-def _face_parts(vertices: Tensor, faces: Tensor) -> Tensor | None:
-    """Connected part of each face (vertices welded by position: UV seams split them), or None
-    when some part is not closed (an edge not shared by exactly two faces)."""
+OPEN_EDGES = 1e-3
+"""Share of a part's edges that may be unshared (not between exactly two faces) while it counts
+as closed: a pinhole changes its winding number just outside it by about nothing."""
+
+
+def _face_parts(vertices: Tensor, faces: Tensor) -> tuple[Tensor, Tensor]:
+    """Connected part of each face (vertices welded by position: UV seams split them), and
+    whether each part (indexed by label) is closed: at most OPEN_EDGES of its edges are not
+    shared by exactly two faces."""
     _, welded = torch.unique(vertices, dim=0, return_inverse=True)
     corners = welded[faces.long()]
-    edges = torch.cat([corners[:, [0, 1]], corners[:, [1, 2]], corners[:, [2, 0]]]).sort(1).values
-    _, counts = torch.unique(edges, dim=0, return_counts=True)
-    if not bool((counts == 2).all()):
-        return None
     labels = torch.arange(int(welded.max()) + 1)
     while True:  # each vertex takes the smallest label of the faces around it
         face_label = labels[corners].min(1).values
@@ -241,8 +243,18 @@ def _face_parts(vertices: Tensor, faces: Tensor) -> Tensor | None:
             0, corners.reshape(-1), face_label.repeat_interleave(3), "amin"
         )
         if torch.equal(updated, labels):
-            return face_label
+            break
         labels = updated
+    edges = torch.cat([corners[:, [0, 1]], corners[:, [1, 2]], corners[:, [2, 0]]]).sort(1).values
+    _, shared, counts = torch.unique(edges, dim=0, return_inverse=True, return_counts=True)
+    unshared = (counts[shared] != 2).double()
+    edge_label = face_label.repeat(3)
+    size = len(labels)
+    open_share = torch.zeros(size, dtype=torch.float64).index_add_(0, edge_label, unshared)
+    total = torch.zeros(size, dtype=torch.float64).index_add_(
+        0, edge_label, torch.ones_like(unshared)
+    )
+    return face_label, open_share <= OPEN_EDGES * total
 
 
 def _sample(mesh: Mesh, n: int, generator: torch.Generator) -> tuple[Tensor, Tensor | None]:
