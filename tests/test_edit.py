@@ -139,6 +139,37 @@ def test_the_structure_term_holds_an_edit_to_its_input():
     assert ends[1000.0] < 0.5 * ends[0.0]
 
 
+@pytest.mark.parametrize(
+    ("base", "new", "kept"),
+    [
+        ("a red sphere", "a blue sphere", True),
+        ("a white cube", "a purple cube", True),
+        ("a red cube", "a red cube with white stripes", True),
+        ("A red cube.", "a wooden cube", True),
+        ("a red cube", "a red sphere", False),
+        ("a red cube", "a blue sphere", False),
+        ("a mug", "a mug, front view", False),
+        ("a red cube", "a red cube", False),  # no change: the fine NeRF, free to sharpen
+    ],
+)
+def test_an_edit_tells_an_appearance_change_from_a_shape_change(base, new, kept):
+    from m3d.stages.structure import appearance_only
+
+    assert appearance_only(base, new) is kept
+
+
+@pytest.mark.parametrize(
+    ("prompt", "given", "used"),
+    [("a blue sphere", None, 10000.0), ("a red cube", None, 100.0), ("a blue sphere", 7.0, 7.0)],
+)
+def test_an_edit_records_the_structure_weight_its_prompts_call_for(field, prompt, given, used):
+    cfg = replace(CFG, iters=1, structure_weight=given, pixel_weight=0.0)
+    done = _edit(_read(field), cfg, tiny_latent_prior(), prompt)  # the field is "a red sphere"
+    record = done.manifest.lineage[-1]
+    assert record.config["structure_weight"] == used
+    assert record.config["base_prompt"] == "a red sphere"
+
+
 def test_keep_geometry_leaves_the_density_bit_identical():
     field = sphere_field_checkpoint()
     with torch.no_grad():  # an albedo with an opinion, so that the albedo rows get gradients

@@ -266,10 +266,16 @@ class EditConfig(StyleGuidance, CameraDistribution):
     keep_geometry: bool = False
     """Keep the density exactly and optimize the appearance only (the albedo rows of the
     density/albedo MLP's output layer and the background)."""
-    structure_weight: Positive = 1000.0
+    structure_weight: Annotated[float, Between(0.0)] | None = None
     """Weight of the structure term: the edited field's occupancy held to its input's at random
     points, so that the surface moves only where the prompt pulls harder (0: a free density;
-    docs/edit.md)."""
+    docs/edit.md) [default: appearance_structure_weight, 10000, when the new prompt changes
+    only colour, pattern or material words of the base prompt, else shape_structure_weight,
+    100]."""
+    appearance_structure_weight: Positive = 10000.0
+    """The structure term's weight of an edit that changes only the appearance words."""
+    shape_structure_weight: Positive = 100.0
+    """The structure term's weight of any other edit (one that may change the shape)."""
     keep_collapsed: bool = False
     """Write an edit whose field ends collapsed anyway (exit 0), recorded as collapsed in its
     lineage; later stages refuse it (without: exit 1, nothing written)."""
@@ -280,6 +286,7 @@ class EditConfig(StyleGuidance, CameraDistribution):
         {"pixel_weight": 0.0, "pixel_guidance_scale": None, "pixel_prior": ""},
         *StyleGuidance.ADDED,
         {"structure_weight": 0.0, "keep_collapsed": False},
+        {"appearance_structure_weight": 10000.0, "shape_structure_weight": 100.0},
     )
 
 

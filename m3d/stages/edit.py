@@ -47,7 +47,7 @@ from m3d.stages.lineage import stage_config
 from m3d.stages.progress import Progress
 from m3d.stages.request import Given, Request
 from m3d.stages.runner import Saving
-from m3d.stages.structure import Anchor
+from m3d.stages.structure import Anchor, default_weight
 
 APPEARANCE = ("geometry.density_albedo.out.weight", "geometry.density_albedo.out.bias")
 ANCHOR = "edit.anchor"
@@ -169,6 +169,7 @@ def _edit_run(
     checkpoint: Checkpoint, source: str, device: str, cfg: EditConfig, resumed=False, **run
 ) -> EditRun:
     volume = stage_config(checkpoint.manifest, "coarse", CoarseConfig, source)
+    cfg = default_weight(cfg, cfg.base_prompt or checkpoint.manifest.prompt or "", run["prompt"])
     geometry, background, occupancy = load_field(volume, checkpoint.tensors, source)
     geometry.to(device), background.to(device)
     anchor = None

@@ -9,9 +9,14 @@ nor grows floaters) and half in the box that holds the input's object, and the t
 of (o_edited − o_input)² there, the input's occupancy read trilinearly from the grid. A shape
 edit moves the surface where the prompt pulls harder than `structure_weight` holds; a colour
 edit keeps it. A resumable edit keeps its anchor (`edit.anchor`, docs/checkpoint-format.md).
+
+The weight an edit leaves open follows from its two prompts (`default_weight`): an edit whose
+words differ from its base's only in appearance words (`APPEARANCE`: colours, shades,
+patterns, materials, finishes) holds its structure hard; any other may change the shape.
 """
 
-from dataclasses import dataclass
+import re
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -19,6 +24,21 @@ from jaxtyping import Float
 from torch import Tensor
 
 from m3d.geometry.isosurface import auto_threshold
+from m3d.world.appearance import COLORS, PATTERNS
+
+_LOOKS = """
+    grey gray silver gold golden beige cyan magenta teal turquoise navy maroon crimson scarlet
+    violet lavender lilac indigo olive lime tan cream ivory amber coral peach light dark bright
+    pale deep pastel neon colored coloured colorful colourful multicolored striped stripe dotted
+    dot spotted spots polka checked checkered chequered check plaid tartan floral flowery
+    patterned pattern zigzag wooden wood metal metallic steel iron copper bronze brass chrome
+    aluminium aluminum glass marble stone plastic rubber ceramic porcelain clay concrete leather
+    fabric velvet shiny glossy matte rusty painted polished transparent translucent
+"""
+APPEARANCE = frozenset((*COLORS, *PATTERNS, *_LOOKS.split()))
+"""Words that name how an object looks, not its shape."""
+NEUTRAL = frozenset(("a", "an", "the", "and", "with", "of", "in", "made", "its", "their"))
+"""Words an appearance edit may add or drop ("a cube with white stripes")."""
 
 CELLS = 128
 """Cells per side of an anchor's grid."""
@@ -85,3 +105,24 @@ def structure_loss(geometry, anchor: Anchor, generator: torch.Generator, count: 
     points = torch.cat([cube, box]).to(device)
     edited = occupancy(geometry.density(points), anchor.level)
     return (edited - anchor.at(points)).square().mean()
+
+
+def appearance_only(base_prompt: str, prompt: str) -> bool:
+    """Whether `prompt` changes the words of `base_prompt`, and only in appearance words (and
+    the words that join them): a colour, pattern or material edit."""
+    changed = set(_words(base_prompt)) ^ set(_words(prompt))
+    return bool(changed) and changed <= APPEARANCE | NEUTRAL
+
+
+def default_weight(cfg, base_prompt: str, prompt: str):
+    """The edit config `cfg` with its structure weight filled in where it leaves it open: its
+    appearance weight for an appearance-only edit of `base_prompt`, else its shape weight."""
+    if cfg.structure_weight is not None:
+        return cfg
+    kept = appearance_only(base_prompt, prompt)
+    weight = cfg.appearance_structure_weight if kept else cfg.shape_structure_weight
+    return replace(cfg, structure_weight=weight)
+
+
+def _words(text: str) -> list[str]:
+    return re.findall(r"[a-z]+", text.lower())
