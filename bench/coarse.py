@@ -16,11 +16,13 @@ ground truth (IoU, Chamfer, colour, pattern and front scores, roughness). Suites
   the right side in 2 of 3 seeds; at most 3 minutes a run.
 
 `--jobs 2` runs two at a time, each with one thread (OMP_NUM_THREADS=1), so the per-run time is
-the time of a run that shares the machine.
+the time of a run that shares the machine. `--set FIELD=VALUE` (repeatable) changes a field of
+the `cpu` preset's coarse config that is no option of `m3d coarse` (`--set
+orientation_weight=100`): the run then goes through the stage's API in a process of its own.
 
     .venv/bin/python bench/coarse.py [--suite plain|all] [--seeds 3] [--jobs 1] [--iters N]
         [--guidance-scale G] [--restarts N] [--prior FILE] [--only "a green cylinder"]
-        [--keep DIR]
+        [--keep DIR] [--set FIELD=VALUE ...]
 """
 
 import argparse
@@ -63,7 +65,11 @@ def main() -> None:
     parser.add_argument("--prior", default=None, help="The prior file [default: builtin].")
     parser.add_argument("--only", action="append", default=None, help="Just this prompt.")
     parser.add_argument("--keep", default=None, help="Folder to keep the fields and previews in.")
+    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    parser.add_argument("--with-settings", nargs="+", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.with_settings:
+        return with_settings(*args.with_settings)
     folder = Path(args.keep or tempfile.mkdtemp())
     folder.mkdir(parents=True, exist_ok=True)
     prompts = args.only or SUITES[args.suite][: args.prompts]
@@ -81,6 +87,13 @@ def _run(prompt: str, seed: int, folder: Path, args) -> dict:
         command += ["--guidance-scale", str(args.guidance_scale)]
     command += ["--restarts", str(args.restarts)] if args.restarts is not None else []
     command += ["--prior", args.prior] if args.prior else []
+    if args.set:  # the same run through the stage's API: the options become settings
+        given = [f"{k}={getattr(args, k)!r}" for k in ("iters", "guidance_scale", "restarts")]
+        given = [g for g in given if not g.endswith("=None")]
+        if args.prior:
+            raise SystemExit("--set runs with the builtin prior; leave out --prior")
+        command = [sys.executable, __file__, "--with-settings", prompt, str(seed), str(out)]
+        command += given + args.set
     env = os.environ | ({"OMP_NUM_THREADS": "1"} if args.jobs > 1 else {})
     began = time.perf_counter()
     subprocess.run(command, check=True, env=env)
@@ -105,6 +118,24 @@ def _run(prompt: str, seed: int, folder: Path, args) -> dict:
         **{k: scores.get(k) for k in keys},
     )
     return run
+
+
+def with_settings(prompt: str, seed: str, out: str, *settings: str) -> None:
+    """`--set`: one coarse run of the `cpu` preset with `settings` (FIELD=VALUE, Python
+    literals), written to `out`, as `m3d coarse` would write it."""
+    import ast
+    from dataclasses import replace
+
+    from m3d.formats.atomic import atomic_write
+    from m3d.formats.checkpoint import checkpoint_to_bytes
+    from m3d.stages import coarse
+    from m3d.stages.config import PRESETS
+    from m3d.stages.request import Given
+
+    changes = {k: ast.literal_eval(v) for k, v in (s.split("=", 1) for s in settings)}
+    cfg = replace(PRESETS["cpu"].coarse, **changes)
+    result = coarse.run(coarse.resolve(Given(prompt, seed=int(seed), config=cfg)))
+    atomic_write(out, checkpoint_to_bytes(result), overwrite=True)
 
 
 def _mean(values) -> float | None:

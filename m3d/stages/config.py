@@ -464,8 +464,6 @@ PRESETS: dict[str, Presets] = {
             albedo_warmup=0.0,
             textureless_prob=0.3,
             random_background=0.5,
-            orientation_weight=100.0,
-            normal_tie_weight=10.0,
         ),
         ExtractConfig(grid=48),
         RefineConfig(
