@@ -37,7 +37,8 @@ def test_shipped_priors_load_with_their_spaces_and_resolutions():
     latent, checkpoint = load_prior(None, "latent")
     assert (pixel.space, pixel.image_size) == ("pixel", 32)
     assert (latent.space, latent.image_size, latent.latent_shape) == ("latent", 128, (8, 32, 32))
-    assert [r.stage for r in checkpoint.manifest.lineage] == ["train-vae", "train-latent"]
+    stages = [r.stage for r in checkpoint.manifest.lineage]  # trained, then fine-tuned
+    assert stages[:2] == ["train-vae", "train-latent"] and set(stages[2:]) <= {"train-latent"}
 
 
 def _psnr(a, b):

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from builders import prior_file, sphere_field_checkpoint, tiny_referenced_prior
+from builders import prior_file, sphere_field_checkpoint, tiny_latent_prior, tiny_referenced_prior
 from helpers import invoke
 from test_bad_input import error_line
 
@@ -30,6 +30,7 @@ def files(tmp_path_factory):
     folder = tmp_path_factory.mktemp("style")
     prior_file(folder / "pixel.prior", tiny_referenced_prior())
     prior_file(folder / "latent.prior", tiny_referenced_prior(latent=True))
+    prior_file(folder / "plain-latent.prior", tiny_latent_prior())
     g = np.random.default_rng(0)
     write_image(folder / "red.png", np.clip(g.random((24, 24, 3)) * 0.3 + [0.7, 0, 0], 0, 1))
     write_image(folder / "blue.png", np.clip(g.random((24, 24, 3)) * 0.3 + [0, 0, 0.7], 0, 1))
@@ -166,8 +167,9 @@ def test_a_prior_that_reads_no_images_is_named_with_what_would(files, tmp_path):
     assert line.startswith("m3d coarse: error: --style: --prior builtin has no image conditioning")
     assert "diffusers:PATH#ip-adapter=DIR" in line and "trained with reference images" in line
     refs = ["--reference", f"front={files / 'red.png'}", "-o", str(tmp_path / "y.m3d")]
-    line = error_line(invoke(["refine", str(files / "f.m3d"), *FLAGS, *refs]))
-    assert "--reference: --prior builtin has no image conditioning" in line
+    plain = ["--prior", str(files / "plain-latent.prior")]
+    line = error_line(invoke(["refine", str(files / "f.m3d"), *FLAGS, *plain, *refs]))
+    assert f"--reference: --prior {files / 'plain-latent.prior'} has no image conditioning" in line
 
 
 def test_edit_and_refine_take_a_style_as_coarse_does(files):
