@@ -44,8 +44,8 @@ test-all: $(STAMP) $(VALIDATOR) $(VIEWERS)
 # truth, what the builtin priors believe, and the world they learned from.
 demo: $(STAMP)
 	mkdir -p demo
-	$(BIN)/m3d coarse "a red cube" --seed 0 --preview demo | tee demo/cube.field.m3d \
-	  | $(BIN)/m3d refine --preview demo | tee demo/cube.mesh.m3d \
+	$(BIN)/m3d coarse "a red cube" --seed 0 --preview demo --overwrite | tee demo/cube.field.m3d \
+	  | $(BIN)/m3d refine --preview demo --overwrite | tee demo/cube.mesh.m3d \
 	  | $(BIN)/m3d export -o demo/cube.glb --overwrite
 	$(BIN)/m3d render demo/cube.glb -o demo/cube.gif --views 36 --size 160 --overwrite
 	$(BIN)/m3d eval demo/cube.field.m3d --prompt "a red cube" > demo/cube.field.eval.json
