@@ -6,12 +6,11 @@ from dataclasses import replace
 import pytest
 import torch
 import torch.nn.functional as F
-from builders import tiny_pixel_prior
+from builders import small_coarse_config, tiny_pixel_prior
 
 from m3d.render import regularizers
 from m3d.render.volume import Samples
 from m3d.stages.coarse import optimize, start_run
-from m3d.stages.config import PRESETS
 
 
 def _ball_density(points):
@@ -58,16 +57,7 @@ def test_the_normal_tie_is_zero_for_the_densitys_own_normals_and_reaches_the_den
 
 
 def test_a_coarse_run_with_the_regularizers_reports_and_records_them():
-    cfg = replace(
-        PRESETS["cpu"].coarse,
-        iters=2,
-        batch=1,
-        resolution=16,
-        samples_per_ray=64,
-        occupancy_resolution=16,
-        orientation_weight=100.0,
-        normal_tie_weight=10.0,
-    )
+    cfg = small_coarse_config(iters=2, orientation_weight=100.0, normal_tie_weight=10.0)
     events = []
     run = optimize(
         start_run("a red cube", cfg, seed=0, prior_ref=None), tiny_pixel_prior(), events.append

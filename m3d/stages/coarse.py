@@ -34,7 +34,7 @@ from m3d.render.backdrop import Backdrop
 from m3d.render.volume import render_volume
 from m3d.stages import request as inputs
 from m3d.stages import runner, sds_loop
-from m3d.stages.collapse import Collapse, collapse, ended_collapsed
+from m3d.stages.collapse import Collapse, check_points, collapse, ended_collapsed
 from m3d.stages.config import CoarseConfig
 from m3d.stages.guidance import guided
 from m3d.stages.progress import Progress
@@ -104,8 +104,7 @@ def optimize_guarded(
     that finished."""
     while True:
         cfg = state.cfg
-        checks = sorted({round(f * cfg.iters) for f in cfg.collapse_checks} | {cfg.iters})
-        for at in [c for c in checks if c > state.iteration] or [cfg.iters]:
+        for at in check_points(cfg.collapse_checks, cfg.iters, state.iteration):
             optimize(state, prior, progress, stop=at, on_save=on_save, save_every=save_every)
             found = collapse(state.geometry, cfg)
             if found is None:

@@ -43,6 +43,13 @@ class Collapse:
         return f"{self.what} (occupied volume {self.volume:.3g}, {limit})"
 
 
+def check_points(fractions, iters: int, done: int) -> list[int]:
+    """The iterations after `done` at which a run of `iters` checks its volume: the
+    `collapse_checks` `fractions` of the run and its end (the end alone when none is left)."""
+    checks = sorted({round(f * iters) for f in fractions} | {iters})
+    return [c for c in checks if c > done] or [iters]
+
+
 def collapse(geometry, volume_cfg) -> Collapse | None:
     """The collapse of a field whose occupied volume lies outside the coarse config
     `volume_cfg`'s `collapse_volume`; None when it does not."""

@@ -40,7 +40,7 @@ from m3d.geometry.isosurface import auto_threshold
 from m3d.stages import request as inputs
 from m3d.stages import runner
 from m3d.stages.coarse import CoarseRun, FieldRender, optimize_field
-from m3d.stages.collapse import collapse, ended_collapsed
+from m3d.stages.collapse import check_points, collapse, ended_collapsed
 from m3d.stages.config import CoarseConfig, EditConfig, scored_as_its_prior
 from m3d.stages.guidance import guided
 from m3d.stages.lineage import stage_config
@@ -174,8 +174,10 @@ def _edit_run(
     geometry.to(device), background.to(device)
     anchor = None
     if cfg.structure_weight and not cfg.keep_geometry:
-        anchor = _saved_anchor(checkpoint, volume, source) if resumed else None
-        anchor = anchor or Anchor.of(geometry, volume)  # a new edit: its input's occupancy
+        if resumed:  # it holds to the anchor it saved
+            anchor = _saved_anchor(checkpoint, volume, source)
+        else:  # a new edit holds to its input's occupancy
+            anchor = Anchor.of(geometry, volume)
     optimizer = _optimizer(cfg, geometry, background)
     return EditRun(
         cfg=cfg,
@@ -274,8 +276,7 @@ def optimize_guarded(
     fills its bound ends there as a failure (`keep_collapsed`: it runs to the end and is kept,
     recorded as collapsed). An edit does not start again: its field is its input's."""
     cfg, volume = run.cfg, run.volume
-    checks = sorted({round(f * cfg.iters) for f in volume.collapse_checks} | {cfg.iters})
-    for at in [c for c in checks if c > run.iteration] or [cfg.iters]:
+    for at in check_points(volume.collapse_checks, cfg.iters, run.iteration):
         optimize(run, prior, progress, at, on_save, save_every, pixel_prior)
         found = None if cfg.keep_geometry else collapse(run.geometry, volume)
         if found is not None and (at == cfg.iters or not cfg.keep_collapsed):
