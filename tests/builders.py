@@ -181,17 +181,13 @@ def tiny_latent_prior():
 
 
 def tiny_referenced_prior(latent: bool = False):
-    """`tiny_pixel_prior` (or `tiny_latent_prior`) that also reads reference images, its
-    reference attention not zero (so that an image changes its predictions)."""
+    """`tiny_pixel_prior` (or `tiny_latent_prior`) that also reads reference images (its fresh
+    encoder's tokens change its predictions)."""
     from m3d.priors.builtin.model import with_branches
 
     plain = tiny_latent_prior() if latent else tiny_pixel_prior()
+    torch.manual_seed(1)
     prior = with_branches(plain, reference=True)
-    generator = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for layer in (prior.denoiser.attend2_reference, prior.denoiser.attend3_reference):
-            weight = layer.attention.out_proj.weight
-            weight.copy_(torch.randn(weight.shape, generator=generator) * 0.5)
     for module in prior.modules().values():
         module.eval().requires_grad_(False)
     return prior

@@ -1,5 +1,5 @@
-"""Image-conditioned builtin priors: reference tokens, decoupled attention that starts at zero,
-the paper's extended guidance, and the recipes that teach style and content references."""
+"""Image-conditioned builtin priors: reference tokens read beside the prompt's, the paper's
+extended guidance, and the recipes that teach style and content references."""
 
 from dataclasses import replace
 
@@ -28,13 +28,11 @@ TINY = BuiltinConfig(image_size=16, widths=(16, 32, 64), text_width=32, text_lay
 
 
 def _referenced(seed: int = 0) -> BuiltinPixelPrior:
-    """A tiny image-conditioned prior whose reference layers are not zero."""
+    """A tiny image-conditioned prior whose predictions are not zero."""
     torch.manual_seed(seed)
     prior = BuiltinPixelPrior(replace(TINY, reference=True))
     with torch.no_grad():
         prior.denoiser.out[-1].weight.normal_(0, 0.05)
-        for layer in (prior.denoiser.attend2_reference, prior.denoiser.attend3_reference):
-            layer.attention.out_proj.weight.normal_(0, 0.5)
     return prior
 
 
@@ -52,7 +50,7 @@ def _predict(prior, reference):
         return prior.predict_noise(noisy, torch.tensor([200, 700]), text, None, reference)
 
 
-def test_reference_attention_added_to_trained_weights_changes_no_prediction():
+def test_a_reference_encoder_added_to_trained_weights_changes_no_prediction_without_an_image():
     torch.manual_seed(0)
     plain = BuiltinPixelPrior(TINY)
     with torch.no_grad():
@@ -60,18 +58,33 @@ def test_reference_attention_added_to_trained_weights_changes_no_prediction():
     grown = with_branches(plain, reference=True)
     assert grown.image_conditioned and not grown.camera_aware
     assert set(grown.modules()) == {"denoiser", "text_encoder", "reference_encoder"}
-    assert torch.equal(_predict(grown, _tokens(grown)), _predict(plain, None))
+    assert torch.equal(_predict(grown, None), _predict(plain, None))
+    tokens = _tokens(grown)
+    assert torch.allclose(
+        _predict(grown, torch.zeros_like(tokens)), _predict(plain, None), atol=1e-6
+    )
+    assert not torch.allclose(_predict(grown, tokens), _predict(plain, None))
+
+
+def test_reference_tokens_are_read_as_more_prompt_tokens():
+    """A reference whose tokens are a prompt's own tokens says what the prompt says: attention
+    and pooling over a sequence repeated are those over the sequence."""
+    prior = _referenced()
+    text = prior.encode_prompts(["a red cube"] * 2, ["", ""]).cond
+    other = prior.encode_prompts(["a blue sphere"] * 2, ["", ""]).cond
+    assert torch.allclose(_predict(prior, text), _predict(prior, None), atol=1e-6)
+    assert not torch.allclose(_predict(prior, other), _predict(prior, None), atol=1e-4)
 
 
 def test_references_steer_the_prediction_and_zero_rows_are_none():
     prior = _referenced()
     a, b = _tokens(prior, 1), _tokens(prior, 2)
-    assert a.shape == (2, 16, 32)
+    assert a.shape == (2, 12, 32)  # as many as a prompt's tokens
     assert not torch.allclose(_predict(prior, a), _predict(prior, b))
     none = _predict(prior, None)
     assert torch.equal(_predict(prior, torch.zeros_like(a)), none)
     mixed = torch.stack([a[0], torch.zeros_like(a[1])])  # the second row has no reference
-    assert torch.equal(_predict(prior, mixed)[1], none[1])
+    assert torch.allclose(_predict(prior, mixed)[1], none[1], atol=1e-6)
 
 
 def test_extended_guidance_is_the_papers_formula_below_the_threshold_only():
@@ -202,23 +215,41 @@ def test_reference_use_is_zero_for_a_prior_that_ignores_its_reference_only():
     plain = BuiltinPixelPrior(TINY)
     with torch.no_grad():
         plain.denoiser.out[-1].weight.normal_(0, 0.05)
-    ignoring = with_branches(plain, reference=True)  # reference layers still zero
+    ignoring = with_branches(plain, reference=True)
+    with torch.no_grad():  # tokens of zeros: no reference, whatever the image
+        ignoring.reference_encoder.tokens[-1].weight.zero_()
+        ignoring.reference_encoder.tokens[-1].bias.zero_()
     descriptions = [parse(c) for c in ("a red cube", "a blue sphere", "a green cone")]
     assert reference_use(ignoring, descriptions, views=2)["gain"] == 0.0
     assert reference_use(_referenced(), descriptions, views=2)["gain"] != 0.0
 
 
-def test_the_pixel_recipe_trains_the_reference_encoder_and_attention():
+def test_the_pixel_recipe_fits_the_reference_tokens_to_their_captions_tokens():
+    from m3d.priors.builtin.reference import fit_loss
+
+    def fit(prior) -> float:
+        batch = training_batch(torch.Generator().manual_seed(9), 16, 4, 2, references=True)
+        with torch.no_grad():
+            tokens = prior.encode_references(batch.references)
+            return float(fit_loss(tokens, prior.encode_prompts(batch.captions, []).cond))
+
     torch.manual_seed(0)
     prior = BuiltinPixelPrior(replace(TINY, reference=True))
-    cfg = TrainConfig(steps=3, scenes=2, views=2, lr=1e-2, reference_drop=0.0)
+    cfg = TrainConfig(steps=30, scenes=2, views=2, lr=3e-3, reference_drop=0.0)
     run = start(PixelRecipe(prior, cfg))
     before = {k: v.detach().clone() for k, v in named_parameters(run.recipe).items()}
+    fit_before = fit(prior)
     train(run)
     after = named_parameters(run.recipe)
     moved = {k for k in before if not torch.equal(before[k], after[k])}
     assert any(k.startswith("reference_encoder.") for k in moved)
-    assert "denoiser.attend2_reference.attention.out_proj.weight" in moved
+    assert any(k.startswith("denoiser.") for k in moved)
+    assert fit(prior) < 0.5 * fit_before
+    # Without the fit, the encoder learns from the denoising loss alone, more slowly.
+    torch.manual_seed(0)
+    alone = BuiltinPixelPrior(replace(TINY, reference=True))
+    train(start(PixelRecipe(alone, replace(cfg, reference_fit=0.0))))
+    assert fit(prior) < fit(alone)
 
 
 @pytest.mark.parametrize("aware", [False, True])
@@ -257,8 +288,7 @@ def test_a_run_grown_by_a_branch_keeps_its_weights_average_and_optimizer_state()
     assert any(n.startswith("reference_encoder.") for n in added)
     assert any(n.startswith("denoiser.camera.") for n in added)
     assert not any(new[n] in larger.optimizer.state for n in added)
-    with torch.no_grad():  # the new branches start where they change nothing
-        tokens = larger.recipe.prior.encode_references(torch.rand(2, 3, 32, 32))
+    tokens = torch.zeros(2, 12, 32)  # no reference; the camera branch starts at zero
     camera = torch.tensor([[20.0, 30.0, 1.7, 1.0], [40.0, -90.0, 1.9, 1.2]])
     g = torch.Generator().manual_seed(0)
     noisy, t = torch.randn(2, 3, 16, 16, generator=g), torch.tensor([300, 600])
@@ -324,3 +354,61 @@ def test_added_branches_train_at_their_own_rate_and_such_a_run_resumes_exactly()
         return start(PixelRecipe(prior, replace(cfg, steps=4, branch_lr_scale=10.0)))
 
     assert_resume_is_exact(fresh)
+
+
+def _old_layout(checkpoint):
+    """`checkpoint` (an image-conditioned run's) as the layout before `reference_as_prompt`
+    wrote it: no such key, an encoder of other names and reference attention of its own, each
+    with its moving average and optimizer state."""
+    from m3d.formats.checkpoint import Checkpoint
+
+    manifest = checkpoint.manifest
+    record = manifest.lineage[-1]
+    prior = {k: v for k, v in record.config["prior"].items() if k != "reference_as_prompt"}
+    old = {"reference_encoder.norm.weight": torch.ones(32)}
+    old["denoiser.attend2_reference.attention.out_proj.weight"] = torch.randn(32, 32)
+    tensors = {k: v for k, v in checkpoint.tensors.items() if "reference_encoder.tokens" not in k}
+    for name, value in old.items():
+        tensors |= {name: value, f"ema.{name}": value, f"optim.{name}.exp_avg": value}
+        tensors[f"optim.{name}.exp_avg_sq"] = value.abs()
+        tensors[f"optim.{name}.step"] = torch.tensor(2.0)
+    optimizer = manifest.optimizer
+    names = [n for n in optimizer.params if "reference_encoder.tokens" not in n]
+    groups = [
+        {**g, "params": [n for n in g["params"] if n in names] + list(old)}
+        for g in optimizer.param_groups
+    ]
+    optimizer = replace(optimizer, params=names + list(old), param_groups=groups)
+    lineage = (*manifest.lineage[:-1], replace(record, config=record.config | {"prior": prior}))
+    return Checkpoint(replace(manifest, lineage=lineage, optimizer=optimizer), tensors)
+
+
+def test_a_file_of_the_older_reference_layout_loads_without_it_and_resumes_with_a_fresh_one(
+    caplog,
+):
+    from m3d.priors.builtin.model import load_builtin_prior
+    from training.run import from_checkpoint
+
+    torch.manual_seed(0)
+    cfg = TrainConfig(steps=3, scenes=1, views=2, lr=1e-2, ema=0.5)
+    run = train(start(PixelRecipe(BuiltinPixelPrior(replace(TINY, reference=True)), cfg)), stop=2)
+    old = _old_layout(run.checkpoint())
+    loaded = load_builtin_prior(old, "old.prior")
+    assert not loaded.image_conditioned
+    assert "older layout" in caplog.text and "--reference" in caplog.text
+    averaged = old.tensors["ema.denoiser.out.2.weight"].float()
+    assert torch.equal(loaded.denoiser.out[-1].weight, averaged)  # the rest loads as it was
+    resumed = from_checkpoint(old, "old.prior")
+    prior = resumed.recipe.prior
+    assert prior.image_conditioned and prior.config.reference_as_prompt
+    assert resumed.iteration == 2
+    kept = named_parameters(run.recipe)
+    for name, p in named_parameters(resumed.recipe).items():
+        if name.startswith("reference_encoder."):
+            assert p not in resumed.optimizer.state  # fresh in Adam
+        else:
+            assert torch.equal(p, kept[name]), name
+            state = resumed.optimizer.state[p]["exp_avg_sq"]
+            assert torch.equal(state, run.optimizer.state[kept[name]]["exp_avg_sq"]), name
+    train(resumed)
+    assert resumed.iteration == 3

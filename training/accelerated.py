@@ -93,7 +93,7 @@ def main(name, output_path, device, minutes, batch, lr_scale, workers, max_steps
 
 def train_on(run, device, minutes, batch, lr_scale, workers, max_steps=None) -> int:
     """Train `run` on `device` for `minutes` (or `max_steps`); the steps taken."""
-    from training.recipes import PixelRecipe, dropped_cameras, dropped_references
+    from training.recipes import PixelRecipe
     from training.run import named_parameters
 
     recipe = run.recipe
@@ -113,7 +113,6 @@ def train_on(run, device, minutes, batch, lr_scale, workers, max_steps=None) -> 
         recipe.cfg = replace(recipe.cfg, batch=batch)
         batches = None
     deadline, taken = time.monotonic() + 60 * minutes, 0
-    from m3d.priors.protocol import denoising_loss
     from m3d.stages.loop import generator_for
 
     while time.monotonic() < deadline and (max_steps is None or taken < max_steps):
@@ -122,22 +121,7 @@ def train_on(run, device, minutes, batch, lr_scale, workers, max_steps=None) -> 
             if batches is None:
                 loss, _ = recipe.loss(generator)
             else:
-                images, prompts, cameras, references = next(batches)
-                prior = recipe.prior
-                camera = dropped_cameras(prior, cameras, recipe.cfg.camera_drop, generator)
-                if references is not None:
-                    references = references.to(device, non_blocking=True)
-                reference = dropped_references(
-                    prior, references, recipe.cfg.reference_drop, generator
-                )
-                loss = denoising_loss(
-                    prior,
-                    images.to(device, non_blocking=True),
-                    prompts,
-                    generator,
-                    camera,
-                    reference,
-                )
+                loss = recipe.batch_loss(next(batches), generator)
         run.optimizer.zero_grad(set_to_none=True)
         loss.float().backward()
         run.optimizer.step()
@@ -198,7 +182,7 @@ class _Stream(torch.utils.data.IterableDataset):
                 references=self.references,
                 shape_only=self.cfg.shape_only,
             )
-            yield b.images, b.prompts, b.cameras, b.references
+            yield b
             k += 1
 
 

@@ -35,7 +35,9 @@ class Start:
     camera: bool = False
     """A camera-aware prior (with `init_path`: a camera branch at zero is added to it)."""
     reference: bool = False
-    """An image-conditioned prior (with `init_path`: reference attention at zero is added)."""
+    """An image-conditioned prior (with `init_path`: a fresh reference encoder is added)."""
+    reference_only: bool = False
+    """Train the reference encoder alone (the recipes' `reference_only`)."""
     branch_lr_scale: float | None = None
     """The added branches' learning rate as a multiple of the recipe's (None: the recipe's)."""
 
@@ -62,6 +64,8 @@ def new_run(kind: str, start: Start, progress, pool_maker=None):
     from training.run import start as begin
 
     total = {"steps": start.steps} if start.steps else {}
+    if start.reference_only:
+        total["reference_only"] = True
     if start.branch_lr_scale is not None and kind != "vae":
         total["branch_lr_scale"] = start.branch_lr_scale
     seed, pool_cache = start.seed, start.pool_cache

@@ -61,8 +61,14 @@ from training.pools import MIXES
 @click.option(
     "--reference",
     is_flag=True,
-    help="An image-conditioned prior: it learns to attend to a style or content image of each "
-    "view (with --init: reference attention that starts at zero is added to the file's weights).",
+    help="An image-conditioned prior: it learns to read a style or content image of each view "
+    "beside its prompt (with --init: a fresh reference encoder is added to the file's weights).",
+)
+@click.option(
+    "--reference-only",
+    is_flag=True,
+    help="With --init and --reference: train the reference encoder alone, the file's denoiser "
+    "and text encoder frozen (what it predicts without an image stays the file's, bit for bit).",
 )
 @click.option(
     "--focal-range",
@@ -94,6 +100,7 @@ def main(
     mix,
     camera,
     reference,
+    reference_only,
     focal_range,
     pool_cache,
     seed,
@@ -114,11 +121,15 @@ def main(
           --overwrite --pool-cache ~/.cache/m3d/pools
       python -m training pixel --init m3d/priors/builtin/weights/pixel.safetensors \\
           --camera --mix objects --steps 20000 -o camera.prior
+      python -m training pixel --init m3d/priors/builtin/weights/pixel.safetensors \\
+          --reference --reference-only --steps 3000 -o styled.prior
     """
     if init_path and kind == "vae":
         raise InputError("--init: only the pixel and latent recipes, not vae")
     if mix and kind != "pixel":
         raise InputError(f"--mix: only the pixel recipe, not {kind}")
+    if reference_only and not (init_path and reference):
+        raise InputError("--reference-only: give --init FILE and --reference with it")
     if resume_path and (init_path or mix or camera or reference):
         named = "init" if init_path else "mix" if mix else "camera" if camera else "reference"
         raise InputError(f"--{named}: a resumed run keeps its own; drop it or --resume")
@@ -152,6 +163,7 @@ def main(
                 mix=mix,
                 camera=camera,
                 reference=reference,
+                reference_only=reference_only,
             )
             run = new_run(kind, start, pool_progress)
         saved = None  # the step OUTPUT holds, once written in this session

@@ -57,6 +57,7 @@ class Batch:
     prompts: list[str]  # with view suffixes; "" where the prompt is dropped
     cameras: Float[Tensor, "B 4"]  # each image's camera (Cameras.conditioning)
     references: Float[Tensor, "B 3 r r"] | None = None  # each image's reference (`reference`)
+    captions: list[str] | None = None  # with references: each image's own full caption and view
 
 
 MIXES = ("captions", "objects")
@@ -81,7 +82,7 @@ def training_batch(
     captioned by their object alone ("a cube, front view"), so that the image is what says
     their colour and pattern (a style image's use: a shape-only prompt beside it)."""
     pool = _training_pool()
-    images, prompts, shots, seen = [], [], [], []
+    images, prompts, shots, seen, captions = [], [], [], [], []
     for index in _scene_indices(pool, scenes, generator, mix):
         cameras = sample_cameras(views, COARSE_CAMERAS, generator)
         shading = PRIOR_SHADINGS[
@@ -92,6 +93,7 @@ def training_batch(
         shots.append(cameras.conditioning())
         scene_prompts = list(result.prompts)
         if references:
+            captions += scene_prompts
             image, styled = drawn_reference(pool[index], cameras, generator)
             seen.append(image)
             if styled and shape_only and torch.rand((), generator=generator) < shape_only:
@@ -99,7 +101,13 @@ def training_batch(
         prompts += scene_prompts
     dropped = torch.rand(len(prompts), generator=generator) < drop  # for classifier-free guidance
     kept = ["" if d else p for p, d in zip(prompts, dropped.tolist(), strict=True)]
-    return Batch(torch.cat(images), kept, torch.cat(shots), torch.cat(seen) if seen else None)
+    return Batch(
+        torch.cat(images),
+        kept,
+        torch.cat(shots),
+        torch.cat(seen) if seen else None,
+        captions if seen else None,
+    )
 
 
 REFERENCE_RESOLUTION = 32

@@ -18,6 +18,7 @@ from typing import Annotated, Any, ClassVar
 import torch
 from torch import Tensor, nn
 
+from m3d.errors import InputError
 from m3d.formats.configs import Between, OneOf
 from m3d.priors.builtin.model import (
     LATENT_RECIPE,
@@ -27,6 +28,7 @@ from m3d.priors.builtin.model import (
     BuiltinPixelPrior,
     LatentConfig,
 )
+from m3d.priors.builtin.reference import fit_loss
 from m3d.priors.builtin.vae import VAE, VAEConfig, vae_loss
 from m3d.priors.protocol import denoising_loss, noise_prediction_loss
 from m3d.render.camera_distribution import COARSE_CAMERAS
@@ -35,6 +37,7 @@ from m3d.world.render import SHADINGS
 from training.pools import (
     MIXES,
     PRIOR_SHADINGS,
+    Batch,
     Pool,
     rendered_pool,
     shape_caption,
@@ -72,6 +75,13 @@ class TrainConfig:
     shape_only: Annotated[float, Between(0.0, 1.0)] = 0.5
     """An image-conditioned prior: share of the scenes given a style image that are captioned
     by their object alone, so that the image is what says their colour and pattern."""
+    reference_fit: Annotated[float, Between(0.0, 1000.0)] = 1.0
+    """An image-conditioned prior: weight of the reference tokens' fit to the text encoder's
+    tokens of their scene's caption (m3d.priors.builtin.reference.fit_loss), beside the
+    denoising loss."""
+    reference_only: bool = False
+    """An image-conditioned prior: train its reference encoder alone, the denoiser and text
+    encoder frozen (what it predicts without an image stays what it was, bit for bit)."""
 
     # Keys recorded since later versions, and what a run recorded before them trained with.
     ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
@@ -79,6 +89,8 @@ class TrainConfig:
         {"reference_drop": 0.0},
         {"branch_lr_scale": 1.0},
         {"shape_only": 0.0},
+        {"reference_fit": None},
+        {"reference_only": False},
     )
 
 
@@ -138,6 +150,13 @@ class LatentTrainConfig:
     shape_only: Annotated[float, Between(0.0, 1.0)] = 0.5
     """An image-conditioned prior: share of the renders given a style image that are captioned
     by their object alone."""
+    reference_fit: Annotated[float, Between(0.0, 1000.0)] = 1.0
+    """An image-conditioned prior: weight of the reference tokens' fit to the text encoder's
+    tokens of their scene's caption (m3d.priors.builtin.reference.fit_loss), beside the
+    denoising loss."""
+    reference_only: bool = False
+    """An image-conditioned prior: train its reference encoder alone, the denoiser and text
+    encoder frozen (what it predicts without an image stays what it was, bit for bit)."""
     seed: int = 0
     """Seed of the initial weights, the pool and the data stream."""
 
@@ -146,6 +165,8 @@ class LatentTrainConfig:
         {"reference_drop": 0.0},
         {"branch_lr_scale": 1.0},
         {"shape_only": 0.0},
+        {"reference_fit": None},
+        {"reference_only": False},
     )
 
 
@@ -165,7 +186,7 @@ class PixelRecipe:
 
     def __init__(self, prior: BuiltinPixelPrior, cfg: TrainConfig) -> None:
         self.prior, self.cfg = prior, cfg
-        self.modules = dict(prior.modules())
+        self.modules = trained_modules(prior, cfg.reference_only)
 
     @property
     def ema_decay(self) -> float:
@@ -190,10 +211,20 @@ class PixelRecipe:
             references=prior.image_conditioned,
             shape_only=cfg.shape_only,
         )
+        return self.batch_loss(batch, generator), {}
+
+    def batch_loss(self, batch: Batch, generator: torch.Generator) -> Tensor:
+        """The loss of one batch (`training_batch`'s, on the prior's device or the CPU)."""
+        cfg, prior = self.cfg, self.prior
+        device = prior.text_encoder.tokens.weight.device
         camera = dropped_cameras(prior, batch.cameras, cfg.camera_drop, generator)
-        reference = dropped_references(prior, batch.references, cfg.reference_drop, generator)
-        loss = denoising_loss(prior, batch.images, batch.prompts, generator, camera, reference)
-        return loss, {}
+        shown = None if batch.references is None else batch.references.to(device)
+        reference, fit = dropped_references(
+            prior, shown, batch.captions, cfg.reference_drop, generator
+        )
+        images = batch.images.to(device, non_blocking=True)
+        loss = denoising_loss(prior, images, batch.prompts, generator, camera, reference)
+        return loss + cfg.reference_fit * fit
 
 
 class VAERecipe:
@@ -266,7 +297,7 @@ class LatentRecipe:
         """`pool_maker(prior, cfg, progress, cache)` gives the renders to train on (default
         `pool_of`: rendered here, or read from the `pool_cache` folder)."""
         self.prior, self.cfg = prior, cfg
-        self.modules = {name: m for name, m in prior.modules().items() if name != "vae"}
+        self.modules = trained_modules(prior, cfg.reference_only)
         pool = (pool_maker or pool_of)(prior, cfg, progress, pool_cache)
         if not prior.config.latent_std:  # a new prior: measure its latent statistics first
             prior.config = replace(prior.config, **_latent_statistics(prior, pool))
@@ -308,11 +339,28 @@ class LatentRecipe:
         camera = dropped_cameras(self.prior, self.cameras[indices], cfg.camera_drop, generator)
         shown = None if self.references is None else self.references[indices].float() / 255
         shown = None if shown is None else shown.to(latents.device)
-        reference = dropped_references(self.prior, shown, cfg.reference_drop, generator)
+        captions = [self.prompts[i] for i in indices.tolist()]
+        reference, fit = dropped_references(
+            self.prior, shown, captions, cfg.reference_drop, generator
+        )
         loss = noise_prediction_loss(
             self.prior, latents, prompts, generator, cfg.min_snr, camera, reference
         )
-        return loss, {}
+        return loss + cfg.reference_fit * fit, {}
+
+
+def trained_modules(prior, reference_only: bool) -> dict[str, nn.Module]:
+    """What a prior recipe trains, by checkpoint name: every module but a latent prior's
+    autoencoder, or the reference encoder alone (the others then frozen)."""
+    if reference_only and not prior.image_conditioned:
+        raise InputError("reference_only: this prior reads no reference images; add --reference")
+    trained = {name: m for name, m in prior.modules().items() if name != "vae"}
+    if reference_only:
+        trained = {"reference_encoder": trained["reference_encoder"]}
+    for name, module in prior.modules().items():
+        if name not in trained:
+            module.requires_grad_(False).eval()
+    return trained
 
 
 def shape_prompts(pool: Pool, views: int) -> list[str | None]:
@@ -355,14 +403,20 @@ def dropped_cameras(prior, cameras: Tensor, drop: float, generator: torch.Genera
     return cameras * kept[:, None].to(cameras.dtype)
 
 
-def dropped_references(prior, images: Tensor | None, drop: float, generator: torch.Generator):
-    """What a recipe gives its prior of a batch's reference images: None for a prior without
-    image conditioning (nothing drawn), else their tokens (differentiable in the encoder) with
-    a `drop` share of rows set to no reference (zeros)."""
+def dropped_references(
+    prior, images: Tensor | None, captions, drop: float, generator: torch.Generator
+) -> tuple[Tensor | None, Tensor]:
+    """What a recipe gives its prior of a batch's reference images, and their tokens' fit to
+    the text encoder's tokens of `captions` (each image's own caption: what the reference stands
+    for; m3d.priors.builtin.reference.fit_loss): None and 0 for a prior without image
+    conditioning (nothing drawn), else the tokens (differentiable in the encoder) with a `drop`
+    share of rows set to no reference (zeros)."""
     if not prior.image_conditioned:
-        return None
+        return None, torch.zeros(())
     kept = torch.rand(len(images), generator=generator) >= drop
-    return prior.encode_references(images) * kept[:, None, None].to(images.dtype)
+    tokens = prior.encode_references(images)
+    fit = fit_loss(tokens, prior.encode_prompts(captions, []).cond)
+    return tokens * kept[:, None, None].to(images.device, images.dtype), fit
 
 
 @torch.no_grad()

@@ -149,9 +149,11 @@ def moving_average(recipe: Recipe, stored: dict[str, Tensor] | None = None):
     if not recipe.ema_decay:
         return None
     params = named_parameters(recipe)
-    if stored and all(f"ema.{name}" in stored for name in params):
-        return {name: stored[f"ema.{name}"].float().clone() for name in params}
-    return {name: p.detach().clone() for name, p in params.items()}
+    stored = stored or {}
+    return {
+        name: (stored[f"ema.{name}"].float() if f"ema.{name}" in stored else p.detach()).clone()
+        for name, p in params.items()
+    }
 
 
 def to_checkpoint(
@@ -204,6 +206,9 @@ def from_checkpoint(
     stage = record.stage if record is not None else None
     if stage not in (PIXEL_RECIPE, VAE_RECIPE, LATENT_RECIPE):
         raise CheckpointError(f"{source}: not a file written by a builtin training recipe")
+    if stage != VAE_RECIPE:
+        checkpoint = renewed_reference(checkpoint, source)
+        record = checkpoint.manifest.lineage[-1]
     recorded = dict(recorded_config(record, "train", source))
     if steps is not None:
         recorded["steps"] = steps
@@ -239,6 +244,56 @@ def from_checkpoint(
         record.iterations,
         record.seconds,
     )
+
+
+def renewed_reference(checkpoint: Checkpoint, source: str) -> Checkpoint:
+    """A prior training file as it resumes: where its image conditioning is of the layout
+    before `reference_as_prompt` (attention layers of its own), those layers, their moving
+    average and optimizer state dropped and a fresh reference encoder of today's layout in
+    their place (trained from the next step, fresh in Adam, in the old one's group); any other
+    file as it is."""
+    from m3d.priors.builtin.model import OLD_REFERENCE
+    from m3d.priors.builtin.reference import ReferenceEncoder
+
+    record = checkpoint.manifest.lineage[-1]
+    prior = recorded_config(record, "prior", source)
+    if not prior.get("reference") or prior.get("reference_as_prompt", False):
+        return checkpoint
+    log.info(
+        "%s: its reference layers are of an older layout: a fresh encoder replaces them", source
+    )
+    old = ("reference_encoder.", *OLD_REFERENCE)
+    tensors = {
+        k: v
+        for k, v in checkpoint.tensors.items()
+        if not k.removeprefix("ema.").removeprefix("optim.").startswith(old)
+    }
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        fresh = ReferenceEncoder(prior["text_width"]).state_dict()
+    names = [f"reference_encoder.{k}" for k in fresh]
+    tensors |= {f"reference_encoder.{k}": v for k, v in fresh.items()}
+    if any(k.startswith("ema.") for k in tensors):
+        tensors |= {f"ema.reference_encoder.{k}": v.clone() for k, v in fresh.items()}
+    manifest = checkpoint.manifest
+    optimizer = manifest.optimizer
+    if optimizer is not None:
+        groups = [
+            {**g, "params": [n for n in g["params"] if not n.startswith(old)]}
+            for g in optimizer.param_groups
+        ]
+        old_groups = [
+            i
+            for i, g in enumerate(optimizer.param_groups)
+            if len(g["params"]) > len(groups[i]["params"])
+        ]
+        home = old_groups[0] if old_groups else len(groups) - 1
+        groups[home]["params"] = groups[home]["params"] + names
+        kept = [n for n in optimizer.params if not n.startswith(old)]
+        optimizer = replace(optimizer, param_groups=groups, params=kept + names)
+    config = record.config | {"prior": prior | {"reference_as_prompt": True}}
+    lineage = (*manifest.lineage[:-1], replace(record, config=config))
+    return Checkpoint(replace(manifest, lineage=lineage, optimizer=optimizer), tensors)
 
 
 def grown(

@@ -65,7 +65,8 @@ def retuned(run: TrainingRun, settings: dict) -> bool:
     values the run trains on from its next step, as its later saves record); fields that
     shape the model or the optimizer are the plan's own keys, not these."""
     cfg = run.recipe.cfg
-    known = {f.name for f in fields(cfg)} - {"steps", "seed", "lr", "branch_lr_scale", "ema"}
+    fixed = {"steps", "seed", "lr", "branch_lr_scale", "ema", "reference_only"}
+    known = {f.name for f in fields(cfg)} - fixed
     if unknown := sorted(set(settings) - known):
         raise InputError(f"train.{unknown[0]}: not a setting a run can change as it goes")
     if all(asdict(cfg)[k] == v for k, v in settings.items()):

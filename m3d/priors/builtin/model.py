@@ -7,6 +7,7 @@ paper's). Weights come from the training recipes (the repository's `training` pa
 `python -m training`, outside the installed package); a freshly built prior has random weights.
 """
 
+import logging
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Annotated, Any, ClassVar
@@ -24,6 +25,8 @@ from m3d.priors.builtin.unet import UNet, UNetConfig, Width
 from m3d.priors.builtin.vae import VAE, VAEConfig
 from m3d.priors.protocol import PromptEmbedding
 from m3d.priors.schedule import NoiseSchedule
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -49,11 +52,19 @@ class BuiltinConfig:
     """Camera-aware: the denoiser also reads each view's camera (elevation, azimuth, distance,
     focal), as multi-view priors do, so that a view's side of the object is its own."""
     reference: bool = False
-    """Image-conditioned: the denoiser also attends to a reference image's tokens (a style or
-    content image: m3d.priors.builtin.reference)."""
+    """Image-conditioned: the denoiser also reads a reference image's tokens (a style or
+    content image: m3d.priors.builtin.reference) beside the prompt's."""
+    reference_as_prompt: bool = True
+    """How the reference's tokens are read: beside the prompt's, in its attention (since this
+    key; before it, in attention layers of their own, a layout that no longer builds: such a
+    file loads without its image conditioning, `without_old_reference`)."""
 
     # Keys recorded since later versions, and what a prior recorded before them was.
-    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"camera": False}, {"reference": False})
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
+        {"camera": False},
+        {"reference": False},
+        {"reference_as_prompt": False},
+    )
 
     def unet(self) -> UNetConfig:
         return UNetConfig(
@@ -186,11 +197,19 @@ class LatentConfig:
     """Camera-aware: the denoiser also reads each view's camera (elevation, azimuth, distance,
     focal), as multi-view priors do, so that a view's side of the object is its own."""
     reference: bool = False
-    """Image-conditioned: the denoiser also attends to a reference image's tokens (a style or
-    content image: m3d.priors.builtin.reference)."""
+    """Image-conditioned: the denoiser also reads a reference image's tokens (a style or
+    content image: m3d.priors.builtin.reference) beside the prompt's."""
+    reference_as_prompt: bool = True
+    """How the reference's tokens are read: beside the prompt's, in its attention (since this
+    key; before it, in attention layers of their own, a layout that no longer builds: such a
+    file loads without its image conditioning, `without_old_reference`)."""
 
     # Keys recorded since later versions, and what a prior recorded before them was.
-    ADDED: ClassVar[tuple[dict[str, Any], ...]] = ({"camera": False}, {"reference": False})
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
+        {"camera": False},
+        {"reference": False},
+        {"reference_as_prompt": False},
+    )
 
     def vae(self) -> VAEConfig:
         return VAEConfig(self.vae_width, self.vae_blocks, self.latent_channels)
@@ -260,16 +279,23 @@ class BuiltinLatentPrior(BuiltinPrior):
         return {**super().modules(), "vae": self.vae}
 
 
-BRANCHES = ("camera.", "referenced.", "attend2_reference.", "attend3_reference.")
+BRANCHES = ("camera.",)
 """The U-Net's parameters that `with_branches` may add (each starts where it changes nothing)."""
+OLD_REFERENCE = (
+    "denoiser.referenced.",
+    "denoiser.attend2_reference.",
+    "denoiser.attend3_reference.",
+)
+"""The U-Net's reference layers of the layout before `reference_as_prompt`."""
 
 
 def with_branches(
     prior: BuiltinPrior, camera: bool = False, reference: bool = False
 ) -> BuiltinPrior:
     """A copy of a builtin prior with a camera branch and/or reference conditioning added (what
-    it has already, it keeps): its weights, and new layers whose outputs start at zero, so that
-    it predicts exactly what `prior` does until they are trained."""
+    it has already, it keeps): its weights, a camera branch whose output starts at zero and a
+    fresh reference encoder, so that it predicts exactly what `prior` does wherever no camera
+    and no reference is given, until they are trained."""
     config = replace(
         prior.config,
         camera=prior.config.camera or camera,
@@ -328,6 +354,7 @@ def builtin_prior(recorded, latent: bool, tensors, stored, source: str, hint: st
     tensors under `stored(name)`, frozen (a fine-tuner turns on what it trains). A config
     that builds no model or weights that do not fit it are a CheckpointError."""
     config = config_from_dict(LatentConfig if latent else BuiltinConfig, recorded, source)
+    config, tensors = without_old_reference(config, tensors, source)
     if problems := config.problems():  # torch would fail building or running its modules
         raise CheckpointError(
             f"{source}: {'; '.join(problems)}; its prior config builds no model {hint}"
@@ -337,6 +364,28 @@ def builtin_prior(recorded, latent: bool, tensors, stored, source: str, hint: st
         load_weights(module, stored(name), tensors, source)
         module.eval().requires_grad_(False)
     return prior
+
+
+def without_old_reference(config, tensors: Mapping[str, Tensor], source: str):
+    """A prior config and its tensors as they load: those of a file whose image conditioning is
+    of the layout before `reference_as_prompt` (its own attention layers), without it (a
+    warning says so; `python -m training ... --reference` trains it anew), else as they are."""
+    if config.reference_as_prompt:
+        return config, tensors
+    if config.reference:
+        log.warning(
+            "%s: its image conditioning is of an older layout and is left out (--style and "
+            "--reference refuse it); fine-tune it with `python -m training pixel|latent "
+            "--init FILE --reference` for a prior that reads images",
+            source,
+        )
+    old = ("reference_encoder.", *OLD_REFERENCE)
+    kept = {
+        k: v
+        for k, v in tensors.items()
+        if not k.removeprefix("ema.").removeprefix("optim.").startswith(old)
+    }
+    return replace(config, reference=False, reference_as_prompt=True), kept
 
 
 def load_weights(module: nn.Module, name: str, tensors: Mapping[str, Tensor], source: str) -> None:

@@ -17,6 +17,7 @@ from jaxtyping import Float, Int
 from torch import Tensor, nn
 
 from m3d.formats.configs import Between
+from m3d.priors.builtin.reference import as_prompt_tokens
 
 Width = Annotated[int, Between(1, 2048)]  # channels of one U-Net level
 GROUPS = 8  # groups of every group normalization: each level's width is a multiple of it
@@ -32,7 +33,7 @@ class UNetConfig:
     text_width: Annotated[int, Between(1, 4096)] = 64
     heads: Annotated[int, Between(1, 64)] = 4
     camera: bool = False  # a camera branch: the view's camera modulates the blocks too
-    reference: bool = False  # attention to a reference image's tokens beside the prompt's
+    reference: bool = False  # a reference image's tokens read beside the prompt's
 
     def problems(self) -> list[str]:
         """What in this config the U-Net cannot be built with (empty when nothing): widths its
@@ -58,10 +59,9 @@ class UNet(nn.Module):
     row with distance 0 is no camera (its embedding is zero), which is also what a missing
     `camera` means.
 
-    A reference-conditioned U-Net also attends, at the levels where it attends to the prompt,
-    to a reference image's tokens (m3d.priors.builtin.reference) through attention layers of its
-    own whose output projections start at zero, and adds their mean, through a layer that
-    starts at zero too, to the embedding; a row of zero tokens is no reference."""
+    A reference-conditioned U-Net reads a reference image's tokens
+    (m3d.priors.builtin.reference) beside the prompt's, in the same attention and pooling; a
+    row of zero tokens is no reference, and it then predicts what it does without."""
 
     def __init__(self, config: UNetConfig) -> None:
         super().__init__()
@@ -75,16 +75,6 @@ class UNet(nn.Module):
                 nn.Linear(CAMERA_FEATURES, embed), nn.SiLU(), nn.Linear(embed, embed)
             )
             nn.init.zeros_(self.camera[-1].weight), nn.init.zeros_(self.camera[-1].bias)
-        if config.reference:
-            self.referenced = nn.Linear(config.text_width, embed)
-            self.attend2_reference = CrossAttention(w2, config.text_width, config.heads)
-            self.attend3_reference = CrossAttention(w3, config.text_width, config.heads)
-            for layer in (
-                self.referenced,
-                self.attend2_reference.attention.out_proj,
-                self.attend3_reference.attention.out_proj,
-            ):
-                nn.init.zeros_(layer.weight), nn.init.zeros_(layer.bias)
         self.stem = nn.Conv2d(config.channels, w1, 3, padding=1)
         self.down1, self.down2 = Block(w1, w1, embed), Block(w1, w2, embed)
         self.pool1, self.pool2 = nn.Conv2d(w1, w1, 3, 2, 1), nn.Conv2d(w2, w2, 3, 2, 1)
@@ -106,24 +96,17 @@ class UNet(nn.Module):
         camera: Float[Tensor, "B 4"] | None = None,
         reference: Float[Tensor, "B T D"] | None = None,
     ) -> Float[Tensor, "B C H W"]:
+        if self.config.reference:
+            text = as_prompt_tokens(text, reference)
         emb = self.time(_timestep_features(t, self.config.widths[0]).to(x.dtype))
         emb = emb + self.pooled(text.mean(1))
         if self.config.camera and camera is not None:
             camera = camera.to(x.dtype)
             present = (camera[:, 2:3] > 0).to(x.dtype)
             emb = emb + self.camera(camera_features(camera)) * present
-        shown = None  # (B,) per row: whether a reference is given (a row of zeros is none)
-        if self.config.reference and reference is not None:
-            reference = reference.to(x.dtype)
-            shown = reference.abs().flatten(1).amax(1) > 0
-            emb = _added_rows(lambda r: self.referenced(reference[r].mean(1)), emb, shown)
         h1 = self.down1(self.stem(x), emb)  # H
         h2 = self.attend2(self.down2(self.pool1(h1), emb), text)  # H/2
-        if shown is not None:
-            h2 = _attended_rows(self.attend2_reference, h2, reference, shown)
         h3 = self.attend3(self.middle(self.pool2(h2), emb), text)  # H/4
-        if shown is not None:
-            h3 = _attended_rows(self.attend3_reference, h3, reference, shown)
         u2 = self.up2(torch.cat([F.interpolate(h3, scale_factor=2.0, mode="nearest"), h2], 1), emb)
         u1 = self.up1(torch.cat([F.interpolate(u2, scale_factor=2.0, mode="nearest"), h1], 1), emb)
         return self.out(u1)
@@ -159,29 +142,10 @@ class CrossAttention(nn.Module):
         )
 
     def forward(self, x: Tensor, text: Tensor) -> Tensor:
-        return x + self.attended(x, text)
-
-    def attended(self, x: Tensor, tokens: Tensor) -> Tensor:
-        """What attention to `tokens` adds to `x` (the residual's other term)."""
         b, c, h, w = x.shape
         query = self.norm(x).flatten(2).transpose(1, 2)  # (B, HW, C)
-        attended, _ = self.attention(query, tokens, tokens, need_weights=False)
-        return attended.transpose(1, 2).reshape(b, c, h, w)
-
-
-def _attended_rows(attention: "CrossAttention", x: Tensor, tokens: Tensor, shown: Tensor):
-    """`x` with what `attention` to `tokens` adds, on the `shown` rows (`_added_rows`)."""
-    return _added_rows(lambda rows: attention.attended(x[rows], tokens[rows]), x, shown)
-
-
-def _added_rows(term, x: Tensor, shown: Tensor) -> Tensor:
-    """`x` plus `term(rows)` (a function of the rows it is computed on) on the `shown` rows
-    only: the others are not computed. An ONNX export, a graph of fixed shapes, computes every
-    row and masks the others out, which adds exactly nothing to them too."""
-    if torch.onnx.is_in_onnx_export():
-        return x + term(slice(None)) * shown.to(x.dtype).view(-1, *([1] * (x.dim() - 1)))
-    rows = shown.nonzero()[:, 0]
-    return x.index_add(0, rows, term(rows))
+        attended, _ = self.attention(query, text, text, need_weights=False)
+        return x + attended.transpose(1, 2).reshape(b, c, h, w)
 
 
 def camera_features(camera: Float[Tensor, "B 4"]) -> Float[Tensor, "B 6"]:
