@@ -412,3 +412,38 @@ def test_a_file_of_the_older_reference_layout_loads_without_it_and_resumes_with_
             assert torch.equal(state, run.optimizer.state[kept[name]]["exp_avg_sq"]), name
     train(resumed)
     assert resumed.iteration == 3
+
+
+def test_a_reference_only_run_trains_the_encoder_and_keeps_every_other_weight(tmp_path):
+    import subprocess
+    import sys
+
+    from m3d.formats.checkpoint import read_checkpoint_file
+    from m3d.priors.builtin.model import load_builtin_prior
+    from tests.builders import prior_file
+
+    torch.manual_seed(0)
+    base = BuiltinPixelPrior(TINY)
+    with torch.no_grad():
+        base.denoiser.out[-1].weight.normal_(0, 0.05)
+    init = prior_file(tmp_path / "base.prior", base)
+    out = tmp_path / "styled.prior"
+    command = [sys.executable, "-m", "training", "pixel", "--init", str(init), "--steps", "3"]
+    done = subprocess.run([*command, "--reference", "--reference-only", "-o", str(out)])
+    assert done.returncode == 0
+    checkpoint = read_checkpoint_file(out, ("prior",))
+    trained = load_builtin_prior(checkpoint, str(out))
+    assert trained.image_conditioned
+    for name in ("denoiser", "text_encoder"):
+        kept, was = trained.modules()[name].state_dict(), base.modules()[name].state_dict()
+        assert all(torch.equal(kept[k], was[k]) for k in was), name
+    moments = {k: v for k, v in checkpoint.tensors.items() if k.endswith(".exp_avg")}
+    assert moments and all(k.startswith("optim.reference_encoder.") for k in moments)
+    assert any(float(v.abs().max()) > 0 for v in moments.values())  # it took steps
+    refused = subprocess.run(
+        [*command, "--reference-only", "-o", str(tmp_path / "x.prior")],
+        capture_output=True,
+        text=True,
+    )
+    assert refused.returncode == 2
+    assert "--reference-only: give --init FILE and --reference with it" in refused.stderr

@@ -121,7 +121,7 @@ def train_on(run, device, minutes, batch, lr_scale, workers, max_steps=None) -> 
             if batches is None:
                 loss, _ = recipe.loss(generator)
             else:
-                loss = recipe.batch_loss(next(batches), generator)
+                loss, _ = recipe.batch_loss(next(batches), generator)
         run.optimizer.zero_grad(set_to_none=True)
         loss.float().backward()
         run.optimizer.step()

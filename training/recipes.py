@@ -211,10 +211,12 @@ class PixelRecipe:
             references=prior.image_conditioned,
             shape_only=cfg.shape_only,
         )
-        return self.batch_loss(batch, generator), {}
+        loss, fit = self.batch_loss(batch, generator)
+        return loss, fitted(self.prior, fit)
 
-    def batch_loss(self, batch: Batch, generator: torch.Generator) -> Tensor:
-        """The loss of one batch (`training_batch`'s, on the prior's device or the CPU)."""
+    def batch_loss(self, batch: Batch, generator: torch.Generator) -> tuple[Tensor, Tensor]:
+        """The loss of one batch (`training_batch`'s, on the prior's device or the CPU), and the
+        reference tokens' fit in it (`dropped_references`)."""
         cfg, prior = self.cfg, self.prior
         device = prior.text_encoder.tokens.weight.device
         camera = dropped_cameras(prior, batch.cameras, cfg.camera_drop, generator)
@@ -224,7 +226,7 @@ class PixelRecipe:
         )
         images = batch.images.to(device, non_blocking=True)
         loss = denoising_loss(prior, images, batch.prompts, generator, camera, reference)
-        return loss + cfg.reference_fit * fit
+        return loss + cfg.reference_fit * fit, fit
 
 
 class VAERecipe:
@@ -346,7 +348,7 @@ class LatentRecipe:
         loss = noise_prediction_loss(
             self.prior, latents, prompts, generator, cfg.min_snr, camera, reference
         )
-        return loss + cfg.reference_fit * fit, {}
+        return loss + cfg.reference_fit * fit, fitted(self.prior, fit)
 
 
 def trained_modules(prior, reference_only: bool) -> dict[str, nn.Module]:
@@ -401,6 +403,11 @@ def dropped_cameras(prior, cameras: Tensor, drop: float, generator: torch.Genera
         return None
     kept = torch.rand(len(cameras), generator=generator) >= drop
     return cameras * kept[:, None].to(cameras.dtype)
+
+
+def fitted(prior, fit: Tensor) -> dict[str, float]:
+    """A step's metrics besides its loss: an image-conditioned prior's reference fit."""
+    return {"fit": float(fit)} if prior.image_conditioned else {}
 
 
 def dropped_references(

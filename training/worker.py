@@ -138,20 +138,24 @@ def checks_of(run: TrainingRun) -> dict[str, float]:
 
 
 class LoggedProgress:
-    """Progress as log lines every LOG_EVERY steps (mean loss, speed), and the checks."""
+    """Progress as log lines every LOG_EVERY steps (the mean of each of the step's metrics:
+    its loss, and an image-conditioned prior's `fit`, a part of it; speed), and the checks."""
 
     def __init__(self, files, run: TrainingRun, check_every: int) -> None:
         self.files, self.run, self.check_every = files, run, check_every
-        self.losses: list[float] = []
+        self.metrics: list[dict[str, float]] = []
         self.since = time.monotonic()
 
     def __call__(self, event: ProgressEvent) -> None:
-        self.losses.append(float(event.metrics.get("loss", float("nan"))))
+        self.metrics.append({"loss": float("nan")} | dict(event.metrics))
         if event.step % LOG_EVERY == 0 or event.step == event.total:
-            rate = len(self.losses) / max(time.monotonic() - self.since, 1e-9)
-            loss = sum(self.losses) / len(self.losses)
-            self.files.record(step=event.step, total=event.total, loss=loss, rate=rate)
-            self.losses, self.since = [], time.monotonic()
+            rate = len(self.metrics) / max(time.monotonic() - self.since, 1e-9)
+            means = {
+                k: sum(float(m.get(k, float("nan"))) for m in self.metrics) / len(self.metrics)
+                for k in self.metrics[-1]
+            }
+            self.files.record(step=event.step, total=event.total, **means, rate=rate)
+            self.metrics, self.since = [], time.monotonic()
         if self.check_every and event.step % self.check_every == 0:
             began = time.monotonic()
             scores = checks_of(self.run)
