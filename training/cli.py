@@ -71,6 +71,13 @@ from training.pools import MIXES
     "and text encoder frozen (what it predicts without an image stays the file's, bit for bit).",
 )
 @click.option(
+    "--branch-lr-scale",
+    type=Finite(0.0),
+    default=None,
+    help="The learning rate of a prior's added branches (camera, reference) as a multiple of "
+    "the recipe's [default: the recipe's, 1].",
+)
+@click.option(
     "--focal-range",
     type=(Finite(0.1), Finite(0.1)),
     default=None,
@@ -101,6 +108,7 @@ def main(
     camera,
     reference,
     reference_only,
+    branch_lr_scale,
     focal_range,
     pool_cache,
     seed,
@@ -122,7 +130,7 @@ def main(
       python -m training pixel --init m3d/priors/builtin/weights/pixel.safetensors \\
           --camera --mix objects --steps 20000 -o camera.prior
       python -m training pixel --init m3d/priors/builtin/weights/pixel.safetensors \\
-          --reference --reference-only --steps 3000 -o styled.prior
+          --reference --reference-only --branch-lr-scale 3.3 --steps 2000 -o styled.prior
     """
     if init_path and kind == "vae":
         raise InputError("--init: only the pixel and latent recipes, not vae")
@@ -130,8 +138,15 @@ def main(
         raise InputError(f"--mix: only the pixel recipe, not {kind}")
     if reference_only and not (init_path and reference):
         raise InputError("--reference-only: give --init FILE and --reference with it")
-    if resume_path and (init_path or mix or camera or reference):
-        named = "init" if init_path else "mix" if mix else "camera" if camera else "reference"
+    kept_by_a_run = {
+        "init": init_path,
+        "mix": mix,
+        "camera": camera,
+        "reference": reference,
+        "branch-lr-scale": branch_lr_scale is not None,
+    }
+    if resume_path and any(kept_by_a_run.values()):
+        named = next(name for name, given in kept_by_a_run.items() if given)
         raise InputError(f"--{named}: a resumed run keeps its own; drop it or --resume")
     if (camera or reference) and kind == "vae":
         named = "camera" if camera else "reference"
@@ -164,6 +179,7 @@ def main(
                 camera=camera,
                 reference=reference,
                 reference_only=reference_only,
+                branch_lr_scale=branch_lr_scale,
             )
             run = new_run(kind, start, pool_progress)
         saved = None  # the step OUTPUT holds, once written in this session
