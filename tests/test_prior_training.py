@@ -65,6 +65,9 @@ def test_a_trained_prior_loads_and_ships_its_moving_average():
     shipped = shippable(checkpoint)
     assert not any(n.startswith(("ema.", "optim.")) for n in shipped.tensors)
     assert torch.equal(shipped.tensors[name], average.half())
+    as_left = shippable(checkpoint, last=True)  # --last: the last weights
+    assert not any(n.startswith(("ema.", "optim.")) for n in as_left.tensors)
+    assert torch.equal(as_left.tensors[name], last.half())
 
 
 def test_training_command_writes_a_prior_file_and_resumes(tmp_path, m3d):
