@@ -8,7 +8,13 @@ import json
 import numpy as np
 import pytest
 import torch
-from builders import prior_file, sphere_field_checkpoint, tiny_latent_prior, tiny_referenced_prior
+from builders import (
+    prior_file,
+    sphere_field_checkpoint,
+    tiny_latent_prior,
+    tiny_pixel_prior,
+    tiny_referenced_prior,
+)
 from helpers import invoke
 from test_bad_input import error_line
 
@@ -31,6 +37,7 @@ def files(tmp_path_factory):
     prior_file(folder / "pixel.prior", tiny_referenced_prior())
     prior_file(folder / "latent.prior", tiny_referenced_prior(latent=True))
     prior_file(folder / "plain-latent.prior", tiny_latent_prior())
+    prior_file(folder / "plain-pixel.prior", tiny_pixel_prior())
     g = np.random.default_rng(0)
     write_image(folder / "red.png", np.clip(g.random((24, 24, 3)) * 0.3 + [0.7, 0, 0], 0, 1))
     write_image(folder / "blue.png", np.clip(g.random((24, 24, 3)) * 0.3 + [0, 0, 0.7], 0, 1))
@@ -163,8 +170,10 @@ def test_bad_guidance_is_one_line(files, tmp_path, flags, message):
 
 def test_a_prior_that_reads_no_images_is_named_with_what_would(files, tmp_path):
     style = ["--style", str(files / "red.png"), "-o", str(tmp_path / "x.m3d")]
-    line = error_line(invoke(["coarse", "a red cube", *FLAGS, *style]))
-    assert line.startswith("m3d coarse: error: --style: --prior builtin has no image conditioning")
+    plain = ["--prior", str(files / "plain-pixel.prior")]
+    line = error_line(invoke(["coarse", "a red cube", *FLAGS, *plain, *style]))
+    named = f"--style: --prior {files / 'plain-pixel.prior'} has no image conditioning"
+    assert line.startswith(f"m3d coarse: error: {named}")
     assert "diffusers:PATH#ip-adapter=DIR" in line and "trained with reference images" in line
     refs = ["--reference", f"front={files / 'red.png'}", "-o", str(tmp_path / "y.m3d")]
     plain = ["--prior", str(files / "plain-latent.prior")]
@@ -193,11 +202,11 @@ def test_edit_and_refine_take_a_style_as_coarse_does(files):
     )
     name = "material.albedo.out.weight"
     assert not torch.equal(mesh.tensors[name], plain.tensors[name])
-    # An edit, with the builtin pixel prior beside, which reads no images: it scores the text.
+    # An edit, with a pixel prior beside that reads no images: it scores the text.
     given = Given(
         prompt="a cube",
         prior=latent,
-        pixel_prior="builtin:pixel",
+        pixel_prior=str(files / "plain-pixel.prior"),
         preset="cpu",
         options=SMALL,
         input=field,
@@ -205,21 +214,23 @@ def test_edit_and_refine_take_a_style_as_coarse_does(files):
     )
     record = edit.run(edit.resolve(given)).manifest.lineage[-1].config
     assert record["style_image"] == _sha(files / "red.png")
-    assert record["pixel_prior"] == "builtin:pixel" and record["pixel_weight"] > 0
+    assert record["pixel_prior"] == str(files / "plain-pixel.prior")
+    assert record["pixel_weight"] > 0
 
 
 def test_references_go_to_every_image_conditioned_prior_of_the_run(files):
     from m3d.priors.load import open_prior
     from m3d.stages.guidance import Guide
 
-    pixel, builtin = open_prior(str(files / "pixel.prior"), "pixel"), open_prior(None, "pixel")
+    pixel = open_prior(str(files / "pixel.prior"), "pixel")
+    plain = open_prior(str(files / "plain-pixel.prior"), "pixel")
     guide = Guide({"style": torch.rand(1, 3, 8, 8)})
     latent = open_prior(str(files / "latent.prior"), "latent").model
     both = guide.encoded(latent, pixel.model)
     assert both.prior.tokens.shape[0] == 1 and both.pixel is not None
-    assert guide.encoded(latent, builtin.model).pixel is None
+    assert guide.encoded(latent, plain.model).pixel is None
     with pytest.raises(InputError, match="no image conditioning"):
-        guide.encoded(builtin.model)
+        guide.encoded(plain.model)
 
 
 def _style_sweep(files, tmp_path):

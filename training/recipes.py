@@ -407,7 +407,7 @@ def dropped_cameras(prior, cameras: Tensor, drop: float, generator: torch.Genera
 
 def fitted(prior, fit: Tensor) -> dict[str, float]:
     """A step's metrics besides its loss: an image-conditioned prior's reference fit."""
-    return {"fit": float(fit)} if prior.image_conditioned else {}
+    return {"fit": float(fit.detach())} if prior.image_conditioned else {}
 
 
 def dropped_references(
