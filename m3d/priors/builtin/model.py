@@ -29,6 +29,11 @@ from m3d.priors.schedule import NoiseSchedule
 log = logging.getLogger(__name__)
 
 
+BRANCHES_ADDED = ({"camera": False}, {"reference": False}, {"reference_as_prompt": False})
+"""The prior config keys recorded since later versions, and what a prior recorded before them
+was (both configs')."""
+
+
 @dataclass(frozen=True)
 class BuiltinConfig:
     """Everything needed to rebuild a builtin prior before loading its weights (flat, so that
@@ -59,12 +64,7 @@ class BuiltinConfig:
     key; before it, in attention layers of their own, a layout that no longer builds: such a
     file loads without its image conditioning, `without_old_reference`)."""
 
-    # Keys recorded since later versions, and what a prior recorded before them was.
-    ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
-        {"camera": False},
-        {"reference": False},
-        {"reference_as_prompt": False},
-    )
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = BRANCHES_ADDED
 
     def unet(self) -> UNetConfig:
         return UNetConfig(
@@ -194,22 +194,13 @@ class LatentConfig:
     tokens: tuple[str, ...] = ()
     """Identifiers added to the vocabulary by `m3d personalize` (rows after the world's)."""
     camera: bool = False
-    """Camera-aware: the denoiser also reads each view's camera (elevation, azimuth, distance,
-    focal), as multi-view priors do, so that a view's side of the object is its own."""
+    """As BuiltinConfig.camera."""
     reference: bool = False
-    """Image-conditioned: the denoiser also reads a reference image's tokens (a style or
-    content image: m3d.priors.builtin.reference) beside the prompt's."""
+    """As BuiltinConfig.reference."""
     reference_as_prompt: bool = True
-    """How the reference's tokens are read: beside the prompt's, in its attention (since this
-    key; before it, in attention layers of their own, a layout that no longer builds: such a
-    file loads without its image conditioning, `without_old_reference`)."""
+    """As BuiltinConfig.reference_as_prompt."""
 
-    # Keys recorded since later versions, and what a prior recorded before them was.
-    ADDED: ClassVar[tuple[dict[str, Any], ...]] = (
-        {"camera": False},
-        {"reference": False},
-        {"reference_as_prompt": False},
-    )
+    ADDED: ClassVar[tuple[dict[str, Any], ...]] = BRANCHES_ADDED
 
     def vae(self) -> VAEConfig:
         return VAEConfig(self.vae_width, self.vae_blocks, self.latent_channels)
