@@ -7,10 +7,13 @@ much the denoiser uses its prompt (`prompt_use`: noise-prediction error with the
 against another one, at t = 300) and, on the objects with a front, its view word (`view_use`:
 front and back views with their own view word against the opposite one) and, for a
 camera-aware prior, its camera (`camera_use`: each view's camera against it turned half-way
-round).
+round) and, for an image-conditioned prior, its style reference (`reference_use`: 16 held-out
+primitives with a reference in their own style against another's, no prompt, at t = 300 and
+600). `--uses-only` measures the losses and these uses alone, without sampling (a minute).
 
     .venv/bin/python bench/prior_quality.py [builtin:pixel|builtin:latent|FILE] \
-        [--captions 10] [--samples 2] [--guidance-scale G (default: the prior's own)]
+        [--captions 10] [--samples 2] [--guidance-scale G (default: the prior's own)] \
+        [--uses-only]
 
 For a latent prior it also judges ground-truth renders of the same patterned captions (8 views
 each): the share a perfect prior would reach.
@@ -37,6 +40,7 @@ from training.quality import (  # noqa: E402
     measure,
     measure_patterns,
     prompt_use,
+    reference_use,
     view_use,
 )
 
@@ -50,6 +54,7 @@ def main() -> None:
     parser.add_argument(
         "--guidance-scale", type=float, default=None, help="default: the prior's own"
     )
+    parser.add_argument("--uses-only", action="store_true", help="no sampling")
     args = parser.parse_args()
     prior, _ = load_prior(args.prior, "pixel")
     g = sample_guidance(prior) if args.guidance_scale is None else args.guidance_scale
@@ -74,6 +79,13 @@ def main() -> None:
                     captions=len(fronts),
                     **used,
                 )
+        if prior.image_conditioned and name == "heldout":
+            styled = random.Random(6).sample([d for d in primitives if split(d) == name], 16)
+            for t in (300, 600):
+                used = reference_use(prior, styled, timestep=t)
+                emit(bench="prior_reference_use", prior=args.prior, split=name, **used)
+        if args.uses_only:
+            continue
         plain = [d for d in primitives if split(d) == name and d.pattern == "plain"]
         chosen = random.Random(0).sample(plain, min(args.captions, len(plain)))
         result = measure(prior, chosen, args.samples, steps=args.steps, guidance_scale=g)
