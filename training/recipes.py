@@ -422,7 +422,9 @@ def dropped_references(
         return None, torch.zeros(())
     kept = torch.rand(len(images), generator=generator) >= drop
     tokens = prior.encode_references(images)
-    fit = fit_loss(tokens, prior.encode_prompts(captions, []).cond)
+    with torch.no_grad():  # the target: no graph through the text encoder
+        target = prior.encode_prompts(captions, []).cond
+    fit = fit_loss(tokens, target)
     return tokens * kept[:, None, None].to(images.device, images.dtype), fit
 
 

@@ -25,8 +25,10 @@ from m3d.priors.builtin.model import (
     VAE_RECIPE,
     load_builtin_prior,
     load_weights,
+    old_reference,
     with_branches,
 )
+from m3d.priors.builtin.reference import ReferenceEncoder
 from m3d.priors.builtin.vae import VAE, VAEConfig
 from m3d.stages.config import config_from_dict, config_to_dict
 from m3d.stages.loop import iterate
@@ -149,11 +151,9 @@ def moving_average(recipe: Recipe, stored: dict[str, Tensor] | None = None):
     if not recipe.ema_decay:
         return None
     params = named_parameters(recipe)
-    stored = stored or {}
-    return {
-        name: (stored[f"ema.{name}"].float() if f"ema.{name}" in stored else p.detach()).clone()
-        for name, p in params.items()
-    }
+    if stored and all(f"ema.{name}" in stored for name in params):
+        return {name: stored[f"ema.{name}"].float().clone() for name in params}
+    return {name: p.detach().clone() for name, p in params.items()}
 
 
 def to_checkpoint(
@@ -252,9 +252,6 @@ def renewed_reference(checkpoint: Checkpoint, source: str) -> Checkpoint:
     average and optimizer state dropped and a fresh reference encoder of today's layout in
     their place (trained from the next step, fresh in Adam, in the old one's group); any other
     file as it is."""
-    from m3d.priors.builtin.model import OLD_REFERENCE
-    from m3d.priors.builtin.reference import ReferenceEncoder
-
     record = checkpoint.manifest.lineage[-1]
     prior = recorded_config(record, "prior", source)
     if not prior.get("reference") or prior.get("reference_as_prompt", False):
@@ -262,12 +259,7 @@ def renewed_reference(checkpoint: Checkpoint, source: str) -> Checkpoint:
     log.info(
         "%s: its reference layers are of an older layout: a fresh encoder replaces them", source
     )
-    old = ("reference_encoder.", *OLD_REFERENCE)
-    tensors = {
-        k: v
-        for k, v in checkpoint.tensors.items()
-        if not k.removeprefix("ema.").removeprefix("optim.").startswith(old)
-    }
+    tensors = {k: v for k, v in checkpoint.tensors.items() if not old_reference(k)}
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         fresh = ReferenceEncoder(prior["text_width"]).state_dict()
@@ -279,7 +271,7 @@ def renewed_reference(checkpoint: Checkpoint, source: str) -> Checkpoint:
     optimizer = manifest.optimizer
     if optimizer is not None:
         groups = [
-            {**g, "params": [n for n in g["params"] if not n.startswith(old)]}
+            {**g, "params": [n for n in g["params"] if not old_reference(n)]}
             for g in optimizer.param_groups
         ]
         old_groups = [
@@ -289,7 +281,7 @@ def renewed_reference(checkpoint: Checkpoint, source: str) -> Checkpoint:
         ]
         home = old_groups[0] if old_groups else len(groups) - 1
         groups[home]["params"] = groups[home]["params"] + names
-        kept = [n for n in optimizer.params if not n.startswith(old)]
+        kept = [n for n in optimizer.params if not old_reference(n)]
         optimizer = replace(optimizer, param_groups=groups, params=kept + names)
     config = record.config | {"prior": prior | {"reference_as_prompt": True}}
     lineage = (*manifest.lineage[:-1], replace(record, config=config))

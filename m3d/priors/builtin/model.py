@@ -273,11 +273,19 @@ class BuiltinLatentPrior(BuiltinPrior):
 BRANCHES = ("camera.",)
 """The U-Net's parameters that `with_branches` may add (each starts where it changes nothing)."""
 OLD_REFERENCE = (
+    "reference_encoder.",
     "denoiser.referenced.",
     "denoiser.attend2_reference.",
     "denoiser.attend3_reference.",
 )
-"""The U-Net's reference layers of the layout before `reference_as_prompt`."""
+"""The reference conditioning's modules in the layout before `reference_as_prompt`."""
+
+
+def old_reference(name: str) -> bool:
+    """In a file of the layout before `reference_as_prompt`: whether a checkpoint tensor or
+    parameter name (a weight, its moving average or its optimizer state) belongs to its
+    reference conditioning."""
+    return name.removeprefix("ema.").removeprefix("optim.").startswith(OLD_REFERENCE)
 
 
 def with_branches(
@@ -370,12 +378,7 @@ def without_old_reference(config, tensors: Mapping[str, Tensor], source: str):
             "--init FILE --reference` for a prior that reads images",
             source,
         )
-    old = ("reference_encoder.", *OLD_REFERENCE)
-    kept = {
-        k: v
-        for k, v in tensors.items()
-        if not k.removeprefix("ema.").removeprefix("optim.").startswith(old)
-    }
+    kept = {k: v for k, v in tensors.items() if not old_reference(k)}
     return replace(config, reference=False, reference_as_prompt=True), kept
 
 
