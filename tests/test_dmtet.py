@@ -39,3 +39,24 @@ def test_deformation_moves_vertices_at_most_half_a_cell():
         dmtet.deformation.fill_(50.0)
     moved = (dmtet.positions() - dmtet.rest_positions).abs()
     assert torch.allclose(moved, torch.full_like(moved, 1.6 / 16), atol=1e-5)
+
+
+def test_distance_sdf_keeps_the_surface_and_gives_distances():
+    from m3d.geometry.dmtet import DMTet, distance_sdf
+
+    dmtet = DMTet(24, torch.full((3,), -1.0), torch.full((3,), 1.0))
+    points, radius = dmtet.positions().detach(), 0.6
+    with torch.no_grad():  # no distance, and clamped as a density's level difference is
+        dmtet.sdf.copy_((3 * (points.square().sum(-1) - radius**2)).clamp(-1, 1))
+    before = dmtet.surface().vertices.detach()
+    assert float((dmtet.sdf.abs() == 1).float().mean()) > 0.5
+    distance = distance_sdf(dmtet)
+    cell = 2 / 24
+    near = (points.norm(dim=-1) - radius).abs() < 3 * cell
+    assert (distance - (points.norm(dim=-1) - radius))[near].abs().max() < 0.1 * cell
+    assert torch.equal(torch.sign(distance), torch.sign(dmtet.sdf.detach()))
+    with torch.no_grad():
+        dmtet.sdf.copy_(distance)
+    after = dmtet.surface().vertices.detach()
+    assert after.shape == before.shape  # the same crossings, in the same order
+    assert (after - before).norm(dim=-1).max() < 0.1 * cell

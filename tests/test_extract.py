@@ -56,3 +56,18 @@ def test_extract_refuses_a_level_without_surface(threshold):
             source="f.m3d",
             cfg=ExtractConfig(grid=16, threshold=threshold),
         )
+
+
+def test_extracted_sdf_is_the_distance_to_its_surface():
+    from m3d.stages import extract
+    from m3d.stages.surfaces import dmtet_model
+
+    out = extract.run(sphere_field_checkpoint(), source="f.m3d", cfg=ExtractConfig(grid=32))
+    dmtet = dmtet_model(out, "d.m3d").dmtet
+    radius = float(dmtet.surface().vertices.detach().norm(dim=-1).mean())
+    level = float(out.manifest.lineage[-1].config["threshold"])
+    assert radius == pytest.approx(_level_radius(level), rel=0.02)
+    points, sdf = dmtet.positions().detach(), dmtet.sdf.detach()
+    cell = float((dmtet.high - dmtet.low).max()) / 32
+    exact = points.norm(dim=-1) - radius  # a sphere's signed distance
+    assert (sdf - exact).abs().max() < 0.25 * cell

@@ -5,6 +5,9 @@ inside) and a deformation parameter d, which moves it by half a cell times tanh(
 axis (the known-good (1/res)·tanh(offset) of a [−1, 1]³ grid), so neighbouring vertices never
 swap places. The surface is the SDF's zero level set through differentiable marching
 tetrahedra: gradients of anything computed from it reach both the SDF and the deformation.
+
+`distance_sdf` turns any SDF into a signed distance to its own surface (in world units), so
+that a learning rate moves the surface by about that distance a step wherever it starts.
 """
 
 import torch
@@ -46,3 +49,29 @@ class DMTet(nn.Module):
         """The SDF's zero level set on the deformed grid (only cells it crosses are visited)."""
         candidates = crossing_tets(self.resolution, self.sdf.detach() < 0)
         return marching_tets(self.positions(), self.sdf, self.tets[candidates])
+
+
+SAMPLES_PER_EDGE = 6
+"""Distances are measured to points that divide each face's edges in this many parts: a point
+of the surface is at most a sixth of a face's edge (a cell at most) from the nearest one."""
+
+
+@torch.no_grad()
+def distance_sdf(dmtet: DMTet) -> Float[Tensor, " N"]:
+    """Each grid vertex's distance to the SDF's surface, with the SDF's sign (negative inside;
+    a zero stays zero). Interpolated along a grid edge, it crosses zero where the surface does
+    to within the sampling (exactly where the surface is flat), so the surface is kept while
+    values far from it, which a density field leaves at a clamp, become distances."""
+    from scipy.spatial import cKDTree  # a k-d tree of the surface's points
+
+    surface = dmtet.surface()
+    if len(surface.faces) == 0:
+        return dmtet.sdf.detach().clone()
+    k = SAMPLES_PER_EDGE
+    weights = [(a / k, b / k, 1 - (a + b) / k) for a in range(k + 1) for b in range(k + 1 - a)]
+    weights = torch.tensor(weights, dtype=surface.vertices.dtype, device=surface.vertices.device)
+    points = torch.einsum("sj,fjc->fsc", weights, surface.vertices[surface.faces])
+    tree = cKDTree(points.reshape(-1, 3).cpu().double().numpy())
+    distance, _ = tree.query(dmtet.positions().cpu().double().numpy())
+    distance = torch.from_numpy(distance).to(dmtet.sdf)
+    return torch.sign(dmtet.sdf.detach()) * distance

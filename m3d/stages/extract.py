@@ -3,8 +3,10 @@
 A first pass over the field's bounding cube finds the iso-level (automatic, or given) and the
 tight box that holds the density above it; a grid of `grid`³ cells is fitted to the box and each
 vertex gets SDF = clamp(level − density, −1, 1) (negative inside: the known-good
-initialization). The coarse colour branch becomes the volume texture and the environment map
-is kept. A level that gives no surface is an input error that suggests --threshold.
+initialization), then the signed distance to that SDF's surface (m3d.geometry.dmtet
+.distance_sdf: the same surface, with values a refine's learning rate moves by world units
+rather than across a clamp). The coarse colour branch becomes the volume texture and the
+environment map is kept. A level that gives no surface is an input error that suggests --threshold.
 
 `resolve` reads what a caller gives (the input, a preset, --grid and --threshold); `run` is the
 stage: what `m3d extract` (and `m3d refine` given a field) calls.
@@ -20,7 +22,7 @@ from m3d.fields.field import Background, Material
 from m3d.fields.state import load_field
 from m3d.formats.checkpoint import Checkpoint
 from m3d.formats.manifest import Manifest, StageRecord
-from m3d.geometry.dmtet import DMTet
+from m3d.geometry.dmtet import DMTet, distance_sdf
 from m3d.geometry.isosurface import auto_threshold, tight_box
 from m3d.stages import request as inputs
 from m3d.stages.collapse import refuse_collapsed
@@ -74,6 +76,7 @@ def run(checkpoint: Checkpoint, cfg: ExtractConfig, *, source: str = "<stdin>") 
             f"{source}: the density level {level:g} gives no surface on a {cfg.grid}-cell grid; "
             "pass --threshold with a lower value (or a finer --grid)"
         )
+    dmtet.sdf.copy_(distance_sdf(dmtet))  # the same surface; the refine's steps in world units
     kept = Background(background.hidden.out_features)
     kept.load_state_dict(background.state_dict())
     model = MeshModel(dmtet, Material.of_geometry(geometry), kept)
