@@ -42,7 +42,7 @@ def test_deformation_moves_vertices_at_most_half_a_cell():
 
 
 def test_distance_sdf_keeps_the_surface_and_gives_distances():
-    from m3d.geometry.dmtet import DMTet, distance_sdf
+    from m3d.geometry.dmtet import BAND, DMTet, distance_sdf
 
     dmtet = DMTet(24, torch.full((3,), -1.0), torch.full((3,), 1.0))
     points, radius = dmtet.positions().detach(), 0.6
@@ -55,6 +55,8 @@ def test_distance_sdf_keeps_the_surface_and_gives_distances():
     near = (points.norm(dim=-1) - radius).abs() < 3 * cell
     assert (distance - (points.norm(dim=-1) - radius))[near].abs().max() < 0.1 * cell
     assert torch.equal(torch.sign(distance), torch.sign(dmtet.sdf.detach()))
+    far = (points.norm(dim=-1) - radius).abs() > 4 * cell  # beyond the band: clamped to it
+    assert torch.allclose(distance[far].abs(), torch.tensor(BAND * cell))
     with torch.no_grad():
         dmtet.sdf.copy_(distance)
     after = dmtet.surface().vertices.detach()

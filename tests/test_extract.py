@@ -70,4 +70,6 @@ def test_extracted_sdf_is_the_distance_to_its_surface():
     points, sdf = dmtet.positions().detach(), dmtet.sdf.detach()
     cell = float((dmtet.high - dmtet.low).max()) / 32
     exact = points.norm(dim=-1) - radius  # a sphere's signed distance
-    assert (sdf - exact).abs().max() < 0.25 * cell
+    near = exact.abs() < 2.5 * cell  # within the band; beyond it, clamped
+    assert (sdf - exact)[near].abs().max() < 0.25 * cell
+    assert sdf.abs().max() <= 3 * cell + 1e-6

@@ -54,14 +54,18 @@ class DMTet(nn.Module):
 SAMPLES_PER_EDGE = 6
 """Distances are measured to points that divide each face's edges in this many parts: a point
 of the surface is at most a sixth of a face's edge (a cell at most) from the nearest one."""
+BAND = 3
+"""Cells from the surface within which the SDF is the distance; further out it is ±BAND cells
+(a narrow band, as level-set methods keep: the search stays fast on a surface of any size)."""
 
 
 @torch.no_grad()
 def distance_sdf(dmtet: DMTet) -> Float[Tensor, " N"]:
     """Each grid vertex's distance to the SDF's surface, with the SDF's sign (negative inside;
-    a zero stays zero). Interpolated along a grid edge, it crosses zero where the surface does
-    to within the sampling (exactly where the surface is flat), so the surface is kept while
-    values far from it, which a density field leaves at a clamp, become distances."""
+    a zero stays zero), clamped at BAND cells. Interpolated along a grid edge, it crosses zero
+    where the surface does to within the sampling (exactly where the surface is flat), so the
+    surface is kept while values away from it, which a density field leaves at a clamp, become
+    distances."""
     from scipy.spatial import cKDTree  # a k-d tree of the surface's points
 
     surface = dmtet.surface()
@@ -71,7 +75,10 @@ def distance_sdf(dmtet: DMTet) -> Float[Tensor, " N"]:
     weights = [(a / k, b / k, 1 - (a + b) / k) for a in range(k + 1) for b in range(k + 1 - a)]
     weights = torch.tensor(weights, dtype=surface.vertices.dtype, device=surface.vertices.device)
     points = torch.einsum("sj,fjc->fsc", weights, surface.vertices[surface.faces])
-    tree = cKDTree(points.reshape(-1, 3).cpu().double().numpy())
-    distance, _ = tree.query(dmtet.positions().cpu().double().numpy())
-    distance = torch.from_numpy(distance).to(dmtet.sdf)
+    # the sliding-midpoint tree: ten times faster to query than the balanced one on the grid's
+    # lattice-aligned points
+    tree = cKDTree(points.reshape(-1, 3).cpu().double().numpy(), balanced_tree=False)
+    band = BAND * float((dmtet.high - dmtet.low).max()) / dmtet.resolution
+    distance, _ = tree.query(dmtet.positions().cpu().double().numpy(), distance_upper_bound=band)
+    distance = torch.from_numpy(distance).clamp_max(band).to(dmtet.sdf)
     return torch.sign(dmtet.sdf.detach()) * distance
