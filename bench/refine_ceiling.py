@@ -12,7 +12,6 @@ still is the rest. One JSON line per setting with the field's mesh scores and th
 """
 
 import argparse
-import math
 import sys
 import time
 from dataclasses import replace
@@ -35,9 +34,9 @@ def main() -> None:
     from m3d.render.surface import render_surface
     from m3d.stages import extract, refine
     from m3d.stages.config import config_from_dict, config_to_dict, preset_config
+    from m3d.stages.sds_loop import shading
     from m3d.world.captions import parse
-    from m3d.world.evaluate import ROTATIONS, _iou, _rotate, evaluate, ground_truth
-    from m3d.world.voxels import occupancy
+    from m3d.world.evaluate import evaluate, ground_truth, pose, rotated
 
     parser = argparse.ArgumentParser()
     parser.add_argument("field")
@@ -64,21 +63,14 @@ def main() -> None:
 
     truth = ground_truth(description)
     start = mesh()
-    target = occupancy(truth.vertices, truth.faces, 64)
-    turns = [2 * math.pi * k / ROTATIONS for k in range(ROTATIONS)]
-    turn = max(
-        turns, key=lambda a: _iou(occupancy(_rotate(start.vertices, a), start.faces, 64), target)
-    )
-    true_vertices = _rotate(truth.vertices, -turn).float()  # the truth in the mesh's frame
+    true_vertices = rotated(truth.vertices, -pose(start, description)).float()  # the mesh's frame
     true_topology = edge_topology(truth.faces)
     before = evaluate(start, description)
     began = time.perf_counter()
     for k in range(cfg.iters):
         generator = torch.Generator().manual_seed(k)
         cameras = sample_cameras(cfg.batch, cfg, generator)
-        mix = torch.rand(cfg.batch, generator=generator)
-        textureless = torch.rand(cfg.batch, generator=generator) < cfg.textureless_prob
-        modes = tuple("textureless" if t else "soft" for t in textureless.tolist())
+        modes, mix = shading(cfg, generator)
         surface = model.dmtet.surface()
         topology = edge_topology(surface.faces)
         views = (cameras, cfg.resolution, modes, mix)

@@ -174,15 +174,21 @@ def pixel_scoring(guidance: float, styled=None) -> SDSConfig:
     return sds_config(cfg, guided=styled is not None)
 
 
+def shading(cfg, generator: torch.Generator) -> tuple[tuple[str, ...], Tensor]:
+    """A step's shading modes after warm-up, one per view of `cfg.batch`: textureless with
+    probability `cfg.textureless_prob`, else soft-lit with a random amount of shading (`mix`)."""
+    mix = torch.rand(cfg.batch, generator=generator)  # the soft mode's amount of shading
+    textureless = torch.rand(cfg.batch, generator=generator) < cfg.textureless_prob
+    return tuple("textureless" if t else "soft" for t in textureless.tolist()), mix
+
+
 def _step(run: SDSRun, prior, render: Render, guidance, generator, warmup: float, pixel=None):
     cfg = run.cfg
     cameras = sample_cameras(cfg.batch, cfg, generator)
     if run.iteration < warmup:
         modes, mix = ("albedo",) * cfg.batch, torch.zeros(cfg.batch)
     else:
-        mix = torch.rand(cfg.batch, generator=generator)  # the soft mode's amount of shading
-        textureless = torch.rand(cfg.batch, generator=generator) < cfg.textureless_prob
-        modes = tuple("textureless" if t else "soft" for t in textureless.tolist())
+        modes, mix = shading(cfg, generator)
     out = render(cameras, modes, mix, generator)
     prompts = view_prompts(run.prompt, cameras.view_labels())
     negative = [run.negative_prompt] * cfg.batch

@@ -54,17 +54,13 @@ def evaluate(
     truth = ground_truth(description)
     target = occupancy(truth.vertices, truth.faces, resolution)
     # 1. IoU, over rotations about z when the object has no front; the best pose is kept.
-    angles = [0.0] if spec.front else [2 * math.pi * k / ROTATIONS for k in range(ROTATIONS)]
-    iou, angle = -1.0, 0.0
-    for a in angles:
-        voxels = occupancy(_rotate(predicted.vertices, a), predicted.faces, resolution)
-        if (score := _iou(voxels, target)) > iou:
-            iou, angle = score, a
+    angles = _turns(description)
+    iou, angle = best_turn(predicted, target, angles, resolution)
     albedo = predicted.albedo
     if albedo is not None and angle:  # the field is queried in the mesh's own frame
-        albedo = lambda points: predicted.albedo(_rotate(points, -angle))  # noqa: E731
+        albedo = lambda points: predicted.albedo(rotated(points, -angle))  # noqa: E731
     posed = Mesh(
-        _rotate(predicted.vertices, angle),
+        rotated(predicted.vertices, angle),
         predicted.faces,
         predicted.vertex_colors,
         albedo,
@@ -102,11 +98,38 @@ def evaluate(
         said = delta_e(pred_colors[on_body], ink) < delta_e(pred_colors[on_body], base)
         turns = angles if description.pattern != "stripes" else [0.0]  # bands: turn-invariant
         pattern = max(
-            _pattern_score(description.pattern, said, _rotate(pred_points[on_body], a))
+            _pattern_score(description.pattern, said, rotated(pred_points[on_body], a))
             for a in turns
         )
     front = _front_score(posed, description, resolution, target) if spec.front else None
     return Scores(iou, chamfer, color_error, pattern, front, roughness)
+
+
+def best_turn(
+    predicted: Mesh, target: Tensor, angles: list[float], resolution: int = 64
+) -> tuple[float, float]:
+    """The voxel IoU of `predicted` with the occupancy `target` at the best of `angles` about
+    the up axis, and that angle (the first of a tie)."""
+    iou, angle = -1.0, 0.0
+    for a in angles:
+        voxels = occupancy(rotated(predicted.vertices, a), predicted.faces, resolution)
+        if (score := _iou(voxels, target)) > iou:
+            iou, angle = score, a
+    return iou, angle
+
+
+def pose(predicted: Mesh, description: Description, resolution: int = 64) -> float:
+    """The angle about the up axis at which `evaluate` scores `predicted` against the truth."""
+    truth = ground_truth(description)
+    target = occupancy(truth.vertices, truth.faces, resolution)
+    return best_turn(predicted, target, _turns(description), resolution)[1]
+
+
+def _turns(description: Description) -> list[float]:
+    """The poses `evaluate` tries: none for an object with a front, else ROTATIONS about z."""
+    if OBJECTS[description.object].front:
+        return [0.0]
+    return [2 * math.pi * k / ROTATIONS for k in range(ROTATIONS)]
 
 
 def _outer_area(mesh: Mesh, kept: int, drawn: int) -> float:
@@ -178,7 +201,8 @@ def _iou(a: Tensor, b: Tensor) -> float:
     return ((a & b).sum() / (a | b).sum().clamp_min(1)).item()
 
 
-def _rotate(vertices: Tensor, angle: float) -> Tensor:
+def rotated(vertices: Tensor, angle: float) -> Tensor:
+    """`vertices` turned by `angle` (radians) about the up axis."""
     c, s = math.cos(angle), math.sin(angle)
     rotation = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]], dtype=vertices.dtype)
     return vertices @ rotation.T
