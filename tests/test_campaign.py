@@ -12,10 +12,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from PIL import Image
 
 from m3d.formats.checkpoint import checkpoint_to_bytes, read_checkpoint_file
 from m3d.priors.builtin.model import BuiltinConfig, BuiltinPixelPrior
 from training.campaign import load_plan
+from training.curves import history
 from training.recipes import PixelRecipe, TrainConfig
 from training.resume_point import compact, expand
 from training.run import from_checkpoint, named_parameters, start, train
@@ -73,14 +75,47 @@ def test_a_run_finishes_in_the_background_and_resumes_from_its_resume_point(tmp_
     assert {v.dtype for k, v in point.tensors.items() if k.endswith("exp_avg_sq")} == {
         torch.bfloat16
     }
+    history = [json.loads(x) for x in (plan.parent / "resume" / "tiny.log.jsonl").open()]
+    assert history == [e for e in log if e.get("event") != "saved"]  # 3 steps: nothing thinned
     # A new machine: no state, the plan asks for more steps, the resume point is in the clone.
     (state / "tiny" / "run.prior").unlink()
+    (state / "tiny" / "log.jsonl").unlink()
+    drawn = _campaign(plan, state, "curves", "-o", str(tmp_path / "c.png"))  # from the history
+    assert drawn.returncode == 0, drawn.stderr.decode()
+    assert Image.open(tmp_path / "c.png").size[0] > 300
     _plan(plan, init, steps=5)
     assert _campaign(plan, state, "start", "tiny").returncode == 0
     assert _wait_stopped(plan, state).startswith("tiny: stopped, step 5/5")
     log = [json.loads(x) for x in (state / "tiny" / "log.jsonl").read_text().splitlines()]
+    assert log[: len(history)] == history  # the new machine's log goes on from the history
     began = [e for e in log if e.get("event") == "began"][-1]
     assert began["origin"].endswith("tiny.prior") and began["step"] == 3
+
+
+def test_a_history_keeps_the_checks_and_events_and_thins_the_progress():
+    entries = [{"event": "began", "step": 0}]
+    for step in range(0, 1001, 50):
+        entries.append({"step": step, "total": 1000, "loss": 1.0 / (step + 1), "rate": 1.0})
+        if step % 200 == 0:
+            entries.append({"event": "saved", "step": step})
+        if step == 500:
+            entries += [{"step": 500, "checks": {"loss": 0.5}}, {"event": "grown", "step": 500}]
+    kept = history(entries, every=250)
+    assert [e["step"] for e in kept if "loss" in e and "event" not in e] == [0, 250, 500, 750, 1000]
+    assert {"step": 500, "checks": {"loss": 0.5}} in kept and {
+        "event": "grown",
+        "step": 500,
+    } in kept
+    assert not [e for e in kept if e.get("event") == "saved"] and kept[0]["event"] == "began"
+    assert history(entries, every=1) == [e for e in entries if e.get("event") != "saved"]
+
+
+def test_curves_of_a_run_with_no_log_or_history_is_one_line_and_exit_2(tmp_path):
+    plan, init = tmp_path / "campaign.toml", tmp_path / "init.prior"
+    _plan(plan, init, steps=3)
+    drawn = _campaign(plan, tmp_path / "s", "curves", "tiny", "-o", str(tmp_path / "c.png"))
+    assert drawn.returncode == 2 and "tiny: no log in" in drawn.stderr.decode()
+    assert not (tmp_path / "c.png").exists()
 
 
 def test_stop_saves_the_step_a_running_run_reached(tmp_path):

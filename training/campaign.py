@@ -4,6 +4,7 @@
     python -m training.campaign status                 # one line per run of the plan
     python -m training.campaign stop pixel      # SIGTERM: it saves, then stops
     python -m training.campaign snapshot pixel  # its resume point, into the repository
+    python -m training.campaign curves -o c.png # loss and checks against steps, every run
 
 The runs are the tables of training/campaign.toml. A started run is a detached process at the
 lowest priority (nice 19), pinned to one core with one thread, so that other work on the machine
@@ -19,13 +20,16 @@ Where a run's state lives:
 - its resume point in the repository, training/resume/NAME.prior, written by `snapshot` and
   committed: weights and moving average in float16, Adam's moments in bfloat16 (6 to 7 MB). A
   fresh clone on a new machine resumes from it (the state rounded once: close to, not equal to,
-  the run it continues), losing at most the steps since the commit.
+  the run it continues), losing at most the steps since the commit;
+- its history beside it, training/resume/NAME.log.jsonl (the log thinned, training.curves),
+  which a new machine's log starts from and `curves` draws where there is no log.
 
 `start` takes whichever of the two is further along, else begins the run as its table says.
 """
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -123,6 +127,11 @@ class RunFiles:
     def point(self) -> Path:
         return self.points / f"{self.name}.prior"
 
+    @property
+    def history(self) -> Path:
+        """The run's log thinned (training.curves), committed beside its resume point."""
+        return self.points / f"{self.name}.log.jsonl"
+
     def running(self) -> int | None:
         """The pid of this run's live worker, if any."""
         try:
@@ -178,6 +187,7 @@ def main(plan: Path) -> None:
       python -m training.campaign status
       python -m training.campaign stop pixel
       python -m training.campaign snapshot pixel && git add training/resume
+      python -m training.campaign curves pixel latent -o curves.png
     """
 
 
@@ -191,6 +201,8 @@ def start(name: str) -> None:
     if pid := files.running():
         raise InputError(f"{name}: already running (pid {pid}); `stop {name}` first")
     files.folder.mkdir(parents=True, exist_ok=True)
+    if not files.log.is_file() and files.history.is_file():  # a new machine: its past so far
+        shutil.copyfile(files.history, files.log)
     core = max(os.sched_getaffinity(0))
     env = os.environ | {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
 
@@ -266,6 +278,7 @@ def snapshot(name: str) -> None:
     """Write run NAME's resume point (its last save, compacted) into training/resume/."""
     from m3d.formats.atomic import atomic_write
     from m3d.formats.checkpoint import checkpoint_to_bytes, read_checkpoint_file
+    from training.curves import write_history
     from training.resume_point import compact
 
     files = _files(name)
@@ -274,7 +287,37 @@ def snapshot(name: str) -> None:
     data = checkpoint_to_bytes(compact(read_checkpoint_file(files.state, ("prior",))))
     files.points.mkdir(exist_ok=True)
     atomic_write(files.point, data, overwrite=True)
-    click.echo(f"{name}: {files.point} ({len(data) / 2**20:.1f} MiB)", err=True)
+    write_history(files.entries(), files.history)
+    click.echo(f"{name}: {files.point} ({len(data) / 2**20:.1f} MiB), {files.history}", err=True)
+
+
+@main.command()
+@click.argument("names", nargs=-1)
+@click.option(
+    "-o",
+    "--output",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="The figure (.png).",
+)
+@verbosity_options
+def curves(names, output: Path) -> None:
+    """Draw the runs' loss and quick checks against their steps (every run of the plan, or
+    NAMES), from each run's log, or from its committed history where this machine has no log."""
+    from training.curves import plot, read_entries
+
+    runs = {}
+    for name in names or load_plan(_plan_path()):
+        _plan_of(name)
+        files = _files(name)
+        if files.log.is_file():
+            runs[name] = files.entries()
+        elif files.history.is_file():
+            runs[name] = read_entries(files.history)
+        else:
+            raise InputError(f"{name}: no log in {files.folder} and no {files.history}")
+    plot(runs, output)
+    click.echo(f"wrote {output}", err=True)
 
 
 @main.command(hidden=True)
