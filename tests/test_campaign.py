@@ -125,6 +125,11 @@ def test_stop_saves_the_step_a_running_run_reached(tmp_path):
     assert _campaign(plan, state, "start", "tiny").returncode == 0
     again = _campaign(plan, state, "start", "tiny")
     assert again.returncode == 2 and "already running" in again.stderr.decode()
+    pid = int((state / "tiny" / "pid").read_text())
+    assert os.getpriority(os.PRIO_PROCESS, pid) == 19
+    group = Path(f"/proc/{pid}/autogroup")
+    if Path("/proc/self/autogroup").is_file():  # a session of its own yields as a whole
+        assert group.read_text().split()[-1] == "19"
     log = state / "tiny" / "log.jsonl"
     for _ in range(240):  # the first steps
         if log.is_file() and '"began"' in log.read_text():

@@ -1,16 +1,18 @@
 """The builtin priors' training campaign: runs of tens of hours, in the background, on one core.
 
     python -m training.campaign start pixel     # start or resume it, detached
-    python -m training.campaign status                 # one line per run of the plan
+    python -m training.campaign status          # one line per run of the plan
     python -m training.campaign stop pixel      # SIGTERM: it saves, then stops
     python -m training.campaign snapshot pixel  # its resume point, into the repository
     python -m training.campaign curves -o c.png # loss and checks against steps, every run
 
 The runs are the tables of training/campaign.toml. A started run is a detached process at the
-lowest priority (nice 19), pinned to one core with one thread, so that other work on the machine
-goes on beside it. It saves every `save_minutes` and on SIGTERM, and checks its moving average
-every `accept_every` steps (training.checks); its log (progress, saves and checks as JSON
-lines) is what `status` reads.
+lowest priority (nice 19, and its session's scheduling group at nice 19 where the kernel has
+autogroups: else the new session would take an equal share of its core whatever its nice),
+pinned to one core with one thread, so that other work on the machine goes on beside it. It
+saves every `save_minutes` and on SIGTERM, and checks its moving average every `accept_every`
+steps (training.checks); its log (progress, saves and checks as JSON lines) is what `status`
+reads.
 
 Where a run's state lives:
 
@@ -27,6 +29,7 @@ Where a run's state lives:
 `start` takes whichever of the two is further along, else begins the run as its table says.
 """
 
+import contextlib
 import json
 import os
 import shutil
@@ -206,9 +209,13 @@ def start(name: str) -> None:
     core = max(os.sched_getaffinity(0))
     env = os.environ | {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
 
-    def lowest_priority() -> None:  # in the child, before it runs anything
+    def lowest_priority() -> None:  # in the child, after setsid, before it runs anything
         os.nice(19)
         os.sched_setaffinity(0, {core})
+        # Its new session is a scheduling group of its own, which nice alone leaves at an
+        # equal share of the core: the group yields too (where there are autogroups).
+        with contextlib.suppress(OSError):
+            Path("/proc/self/autogroup").write_text("19")
 
     with files.worker_log.open("ab") as log:
         child = subprocess.Popen(
