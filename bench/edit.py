@@ -141,6 +141,7 @@ def edit_chain(folder: Path, base: str, new: str, edit_args: list[str], seed: in
     }
     if (base, new) in GEOMETRY_EDITS or (base, seed, new) == SHAPE_EDIT:
         run["iou_against_base_caption"] = scores(glb, base)["iou"]
+        run["base_iou_against_new_caption"] = scores(base_glb, new)["iou"]  # before the edit
     emit(bench="edit_run", **run)
     return run
 
