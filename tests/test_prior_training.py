@@ -345,3 +345,29 @@ def test_init_and_mix_are_refused_where_they_do_not_apply(tmp_path):
     assert vae.returncode == 2 and "--mix: only the pixel recipe" in vae.stderr.decode()
     both = _train_command("--resume", out, "--init", out, "-o", out)
     assert both.returncode == 2 and "a resumed run keeps its own" in both.stderr.decode()
+
+
+def test_a_new_pixel_prior_takes_its_widths_and_a_fine_tune_refuses_them(tmp_path):
+    from m3d.formats.checkpoint import read_checkpoint_file
+    from m3d.priors.builtin.model import load_builtin_prior
+
+    narrow, wide = tmp_path / "narrow.prior", tmp_path / "wide.prior"
+    assert _train_command("--steps", "1", "-o", str(narrow)).returncode == 0
+    made = _train_command("--widths", "48", "96", "192", "--steps", "1", "-o", str(wide))
+    assert made.returncode == 0, made.stderr.decode()
+    prior = load_builtin_prior(read_checkpoint_file(wide), "wide")
+    assert prior.config.widths == (48, 96, 192)
+    count = {
+        name: sum(
+            p.numel()
+            for p in load_builtin_prior(read_checkpoint_file(f), name).denoiser.parameters()
+        )
+        for name, f in (("narrow", narrow), ("wide", wide))
+    }
+    assert count["wide"] > 2 * count["narrow"]
+    other = str(tmp_path / "other.prior")
+    tuned = _train_command("--init", str(wide), "--widths", "8", "16", "32", "-o", other)
+    assert tuned.returncode == 2
+    assert "--widths: only a new pixel prior" in tuned.stderr.decode()
+    odd = _train_command("--widths", "8", "12", "32", "--steps", "1", "-o", other)
+    assert odd.returncode == 2 and "--widths (8, 12, 32)" in odd.stderr.decode()

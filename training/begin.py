@@ -20,6 +20,8 @@ class Start:
 
     size: int = 32
     """Image size of a new pixel prior."""
+    widths: tuple[int, int, int] | None = None
+    """The U-Net's three widths of a new pixel prior (None: BuiltinConfig's)."""
     seed: int = 0
     vae_path: str | None = None
     """The autoencoder file a new latent prior is built around."""
@@ -70,16 +72,20 @@ def new_run(kind: str, start: Start, progress, pool_maker=None):
         total["branch_lr_scale"] = start.branch_lr_scale
     seed, pool_cache = start.seed, start.pool_cache
     torch.manual_seed(seed)
+    if start.widths is not None and (kind != "pixel" or start.init_path is not None):
+        raise InputError("--widths: only a new pixel prior; a fine-tune keeps its file's widths")
     if kind == "pixel":
         cfg = TrainConfig(seed=seed, **total, **({"mix": start.mix} if start.mix else {}))
         if start.init_path is not None:
             prior, lineage = initial_prior(start.init_path, "pixel", start.camera, start.reference)
             return begin(PixelRecipe(prior, cfg), lineage)
+        shape = {"widths": tuple(start.widths)} if start.widths else {}
         config = BuiltinConfig(
-            image_size=start.size, camera=start.camera, reference=start.reference
+            image_size=start.size, camera=start.camera, reference=start.reference, **shape
         )
         if problems := config.problems():
-            raise InputError(f"--size {start.size}: {'; '.join(problems)}")
+            given = f"--size {start.size}" + (f" --widths {start.widths}" if shape else "")
+            raise InputError(f"{given}: {'; '.join(problems)}")
         return begin(PixelRecipe(BuiltinPixelPrior(config), cfg))
     if kind == "vae":
         cfg = VAETrainConfig(seed=seed, **total)

@@ -64,6 +64,7 @@ class Plan:
     mix: str | None = None
     branch_lr_scale: float | None = None
     focal_range: tuple[float, float] | None = None
+    widths: tuple[int, int, int] | None = None  # a new pixel prior's U-Net widths
     train: dict | None = None  # recipe settings the run trains on from now (shape_only, ...)
     save_minutes: float = 10.0
     accept_every: int = 2000
@@ -87,8 +88,9 @@ def load_plan(path: Path = PLAN) -> dict[str, Plan]:
             raise InputError(f"{path}: [{name}] needs kind ({', '.join(KINDS)}) and steps")
         if not isinstance(table.get("train", {}), dict):
             raise InputError(f"{path}: [{name}] train is a table of recipe settings")
-        if "focal_range" in table:
-            table = table | {"focal_range": tuple(table["focal_range"])}
+        for key in ("focal_range", "widths"):
+            if key in table:
+                table = table | {key: tuple(table[key])}
         plans[name] = Plan(**table)
     return plans
 

@@ -29,6 +29,13 @@ from training.pools import MIXES
 @click.option(
     "--size", type=click.IntRange(8, 128), default=32, show_default=True, help="Image size (pixel)."
 )
+@click.option(
+    "--widths",
+    type=(click.IntRange(1, 1024),) * 3,
+    default=None,
+    metavar="W1 W2 W3",
+    help="Channels of a new pixel prior's three U-Net levels [default: 32 64 128].",
+)
 @click.option("--vae", "vae_path", default=None, help="The autoencoder a new latent prior uses.")
 @click.option(
     "--save-every",
@@ -100,6 +107,7 @@ def main(
     overwrite,
     steps,
     size,
+    widths,
     vae_path,
     save_every,
     resume_path,
@@ -118,6 +126,7 @@ def main(
     \b
     Examples:
       python -m training pixel --steps 12000 -o pixel.prior
+      python -m training pixel --widths 64 128 256 -o wide.prior
       python -m training vae -o vae.prior
       python -m training latent --vae vae.prior -o latent.prior
       python -m training pixel -o pixel.prior --resume pixel.prior --overwrite
@@ -140,6 +149,7 @@ def main(
         raise InputError("--reference-only: give --init FILE and --reference with it")
     kept_by_a_run = {
         "init": init_path,
+        "widths": widths,
         "mix": mix,
         "camera": camera,
         "reference": reference,
@@ -169,6 +179,7 @@ def main(
         else:
             start = Start(
                 size=size,
+                widths=widths,
                 seed=seed,
                 vae_path=vae_path,
                 steps=steps,

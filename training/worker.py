@@ -108,6 +108,7 @@ def begin(plan, files, pool_maker=None) -> tuple[TrainingRun, str]:
         seed=plan.seed,
         steps=plan.steps,
         focal_range=plan.focal_range,
+        widths=plan.widths,
         pool_cache=str(pools),
         init_path=plan.init,
         mix=plan.mix,
