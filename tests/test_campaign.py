@@ -222,3 +222,24 @@ def test_the_quick_checks_score_a_prior_and_read_its_camera_only_where_it_has_on
     aware = quick_checks(with_branches(plain, camera=True), captions=2)
     assert aware["camera_use"] == 0.0, "a branch at zero reads no camera yet"
     assert aware["loss"] == pytest.approx(scores["loss"], rel=1e-5)
+
+
+def test_a_check_that_falls_from_what_was_read_raises_an_alarm_that_status_shows(tmp_path):
+    from training.campaign import RunFiles, status_line
+    from training.checks import alarms
+
+    earlier = [{"reference_use": 0.01}, {"reference_use": 0.079, "prompt_use": 0.3}]
+    assert alarms(earlier, {"reference_use": 0.026, "prompt_use": 0.29}) == []
+    assert alarms(earlier, {"reference_use": 0.0, "prompt_use": 0.29}) == [
+        "reference_use fell from 0.079 to 0"
+    ]
+    assert alarms([{"reference_use": 0.015}], {"reference_use": 0.0}) == []  # never read
+    assert alarms([], {"reference_use": 0.0}) == []
+    files = RunFiles("tiny", tmp_path / "tiny", tmp_path / "resume")
+    files.folder.mkdir()
+    files.record(step=2000, total=4000, loss=0.1, rate=1.0)
+    files.record(step=2000, checks={"reference_use": 0.0})
+    files.record(event="alarm", step=2000, alarm="reference_use fell from 0.079 to 0")
+    assert status_line(files).endswith("; ALARM: reference_use fell from 0.079 to 0")
+    files.record(step=4000, checks={"reference_use": 0.05})
+    assert "ALARM" not in status_line(files)  # the alarm was about an earlier check

@@ -260,6 +260,9 @@ def status_line(files: RunFiles) -> str:
     if checks:
         scores = ", ".join(f"{k} {v:.4g}" for k, v in sorted(checks[-1]["checks"].items()))
         line += f"; checked at {checks[-1]['step']}: {scores}"
+        step = checks[-1]["step"]
+        for alarm in (e for e in entries if e.get("event") == "alarm" and e["step"] == step):
+            line += f"; ALARM: {alarm['alarm']}"
     return line
 
 

@@ -53,3 +53,23 @@ def quick_checks(prior, captions: int = 6, samples: int = 1) -> dict[str, float]
             "pattern_shown"
         ]
     return scores
+
+
+WATCHED = ("prompt_use", "reference_use", "camera_gain")
+"""The checks whose fall says a branch stopped being read (an encoder fallen to constant
+tokens: both campaign encoders did, at ten times the recipe's rate, unseen for hours)."""
+FALLEN = 0.25
+"""A watched check has fallen when it is below this share of its best so far..."""
+READ = 0.02
+"""...and that best was at least this (a gain that was read at all)."""
+
+
+def alarms(earlier: list[dict[str, float]], scores: dict[str, float]) -> list[str]:
+    """What in `scores` (a check) has fallen against the run's `earlier` checks: one line each,
+    naming the check, its best and where it is now."""
+    found = []
+    for key in WATCHED:
+        best = max((c[key] for c in earlier if key in c), default=None)
+        if best is not None and best >= READ and key in scores and scores[key] < FALLEN * best:
+            found.append(f"{key} fell from {best:.3g} to {scores[key]:.3g}")
+    return found

@@ -18,7 +18,7 @@ from m3d.priors.builtin.model import load_builtin_prior
 from m3d.stages.loop import INTERRUPTIONS
 from m3d.stages.progress import ProgressEvent
 from training.begin import Start, new_run
-from training.checks import quick_checks
+from training.checks import alarms, quick_checks
 from training.resume_point import expand
 from training.run import TrainingRun, from_checkpoint, grown, train
 
@@ -160,5 +160,8 @@ class LoggedProgress:
         if self.check_every and event.step % self.check_every == 0:
             began = time.monotonic()
             scores = checks_of(self.run)
+            earlier = [e["checks"] for e in self.files.entries() if "checks" in e]
             self.files.record(step=event.step, checks=scores, seconds=time.monotonic() - began)
+            for alarm in alarms(earlier, scores):
+                self.files.record(event="alarm", step=event.step, alarm=alarm)
             self.since = time.monotonic()  # the check's time is not the training's speed
