@@ -15,7 +15,9 @@ each scored by `m3d eval`. Two sets:
 - cubes: the red cube at `--seeds` seeds (seed 0 is `make demo`'s) and the yellow cube at
   seed 0. Goal: every IoU at least 0.8 after refine;
 
-and at most 5 minutes per refine run on the 2-core CPU. One JSON line per run, then one summary
+and at most 5 minutes per refine run on the 2-core CPU. A chain whose coarse stage ends collapsed
+(exit code 1, no field) is a failed run: named in its set's summary (`failed`), left out of the
+means. One JSON line per run, then one summary
 per set and the refine times. `--jobs 2` runs two chains at a time, each with one thread.
 
 `--levers`: instead of the chains, each field refined with each of LEVERS (the `cpu` preset's
@@ -101,10 +103,14 @@ def main() -> None:
         return run | {"set": kind}
 
     with ThreadPoolExecutor(args.jobs) as pool:
-        runs = list(pool.map(chain, chains))
+        ended = list(pool.map(chain, chains))
+    runs = [r for r in ended if "failed" not in r]
     for kind in sets:
         if these := [r for r in runs if r["set"] == kind]:
-            emit(**summary(kind, these))
+            failed = [
+                f"{r['prompt']} {r['seed']}" for r in ended if r["set"] == kind and "failed" in r
+            ]
+            emit(**summary(kind, these), failed=failed)
     if runs:
         emit(
             bench="refine_time",
@@ -134,6 +140,9 @@ def levers(folder: Path, chains: list, jobs: int) -> None:
     def one(run) -> None:
         prompt, seed, name = run
         field = coarse_field(folder, prompt, seed)
+        if field is None:
+            emit(bench="refine_lever", prompt=prompt, seed=seed, lever=name, failed=COLLAPSED)
+            return
         mesh = folder / f"{field.name.split('.')[0]}-{slug(name)}.mesh.m3d"
         command = [sys.executable, __file__, "--lever", name, str(field), str(mesh)]
         began = time.perf_counter()
@@ -168,14 +177,18 @@ def slug(text: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in text).strip("-")
 
 
-def coarse_field(folder: Path, prompt: str, seed: int) -> Path:
+COLLAPSED = "the coarse field collapsed (m3d coarse exit 1)"
+
+
+def coarse_field(folder: Path, prompt: str, seed: int) -> Path | None:
     """The coarse field of `prompt` at `seed` in `folder` (bench/coarse.py's name), made unless
-    it is there."""
+    it is there; None when the coarse stage ends collapsed (its exit code 1: no field)."""
     field = folder / f"{prompt.replace(' ', '-')}-{seed}.field.m3d"
     if not field.exists():
-        subprocess.run(
-            [M3D, "-q", "coarse", prompt, "--seed", str(seed), "-o", str(field)], check=True
-        )
+        made = subprocess.run([M3D, "-q", "coarse", prompt, "--seed", str(seed), "-o", str(field)])
+        if made.returncode == 1:
+            return None
+        made.check_returncode()
     return field
 
 
@@ -184,6 +197,8 @@ def refined(folder: Path, prompt: str, seed: int, refine_args: list[str]) -> dic
     name = f"{prompt.replace(' ', '-')}-{seed}"
     mesh, glb = (folder / f"{name}.{ext}" for ext in ("mesh.m3d", "glb"))
     field = coarse_field(folder, prompt, seed)
+    if field is None:
+        return {"prompt": prompt, "seed": seed, "failed": COLLAPSED}
     command = [M3D, "-q", "refine", str(field), "-o", str(mesh), "--overwrite", *refine_args]
     began = time.perf_counter()
     subprocess.run(command, check=True)
