@@ -15,6 +15,9 @@ ground truth (IoU, Chamfer, colour, pattern and front scores, roughness). Suites
   plain prompt's; the colour right in 90% of runs; for the objects with a front, the front on
   the right side in 2 of 3 seeds; at most 3 minutes a run.
 
+A run whose field is still collapsed after its restarts (`m3d coarse` exits 1 and writes nothing)
+is a failed run: it counts as IoU 0 and a wrong colour, and the summary names it (`collapsed`).
+
 `--jobs 2` runs two at a time, each with one thread (OMP_NUM_THREADS=1), so the per-run time is
 the time of a run that shares the machine. `--set FIELD=VALUE` (repeatable) changes a field of
 the `cpu` preset's coarse config that is no option of `m3d coarse` (`--set
@@ -96,8 +99,12 @@ def _run(prompt: str, seed: int, folder: Path, args) -> dict:
         command += given + args.set
     env = os.environ | ({"OMP_NUM_THREADS": "1"} if args.jobs > 1 else {})
     began = time.perf_counter()
-    subprocess.run(command, check=True, env=env)
+    made = subprocess.run(command, env=env)
     seconds = time.perf_counter() - began
+    if made.returncode == 1:  # collapsed after its restarts: no field, a failed run
+        emit(bench="coarse_run", prompt=prompt, seed=seed, seconds=seconds, failed=COLLAPSED)
+        return {"prompt": prompt, "seed": seed, "seconds": seconds, "failed": COLLAPSED}
+    made.check_returncode()
     scores = json.loads(
         subprocess.run(
             [M3D, "eval", str(out), "--prompt", prompt], check=True, capture_output=True, env=env
@@ -148,12 +155,24 @@ def _range(values) -> list[float] | None:
     return [min(values), max(values)] if values else None
 
 
-def _summary(runs: list[dict], args) -> None:
+COLLAPSED = "collapsed after its restarts (m3d coarse exit 1)"
+
+
+def _summary(ended: list[dict], args) -> None:
+    runs = [r for r in ended if "failed" not in r]  # a collapsed run counts as IoU 0 below
+
     def of(prompts) -> list[dict]:
         return [r for r in runs if r["prompt"] in prompts]
 
-    primitives = of(PLAIN + list(PATTERNED))
-    by_prompt = {p: _mean(r["iou"] for r in of([p])) for p in {r["prompt"] for r in runs}}
+    def ious(prompts=None) -> list[float]:
+        return [
+            0.0 if "failed" in r else r["iou"]
+            for r in ended
+            if not prompts or r["prompt"] in prompts
+        ]
+
+    primitives = PLAIN + list(PATTERNED)
+    by_prompt = {p: _mean(ious([p])) for p in {r["prompt"] for r in ended}}
     colour = [r["color_error"] for r in runs if r["color_error"] is not None]
     fronts = {
         r["prompt"]: sum((x["front_score"] or 0) > FRONT_RIGHT for x in of([r["prompt"]]))
@@ -167,12 +186,13 @@ def _summary(runs: list[dict], args) -> None:
         prior=args.prior or "builtin",
         restarts=sum(r["restarts"] for r in runs),
         jobs=args.jobs,
-        runs=len(runs),
-        mean_iou=_mean(r["iou"] for r in runs),
-        min_iou=min(r["iou"] for r in runs),
-        runs_below_0_5=sum(r["iou"] < 0.5 for r in runs),
-        mean_iou_primitives=_mean(r["iou"] for r in primitives),
-        mean_iou_composites=_mean(r["iou"] for r in of(COMPOSITES)),
+        runs=len(ended),
+        collapsed=[f"{r['prompt']} {r['seed']}" for r in ended if "failed" in r],
+        mean_iou=_mean(ious()),
+        min_iou=min(ious()),
+        runs_below_0_5=sum(iou < 0.5 for iou in ious()),
+        mean_iou_primitives=_mean(ious(primitives)),
+        mean_iou_composites=_mean(ious(COMPOSITES)),
         patterned_minus_plain_iou={
             p: by_prompt[p] - by_prompt[q]
             for p, q in PATTERNED.items()
@@ -183,10 +203,10 @@ def _summary(runs: list[dict], args) -> None:
         roughness_within_1_25=sum(
             r["roughness"] is not None and 0.8 <= r["roughness"] <= 1.25 for r in runs
         ),
-        color_ok=sum(c < COLOR_WORDS_APART for c in colour) / len(colour) if colour else None,
+        color_ok=sum(c < COLOR_WORDS_APART for c in colour) / len(ended) if ended else None,
         fronts_right=fronts,
-        median_seconds=statistics.median(r["seconds"] for r in runs),
-        max_seconds=max(r["seconds"] for r in runs),
+        median_seconds=statistics.median(r["seconds"] for r in ended),
+        max_seconds=max(r["seconds"] for r in ended),
     )
 
 
