@@ -40,7 +40,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import COLOR_WORDS_APART, M3D, emit  # noqa: E402
+from common import COLLAPSED, COLOR_WORDS_APART, M3D, emit, made_field  # noqa: E402
 
 PLAIN = ["a red cube", "a blue sphere", "a green cylinder", "a yellow cone", "a purple torus"]
 # "a mushroom" itself is a held-out caption of the builtin priors (training.pools.split): the pixel
@@ -99,12 +99,11 @@ def _run(prompt: str, seed: int, folder: Path, args) -> dict:
         command += given + args.set
     env = os.environ | ({"OMP_NUM_THREADS": "1"} if args.jobs > 1 else {})
     began = time.perf_counter()
-    made = subprocess.run(command, env=env)
+    made = made_field(command, env=env)
     seconds = time.perf_counter() - began
-    if made.returncode == 1:  # collapsed after its restarts: no field, a failed run
+    if not made:
         emit(bench="coarse_run", prompt=prompt, seed=seed, seconds=seconds, failed=COLLAPSED)
         return {"prompt": prompt, "seed": seed, "seconds": seconds, "failed": COLLAPSED}
-    made.check_returncode()
     scores = json.loads(
         subprocess.run(
             [M3D, "eval", str(out), "--prompt", prompt], check=True, capture_output=True, env=env
@@ -153,9 +152,6 @@ def _mean(values) -> float | None:
 def _range(values) -> list[float] | None:
     values = [v for v in values if v is not None]
     return [min(values), max(values)] if values else None
-
-
-COLLAPSED = "collapsed after its restarts (m3d coarse exit 1)"
 
 
 def _summary(ended: list[dict], args) -> None:

@@ -14,6 +14,20 @@ COLOR_WORDS_APART = 8.1
 below it names the right colour."""
 
 
+COLLAPSED = "collapsed after its restarts (m3d coarse exit 1, no field)"
+"""What a benchmark records of a coarse run that ends collapsed: a failed run, not a field."""
+
+
+def made_field(command: list[str], **kwargs) -> bool:
+    """Run an `m3d coarse` command: True when it wrote its field, False when it ended collapsed
+    (exit code 1); any other failure raises."""
+    made = subprocess.run(command, **kwargs)
+    if made.returncode == 1:
+        return False
+    made.check_returncode()
+    return True
+
+
 def median_seconds(fn: Callable[[], object], repeats: int = 5, warmup: int = 1) -> float:
     for _ in range(warmup):
         fn()

@@ -39,7 +39,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from common import COLOR_WORDS_APART, M3D, emit  # noqa: E402
+from common import COLLAPSED, COLOR_WORDS_APART, M3D, emit, made_field  # noqa: E402
 from common import m3d_eval as scores  # noqa: E402
 
 PATTERNED = [
@@ -177,19 +177,12 @@ def slug(text: str) -> str:
     return "".join(c if c.isalnum() else "-" for c in text).strip("-")
 
 
-COLLAPSED = "the coarse field collapsed (m3d coarse exit 1)"
-
-
 def coarse_field(folder: Path, prompt: str, seed: int) -> Path | None:
     """The coarse field of `prompt` at `seed` in `folder` (bench/coarse.py's name), made unless
     it is there; None when the coarse stage ends collapsed (its exit code 1: no field)."""
     field = folder / f"{prompt.replace(' ', '-')}-{seed}.field.m3d"
-    if not field.exists():
-        made = subprocess.run([M3D, "-q", "coarse", prompt, "--seed", str(seed), "-o", str(field)])
-        if made.returncode == 1:
-            return None
-        made.check_returncode()
-    return field
+    command = [M3D, "-q", "coarse", prompt, "--seed", str(seed), "-o", str(field)]
+    return field if field.exists() or made_field(command) else None
 
 
 def refined(folder: Path, prompt: str, seed: int, refine_args: list[str]) -> dict:
